@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Installs what relocd needs on a fresh Debian 12 machine; safe to run again (each step is
+# skipped when already done). Steps: Debian packages for the OpenCV and iceoryx2 builds, the
+# project's Python virtualenv (.venv) with the pinned requirements (it also carries
+# libonnxruntime.so for the daemon), then the build outputs under build/.
+set -euo pipefail
+cd "$(dirname "$0")"
+
+APT_PACKAGES=(libopencv-dev clang libclang-dev pkg-config socat)
+missing=()
+for p in "${APT_PACKAGES[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if ((${#missing[@]})); then
+  echo "setup: installing Debian packages: ${missing[*]}"
+  SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+  $SUDO apt-get update -q
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q "${missing[@]}"
+else
+  echo "setup: Debian packages present"
+fi
+
+stamp=.venv/.requirements.sha256
+want=$(sha256sum requirements.txt | cut -d' ' -f1)
+if [ ! -x .venv/bin/python ] || [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
+  echo "setup: creating .venv with requirements.txt"
+  python3 -m venv .venv
+  .venv/bin/pip install -q --disable-pip-version-check -r requirements.txt
+  echo "$want" > "$stamp"
+else
+  echo "setup: .venv up to date"
+fi
+
+mkdir -p build
+echo "setup: done"

@@ -1,0 +1,11 @@
+//! relocd: relocalisation daemon for drone companion computers.
+//!
+//! The pipeline follows Kuse & Shen, *Learning Whole-Image Descriptors for Real-time Loop
+//! Detection and Kidnap Recovery under Large Viewpoint Difference*: whole-image descriptors
+//! propose loop candidates, stereo geometry verifies them, and a multi-world pose graph turns
+//! verified loops into corrections of the VIO pose sent to the flight controller.
+//!
+//! One module per pipeline stage; each has its own typed error.
+
+pub mod onnx_runtime;
+pub mod params;

@@ -1,0 +1,137 @@
+//! The `relocd` command line: the daemon, the SITL replay, evaluation, benchmarks, model tooling
+//! and parameter files. Errors from the library are reported here with context.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use relocd::params::{PARAMS, Params, ParamsError};
+
+#[derive(Parser)]
+#[command(
+    name = "relocd",
+    version,
+    about = "Relocalisation daemon for drone companion computers"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Parameter files: check, list, print defaults.
+    Params {
+        #[command(subcommand)]
+        action: ParamsAction,
+    },
+}
+
+#[derive(Subcommand)]
+enum ParamsAction {
+    /// Validate a parameters file; every problem is reported with its key path.
+    Check { file: PathBuf },
+    /// Print every parameter with its value, unit and range (defaults, or those of --file).
+    List {
+        #[arg(long)]
+        file: Option<PathBuf>,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Print the documented default parameters file (what params/default.yaml holds).
+    Default,
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match dispatch(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.command {
+        Command::Params { action } => params_command(action),
+    }
+}
+
+fn params_command(action: ParamsAction) -> anyhow::Result<ExitCode> {
+    match action {
+        ParamsAction::Check { file } => match Params::load(&file) {
+            Ok(_) => {
+                println!("{}: ok ({} parameters)", file.display(), PARAMS.len());
+                Ok(ExitCode::SUCCESS)
+            }
+            Err(ParamsError::Invalid { file, problems }) => {
+                for p in &problems {
+                    eprintln!("{file}: {p}");
+                }
+                eprintln!("{file}: {} problem(s)", problems.len());
+                Ok(ExitCode::FAILURE)
+            }
+            Err(e) => Err(e.into()),
+        },
+        ParamsAction::List { file, json } => {
+            let params = match &file {
+                Some(f) => Params::load(f).with_context(|| "loading parameters for listing")?,
+                None => Params::default(),
+            };
+            if json {
+                let rows: serde_json::Map<String, serde_json::Value> = PARAMS
+                    .iter()
+                    .map(|p| {
+                        let value = params
+                            .get(p.path)
+                            .map(|v| v.to_string())
+                            .unwrap_or_default();
+                        (
+                            p.path.to_string(),
+                            serde_json::json!({
+                                "value": value, "unit": p.unit, "range": p.kind.range_text(),
+                                "mav_id": p.mav_id, "live": p.live,
+                            }),
+                        )
+                    })
+                    .collect();
+                println!("{}", serde_json::Value::Object(rows));
+            } else {
+                println!(
+                    "{:<32} {:<16} {:<40} {:<18} range",
+                    "name", "mavlink id", "value", "unit"
+                );
+                for p in PARAMS {
+                    let value = params
+                        .get(p.path)
+                        .map(|v| v.to_string())
+                        .unwrap_or_default();
+                    println!(
+                        "{:<32} {:<16} {:<40} {:<18} {}",
+                        p.path,
+                        p.mav_id.unwrap_or("-"),
+                        value,
+                        p.unit,
+                        p.kind.range_text()
+                    );
+                }
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        ParamsAction::Default => {
+            print!("{}", Params::default().to_documented_yaml());
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}

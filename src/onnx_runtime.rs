@@ -1,0 +1,247 @@
+//! Finding and starting ONNX Runtime, and running single-input, single-output f32 models on it.
+//!
+//! relocd links ONNX Runtime at run time (`ort`'s `load-dynamic`), so the same binary runs on a
+//! desktop with the PyPI wheel's library and on a Jetson with NVIDIA's build. The library is
+//! looked for in a fixed order and the daemon says which one it took.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use ndarray::{ArrayD, ArrayViewD};
+use ort::session::Session;
+use ort::value::TensorRef;
+
+/// Environment variable that names the ONNX Runtime library (the same one `ort` itself reads).
+pub const ORT_DYLIB_ENV: &str = "ORT_DYLIB_PATH";
+
+/// The project's own virtualenv, made by `setup.sh`, relative to the project directory.
+pub const PROJECT_VENV: &str = ".venv";
+
+/// Where the runtime library was found.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RuntimeSource {
+    EnvVar,
+    Params,
+    ProjectVenv,
+}
+
+impl fmt::Display for RuntimeSource {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            RuntimeSource::EnvVar => "environment variable ORT_DYLIB_PATH",
+            RuntimeSource::Params => "parameter descriptor.ort_library",
+            RuntimeSource::ProjectVenv => "the project's .venv (onnxruntime wheel)",
+        })
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct LocatedRuntime {
+    pub path: PathBuf,
+    pub source: RuntimeSource,
+}
+
+#[derive(Debug, thiserror::Error, Clone)]
+pub enum OnnxError {
+    #[error(
+        "ONNX Runtime library not found; looked for: {0}. Run ./setup.sh, or point {ORT_DYLIB_ENV} or descriptor.ort_library at libonnxruntime.so"
+    )]
+    NotFound(String),
+    #[error("{source_name} names {path}, which does not exist")]
+    Missing { source_name: String, path: PathBuf },
+    #[error("cannot start ONNX Runtime from {path}: {message}")]
+    Load { path: PathBuf, message: String },
+    #[error("cannot load model {path}: {message}")]
+    Model { path: PathBuf, message: String },
+    #[error("model {path}: {message}")]
+    Contract { path: PathBuf, message: String },
+    #[error("inference failed on model {path}: {message}")]
+    Run { path: PathBuf, message: String },
+}
+
+/// The project directory: where `Cargo.toml`, `.venv` and `build/` live in a checkout.
+pub fn project_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn venv_library(venv: &Path) -> Option<PathBuf> {
+    let lib = std::fs::read_dir(venv.join("lib")).ok()?;
+    let mut candidates: Vec<PathBuf> = lib
+        .flatten()
+        .map(|py| py.path().join("site-packages/onnxruntime/capi"))
+        .filter_map(|capi| std::fs::read_dir(capi).ok())
+        .flat_map(|d| d.flatten().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("libonnxruntime.so"))
+        })
+        .collect();
+    // Prefer the fully versioned file name (libonnxruntime.so.1.x.y) that the wheel ships.
+    candidates.sort_by_key(|p| std::cmp::Reverse(p.as_os_str().len()));
+    candidates.into_iter().next()
+}
+
+/// Finds the ONNX Runtime library: `ORT_DYLIB_PATH`, then `params_path` (the parameter
+/// `descriptor.ort_library`, empty for unset), then the project's virtualenv.
+pub fn locate(params_path: &str) -> Result<LocatedRuntime, OnnxError> {
+    if let Some(p) = std::env::var_os(ORT_DYLIB_ENV).filter(|p| !p.is_empty()) {
+        let path = PathBuf::from(p);
+        if !path.exists() {
+            return Err(OnnxError::Missing {
+                source_name: RuntimeSource::EnvVar.to_string(),
+                path,
+            });
+        }
+        return Ok(LocatedRuntime {
+            path,
+            source: RuntimeSource::EnvVar,
+        });
+    }
+    if !params_path.is_empty() {
+        let path = PathBuf::from(params_path);
+        if !path.exists() {
+            return Err(OnnxError::Missing {
+                source_name: RuntimeSource::Params.to_string(),
+                path,
+            });
+        }
+        return Ok(LocatedRuntime {
+            path,
+            source: RuntimeSource::Params,
+        });
+    }
+    let venv = project_dir().join(PROJECT_VENV);
+    venv_library(&venv)
+        .map(|path| LocatedRuntime {
+            path,
+            source: RuntimeSource::ProjectVenv,
+        })
+        .ok_or_else(|| {
+            OnnxError::NotFound(format!(
+                "${ORT_DYLIB_ENV} (unset), descriptor.ort_library (empty), {}/lib/python*/site-packages/onnxruntime/capi/libonnxruntime.so*",
+                venv.display()
+            ))
+        })
+}
+
+/// A started ONNX Runtime: `ort` loads the library once per process, so this is process-wide.
+pub struct Runtime {
+    pub env: ort::environment::Environment,
+    pub located: LocatedRuntime,
+}
+
+static RUNTIME: OnceLock<Result<Runtime, OnnxError>> = OnceLock::new();
+
+/// Loads ONNX Runtime (once per process) and returns it. Later calls return the first result,
+/// whatever their argument, because a process can hold only one runtime library.
+pub fn runtime(params_path: &str) -> Result<&'static Runtime, OnnxError> {
+    RUNTIME
+        .get_or_init(|| {
+            let located = locate(params_path)?;
+            let load_err = |message: String| OnnxError::Load {
+                path: located.path.clone(),
+                message,
+            };
+            let env = ort::init_from(&located.path)
+                .map_err(|e| load_err(e.to_string()))?
+                .with_name("relocd")
+                .build()
+                .map_err(|e| load_err(e.to_string()))?;
+            tracing::info!(
+                path = %located.path.display(),
+                source = %located.source,
+                "ONNX Runtime loaded"
+            );
+            Ok(Runtime { env, located })
+        })
+        .as_ref()
+        .map_err(Clone::clone)
+}
+
+/// A model with one f32 input and one f32 output, with their static shapes checked at load so a
+/// wrong model fails at start-up rather than at the first frame.
+pub struct OnnxModel {
+    session: Session,
+    path: PathBuf,
+    input_name: String,
+    /// Declared input shape; -1 marks a dynamic dimension.
+    pub input_shape: Vec<i64>,
+    /// Declared output shape; -1 marks a dynamic dimension.
+    pub output_shape: Vec<i64>,
+}
+
+impl OnnxModel {
+    /// Loads a model on `threads` intra-op threads.
+    pub fn load(rt: &Runtime, path: &Path, threads: usize) -> Result<OnnxModel, OnnxError> {
+        let model_err = |message: String| OnnxError::Model {
+            path: path.to_path_buf(),
+            message,
+        };
+        if !path.is_file() {
+            return Err(model_err("no such file".to_string()));
+        }
+        let session = Session::builder(&rt.env)
+            .map_err(|e| model_err(e.to_string()))?
+            .with_intra_threads(threads)
+            .map_err(|e| model_err(e.to_string()))?
+            .commit_from_file(path)
+            .map_err(|e| model_err(e.to_string()))?;
+        let contract = |message: String| OnnxError::Contract {
+            path: path.to_path_buf(),
+            message,
+        };
+        let (inputs, outputs) = (session.inputs(), session.outputs());
+        if inputs.len() != 1 || outputs.len() != 1 {
+            return Err(contract(format!(
+                "expected one input and one output, found {} and {}",
+                inputs.len(),
+                outputs.len()
+            )));
+        }
+        let f32_shape = |o: &ort::value::Outlet, what: &str| -> Result<Vec<i64>, OnnxError> {
+            match (o.dtype().tensor_type(), o.dtype().tensor_shape()) {
+                (Some(ort::value::TensorElementType::Float32), Some(shape)) => {
+                    Ok(shape.iter().copied().collect())
+                }
+                _ => Err(contract(format!(
+                    "{what} '{}' must be a float32 tensor, found {:?}",
+                    o.name(),
+                    o.dtype()
+                ))),
+            }
+        };
+        let input_shape = f32_shape(&inputs[0], "input")?;
+        let output_shape = f32_shape(&outputs[0], "output")?;
+        let input_name = inputs[0].name().to_string();
+        Ok(OnnxModel {
+            session,
+            path: path.to_path_buf(),
+            input_name,
+            input_shape,
+            output_shape,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Runs the model on one input array and returns its output.
+    pub fn run(&mut self, input: ArrayViewD<'_, f32>) -> Result<ArrayD<f32>, OnnxError> {
+        let run_err = |message: String| OnnxError::Run {
+            path: self.path.clone(),
+            message,
+        };
+        let tensor = TensorRef::from_array_view(input).map_err(|e| run_err(e.to_string()))?;
+        let outputs = self
+            .session
+            .run(ort::inputs![self.input_name.as_str() => tensor])
+            .map_err(|e| run_err(e.to_string()))?;
+        let out = outputs[0]
+            .try_extract_array::<f32>()
+            .map_err(|e| run_err(e.to_string()))?;
+        Ok(out.to_owned())
+    }
+}

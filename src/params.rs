@@ -1,0 +1,769 @@
+//! Typed daemon parameters: one table declares every tunable with its unit, range, default and
+//! MAVLink `param_id`, and everything else (the struct, YAML loading with per-field errors, the
+//! documented `params/default.yaml`, the ground-station view) is derived from that table, so the
+//! documentation cannot drift from the code.
+
+use std::fmt;
+use std::path::Path;
+
+use serde_norway::Value as Yaml;
+
+/// Longest `param_id` the MAVLink parameter protocol carries (`PARAM_VALUE.param_id`, char[16]).
+pub const MAV_PARAM_ID_LEN: usize = 16;
+
+/// A parameter value in its loosely typed form, as YAML and the MAVLink parameter protocol see it.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Value {
+    Real(f64),
+    Int(i64),
+    Bool(bool),
+    Text(String),
+}
+
+impl fmt::Display for Value {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Value::Real(x) => write!(f, "{x}"),
+            Value::Int(x) => write!(f, "{x}"),
+            Value::Bool(x) => write!(f, "{x}"),
+            Value::Text(s) => write!(f, "{s:?}"),
+        }
+    }
+}
+
+/// What values a parameter accepts.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Kind {
+    /// A real number within `[min, max]`.
+    Real {
+        min: f64,
+        max: f64,
+    },
+    /// An integer within `[min, max]`.
+    Int {
+        min: i64,
+        max: i64,
+    },
+    Bool,
+    /// Free text; `non_empty` forbids "".
+    Text {
+        non_empty: bool,
+    },
+    /// One of a fixed set of words; sent over MAVLink as the word's index.
+    Choice(&'static [&'static str]),
+}
+
+impl Kind {
+    /// Human-readable range, as printed by `relocd params list` and written into the YAML docs.
+    pub fn range_text(&self) -> String {
+        match self {
+            Kind::Real { min, max } => format!("[{min}, {max}]"),
+            Kind::Int { min, max } => format!("[{min}, {max}]"),
+            Kind::Bool => "true | false".to_string(),
+            Kind::Text { non_empty: true } => "non-empty text".to_string(),
+            Kind::Text { non_empty: false } => "text (may be empty)".to_string(),
+            Kind::Choice(words) => words.join(" | "),
+        }
+    }
+
+    fn expected(&self) -> String {
+        match self {
+            Kind::Real { .. } => format!("a number in {}", self.range_text()),
+            Kind::Int { .. } => format!("an integer in {}", self.range_text()),
+            Kind::Bool => "true or false".to_string(),
+            Kind::Text { .. } => format!("{}", self.range_text()),
+            Kind::Choice(_) => format!("one of {}", self.range_text()),
+        }
+    }
+
+    /// Checks a value against this kind and normalises it (an integral real for an `Int`, an
+    /// integer for a `Real`). The error says what was expected.
+    pub fn accept(&self, v: &Value) -> Result<Value, String> {
+        let bad = || Err(format!("expected {}, found {v}", self.expected()));
+        match (self, v) {
+            (Kind::Real { min, max }, Value::Real(_) | Value::Int(_)) => {
+                let x = match v {
+                    Value::Real(x) => *x,
+                    Value::Int(i) => *i as f64,
+                    _ => return bad(),
+                };
+                if !x.is_finite() || x < *min || x > *max {
+                    return Err(format!("{x} is outside the range {}", self.range_text()));
+                }
+                Ok(Value::Real(x))
+            }
+            (Kind::Int { min, max }, Value::Int(_) | Value::Real(_)) => {
+                let i = match v {
+                    Value::Int(i) => *i,
+                    Value::Real(x) if x.fract() == 0.0 && x.abs() < 9.0e15 => *x as i64,
+                    _ => return bad(),
+                };
+                if i < *min || i > *max {
+                    return Err(format!("{i} is outside the range {}", self.range_text()));
+                }
+                Ok(Value::Int(i))
+            }
+            (Kind::Bool, Value::Bool(b)) => Ok(Value::Bool(*b)),
+            (Kind::Text { non_empty }, Value::Text(s)) => {
+                if *non_empty && s.is_empty() {
+                    return Err("must not be empty".to_string());
+                }
+                Ok(v.clone())
+            }
+            (Kind::Choice(words), Value::Text(s)) if words.contains(&s.as_str()) => Ok(v.clone()),
+            _ => bad(),
+        }
+    }
+}
+
+/// A Rust type that can hold a parameter.
+pub trait ParamType: Sized + Clone + PartialEq + fmt::Debug {
+    fn from_value(v: &Value) -> Option<Self>;
+    fn to_value(&self) -> Value;
+}
+
+impl ParamType for f64 {
+    fn from_value(v: &Value) -> Option<Self> {
+        match v {
+            Value::Real(x) => Some(*x),
+            _ => None,
+        }
+    }
+    fn to_value(&self) -> Value {
+        Value::Real(*self)
+    }
+}
+
+impl ParamType for u32 {
+    fn from_value(v: &Value) -> Option<Self> {
+        match v {
+            Value::Int(i) => u32::try_from(*i).ok(),
+            _ => None,
+        }
+    }
+    fn to_value(&self) -> Value {
+        Value::Int(i64::from(*self))
+    }
+}
+
+impl ParamType for u8 {
+    fn from_value(v: &Value) -> Option<Self> {
+        match v {
+            Value::Int(i) => u8::try_from(*i).ok(),
+            _ => None,
+        }
+    }
+    fn to_value(&self) -> Value {
+        Value::Int(i64::from(*self))
+    }
+}
+
+impl ParamType for bool {
+    fn from_value(v: &Value) -> Option<Self> {
+        match v {
+            Value::Bool(b) => Some(*b),
+            _ => None,
+        }
+    }
+    fn to_value(&self) -> Value {
+        Value::Bool(*self)
+    }
+}
+
+impl ParamType for String {
+    fn from_value(v: &Value) -> Option<Self> {
+        match v {
+            Value::Text(s) => Some(s.clone()),
+            _ => None,
+        }
+    }
+    fn to_value(&self) -> Value {
+        Value::Text(self.clone())
+    }
+}
+
+/// Declares an enum whose variants are the words of a `Kind::Choice` parameter.
+macro_rules! param_choice {
+    ($(#[doc = $doc:literal])* $name:ident { $($(#[doc = $vdoc:literal])* $variant:ident = $word:literal),+ $(,)? }) => {
+        $(#[doc = $doc])*
+        #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+        pub enum $name { $($(#[doc = $vdoc])* $variant),+ }
+
+        impl $name {
+            /// The words accepted in YAML, in MAVLink index order.
+            pub const WORDS: &'static [&'static str] = &[$($word),+];
+            pub fn word(self) -> &'static str {
+                match self { $($name::$variant => $word),+ }
+            }
+        }
+
+        impl ParamType for $name {
+            fn from_value(v: &Value) -> Option<Self> {
+                match v {
+                    $(Value::Text(s) if s == $word => Some($name::$variant),)+
+                    _ => None,
+                }
+            }
+            fn to_value(&self) -> Value {
+                Value::Text(self.word().to_string())
+            }
+        }
+    };
+}
+
+param_choice! {
+    /// Which MAVLink message carries the corrected pose to the autopilot.
+    PoseMessage {
+        /// `VISION_POSITION_ESTIMATE` (#102): position and attitude; ArduPilot's and PX4's classic input.
+        VisionPositionEstimate = "vision_position_estimate",
+        /// `ODOMETRY` (#331): pose and velocity with `quality` and `estimator_type`.
+        Odometry = "odometry",
+    }
+}
+
+param_choice! {
+    /// What the daemon sends while the vehicle is kidnapped and no pose can be stood behind.
+    KidnapOutput {
+        /// Send no pose: the autopilot's EKF times the vision source out and falls back to its
+        /// other sources (PX4: dead-reckoning timeout; ArduPilot: source switch or failsafe).
+        Stop = "stop",
+        /// Keep sending the new world's dead-reckoned VIO pose with the worst quality.
+        DeadReckon = "dead_reckon",
+    }
+}
+
+param_choice! {
+    /// Degrees of freedom optimised by the pose graph.
+    GraphDof {
+        /// Full SE(3) corrections.
+        Six = "6dof",
+        /// x, y, z and yaw only: roll and pitch are observable from gravity by the VIO's IMU.
+        Four = "4dof",
+    }
+}
+
+/// The static description of one parameter.
+#[derive(Clone, Debug)]
+pub struct ParamInfo {
+    /// Dotted path in the YAML file, e.g. `place_recognition.threshold`.
+    pub path: &'static str,
+    /// MAVLink `param_id` (at most 16 characters), or `None` for parameters a ground station
+    /// cannot change (text such as service names and file paths).
+    pub mav_id: Option<&'static str>,
+    pub kind: Kind,
+    pub unit: &'static str,
+    /// Whether a change takes effect in a running daemon (otherwise at the next start).
+    pub live: bool,
+    pub doc: &'static str,
+}
+
+/// One problem found while loading a parameters file.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Problem {
+    /// Dotted path of the offending key.
+    pub path: String,
+    pub message: String,
+}
+
+impl fmt::Display for Problem {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}: {}", self.path, self.message)
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ParamsError {
+    #[error("cannot read parameters file {file}: {source}")]
+    Read {
+        file: String,
+        source: std::io::Error,
+    },
+    #[error("{file} is not valid YAML: {message}")]
+    Syntax { file: String, message: String },
+    #[error("{file} has {} invalid parameter(s):\n  {}", problems.len(), problems.iter().map(|p| p.to_string()).collect::<Vec<_>>().join("\n  "))]
+    Invalid {
+        file: String,
+        problems: Vec<Problem>,
+    },
+    #[error("cannot write parameters file {file}: {source}")]
+    Write {
+        file: String,
+        source: std::io::Error,
+    },
+}
+
+/// Error of a single `set` by path or MAVLink id.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum SetError {
+    #[error("no parameter named {0}")]
+    Unknown(String),
+    #[error("{path}: {message}")]
+    Rejected { path: String, message: String },
+}
+
+fn yaml_to_value(y: &Yaml) -> Option<Value> {
+    match y {
+        Yaml::Bool(b) => Some(Value::Bool(*b)),
+        Yaml::Number(n) => n
+            .as_i64()
+            .map(Value::Int)
+            .or_else(|| n.as_f64().map(Value::Real)),
+        Yaml::String(s) => Some(Value::Text(s.clone())),
+        _ => None,
+    }
+}
+
+fn describe_yaml(y: &Yaml) -> String {
+    match y {
+        Yaml::Null => "nothing (null)".to_string(),
+        Yaml::Sequence(_) => "a list".to_string(),
+        Yaml::Mapping(_) => "a mapping".to_string(),
+        Yaml::Tagged(_) => "a tagged value".to_string(),
+        other => format!("{other:?}"),
+    }
+}
+
+fn value_to_yaml_text(v: &Value) -> String {
+    match v {
+        Value::Real(x) => {
+            let s = format!("{x}");
+            if s.contains(['.', 'e', 'i', 'N']) {
+                s
+            } else {
+                format!("{s}.0")
+            }
+        }
+        Value::Int(i) => i.to_string(),
+        Value::Bool(b) => b.to_string(),
+        Value::Text(s) => format!("{s:?}"),
+    }
+}
+
+macro_rules! define_params {
+    ($(
+        $(#[doc = $sdoc:literal])*
+        $section:ident : $sty:ident {
+            $(
+                $field:ident : $fty:ty = $default:expr,
+                kind: $kind:expr, unit: $unit:literal, mav: $mav:expr, live: $live:literal,
+                doc: $doc:literal;
+            )*
+        }
+    )*) => {
+        $(
+            $(#[doc = $sdoc])*
+            #[derive(Clone, Debug, PartialEq)]
+            pub struct $sty { $(#[doc = $doc] pub $field: $fty,)* }
+
+            impl Default for $sty {
+                fn default() -> Self { Self { $($field: $default,)* } }
+            }
+        )*
+
+        /// Every tunable of the daemon, grouped by pipeline stage.
+        #[derive(Clone, Debug, PartialEq, Default)]
+        pub struct Params { $(pub $section: $sty,)* }
+
+        /// The parameter table, in file order.
+        pub static PARAMS: &[ParamInfo] = &[
+            $($(ParamInfo {
+                path: concat!(stringify!($section), ".", stringify!($field)),
+                mav_id: $mav,
+                kind: $kind,
+                unit: $unit,
+                live: $live,
+                doc: $doc,
+            },)*)*
+        ];
+
+        /// Section names with their doc lines, in file order.
+        static SECTIONS: &[(&str, &str)] = &[$((stringify!($section), concat!($($sdoc),*)),)*];
+
+        impl Params {
+            /// The current value of the parameter at `path`.
+            pub fn get(&self, path: &str) -> Option<Value> {
+                $($(
+                    if path == concat!(stringify!($section), ".", stringify!($field)) {
+                        return Some(ParamType::to_value(&self.$section.$field));
+                    }
+                )*)*
+                None
+            }
+
+            /// Stores an already validated value; false if the path or the type does not fit.
+            fn store(&mut self, path: &str, v: &Value) -> bool {
+                $($(
+                    if path == concat!(stringify!($section), ".", stringify!($field)) {
+                        return match <$fty as ParamType>::from_value(v) {
+                            Some(x) => { self.$section.$field = x; true }
+                            None => false,
+                        };
+                    }
+                )*)*
+                false
+            }
+        }
+    };
+}
+
+define_params! {
+    /// iceoryx2 input from the VIO node.
+    ipc: IpcParams {
+        vio_service: String = "relocd/vio".to_string(),
+            kind: Kind::Text { non_empty: true }, unit: "", mav: None, live: false,
+            doc: "iceoryx2 service name of the VIO sample stream";
+        keyframe_service: String = "relocd/keyframes".to_string(),
+            kind: Kind::Text { non_empty: true }, unit: "", mav: None, live: false,
+            doc: "iceoryx2 service name of the stereo keyframe stream";
+    }
+    /// Validation of VIO input and kidnap detection.
+    vio: VioParams {
+        max_speed_mps: f64 = 20.0,
+            kind: Kind::Real { min: 0.1, max: 200.0 }, unit: "m/s", mav: Some("VIO_MAX_SPEED"), live: true,
+            doc: "VIO samples implying a faster motion than this since the previous one are dropped as absurd jumps";
+        kidnap_min_feat: u32 = 10,
+            kind: Kind::Int { min: 0, max: 10000 }, unit: "features", mav: Some("VIO_KID_FEAT"), live: true,
+            doc: "tracked-feature count below which the vehicle counts as kidnapped (paper: 10)";
+        kidnap_hold_s: f64 = 0.5,
+            kind: Kind::Real { min: 0.0, max: 30.0 }, unit: "s", mav: Some("VIO_KID_HOLD"), live: true,
+            doc: "how long the feature count must stay below kidnap_min_feat before a kidnap is declared";
+    }
+    /// Whole-image descriptor (ONNX Runtime).
+    descriptor: DescriptorParams {
+        model_path: String = "build/models/relocd_netvlad_512.onnx".to_string(),
+            kind: Kind::Text { non_empty: true }, unit: "", mav: None, live: false,
+            doc: "ONNX descriptor model; relative paths are resolved against the project directory";
+        ort_library: String = String::new(),
+            kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
+            doc: "path of libonnxruntime.so; empty means: ORT_DYLIB_PATH, then the project's .venv";
+        input_width: u32 = 320,
+            kind: Kind::Int { min: 32, max: 4096 }, unit: "px", mav: None, live: false,
+            doc: "width the keyframe is resized to before the descriptor network";
+        input_height: u32 = 240,
+            kind: Kind::Int { min: 32, max: 4096 }, unit: "px", mav: None, live: false,
+            doc: "height the keyframe is resized to before the descriptor network";
+    }
+    /// Store-and-compare loop candidates.
+    place_recognition: PlaceRecognitionParams {
+        exclude_recent: u32 = 150,
+            kind: Kind::Int { min: 0, max: 100000 }, unit: "keyframes", mav: Some("PR_EXCL_RECENT"), live: true,
+            doc: "the latest T keyframes of the same world are not searched (paper: T = 150)";
+        threshold: f64 = 0.8,
+            kind: Kind::Real { min: 0.0, max: 1.0 }, unit: "cosine similarity", mav: Some("PR_THRESHOLD"), live: true,
+            doc: "best descriptor score needed for a loop hypothesis";
+        consistent_queries: u32 = 3,
+            kind: Kind::Int { min: 1, max: 20 }, unit: "queries", mav: Some("PR_CONSIST_N"), live: true,
+            doc: "consecutive queries that must agree before a candidate is passed on (paper: 3)";
+        consistency_window: u32 = 6,
+            kind: Kind::Int { min: 0, max: 1000 }, unit: "keyframes", mav: Some("PR_CONSIST_WIN"), live: true,
+            doc: "how close (in keyframe index) the agreeing queries' matches must be to the first";
+    }
+    /// Loop-pair geometry: ORB, GMS, stereo, PnP RANSAC, 3-D alignment check.
+    geometry: GeometryParams {
+        orb_features: u32 = 2000,
+            kind: Kind::Int { min: 100, max: 20000 }, unit: "features", mav: Some("GEO_ORB_FEAT"), live: true,
+            doc: "ORB keypoints detected per image";
+        min_pnp_inliers: u32 = 60,
+            kind: Kind::Int { min: 6, max: 10000 }, unit: "correspondences", mav: Some("GEO_MIN_INLIERS"), live: true,
+            doc: "PnP RANSAC inliers below which a candidate is rejected";
+        max_disagree_m: f64 = 0.1,
+            kind: Kind::Real { min: 0.0, max: 10.0 }, unit: "m", mav: Some("GEO_DISAGREE_M"), live: true,
+            doc: "largest translation difference between the PnP and the 3-D-3-D solutions";
+        max_disagree_deg: f64 = 3.0,
+            kind: Kind::Real { min: 0.0, max: 180.0 }, unit: "deg", mav: Some("GEO_DISAGREE_DEG"), live: true,
+            doc: "largest rotation difference between the PnP and the 3-D-3-D solutions";
+    }
+    /// Worlds and the pose graph.
+    pose_graph: PoseGraphParams {
+        dof: GraphDof = GraphDof::Six,
+            kind: Kind::Choice(GraphDof::WORDS), unit: "", mav: Some("PG_DOF"), live: false,
+            doc: "degrees of freedom of the optimised corrections";
+        reset_jump_m: f64 = 0.1,
+            kind: Kind::Real { min: 0.0, max: 100.0 }, unit: "m", mav: Some("PG_RESET_M"), live: true,
+            doc: "a correction that moves the sent position by more than this counts as a jump (reset_counter steps)";
+        reset_jump_deg: f64 = 2.0,
+            kind: Kind::Real { min: 0.0, max: 180.0 }, unit: "deg", mav: Some("PG_RESET_DEG"), live: true,
+            doc: "a correction that turns the sent attitude by more than this counts as a jump (reset_counter steps)";
+    }
+    /// MAVLink link to the flight controller.
+    mavlink: MavlinkParams {
+        connection: String = "udpout:127.0.0.1:14540".to_string(),
+            kind: Kind::Text { non_empty: true }, unit: "", mav: None, live: false,
+            doc: "mavlink connection string: udpout:HOST:PORT, udpin:HOST:PORT, tcpout:HOST:PORT, tcpin:HOST:PORT, serial:DEVICE:BAUD";
+        system_id: u8 = 1,
+            kind: Kind::Int { min: 1, max: 255 }, unit: "", mav: None, live: false,
+            doc: "MAVLink system id; the autopilot's own (normally 1), as a companion computer uses";
+        component_id: u8 = 197,
+            kind: Kind::Int { min: 1, max: 255 }, unit: "", mav: None, live: false,
+            doc: "MAVLink component id (197 = MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)";
+        pose_message: PoseMessage = PoseMessage::VisionPositionEstimate,
+            kind: Kind::Choice(PoseMessage::WORDS), unit: "", mav: Some("FC_POSE_MSG"), live: true,
+            doc: "message carrying the corrected pose";
+        pose_rate_hz: f64 = 30.0,
+            kind: Kind::Real { min: 1.0, max: 200.0 }, unit: "Hz", mav: Some("FC_POSE_RATE"), live: true,
+            doc: "cap on the pose output rate (PX4 wants 30-50 Hz, ArduPilot at least 4 Hz)";
+        kidnap_output: KidnapOutput = KidnapOutput::Stop,
+            kind: Kind::Choice(KidnapOutput::WORDS), unit: "", mav: Some("FC_KIDNAP_OUT"), live: true,
+            doc: "what is sent while kidnapped";
+    }
+}
+
+impl Params {
+    /// Loads and validates a parameters file.
+    pub fn load(path: &Path) -> Result<Params, ParamsError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| ParamsError::Read {
+            file: file.clone(),
+            source,
+        })?;
+        Self::from_yaml_str(&text, &file)
+    }
+
+    /// Parses YAML text; `file` names the source in errors. Every problem in the text is
+    /// reported, each with its dotted key path: wrong types, values out of range, unknown keys.
+    /// Keys that are absent keep their defaults (a file may set only what it changes).
+    pub fn from_yaml_str(text: &str, file: &str) -> Result<Params, ParamsError> {
+        let doc: Yaml = serde_norway::from_str(text).map_err(|e| ParamsError::Syntax {
+            file: file.to_string(),
+            message: e.to_string(),
+        })?;
+        let mut params = Params::default();
+        let mut problems = Vec::new();
+        let root = match &doc {
+            Yaml::Null => return Ok(params),
+            Yaml::Mapping(m) => m,
+            other => {
+                return Err(ParamsError::Invalid {
+                    file: file.to_string(),
+                    problems: vec![Problem {
+                        path: "(top level)".to_string(),
+                        message: format!(
+                            "expected a mapping of sections, found {}",
+                            describe_yaml(other)
+                        ),
+                    }],
+                });
+            }
+        };
+        for (skey, svalue) in root {
+            let Some(section) = skey.as_str() else {
+                problems.push(Problem {
+                    path: format!("{skey:?}"),
+                    message: "section names must be text".to_string(),
+                });
+                continue;
+            };
+            if !SECTIONS.iter().any(|(name, _)| *name == section) {
+                problems.push(Problem {
+                    path: section.to_string(),
+                    message: format!(
+                        "unknown section (known: {})",
+                        SECTIONS
+                            .iter()
+                            .map(|(n, _)| *n)
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                });
+                continue;
+            }
+            let fields = match svalue {
+                Yaml::Mapping(m) => m,
+                Yaml::Null => continue,
+                other => {
+                    problems.push(Problem {
+                        path: section.to_string(),
+                        message: format!(
+                            "expected a mapping of keys, found {}",
+                            describe_yaml(other)
+                        ),
+                    });
+                    continue;
+                }
+            };
+            for (fkey, fvalue) in fields {
+                let key = fkey.as_str().unwrap_or("?");
+                let path = format!("{section}.{key}");
+                let Some(info) = PARAMS.iter().find(|p| p.path == path) else {
+                    problems.push(Problem {
+                        path,
+                        message: "unknown key".to_string(),
+                    });
+                    continue;
+                };
+                let accepted = yaml_to_value(fvalue)
+                    .ok_or_else(|| {
+                        format!(
+                            "expected {}, found {}",
+                            info.kind.expected(),
+                            describe_yaml(fvalue)
+                        )
+                    })
+                    .and_then(|v| info.kind.accept(&v));
+                match accepted {
+                    Ok(v) if params.store(info.path, &v) => {}
+                    Ok(v) => problems.push(Problem {
+                        path,
+                        message: format!("{v} does not fit the parameter's type"),
+                    }),
+                    Err(message) => problems.push(Problem { path, message }),
+                }
+            }
+        }
+        if problems.is_empty() {
+            Ok(params)
+        } else {
+            Err(ParamsError::Invalid {
+                file: file.to_string(),
+                problems,
+            })
+        }
+    }
+
+    /// Validates and stores one value by dotted path.
+    pub fn set(&mut self, path: &str, v: &Value) -> Result<(), SetError> {
+        let info = PARAMS
+            .iter()
+            .find(|p| p.path == path)
+            .ok_or_else(|| SetError::Unknown(path.to_string()))?;
+        let accepted = info.kind.accept(v).map_err(|message| SetError::Rejected {
+            path: path.to_string(),
+            message,
+        })?;
+        if self.store(info.path, &accepted) {
+            Ok(())
+        } else {
+            Err(SetError::Rejected {
+                path: path.to_string(),
+                message: format!("{accepted} does not fit the parameter's type"),
+            })
+        }
+    }
+
+    /// The whole parameter set as a documented YAML file (what `params/default.yaml` holds for
+    /// the defaults, and what a ground-station change is persisted as).
+    pub fn to_documented_yaml(&self) -> String {
+        let mut out = String::from(
+            "# relocd parameters. Generated by `relocd params default`; edit values freely.\n\
+             # Each key: value, then its unit, range and default. Keys absent from a file keep\n\
+             # their defaults; unknown keys are errors. [MAV_ID] is the name a ground station\n\
+             # sees (component 197); (live) marks parameters that change a running daemon.\n",
+        );
+        let defaults = Params::default();
+        for (section, sdoc) in SECTIONS {
+            out.push_str(&format!("\n# {}\n{section}:\n", sdoc.trim()));
+            for info in PARAMS
+                .iter()
+                .filter(|p| p.path.split('.').next() == Some(section))
+            {
+                let key = info.path.rsplit('.').next().unwrap_or(info.path);
+                let value = self.get(info.path).map(|v| value_to_yaml_text(&v));
+                let default = defaults.get(info.path).map(|v| value_to_yaml_text(&v));
+                out.push_str(&format!("  # {}\n", info.doc));
+                let mut meta = Vec::new();
+                if !info.unit.is_empty() {
+                    meta.push(format!("unit: {}", info.unit));
+                }
+                meta.push(format!("range: {}", info.kind.range_text()));
+                meta.push(format!("default: {}", default.unwrap_or_default()));
+                if let Some(id) = info.mav_id {
+                    meta.push(format!("[{id}]"));
+                }
+                if info.live {
+                    meta.push("(live)".to_string());
+                }
+                out.push_str(&format!("  # {}\n", meta.join("; ")));
+                out.push_str(&format!("  {key}: {}\n", value.unwrap_or_default()));
+            }
+        }
+        out
+    }
+
+    /// Writes the parameters atomically: a temporary file in the same directory is written and
+    /// fsynced, then renamed over `path`, so a crash leaves either the old or the new file.
+    pub fn save_atomic(&self, path: &Path) -> Result<(), ParamsError> {
+        use std::io::Write;
+        let file = path.display().to_string();
+        let err = |source| ParamsError::Write {
+            file: file.clone(),
+            source,
+        };
+        let dir = path
+            .parent()
+            .filter(|d| !d.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_else(|| "params.yaml".to_string());
+        let tmp = dir.join(format!(".{name}.tmp.{}", std::process::id()));
+        let mut f = std::fs::File::create(&tmp).map_err(err)?;
+        f.write_all(self.to_documented_yaml().as_bytes())
+            .map_err(err)?;
+        f.sync_all().map_err(err)?;
+        std::fs::rename(&tmp, path).map_err(err)?;
+        if let Ok(d) = std::fs::File::open(dir) {
+            // Persist the rename itself; a directory that cannot be synced is not an error.
+            let _ = d.sync_all();
+        }
+        Ok(())
+    }
+
+    /// Parameters a ground station sees, in MAVLink index order.
+    pub fn mav_params() -> impl Iterator<Item = &'static ParamInfo> {
+        PARAMS.iter().filter(|p| p.mav_id.is_some())
+    }
+}
+
+/// Finds a parameter by its MAVLink `param_id`.
+pub fn by_mav_id(id: &str) -> Option<&'static ParamInfo> {
+    PARAMS.iter().find(|p| p.mav_id == Some(id))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mav_ids_fit_and_are_unique() {
+        let mut seen = std::collections::HashSet::new();
+        for p in Params::mav_params() {
+            let id = p.mav_id.unwrap_or_default();
+            assert!(id.len() <= MAV_PARAM_ID_LEN, "{id} is longer than 16");
+            assert!(seen.insert(id), "{id} is used twice");
+            assert!(
+                !matches!(p.kind, Kind::Text { .. }),
+                "{} is text and cannot be a MAVLink parameter",
+                p.path
+            );
+        }
+    }
+
+    #[test]
+    fn every_default_is_within_its_own_range() {
+        let d = Params::default();
+        for p in PARAMS {
+            let v = d.get(p.path).unwrap_or(Value::Bool(false));
+            assert!(p.kind.accept(&v).is_ok(), "{} default {v} rejected", p.path);
+        }
+    }
+
+    #[test]
+    fn documented_yaml_round_trips() {
+        let mut p = Params::default();
+        p.place_recognition.threshold = 0.55;
+        p.mavlink.pose_message = PoseMessage::Odometry;
+        let back = Params::from_yaml_str(&p.to_documented_yaml(), "generated").ok();
+        assert_eq!(back, Some(p));
+    }
+
+    #[test]
+    fn set_rejects_out_of_range_and_keeps_value() {
+        let mut p = Params::default();
+        let r = p.set("place_recognition.threshold", &Value::Real(1.5));
+        assert!(matches!(r, Err(SetError::Rejected { .. })));
+        assert_eq!(p.place_recognition.threshold, 0.8);
+        assert!(p.set("place_recognition.threshold", &Value::Int(1)).is_ok());
+        assert_eq!(p.place_recognition.threshold, 1.0);
+    }
+}
