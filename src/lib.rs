@@ -7,5 +7,6 @@
 //!
 //! One module per pipeline stage; each has its own typed error.
 
+pub mod ipc;
 pub mod onnx_runtime;
 pub mod params;

@@ -1,0 +1,192 @@
+//! The daemon's input: VIO samples and stereo keyframes over iceoryx2 shared memory.
+//!
+//! The message types are `#[repr(C)]` plain data with a fixed byte layout (see
+//! `docs/ipc.md` and the layout test), so a C or C++ VIO (VINS-Fusion, OpenVINS) can publish them
+//! with iceoryx2's C/C++ bindings under the same type names. Frames follow the VINS/ROS
+//! convention: the VIO world frame is ENU-like (z up, gravity along -z, x and y wherever the VIO
+//! initialised), the body frame is FLU (x forward, y left, z up). Time is nanoseconds on the VIO's
+//! clock.
+
+use iceoryx2::prelude::*;
+
+/// Pixel formats of [`KeyframeHeader::pixel_format`].
+pub const PIXEL_FORMAT_MONO8: u32 = 0;
+
+/// One VIO output sample, published at VIO rate (30-200 Hz).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("relocd::VioSample")]
+pub struct VioSample {
+    /// Sample time, nanoseconds on the VIO clock; strictly increasing within a session.
+    pub timestamp_ns: u64,
+    /// Changes whenever the VIO re-initialises (a new world frame begins).
+    pub session_id: u32,
+    /// Features the VIO currently tracks; a collapse signals a kidnap.
+    pub tracked_features: u32,
+    /// Body position in the VIO world frame (ENU), metres.
+    pub position_world_m: [f64; 3],
+    /// Body orientation, world←body (FLU body in ENU world), unit Hamilton quaternion x, y, z, w.
+    pub orientation_world_body_xyzw: [f64; 4],
+    /// Body velocity in the VIO world frame (ENU), metres per second.
+    pub velocity_world_mps: [f64; 3],
+    /// Diagonal of the pose covariance: x, y, z in m², then roll, pitch, yaw in rad² (world
+    /// frame). NaN in the first element means "not provided", as MAVLink's covariance fields.
+    pub pose_covariance_diag: [f32; 6],
+}
+
+/// The fixed part of a stereo keyframe; the left then the right image follow as the payload
+/// slice, each `stride * height` bytes.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("relocd::KeyframeHeader")]
+pub struct KeyframeHeader {
+    /// Exposure time of the stereo pair, nanoseconds on the VIO clock.
+    pub timestamp_ns: u64,
+    /// VIO session of the pose below (see [`VioSample::session_id`]).
+    pub session_id: u32,
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+    /// Bytes per image row (>= width for mono8).
+    pub stride_bytes: u32,
+    /// [`PIXEL_FORMAT_MONO8`] is the only format so far.
+    pub pixel_format: u32,
+    /// Features the VIO tracked at this instant.
+    pub tracked_features: u32,
+    /// VIO body position at the exposure, world frame (ENU), metres.
+    pub position_world_m: [f64; 3],
+    /// VIO body orientation at the exposure, world←body, unit quaternion x, y, z, w.
+    pub orientation_world_body_xyzw: [f64; 4],
+}
+
+impl KeyframeHeader {
+    /// Payload length this header announces: both images.
+    pub fn payload_len(&self) -> usize {
+        2 * self.stride_bytes as usize * self.height as usize
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    #[error("invalid iceoryx2 service name {name:?}: {message}")]
+    ServiceName { name: String, message: String },
+    #[error("iceoryx2 {what} failed for service {service:?}: {message}")]
+    Port {
+        what: &'static str,
+        service: String,
+        message: String,
+    },
+}
+
+fn port_err<'a>(what: &'static str, service: &'a str) -> impl Fn(String) -> IpcError + 'a {
+    move |message| IpcError::Port {
+        what,
+        service: service.to_string(),
+        message,
+    }
+}
+
+/// An iceoryx2 node for this process; dead nodes of earlier crashed publishers or subscribers
+/// are cleaned up first so their stale resources do not block re-connection.
+pub fn node() -> Result<Node<ipc::Service>, IpcError> {
+    let node = NodeBuilder::new()
+        .create::<ipc::Service>()
+        .map_err(|e| port_err("node creation", "-")(format!("{e:?}")))?;
+    let report = node.try_cleanup_dead_nodes();
+    if report.cleanups > 0 || report.failed_cleanups > 0 {
+        tracing::info!(
+            cleaned = report.cleanups,
+            failed = report.failed_cleanups,
+            "iceoryx2: removed resources of dead nodes"
+        );
+    }
+    Ok(node)
+}
+
+fn service_name(name: &str) -> Result<ServiceName, IpcError> {
+    ServiceName::new(name).map_err(|e| IpcError::ServiceName {
+        name: name.to_string(),
+        message: format!("{e:?}"),
+    })
+}
+
+/// The VIO sample service: a short history so a late subscriber starts from recent samples.
+pub fn vio_service(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, VioSample, ()>, IpcError>
+{
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<VioSample>()
+        .subscriber_max_buffer_size(VIO_BUFFER)
+        .history_size(1)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| port_err("open_or_create", name)(format!("{e:?}")))
+}
+
+/// Samples a subscriber buffers: two seconds at the fastest VIO rate we accept (200 Hz), so a
+/// busy daemon loses nothing short of a stall.
+pub const VIO_BUFFER: usize = 400;
+
+/// The keyframe service: images are a slice payload after a [`KeyframeHeader`].
+pub fn keyframe_service(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        ipc::Service,
+        [u8],
+        KeyframeHeader,
+    >,
+    IpcError,
+> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<KeyframeHeader>()
+        .subscriber_max_buffer_size(KEYFRAME_BUFFER)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| port_err("open_or_create", name)(format!("{e:?}")))
+}
+
+/// Keyframes a subscriber buffers before the oldest is overwritten (safe overflow): the image
+/// stages drop oldest-first rather than block the VIO publisher.
+pub const KEYFRAME_BUFFER: usize = 8;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use core::mem::{align_of, offset_of, size_of};
+
+    /// The byte layout is the contract with C/C++ publishers (docs/ipc.md); changing it breaks
+    /// them, so it is pinned here field by field.
+    #[test]
+    fn vio_sample_layout_is_fixed() {
+        assert_eq!(offset_of!(VioSample, timestamp_ns), 0);
+        assert_eq!(offset_of!(VioSample, session_id), 8);
+        assert_eq!(offset_of!(VioSample, tracked_features), 12);
+        assert_eq!(offset_of!(VioSample, position_world_m), 16);
+        assert_eq!(offset_of!(VioSample, orientation_world_body_xyzw), 40);
+        assert_eq!(offset_of!(VioSample, velocity_world_mps), 72);
+        assert_eq!(offset_of!(VioSample, pose_covariance_diag), 96);
+        assert_eq!(size_of::<VioSample>(), 120);
+        assert_eq!(align_of::<VioSample>(), 8);
+    }
+
+    #[test]
+    fn keyframe_header_layout_is_fixed() {
+        assert_eq!(offset_of!(KeyframeHeader, timestamp_ns), 0);
+        assert_eq!(offset_of!(KeyframeHeader, session_id), 8);
+        assert_eq!(offset_of!(KeyframeHeader, width), 12);
+        assert_eq!(offset_of!(KeyframeHeader, height), 16);
+        assert_eq!(offset_of!(KeyframeHeader, stride_bytes), 20);
+        assert_eq!(offset_of!(KeyframeHeader, pixel_format), 24);
+        assert_eq!(offset_of!(KeyframeHeader, tracked_features), 28);
+        assert_eq!(offset_of!(KeyframeHeader, position_world_m), 32);
+        assert_eq!(offset_of!(KeyframeHeader, orientation_world_body_xyzw), 56);
+        assert_eq!(size_of::<KeyframeHeader>(), 88);
+        assert_eq!(align_of::<KeyframeHeader>(), 8);
+    }
+}
