@@ -31,13 +31,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         return Err("usage: vio_publisher SERVICE COUNT RATE_HZ [SESSION_ID]".into());
     }
     let (service, count, rate_hz) = (&args[1], args[2].parse::<u64>()?, args[3].parse::<f64>()?);
-    let session_id = args.get(4).map(|s| s.parse::<u32>()).transpose()?.unwrap_or(1);
+    let session_id = args
+        .get(4)
+        .map(|s| s.parse::<u32>())
+        .transpose()?
+        .unwrap_or(1);
     let node = ipc::node()?;
-    let publisher = ipc::vio_service(&node, service)?.publisher_builder().create()?;
+    let publisher = ipc::vio_service(&node, service)?
+        .publisher_builder()
+        .create()?;
     let period = Duration::from_secs_f64(1.0 / rate_hz);
     for i in 0..count {
         let sample = publisher.loan_uninit()?;
-        sample.write_payload(circle_sample(i, rate_hz, session_id)).send()?;
+        sample
+            .write_payload(circle_sample(i, rate_hz, session_id))
+            .send()?;
         std::thread::sleep(period);
     }
     // Give slow subscribers a moment before this node's resources go away.

@@ -36,7 +36,7 @@ pub struct VioSample {
 
 /// The fixed part of a stereo keyframe; the left then the right image follow as the payload
 /// slice, each `stride * height` bytes.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
 #[type_name("relocd::KeyframeHeader")]
 pub struct KeyframeHeader {
@@ -115,8 +115,10 @@ fn service_name(name: &str) -> Result<ServiceName, IpcError> {
 pub fn vio_service(
     node: &Node<ipc::Service>,
     name: &str,
-) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, VioSample, ()>, IpcError>
-{
+) -> Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, VioSample, ()>,
+    IpcError,
+> {
     node.service_builder(&service_name(name)?)
         .publish_subscribe::<VioSample>()
         .subscriber_max_buffer_size(VIO_BUFFER)
@@ -188,5 +190,132 @@ mod tests {
         assert_eq!(offset_of!(KeyframeHeader, orientation_world_body_xyzw), 56);
         assert_eq!(size_of::<KeyframeHeader>(), 88);
         assert_eq!(align_of::<KeyframeHeader>(), 8);
+    }
+}
+
+/// Why an input message was dropped at the boundary.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DropReason {
+    /// NaN or infinite position, orientation or velocity.
+    NonFinite,
+    /// Orientation quaternion norm off 1 by more than [`QUATERNION_NORM_TOLERANCE`].
+    NonUnitQuaternion,
+    /// Timestamp not after the previous sample of the same VIO session.
+    TimeBackwards,
+    /// Implied speed since the previous sample above `vio.max_speed_mps`.
+    AbsurdJump,
+    /// Keyframe size, stride, format or payload length inconsistent.
+    ImageSize,
+}
+
+/// How far a quaternion's norm may be off 1 and still be renormalised rather than dropped.
+pub const QUATERNION_NORM_TOLERANCE: f64 = 1e-3;
+
+/// Largest keyframe image accepted, pixels per side (a 4K sensor fits).
+pub const MAX_IMAGE_SIDE: u32 = 4096;
+
+/// Checks input messages at the boundary, remembering per-session time and position.
+#[derive(Debug, Default)]
+pub struct Validator {
+    last: Option<(u32, u64, [f64; 3])>,
+    pub dropped: std::collections::BTreeMap<&'static str, u64>,
+    last_log: Option<std::time::Instant>,
+}
+
+fn finite(xs: &[f64]) -> bool {
+    xs.iter().all(|x| x.is_finite())
+}
+
+impl Validator {
+    fn drop(&mut self, reason: DropReason, detail: String) -> DropReason {
+        let key = match reason {
+            DropReason::NonFinite => "non_finite",
+            DropReason::NonUnitQuaternion => "non_unit_quaternion",
+            DropReason::TimeBackwards => "time_backwards",
+            DropReason::AbsurdJump => "absurd_jump",
+            DropReason::ImageSize => "image_size",
+        };
+        *self.dropped.entry(key).or_default() += 1;
+        // At most one line a second: a broken publisher must not flood the log.
+        if self
+            .last_log
+            .is_none_or(|t| t.elapsed().as_secs_f64() >= 1.0)
+        {
+            self.last_log = Some(std::time::Instant::now());
+            tracing::warn!(reason = key, detail, totals = ?self.dropped, "input dropped");
+        }
+        reason
+    }
+
+    /// Validates a VIO sample; on success returns it with its quaternion renormalised.
+    pub fn vio(&mut self, s: &VioSample, max_speed_mps: f64) -> Result<VioSample, DropReason> {
+        let q = s.orientation_world_body_xyzw;
+        if !finite(&s.position_world_m) || !finite(&q) || !finite(&s.velocity_world_mps) {
+            return Err(self.drop(DropReason::NonFinite, format!("{s:?}")));
+        }
+        let norm = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if (norm - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
+            return Err(self.drop(
+                DropReason::NonUnitQuaternion,
+                format!("|q| = {norm} at t = {} ns", s.timestamp_ns),
+            ));
+        }
+        if let Some((session, t_ns, p)) = self.last
+            && session == s.session_id
+        {
+            if s.timestamp_ns <= t_ns {
+                return Err(self.drop(
+                    DropReason::TimeBackwards,
+                    format!("t = {} ns after {t_ns} ns", s.timestamp_ns),
+                ));
+            }
+            let dt_s = (s.timestamp_ns - t_ns) as f64 * 1e-9;
+            let d = (0..3)
+                .map(|i| (s.position_world_m[i] - p[i]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            if d / dt_s > max_speed_mps {
+                return Err(self.drop(
+                    DropReason::AbsurdJump,
+                    format!("{d:.3} m in {dt_s:.4} s at t = {} ns", s.timestamp_ns),
+                ));
+            }
+        }
+        self.last = Some((s.session_id, s.timestamp_ns, s.position_world_m));
+        let mut ok = *s;
+        ok.orientation_world_body_xyzw = q.map(|x| x / norm);
+        Ok(ok)
+    }
+
+    /// Validates a keyframe header against the payload it came with.
+    pub fn keyframe(&mut self, h: &KeyframeHeader, payload_len: usize) -> Result<(), DropReason> {
+        let pose_ok = finite(&h.position_world_m) && finite(&h.orientation_world_body_xyzw);
+        if !pose_ok {
+            return Err(self.drop(DropReason::NonFinite, format!("keyframe {h:?}")));
+        }
+        let size_ok = h.pixel_format == PIXEL_FORMAT_MONO8
+            && (1..=MAX_IMAGE_SIDE).contains(&h.width)
+            && (1..=MAX_IMAGE_SIDE).contains(&h.height)
+            && h.stride_bytes >= h.width
+            && h.payload_len() == payload_len;
+        if !size_ok {
+            return Err(self.drop(
+                DropReason::ImageSize,
+                format!(
+                    "{}x{} stride {} format {} with {payload_len} payload bytes (expected {})",
+                    h.width,
+                    h.height,
+                    h.stride_bytes,
+                    h.pixel_format,
+                    h.payload_len()
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn total_dropped(&self) -> u64 {
+        self.dropped.values().sum()
     }
 }

@@ -7,6 +7,8 @@
 //!
 //! One module per pipeline stage; each has its own typed error.
 
+pub mod fc_link;
 pub mod ipc;
 pub mod onnx_runtime;
 pub mod params;
+pub mod pipeline;

@@ -21,6 +21,16 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run the daemon: VIO and keyframes in over iceoryx2, corrected poses out over MAVLink,
+    /// until SIGINT or SIGTERM. Prints a JSON summary of its counters on exit.
+    Run {
+        /// Parameters file; ground-station changes are persisted back into it.
+        #[arg(long, default_value = "params/default.yaml")]
+        params: PathBuf,
+        /// Override `mavlink.connection` (e.g. udpout:127.0.0.1:14540, serial:/dev/ttyACM0:921600).
+        #[arg(long)]
+        mavlink: Option<String>,
+    },
     /// Parameter files: check, list, print defaults.
     Params {
         #[command(subcommand)]
@@ -64,7 +74,58 @@ fn main() -> ExitCode {
 
 fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
+        Command::Run { params, mavlink } => run_command(params, mavlink),
         Command::Params { action } => params_command(action),
+    }
+}
+
+fn run_command(params_file: PathBuf, mavlink: Option<String>) -> anyhow::Result<ExitCode> {
+    let mut params = Params::load(&params_file)
+        .with_context(|| format!("loading parameters from {}", params_file.display()))?;
+    if let Some(url) = mavlink {
+        params.mavlink.connection = url;
+    }
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    let summary = runtime.block_on(async {
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        tokio::spawn(async move {
+            wait_for_signal().await;
+            tracing::info!("shutting down");
+            let _ = stop_tx.send(true);
+        });
+        relocd::pipeline::run_daemon(
+            relocd::pipeline::DaemonConfig {
+                params,
+                params_file: Some(params_file),
+            },
+            stop_rx,
+        )
+        .await
+    })?;
+    println!(
+        "{}",
+        serde_json::to_string(&summary).context("summary as JSON")?
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// SIGINT or SIGTERM (what systemd and Ctrl-C send).
+async fn wait_for_signal() {
+    use tokio::signal::unix::{SignalKind, signal};
+    match (
+        signal(SignalKind::interrupt()),
+        signal(SignalKind::terminate()),
+    ) {
+        (Ok(mut int), Ok(mut term)) => {
+            tokio::select! { _ = int.recv() => {}, _ = term.recv() => {} }
+        }
+        _ => {
+            let _ = tokio::signal::ctrl_c().await;
+        }
     }
 }
 

@@ -4,7 +4,10 @@
 use std::process::{Command, Output};
 
 fn relocd(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_relocd")).args(args).output().expect("run relocd")
+    Command::new(env!("CARGO_BIN_EXE_relocd"))
+        .args(args)
+        .output()
+        .expect("run relocd")
 }
 
 fn check(yaml: &str) -> (bool, String) {
@@ -12,28 +15,40 @@ fn check(yaml: &str) -> (bool, String) {
     let path = dir.path().join("p.yaml");
     std::fs::write(&path, yaml).expect("write");
     let out = relocd(&["params", "check", path.to_str().expect("utf-8 path")]);
-    (out.status.success(), String::from_utf8_lossy(&out.stderr).to_string())
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stderr).to_string(),
+    )
 }
 
 #[test]
 fn wrong_type_is_reported_with_its_path() {
     let (ok, err) = check("vio:\n  kidnap_min_feat: \"ten\"\n");
     assert!(!ok);
-    assert!(err.contains("vio.kidnap_min_feat: expected an integer in [0, 10000], found \"ten\""), "{err}");
+    assert!(
+        err.contains("vio.kidnap_min_feat: expected an integer in [0, 10000], found \"ten\""),
+        "{err}"
+    );
 }
 
 #[test]
 fn out_of_range_is_reported_with_its_path() {
     let (ok, err) = check("place_recognition:\n  threshold: 1.5\n");
     assert!(!ok);
-    assert!(err.contains("place_recognition.threshold: 1.5 is outside the range [0, 1]"), "{err}");
+    assert!(
+        err.contains("place_recognition.threshold: 1.5 is outside the range [0, 1]"),
+        "{err}"
+    );
 }
 
 #[test]
 fn unknown_key_is_an_error_not_ignored() {
     let (ok, err) = check("place_recognition:\n  treshold: 0.7\n");
     assert!(!ok);
-    assert!(err.contains("place_recognition.treshold: unknown key"), "{err}");
+    assert!(
+        err.contains("place_recognition.treshold: unknown key"),
+        "{err}"
+    );
     let (ok, err) = check("placerecognition:\n  threshold: 0.7\n");
     assert!(!ok);
     assert!(err.contains("placerecognition: unknown section"), "{err}");
@@ -46,7 +61,11 @@ fn all_three_problems_in_one_file_give_three_messages() {
     );
     assert!(!ok);
     assert!(err.contains("3 problem(s)"), "{err}");
-    for needle in ["vio.kidnap_min_feat", "place_recognition.threshold:", "place_recognition.treshold"] {
+    for needle in [
+        "vio.kidnap_min_feat",
+        "place_recognition.threshold:",
+        "place_recognition.treshold",
+    ] {
         assert!(err.contains(needle), "missing {needle} in {err}");
     }
 }
@@ -62,8 +81,9 @@ fn malformed_yaml_names_the_file() {
 fn shipped_defaults_file_matches_the_parameter_table() {
     let generated = relocd(&["params", "default"]);
     assert!(generated.status.success());
-    let shipped = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/params/default.yaml"))
-        .expect("params/default.yaml");
+    let shipped =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/params/default.yaml"))
+            .expect("params/default.yaml");
     assert_eq!(
         String::from_utf8_lossy(&generated.stdout),
         shipped,

@@ -37,10 +37,18 @@ fn vio_samples_cross_between_processes() {
         }
     }
     assert!(child.wait().expect("publisher exit").success());
-    assert_eq!(received.len(), count as usize, "samples lost between processes");
+    assert_eq!(
+        received.len(),
+        count as usize,
+        "samples lost between processes"
+    );
     for (i, got) in received.iter().enumerate() {
         let want = publisher::circle_sample(i as u64, rate_hz, 7);
         // NaN marks "no covariance" and never compares equal: compare bit patterns.
-        assert_eq!(format!("{got:?}"), format!("{want:?}"), "sample {i} differs");
+        assert_eq!(
+            format!("{got:?}"),
+            format!("{want:?}"),
+            "sample {i} differs"
+        );
     }
 }

@@ -8,20 +8,28 @@ use std::process::{Command, Stdio};
 use std::sync::mpsc;
 use std::time::Duration;
 
-use mavlink::{MavConnection, MavHeader};
 use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
+use mavlink::{MavConnection, MavHeader};
 
 #[test]
 fn heartbeat_out_and_timesync_back_with_pymavlink() {
     let port = common::free_port();
     let mut peer = Command::new(common::venv_python())
-        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/peers/mav_peer.py"))
+        .arg(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/peers/mav_peer.py"
+        ))
         .arg(format!("udpin:127.0.0.1:{port}"))
         .stdout(Stdio::piped())
         .spawn()
         .expect("start the pymavlink peer (run ./setup.sh first)");
-    let conn = mavlink::connect::<MavMessage>(&format!("udpout:127.0.0.1:{port}")).expect("connect");
-    let header = MavHeader { system_id: 1, component_id: 197, sequence: 0 };
+    let conn =
+        mavlink::connect::<MavMessage>(&format!("udpout:127.0.0.1:{port}")).expect("connect");
+    let header = MavHeader {
+        system_id: 1,
+        component_id: 197,
+        sequence: 0,
+    };
     let heartbeat = MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
         custom_mode: 0,
         mavtype: apm::MavType::MAV_TYPE_ONBOARD_CONTROLLER,
@@ -53,11 +61,15 @@ fn heartbeat_out_and_timesync_back_with_pymavlink() {
         }
     }
     let seen: serde_json::Value =
-        serde_json::from_str(&lines.next().expect("peer line").expect("peer output")).expect("json");
+        serde_json::from_str(&lines.next().expect("peer line").expect("peer output"))
+            .expect("json");
     let _ = peer.wait();
     assert_eq!(seen["src_system"], 1);
     assert_eq!(seen["src_component"], 197);
-    assert_eq!(seen["type"], apm::MavType::MAV_TYPE_ONBOARD_CONTROLLER as u32);
+    assert_eq!(
+        seen["type"],
+        apm::MavType::MAV_TYPE_ONBOARD_CONTROLLER as u32
+    );
     assert_eq!(seen["mavlink2"], true);
     let (h, t) = got_timesync.expect("no TIMESYNC back from pymavlink");
     assert_eq!((h.system_id, h.component_id), (255, 190));

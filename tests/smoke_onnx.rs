@@ -37,7 +37,10 @@ fn tiny_model_runs_and_matches_reference() {
         let z: f32 = row.iter().zip(x.iter()).map(|(a, b)| a * b).sum::<f32>() + b[j];
         let expected = z.max(0.0);
         let got = y[IxDyn(&[0, j])];
-        assert!((got - expected).abs() < 1e-5, "y[{j}] = {got}, expected {expected}");
+        assert!(
+            (got - expected).abs() < 1e-5,
+            "y[{j}] = {got}, expected {expected}"
+        );
     }
 }
 
@@ -53,6 +56,8 @@ fn corrupt_model_is_a_clear_load_error() {
         Ok(_) => panic!("a corrupt model loaded"),
     }
     let missing = dir.path().join("absent.onnx");
-    let err = OnnxModel::load(rt, &missing, 1).err().map(|e| e.to_string());
+    let err = OnnxModel::load(rt, &missing, 1)
+        .err()
+        .map(|e| e.to_string());
     assert!(err.is_some_and(|e| e.contains("absent.onnx") && e.contains("no such file")));
 }

@@ -18,9 +18,17 @@ fn orb_finds_features_on_a_real_euroc_frame() {
         .map(|e| e.path())
         .collect();
     frames.sort();
-    let path = frames.first().expect("at least one frame").to_string_lossy().to_string();
+    let path = frames
+        .first()
+        .expect("at least one frame")
+        .to_string_lossy()
+        .to_string();
     let img = imgcodecs::imread(&path, imgcodecs::IMREAD_GRAYSCALE).expect("imread");
-    assert_eq!((img.cols(), img.rows()), (752, 480), "EuRoC frames are 752x480");
+    assert_eq!(
+        (img.cols(), img.rows()),
+        (752, 480),
+        "EuRoC frames are 752x480"
+    );
 
     let mut orb = features2d::ORB::create_def().expect("ORB");
     let mut kps = Vector::<KeyPoint>::new();

@@ -14,7 +14,9 @@ pub fn shared_data() -> Option<PathBuf> {
 
 /// Prints the notice for a test that cannot run without `../shared/data`.
 pub fn skip_without_shared(what: &str) {
-    eprintln!("SKIPPED: {what} needs ../shared/data (real EuRoC/VPR data), which is not beside this checkout");
+    eprintln!(
+        "SKIPPED: {what} needs ../shared/data (real EuRoC/VPR data), which is not beside this checkout"
+    );
 }
 
 /// The project's virtualenv Python (made by setup.sh), which carries pymavlink, onnx and numpy.

@@ -1,0 +1,461 @@
+//! The flight-controller link: one tokio task owns the MAVLink connection and sends the
+//! corrected pose, heartbeats and events, answers the parameter protocol and keeps a TIMESYNC
+//! estimate of the autopilot's clock. A link that drops (TCP peer gone, serial device
+//! unplugged) is re-opened with back-off while the rest of the daemon keeps running.
+
+pub mod frames;
+pub mod params_protocol;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
+use mavlink::{AsyncMavConnection, MavHeader};
+use nalgebra::{UnitQuaternion, Vector3};
+use tokio::sync::{mpsc, watch};
+
+use crate::params::{Params, PoseMessage};
+
+/// A corrected pose ready to send, still in the VIO convention (ENU world, FLU body); the link
+/// converts it to NED/FRD.
+#[derive(Clone, Debug)]
+pub struct PoseOut {
+    /// When the VIO sample arrived, on this process's monotonic clock; `time_usec` is derived
+    /// from it (mapped to the autopilot's clock once TIMESYNC converged).
+    pub received: Instant,
+    pub position_enu_m: Vector3<f64>,
+    pub attitude_enu_flu: UnitQuaternion<f64>,
+    pub velocity_enu_mps: Vector3<f64>,
+    /// x, y, z (m²), roll, pitch, yaw (rad²) in ENU/FLU; NaN first element: unknown.
+    pub covariance_diag: [f32; 6],
+    /// Steps exactly when the sent pose jumps for a reason of ours (see `pipeline` docs).
+    pub reset_counter: u8,
+    /// ODOMETRY quality in percent: 1 worst .. 100 best, 0 unknown, -1 failed.
+    pub quality_percent: i8,
+}
+
+/// What the heartbeat reports as our system status.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LinkState {
+    /// Started, no valid VIO input yet.
+    Standby,
+    /// Sending poses we stand behind.
+    Active,
+    /// Kidnapped or otherwise unable to stand behind a pose.
+    Critical,
+}
+
+/// An event for the pilot, sent as `STATUSTEXT`.
+#[derive(Clone, Debug)]
+pub struct Event {
+    pub severity: apm::MavSeverity,
+    pub text: String,
+}
+
+/// Counters of the link, for logs and the shutdown summary.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct LinkStats {
+    pub poses_sent: u64,
+    pub heartbeats_sent: u64,
+    pub statustexts_sent: u64,
+    pub send_errors: u64,
+    pub connects: u64,
+    pub params_set: u64,
+    pub params_rejected: u64,
+    pub timesync_offset_ns: Option<i64>,
+}
+
+/// How the link is set up; fixed for the life of the task.
+#[derive(Clone, Debug)]
+pub struct LinkConfig {
+    pub connection: String,
+    pub system_id: u8,
+    pub component_id: u8,
+    /// Where accepted ground-station changes are persisted (atomically); `None` keeps them in
+    /// memory only.
+    pub params_file: Option<PathBuf>,
+}
+
+/// The ends the rest of the daemon uses to feed the link.
+pub struct LinkInputs {
+    pub pose: watch::Receiver<Option<PoseOut>>,
+    pub state: watch::Receiver<LinkState>,
+    pub events: mpsc::Receiver<Event>,
+    /// Live parameters: the link reads the pose message and rate cap from it and writes
+    /// accepted ground-station changes into it.
+    pub params: watch::Sender<Params>,
+    pub shutdown: watch::Receiver<bool>,
+}
+
+/// First and longest wait between attempts to (re-)open the link.
+const BACKOFF_MIN: Duration = Duration::from_millis(200);
+const BACKOFF_MAX: Duration = Duration::from_secs(5);
+const HEARTBEAT_PERIOD: Duration = Duration::from_secs(1);
+/// STATUSTEXT carries at most 50 characters per chunk.
+const STATUSTEXT_LEN: usize = 50;
+
+type Conn = Arc<mavlink::AsyncConnection<MavMessage>>;
+
+fn now_mono_ns(t0: Instant) -> i64 {
+    t0.elapsed().as_nanos() as i64
+}
+
+/// Runs the link until shutdown; returns its counters.
+pub async fn run(config: LinkConfig, mut inputs: LinkInputs) -> LinkStats {
+    let mut stats = LinkStats::default();
+    let mut backoff = BACKOFF_MIN;
+    let t0 = Instant::now();
+    let mut seq: u8 = 0;
+    let mut timesync = TimeSync::default();
+    loop {
+        if *inputs.shutdown.borrow() {
+            return stats;
+        }
+        let conn: Conn = match mavlink::connect_async::<MavMessage>(&config.connection).await {
+            Ok(mut c) => {
+                c.set_allow_recv_any_version(true);
+                Arc::new(c)
+            }
+            Err(e) => {
+                tracing::warn!(connection = %config.connection, error = %e, retry_in_ms = backoff.as_millis() as u64, "MAVLink link not available");
+                tokio::select! {
+                    _ = tokio::time::sleep(backoff) => {}
+                    _ = inputs.shutdown.changed() => {}
+                }
+                backoff = (backoff * 2).min(BACKOFF_MAX);
+                continue;
+            }
+        };
+        stats.connects += 1;
+        backoff = BACKOFF_MIN;
+        tracing::info!(connection = %config.connection, "MAVLink link open");
+
+        // Received messages come through a channel from their own task: `recv` is not
+        // cancel-safe, so it must not sit in the select below. The task ends when the link drops.
+        let (in_tx, mut in_rx) = mpsc::channel::<(MavHeader, MavMessage)>(64);
+        let reader = conn.clone();
+        let recv_task = tokio::spawn(async move {
+            loop {
+                match reader.recv().await {
+                    Ok(m) => {
+                        if in_tx.send(m).await.is_err() {
+                            return;
+                        }
+                    }
+                    Err(mavlink::error::MessageReadError::Io(e))
+                        if e.kind() != std::io::ErrorKind::InvalidData =>
+                    {
+                        tracing::warn!(error = %e, "MAVLink link dropped");
+                        return;
+                    }
+                    // A corrupt frame (bad CRC, unknown id) is skipped; the link stays up.
+                    Err(e) => tracing::debug!(error = %e, "MAVLink frame skipped"),
+                }
+            }
+        });
+
+        let mut link = Link {
+            conn,
+            config: &config,
+            seq: &mut seq,
+            stats: &mut stats,
+        };
+        let mut heartbeat = tokio::time::interval(HEARTBEAT_PERIOD);
+        let mut last_pose_sent: Option<Instant> = None;
+        let reason = loop {
+            tokio::select! {
+                _ = heartbeat.tick() => {
+                    let state = *inputs.state.borrow();
+                    link.send_heartbeat(state).await;
+                    link.send(&MavMessage::TIMESYNC(apm::TIMESYNC_DATA {
+                        tc1: 0, ts1: now_mono_ns(t0), target_system: 0, target_component: 0,
+                    })).await;
+                }
+                changed = inputs.pose.changed() => {
+                    if changed.is_err() { break "pose source closed"; }
+                    let Some(pose) = inputs.pose.borrow_and_update().clone() else { continue };
+                    let (message, rate_hz) = {
+                        let p = inputs.params.borrow();
+                        (p.mavlink.pose_message, p.mavlink.pose_rate_hz)
+                    };
+                    let min_gap = Duration::from_secs_f64(1.0 / rate_hz);
+                    if last_pose_sent.is_some_and(|t| t.elapsed() < min_gap) { continue; }
+                    last_pose_sent = Some(Instant::now());
+                    let usec = timesync.autopilot_usec(pose.received, t0);
+                    link.send_pose(&pose, message, usec).await;
+                }
+                ev = inputs.events.recv() => {
+                    match ev {
+                        Some(ev) => link.send_statustext(&ev).await,
+                        None => break "event source closed",
+                    }
+                }
+                msg = in_rx.recv() => {
+                    let Some((header, msg)) = msg else { break "link dropped" };
+                    link.handle(header, msg, &inputs.params, &mut timesync, t0).await;
+                }
+                _ = inputs.shutdown.changed() => break "shutdown",
+            }
+        };
+        recv_task.abort();
+        stats.timesync_offset_ns = timesync.offset_ns;
+        if reason == "shutdown" || reason.ends_with("closed") {
+            return stats;
+        }
+        tracing::warn!(reason, "MAVLink link lost; re-opening");
+        tokio::time::sleep(backoff).await;
+    }
+}
+
+/// The autopilot-clock estimate from TIMESYNC round trips (MAVLink timesync protocol).
+#[derive(Default)]
+struct TimeSync {
+    /// autopilot_ns − local_ns, filtered.
+    offset_ns: Option<i64>,
+}
+
+impl TimeSync {
+    /// Round trips slower than this are ignored: their midpoint is too uncertain.
+    const MAX_RTT_NS: i64 = 50_000_000;
+
+    fn observe(&mut self, sent_local_ns: i64, autopilot_ns: i64, now_local_ns: i64) {
+        let rtt = now_local_ns - sent_local_ns;
+        if !(0..=Self::MAX_RTT_NS).contains(&rtt) {
+            return;
+        }
+        let sample = autopilot_ns - (sent_local_ns + now_local_ns) / 2;
+        self.offset_ns = Some(match self.offset_ns {
+            // Jumps beyond 100 ms mean the autopilot rebooted: take the new offset at once.
+            Some(old) if (sample - old).abs() < 100_000_000 => old + (sample - old) / 8,
+            _ => sample,
+        });
+    }
+
+    /// `time_usec` for a moment: the autopilot's clock once synced, else the local one.
+    fn autopilot_usec(&self, at: Instant, t0: Instant) -> u64 {
+        let local_ns = at.saturating_duration_since(t0).as_nanos() as i64;
+        let ns = local_ns + self.offset_ns.unwrap_or(0);
+        (ns.max(0) / 1000) as u64
+    }
+}
+
+struct Link<'a> {
+    conn: Conn,
+    config: &'a LinkConfig,
+    seq: &'a mut u8,
+    stats: &'a mut LinkStats,
+}
+
+impl Link<'_> {
+    async fn send(&mut self, msg: &MavMessage) {
+        let header = MavHeader {
+            system_id: u32::from(self.config.system_id),
+            component_id: self.config.component_id,
+            sequence: *self.seq,
+        };
+        *self.seq = self.seq.wrapping_add(1);
+        if let Err(e) = self.conn.send(&header, msg).await {
+            self.stats.send_errors += 1;
+            // Log the first and then every 100th failure: a dead UDP peer must not flood logs.
+            if self.stats.send_errors % 100 == 1 {
+                tracing::warn!(error = %e, failures = self.stats.send_errors, "MAVLink send failed");
+            }
+        }
+    }
+
+    async fn send_heartbeat(&mut self, state: LinkState) {
+        let system_status = match state {
+            LinkState::Standby => apm::MavState::MAV_STATE_STANDBY,
+            LinkState::Active => apm::MavState::MAV_STATE_ACTIVE,
+            LinkState::Critical => apm::MavState::MAV_STATE_CRITICAL,
+        };
+        self.send(&MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+            custom_mode: 0,
+            mavtype: apm::MavType::MAV_TYPE_ONBOARD_CONTROLLER,
+            autopilot: apm::MavAutopilot::MAV_AUTOPILOT_INVALID,
+            base_mode: apm::MavModeFlag::empty(),
+            system_status,
+            mavlink_version: 3,
+        }))
+        .await;
+        self.stats.heartbeats_sent += 1;
+    }
+
+    async fn send_statustext(&mut self, ev: &Event) {
+        // Long texts go out in 50-character chunks sharing one id (MAVLink 2 STATUSTEXT).
+        let bytes = ev.text.as_bytes();
+        let id = (self.stats.statustexts_sent % u64::from(u16::MAX)) as u16 + 1;
+        for (chunk_seq, chunk) in bytes.chunks(STATUSTEXT_LEN).enumerate() {
+            let mut text = [0u8; STATUSTEXT_LEN];
+            text[..chunk.len()].copy_from_slice(chunk);
+            self.send(&MavMessage::STATUSTEXT(apm::STATUSTEXT_DATA {
+                severity: ev.severity,
+                text: text.into(),
+                id: if bytes.len() > STATUSTEXT_LEN { id } else { 0 },
+                chunk_seq: chunk_seq as u8,
+            }))
+            .await;
+        }
+        self.stats.statustexts_sent += 1;
+    }
+
+    async fn send_pose(&mut self, pose: &PoseOut, message: PoseMessage, usec: u64) {
+        let p = frames::enu_to_ned(&pose.position_enu_m);
+        let q = frames::attitude_enu_flu_to_ned_frd(&pose.attitude_enu_flu);
+        let cov =
+            frames::mavlink_covariance(&frames::covariance_diag_enu_to_ned(&pose.covariance_diag));
+        let msg = match message {
+            PoseMessage::VisionPositionEstimate => {
+                let (roll, pitch, yaw) = q.euler_angles();
+                MavMessage::VISION_POSITION_ESTIMATE(apm::VISION_POSITION_ESTIMATE_DATA {
+                    usec,
+                    x: p.x as f32,
+                    y: p.y as f32,
+                    z: p.z as f32,
+                    roll: roll as f32,
+                    pitch: pitch as f32,
+                    yaw: yaw as f32,
+                    covariance: cov,
+                    reset_counter: pose.reset_counter,
+                })
+            }
+            PoseMessage::Odometry => {
+                // ODOMETRY's velocity is in the child frame (body FRD).
+                let v_ned = frames::enu_to_ned(&pose.velocity_enu_mps);
+                let v_frd = q.inverse_transform_vector(&v_ned);
+                let c = q.coords; // nalgebra stores x, y, z, w
+                MavMessage::ODOMETRY(apm::ODOMETRY_DATA {
+                    time_usec: usec,
+                    x: p.x as f32,
+                    y: p.y as f32,
+                    z: p.z as f32,
+                    q: [c.w as f32, c.x as f32, c.y as f32, c.z as f32],
+                    vx: v_frd.x as f32,
+                    vy: v_frd.y as f32,
+                    vz: v_frd.z as f32,
+                    rollspeed: f32::NAN,
+                    pitchspeed: f32::NAN,
+                    yawspeed: f32::NAN,
+                    pose_covariance: cov,
+                    velocity_covariance: frames::mavlink_covariance(&[f32::NAN; 6]),
+                    frame_id: apm::MavFrame::MAV_FRAME_LOCAL_NED,
+                    child_frame_id: apm::MavFrame::MAV_FRAME_BODY_FRD,
+                    reset_counter: pose.reset_counter,
+                    estimator_type: apm::MavEstimatorType::MAV_ESTIMATOR_TYPE_VIO,
+                    quality: pose.quality_percent,
+                })
+            }
+        };
+        self.send(&msg).await;
+        self.stats.poses_sent += 1;
+    }
+
+    fn addressed_to_us(&self, target_system: u8, target_component: u8) -> bool {
+        (target_system == 0 || target_system == self.config.system_id)
+            && (target_component == 0 || target_component == self.config.component_id)
+    }
+
+    async fn handle(
+        &mut self,
+        header: MavHeader,
+        msg: MavMessage,
+        params: &watch::Sender<Params>,
+        timesync: &mut TimeSync,
+        t0: Instant,
+    ) {
+        match msg {
+            MavMessage::TIMESYNC(t) if t.tc1 == 0 => {
+                // A request from the peer: answer with our clock.
+                self.send(&MavMessage::TIMESYNC(apm::TIMESYNC_DATA {
+                    tc1: now_mono_ns(t0),
+                    ts1: t.ts1,
+                    target_system: u8::try_from(header.system_id).unwrap_or(0),
+                    target_component: header.component_id,
+                }))
+                .await;
+            }
+            MavMessage::TIMESYNC(t) => timesync.observe(t.ts1, t.tc1, now_mono_ns(t0)),
+            MavMessage::PARAM_REQUEST_LIST(r)
+                if self.addressed_to_us(r.target_system, r.target_component) =>
+            {
+                let snapshot = params.borrow().clone();
+                let mut i = 0;
+                while let Some(v) = params_protocol::param_value(&snapshot, i) {
+                    self.send(&MavMessage::PARAM_VALUE(v)).await;
+                    i += 1;
+                }
+            }
+            MavMessage::PARAM_REQUEST_READ(r)
+                if self.addressed_to_us(r.target_system, r.target_component) =>
+            {
+                let index = if r.param_index >= 0 {
+                    Some(r.param_index as usize)
+                } else {
+                    params_protocol::index_of(&params_protocol::id_text(&r.param_id))
+                };
+                let snapshot = params.borrow().clone();
+                if let Some(v) = index.and_then(|i| params_protocol::param_value(&snapshot, i)) {
+                    self.send(&MavMessage::PARAM_VALUE(v)).await;
+                }
+            }
+            MavMessage::PARAM_SET(s)
+                if self.addressed_to_us(s.target_system, s.target_component) =>
+            {
+                self.handle_param_set(
+                    &params_protocol::id_text(&s.param_id),
+                    s.param_value,
+                    params,
+                )
+                .await;
+            }
+            _ => {}
+        }
+    }
+
+    async fn handle_param_set(&mut self, id: &str, value: f32, params: &watch::Sender<Params>) {
+        let mut candidate = params.borrow().clone();
+        let outcome = params_protocol::apply_set(&mut candidate, id, value);
+        let index = match outcome {
+            Ok(index) => {
+                // Persist before taking effect: what the ground station sees acknowledged
+                // survives a restart.
+                let persisted = match &self.config.params_file {
+                    Some(path) => candidate.save_atomic(path).map_err(|e| e.to_string()),
+                    None => Ok(()),
+                };
+                match persisted {
+                    Ok(()) => {
+                        params.send_replace(candidate);
+                        self.stats.params_set += 1;
+                        tracing::info!(param = id, value, "parameter set by ground station");
+                        Some(index)
+                    }
+                    Err(e) => {
+                        self.reject(id, &format!("{id} not saved: {e}")).await;
+                        params_protocol::index_of(id)
+                    }
+                }
+            }
+            Err(reason) => {
+                self.reject(id, &reason).await;
+                params_protocol::index_of(id)
+            }
+        };
+        // Always answer with the value now in force (unchanged after a rejection).
+        let snapshot = params.borrow().clone();
+        if let Some(v) = index.and_then(|i| params_protocol::param_value(&snapshot, i)) {
+            self.send(&MavMessage::PARAM_VALUE(v)).await;
+        }
+    }
+
+    async fn reject(&mut self, id: &str, reason: &str) {
+        self.stats.params_rejected += 1;
+        tracing::warn!(param = id, reason, "parameter set rejected");
+        self.send_statustext(&Event {
+            severity: apm::MavSeverity::MAV_SEVERITY_WARNING,
+            text: format!("relocd: {reason}"),
+        })
+        .await;
+    }
+}

@@ -1,0 +1,521 @@
+//! The real daemon binary between a VIO publisher in this (separate) process over iceoryx2 and
+//! a pymavlink flight-controller stand-in, over UDP, TCP and a serial pty pair.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use relocd::ipc::{self, KeyframeHeader, VioSample};
+use serde_json::Value;
+
+struct Daemon {
+    child: Child,
+}
+
+impl Daemon {
+    /// Starts `relocd run` and waits until its input services are open.
+    fn start(params: &Path) -> Daemon {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_relocd"))
+            .args(["run", "--params", params.to_str().expect("path")])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start relocd");
+        let stderr = child.stderr.take().expect("stderr");
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                eprintln!("[relocd] {line}");
+                if line.contains("relocd running") {
+                    let _ = tx.send(());
+                }
+            }
+        });
+        rx.recv_timeout(Duration::from_secs(20))
+            .expect("relocd did not start");
+        Daemon { child }
+    }
+
+    /// SIGTERM, then the JSON summary the daemon prints on exit.
+    fn stop(self) -> Value {
+        let pid = self.child.id().to_string();
+        assert!(
+            Command::new("kill")
+                .args(["-TERM", &pid])
+                .status()
+                .expect("kill")
+                .success()
+        );
+        let out = self.child.wait_with_output().expect("relocd exit");
+        assert!(out.status.success(), "relocd exited with {}", out.status);
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        serde_json::from_str(stdout.lines().last().expect("summary line")).expect("summary JSON")
+    }
+
+    fn is_running(&mut self) -> bool {
+        self.child.try_wait().ok().flatten().is_none()
+    }
+}
+
+struct Standin {
+    child: Child,
+    lines: mpsc::Receiver<String>,
+}
+
+impl Standin {
+    /// Starts the stand-in and waits until its end of the link is open.
+    fn start(url: &str, duration_s: f64, actions: &str) -> Standin {
+        let mut child = Command::new(common::venv_python())
+            .arg(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/tests/peers/fc_standin.py"
+            ))
+            .args([url, &duration_s.to_string(), actions])
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("start the pymavlink stand-in (run ./setup.sh first)");
+        let stdout = child.stdout.take().expect("stdout");
+        let (tx, lines) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        let ready = lines
+            .recv_timeout(Duration::from_secs(20))
+            .expect("stand-in did not start");
+        assert!(ready.contains("READY"), "unexpected first line {ready}");
+        Standin { child, lines }
+    }
+
+    fn messages(mut self) -> Vec<Value> {
+        let _ = self.child.wait();
+        self.lines
+            .iter()
+            .filter_map(|l| serde_json::from_str(&l).ok())
+            .collect()
+    }
+}
+
+fn of_type<'a>(msgs: &'a [Value], t: &str) -> Vec<&'a Value> {
+    msgs.iter().filter(|m| m["msg"] == t).collect()
+}
+
+fn write_params(dir: &Path, service: &str, connection: &str, extra: &str) -> std::path::PathBuf {
+    let path = dir.join("params.yaml");
+    let yaml = format!(
+        "ipc:\n  vio_service: \"{service}/vio\"\n  keyframe_service: \"{service}/kf\"\nmavlink:\n  connection: \"{connection}\"\n{extra}"
+    );
+    std::fs::write(&path, yaml).expect("write params");
+    path
+}
+
+fn sample(i: u64, session: u32, position: [f64; 3]) -> VioSample {
+    VioSample {
+        timestamp_ns: 1_000_000_000 + i * 20_000_000,
+        session_id: session,
+        tracked_features: 120,
+        position_world_m: position,
+        orientation_world_body_xyzw: [0.0, 0.0, 0.0, 1.0],
+        velocity_world_mps: [0.5, 0.0, 0.0],
+        pose_covariance_diag: [0.01, 0.02, 0.03, 0.001, 0.002, 0.003],
+    }
+}
+
+/// Publishes samples at `rate_hz` from this process, as a VIO node would.
+fn publish(service: &str, samples: impl IntoIterator<Item = VioSample>, rate_hz: f64) {
+    let node = ipc::node().expect("node");
+    let publisher = ipc::vio_service(&node, &format!("{service}/vio"))
+        .expect("service")
+        .publisher_builder()
+        .create()
+        .expect("publisher");
+    for s in samples {
+        publisher
+            .loan_uninit()
+            .expect("loan")
+            .write_payload(s)
+            .send()
+            .expect("send");
+        std::thread::sleep(Duration::from_secs_f64(1.0 / rate_hz));
+    }
+}
+
+fn service_name(test: &str) -> String {
+    format!("relocd/test/{test}/{}", std::process::id())
+}
+
+#[test]
+fn udp_vision_position_estimate_frames_rate_heartbeat_and_reset_counter() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let port = common::free_port();
+    let service = service_name("udp_vpe");
+    let params = write_params(
+        dir.path(),
+        &service,
+        &format!("udpout:127.0.0.1:{port}"),
+        "",
+    );
+    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 6.0, "[]");
+    let daemon = Daemon::start(&params);
+    // Session 1 for 2 s, then the VIO re-initialises (session 2) for 2 s, all at 50 Hz.
+    let samples = (0..100)
+        .map(|i| sample(i, 1, [1.0, 2.0, 3.0]))
+        .chain((100..200).map(|i| sample(i, 2, [1.0, 2.0, 3.0])));
+    let started = Instant::now();
+    publish(&service, samples, 50.0);
+    let publish_s = started.elapsed().as_secs_f64();
+    std::thread::sleep(Duration::from_millis(1500));
+    let summary = daemon.stop();
+    let msgs = standin.messages();
+
+    let vpe = of_type(&msgs, "VISION_POSITION_ESTIMATE");
+    assert!(!vpe.is_empty(), "no VISION_POSITION_ESTIMATE received");
+    for m in &vpe {
+        assert_eq!(m["src"], serde_json::json!([1, 197]));
+        let (x, y, z) = (
+            m["x"].as_f64().unwrap_or(0.0),
+            m["y"].as_f64().unwrap_or(0.0),
+            m["z"].as_f64().unwrap_or(0.0),
+        );
+        assert!(
+            (x - 2.0).abs() < 1e-6 && (y - 1.0).abs() < 1e-6 && (z + 3.0).abs() < 1e-6,
+            "ENU (1,2,3) arrived as ({x},{y},{z})"
+        );
+        let yaw = m["yaw"].as_f64().unwrap_or(0.0);
+        assert!(
+            (yaw - std::f64::consts::FRAC_PI_2).abs() < 1e-5,
+            "facing east must be yaw 90°, got {yaw}"
+        );
+        assert!(
+            m["roll"].as_f64().unwrap_or(1.0).abs() < 1e-6
+                && m["pitch"].as_f64().unwrap_or(1.0).abs() < 1e-6
+        );
+        // Diagonal covariance, x/y swapped into NED.
+        let cov = m["covariance"].as_array().expect("covariance");
+        assert!(
+            (cov[0].as_f64().unwrap_or(0.0) - 0.02).abs() < 1e-6
+                && (cov[6].as_f64().unwrap_or(0.0) - 0.01).abs() < 1e-6
+        );
+    }
+    // reset_counter: 0 during session 1, 1 after the re-initialisation, and no other steps.
+    let resets: Vec<u64> = vpe
+        .iter()
+        .map(|m| m["reset_counter"].as_u64().unwrap_or(99))
+        .collect();
+    let first_one = resets
+        .iter()
+        .position(|&r| r == 1)
+        .expect("reset_counter never stepped");
+    assert!(
+        first_one > 0 && resets[..first_one].iter().all(|&r| r == 0),
+        "{resets:?}"
+    );
+    assert!(
+        resets[first_one..].iter().all(|&r| r == 1),
+        "spurious step: {resets:?}"
+    );
+    // 50 Hz in, capped at 30 Hz out: every other sample, about 25 Hz.
+    let rate = vpe.len() as f64 / publish_s;
+    assert!(
+        (18.0..=31.0).contains(&rate),
+        "pose rate {rate:.1} Hz over {publish_s:.2} s"
+    );
+
+    let hb: Vec<_> = of_type(&msgs, "HEARTBEAT")
+        .into_iter()
+        .filter(|m| m["src"] == serde_json::json!([1, 197]))
+        .collect();
+    assert!(hb.len() >= 4, "{} heartbeats in ~6 s", hb.len());
+    assert_eq!(hb[0]["type"], 18, "MAV_TYPE_ONBOARD_CONTROLLER");
+    assert!(
+        hb.iter().any(|m| m["system_status"] == 4),
+        "MAV_STATE_ACTIVE while poses flow"
+    );
+    let texts: Vec<String> = of_type(&msgs, "STATUSTEXT")
+        .iter()
+        .map(|m| m["text"].as_str().unwrap_or("").to_string())
+        .collect();
+    assert!(
+        texts.iter().any(|t| t.contains("VIO re-initialised")),
+        "{texts:?}"
+    );
+
+    assert_eq!(summary["input"]["vio_accepted"], 200);
+    assert_eq!(summary["input"]["reset_counter"], 1);
+    assert_eq!(summary["input"]["vio_sessions"], 2);
+}
+
+#[test]
+fn bad_input_is_dropped_and_counted_and_the_daemon_lives() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let port = common::free_port();
+    let service = service_name("bad_input");
+    let params = write_params(
+        dir.path(),
+        &service,
+        &format!("udpout:127.0.0.1:{port}"),
+        "",
+    );
+    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 4.0, "[]");
+    let mut daemon = Daemon::start(&params);
+    let good = |i| sample(i, 1, [0.0, 0.0, 1.0]);
+    let mut nan = good(2);
+    nan.position_world_m[1] = f64::NAN;
+    let mut non_unit = good(3);
+    non_unit.orientation_world_body_xyzw = [0.0, 0.0, 0.5, 0.5];
+    let backwards = good(0); // older than sample 1
+    let mut jump = good(4);
+    jump.position_world_m = [100.0, 0.0, 1.0]; // 100 m in 60 ms
+    let mut inf_velocity = good(5);
+    inf_velocity.velocity_world_mps[2] = f64::INFINITY;
+    publish(
+        &service,
+        [
+            good(0),
+            good(1),
+            nan,
+            non_unit,
+            backwards,
+            jump,
+            inf_velocity,
+            good(6),
+            good(7),
+        ],
+        50.0,
+    );
+
+    // A keyframe whose header announces more bytes than it carries.
+    let node = ipc::node().expect("node");
+    let kf = ipc::keyframe_service(&node, &format!("{service}/kf")).expect("kf service");
+    let publisher = kf
+        .publisher_builder()
+        .initial_max_slice_len(64)
+        .create()
+        .expect("kf publisher");
+    let mut sample = publisher.loan_slice_uninit(64).expect("loan");
+    *sample.user_header_mut() = KeyframeHeader {
+        timestamp_ns: 1,
+        session_id: 1,
+        width: 752,
+        height: 480,
+        stride_bytes: 752,
+        pixel_format: ipc::PIXEL_FORMAT_MONO8,
+        tracked_features: 100,
+        position_world_m: [0.0; 3],
+        orientation_world_body_xyzw: [0.0, 0.0, 0.0, 1.0],
+    };
+    sample.write_from_fn(|_| 0u8).send().expect("send kf");
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(daemon.is_running(), "bad input stopped the daemon");
+    let summary = daemon.stop();
+    let msgs = standin.messages();
+
+    let dropped = &summary["input"]["dropped"];
+    assert_eq!(dropped["non_finite"], 2, "{summary}");
+    assert_eq!(dropped["non_unit_quaternion"], 1, "{summary}");
+    assert_eq!(dropped["time_backwards"], 1, "{summary}");
+    assert_eq!(dropped["absurd_jump"], 1, "{summary}");
+    assert_eq!(dropped["image_size"], 1, "{summary}");
+    assert_eq!(summary["input"]["vio_accepted"], 4);
+    assert_eq!(summary["input"]["keyframes_accepted"], 0);
+    // Poses kept flowing after the bad ones, and none of them carried a bad value.
+    let vpe = of_type(&msgs, "VISION_POSITION_ESTIMATE");
+    assert!(!vpe.is_empty());
+    assert!(
+        vpe.iter()
+            .all(|m| m["y"].as_f64().is_some_and(|y| y.abs() < 1e-9)
+                && m["x"].as_f64().is_some_and(|x| x.abs() < 1e-9))
+    );
+}
+
+#[test]
+fn tcp_odometry_with_quality_and_estimator_type_and_reconnect() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let port = common::free_port();
+    let service = service_name("tcp_odom");
+    let params = write_params(
+        dir.path(),
+        &service,
+        &format!("tcpout:127.0.0.1:{port}"),
+        "  pose_message: \"odometry\"\n",
+    );
+    // The daemon starts before the autopilot listens: it must retry, not give up.
+    let daemon = Daemon::start(&params);
+    std::thread::sleep(Duration::from_millis(500));
+    let first = Standin::start(&format!("tcpin:127.0.0.1:{port}"), 3.0, "[]");
+    let service2 = service.clone();
+    let feeder = std::thread::spawn(move || {
+        publish(
+            &service2,
+            (0..300).map(|i| sample(i, 1, [1.0, 2.0, 3.0])),
+            50.0,
+        )
+    });
+    let first_msgs = first.messages();
+    // The autopilot goes away and comes back on the same port.
+    let second = Standin::start(&format!("tcpin:127.0.0.1:{port}"), 2.5, "[]");
+    let second_msgs = second.messages();
+    feeder.join().expect("feeder");
+    let summary = daemon.stop();
+
+    for msgs in [&first_msgs, &second_msgs] {
+        let odom = of_type(msgs, "ODOMETRY");
+        assert!(odom.len() > 10, "only {} ODOMETRY messages", odom.len());
+        let m = odom[0];
+        assert_eq!(m["estimator_type"], 3, "MAV_ESTIMATOR_TYPE_VIO");
+        assert_eq!(m["frame_id"], 1, "MAV_FRAME_LOCAL_NED");
+        assert_eq!(m["child_frame_id"], 12, "MAV_FRAME_BODY_FRD");
+        assert_eq!(m["quality"], 100);
+        let q: Vec<f64> = m["q"]
+            .as_array()
+            .expect("q")
+            .iter()
+            .map(|v| v.as_f64().unwrap_or(0.0))
+            .collect();
+        // Yaw 90° about NED down: q = (cos 45°, 0, 0, sin 45°), w first.
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        assert!(
+            (q[0] - h).abs() < 1e-5
+                && q[1].abs() < 1e-6
+                && q[2].abs() < 1e-6
+                && (q[3] - h).abs() < 1e-5,
+            "{q:?}"
+        );
+        // 0.5 m/s east is 0.5 m/s forward for a body facing east.
+        assert!((m["vx"].as_f64().unwrap_or(0.0) - 0.5).abs() < 1e-6, "{m}");
+        assert!((m["x"].as_f64().unwrap_or(0.0) - 2.0).abs() < 1e-6);
+    }
+    assert!(
+        summary["link"]["connects"].as_u64().unwrap_or(0) >= 2,
+        "{summary}"
+    );
+}
+
+#[test]
+fn serial_pty_pair_carries_poses() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let (a, b) = (dir.path().join("ttyA"), dir.path().join("ttyB"));
+    let mut socat = Command::new("socat")
+        .arg(format!("pty,raw,echo=0,link={}", a.display()))
+        .arg(format!("pty,raw,echo=0,link={}", b.display()))
+        .spawn()
+        .expect("socat (installed by setup.sh)");
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while !(a.exists() && b.exists()) && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let service = service_name("serial");
+    let params = write_params(
+        dir.path(),
+        &service,
+        &format!("serial:{}:115200", a.display()),
+        "",
+    );
+    let standin = Standin::start(&format!("serial:{}:115200", b.display()), 4.0, "[]");
+    let daemon = Daemon::start(&params);
+    publish(
+        &service,
+        (0..100).map(|i| sample(i, 1, [1.0, 2.0, 3.0])),
+        50.0,
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    let _ = daemon.stop();
+    let msgs = standin.messages();
+    let _ = socat.kill();
+    let vpe = of_type(&msgs, "VISION_POSITION_ESTIMATE");
+    assert!(
+        vpe.len() > 20,
+        "only {} poses over the serial link",
+        vpe.len()
+    );
+    assert!((vpe[0]["x"].as_f64().unwrap_or(0.0) - 2.0).abs() < 1e-6);
+    assert!(!of_type(&msgs, "HEARTBEAT").is_empty());
+}
+
+#[test]
+fn ground_station_parameters_list_read_set_reject_and_persist() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let port = common::free_port();
+    let service = service_name("params");
+    let params = write_params(
+        dir.path(),
+        &service,
+        &format!("udpout:127.0.0.1:{port}"),
+        "",
+    );
+    let count = relocd::params::Params::mav_params().count();
+    let actions = r#"[
+        {"at_s": 0.3, "do": "param_list"},
+        {"at_s": 1.0, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.65},
+        {"at_s": 1.5, "do": "param_set", "id": "PR_THRESHOLD", "value": 1.5},
+        {"at_s": 2.0, "do": "param_set", "id": "VIO_KID_FEAT", "value": 25, "type": 6},
+        {"at_s": 2.5, "do": "param_read", "id": "PR_THRESHOLD"}
+    ]"#;
+    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 4.0, actions);
+    let daemon = Daemon::start(&params);
+    let summary = daemon.stop_after(Duration::from_millis(3800));
+    let msgs = standin.messages();
+
+    let values = of_type(&msgs, "PARAM_VALUE");
+    let listed: std::collections::BTreeSet<u64> = values
+        .iter()
+        .filter(|m| m["param_count"] == count)
+        .filter_map(|m| m["param_index"].as_u64())
+        .collect();
+    assert_eq!(listed.len(), count, "list must give every index 0..{count}");
+    let threshold: Vec<f64> = values
+        .iter()
+        .filter(|m| m["param_id"] == "PR_THRESHOLD")
+        .map(|m| m["param_value"].as_f64().unwrap_or(-1.0))
+        .collect();
+    // list (0.8), accepted set (0.65), rejected set answered with the unchanged 0.65, read (0.65).
+    assert_eq!(threshold.len(), 4, "{threshold:?}");
+    assert!((threshold[0] - 0.8).abs() < 1e-6);
+    assert!(
+        threshold[1..].iter().all(|v| (v - 0.65).abs() < 1e-6),
+        "{threshold:?}"
+    );
+    let texts: Vec<&str> = of_type(&msgs, "STATUSTEXT")
+        .iter()
+        .filter_map(|m| m["text"].as_str())
+        .collect();
+    assert!(
+        texts
+            .iter()
+            .any(|t| t.contains("PR_THRESHOLD") && t.contains("outside")),
+        "{texts:?}"
+    );
+    assert_eq!(summary["link"]["params_set"], 2);
+    assert_eq!(summary["link"]["params_rejected"], 1);
+
+    // Persisted atomically into the params file: a restarted daemon has the new values.
+    let saved = relocd::params::Params::load(&params).expect("saved params load");
+    assert!((saved.place_recognition.threshold - 0.65).abs() < 1e-6);
+    assert_eq!(saved.vio.kidnap_min_feat, 25);
+    let standin = Standin::start(
+        &format!("udpin:127.0.0.1:{port}"),
+        2.0,
+        r#"[{"at_s": 0.3, "do": "param_read", "id": "VIO_KID_FEAT"}]"#,
+    );
+    let daemon = Daemon::start(&params);
+    let _ = daemon.stop_after(Duration::from_millis(1800));
+    let msgs = standin.messages();
+    let read: Vec<_> = of_type(&msgs, "PARAM_VALUE")
+        .into_iter()
+        .filter(|m| m["param_id"] == "VIO_KID_FEAT")
+        .collect();
+    assert_eq!(read.len(), 1);
+    assert_eq!(read[0]["param_value"], 25.0);
+}
+
+impl Daemon {
+    fn stop_after(self, d: Duration) -> Value {
+        std::thread::sleep(d);
+        self.stop()
+    }
+}

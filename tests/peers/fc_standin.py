@@ -1,0 +1,73 @@
+"""Flight-controller stand-in built on pymavlink (independent of relocd's MAVLink code).
+
+Usage: fc_standin.py CONNECTION DURATION_S [ACTIONS_JSON]
+
+Opens CONNECTION as pymavlink understands it (udpin:HOST:PORT, tcpin:HOST:PORT, or a serial
+device path with ?baud=N), answers TIMESYNC requests with its own clock like an autopilot, and
+prints every message it receives as one JSON line: {"t": seconds since start, "msg": name,
+"src": [system, component], ...fields}. ACTIONS_JSON is a list of
+{"at_s": T, "do": "param_list" | "param_read" | "param_set", "id": ..., "value": ...} sent to
+system 1, component 197 at their time (after the first message from relocd has arrived).
+The first line, {"msg": "READY"}, says the connection is open.
+"""
+import json
+import math
+import os
+import sys
+import time
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+TARGET_SYSTEM, TARGET_COMPONENT = 1, 197
+
+
+def clean(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, (list, tuple)):
+        return [clean(x) for x in v]
+    if isinstance(v, bytes):
+        return v.decode(errors="replace")
+    return v
+
+
+def open_link(url):
+    if url.startswith("serial:"):
+        _, dev, baud = url.split(":")
+        return mavutil.mavlink_connection(dev, baud=int(baud), source_system=1, source_component=1)
+    return mavutil.mavlink_connection(url, source_system=1, source_component=1)
+
+
+def main(url, duration_s, actions):
+    conn = open_link(url)
+    print(json.dumps({"msg": "READY"}), flush=True)
+    start = time.monotonic()
+    first_seen = None
+    pending = sorted(actions, key=lambda a: a["at_s"])
+    while time.monotonic() - start < duration_s:
+        msg = conn.recv_match(blocking=True, timeout=0.02)
+        now = time.monotonic() - start
+        if msg is not None and msg.get_type() != "BAD_DATA":
+            if first_seen is None:
+                first_seen = now
+            d = {k: clean(v) for k, v in msg.to_dict().items() if k != "mavpackettype"}
+            print(json.dumps({"t": now, "msg": msg.get_type(),
+                              "src": [msg.get_srcSystem(), msg.get_srcComponent()], **d}), flush=True)
+            if msg.get_type() == "TIMESYNC" and msg.tc1 == 0:
+                conn.mav.timesync_send(time.monotonic_ns() + 5_000_000_000, msg.ts1)
+        while pending and first_seen is not None and now >= pending[0]["at_s"]:
+            a = pending.pop(0)
+            if a["do"] == "param_list":
+                conn.mav.param_request_list_send(TARGET_SYSTEM, TARGET_COMPONENT)
+            elif a["do"] == "param_read":
+                conn.mav.param_request_read_send(TARGET_SYSTEM, TARGET_COMPONENT, a["id"].encode(), -1)
+            elif a["do"] == "param_set":
+                ptype = a.get("type", mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+                conn.mav.param_set_send(TARGET_SYSTEM, TARGET_COMPONENT, a["id"].encode(), float(a["value"]), ptype)
+    return 0
+
+
+if __name__ == "__main__":
+    acts = json.loads(sys.argv[3]) if len(sys.argv) > 3 else []
+    sys.exit(main(sys.argv[1], float(sys.argv[2]), acts))
