@@ -7,6 +7,7 @@
 //!
 //! One module per pipeline stage; each has its own typed error.
 
+pub mod bench_io;
 pub mod fc_link;
 pub mod ipc;
 pub mod onnx_runtime;

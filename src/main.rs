@@ -31,10 +31,28 @@ enum Command {
         #[arg(long)]
         mavlink: Option<String>,
     },
+    /// Benchmarks that print their figures (with --json, one JSON object as the last line).
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
     /// Parameter files: check, list, print defaults.
     Params {
         #[command(subcommand)]
         action: ParamsAction,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Latency from a VIO sample over iceoryx2 to its MAVLink pose on a UDP peer (loopback).
+    Io {
+        #[arg(long, default_value_t = 2000)]
+        samples: usize,
+        #[arg(long, default_value_t = 100.0)]
+        rate_hz: f64,
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -76,6 +94,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Run { params, mavlink } => run_command(params, mavlink),
         Command::Params { action } => params_command(action),
+        Command::Bench { what } => bench_command(what),
     }
 }
 
@@ -127,6 +146,48 @@ async fn wait_for_signal() {
             let _ = tokio::signal::ctrl_c().await;
         }
     }
+}
+
+fn bench_command(what: BenchCommand) -> anyhow::Result<ExitCode> {
+    match what {
+        BenchCommand::Io {
+            samples,
+            rate_hz,
+            json,
+        } => {
+            let r = relocd::bench_io::run(samples, rate_hz).context("bench io")?;
+            println!(
+                "bench io: {} samples at {:.1} Hz, {} poses matched; latency p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms ({})",
+                r.samples_sent,
+                r.rate_hz,
+                r.poses_matched,
+                r.latency_ms_p50,
+                r.latency_ms_p99,
+                r.latency_ms_max,
+                machine()
+            );
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}
+
+/// The machine a figure was measured on, printed beside it.
+fn machine() -> String {
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(0);
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".to_string());
+    format!("{cpu}, {cores} cores")
 }
 
 fn params_command(action: ParamsAction) -> anyhow::Result<ExitCode> {
