@@ -110,6 +110,9 @@ pub fn corrected_pose(
 /// 2 ms goal) at a few percent of a core.
 const IDLE_POLL: Duration = Duration::from_micros(200);
 
+/// How often the input thread removes the resources of dead iceoryx2 nodes.
+const DEAD_NODE_CLEANUP: Duration = Duration::from_secs(2);
+
 /// Everything the daemon needs to start.
 pub struct DaemonConfig {
     pub params: Params,
@@ -235,7 +238,7 @@ fn input_thread(
             })?;
         Ok((node, vio_sub, kf_sub))
     })();
-    let (_node, vio_sub, kf_sub) = match opened {
+    let (node, vio_sub, kf_sub) = match opened {
         Ok(x) => {
             let _ = ready.send(Ok(()));
             x
@@ -249,7 +252,20 @@ fn input_thread(
     let mut stats = InputStats::default();
     let mut validator = Validator::default();
     let mut resets = ResetTracker::default();
+    let mut last_cleanup = Instant::now();
     while !stop.load(Ordering::Relaxed) {
+        if last_cleanup.elapsed() >= DEAD_NODE_CLEANUP {
+            // A publisher that crashed leaves its port behind; removing it lets its restarted
+            // self (or a C++ publisher that does no cleanup of its own) connect again.
+            last_cleanup = Instant::now();
+            let report = node.try_cleanup_dead_nodes();
+            if report.cleanups > 0 {
+                tracing::info!(
+                    cleaned = report.cleanups,
+                    "iceoryx2: removed dead publisher nodes"
+                );
+            }
+        }
         let mut idle = true;
         loop {
             let sample = match vio_sub.receive() {

@@ -202,6 +202,20 @@ fn udp_vision_position_estimate_frames_rate_heartbeat_and_reset_counter() {
                 && (cov[6].as_f64().unwrap_or(0.0) - 0.01).abs() < 1e-6
         );
     }
+    // TIMESYNC: once the stand-in answered, time_usec is in its clock (monotonic + 5 s), and
+    // the pose left us within a few ms of its arrival.
+    let synced: Vec<f64> = vpe
+        .iter()
+        .filter(|m| m["t"].as_f64().unwrap_or(0.0) > 2.0)
+        .map(|m| {
+            m["usec"].as_f64().unwrap_or(0.0) * 1e3 - (m["mono_ns"].as_f64().unwrap_or(0.0) + 5e9)
+        })
+        .collect();
+    assert!(!synced.is_empty());
+    assert!(
+        synced.iter().all(|d| d.abs() < 30e6),
+        "time_usec off the autopilot clock by {synced:?} ns"
+    );
     // reset_counter: 0 during session 1, 1 after the re-initialisation, and no other steps.
     let resets: Vec<u64> = vpe
         .iter()
@@ -518,4 +532,41 @@ impl Daemon {
         std::thread::sleep(d);
         self.stop()
     }
+}
+
+#[test]
+fn a_publisher_that_crashes_and_restarts_is_received_again() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let port = common::free_port();
+    let service = service_name("restart");
+    let params = write_params(
+        dir.path(),
+        &service,
+        &format!("udpout:127.0.0.1:{port}"),
+        "",
+    );
+    let daemon = Daemon::start(&params);
+    let vio = format!("{service}/vio");
+    // The reference publisher dies by SIGKILL halfway (no clean-up of its iceoryx2 resources)...
+    let mut first = Command::new(common::example_bin("vio_publisher"))
+        .args([&vio, "1000", "100", "1"])
+        .spawn()
+        .expect("publisher");
+    std::thread::sleep(Duration::from_millis(1000));
+    first.kill().expect("SIGKILL the publisher");
+    let _ = first.wait();
+    // ...and comes back as a new process with a new session.
+    std::thread::sleep(Duration::from_millis(300));
+    let second = Command::new(common::example_bin("vio_publisher"))
+        .args([&vio, "100", "100", "2"])
+        .status()
+        .expect("restarted publisher");
+    assert!(second.success());
+    let summary = daemon.stop();
+    let accepted = summary["input"]["vio_accepted"].as_u64().unwrap_or(0);
+    assert_eq!(summary["input"]["vio_sessions"], 2, "{summary}");
+    assert!(
+        accepted >= 150,
+        "only {accepted} samples accepted across the restart: {summary}"
+    );
 }

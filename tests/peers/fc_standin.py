@@ -5,7 +5,7 @@ Usage: fc_standin.py CONNECTION DURATION_S [ACTIONS_JSON]
 Opens CONNECTION as pymavlink understands it (udpin:HOST:PORT, tcpin:HOST:PORT, or a serial
 device path with ?baud=N), answers TIMESYNC requests with its own clock like an autopilot, and
 prints every message it receives as one JSON line: {"t": seconds since start, "msg": name,
-"src": [system, component], ...fields}. ACTIONS_JSON is a list of
+"src": [system, component], "mono_ns": receive time on CLOCK_MONOTONIC, ...fields}. ACTIONS_JSON is a list of
 {"at_s": T, "do": "param_list" | "param_read" | "param_set", "id": ..., "value": ...} sent to
 system 1, component 197 at their time (after the first message from relocd has arrived).
 The first line, {"msg": "READY"}, says the connection is open.
@@ -20,6 +20,9 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 TARGET_SYSTEM, TARGET_COMPONENT = 1, 197
+# The stand-in's "autopilot clock" runs this far ahead of its monotonic clock, so a test can
+# tell a TIMESYNC-mapped time_usec from an unmapped one.
+CLOCK_OFFSET_NS = 5_000_000_000
 
 
 def clean(v):
@@ -52,10 +55,10 @@ def main(url, duration_s, actions):
             if first_seen is None:
                 first_seen = now
             d = {k: clean(v) for k, v in msg.to_dict().items() if k != "mavpackettype"}
-            print(json.dumps({"t": now, "msg": msg.get_type(),
+            print(json.dumps({"t": now, "mono_ns": time.monotonic_ns(), "msg": msg.get_type(),
                               "src": [msg.get_srcSystem(), msg.get_srcComponent()], **d}), flush=True)
             if msg.get_type() == "TIMESYNC" and msg.tc1 == 0:
-                conn.mav.timesync_send(time.monotonic_ns() + 5_000_000_000, msg.ts1)
+                conn.mav.timesync_send(time.monotonic_ns() + CLOCK_OFFSET_NS, msg.ts1)
         while pending and first_seen is not None and now >= pending[0]["at_s"]:
             a = pending.pop(0)
             if a["do"] == "param_list":
