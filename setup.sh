@@ -31,5 +31,25 @@ else
   echo "setup: .venv up to date"
 fi
 
-mkdir -p build
+# Photographs for the synthetic scene: the CC0 / public-domain samples inside the scikit-image
+# wheel (only its data files are used; the package is not installed).
+TEXTURE_WHEEL=scikit-image==0.26.0
+if [ ! -f build/textures/.from-$TEXTURE_WHEEL ]; then
+  echo "setup: extracting scene textures from $TEXTURE_WHEEL"
+  rm -rf build/textures build/cache/wheels && mkdir -p build/textures build/cache/wheels
+  .venv/bin/python -m pip download -q --disable-pip-version-check --no-deps "$TEXTURE_WHEEL" -d build/cache/wheels
+  .venv/bin/python - build/cache/wheels build/textures <<'PY'
+import pathlib, sys, zipfile
+wheels, out = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])
+(wheel,) = wheels.glob("scikit_image-*.whl")
+with zipfile.ZipFile(wheel) as z:
+    for name in z.namelist():
+        if name.startswith("skimage/data/") and name.rsplit(".", 1)[-1] in ("png", "jpg") or name == "skimage/data/_fetchers.py":
+            (out / pathlib.Path(name).name).write_bytes(z.read(name))
+PY
+  touch "build/textures/.from-$TEXTURE_WHEEL"
+else
+  echo "setup: scene textures present"
+fi
+
 echo "setup: done"

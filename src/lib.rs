@@ -8,8 +8,10 @@
 //! One module per pipeline stage; each has its own typed error.
 
 pub mod bench_io;
+pub mod dataset;
 pub mod fc_link;
 pub mod ipc;
 pub mod onnx_runtime;
 pub mod params;
 pub mod pipeline;
+pub mod sitl;

@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use relocd::params::{PARAMS, Params, ParamsError};
+use relocd::sitl::mission::Mission;
 
 #[derive(Parser)]
 #[command(
@@ -31,6 +32,11 @@ enum Command {
         #[arg(long)]
         mavlink: Option<String>,
     },
+    /// Software-in-the-loop: render the synthetic sequence of a mission.
+    Sitl {
+        #[command(subcommand)]
+        action: SitlAction,
+    },
     /// Benchmarks that print their figures (with --json, one JSON object as the last line).
     Bench {
         #[command(subcommand)]
@@ -44,6 +50,21 @@ enum Command {
 }
 
 #[derive(Subcommand)]
+enum SitlAction {
+    /// Render a mission's stereo sequence in the EuRoC ASL layout (cam0, cam1, ground truth).
+    Render {
+        mission: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Folder of texture photographs (default: build/textures from ./setup.sh).
+        #[arg(long)]
+        textures: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
 enum BenchCommand {
     /// Latency from a VIO sample over iceoryx2 to its MAVLink pose on a UDP peer (loopback).
     Io {
@@ -51,6 +72,16 @@ enum BenchCommand {
         samples: usize,
         #[arg(long, default_value_t = 100.0)]
         rate_hz: f64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Synthetic rendering speed: stereo frames per second, PNGs written, all cores.
+    Render {
+        #[arg(long, default_value = "missions/default.yaml")]
+        mission: PathBuf,
+        /// Seconds of the mission to render.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
         #[arg(long)]
         json: bool,
     },
@@ -95,6 +126,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Run { params, mavlink } => run_command(params, mavlink),
         Command::Params { action } => params_command(action),
         Command::Bench { what } => bench_command(what),
+        Command::Sitl { action } => sitl_command(action),
     }
 }
 
@@ -165,6 +197,64 @@ fn bench_command(what: BenchCommand) -> anyhow::Result<ExitCode> {
                 r.latency_ms_p99,
                 r.latency_ms_max,
                 machine()
+            );
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        BenchCommand::Render {
+            mission,
+            seconds,
+            json,
+        } => {
+            let m = Mission::load(&mission).with_context(|| "loading the mission")?;
+            let frames = (seconds * m.camera_rate_hz).round() as usize;
+            let out = tempfile::tempdir().context("temporary output folder")?;
+            let textures = relocd::sitl::render::default_texture_dir();
+            let r = relocd::sitl::render::render_sequence(&m, &textures, out.path(), Some(frames))
+                .context("rendering")?;
+            println!(
+                "bench render: {} stereo frames 752x480 in {:.2} s: {:.1} frames/s ({} threads; {})",
+                r.frames,
+                r.seconds,
+                r.frames_per_second,
+                rayon::current_num_threads(),
+                machine()
+            );
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}
+
+fn sitl_command(action: SitlAction) -> anyhow::Result<ExitCode> {
+    match action {
+        SitlAction::Render {
+            mission,
+            out,
+            textures,
+            json,
+        } => {
+            let m = Mission::load(&mission).with_context(|| "loading the mission")?;
+            let textures = textures.unwrap_or_else(relocd::sitl::render::default_texture_dir);
+            let r = relocd::sitl::render::render_sequence(&m, &textures, &out, None).with_context(
+                || {
+                    format!(
+                        "rendering mission {} into {}",
+                        mission.display(),
+                        out.display()
+                    )
+                },
+            )?;
+            println!(
+                "rendered {} stereo frames into {} in {:.1} s ({:.1} frames/s)",
+                r.frames,
+                out.display(),
+                r.seconds,
+                r.frames_per_second
             );
             if json {
                 println!("{}", serde_json::to_string(&r)?);

@@ -1,0 +1,706 @@
+//! A deterministic ray-caster for the synthetic stereo sequence: an indoor room with
+//! photograph-textured wall panels, a gravel floor, a brick ceiling and a few boxes and pillars,
+//! seen by a stereo rig with EuRoC's cam0/cam1 geometry (pinhole, no distortion).
+//!
+//! Textures are filtered from mip pyramids (no texture aliasing at distance);
+//! shading is Lambertian from one point light, the same for both cameras, so stereo matching
+//! sees consistent images. Noise is a counter-based hash of (seed, frame, camera, pixel), so a
+//! seed gives byte-identical images however many threads render.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use nalgebra::{Isometry3, Matrix4, Point3, Vector3};
+use opencv::core::{Mat, Vector};
+use opencv::imgcodecs;
+use opencv::prelude::*;
+use rayon::prelude::*;
+
+use super::mission::Mission;
+use super::trajectory;
+use crate::dataset::{AslWriter, CameraInfo, DatasetError, StampedPose};
+
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    #[error(
+        "texture {file} is missing or unreadable: run ./setup.sh, which extracts the scikit-image sample photographs into build/textures"
+    )]
+    Texture { file: PathBuf },
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error("cannot encode {file}: {message}")]
+    Encode { file: PathBuf, message: String },
+}
+
+/// Where `setup.sh` puts the texture photographs (from the scikit-image wheel).
+pub fn default_texture_dir() -> PathBuf {
+    crate::onnx_runtime::project_dir().join("build/textures")
+}
+
+/// Wall pictures: CC0 or public-domain photographs shipped in scikit-image's wheel (see
+/// `skimage/data/_fetchers.py` there for each one's source and licence).
+const WALL_PICTURES: &[&str] = &[
+    "astronaut.png",
+    "camera.png",
+    "chelsea.png",
+    "coffee.png",
+    "coins.png",
+    "rocket.jpg",
+    "hubble_deep_field.jpg",
+    "retina.jpg",
+    "ihc.png",
+    "clock_motion.png",
+    "cell.png",
+    "text.png",
+    "microaneurysms.png",
+    "horse.png",
+];
+const FLOOR: &str = "gravel.png";
+const CEILING: &str = "brick.png";
+const BOX_SURFACE: &str = "grass.png";
+
+/// EuRoC MAV cam0 and cam1 (Burri et al., IJRR 2016; V1_01 `sensor.yaml`): intrinsics and
+/// body←camera extrinsics, with the distortion removed (the renderer is an ideal pinhole).
+pub fn euroc_cameras(rate_hz: f64) -> [CameraInfo; 2] {
+    let t_bs = |m: [f64; 16]| {
+        let h = Matrix4::from_row_slice(&m);
+        let r = nalgebra::Rotation3::from_matrix(&h.fixed_view::<3, 3>(0, 0).into_owned());
+        Isometry3::from_parts(
+            nalgebra::Translation3::new(h[(0, 3)], h[(1, 3)], h[(2, 3)]),
+            nalgebra::UnitQuaternion::from_rotation_matrix(&r),
+        )
+    };
+    [
+        CameraInfo {
+            width: 752,
+            height: 480,
+            intrinsics: [458.654, 457.296, 367.215, 248.375],
+            distortion: [0.0; 4],
+            t_bs: t_bs([
+                0.0148655429818,
+                -0.999880929698,
+                0.00414029679422,
+                -0.0216401454975,
+                0.999557249008,
+                0.0149672133247,
+                0.025715529948,
+                -0.064676986768,
+                -0.0257744366974,
+                0.00375618835797,
+                0.999660727178,
+                0.00981073058949,
+                0.0,
+                0.0,
+                0.0,
+                1.0,
+            ]),
+            rate_hz,
+        },
+        CameraInfo {
+            width: 752,
+            height: 480,
+            intrinsics: [457.587, 456.134, 379.999, 255.238],
+            distortion: [0.0; 4],
+            t_bs: t_bs([
+                0.0125552670891,
+                -0.999755099723,
+                0.0182237714554,
+                -0.0198435579556,
+                0.999598781151,
+                0.0130119051815,
+                0.0251588363115,
+                0.0453689425024,
+                -0.0253898008918,
+                0.0179005838253,
+                0.999517347078,
+                0.00786212447038,
+                0.0,
+                0.0,
+                0.0,
+                1.0,
+            ]),
+            rate_hz,
+        },
+    ]
+}
+
+/// splitmix64: a small, well-mixed counter-based generator (Steele et al. 2014).
+fn mix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+fn unit(h: u64) -> f64 {
+    (h >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// A sequential generator for the scene layout.
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> f64 {
+        self.0 = mix(self.0);
+        unit(self.0)
+    }
+    fn range(&mut self, a: f64, b: f64) -> f64 {
+        a + (b - a) * self.next()
+    }
+    fn index(&mut self, n: usize) -> usize {
+        ((self.next() * n as f64) as usize).min(n - 1)
+    }
+}
+
+struct Level {
+    w: usize,
+    h: usize,
+    px: Vec<f32>,
+}
+
+/// A grey texture with its mip pyramid (2×2 box filter per level).
+struct Texture {
+    levels: Vec<Level>,
+}
+
+impl Texture {
+    fn load(path: &Path) -> Result<Texture, RenderError> {
+        let missing = || RenderError::Texture {
+            file: path.to_path_buf(),
+        };
+        let img = imgcodecs::imread(path, imgcodecs::IMREAD_GRAYSCALE).map_err(|_| missing())?;
+        if img.empty() || img.cols() < 8 || img.rows() < 8 {
+            return Err(missing());
+        }
+        let (w, h) = (img.cols() as usize, img.rows() as usize);
+        let mut px = Vec::with_capacity(w * h);
+        for r in 0..h {
+            let row = img.at_row::<u8>(r as i32).map_err(|_| missing())?;
+            px.extend(row.iter().map(|&v| f32::from(v) / 255.0));
+        }
+        let mut levels = vec![Level { w, h, px }];
+        while let Some(l) = levels.last().filter(|l| l.w >= 2 && l.h >= 2) {
+            let (nw, nh) = (l.w / 2, l.h / 2);
+            let mut px = Vec::with_capacity(nw * nh);
+            for y in 0..nh {
+                for x in 0..nw {
+                    let at = |dx: usize, dy: usize| l.px[(2 * y + dy) * l.w + 2 * x + dx];
+                    px.push(0.25 * (at(0, 0) + at(1, 0) + at(0, 1) + at(1, 1)));
+                }
+            }
+            levels.push(Level { w: nw, h: nh, px });
+        }
+        Ok(Texture { levels })
+    }
+
+    fn width(&self) -> usize {
+        self.levels[0].w
+    }
+
+    fn bilinear(l: &Level, u: f64, v: f64) -> f32 {
+        // u, v repeat with period 1; texel centres sit at half-integers.
+        let x = (u - u.floor()) * l.w as f64 - 0.5;
+        let y = (v - v.floor()) * l.h as f64 - 0.5;
+        let (x0, y0) = (x.floor(), y.floor());
+        let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
+        // x0 lies in [-1, w - 1]: wrapping needs no modulo.
+        let (xa, ya) = (x0 as isize, y0 as isize);
+        let xa = if xa < 0 { l.w - 1 } else { xa as usize };
+        let ya = if ya < 0 { l.h - 1 } else { ya as usize };
+        let xb = if xa + 1 >= l.w { 0 } else { xa + 1 };
+        let yb = if ya + 1 >= l.h { 0 } else { ya + 1 };
+        let (ra, rb) = (
+            &l.px[ya * l.w..(ya + 1) * l.w],
+            &l.px[yb * l.w..(yb + 1) * l.w],
+        );
+        let top = ra[xa] + (ra[xb] - ra[xa]) * fx;
+        let bottom = rb[xa] + (rb[xb] - rb[xa]) * fx;
+        top + (bottom - top) * fy
+    }
+
+    /// Bilinear sample from the mip level nearest to a footprint of `texels` level-0 texels
+    /// per pixel: the mip chain removes the aliasing of distant texture at half the cost of
+    /// trilinear filtering.
+    fn sample(&self, u: f64, v: f64, texels: f64) -> f32 {
+        // round(log2(texels)) is the binary exponent of texels·√2.
+        let scaled = (texels * std::f64::consts::SQRT_2).max(1.0);
+        let level = (((scaled.to_bits() >> 52) & 0x7ff) as usize).saturating_sub(1023);
+        Self::bilinear(&self.levels[level.min(self.levels.len() - 1)], u, v)
+    }
+}
+
+/// How a texture covers a surface.
+#[derive(Clone, Copy)]
+struct Material {
+    texture: usize,
+    /// Metres one texture repeat spans.
+    span_m: f64,
+    /// Crop of the texture shown (origin and size in texture units), for panels.
+    crop_origin: (f64, f64),
+    crop_size: f64,
+    mirror: bool,
+    gain: f32,
+}
+
+/// A framed picture on a wall.
+struct Panel {
+    material: Material,
+}
+
+/// An axis-aligned box standing in the room.
+struct Obstacle {
+    min: Vector3<f64>,
+    max: Vector3<f64>,
+    material: Material,
+}
+
+/// Wall paint around the panels, and the dark frame of each panel (albedo).
+const WALL_PAINT: f32 = 0.45;
+const FRAME: f32 = 0.08;
+/// Margin of paint around a panel and the frame width, metres.
+const PANEL_MARGIN_M: f64 = 0.10;
+const FRAME_M: f64 = 0.04;
+/// Target panel width, metres; each wall is split into equal cells near this width.
+const PANEL_CELL_M: f64 = 1.3;
+
+/// The room: walls x=0, x=X, y=0, y=Y (in that order), floor, ceiling, obstacles, light.
+pub struct Scene {
+    size: Vector3<f64>,
+    textures: Vec<Texture>,
+    /// Per wall: cells along the wall × 2 rows.
+    walls: [Vec<Panel>; 4],
+    wall_cells: [usize; 4],
+    floor: Material,
+    ceiling: Material,
+    obstacles: Vec<Obstacle>,
+    light: Point3<f64>,
+}
+
+impl Scene {
+    /// Builds the room of a mission from its seed; obstacles keep at least 0.6 m from every
+    /// point in `keep_clear` (the flight path), so the camera never flies into one.
+    pub fn build(
+        mission: &Mission,
+        texture_dir: &Path,
+        keep_clear: &[Vector3<f64>],
+    ) -> Result<Scene, RenderError> {
+        let mut textures = Vec::new();
+        let mut load = |name: &str| -> Result<usize, RenderError> {
+            textures.push(Texture::load(&texture_dir.join(name))?);
+            Ok(textures.len() - 1)
+        };
+        let pictures: Vec<usize> = WALL_PICTURES
+            .iter()
+            .map(|n| load(n))
+            .collect::<Result<_, _>>()?;
+        let floor_t = load(FLOOR)?;
+        let ceiling_t = load(CEILING)?;
+        let box_t = load(BOX_SURFACE)?;
+        let spec = &mission.scene;
+        let size = Vector3::from(spec.room_size_m);
+        let mut rng = Rng(mix(spec.seed));
+        let plain = |texture, span_m| Material {
+            texture,
+            span_m,
+            crop_origin: (0.0, 0.0),
+            crop_size: 1.0,
+            mirror: false,
+            gain: 1.0,
+        };
+
+        // Deal the pictures out so that neighbours differ; every panel also shows its own crop,
+        // mirror and brightness, so repeated photographs still look like different places.
+        let lengths = [size.y, size.y, size.x, size.x];
+        let mut deck: Vec<usize> = Vec::new();
+        let mut walls: [Vec<Panel>; 4] = Default::default();
+        let mut wall_cells = [0usize; 4];
+        for (w, len) in lengths.iter().enumerate() {
+            let cells = ((len / PANEL_CELL_M).round() as usize).max(1);
+            wall_cells[w] = cells;
+            for _ in 0..cells * 2 {
+                if deck.is_empty() {
+                    deck = pictures.clone();
+                    for i in (1..deck.len()).rev() {
+                        deck.swap(i, rng.index(i + 1));
+                    }
+                }
+                let texture = deck.pop().unwrap_or(pictures[0]);
+                let crop_size = rng.range(0.55, 1.0);
+                walls[w].push(Panel {
+                    material: Material {
+                        texture,
+                        span_m: 1.0,
+                        crop_origin: (
+                            rng.range(0.0, 1.0 - crop_size),
+                            rng.range(0.0, 1.0 - crop_size),
+                        ),
+                        crop_size,
+                        mirror: rng.next() < 0.5,
+                        gain: rng.range(0.75, 1.2) as f32,
+                    },
+                });
+            }
+        }
+
+        let mut obstacles: Vec<Obstacle> = Vec::new();
+        let wanted = [(spec.boxes, false), (spec.pillars, true)];
+        for (count, pillar) in wanted {
+            let mut placed = 0;
+            let mut tries = 0;
+            while placed < count && tries < 2000 {
+                tries += 1;
+                let half = if pillar { 0.18 } else { rng.range(0.2, 0.45) };
+                let height = if pillar { size.z } else { rng.range(0.4, 1.2) };
+                let cx = rng.range(0.8 + half, size.x - 0.8 - half);
+                let cy = rng.range(0.8 + half, size.y - 0.8 - half);
+                let min = Vector3::new(cx - half, cy - half, 0.0);
+                let max = Vector3::new(cx + half, cy + half, height);
+                let clear = keep_clear.iter().all(|p| {
+                    let d = Vector3::new(
+                        (min.x - p.x).max(p.x - max.x).max(0.0),
+                        (min.y - p.y).max(p.y - max.y).max(0.0),
+                        (min.z - p.z).max(p.z - max.z).max(0.0),
+                    );
+                    d.norm() > 0.6
+                });
+                let apart = obstacles.iter().all(|o| {
+                    min.x > o.max.x + 0.3
+                        || max.x < o.min.x - 0.3
+                        || min.y > o.max.y + 0.3
+                        || max.y < o.min.y - 0.3
+                });
+                if clear && apart {
+                    let mut material = plain(
+                        if pillar {
+                            pictures[rng.index(pictures.len())]
+                        } else {
+                            box_t
+                        },
+                        0.7,
+                    );
+                    material.gain = rng.range(0.7, 1.1) as f32;
+                    obstacles.push(Obstacle { min, max, material });
+                    placed += 1;
+                }
+            }
+        }
+        Ok(Scene {
+            size,
+            textures,
+            walls,
+            wall_cells,
+            floor: plain(floor_t, 1.1),
+            ceiling: plain(ceiling_t, 1.6),
+            obstacles,
+            light: Point3::new(size.x * 0.5, size.y * 0.45, size.z - 0.2),
+        })
+    }
+
+    /// Albedo of a material at surface coordinates (metres) with a pixel footprint (metres).
+    fn albedo(&self, m: &Material, s: f64, t: f64, footprint_m: f64) -> f32 {
+        let tex = &self.textures[m.texture];
+        let texels_per_m = tex.width() as f64 * m.crop_size / m.span_m;
+        let (mut u, v) = (s / m.span_m, t / m.span_m);
+        if m.mirror {
+            u = -u;
+        }
+        let u = m.crop_origin.0 + u.rem_euclid(1.0) * m.crop_size;
+        let v = m.crop_origin.1 + v.rem_euclid(1.0) * m.crop_size;
+        tex.sample(u, v, footprint_m * texels_per_m) * m.gain
+    }
+
+    /// Albedo on wall `w` at distance `s` along it and height `h`.
+    fn wall_albedo(&self, w: usize, s: f64, h: f64, footprint_m: f64) -> f32 {
+        let len = if w < 2 { self.size.y } else { self.size.x };
+        let cells = self.wall_cells[w];
+        let cell_w = len / cells as f64;
+        let cell_h = self.size.z / 2.0;
+        let (cx, cy) = (
+            ((s / cell_w) as usize).min(cells - 1),
+            ((h / cell_h) as usize).min(1),
+        );
+        let (ls, lh) = (s - cx as f64 * cell_w, h - cy as f64 * cell_h);
+        let inner_w = cell_w - 2.0 * PANEL_MARGIN_M;
+        let inner_h = cell_h - 2.0 * PANEL_MARGIN_M;
+        let (ps, ph) = (ls - PANEL_MARGIN_M, lh - PANEL_MARGIN_M);
+        if ps < 0.0 || ph < 0.0 || ps > inner_w || ph > inner_h {
+            // Paint with a faint gradient along the wall so bare wall is not perfectly flat.
+            return WALL_PAINT * (0.9 + 0.2 * (s / len) as f32);
+        }
+        if ps < FRAME_M || ph < FRAME_M || ps > inner_w - FRAME_M || ph > inner_h - FRAME_M {
+            return FRAME;
+        }
+        let panel = &self.walls[w][cy * cells + cx];
+        // The picture fills the frame: scale its span to the frame's larger side.
+        let mut m = panel.material;
+        m.span_m = (inner_w - 2.0 * FRAME_M).max(inner_h - 2.0 * FRAME_M);
+        self.albedo(&m, ps - FRAME_M, inner_h - FRAME_M - ph, footprint_m)
+    }
+
+    /// Traces one ray; returns radiance in [0, ~1.3] before exposure. Only the obstacles whose
+    /// screen rectangle contains pixel (`px`, `py`) are tested.
+    fn trace(
+        &self,
+        o: &Point3<f64>,
+        d: &Vector3<f64>,
+        pixel_angle: f64,
+        screen: &[ScreenRect],
+        (px, py): (f64, f64),
+    ) -> f32 {
+        // Room interior: the nearest wall the ray leaves through.
+        let inv = Vector3::new(1.0 / d.x, 1.0 / d.y, 1.0 / d.z);
+        let mut best_t = f64::INFINITY;
+        let mut best_axis = 0;
+        for i in 0..3 {
+            let t = if d[i] > 1e-12 {
+                (self.size[i] - o[i]) * inv[i]
+            } else if d[i] < -1e-12 {
+                -o[i] * inv[i]
+            } else {
+                f64::INFINITY
+            };
+            if t < best_t {
+                best_t = t;
+                best_axis = i;
+            }
+        }
+        let mut hit_obstacle = None;
+        for rect in screen {
+            if px < rect.x0 || px > rect.x1 || py < rect.y0 || py > rect.y1 {
+                continue;
+            }
+            let k = rect.obstacle;
+            let ob = &self.obstacles[k];
+            let (mut tmin, mut tmax, mut axis) = (0.0f64, f64::INFINITY, 0usize);
+            for i in 0..3 {
+                if d[i].abs() < 1e-12 {
+                    if o[i] < ob.min[i] || o[i] > ob.max[i] {
+                        tmin = f64::INFINITY;
+                    }
+                    continue;
+                }
+                let (a, b) = ((ob.min[i] - o[i]) * inv[i], (ob.max[i] - o[i]) * inv[i]);
+                let (near, far) = if a < b { (a, b) } else { (b, a) };
+                if near > tmin {
+                    tmin = near;
+                    axis = i;
+                }
+                tmax = tmax.min(far);
+            }
+            if tmin <= tmax && tmin > 1e-6 && tmin < best_t {
+                best_t = tmin;
+                best_axis = axis;
+                hit_obstacle = Some(k);
+            }
+        }
+        if !best_t.is_finite() {
+            return 0.0;
+        }
+        let p = o + d * best_t;
+        let mut n = Vector3::zeros();
+        n[best_axis] = -d[best_axis].signum();
+        let cos = n.dot(d).abs().max(0.05);
+        let footprint = best_t * pixel_angle / cos;
+        let albedo = match hit_obstacle {
+            Some(k) => {
+                let m = &self.obstacles[k].material;
+                let (s, t) = match best_axis {
+                    0 => (p.y, p.z),
+                    1 => (p.x, p.z),
+                    _ => (p.x, p.y),
+                };
+                self.albedo(m, s + k as f64 * 0.37, t, footprint)
+            }
+            None => match (best_axis, d[best_axis] > 0.0) {
+                (0, false) => self.wall_albedo(0, p.y, p.z, footprint),
+                (0, true) => self.wall_albedo(1, self.size.y - p.y, p.z, footprint),
+                (1, false) => self.wall_albedo(2, self.size.x - p.x, p.z, footprint),
+                (1, true) => self.wall_albedo(3, p.x, p.z, footprint),
+                (_, false) => self.albedo(&self.floor, p.x, p.y, footprint),
+                (_, true) => self.albedo(&self.ceiling, p.x, p.y, footprint),
+            },
+        };
+        let l = self.light - p;
+        let dist2 = l.norm_squared();
+        let diffuse = (n.dot(&l) / dist2.sqrt()).max(0.0) / (1.0 + 0.03 * dist2);
+        albedo * (0.35 + 0.9 * diffuse as f32)
+    }
+
+    /// Image rectangles that contain each obstacle (whole image when a corner is behind the
+    /// camera), one pixel of margin.
+    fn screen_rects(&self, world_t_cam: &Isometry3<f64>, cam: &CameraInfo) -> Vec<ScreenRect> {
+        let [fu, fv, cu, cv] = cam.intrinsics;
+        let cam_t_world = world_t_cam.inverse();
+        self.obstacles
+            .iter()
+            .enumerate()
+            .map(|(k, ob)| {
+                let mut r = ScreenRect {
+                    obstacle: k,
+                    x0: f64::INFINITY,
+                    x1: f64::NEG_INFINITY,
+                    y0: f64::INFINITY,
+                    y1: f64::NEG_INFINITY,
+                };
+                for c in 0..8 {
+                    let corner = Point3::new(
+                        if c & 1 == 0 { ob.min.x } else { ob.max.x },
+                        if c & 2 == 0 { ob.min.y } else { ob.max.y },
+                        if c & 4 == 0 { ob.min.z } else { ob.max.z },
+                    );
+                    let p = cam_t_world * corner;
+                    if p.z <= 1e-3 {
+                        return ScreenRect {
+                            obstacle: k,
+                            x0: f64::NEG_INFINITY,
+                            x1: f64::INFINITY,
+                            y0: f64::NEG_INFINITY,
+                            y1: f64::INFINITY,
+                        };
+                    }
+                    let (u, v) = (fu * p.x / p.z + cu, fv * p.y / p.z + cv);
+                    r.x0 = r.x0.min(u - 1.0);
+                    r.x1 = r.x1.max(u + 1.0);
+                    r.y0 = r.y0.min(v - 1.0);
+                    r.y1 = r.y1.max(v + 1.0);
+                }
+                r
+            })
+            .filter(|r| {
+                r.x1 >= 0.0
+                    && r.y1 >= 0.0
+                    && r.x0 <= f64::from(cam.width)
+                    && r.y0 <= f64::from(cam.height)
+            })
+            .collect()
+    }
+
+    /// Renders one mono8 image of camera `cam` for a rig at `world_t_body`.
+    pub fn render(
+        &self,
+        cam: &CameraInfo,
+        world_t_body: &Isometry3<f64>,
+        noise: &NoiseSpec,
+        frame: u64,
+        cam_index: u64,
+    ) -> Vec<u8> {
+        let world_t_cam = world_t_body * cam.t_bs;
+        let [fu, fv, cu, cv] = cam.intrinsics;
+        let o = Point3::from(world_t_cam.translation.vector);
+        let r = world_t_cam.rotation.to_rotation_matrix();
+        let (w, h) = (cam.width as usize, cam.height as usize);
+        let pixel_angle = 1.0 / fu;
+        let frame_key = mix(noise.seed ^ mix(frame.wrapping_mul(2).wrapping_add(cam_index)));
+        let exposure =
+            1.0 + noise.exposure_jitter * (2.0 * unit(mix(noise.seed ^ mix(frame))) - 1.0);
+        let screen = self.screen_rects(&world_t_cam, cam);
+        let mut out = vec![0u8; w * h];
+        for (y, row) in out.chunks_mut(w).enumerate() {
+            for (x, px) in row.iter_mut().enumerate() {
+                // OpenCV's convention: pixel (0, 0) is centred on image coordinates (0, 0).
+                let d_cam = Vector3::new((x as f64 - cu) / fu, (y as f64 - cv) / fv, 1.0);
+                let d = (r * d_cam).normalize();
+                let radiance =
+                    f64::from(self.trace(&o, &d, pixel_angle, &screen, (x as f64, y as f64)))
+                        * exposure;
+                let hsh = mix(frame_key ^ ((y * w + x) as u64));
+                // Sum of two uniforms: a triangular approximation of Gaussian noise.
+                let n = (unit(hsh) + unit(mix(hsh)) - 1.0) * 6f64.sqrt() * noise.std_dn;
+                *px = (radiance * 255.0 + n).round().clamp(0.0, 255.0) as u8;
+            }
+        }
+        out
+    }
+}
+
+/// Where an obstacle can appear in an image.
+struct ScreenRect {
+    obstacle: usize,
+    x0: f64,
+    x1: f64,
+    y0: f64,
+    y1: f64,
+}
+
+/// Sensor effects of the rendering.
+#[derive(Clone, Copy, Debug)]
+pub struct NoiseSpec {
+    pub seed: u64,
+    pub std_dn: f64,
+    pub exposure_jitter: f64,
+}
+
+/// Writes a mono8 image as PNG.
+pub fn write_png(path: &Path, w: u32, h: u32, px: &[u8]) -> Result<(), RenderError> {
+    let enc = |message: String| RenderError::Encode {
+        file: path.to_path_buf(),
+        message,
+    };
+    let mat =
+        Mat::new_rows_cols_with_data(h as i32, w as i32, px).map_err(|e| enc(e.to_string()))?;
+    let params = Vector::<i32>::from_slice(&[imgcodecs::IMWRITE_PNG_COMPRESSION, 1]);
+    let ok = imgcodecs::imwrite(path, &mat, &params).map_err(|e| enc(e.to_string()))?;
+    if !ok {
+        return Err(enc("imwrite returned false".to_string()));
+    }
+    Ok(())
+}
+
+/// What a sequence render produced.
+#[derive(Debug, serde::Serialize)]
+pub struct RenderSummary {
+    pub frames: usize,
+    pub seconds: f64,
+    pub frames_per_second: f64,
+}
+
+/// Renders the mission's flight (its first `max_frames`, or all) into `out` in the EuRoC ASL
+/// layout.
+pub fn render_sequence(
+    mission: &Mission,
+    texture_dir: &Path,
+    out: &Path,
+    max_frames: Option<usize>,
+) -> Result<RenderSummary, RenderError> {
+    let started = std::time::Instant::now();
+    let all = trajectory::body_poses(mission)?;
+    // Obstacles keep clear of the whole flight, so a partial render shows the same scene.
+    let keep_clear: Vec<Vector3<f64>> = all
+        .iter()
+        .map(|p| p.world_t_body.translation.vector)
+        .collect();
+    let scene = Scene::build(mission, texture_dir, &keep_clear)?;
+    let poses = &all[..max_frames.unwrap_or(all.len()).min(all.len())];
+    let cams = euroc_cameras(mission.camera_rate_hz);
+    let writer = AslWriter::create(out, &cams)?;
+    let noise = NoiseSpec {
+        seed: mission.render.seed,
+        std_dn: mission.render.noise_std_dn,
+        exposure_jitter: mission.render.exposure_jitter,
+    };
+    let done = AtomicUsize::new(0);
+    let total = poses.len();
+    poses
+        .par_iter()
+        .enumerate()
+        .try_for_each(|(i, p): (usize, &StampedPose)| {
+            for (c, cam) in cams.iter().enumerate() {
+                let px = scene.render(cam, &p.world_t_body, &noise, i as u64, c as u64);
+                write_png(&writer.image_path(c, p.t_ns), cam.width, cam.height, &px)?;
+            }
+            let n = done.fetch_add(1, Ordering::Relaxed) + 1;
+            if n % (total / 10).max(1) == 0 || n == total {
+                tracing::info!(frames = n, of = total, "rendering");
+            }
+            Ok::<(), RenderError>(())
+        })?;
+    let stamps: Vec<u64> = poses.iter().map(|p| p.t_ns).collect();
+    writer.write_index(0, &stamps)?;
+    writer.write_index(1, &stamps)?;
+    writer.write_groundtruth(&poses)?;
+    let seconds = started.elapsed().as_secs_f64();
+    Ok(RenderSummary {
+        frames: total,
+        seconds,
+        frames_per_second: total as f64 / seconds,
+    })
+}
