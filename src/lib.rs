@@ -7,5 +7,7 @@
 //!
 //! One module per pipeline stage; each has its own typed error.
 
+pub mod descriptor;
 pub mod onnx_runtime;
 pub mod params;
+pub mod place_recognition;

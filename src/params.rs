@@ -242,6 +242,18 @@ param_choice! {
     }
 }
 
+param_choice! {
+    /// How the place-recognition index stores descriptors and searches them.
+    IndexMode {
+        /// f32 rows, exact dot products over every searchable keyframe.
+        Exact = "exact",
+        /// int8 rows with one f32 scale each (a quarter of the memory), every row scanned.
+        Compact = "compact",
+        /// 1-bit sign codes scanned by Hamming distance, the best shortlist re-ranked at f32.
+        Approximate = "approximate",
+    }
+}
+
 /// The static description of one parameter.
 #[derive(Clone, Debug)]
 pub struct ParamInfo {
@@ -442,6 +454,9 @@ define_params! {
         input_height: u32 = 240,
             kind: Kind::Int { min: 32, max: 4096 }, unit: "px", mav: None, live: false,
             doc: "height the keyframe is resized to before the descriptor network";
+        threads: u32 = 1,
+            kind: Kind::Int { min: 1, max: 64 }, unit: "threads", mav: None, live: false,
+            doc: "ONNX Runtime intra-op threads of the descriptor network";
     }
     /// Store-and-compare loop candidates.
     place_recognition: PlaceRecognitionParams {
@@ -457,6 +472,12 @@ define_params! {
         consistency_window: u32 = 6,
             kind: Kind::Int { min: 0, max: 1000 }, unit: "keyframes", mav: Some("PR_CONSIST_WIN"), live: true,
             doc: "how close (in keyframe index) the agreeing queries' matches must be to the first";
+        index_mode: IndexMode = IndexMode::Exact,
+            kind: Kind::Choice(IndexMode::WORDS), unit: "", mav: None, live: false,
+            doc: "descriptor storage and search: exact f32, compact int8, or approximate (sign codes + f32 re-rank)";
+        approx_shortlist: u32 = 256,
+            kind: Kind::Int { min: 1, max: 100000 }, unit: "keyframes", mav: None, live: false,
+            doc: "approximate mode: keyframes re-ranked at f32 after the sign-code scan";
     }
     /// Loop-pair geometry: ORB, GMS, stereo, PnP RANSAC, 3-D alignment check.
     geometry: GeometryParams {

@@ -1,0 +1,228 @@
+//! Whole-image place descriptor: a keyframe's mono8 image -> a unit-length vector whose dot
+//! product with another keyframe's says how likely they show the same place.
+//!
+//! Any ONNX model with the contract of `model/relocd_model.py` can be used (`descriptor.model_path`):
+//! one float32 input `[1, 3, H, W]` (RGB in [0, 1]; H and W fixed to the configured size or
+//! dynamic) and one float32 output `[1, D]`. The model is loaded and run once on a test image at
+//! start-up, so a corrupt file, a wrong contract or a non-normalised output fails there and not
+//! at the first keyframe.
+
+use std::path::{Path, PathBuf};
+
+use ndarray::Array4;
+use opencv::core::{CV_8UC1, Mat, Size};
+use opencv::imgproc;
+use opencv::prelude::*;
+
+use crate::onnx_runtime::{OnnxError, OnnxModel, project_dir, runtime};
+use crate::params::DescriptorParams;
+
+/// Largest accepted deviation of a descriptor's L2 norm from 1.
+pub const UNIT_NORM_TOLERANCE: f32 = 1e-3;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DescriptorError {
+    #[error(transparent)]
+    Onnx(#[from] OnnxError),
+    #[error("descriptor model {path}: {message}")]
+    Contract { path: PathBuf, message: String },
+    #[error("descriptor input image: {0}")]
+    Image(String),
+    #[error("OpenCV failed while {what}: {message}")]
+    OpenCv { what: &'static str, message: String },
+}
+
+fn cv_err(what: &'static str) -> impl Fn(opencv::Error) -> DescriptorError {
+    move |e| DescriptorError::OpenCv {
+        what,
+        message: e.to_string(),
+    }
+}
+
+/// Resolves a parameter path: relative paths are taken from the project directory.
+pub fn resolve_model_path(model_path: &str) -> PathBuf {
+    let p = Path::new(model_path);
+    if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        project_dir().join(p)
+    }
+}
+
+/// The descriptor network with its ONNX Runtime session (one per process stage, reused).
+pub struct Descriptor {
+    model: OnnxModel,
+    width_px: u32,
+    height_px: u32,
+    dim: usize,
+    input: Array4<f32>,
+}
+
+impl Descriptor {
+    /// Loads the model named by the parameters and checks it (see the module doc).
+    pub fn load(params: &DescriptorParams) -> Result<Descriptor, DescriptorError> {
+        Self::open(
+            &resolve_model_path(&params.model_path),
+            &params.ort_library,
+            params.input_width,
+            params.input_height,
+            params.threads as usize,
+        )
+    }
+
+    /// Loads `path` for `width_px` x `height_px` inputs on `threads` intra-op threads.
+    pub fn open(
+        path: &Path,
+        ort_library: &str,
+        width_px: u32,
+        height_px: u32,
+        threads: usize,
+    ) -> Result<Descriptor, DescriptorError> {
+        let rt = runtime(ort_library)?;
+        let model = OnnxModel::load(rt, path, threads)?;
+        let contract = |message: String| DescriptorError::Contract {
+            path: path.to_path_buf(),
+            message,
+        };
+        let fits = |declared: i64, want: i64| declared == -1 || declared == want;
+        let want_in = [1, 3, i64::from(height_px), i64::from(width_px)];
+        if model.input_shape.len() != 4
+            || !model
+                .input_shape
+                .iter()
+                .zip(want_in)
+                .all(|(&d, w)| fits(d, w))
+        {
+            return Err(contract(format!(
+                "input must be float32 [1, 3, {height_px}, {width_px}] (NCHW; dynamic H/W allowed), the model declares {:?}",
+                model.input_shape
+            )));
+        }
+        let dim = match model.output_shape.as_slice() {
+            [b, d] if fits(*b, 1) && *d > 0 => *d as usize,
+            other => {
+                return Err(contract(format!(
+                    "output must be float32 [1, D] with a fixed descriptor dimension D, the model declares {other:?}"
+                )));
+            }
+        };
+        let mut descriptor = Descriptor {
+            model,
+            width_px,
+            height_px,
+            dim,
+            input: Array4::zeros((1, 3, height_px as usize, width_px as usize)),
+        };
+        // A textured test image: a constant one could make a model's output degenerate.
+        let probe: Vec<u8> = (0..height_px * width_px)
+            .map(|i| ((i % width_px) * 7 + (i / width_px) * 3) as u8)
+            .collect();
+        let probe = Mat::new_rows_cols_with_data(height_px as i32, width_px as i32, &probe)
+            .and_then(|m| m.try_clone())
+            .map_err(cv_err("making the start-up test image"))?;
+        descriptor.describe(&probe).map_err(|e| match e {
+            DescriptorError::Contract { message, .. } => {
+                contract(format!("start-up test run: {message}"))
+            }
+            other => other,
+        })?;
+        tracing::info!(
+            path = %path.display(),
+            dim,
+            width_px,
+            height_px,
+            threads,
+            "descriptor model loaded"
+        );
+        Ok(descriptor)
+    }
+
+    /// Descriptor dimension D.
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Network input size (width, height) in pixels.
+    pub fn input_size_px(&self) -> (u32, u32) {
+        (self.width_px, self.height_px)
+    }
+
+    pub fn model(&self) -> &OnnxModel {
+        &self.model
+    }
+
+    /// Resizes a mono8 image to the network input size: area averaging when shrinking (no
+    /// aliasing), bilinear when enlarging.
+    pub fn preprocess(&self, mono8: &Mat) -> Result<Mat, DescriptorError> {
+        if mono8.typ() != CV_8UC1 || mono8.empty() {
+            return Err(DescriptorError::Image(format!(
+                "expected a non-empty mono8 (CV_8UC1) image, found type {} of {}x{}",
+                mono8.typ(),
+                mono8.cols(),
+                mono8.rows()
+            )));
+        }
+        let (w, h) = (self.width_px as i32, self.height_px as i32);
+        if mono8.cols() == w && mono8.rows() == h {
+            return mono8.try_clone().map_err(cv_err("copying the image"));
+        }
+        let shrink = mono8.cols() > w || mono8.rows() > h;
+        let mut out = Mat::default();
+        imgproc::resize(
+            mono8,
+            &mut out,
+            Size::new(w, h),
+            0.0,
+            0.0,
+            if shrink {
+                imgproc::INTER_AREA
+            } else {
+                imgproc::INTER_LINEAR
+            },
+        )
+        .map_err(cv_err("resizing the image"))?;
+        Ok(out)
+    }
+
+    /// The unit-length descriptor of a mono8 image of any size.
+    pub fn describe(&mut self, mono8: &Mat) -> Result<Vec<f32>, DescriptorError> {
+        let resized = self.preprocess(mono8)?;
+        let (w, h) = (self.width_px as usize, self.height_px as usize);
+        for r in 0..h {
+            let row = resized
+                .at_row::<u8>(r as i32)
+                .map_err(cv_err("reading the resized image"))?;
+            for (c, &v) in row.iter().enumerate().take(w) {
+                // The grey value in all three channels; the model normalises with ImageNet stats.
+                let x = f32::from(v) / 255.0;
+                for ch in 0..3 {
+                    self.input[[0, ch, r, c]] = x;
+                }
+            }
+        }
+        let out = self.model.run(self.input.view().into_dyn())?;
+        let path = self.model.path().to_path_buf();
+        let v: Vec<f32> = out.iter().copied().collect();
+        if v.len() != self.dim {
+            return Err(DescriptorError::Contract {
+                path,
+                message: format!(
+                    "output has {} values, expected D = {} (shape {:?})",
+                    v.len(),
+                    self.dim,
+                    out.shape()
+                ),
+            });
+        }
+        let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        if !norm.is_finite() || (norm - 1.0).abs() > UNIT_NORM_TOLERANCE {
+            return Err(DescriptorError::Contract {
+                path,
+                message: format!(
+                    "descriptor has L2 norm {norm}, expected unit length (tolerance {UNIT_NORM_TOLERANCE}); the model must end with L2 normalisation"
+                ),
+            });
+        }
+        Ok(v)
+    }
+}
