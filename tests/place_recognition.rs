@@ -1,0 +1,237 @@
+//! Loop-candidate rule on scripted scores, world-aware exclusion, and the index against brute force.
+
+use relocd::params::{IndexMode, PlaceRecognitionParams};
+use relocd::place_recognition::{DescriptorIndex, KeyframeRef, LoopDetector, PlaceError};
+
+const DIM: usize = 64;
+
+/// A unit vector with cosine `score` to basis vector `target` and the rest along the private
+/// basis vector `own` (so it has score 0 to every other basis-built vector).
+fn scripted(target: usize, own: usize, score: f32) -> Vec<f32> {
+    let mut v = vec![0f32; DIM];
+    v[own] = (1.0 - score * score).sqrt();
+    v[target] = score;
+    v
+}
+
+fn basis(i: usize) -> Vec<f32> {
+    scripted(i, i, 1.0)
+}
+
+fn kf(id: u64, world: u32) -> KeyframeRef {
+    KeyframeRef {
+        id,
+        world,
+        t_ns: id as i64 * 100_000_000,
+    }
+}
+
+fn params(exclude_recent: u32) -> PlaceRecognitionParams {
+    PlaceRecognitionParams {
+        exclude_recent,
+        threshold: 0.8,
+        consistent_queries: 3,
+        consistency_window: 6,
+        ..PlaceRecognitionParams::default()
+    }
+}
+
+#[test]
+fn three_consecutive_agreeing_queries_make_a_candidate() {
+    let mut det = LoopDetector::new(DIM, &params(5));
+    // Keyframes 0..20: a traversal, each along its own basis vector.
+    for i in 0..20 {
+        assert_eq!(det.add(kf(i, 0), &basis(i as usize)), Ok(None));
+    }
+    // Scripted queries: (matched keyframe, score) -> whether a candidate must come out.
+    let script: &[(usize, f32, bool)] = &[
+        (2, 0.90, false),  // 1st agreeing query
+        (3, 0.85, false),  // 2nd, within 6 of keyframe 2
+        (4, 0.70, false),  // below threshold: the run breaks
+        (4, 0.90, false),  // run restarts at 4
+        (15, 0.90, false), // 11 keyframes away from 4: a new run at 15
+        (12, 0.95, false), // within 6 of 15: 2nd
+        (10, 0.88, true),  // within 6 of 15: 3rd -> candidate (query 26, match 10)
+        (9, 0.90, true),   // still within 6 of 15 (6 away): agreement lasts
+        (8, 0.90, false),  // 7 away from 15: a new run
+    ];
+    let mut own = 40; // private basis vectors for queries
+    for (n, &(target, score, want)) in script.iter().enumerate() {
+        let id = 20 + n as u64;
+        let got = det
+            .add(kf(id, 0), &scripted(target, own, score))
+            .expect("add");
+        own += 1;
+        assert_eq!(
+            got.is_some(),
+            want,
+            "query {n} (match {target}, score {score})"
+        );
+        if let Some(c) = got {
+            assert_eq!(c.query.id, id);
+            assert_eq!(c.matched.id, target as u64);
+            assert!((c.score - score).abs() < 1e-6);
+        }
+    }
+}
+
+#[test]
+fn recent_keyframes_are_excluded_only_within_the_same_world() {
+    let mut det = LoopDetector::new(DIM, &params(10));
+    for i in 0..5 {
+        det.add(kf(i, 0), &basis(i as usize)).expect("add");
+    }
+    // Keyframe 1 is among the latest 10: nothing is searchable from world 0 ...
+    let q = scripted(1, 50, 0.95);
+    assert_eq!(det.best_match(&kf(5, 0), &q).expect("search"), None);
+    // ... but from world 1 (after a kidnap) it is, however recent.
+    let hit = det
+        .best_match(&kf(5, 1), &q)
+        .expect("search")
+        .expect("a match");
+    assert_eq!((hit.row, (hit.score * 100.0).round()), (1, 95.0));
+    // After more than T keyframes it is searchable from the same world too.
+    for i in 5..12 {
+        det.add(kf(i, 0), &basis(i as usize)).expect("add");
+    }
+    let hit = det
+        .best_match(&kf(12, 0), &q)
+        .expect("search")
+        .expect("a match");
+    assert_eq!(hit.row, 1);
+    // A kidnap: three queries in world 1 revisiting world 0's keyframes 9..11 give a candidate
+    // at once, though those are the latest keyframes.
+    let mut got = None;
+    for (n, target) in [9usize, 10, 11].into_iter().enumerate() {
+        got = det
+            .add(kf(12 + n as u64, 1), &scripted(target, 50 + n, 0.9))
+            .expect("add");
+    }
+    let c = got.expect("candidate across worlds");
+    assert_eq!((c.query.world, c.matched.world, c.matched.id), (1, 0, 11));
+}
+
+#[test]
+fn bad_descriptors_and_time_order_are_errors() {
+    let mut det = LoopDetector::new(DIM, &params(0));
+    assert_eq!(
+        det.add(kf(1, 0), &[0.0; 3]),
+        Err(PlaceError::Dimension {
+            expected: DIM,
+            found: 3
+        })
+    );
+    let mut nan = basis(0);
+    nan[7] = f32::NAN;
+    assert!(matches!(
+        det.add(kf(1, 0), &nan),
+        Err(PlaceError::NotFinite { index: 7, .. })
+    ));
+    det.add(kf(2, 0), &basis(0)).expect("add");
+    assert!(matches!(
+        det.add(kf(1, 0), &basis(1)),
+        Err(PlaceError::TimeOrder { id: 1, .. })
+    ));
+}
+
+/// Deterministic pseudo-random unit vectors (xorshift), clustered like descriptors of places:
+/// noisy copies of a few hundred centres.
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> f32 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        (self.0 >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+    }
+    fn unit_near(&mut self, centre: &[f32], noise: f32) -> Vec<f32> {
+        let mut v: Vec<f32> = centre.iter().map(|c| c + noise * self.next()).collect();
+        let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        v.iter_mut().for_each(|x| *x /= n);
+        v
+    }
+}
+
+fn brute_force(db: &[Vec<f32>], q: &[f32], k: usize) -> Vec<(usize, f32)> {
+    let mut s: Vec<(usize, f32)> = db
+        .iter()
+        .enumerate()
+        .map(|(i, r)| {
+            (
+                i,
+                r.iter()
+                    .zip(q)
+                    .map(|(a, b)| (*a as f64 * *b as f64) as f32)
+                    .sum(),
+            )
+        })
+        .collect();
+    s.sort_by(|a, b| b.1.total_cmp(&a.1));
+    s.truncate(k);
+    s
+}
+
+#[test]
+fn index_modes_against_brute_force() {
+    let dim = 512;
+    let mut rng = Rng(0x9E3779B97F4A7C15);
+    let centres: Vec<Vec<f32>> = (0..200)
+        .map(|_| rng.unit_near(&vec![0.0; dim], 1.0))
+        .collect();
+    let db: Vec<Vec<f32>> = (0..4000)
+        .map(|i| rng.unit_near(&centres[i % 200], 0.06))
+        .collect();
+    let queries: Vec<Vec<f32>> = (0..100).map(|i| rng.unit_near(&db[i * 37], 0.04)).collect();
+    let mut exact = DescriptorIndex::new(dim, IndexMode::Exact, 1);
+    let mut compact = DescriptorIndex::new(dim, IndexMode::Compact, 1);
+    let mut approx = DescriptorIndex::new(dim, IndexMode::Approximate, 64);
+    for v in &db {
+        exact.push(v).expect("push");
+        compact.push(v).expect("push");
+        approx.push(v).expect("push");
+    }
+    // int8 codes plus one f32 scale per row: a quarter of the f32 storage and a bit.
+    assert_eq!(compact.memory_bytes(), 4000 * (512 + 4));
+    assert_eq!(exact.memory_bytes(), 4000 * 512 * 4);
+    let (mut compact_ok, mut approx_ok) = (0, 0);
+    for q in &queries {
+        let truth = brute_force(&db, q, 5);
+        // Exact: the same five rows in the same order, scores to float rounding.
+        let hits = exact.search(q, 5, |_| true).expect("search");
+        assert_eq!(
+            hits.iter().map(|h| h.row).collect::<Vec<_>>(),
+            truth.iter().map(|t| t.0).collect::<Vec<_>>()
+        );
+        for (h, t) in hits.iter().zip(&truth) {
+            assert!((h.score - t.1).abs() < 1e-5);
+        }
+        // A filter removes rows: the best remaining one is brute force's best allowed one.
+        let banned = truth[0].0;
+        let hit = exact.search(q, 1, |r| r != banned).expect("search")[0];
+        assert_eq!(hit.row, truth[1].0);
+        let c = compact.search(q, 1, |_| true).expect("search")[0];
+        assert!(
+            (c.score - truth[0].1).abs() < 0.01,
+            "int8 score {} vs {}",
+            c.score,
+            truth[0].1
+        );
+        compact_ok += usize::from(c.row == truth[0].0);
+        approx_ok +=
+            usize::from(approx.search(q, 1, |_| true).expect("search")[0].row == truth[0].0);
+    }
+    eprintln!("recall@1 vs exact: compact {compact_ok}/100, approximate {approx_ok}/100");
+    assert!(compact_ok >= 98, "compact recall@1 {compact_ok}/100");
+    assert!(approx_ok >= 95, "approximate recall@1 {approx_ok}/100");
+    // With a shortlist as large as the index, the approximate mode is exact.
+    let mut full = DescriptorIndex::new(dim, IndexMode::Approximate, 4000);
+    db.iter().for_each(|v| {
+        full.push(v).expect("push");
+    });
+    for q in queries.iter().take(10) {
+        assert_eq!(
+            full.search(q, 1, |_| true).expect("search")[0].row,
+            brute_force(&db, q, 1)[0].0
+        );
+    }
+}
