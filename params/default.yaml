@@ -38,6 +38,9 @@ descriptor:
   # height the keyframe is resized to before the descriptor network
   # unit: px; range: [32, 4096]; default: 240
   input_height: 240
+  # ONNX Runtime intra-op threads of the descriptor network
+  # unit: threads; range: [1, 64]; default: 1
+  threads: 1
 
 # Store-and-compare loop candidates.
 place_recognition:
@@ -53,6 +56,12 @@ place_recognition:
   # how close (in keyframe index) the agreeing queries' matches must be to the first
   # unit: keyframes; range: [0, 1000]; default: 6; [PR_CONSIST_WIN]; (live)
   consistency_window: 6
+  # descriptor storage and search: exact f32, compact int8, or approximate (sign codes + f32 re-rank)
+  # range: exact | compact | approximate; default: "exact"
+  index_mode: "exact"
+  # approximate mode: keyframes re-ranked at f32 after the sign-code scan
+  # unit: keyframes; range: [1, 100000]; default: 256
+  approx_shortlist: 256
 
 # Loop-pair geometry: ORB, GMS, stereo, PnP RANSAC, 3-D alignment check.
 geometry:

@@ -10,4 +10,5 @@
 pub mod descriptor;
 pub mod onnx_runtime;
 pub mod params;
+pub mod place_eval;
 pub mod place_recognition;

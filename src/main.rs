@@ -6,7 +6,10 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use relocd::params::{PARAMS, Params, ParamsError};
+use relocd::descriptor::{Descriptor, resolve_model_path};
+use relocd::onnx_runtime::project_dir;
+use relocd::params::{IndexMode, PARAMS, Params, ParamsError};
+use relocd::place_eval;
 
 #[derive(Parser)]
 #[command(
@@ -25,6 +28,91 @@ enum Command {
     Params {
         #[command(subcommand)]
         action: ParamsAction,
+    },
+    /// Descriptor model tooling: build the ONNX networks, refit the head, inspect a model.
+    Model {
+        #[command(subcommand)]
+        action: ModelAction,
+    },
+    /// Evaluations that print accuracy figures.
+    Eval {
+        #[command(subcommand)]
+        action: EvalAction,
+    },
+    /// Benchmarks that print timings.
+    Bench {
+        #[command(subcommand)]
+        action: BenchAction,
+    },
+}
+
+#[derive(Subcommand)]
+enum ModelAction {
+    /// Build build/models/*.onnx from the MobileNetV2 checkpoint and model/head (setup.sh does this).
+    Build {
+        #[arg(long, default_value = "build/models")]
+        out: PathBuf,
+    },
+    /// Refit the head (PCA squash, k-means clusters, alpha) on a folder of images, then rebuild.
+    Fit {
+        #[arg(long)]
+        images: PathBuf,
+        /// Where the head is written (model/head is the committed one).
+        #[arg(long, default_value = "model/head")]
+        head: PathBuf,
+        #[arg(long, default_value = "build/models")]
+        out: PathBuf,
+    },
+    /// Load the descriptor model as the daemon would and print its contract.
+    Info {
+        /// Model file (default: descriptor.model_path).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        #[arg(long)]
+        params: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum EvalAction {
+    /// Recall@1/@5 and PR-AUC on a VPR-Bench folder (query/, ref/, ground_truth.csv).
+    Vpr {
+        #[arg(long)]
+        dataset: PathBuf,
+        #[arg(long)]
+        params: Option<PathBuf>,
+        /// Where the precision-recall PNG goes.
+        #[arg(long, default_value = "build/eval/vpr_pr.png")]
+        plot: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchAction {
+    /// ms per frame (one thread) of the 512-D, 1536-D and VGG16-shaped networks.
+    Descriptor {
+        /// Folder holding the built networks.
+        #[arg(long, default_value = "build/models")]
+        models: PathBuf,
+        #[arg(long, default_value_t = 20)]
+        iterations: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// ms per query of the descriptor index (4,000 rows exact; 1,000,000 rows approximate) with
+    /// recall against exact search, and the machine's read bandwidth.
+    Index {
+        /// Rows of the large map (the JSON keys keep their `_1m` names).
+        #[arg(long, default_value_t = 1_000_000)]
+        large_rows: usize,
+        #[arg(long, default_value_t = 100)]
+        queries: usize,
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -65,7 +153,288 @@ fn main() -> ExitCode {
 fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Params { action } => params_command(action),
+        Command::Model { action } => model_command(action),
+        Command::Eval { action } => eval_command(action),
+        Command::Bench { action } => bench_command(action),
     }
+}
+
+fn load_params(file: &Option<PathBuf>) -> anyhow::Result<Params> {
+    match file {
+        Some(f) => Params::load(f).with_context(|| format!("loading parameters {}", f.display())),
+        None => Ok(Params::default()),
+    }
+}
+
+/// Paths given on the command line relative to the project directory, like parameter paths.
+fn in_project(p: &std::path::Path) -> PathBuf {
+    if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        project_dir().join(p)
+    }
+}
+
+/// Runs a script of the Python model tooling in the project's .venv.
+fn run_model_tool(script: &str, args: &[&std::ffi::OsStr]) -> anyhow::Result<()> {
+    let python = project_dir().join(".venv/bin/python");
+    anyhow::ensure!(
+        python.exists(),
+        "{} is missing: run ./setup.sh to create the Python environment of the model tooling",
+        python.display()
+    );
+    let status = std::process::Command::new(&python)
+        .arg(project_dir().join("model").join(script))
+        .args(args)
+        .status()
+        .with_context(|| format!("starting {} model/{script}", python.display()))?;
+    anyhow::ensure!(status.success(), "model/{script} failed ({status})");
+    Ok(())
+}
+
+fn model_command(action: ModelAction) -> anyhow::Result<ExitCode> {
+    match action {
+        ModelAction::Build { out } => {
+            run_model_tool(
+                "build.py",
+                &["--out".as_ref(), in_project(&out).as_os_str()],
+            )?;
+        }
+        ModelAction::Fit { images, head, out } => {
+            let head = in_project(&head);
+            run_model_tool(
+                "fit.py",
+                &[
+                    "--images".as_ref(),
+                    images.as_os_str(),
+                    "--out".as_ref(),
+                    head.as_os_str(),
+                ],
+            )?;
+            run_model_tool(
+                "build.py",
+                &[
+                    "--head".as_ref(),
+                    head.as_os_str(),
+                    "--out".as_ref(),
+                    in_project(&out).as_os_str(),
+                ],
+            )?;
+        }
+        ModelAction::Info {
+            model,
+            params,
+            json,
+        } => {
+            let mut p = load_params(&params)?.descriptor;
+            if let Some(m) = model {
+                p.model_path = m.display().to_string();
+            }
+            let path = resolve_model_path(&p.model_path);
+            let d = Descriptor::load(&p)
+                .with_context(|| format!("loading descriptor model {}", path.display()))?;
+            let m = d.model();
+            let info = serde_json::json!({
+                "model": path.display().to_string(),
+                "input_name": m.input_name(), "input_shape": m.input_shape,
+                "output_name": m.output_name(), "output_shape": m.output_shape,
+                "descriptor_dim": d.dim(),
+                "input_width_px": p.input_width, "input_height_px": p.input_height,
+            });
+            println!("model       {}", path.display());
+            println!(
+                "input       {} {:?} (float32 NCHW, -1 = dynamic)",
+                m.input_name(),
+                m.input_shape
+            );
+            println!("output      {} {:?}", m.output_name(), m.output_shape);
+            println!(
+                "descriptor  {}-D, unit length checked at load on a {}x{} test image",
+                d.dim(),
+                p.input_width,
+                p.input_height
+            );
+            if json {
+                println!("{info}");
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn eval_command(action: EvalAction) -> anyhow::Result<ExitCode> {
+    match action {
+        EvalAction::Vpr {
+            dataset,
+            params,
+            plot,
+            json,
+        } => {
+            let p = load_params(&params)?.descriptor;
+            let mut d = Descriptor::load(&p).context("loading the descriptor model")?;
+            let r = place_eval::eval_vpr(&mut d, &dataset)
+                .with_context(|| format!("evaluating on {}", dataset.display()))?;
+            let plot = in_project(&plot);
+            let title = format!(
+                "{} {}x{}: R@1 {:.3} R@5 {:.3} PR-AUC {:.3}",
+                dataset
+                    .file_name()
+                    .map(|n| n.to_string_lossy())
+                    .unwrap_or_default(),
+                p.input_width,
+                p.input_height,
+                r.recall_at_1,
+                r.recall_at_5,
+                r.pr_auc
+            );
+            place_eval::write_pr_png(&r.pr_curve, &title, &plot).context("writing the PR plot")?;
+            println!(
+                "{title} over {} queries; PR curve: {}",
+                r.queries,
+                plot.display()
+            );
+            if json {
+                println!(
+                    "{}",
+                    serde_json::json!({"queries": r.queries, "recall_at_1": r.recall_at_1,
+                        "recall_at_5": r.recall_at_5, "pr_auc": r.pr_auc})
+                );
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The 1-minute load average, printed with timings: on a shared machine it explains slow runs.
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().map(str::to_string))
+        .unwrap_or_else(|| "unknown".to_string())
+}
+
+fn bench_command(action: BenchAction) -> anyhow::Result<ExitCode> {
+    println!(
+        "machine: {} CPUs, 1-minute load average {} at start",
+        std::thread::available_parallelism().map_or(0, |n| n.get()),
+        load_average()
+    );
+    match action {
+        BenchAction::Descriptor {
+            models,
+            iterations,
+            json,
+        } => {
+            let models = in_project(&models);
+            let p = Params::default().descriptor;
+            let runs = [
+                (
+                    "ms_512_320x240",
+                    "relocd_netvlad_512.onnx",
+                    320,
+                    240,
+                    iterations,
+                ),
+                (
+                    "ms_512_640x480",
+                    "relocd_netvlad_512.onnx",
+                    640,
+                    480,
+                    iterations,
+                ),
+                (
+                    "ms_1536_320x240",
+                    "relocd_netvlad_1536.onnx",
+                    320,
+                    240,
+                    iterations,
+                ),
+                (
+                    "ms_vgg16_320x240",
+                    "relocd_vgg16_netvlad_512.onnx",
+                    320,
+                    240,
+                    iterations.div_ceil(5),
+                ),
+            ];
+            let mut out = serde_json::Map::new();
+            for (key, file, w, h, n) in runs {
+                let path = models.join(file);
+                let mut d =
+                    Descriptor::open(&path, &p.ort_library, w, h, 1).with_context(|| {
+                        format!("loading {} (run `relocd model build`)", path.display())
+                    })?;
+                let ms = place_eval::time_descriptor(&mut d, n)?;
+                println!(
+                    "{key:<18} {ms:8.2} ms  ({file}, {}-D, median of {n}, 1 thread)",
+                    d.dim()
+                );
+                out.insert(key.to_string(), serde_json::json!(ms));
+            }
+            let ratio = out["ms_512_320x240"].as_f64().unwrap_or(f64::NAN)
+                / out["ms_vgg16_320x240"].as_f64().unwrap_or(f64::NAN);
+            println!("512-D MobileNetV2 / VGG16 time at 320x240: {ratio:.3}");
+            if json {
+                println!("{}", serde_json::Value::Object(out));
+            }
+        }
+        BenchAction::Index {
+            large_rows,
+            queries,
+            json,
+        } => {
+            let dim = 512;
+            let shortlist = Params::default().place_recognition.approx_shortlist as usize;
+            let buffer = vec![1f32; 1 << 28];
+            let gbps = place_eval::read_bandwidth_gbps(&buffer);
+            drop(buffer);
+            println!("memory read bandwidth (1 thread, 1 GiB): {gbps:.2} GB/s");
+            let (small, qs) = place_eval::synthetic_map(dim, 4000, queries, IndexMode::Exact, 1)?;
+            let truth = place_eval::exact_best_rows(&small, &qs);
+            let (ms_4k, _) = place_eval::time_search(&small, &qs, &truth)?;
+            println!(
+                "4,000 x {dim} exact f32: {ms_4k:.3} ms/query ({:.1} MB)",
+                small.memory_bytes() as f64 / 1e6
+            );
+            drop(small);
+            let (compact, qs) =
+                place_eval::synthetic_map(dim, 4000, queries, IndexMode::Compact, 1)?;
+            let (ms_c, rec_c) = place_eval::time_search(&compact, &qs, &truth)?;
+            println!(
+                "4,000 x {dim} compact int8: {ms_c:.3} ms/query, recall@1 vs exact {rec_c:.3} ({:.1} MB)",
+                compact.memory_bytes() as f64 / 1e6
+            );
+            drop(compact);
+            let t = std::time::Instant::now();
+            let (big, qs) = place_eval::synthetic_map(
+                dim,
+                large_rows,
+                queries,
+                IndexMode::Approximate,
+                shortlist,
+            )?;
+            println!(
+                "built {large_rows} x {dim} synthetic map in {:.1} s ({:.2} GB)",
+                t.elapsed().as_secs_f64(),
+                big.memory_bytes() as f64 / 1e9
+            );
+            let truth = place_eval::exact_best_rows(&big, &qs);
+            let (ms_1m, recall_1m) = place_eval::time_search(&big, &qs, &truth)?;
+            let f32_bytes = (large_rows * dim * 4) as f64;
+            println!(
+                "{large_rows} x {dim} approximate (sign codes + f32 re-rank of {shortlist}): {ms_1m:.2} ms/query, recall@1 vs exact {recall_1m:.3}; an exact f32 scan needs at least {:.1} ms at the measured bandwidth",
+                f32_bytes / (gbps * 1e9) * 1e3
+            );
+            if json {
+                println!(
+                    "{}",
+                    serde_json::json!({"ms_per_query_4k": ms_4k, "ms_per_query_1m": ms_1m,
+                        "recall_at_1_1m": recall_1m, "memory_bandwidth_gbps": gbps})
+                );
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 fn params_command(action: ParamsAction) -> anyhow::Result<ExitCode> {

@@ -166,6 +166,7 @@ pub struct OnnxModel {
     session: Session,
     path: PathBuf,
     input_name: String,
+    output_name: String,
     /// Declared input shape; -1 marks a dynamic dimension.
     pub input_shape: Vec<i64>,
     /// Declared output shape; -1 marks a dynamic dimension.
@@ -215,10 +216,12 @@ impl OnnxModel {
         let input_shape = f32_shape(&inputs[0], "input")?;
         let output_shape = f32_shape(&outputs[0], "output")?;
         let input_name = inputs[0].name().to_string();
+        let output_name = outputs[0].name().to_string();
         Ok(OnnxModel {
             session,
             path: path.to_path_buf(),
             input_name,
+            output_name,
             input_shape,
             output_shape,
         })
@@ -226,6 +229,14 @@ impl OnnxModel {
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    pub fn input_name(&self) -> &str {
+        &self.input_name
+    }
+
+    pub fn output_name(&self) -> &str {
+        &self.output_name
     }
 
     /// Runs the model on one input array and returns its output.

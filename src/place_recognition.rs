@@ -273,6 +273,11 @@ impl DescriptorIndex {
         Ok(self.len - 1)
     }
 
+    /// Row `row` at f32, in the modes that keep f32 rows (exact, approximate).
+    pub fn row_f32(&self, row: usize) -> Option<&[f32]> {
+        self.rows_f32.get(row * self.dim..(row + 1) * self.dim)
+    }
+
     /// The stored descriptor's score against `query` (cosine for unit vectors).
     fn score(&self, row: usize, query: &[f32]) -> f32 {
         let span = row * self.dim..(row + 1) * self.dim;

@@ -1,0 +1,400 @@
+//! Evaluation and benchmarks of place recognition: VPR recall and PR-AUC on a VPR-Bench folder,
+//! descriptor timing per network, and index search timing with recall and memory bandwidth.
+
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use opencv::core::{CV_8UC3, Mat, Point, Scalar};
+use opencv::prelude::*;
+use opencv::{imgcodecs, imgproc};
+
+use crate::descriptor::{Descriptor, DescriptorError};
+use crate::params::IndexMode;
+use crate::place_recognition::{DescriptorIndex, PlaceError, dot_f32, sum_f32};
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error("{path}: {message}")]
+    Dataset { path: PathBuf, message: String },
+    #[error(transparent)]
+    Descriptor(#[from] DescriptorError),
+    #[error(transparent)]
+    Index(#[from] PlaceError),
+    #[error("OpenCV failed while {what}: {message}")]
+    OpenCv { what: String, message: String },
+}
+
+fn dataset_err(path: &Path, message: impl Into<String>) -> EvalError {
+    EvalError::Dataset {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+const IMAGE_SUFFIXES: &[&str] = &["jpg", "jpeg", "png", "bmp", "pgm"];
+
+/// Image files of a folder in name order (VPR-Bench numbers them; the order is the index).
+fn list_images(dir: &Path) -> Result<Vec<PathBuf>, EvalError> {
+    let entries =
+        std::fs::read_dir(dir).map_err(|e| dataset_err(dir, format!("cannot list: {e}")))?;
+    let mut files: Vec<PathBuf> = entries
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.extension()
+                .and_then(|x| x.to_str())
+                .is_some_and(|x| IMAGE_SUFFIXES.contains(&x.to_ascii_lowercase().as_str()))
+        })
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(dataset_err(
+            dir,
+            format!("no images ({})", IMAGE_SUFFIXES.join(", ")),
+        ));
+    }
+    Ok(files)
+}
+
+/// `ground_truth.csv`: `query_index,ref indices separated by spaces`; `#` starts a comment.
+fn read_ground_truth(
+    path: &Path,
+    queries: usize,
+    refs: usize,
+) -> Result<Vec<HashSet<usize>>, EvalError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| dataset_err(path, format!("cannot read: {e}")))?;
+    let mut gt = vec![HashSet::new(); queries];
+    for (n, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let bad = |what: &str| dataset_err(path, format!("line {}: {what}: {line:?}", n + 1));
+        let (q, r) = line
+            .split_once(',')
+            .ok_or_else(|| bad("expected query_index,ref_indices"))?;
+        let q: usize = q
+            .trim()
+            .parse()
+            .map_err(|_| bad("query index is not a number"))?;
+        if q >= queries {
+            return Err(bad(&format!(
+                "query index beyond the {queries} query images"
+            )));
+        }
+        for r in r.split_whitespace() {
+            let r: usize = r.parse().map_err(|_| bad("ref index is not a number"))?;
+            if r >= refs {
+                return Err(bad(&format!(
+                    "ref index beyond the {refs} reference images"
+                )));
+            }
+            gt[q].insert(r);
+        }
+    }
+    Ok(gt)
+}
+
+fn describe_file(d: &mut Descriptor, path: &Path) -> Result<Vec<f32>, EvalError> {
+    let img = imgcodecs::imread(path.as_os_str(), imgcodecs::IMREAD_GRAYSCALE).map_err(|e| {
+        EvalError::OpenCv {
+            what: format!("reading {}", path.display()),
+            message: e.to_string(),
+        }
+    })?;
+    if img.empty() {
+        return Err(dataset_err(path, "not a readable image"));
+    }
+    Ok(d.describe(&img)?)
+}
+
+/// Recall and precision-recall figures of `eval vpr`.
+#[derive(Clone, Debug)]
+pub struct VprReport {
+    /// Queries with at least one ground-truth reference.
+    pub queries: usize,
+    pub recall_at_1: f64,
+    pub recall_at_5: f64,
+    /// Area under the precision-recall curve of accepting each query's best match when its score
+    /// exceeds a threshold (step integration over the thresholds, i.e. average precision).
+    pub pr_auc: f64,
+    /// (recall, precision) for descending thresholds.
+    pub pr_curve: Vec<(f64, f64)>,
+}
+
+/// Describes every query and reference image and ranks the references for each query.
+pub fn eval_vpr(d: &mut Descriptor, dataset: &Path) -> Result<VprReport, EvalError> {
+    let query_files = list_images(&dataset.join("query"))?;
+    let ref_files = list_images(&dataset.join("ref"))?;
+    let gt = read_ground_truth(
+        &dataset.join("ground_truth.csv"),
+        query_files.len(),
+        ref_files.len(),
+    )?;
+    let mut index = DescriptorIndex::new(d.dim(), IndexMode::Exact, 1);
+    for f in &ref_files {
+        index.push(&describe_file(d, f)?)?;
+    }
+    let (mut hit1, mut hit5, mut best) = (0usize, 0usize, Vec::new());
+    for (q, f) in query_files.iter().enumerate() {
+        if gt[q].is_empty() {
+            continue;
+        }
+        let hits = index.search(&describe_file(d, f)?, 5, |_| true)?;
+        let correct = |i: usize| hits.get(i).is_some_and(|h| gt[q].contains(&h.row));
+        hit1 += usize::from(correct(0));
+        hit5 += usize::from((0..5).any(correct));
+        if let Some(h) = hits.first() {
+            best.push((h.score, correct(0)));
+        }
+    }
+    let n = best.len();
+    if n == 0 {
+        return Err(dataset_err(
+            dataset,
+            "no query has a ground-truth reference",
+        ));
+    }
+    best.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let (mut tp, mut auc, mut prev_recall, mut curve) = (0usize, 0.0, 0.0, Vec::with_capacity(n));
+    for (i, &(_, ok)) in best.iter().enumerate() {
+        tp += usize::from(ok);
+        let (recall, precision) = (tp as f64 / n as f64, tp as f64 / (i + 1) as f64);
+        auc += (recall - prev_recall) * precision;
+        prev_recall = recall;
+        curve.push((recall, precision));
+    }
+    Ok(VprReport {
+        queries: n,
+        recall_at_1: hit1 as f64 / n as f64,
+        recall_at_5: hit5 as f64 / n as f64,
+        pr_auc: auc,
+        pr_curve: curve,
+    })
+}
+
+/// Draws a precision-recall curve as a PNG.
+pub fn write_pr_png(curve: &[(f64, f64)], title: &str, path: &Path) -> Result<(), EvalError> {
+    let cv = |what: &str| {
+        let what = what.to_string();
+        move |e: opencv::Error| EvalError::OpenCv {
+            what: what.clone(),
+            message: e.to_string(),
+        }
+    };
+    let (w, h, m) = (520, 440, 50);
+    let mut img = Mat::new_rows_cols_with_default(h, w, CV_8UC3, Scalar::all(255.0))
+        .map_err(cv("making the plot"))?;
+    let to_px = |r: f64, p: f64| {
+        Point::new(
+            m + (r * f64::from(w - 2 * m)) as i32,
+            h - m - (p * f64::from(h - 2 * m)) as i32,
+        )
+    };
+    let black = Scalar::all(0.0);
+    let draw = |img: &mut Mat, a: Point, b: Point, colour: Scalar, t: i32| {
+        imgproc::line(img, a, b, colour, t, imgproc::LINE_AA, 0).map_err(cv("drawing"))
+    };
+    draw(&mut img, to_px(0.0, 0.0), to_px(1.0, 0.0), black, 1)?;
+    draw(&mut img, to_px(0.0, 0.0), to_px(0.0, 1.0), black, 1)?;
+    for t in 1..=4 {
+        let v = f64::from(t) / 4.0;
+        let grey = Scalar::all(210.0);
+        draw(&mut img, to_px(v, 0.0), to_px(v, 1.0), grey, 1)?;
+        draw(&mut img, to_px(0.0, v), to_px(1.0, v), grey, 1)?;
+    }
+    let mut prev = curve.first().map(|&(_, p)| to_px(0.0, p));
+    for &(r, p) in curve {
+        let pt = to_px(r, p);
+        if let Some(a) = prev {
+            draw(&mut img, a, pt, Scalar::new(200.0, 80.0, 0.0, 0.0), 2)?;
+        }
+        prev = Some(pt);
+    }
+    let text = |img: &mut Mat, s: &str, at: Point| {
+        imgproc::put_text(
+            img,
+            s,
+            at,
+            imgproc::FONT_HERSHEY_SIMPLEX,
+            0.5,
+            black,
+            1,
+            imgproc::LINE_AA,
+            false,
+        )
+        .map_err(cv("writing text"))
+    };
+    text(&mut img, title, Point::new(m, 30))?;
+    text(&mut img, "recall", Point::new(w / 2 - 20, h - 15))?;
+    text(&mut img, "precision", Point::new(5, m - 8))?;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| dataset_err(dir, format!("cannot create: {e}")))?;
+    }
+    let ok = imgcodecs::imwrite_def(path.as_os_str(), &img).map_err(cv("writing the PNG"))?;
+    if !ok {
+        return Err(dataset_err(path, "OpenCV could not write the PNG"));
+    }
+    Ok(())
+}
+
+/// Median milliseconds per `describe` of a 752x480 frame (resize included) after one warm-up.
+pub fn time_descriptor(d: &mut Descriptor, iterations: usize) -> Result<f64, EvalError> {
+    let (w, h) = (752, 480);
+    let data: Vec<u8> = (0..w * h).map(|i| ((i % w) ^ (i / w)) as u8).collect();
+    let frame = Mat::new_rows_cols_with_data(h, w, &data)
+        .and_then(|m| m.try_clone())
+        .map_err(|e| EvalError::OpenCv {
+            what: "making the benchmark frame".to_string(),
+            message: e.to_string(),
+        })?;
+    d.describe(&frame)?;
+    let mut ms = Vec::with_capacity(iterations);
+    for _ in 0..iterations.max(1) {
+        let t = Instant::now();
+        d.describe(&frame)?;
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    ms.sort_by(f64::total_cmp);
+    Ok(ms[ms.len() / 2])
+}
+
+/// Deterministic synthetic descriptors for the index benchmark (xorshift64).
+pub struct SyntheticDescriptors(u64);
+
+impl SyntheticDescriptors {
+    pub fn new(seed: u64) -> Self {
+        Self(seed.max(1))
+    }
+
+    fn uniform(&mut self) -> f32 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        (self.0 >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+    }
+
+    /// `centre + noise * U(-1, 1)` per dimension, L2-normalised.
+    pub fn unit_near(&mut self, centre: &[f32], noise: f32, out: &mut Vec<f32>) {
+        out.clear();
+        out.extend(centre.iter().map(|c| c + noise * self.uniform()));
+        let n = out
+            .iter()
+            .map(|x| x * x)
+            .sum::<f32>()
+            .sqrt()
+            .max(f32::MIN_POSITIVE);
+        out.iter_mut().for_each(|x| *x /= n);
+    }
+}
+
+/// Places (cluster centres) per 1,000 rows, member noise and revisit noise of the synthetic map:
+/// members of one place have cosine about 0.6, a revisit about 0.9 to its source keyframe.
+const ROWS_PER_PLACE: usize = 200;
+const MEMBER_NOISE: f32 = 0.06;
+const REVISIT_NOISE: f32 = 0.04;
+
+/// Timing and recall of one index benchmark.
+#[derive(Clone, Debug)]
+pub struct IndexBench {
+    pub rows: usize,
+    pub ms_per_query: f64,
+    /// Recall@1 against exact f32 search.
+    pub recall_at_1: f64,
+    pub memory_bytes: usize,
+}
+
+/// Fills an index with a synthetic map of `rows` unit descriptors and returns it with `queries`
+/// revisit queries (noisy copies of random rows).
+pub fn synthetic_map(
+    dim: usize,
+    rows: usize,
+    queries: usize,
+    mode: IndexMode,
+    shortlist: usize,
+) -> Result<(DescriptorIndex, Vec<Vec<f32>>), EvalError> {
+    let mut rng = SyntheticDescriptors::new(0x9E37_79B9_7F4A_7C15);
+    let zero = vec![0f32; dim];
+    let mut centres = Vec::new();
+    let mut v = Vec::with_capacity(dim);
+    for _ in 0..rows.div_ceil(ROWS_PER_PLACE) {
+        rng.unit_near(&zero, 1.0, &mut v);
+        centres.push(v.clone());
+    }
+    let mut index = DescriptorIndex::new(dim, mode, shortlist);
+    index.reserve(rows);
+    let mut sources = Vec::with_capacity(queries);
+    let stride = (rows / queries.max(1)).max(1);
+    for i in 0..rows {
+        rng.unit_near(&centres[i % centres.len()], MEMBER_NOISE, &mut v);
+        index.push(&v)?;
+        if i % stride == stride / 2 && sources.len() < queries {
+            sources.push(v.clone());
+        }
+    }
+    let qs = sources
+        .iter()
+        .map(|s| {
+            let mut q = Vec::with_capacity(dim);
+            rng.unit_near(s, REVISIT_NOISE, &mut q);
+            q
+        })
+        .collect();
+    Ok((index, qs))
+}
+
+/// Exact best row of each query over the f32 rows, scanning the index once in cache-sized blocks.
+pub fn exact_best_rows(index: &DescriptorIndex, queries: &[Vec<f32>]) -> Vec<usize> {
+    let mut best = vec![(f32::NEG_INFINITY, 0usize); queries.len()];
+    const BLOCK: usize = 256;
+    for start in (0..index.len()).step_by(BLOCK) {
+        for row in start..(start + BLOCK).min(index.len()) {
+            let Some(r) = index.row_f32(row) else {
+                continue;
+            };
+            for (b, q) in best.iter_mut().zip(queries) {
+                let s = dot_f32(q, r);
+                if s > b.0 {
+                    *b = (s, row);
+                }
+            }
+        }
+    }
+    best.into_iter().map(|b| b.1).collect()
+}
+
+/// Times `search(k = 1)` per query and its recall@1 against `truth`.
+pub fn time_search(
+    index: &DescriptorIndex,
+    queries: &[Vec<f32>],
+    truth: &[usize],
+) -> Result<(f64, f64), EvalError> {
+    let t = Instant::now();
+    let mut found = Vec::with_capacity(queries.len());
+    for q in queries {
+        found.push(index.search(q, 1, |_| true)?.first().map(|h| h.row));
+    }
+    let ms = t.elapsed().as_secs_f64() * 1e3 / queries.len().max(1) as f64;
+    let hits = found
+        .iter()
+        .zip(truth)
+        .filter(|(f, t)| **f == Some(**t))
+        .count();
+    Ok((ms, hits as f64 / truth.len().max(1) as f64))
+}
+
+/// Single-thread sequential read bandwidth in GB/s: the best of three sums over `data`.
+pub fn read_bandwidth_gbps(data: &[f32]) -> f64 {
+    let mut best = f64::INFINITY;
+    let mut sink = 0f32;
+    for _ in 0..3 {
+        let t = Instant::now();
+        sink += sum_f32(std::hint::black_box(data));
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    std::hint::black_box(sink);
+    (data.len() * 4) as f64 / best / 1e9
+}
