@@ -24,27 +24,41 @@ fn pattern(width: i32, height: i32) -> Mat {
         .expect("test image")
 }
 
-fn python_reference(gray: &Mat, width: u32, height: u32) -> Vec<f32> {
+/// The numpy-reference descriptors (model/describe.py) of already resized mono8 images.
+fn python_reference(grays: &[Mat], width: u32, height: u32) -> Vec<Vec<f32>> {
     let dir = tempfile::tempdir().expect("temporary folder");
-    let raw = dir.path().join("gray.raw");
-    std::fs::write(&raw, gray.data_bytes().expect("continuous image")).expect("write raw image");
-    let out = std::process::Command::new(common::venv_python())
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("model/describe.py"))
-        .args(["--gray", raw.to_str().unwrap_or_default()])
+    let mut cmd = std::process::Command::new(common::venv_python());
+    cmd.arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("model/describe.py"))
         .args([
             "--width",
             &width.to_string(),
             "--height",
             &height.to_string(),
-        ])
-        .output()
-        .expect("run model/describe.py");
+        ]);
+    for (i, gray) in grays.iter().enumerate() {
+        let raw = dir.path().join(format!("gray{i}.raw"));
+        std::fs::write(&raw, gray.data_bytes().expect("continuous image"))
+            .expect("write raw image");
+        cmd.arg("--gray").arg(raw);
+    }
+    let out = cmd.output().expect("run model/describe.py");
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    serde_json::from_slice(&out.stdout).expect("JSON list of numbers")
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("JSON list of numbers"))
+        .collect()
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max)
 }
 
 #[test]
@@ -59,25 +73,40 @@ fn rust_descriptor_matches_python_reference() {
     )
     .expect("descriptor loads");
     assert_eq!(d.dim(), 512);
-    // 752x480 like a EuRoC camera: exercises the shrinking resize.
-    let image = pattern(752, 480);
-    let rust = d.describe(&image).expect("describe");
-    let resized = d.preprocess(&image).expect("preprocess");
-    assert_eq!((resized.cols(), resized.rows()), (320, 240));
-    let python = python_reference(&resized, 320, 240);
-    assert_eq!(python.len(), 512);
-    let max_err = rust
+    // 752x480 like a EuRoC camera (the shrinking resize), and a real 160x120 camera image (the
+    // enlarging one) when the shared data is there.
+    let mut images = vec![("pattern 752x480", pattern(752, 480))];
+    match common::shared_data() {
+        Some(data) => {
+            let file = data.join("vpr/corridor/query/0000000.jpg");
+            let real = opencv::imgcodecs::imread(
+                file.to_str().unwrap_or_default(),
+                opencv::imgcodecs::IMREAD_GRAYSCALE,
+            )
+            .expect("read corridor image");
+            images.push(("corridor 160x120", real));
+        }
+        None => eprintln!(
+            "SKIPPED: the real-image part of the Rust-vs-Python check needs ../shared/data (vpr/corridor)"
+        ),
+    }
+    let resized: Vec<Mat> = images
         .iter()
-        .zip(&python)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
-    let norm: f32 = rust.iter().map(|x| x * x).sum::<f32>().sqrt();
-    eprintln!("max |rust - python| = {max_err:.2e}, |rust| = {norm}");
-    // float32 ONNX Runtime vs float64 numpy on the same pixels.
-    assert!(max_err < 1e-5, "max difference {max_err}");
-    assert!((norm - 1.0).abs() < 1e-5);
-    // The same session is reused: a second call gives the same result.
-    assert_eq!(d.describe(&image).expect("describe again"), rust);
+        .map(|(_, m)| d.preprocess(m).expect("preprocess"))
+        .collect();
+    assert!(resized.iter().all(|m| (m.cols(), m.rows()) == (320, 240)));
+    let python = python_reference(&resized, 320, 240);
+    for ((label, image), reference) in images.iter().zip(&python) {
+        let rust = d.describe(image).expect("describe");
+        let err = max_abs_diff(&rust, reference);
+        let norm: f32 = rust.iter().map(|x| x * x).sum::<f32>().sqrt();
+        eprintln!("{label}: max |rust - python| = {err:.2e}, |rust| = {norm}");
+        // float32 ONNX Runtime vs float64 numpy on the same pixels.
+        assert!(err < 1e-5, "{label}: max difference {err}");
+        assert!((norm - 1.0).abs() < 1e-5);
+        // The same session is reused: a second call gives the same result.
+        assert_eq!(d.describe(image).expect("describe again"), rust);
+    }
 }
 
 #[test]

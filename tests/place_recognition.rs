@@ -209,6 +209,8 @@ fn index_modes_against_brute_force() {
         let banned = truth[0].0;
         let hit = exact.search(q, 1, |r| r != banned).expect("search")[0];
         assert_eq!(hit.row, truth[1].0);
+        let a = approx.search(q, 1, |r| r != banned).expect("search")[0];
+        assert_ne!(a.row, banned, "the approximate mode ignored the filter");
         let c = compact.search(q, 1, |_| true).expect("search")[0];
         assert!(
             (c.score - truth[0].1).abs() < 0.01,
