@@ -55,13 +55,12 @@ fn three_consecutive_agreeing_queries_make_a_candidate() {
         (9, 0.90, true),   // still within 6 of 15 (6 away): agreement lasts
         (8, 0.90, false),  // 7 away from 15: a new run
     ];
-    let mut own = 40; // private basis vectors for queries
-    for (n, &(target, score, want)) in script.iter().enumerate() {
+    // Queries use private basis vectors from 40 on.
+    for (own, (n, &(target, score, want))) in (40..).zip(script.iter().enumerate()) {
         let id = 20 + n as u64;
         let got = det
             .add(kf(id, 0), &scripted(target, own, score))
             .expect("add");
-        own += 1;
         assert_eq!(
             got.is_some(),
             want,
