@@ -8,7 +8,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use relocd::descriptor::{Descriptor, resolve_model_path};
 use relocd::onnx_runtime::project_dir;
-use relocd::params::{IndexMode, PARAMS, Params, ParamsError};
+use relocd::params::{PARAMS, Params, ParamsError};
 use relocd::place_eval;
 
 #[derive(Parser)]
@@ -319,120 +319,36 @@ fn bench_command(action: BenchAction) -> anyhow::Result<ExitCode> {
         std::thread::available_parallelism().map_or(0, |n| n.get()),
         load_average()
     );
-    match action {
+    let mut print = |line: &str| println!("{line}");
+    let (figures, json) = match action {
         BenchAction::Descriptor {
             models,
             iterations,
             json,
         } => {
-            let models = in_project(&models);
-            let p = Params::default().descriptor;
-            let runs = [
-                (
-                    "ms_512_320x240",
-                    "relocd_netvlad_512.onnx",
-                    320,
-                    240,
-                    iterations,
-                ),
-                (
-                    "ms_512_640x480",
-                    "relocd_netvlad_512.onnx",
-                    640,
-                    480,
-                    iterations,
-                ),
-                (
-                    "ms_1536_320x240",
-                    "relocd_netvlad_1536.onnx",
-                    320,
-                    240,
-                    iterations,
-                ),
-                (
-                    "ms_vgg16_320x240",
-                    "relocd_vgg16_netvlad_512.onnx",
-                    320,
-                    240,
-                    iterations.div_ceil(5),
-                ),
-            ];
-            let mut out = serde_json::Map::new();
-            for (key, file, w, h, n) in runs {
-                let path = models.join(file);
-                let mut d =
-                    Descriptor::open(&path, &p.ort_library, w, h, 1).with_context(|| {
-                        format!("loading {} (run `relocd model build`)", path.display())
-                    })?;
-                let ms = place_eval::time_descriptor(&mut d, n)?;
-                println!(
-                    "{key:<18} {ms:8.2} ms  ({file}, {}-D, median of {n}, 1 thread)",
-                    d.dim()
-                );
-                out.insert(key.to_string(), serde_json::json!(ms));
-            }
-            let ratio = out["ms_512_320x240"].as_f64().unwrap_or(f64::NAN)
-                / out["ms_vgg16_320x240"].as_f64().unwrap_or(f64::NAN);
-            println!("512-D MobileNetV2 / VGG16 time at 320x240: {ratio:.3}");
-            if json {
-                println!("{}", serde_json::Value::Object(out));
-            }
+            let ort_library = Params::default().descriptor.ort_library;
+            let figures = place_eval::bench_descriptor(
+                &in_project(&models),
+                &ort_library,
+                iterations,
+                &mut print,
+            )
+            .context("benchmarking the descriptor networks (built by `relocd model build`)")?;
+            (figures, json)
         }
         BenchAction::Index {
             large_rows,
             queries,
             json,
         } => {
-            let dim = 512;
             let shortlist = Params::default().place_recognition.approx_shortlist as usize;
-            let buffer = vec![1f32; 1 << 28];
-            let gbps = place_eval::read_bandwidth_gbps(&buffer);
-            drop(buffer);
-            println!("memory read bandwidth (1 thread, 1 GiB): {gbps:.2} GB/s");
-            let (small, qs) = place_eval::synthetic_map(dim, 4000, queries, IndexMode::Exact, 1)?;
-            let truth = place_eval::exact_best_rows(&small, &qs);
-            let (ms_4k, _) = place_eval::time_search(&small, &qs, &truth)?;
-            println!(
-                "4,000 x {dim} exact f32: {ms_4k:.3} ms/query ({:.1} MB)",
-                small.memory_bytes() as f64 / 1e6
-            );
-            drop(small);
-            let (compact, qs) =
-                place_eval::synthetic_map(dim, 4000, queries, IndexMode::Compact, 1)?;
-            let (ms_c, rec_c) = place_eval::time_search(&compact, &qs, &truth)?;
-            println!(
-                "4,000 x {dim} compact int8: {ms_c:.3} ms/query, recall@1 vs exact {rec_c:.3} ({:.1} MB)",
-                compact.memory_bytes() as f64 / 1e6
-            );
-            drop(compact);
-            let t = std::time::Instant::now();
-            let (big, qs) = place_eval::synthetic_map(
-                dim,
-                large_rows,
-                queries,
-                IndexMode::Approximate,
-                shortlist,
-            )?;
-            println!(
-                "built {large_rows} x {dim} synthetic map in {:.1} s ({:.2} GB)",
-                t.elapsed().as_secs_f64(),
-                big.memory_bytes() as f64 / 1e9
-            );
-            let truth = place_eval::exact_best_rows(&big, &qs);
-            let (ms_1m, recall_1m) = place_eval::time_search(&big, &qs, &truth)?;
-            let f32_bytes = (large_rows * dim * 4) as f64;
-            println!(
-                "{large_rows} x {dim} approximate (sign codes + f32 re-rank of {shortlist}): {ms_1m:.2} ms/query, recall@1 vs exact {recall_1m:.3}; an exact f32 scan needs at least {:.1} ms at the measured bandwidth",
-                f32_bytes / (gbps * 1e9) * 1e3
-            );
-            if json {
-                println!(
-                    "{}",
-                    serde_json::json!({"ms_per_query_4k": ms_4k, "ms_per_query_1m": ms_1m,
-                        "recall_at_1_1m": recall_1m, "memory_bandwidth_gbps": gbps})
-                );
-            }
+            let figures = place_eval::bench_index(large_rows, queries, shortlist, &mut print)
+                .context("benchmarking the descriptor index")?;
+            (figures, json)
         }
+    };
+    if json {
+        println!("{figures}");
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -398,3 +398,120 @@ pub fn read_bandwidth_gbps(data: &[f32]) -> f64 {
     std::hint::black_box(sink);
     (data.len() * 4) as f64 / best / 1e9
 }
+
+/// `bench descriptor`: ms per frame, one thread, of the 512-D network at 320x240 and 640x480, the
+/// 1536-D one and the VGG16-shaped one at 320x240, all in one run. Prints a line per figure and
+/// returns the figures keyed as the JSON output.
+pub fn bench_descriptor(
+    models: &Path,
+    ort_library: &str,
+    iterations: usize,
+    print: &mut dyn FnMut(&str),
+) -> Result<serde_json::Value, EvalError> {
+    let runs = [
+        (
+            "ms_512_320x240",
+            "relocd_netvlad_512.onnx",
+            320,
+            240,
+            iterations,
+        ),
+        (
+            "ms_512_640x480",
+            "relocd_netvlad_512.onnx",
+            640,
+            480,
+            iterations,
+        ),
+        (
+            "ms_1536_320x240",
+            "relocd_netvlad_1536.onnx",
+            320,
+            240,
+            iterations,
+        ),
+        // About 100x slower: fewer runs.
+        (
+            "ms_vgg16_320x240",
+            "relocd_vgg16_netvlad_512.onnx",
+            320,
+            240,
+            iterations.div_ceil(5),
+        ),
+    ];
+    let mut out = serde_json::Map::new();
+    let mut ms_of = std::collections::HashMap::new();
+    for (key, file, w, h, n) in runs {
+        let mut d = Descriptor::open(&models.join(file), ort_library, w, h, 1)?;
+        let ms = time_descriptor(&mut d, n)?;
+        print(&format!(
+            "{key:<18} {ms:8.2} ms  ({file}, {}-D, median of {n}, 1 thread)",
+            d.dim()
+        ));
+        ms_of.insert(key, ms);
+        out.insert(key.to_string(), serde_json::json!(ms));
+    }
+    if let (Some(a), Some(b)) = (ms_of.get("ms_512_320x240"), ms_of.get("ms_vgg16_320x240")) {
+        print(&format!(
+            "512-D MobileNetV2 / VGG16-shaped time at 320x240: {:.3}",
+            a / b
+        ));
+    }
+    Ok(serde_json::Value::Object(out))
+}
+
+/// `bench index`: the machine's single-thread read bandwidth; 4,000 x 512 exact (and compact)
+/// search; `large_rows` x 512 approximate search with recall@1 against exact. Prints a line per
+/// figure and returns the JSON figures.
+pub fn bench_index(
+    large_rows: usize,
+    queries: usize,
+    shortlist: usize,
+    print: &mut dyn FnMut(&str),
+) -> Result<serde_json::Value, EvalError> {
+    let dim = 512;
+    let buffer = vec![1f32; 1 << 28];
+    let gbps = read_bandwidth_gbps(&buffer);
+    drop(buffer);
+    print(&format!(
+        "memory read bandwidth (1 thread, 1 GiB sum): {gbps:.2} GB/s"
+    ));
+    let (small, qs) = synthetic_map(dim, 4000, queries, IndexMode::Exact, 1)?;
+    let truth = exact_best_rows(&small, &qs);
+    let (ms_4k, _) = time_search(&small, &qs, &truth)?;
+    let mb = small.memory_bytes() as f64 / 1e6;
+    print(&format!(
+        "4,000 x {dim} exact f32: {ms_4k:.3} ms/query ({mb:.1} MB; {:.3} ms at the measured bandwidth)",
+        mb / 1e3 / gbps * 1e3
+    ));
+    drop(small);
+    let (compact, qs) = synthetic_map(dim, 4000, queries, IndexMode::Compact, 1)?;
+    let (ms_c, rec_c) = time_search(&compact, &qs, &truth)?;
+    print(&format!(
+        "4,000 x {dim} compact int8: {ms_c:.3} ms/query, recall@1 vs exact {rec_c:.3} ({:.1} MB)",
+        compact.memory_bytes() as f64 / 1e6
+    ));
+    drop(compact);
+    let t = Instant::now();
+    let (big, qs) = synthetic_map(dim, large_rows, queries, IndexMode::Approximate, shortlist)?;
+    print(&format!(
+        "built a {large_rows} x {dim} synthetic map in {:.1} s ({:.2} GB)",
+        t.elapsed().as_secs_f64(),
+        big.memory_bytes() as f64 / 1e9
+    ));
+    let truth = exact_best_rows(&big, &qs);
+    let (ms_1m, recall_1m) = time_search(&big, &qs, &truth)?;
+    let f32_gb = (large_rows * dim * 4) as f64 / 1e9;
+    print(&format!(
+        "{large_rows} x {dim} approximate (sign codes + f32 re-rank of {shortlist}): {ms_1m:.2} ms/query, \
+         recall@1 vs exact {recall_1m:.3} over {} queries; an exact f32 scan needs at least {:.1} ms at the measured bandwidth",
+        qs.len(),
+        f32_gb / gbps * 1e3
+    ));
+    Ok(serde_json::json!({
+        "ms_per_query_4k": ms_4k,
+        "ms_per_query_1m": ms_1m,
+        "recall_at_1_1m": recall_1m,
+        "memory_bandwidth_gbps": gbps,
+    }))
+}
