@@ -9,9 +9,12 @@
 
 pub mod bench_io;
 pub mod dataset;
+pub mod descriptor;
 pub mod fc_link;
 pub mod ipc;
 pub mod onnx_runtime;
 pub mod params;
 pub mod pipeline;
+pub mod place_eval;
+pub mod place_recognition;
 pub mod sitl;

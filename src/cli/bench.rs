@@ -1,0 +1,141 @@
+//! `relocd bench`: benchmarks that print their figures (with --json, one JSON object last).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Subcommand;
+use relocd::params::Params;
+use relocd::place_eval;
+use relocd::sitl::mission::Mission;
+
+use super::{in_project, machine};
+
+#[derive(Subcommand)]
+pub enum BenchAction {
+    /// ms per frame (one thread) of the 512-D, 1536-D and VGG16-shaped networks.
+    Descriptor {
+        /// Folder holding the built networks.
+        #[arg(long, default_value = "build/models")]
+        models: PathBuf,
+        #[arg(long, default_value_t = 20)]
+        iterations: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// ms per query of the descriptor index (4,000 rows exact; 1,000,000 rows approximate) with
+    /// recall against exact search, and the machine's read bandwidth.
+    Index {
+        /// Rows of the large map (the JSON keys keep their `_1m` names).
+        #[arg(long, default_value_t = 1_000_000)]
+        large_rows: usize,
+        #[arg(long, default_value_t = 100)]
+        queries: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Latency from a VIO sample over iceoryx2 to its MAVLink pose on a UDP peer (loopback).
+    Io {
+        #[arg(long, default_value_t = 2000)]
+        samples: usize,
+        #[arg(long, default_value_t = 100.0)]
+        rate_hz: f64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Synthetic rendering speed: stereo frames per second, PNGs written, all cores.
+    Render {
+        #[arg(long, default_value = "missions/default.yaml")]
+        mission: PathBuf,
+        /// Seconds of the mission to render.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
+    println!(
+        "machine: {}; 1-minute load average {} at start",
+        machine(),
+        load_average()
+    );
+    let mut print = |line: &str| println!("{line}");
+    let (figures, json) = match action {
+        BenchAction::Descriptor {
+            models,
+            iterations,
+            json,
+        } => {
+            let ort_library = Params::default().descriptor.ort_library;
+            let figures = place_eval::bench_descriptor(
+                &in_project(&models),
+                &ort_library,
+                iterations,
+                &mut print,
+            )
+            .context("benchmarking the descriptor networks (built by `relocd model build`)")?;
+            (figures, json)
+        }
+        BenchAction::Index {
+            large_rows,
+            queries,
+            json,
+        } => {
+            let shortlist = Params::default().place_recognition.approx_shortlist as usize;
+            let figures = place_eval::bench_index(large_rows, queries, shortlist, &mut print)
+                .context("benchmarking the descriptor index")?;
+            (figures, json)
+        }
+        BenchAction::Io {
+            samples,
+            rate_hz,
+            json,
+        } => {
+            let r = relocd::bench_io::run(samples, rate_hz).context("bench io")?;
+            print(&format!(
+                "bench io: {} samples at {:.1} Hz, {} poses matched; latency p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+                r.samples_sent,
+                r.rate_hz,
+                r.poses_matched,
+                r.latency_ms_p50,
+                r.latency_ms_p99,
+                r.latency_ms_max,
+            ));
+            (serde_json::to_value(&r)?, json)
+        }
+        BenchAction::Render {
+            mission,
+            seconds,
+            json,
+        } => {
+            let m = Mission::load(&mission).with_context(|| "loading the mission")?;
+            let frames = (seconds * m.camera_rate_hz).round() as usize;
+            let out = tempfile::tempdir().context("temporary output folder")?;
+            let textures = relocd::sitl::render::default_texture_dir();
+            let r = relocd::sitl::render::render_sequence(&m, &textures, out.path(), Some(frames))
+                .context("rendering")?;
+            print(&format!(
+                "bench render: {} stereo frames 752x480 in {:.2} s: {:.1} frames/s on {} threads",
+                r.frames,
+                r.seconds,
+                r.frames_per_second,
+                rayon::current_num_threads(),
+            ));
+            (serde_json::to_value(&r)?, json)
+        }
+    };
+    if json {
+        println!("{figures}");
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The 1-minute load average, printed with timings: on a shared machine it explains slow runs.
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().map(str::to_string))
+        .unwrap_or_else(|| "unknown".to_string())
+}

@@ -1,0 +1,46 @@
+//! The subcommands of the `relocd` binary, one module each, and what they share.
+
+pub mod bench;
+pub mod eval;
+pub mod model;
+pub mod params;
+pub mod run;
+pub mod sitl;
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use relocd::onnx_runtime::project_dir;
+use relocd::params::Params;
+
+pub fn load_params(file: &Option<PathBuf>) -> anyhow::Result<Params> {
+    match file {
+        Some(f) => Params::load(f).with_context(|| format!("loading parameters {}", f.display())),
+        None => Ok(Params::default()),
+    }
+}
+
+/// Paths given on the command line relative to the project directory, like parameter paths.
+pub fn in_project(p: &std::path::Path) -> PathBuf {
+    if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        project_dir().join(p)
+    }
+}
+
+/// The machine a figure was measured on, printed beside it.
+pub fn machine() -> String {
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(0);
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".to_string());
+    format!("{cpu}, {cores} cores")
+}

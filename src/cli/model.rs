@@ -1,0 +1,127 @@
+//! `relocd model`: descriptor model tooling.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Subcommand;
+use relocd::descriptor::{Descriptor, resolve_model_path};
+use relocd::onnx_runtime::project_dir;
+
+use super::{in_project, load_params};
+
+#[derive(Subcommand)]
+pub enum ModelAction {
+    /// Build build/models/*.onnx from the MobileNetV2 checkpoint and model/head (setup.sh does this).
+    Build {
+        #[arg(long, default_value = "build/models")]
+        out: PathBuf,
+    },
+    /// Refit the head (PCA squash, k-means clusters, alpha) on a folder of images, then rebuild.
+    Fit {
+        #[arg(long)]
+        images: PathBuf,
+        /// Where the head is written (model/head is the committed one).
+        #[arg(long, default_value = "model/head")]
+        head: PathBuf,
+        #[arg(long, default_value = "build/models")]
+        out: PathBuf,
+    },
+    /// Load the descriptor model as the daemon would and print its contract.
+    Info {
+        /// Model file (default: descriptor.model_path).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        #[arg(long)]
+        params: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Runs a script of the Python model tooling in the project's .venv.
+fn run_model_tool(script: &str, args: &[&std::ffi::OsStr]) -> anyhow::Result<()> {
+    let python = project_dir().join(".venv/bin/python");
+    anyhow::ensure!(
+        python.exists(),
+        "{} is missing: run ./setup.sh to create the Python environment of the model tooling",
+        python.display()
+    );
+    let status = std::process::Command::new(&python)
+        .arg(project_dir().join("model").join(script))
+        .args(args)
+        .status()
+        .with_context(|| format!("starting {} model/{script}", python.display()))?;
+    anyhow::ensure!(status.success(), "model/{script} failed ({status})");
+    Ok(())
+}
+
+pub fn command(action: ModelAction) -> anyhow::Result<ExitCode> {
+    match action {
+        ModelAction::Build { out } => {
+            run_model_tool(
+                "build.py",
+                &["--out".as_ref(), in_project(&out).as_os_str()],
+            )?;
+        }
+        ModelAction::Fit { images, head, out } => {
+            let head = in_project(&head);
+            run_model_tool(
+                "fit.py",
+                &[
+                    "--images".as_ref(),
+                    images.as_os_str(),
+                    "--out".as_ref(),
+                    head.as_os_str(),
+                ],
+            )?;
+            run_model_tool(
+                "build.py",
+                &[
+                    "--head".as_ref(),
+                    head.as_os_str(),
+                    "--out".as_ref(),
+                    in_project(&out).as_os_str(),
+                ],
+            )?;
+        }
+        ModelAction::Info {
+            model,
+            params,
+            json,
+        } => {
+            let mut p = load_params(&params)?.descriptor;
+            if let Some(m) = model {
+                p.model_path = m.display().to_string();
+            }
+            let path = resolve_model_path(&p.model_path);
+            let d = Descriptor::load(&p)
+                .with_context(|| format!("loading descriptor model {}", path.display()))?;
+            let m = d.model();
+            let info = serde_json::json!({
+                "model": path.display().to_string(),
+                "input_name": m.input_name(), "input_shape": m.input_shape,
+                "output_name": m.output_name(), "output_shape": m.output_shape,
+                "descriptor_dim": d.dim(),
+                "input_width_px": p.input_width, "input_height_px": p.input_height,
+            });
+            println!("model       {}", path.display());
+            println!(
+                "input       {} {:?} (float32 NCHW, -1 = dynamic)",
+                m.input_name(),
+                m.input_shape
+            );
+            println!("output      {} {:?}", m.output_name(), m.output_shape);
+            println!(
+                "descriptor  {}-D, unit length checked at load on a {}x{} test image",
+                d.dim(),
+                p.input_width,
+                p.input_height
+            );
+            if json {
+                println!("{info}");
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
