@@ -56,12 +56,48 @@ place_recognition:
 
 # Loop-pair geometry: ORB, GMS, stereo, PnP RANSAC, 3-D alignment check.
 geometry:
-  # ORB keypoints detected per image
-  # unit: features; range: [100, 20000]; default: 2000; [GEO_ORB_FEAT]; (live)
-  orb_features: 2000
-  # PnP RANSAC inliers below which a candidate is rejected
+  # ORB keypoints detected per image; a keyframe stores at most this many (about 44 bytes each)
+  # unit: features; range: [100, 20000]; default: 1000; [GEO_ORB_FEAT]; (live)
+  orb_features: 1000
+  # largest row difference of a left-right match in the rectified images (at pyramid level 0)
+  # unit: px; range: [0, 10]; default: 2.0; [GEO_STEREO_ROW]; (live)
+  stereo_row_px: 2.0
+  # largest ORB descriptor distance of a left-right match
+  # unit: bits; range: [0, 256]; default: 64; [GEO_STEREO_HAM]; (live)
+  stereo_max_hamming: 64
+  # smaller disparities give no 3-D point (too far for a usable depth)
+  # unit: px; range: [0.1, 100]; default: 2.0; [GEO_MIN_DISP]; (live)
+  min_disparity_px: 2.0
+  # larger disparities give no 3-D point (closer than the cameras can fuse)
+  # unit: px; range: [1, 1000]; default: 160.0; [GEO_MAX_DISP]; (live)
+  max_disparity_px: 160.0
+  # GMS threshold factor alpha: support needed, in units of sqrt(mean matches per cell) (paper: 6)
+  # range: [0.5, 20]; default: 6.0; [GEO_GMS_ALPHA]; (live)
+  gms_threshold: 6.0
+  # try GMS's eight 45-degree in-plane rotations of the neighbourhood
+  # range: true | false; default: true; [GEO_GMS_ROT]; (live)
+  gms_rotation: true
+  # try GMS's five relative grid scales (1/2 to 2)
+  # range: true | false; default: true; [GEO_GMS_SCALE]; (live)
+  gms_scale: true
+  # PnP RANSAC inlier threshold on the reprojection error in keyframe B
+  # unit: px; range: [0.1, 20]; default: 2.0; [GEO_PNP_PX]; (live)
+  pnp_reprojection_px: 2.0
+  # PnP RANSAC iterations
+  # unit: iterations; range: [10, 10000]; default: 200; [GEO_PNP_ITER]; (live)
+  pnp_iterations: 200
+  # PnP RANSAC inliers below which a candidate is rejected (paper: 200 with about 10k features)
   # unit: correspondences; range: [6, 10000]; default: 60; [GEO_MIN_INLIERS]; (live)
   min_pnp_inliers: 60
+  # 3-D-3-D inlier threshold: distance of the two stereo measurements (u, v, disparity) in keyframe B
+  # unit: px; range: [0.1, 50]; default: 3.0; [GEO_ICP_PX]; (live)
+  icp_error_px: 3.0
+  # RANSAC iterations of the 3-D-3-D alignment
+  # unit: iterations; range: [10, 10000]; default: 200; [GEO_ICP_ITER]; (live)
+  icp_iterations: 200
+  # 3-D-3-D inliers below which a candidate is rejected
+  # unit: correspondences; range: [3, 10000]; default: 30; [GEO_ICP_MIN_INL]; (live)
+  min_icp_inliers: 30
   # largest translation difference between the PnP and the 3-D-3-D solutions
   # unit: m; range: [0, 10]; default: 0.1; [GEO_DISAGREE_M]; (live)
   max_disagree_m: 0.1

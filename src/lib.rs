@@ -7,5 +7,7 @@
 //!
 //! One module per pipeline stage; each has its own typed error.
 
+pub mod calibration;
+pub mod geometry;
 pub mod onnx_runtime;
 pub mod params;

@@ -460,12 +460,48 @@ define_params! {
     }
     /// Loop-pair geometry: ORB, GMS, stereo, PnP RANSAC, 3-D alignment check.
     geometry: GeometryParams {
-        orb_features: u32 = 2000,
+        orb_features: u32 = 1000,
             kind: Kind::Int { min: 100, max: 20000 }, unit: "features", mav: Some("GEO_ORB_FEAT"), live: true,
-            doc: "ORB keypoints detected per image";
+            doc: "ORB keypoints detected per image; a keyframe stores at most this many (about 44 bytes each)";
+        stereo_row_px: f64 = 2.0,
+            kind: Kind::Real { min: 0.0, max: 10.0 }, unit: "px", mav: Some("GEO_STEREO_ROW"), live: true,
+            doc: "largest row difference of a left-right match in the rectified images (at pyramid level 0)";
+        stereo_max_hamming: u32 = 64,
+            kind: Kind::Int { min: 0, max: 256 }, unit: "bits", mav: Some("GEO_STEREO_HAM"), live: true,
+            doc: "largest ORB descriptor distance of a left-right match";
+        min_disparity_px: f64 = 2.0,
+            kind: Kind::Real { min: 0.1, max: 100.0 }, unit: "px", mav: Some("GEO_MIN_DISP"), live: true,
+            doc: "smaller disparities give no 3-D point (too far for a usable depth)";
+        max_disparity_px: f64 = 160.0,
+            kind: Kind::Real { min: 1.0, max: 1000.0 }, unit: "px", mav: Some("GEO_MAX_DISP"), live: true,
+            doc: "larger disparities give no 3-D point (closer than the cameras can fuse)";
+        gms_threshold: f64 = 6.0,
+            kind: Kind::Real { min: 0.5, max: 20.0 }, unit: "", mav: Some("GEO_GMS_ALPHA"), live: true,
+            doc: "GMS threshold factor alpha: support needed, in units of sqrt(mean matches per cell) (paper: 6)";
+        gms_rotation: bool = true,
+            kind: Kind::Bool, unit: "", mav: Some("GEO_GMS_ROT"), live: true,
+            doc: "try GMS's eight 45-degree in-plane rotations of the neighbourhood";
+        gms_scale: bool = true,
+            kind: Kind::Bool, unit: "", mav: Some("GEO_GMS_SCALE"), live: true,
+            doc: "try GMS's five relative grid scales (1/2 to 2)";
+        pnp_reprojection_px: f64 = 2.0,
+            kind: Kind::Real { min: 0.1, max: 20.0 }, unit: "px", mav: Some("GEO_PNP_PX"), live: true,
+            doc: "PnP RANSAC inlier threshold on the reprojection error in keyframe B";
+        pnp_iterations: u32 = 200,
+            kind: Kind::Int { min: 10, max: 10000 }, unit: "iterations", mav: Some("GEO_PNP_ITER"), live: true,
+            doc: "PnP RANSAC iterations";
         min_pnp_inliers: u32 = 60,
             kind: Kind::Int { min: 6, max: 10000 }, unit: "correspondences", mav: Some("GEO_MIN_INLIERS"), live: true,
-            doc: "PnP RANSAC inliers below which a candidate is rejected";
+            doc: "PnP RANSAC inliers below which a candidate is rejected (paper: 200 with about 10k features)";
+        icp_error_px: f64 = 3.0,
+            kind: Kind::Real { min: 0.1, max: 50.0 }, unit: "px", mav: Some("GEO_ICP_PX"), live: true,
+            doc: "3-D-3-D inlier threshold: distance of the two stereo measurements (u, v, disparity) in keyframe B";
+        icp_iterations: u32 = 200,
+            kind: Kind::Int { min: 10, max: 10000 }, unit: "iterations", mav: Some("GEO_ICP_ITER"), live: true,
+            doc: "RANSAC iterations of the 3-D-3-D alignment";
+        min_icp_inliers: u32 = 30,
+            kind: Kind::Int { min: 3, max: 10000 }, unit: "correspondences", mav: Some("GEO_ICP_MIN_INL"), live: true,
+            doc: "3-D-3-D inliers below which a candidate is rejected";
         max_disagree_m: f64 = 0.1,
             kind: Kind::Real { min: 0.0, max: 10.0 }, unit: "m", mav: Some("GEO_DISAGREE_M"), live: true,
             doc: "largest translation difference between the PnP and the 3-D-3-D solutions";

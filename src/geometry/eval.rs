@@ -1,0 +1,548 @@
+//! Evaluation of the loop-pair geometry against ground truth (`relocd eval relpose`) and the
+//! timing benchmark (`relocd bench relpose`).
+//!
+//! Two layouts are read: Kimera-VIO's loop-closure fixture (`left_img_i.png`, `right_img_i.png`,
+//! `poses.csv` with `matchK`/`queryK` roles, `sensorLeft.yaml`, `sensorRight.yaml`), whose
+//! `matchK`/`queryK` rows are the positive pairs and every other ordered combination a negative;
+//! and an EuRoC (ASL) sequence (`mav0/cam0`, `mav0/cam1`, `state_groundtruth_estimate0`), whose
+//! frame pairs are positive when the ground truth puts the bodies within
+//! [`POSITIVE_MAX_M`]/[`POSITIVE_MAX_DEG`] and negative beyond [`NEGATIVE_MIN_M`] or
+//! [`NEGATIVE_MIN_DEG`] (pairs in between are ambiguous and skipped).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use opencv::prelude::*;
+
+use super::{
+    GeometryError, LoopVerdict, StageTimes, StereoFrontend, pose_difference, relative_pose_timed,
+};
+use crate::calibration::{CalibrationError, StereoCalibration};
+use crate::params::GeometryParams;
+
+/// EuRoC frame pairs closer than this (and [`POSITIVE_MAX_DEG`]) must be accepted.
+pub const POSITIVE_MAX_M: f64 = 1.0;
+pub const POSITIVE_MAX_DEG: f64 = 30.0;
+/// EuRoC frame pairs farther apart than this, or turned more than [`NEGATIVE_MIN_DEG`], must be rejected.
+pub const NEGATIVE_MIN_M: f64 = 4.0;
+pub const NEGATIVE_MIN_DEG: f64 = 90.0;
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error("cannot read {file}: {source}")]
+    Read {
+        file: String,
+        source: std::io::Error,
+    },
+    #[error("{file}: cannot decode as an image (missing, corrupt or not an image)")]
+    Image { file: String },
+    #[error("{file}:{line}: {message}")]
+    Csv {
+        file: String,
+        line: usize,
+        message: String,
+    },
+    #[error("{dir}: {message}")]
+    Layout { dir: String, message: String },
+    #[error(transparent)]
+    Calibration(#[from] CalibrationError),
+    #[error(transparent)]
+    Geometry(#[from] GeometryError),
+}
+
+/// One stereo keyframe with its ground-truth body pose.
+pub struct Frame {
+    pub name: String,
+    pub left: Vec<u8>,
+    pub right: Vec<u8>,
+    pub width: u32,
+    pub height: u32,
+    pub timestamp_ns: Option<i64>,
+    /// World ← body (ground truth).
+    pub world_t_body: Isometry3<f64>,
+    /// World ← IMU body from a second ground truth (see [`PairSet::add_imu_truth`]).
+    pub imu_world_t_body: Option<Isometry3<f64>>,
+}
+
+/// Frames, their calibration and which ordered pairs must be accepted or rejected.
+pub struct PairSet {
+    pub calibration: StereoCalibration,
+    pub frames: Vec<Frame>,
+    pub positives: Vec<(usize, usize)>,
+    pub negatives: Vec<(usize, usize)>,
+}
+
+/// Outcome of one pair.
+#[derive(Clone, Debug)]
+pub struct PairResult {
+    pub a: String,
+    pub b: String,
+    pub positive: bool,
+    pub verdict: LoopVerdict,
+    /// Ground truth body A ← body B.
+    pub truth_a_t_b: Isometry3<f64>,
+    /// The same from the second (IMU-frame) ground truth, when given.
+    pub imu_truth_a_t_b: Option<Isometry3<f64>>,
+    /// Time of `relative_pose` alone (features are computed once per frame).
+    pub match_ms: f64,
+}
+
+impl PairResult {
+    /// (PnP translation m, PnP rotation deg, 3-D–3-D translation m, 3-D–3-D rotation deg).
+    pub fn errors(&self) -> Option<[f64; 4]> {
+        errors_against(&self.verdict, &self.truth_a_t_b)
+    }
+
+    /// [`Self::errors`] against the IMU-frame ground truth.
+    pub fn imu_errors(&self) -> Option<[f64; 4]> {
+        errors_against(&self.verdict, self.imu_truth_a_t_b.as_ref()?)
+    }
+}
+
+fn errors_against(verdict: &LoopVerdict, truth: &Isometry3<f64>) -> Option<[f64; 4]> {
+    match verdict {
+        LoopVerdict::Accepted { pnp, icp, .. } => {
+            let (pt, pr) = pose_difference(&pnp.a_t_b, truth);
+            let (it, ir) = pose_difference(&icp.a_t_b, truth);
+            Some([pt, pr, it, ir])
+        }
+        LoopVerdict::Rejected { .. } => None,
+    }
+}
+
+pub struct EvalReport {
+    pub results: Vec<PairResult>,
+    /// Mean time to compute one keyframe's features.
+    pub features_ms: f64,
+}
+
+impl EvalReport {
+    pub fn positives(&self) -> impl Iterator<Item = &PairResult> {
+        self.results.iter().filter(|r| r.positive)
+    }
+
+    pub fn negatives(&self) -> usize {
+        self.results.iter().filter(|r| !r.positive).count()
+    }
+
+    pub fn false_accepts(&self) -> usize {
+        self.results
+            .iter()
+            .filter(|r| !r.positive && r.verdict.is_accepted())
+            .count()
+    }
+
+    pub fn rejected_positives(&self) -> usize {
+        self.positives()
+            .filter(|r| !r.verdict.is_accepted())
+            .count()
+    }
+
+    /// Largest error of the accepted (PnP) pose over accepted positives: (m, deg).
+    pub fn max_errors(&self) -> (f64, f64) {
+        self.positives()
+            .filter_map(PairResult::errors)
+            .fold((0.0, 0.0), |(t, r), e| {
+                (f64::max(t, e[0]), f64::max(r, e[1]))
+            })
+    }
+
+    pub fn to_json(&self) -> serde_json::Value {
+        let (mt, mr) = self.max_errors();
+        let per_pair: Vec<serde_json::Value> = self
+            .results
+            .iter()
+            .map(|r| {
+                let c = r.verdict.counts();
+                let mut o = serde_json::json!({
+                    "a": r.a, "b": r.b, "positive": r.positive, "accepted": r.verdict.is_accepted(),
+                    "gms_inliers": c.gms_inliers, "pnp_inliers": c.pnp_inliers, "icp_inliers": c.icp_inliers,
+                    "ms": r.match_ms,
+                });
+                if let LoopVerdict::Rejected { reason, .. } = &r.verdict {
+                    o["reason"] = reason.code().into();
+                }
+                for (prefix, e) in [("", r.errors()), ("imu_truth_", r.imu_errors())] {
+                    if let Some(e) = e {
+                        o[format!("{prefix}pnp_translation_error_m")] = e[0].into();
+                        o[format!("{prefix}pnp_rotation_error_deg")] = e[1].into();
+                        o[format!("{prefix}icp_translation_error_m")] = e[2].into();
+                        o[format!("{prefix}icp_rotation_error_deg")] = e[3].into();
+                    }
+                }
+                o
+            })
+            .collect();
+        let n_pairs = self.results.len().max(1) as f64;
+        serde_json::json!({
+            "pairs": self.positives().count(),
+            "rejected_positives": self.rejected_positives(),
+            "max_translation_error_m": mt,
+            "max_rotation_error_deg": mr,
+            "negatives": self.negatives(),
+            "false_accepts": self.false_accepts(),
+            "ms_features_per_keyframe": self.features_ms,
+            "ms_match_per_pair": self.results.iter().map(|r| r.match_ms).sum::<f64>() / n_pairs,
+            "per_pair": per_pair,
+        })
+    }
+}
+
+fn read_text(path: &Path) -> Result<String, EvalError> {
+    std::fs::read_to_string(path).map_err(|source| EvalError::Read {
+        file: path.display().to_string(),
+        source,
+    })
+}
+
+/// Reads a mono8 image (PNG etc.) into row-major bytes.
+pub fn read_mono8(path: &Path) -> Result<(Vec<u8>, u32, u32), EvalError> {
+    let bad = || EvalError::Image {
+        file: path.display().to_string(),
+    };
+    let m =
+        opencv::imgcodecs::imread(path, opencv::imgcodecs::IMREAD_GRAYSCALE).map_err(|_| bad())?;
+    if m.empty() || m.typ() != opencv::core::CV_8UC1 {
+        return Err(bad());
+    }
+    let m = if m.is_continuous() {
+        m
+    } else {
+        m.try_clone().map_err(|_| bad())?
+    };
+    let bytes = m.data_bytes().map_err(|_| bad())?.to_vec();
+    Ok((bytes, m.cols() as u32, m.rows() as u32))
+}
+
+fn pose_wxyz(q: [f64; 4], p: [f64; 3]) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(p[0], p[1], p[2]),
+        UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3])),
+    )
+}
+
+fn numbers(fields: &[&str], file: &Path, line: usize) -> Result<Vec<f64>, EvalError> {
+    fields
+        .iter()
+        .map(|f| {
+            f.trim().parse::<f64>().map_err(|_| EvalError::Csv {
+                file: file.display().to_string(),
+                line,
+                message: format!("{f:?} is not a number"),
+            })
+        })
+        .collect()
+}
+
+/// Loads either layout (see the module docs).
+pub fn load_pairs(dir: &Path) -> Result<PairSet, EvalError> {
+    if dir.join("poses.csv").is_file() {
+        return load_lcd_fixture(dir);
+    }
+    for mav0 in [dir.join("mav0"), dir.to_path_buf()] {
+        if mav0.join("cam0").is_dir() {
+            return load_euroc(&mav0);
+        }
+    }
+    Err(EvalError::Layout {
+        dir: dir.display().to_string(),
+        message: "expected poses.csv (loop-closure fixture) or mav0/cam0 (EuRoC sequence)"
+            .to_string(),
+    })
+}
+
+fn load_lcd_fixture(dir: &Path) -> Result<PairSet, EvalError> {
+    let calibration = StereoCalibration::from_euroc_files(
+        &dir.join("sensorLeft.yaml"),
+        &dir.join("sensorRight.yaml"),
+    )?;
+    let csv = dir.join("poses.csv");
+    let mut frames = Vec::new();
+    let mut roles: Vec<String> = Vec::new();
+    for (n, line) in read_text(&csv)?.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() != 10 {
+            return Err(EvalError::Csv {
+                file: csv.display().to_string(),
+                line: n + 1,
+                message: format!(
+                    "expected 10 fields (role,image_index,timestamp_ns,qw,qx,qy,qz,px,py,pz), found {}",
+                    f.len()
+                ),
+            });
+        }
+        let v = numbers(&f[3..], &csv, n + 1)?;
+        let index = f[1].trim();
+        let (left, width, height) = read_mono8(&dir.join(format!("left_img_{index}.png")))?;
+        let (right, rw, rh) = read_mono8(&dir.join(format!("right_img_{index}.png")))?;
+        if (rw, rh) != (width, height) {
+            return Err(EvalError::Layout {
+                dir: dir.display().to_string(),
+                message: format!(
+                    "left_img_{index} is {width}x{height} but right_img_{index} is {rw}x{rh}"
+                ),
+            });
+        }
+        let timestamp_ns = f[2].trim().parse::<i64>().map_err(|_| EvalError::Csv {
+            file: csv.display().to_string(),
+            line: n + 1,
+            message: format!("{:?} is not a timestamp in ns", f[2]),
+        })?;
+        roles.push(f[0].trim().to_string());
+        frames.push(Frame {
+            name: f[0].trim().to_string(),
+            left,
+            right,
+            width,
+            height,
+            timestamp_ns: Some(timestamp_ns),
+            world_t_body: pose_wxyz([v[0], v[1], v[2], v[3]], [v[4], v[5], v[6]]),
+            imu_world_t_body: None,
+        });
+    }
+    let mut positives = Vec::new();
+    let mut negatives = Vec::new();
+    for (i, ri) in roles.iter().enumerate() {
+        for (j, rj) in roles.iter().enumerate() {
+            if i == j {
+                continue;
+            }
+            let same = ri
+                .strip_prefix("match")
+                .is_some_and(|k| rj.strip_prefix("query") == Some(k));
+            let same_rev = ri
+                .strip_prefix("query")
+                .is_some_and(|k| rj.strip_prefix("match") == Some(k));
+            if same {
+                positives.push((i, j));
+            } else if !same_rev {
+                negatives.push((i, j));
+            }
+        }
+    }
+    Ok(PairSet {
+        calibration,
+        frames,
+        positives,
+        negatives,
+    })
+}
+
+/// Ground truth `time_ns -> world ← body`, linearly interpolated (slerp for rotation).
+pub struct Trajectory(Vec<(i64, Isometry3<f64>)>);
+
+impl Trajectory {
+    /// Pose at `t_ns`; `None` outside the trajectory or across a gap of more than 100 ms.
+    pub fn at(&self, t_ns: i64) -> Option<Isometry3<f64>> {
+        let i = self.0.partition_point(|(t, _)| *t <= t_ns);
+        let (t0, p0) = self.0.get(i.checked_sub(1)?)?;
+        if *t0 == t_ns {
+            return Some(*p0);
+        }
+        let (t1, p1) = self.0.get(i)?;
+        if t1 - t0 > 100_000_000 {
+            return None;
+        }
+        let s = (t_ns - t0) as f64 / (t1 - t0) as f64;
+        Some(p0.lerp_slerp(p1, s))
+    }
+}
+
+/// Reads an EuRoC `state_groundtruth_estimate0/data.csv` (time ns, p xyz, q wxyz, ...), the
+/// IMU-frame (body) ground truth.
+pub fn load_euroc_ground_truth(gt_file: &Path) -> Result<Trajectory, EvalError> {
+    let mut gt = Vec::new();
+    for (n, line) in read_text(&gt_file)?.lines().enumerate() {
+        if line.starts_with('#') || line.trim().is_empty() {
+            continue;
+        }
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() < 8 {
+            return Err(EvalError::Csv {
+                file: gt_file.display().to_string(),
+                line: n + 1,
+                message: "expected time,px,py,pz,qw,qx,qy,qz,...".to_string(),
+            });
+        }
+        let t: i64 = f[0].trim().parse().map_err(|_| EvalError::Csv {
+            file: gt_file.display().to_string(),
+            line: n + 1,
+            message: format!("{:?} is not a timestamp in ns", f[0]),
+        })?;
+        let v = numbers(&f[1..8], &gt_file, n + 1)?;
+        gt.push((t, pose_wxyz([v[3], v[4], v[5], v[6]], [v[0], v[1], v[2]])));
+    }
+    gt.sort_by_key(|(t, _)| *t);
+    Ok(Trajectory(gt))
+}
+
+fn load_euroc(mav0: &Path) -> Result<PairSet, EvalError> {
+    let calibration = StereoCalibration::from_euroc_files(
+        &mav0.join("cam0/sensor.yaml"),
+        &mav0.join("cam1/sensor.yaml"),
+    )?;
+    let traj = load_euroc_ground_truth(&mav0.join("state_groundtruth_estimate0/data.csv"))?;
+    let cam0_csv = mav0.join("cam0/data.csv");
+    let mut frames = Vec::new();
+    for (n, line) in read_text(&cam0_csv)?.lines().enumerate() {
+        if line.starts_with('#') || line.trim().is_empty() {
+            continue;
+        }
+        let f: Vec<&str> = line.split(',').map(str::trim).collect();
+        let t: i64 = f[0].parse().map_err(|_| EvalError::Csv {
+            file: cam0_csv.display().to_string(),
+            line: n + 1,
+            message: format!("{:?} is not a timestamp in ns", f[0]),
+        })?;
+        let name = f.get(1).copied().unwrap_or_default();
+        let right_path = mav0.join("cam1/data").join(name);
+        let Some(world_t_body) = traj.at(t) else {
+            tracing::warn!(t, "frame outside the ground truth; skipped");
+            continue;
+        };
+        if !right_path.is_file() {
+            tracing::warn!(file = %right_path.display(), "no right image; frame skipped");
+            continue;
+        }
+        let (left, width, height) = read_mono8(&mav0.join("cam0/data").join(name))?;
+        let (right, _, _) = read_mono8(&right_path)?;
+        frames.push(Frame {
+            name: t.to_string(),
+            left,
+            right,
+            width,
+            height,
+            timestamp_ns: Some(t),
+            world_t_body,
+            imu_world_t_body: None,
+        });
+    }
+    let (mut positives, mut negatives) = (Vec::new(), Vec::new());
+    for i in 0..frames.len() {
+        for j in 0..frames.len() {
+            if i == j {
+                continue;
+            }
+            let rel = frames[i].world_t_body.inverse() * frames[j].world_t_body;
+            let (dt, dr) = (
+                rel.translation.vector.norm(),
+                rel.rotation.angle().to_degrees(),
+            );
+            if i < j && dt <= POSITIVE_MAX_M && dr <= POSITIVE_MAX_DEG {
+                positives.push((i, j));
+            } else if dt >= NEGATIVE_MIN_M || dr >= NEGATIVE_MIN_DEG {
+                negatives.push((i, j));
+            }
+        }
+    }
+    Ok(PairSet {
+        calibration,
+        frames,
+        positives,
+        negatives,
+    })
+}
+
+impl PairSet {
+    /// Looks up every frame's timestamp in a second, IMU-frame ground truth, so errors are also
+    /// reported against it (the loop-closure fixture's poses are Vicon marker poses).
+    pub fn add_imu_truth(&mut self, traj: &Trajectory) {
+        for f in &mut self.frames {
+            f.imu_world_t_body = f.timestamp_ns.and_then(|t| traj.at(t));
+        }
+    }
+}
+
+/// Runs every positive and negative pair of a set.
+pub fn evaluate(set: &PairSet, params: &GeometryParams) -> Result<EvalReport, EvalError> {
+    let mut frontend = StereoFrontend::new(&set.calibration, params)?;
+    let t = Instant::now();
+    let features = set
+        .frames
+        .iter()
+        .map(|f| frontend.keyframe_features(&f.left, &f.right, f.width, f.height))
+        .collect::<Result<Vec<_>, _>>()?;
+    let features_ms = t.elapsed().as_secs_f64() * 1e3 / set.frames.len().max(1) as f64;
+    let mut results = Vec::new();
+    for (&(i, j), positive) in set
+        .positives
+        .iter()
+        .map(|p| (p, true))
+        .chain(set.negatives.iter().map(|p| (p, false)))
+    {
+        let t = Instant::now();
+        let (verdict, _) = relative_pose_timed(&features[i], &features[j], params)?;
+        results.push(PairResult {
+            a: set.frames[i].name.clone(),
+            b: set.frames[j].name.clone(),
+            positive,
+            verdict,
+            truth_a_t_b: set.frames[i].world_t_body.inverse() * set.frames[j].world_t_body,
+            imu_truth_a_t_b: match (
+                set.frames[i].imu_world_t_body,
+                set.frames[j].imu_world_t_body,
+            ) {
+                (Some(a), Some(b)) => Some(a.inverse() * b),
+                _ => None,
+            },
+            match_ms: t.elapsed().as_secs_f64() * 1e3,
+        });
+    }
+    Ok(EvalReport {
+        results,
+        features_ms,
+    })
+}
+
+/// Mean per-stage times of processing a pair from raw images (both keyframes' features and the
+/// pair check), over `rounds` repetitions of every positive pair.
+pub fn bench(
+    set: &PairSet,
+    params: &GeometryParams,
+    rounds: u32,
+) -> Result<(StageTimes, usize), EvalError> {
+    let mut frontend = StereoFrontend::new(&set.calibration, params)?;
+    let mut sum = StageTimes::default();
+    let mut n = 0usize;
+    for _ in 0..rounds.max(1) {
+        for &(i, j) in &set.positives {
+            let (a, b) = (&set.frames[i], &set.frames[j]);
+            let (fa, ta) =
+                frontend.keyframe_features_timed(&a.left, &a.right, a.width, a.height)?;
+            let (fb, tb) =
+                frontend.keyframe_features_timed(&b.left, &b.right, b.width, b.height)?;
+            let (_, tp) = relative_pose_timed(&fa, &fb, params)?;
+            sum.add(&ta);
+            sum.add(&tb);
+            sum.add(&tp);
+            n += 1;
+        }
+    }
+    let k = 1.0 / n.max(1) as f64;
+    Ok((
+        StageTimes {
+            rectify_ms: sum.rectify_ms * k,
+            orb_ms: sum.orb_ms * k,
+            stereo_ms: sum.stereo_ms * k,
+            match_ms: sum.match_ms * k,
+            gms_ms: sum.gms_ms * k,
+            pnp_ms: sum.pnp_ms * k,
+            icp_ms: sum.icp_ms * k,
+        },
+        n,
+    ))
+}
+
+/// Where `relocd bench relpose` finds its default pairs: `$RELOCD_SHARED_DATA` or `../shared/data`
+/// beside the working directory.
+pub fn default_pairs_dir() -> PathBuf {
+    std::env::var_os("RELOCD_SHARED_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("../shared/data"))
+        .join("euroc/lcd_pairs")
+}

@@ -1,0 +1,324 @@
+//! GMS: grid-based motion statistics (Bian et al., *GMS: Grid-based Motion Statistics for Fast,
+//! Ultra-robust Feature Correspondence*, CVPR 2017).
+//!
+//! Written here because Debian's OpenCV 4.6 lacks `xfeatures2d::matchGMS`. The idea: a true
+//! match is surrounded by other true matches that land in the same neighbourhood of the other
+//! image, a false one is not. Both images are cut into grids; each cell of A is paired with the
+//! cell of B receiving most of its matches, and the pair is kept when the matches of the 3×3
+//! neighbourhood that agree with it exceed `threshold_factor * sqrt(mean matches per cell)`.
+//! Four half-cell shifts of A's grid soften the cell borders. The rotation variant also tries the
+//! eight 45° turns of B's neighbourhood, the scale variant B grids of 1/2, 1/√2, √2 and 2 times
+//! the cell count; the variant keeping most matches wins.
+
+/// Cells per side of image A's grid (the paper's 20×20).
+const GRID_A: usize = 20;
+
+/// Ratios of B's grid to A's tried by the scale variant, the unscaled one first.
+const SCALE_RATIOS: [f64; 5] = [
+    1.0,
+    0.5,
+    std::f64::consts::FRAC_1_SQRT_2,
+    std::f64::consts::SQRT_2,
+    2.0,
+];
+
+/// The outer ring of a 3×3 neighbourhood (row-major indices, centre 4) in clockwise order;
+/// an in-plane turn by 45° moves each neighbour one step along it.
+const RING: [usize; 8] = [0, 1, 2, 5, 8, 7, 6, 3];
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GmsConfig {
+    /// The paper's α: how many standard deviations of chance support a cell pair needs.
+    pub threshold_factor: f64,
+    pub with_rotation: bool,
+    pub with_scale: bool,
+}
+
+/// One match between a point of A and a point of B, both in pixels.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PointMatch {
+    pub a_px: [f32; 2],
+    pub b_px: [f32; 2],
+}
+
+/// A rectangular grid over an image, in normalised image coordinates.
+#[derive(Clone, Copy)]
+struct Grid {
+    cols: usize,
+    rows: usize,
+}
+
+impl Grid {
+    fn cells(self) -> usize {
+        self.cols * self.rows
+    }
+
+    /// Cell of a normalised point; `shift` moves the grid by half a cell in x (bit 0) and y
+    /// (bit 1), dropping the border cells that the shift leaves only half covered.
+    fn cell(self, p: [f64; 2], shift: u8) -> Option<usize> {
+        let sx = if shift & 1 != 0 { 0.5 } else { 0.0 };
+        let sy = if shift & 2 != 0 { 0.5 } else { 0.0 };
+        let x = (p[0] * self.cols as f64 + sx).floor();
+        let y = (p[1] * self.rows as f64 + sy).floor();
+        let (lo_x, lo_y) = (
+            if sx > 0.0 { 1.0 } else { 0.0 },
+            if sy > 0.0 { 1.0 } else { 0.0 },
+        );
+        if x < lo_x || y < lo_y || x >= self.cols as f64 || y >= self.rows as f64 {
+            return None;
+        }
+        Some(x as usize + y as usize * self.cols)
+    }
+
+    /// The 3×3 neighbourhood of a cell, row-major, `None` outside the grid.
+    fn neighbours(self, cell: usize) -> [Option<usize>; 9] {
+        let (cx, cy) = ((cell % self.cols) as isize, (cell / self.cols) as isize);
+        let mut out = [None; 9];
+        for (k, slot) in out.iter_mut().enumerate() {
+            let x = cx + (k % 3) as isize - 1;
+            let y = cy + (k / 3) as isize - 1;
+            if x >= 0 && y >= 0 && (x as usize) < self.cols && (y as usize) < self.rows {
+                *slot = Some(x as usize + y as usize * self.cols);
+            }
+        }
+        out
+    }
+}
+
+/// For rotation step `r` (of 45°), which neighbour of B's cell corresponds to neighbour `k` of A's.
+fn rotation_pattern(r: usize) -> [usize; 9] {
+    let mut p = [4; 9];
+    for (pos, &k) in RING.iter().enumerate() {
+        p[k] = RING[(pos + 8 - r) % 8];
+    }
+    p
+}
+
+/// Match counts between cells of A and cells of B for one grid placement.
+struct CellStatistics {
+    /// Per cell of A, the (cell of B, count) pairs it sends matches to, sorted by cell of B.
+    pairs: Vec<Vec<(usize, u32)>>,
+    /// Matches per cell of A.
+    per_cell_a: Vec<u32>,
+}
+
+impl CellStatistics {
+    fn new(cells_a: &[Option<usize>], cells_b: &[Option<usize>], n_cells_a: usize) -> Self {
+        let mut keyed: Vec<(usize, usize)> = cells_a
+            .iter()
+            .zip(cells_b)
+            .filter_map(|(a, b)| Some(((*a)?, (*b)?)))
+            .collect();
+        keyed.sort_unstable();
+        let mut pairs = vec![Vec::new(); n_cells_a];
+        let mut per_cell_a = vec![0u32; n_cells_a];
+        for (a, b) in keyed {
+            per_cell_a[a] += 1;
+            let list: &mut Vec<(usize, u32)> = &mut pairs[a];
+            match list.last_mut() {
+                Some((last_b, count)) if *last_b == b => *count += 1,
+                _ => list.push((b, 1)),
+            }
+        }
+        CellStatistics { pairs, per_cell_a }
+    }
+
+    fn count(&self, a: usize, b: usize) -> u32 {
+        let list = &self.pairs[a];
+        list.binary_search_by_key(&b, |(cb, _)| *cb)
+            .map(|i| list[i].1)
+            .unwrap_or(0)
+    }
+
+    /// For each cell of A, the cell of B it is verified to move to under rotation `pattern`.
+    fn verified_pairs(
+        &self,
+        grid_a: Grid,
+        grid_b: Grid,
+        pattern: &[usize; 9],
+        factor: f64,
+    ) -> Vec<Option<usize>> {
+        (0..grid_a.cells())
+            .map(|a| {
+                // The most popular cell of B (the first one on ties).
+                let mut best: Option<(usize, u32)> = None;
+                for &(b, c) in &self.pairs[a] {
+                    if best.is_none_or(|(_, bc)| c > bc) {
+                        best = Some((b, c));
+                    }
+                }
+                let (b, _) = best?;
+                let nb_a = grid_a.neighbours(a);
+                let nb_b = grid_b.neighbours(b);
+                let (mut score, mut support, mut used) = (0u32, 0u32, 0u32);
+                for k in 0..9 {
+                    if let (Some(la), Some(lb)) = (nb_a[k], nb_b[pattern[k]]) {
+                        score += self.count(la, lb);
+                        support += self.per_cell_a[la];
+                        used += 1;
+                    }
+                }
+                let threshold = factor * (f64::from(support) / f64::from(used.max(1))).sqrt();
+                (f64::from(score) >= threshold).then_some(b)
+            })
+            .collect()
+    }
+}
+
+/// Marks the matches GMS keeps. `size_a`/`size_b` are the image sizes in pixels (width, height).
+pub fn filter(
+    matches: &[PointMatch],
+    size_a: (u32, u32),
+    size_b: (u32, u32),
+    config: &GmsConfig,
+) -> Vec<bool> {
+    let norm = |p: [f32; 2], s: (u32, u32)| {
+        [
+            f64::from(p[0]) / f64::from(s.0.max(1)),
+            f64::from(p[1]) / f64::from(s.1.max(1)),
+        ]
+    };
+    let pa: Vec<[f64; 2]> = matches.iter().map(|m| norm(m.a_px, size_a)).collect();
+    let pb: Vec<[f64; 2]> = matches.iter().map(|m| norm(m.b_px, size_b)).collect();
+    let grid_a = Grid {
+        cols: GRID_A,
+        rows: GRID_A,
+    };
+    let cells_a: Vec<Vec<Option<usize>>> = (0..4u8)
+        .map(|shift| pa.iter().map(|p| grid_a.cell(*p, shift)).collect())
+        .collect();
+    let scales: &[f64] = if config.with_scale {
+        &SCALE_RATIOS
+    } else {
+        &SCALE_RATIOS[..1]
+    };
+    let rotations = if config.with_rotation { 8 } else { 1 };
+    let patterns: Vec<[usize; 9]> = (0..rotations).map(rotation_pattern).collect();
+
+    let mut best = vec![false; matches.len()];
+    let mut best_count = 0usize;
+    for &ratio in scales {
+        let side = ((GRID_A as f64) * ratio) as usize;
+        let grid_b = Grid {
+            cols: side,
+            rows: side,
+        };
+        let cells_b: Vec<Option<usize>> = pb.iter().map(|p| grid_b.cell(*p, 0)).collect();
+        let mut masks = vec![vec![false; matches.len()]; rotations];
+        for shifted in &cells_a {
+            let stats = CellStatistics::new(shifted, &cells_b, grid_a.cells());
+            for (mask, pattern) in masks.iter_mut().zip(&patterns) {
+                let verified =
+                    stats.verified_pairs(grid_a, grid_b, pattern, config.threshold_factor);
+                for (i, keep) in mask.iter_mut().enumerate() {
+                    if let (Some(a), Some(b)) = (shifted[i], cells_b[i]) {
+                        if verified[a] == Some(b) {
+                            *keep = true;
+                        }
+                    }
+                }
+            }
+        }
+        for mask in masks {
+            let count = mask.iter().filter(|k| **k).count();
+            if count > best_count {
+                best_count = count;
+                best = mask;
+            }
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rotation_patterns_turn_the_ring() {
+        assert_eq!(rotation_pattern(0), [0, 1, 2, 3, 4, 5, 6, 7, 8]);
+        // One 45° step: top-left takes its neighbour from the left-middle cell, and so on.
+        assert_eq!(rotation_pattern(1), [3, 0, 1, 6, 4, 2, 7, 8, 5]);
+        assert_eq!(rotation_pattern(4), [8, 7, 6, 5, 4, 3, 2, 1, 0]);
+    }
+
+    /// Deterministic pseudo-random numbers in [0, 1).
+    fn lcg(state: &mut u64) -> f32 {
+        *state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((*state >> 40) as f32) / (1u64 << 24) as f32
+    }
+
+    fn scene(turn_rad: f32, scale: f32) -> (Vec<PointMatch>, usize) {
+        let mut s = 7u64;
+        let mut m = Vec::new();
+        let (c, si) = (turn_rad.cos(), turn_rad.sin());
+        // 2000 true matches: a rotation/scale about the image centre.
+        for _ in 0..2000 {
+            let (x, y) = (lcg(&mut s) * 640.0, lcg(&mut s) * 480.0);
+            let (dx, dy) = (x - 320.0, y - 240.0);
+            let b = [
+                320.0 + scale * (c * dx - si * dy),
+                240.0 + scale * (si * dx + c * dy),
+            ];
+            if b[0] >= 0.0 && b[0] < 640.0 && b[1] >= 0.0 && b[1] < 480.0 {
+                m.push(PointMatch {
+                    a_px: [x, y],
+                    b_px: b,
+                });
+            }
+        }
+        let truth = m.len();
+        for _ in 0..2000 {
+            m.push(PointMatch {
+                a_px: [lcg(&mut s) * 640.0, lcg(&mut s) * 480.0],
+                b_px: [lcg(&mut s) * 640.0, lcg(&mut s) * 480.0],
+            });
+        }
+        (m, truth)
+    }
+
+    fn precision_recall(keep: &[bool], truth: usize) -> (f64, f64) {
+        let tp = keep[..truth].iter().filter(|k| **k).count() as f64;
+        let fp = keep[truth..].iter().filter(|k| **k).count() as f64;
+        (tp / (tp + fp).max(1.0), tp / truth as f64)
+    }
+
+    #[test]
+    fn keeps_true_and_drops_random_matches() {
+        let (m, truth) = scene(0.0, 1.0);
+        let cfg = GmsConfig {
+            threshold_factor: 6.0,
+            with_rotation: false,
+            with_scale: false,
+        };
+        let (p, r) = precision_recall(&filter(&m, (640, 480), (640, 480), &cfg), truth);
+        assert!(p > 0.97 && r > 0.9, "precision {p}, recall {r}");
+    }
+
+    #[test]
+    fn rotation_variant_recovers_a_quarter_turn() {
+        let (m, truth) = scene(std::f32::consts::FRAC_PI_2, 0.7);
+        let plain = GmsConfig {
+            threshold_factor: 6.0,
+            with_rotation: false,
+            with_scale: false,
+        };
+        let turned = GmsConfig {
+            with_rotation: true,
+            with_scale: true,
+            ..plain
+        };
+        let (_, r_plain) = precision_recall(&filter(&m, (640, 480), (640, 480), &plain), truth);
+        let (p, r) = precision_recall(&filter(&m, (640, 480), (640, 480), &turned), truth);
+        assert!(
+            p > 0.95 && r > 0.6,
+            "rotation+scale: precision {p}, recall {r}"
+        );
+        assert!(
+            r > r_plain + 0.3,
+            "plain recall {r_plain} vs rotation+scale {r}"
+        );
+    }
+}

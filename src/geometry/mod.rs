@@ -1,0 +1,415 @@
+//! Loop-pair geometry: the metric relative pose between two stereo keyframes, or a rejection.
+//!
+//! This is the "feature matching and pose computation" stage of Kuse & Shen: it must work under
+//! large viewpoint differences, where the VIO's tracked features give nothing, and it must never
+//! hand a pose for a wrong candidate to the pose graph. Work is split so that the expensive part
+//! runs once per keyframe:
+//! - [`StereoFrontend::keyframe_features`] (on arrival): rectification, ORB on both images, stereo
+//!   depth of the left features, stored compactly as [`KeyframeFeatures`];
+//! - [`relative_pose`] (per loop candidate): brute-force Hamming matching, GMS filtering, PnP
+//!   RANSAC from A's 3-D points to B's pixels, a 3-D–3-D fit as an independent check, and the
+//!   body pose `a_t_b` when both agree.
+//!
+//! Frames: `body` is the vehicle's IMU frame of the calibration; `cam` is the rectified left
+//! camera (x right, y down, z forward). `a_t_b` maps points of body B into body A.
+
+pub mod eval;
+mod frontend;
+pub mod gms;
+mod pose;
+pub mod stereo;
+
+pub use frontend::{KeyframeFeatures, StereoFrontend};
+
+use std::time::Instant;
+
+use nalgebra::{Isometry3, Vector3};
+use opencv::core::{DMatch, Mat, Vector};
+use opencv::prelude::*;
+
+use crate::params::GeometryParams;
+
+#[derive(Debug, thiserror::Error)]
+pub enum GeometryError {
+    #[error("{which} image has {found} bytes, expected {expected} (mono8 {width}x{height})")]
+    ImageBytes {
+        which: &'static str,
+        found: usize,
+        expected: usize,
+        width: u32,
+        height: u32,
+    },
+    #[error("images are {width}x{height} but the calibration is for {calib_width}x{calib_height}")]
+    ImageSize {
+        width: u32,
+        height: u32,
+        calib_width: u32,
+        calib_height: u32,
+    },
+    #[error("keyframe features are inconsistent: {0}")]
+    Features(String),
+    #[error(transparent)]
+    Calibration(#[from] crate::calibration::CalibrationError),
+    #[error("OpenCV failed while {stage}: {source}")]
+    OpenCv {
+        stage: &'static str,
+        source: opencv::Error,
+    },
+}
+
+pub(crate) fn cv_err(stage: &'static str) -> impl Fn(opencv::Error) -> GeometryError {
+    move |source| GeometryError::OpenCv { stage, source }
+}
+
+/// The rectified left camera a keyframe's features live in.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RectifiedCamera {
+    pub width_px: u32,
+    pub height_px: u32,
+    pub f_px: f64,
+    pub cx_px: f64,
+    pub cy_px: f64,
+    pub baseline_m: f64,
+    /// Body ← rectified left camera.
+    pub body_t_cam: Isometry3<f64>,
+}
+
+/// Why a candidate was rejected. Rejections are normal outcomes, not errors.
+#[derive(Clone, Debug, PartialEq)]
+pub enum RejectReason {
+    /// A keyframe has fewer features than the PnP inlier minimum.
+    TooFewFeatures,
+    /// GMS kept fewer matches than the PnP inlier minimum.
+    TooFewMatches,
+    /// Fewer matches with a 3-D point in A than the PnP inlier minimum.
+    TooFewPoints3d,
+    /// PnP RANSAC found no pose.
+    PnpFailed,
+    TooFewPnpInliers,
+    /// The 3-D–3-D fit found no pose or too few inliers.
+    TooFewIcpInliers,
+    /// PnP and the 3-D–3-D fit disagree beyond `max_disagree_m` / `max_disagree_deg`.
+    SolversDisagree {
+        translation_m: f64,
+        rotation_deg: f64,
+    },
+}
+
+impl RejectReason {
+    /// Stable short code for logs and JSON.
+    pub fn code(&self) -> &'static str {
+        match self {
+            RejectReason::TooFewFeatures => "too_few_features",
+            RejectReason::TooFewMatches => "too_few_matches",
+            RejectReason::TooFewPoints3d => "too_few_points_3d",
+            RejectReason::PnpFailed => "pnp_failed",
+            RejectReason::TooFewPnpInliers => "too_few_pnp_inliers",
+            RejectReason::TooFewIcpInliers => "too_few_icp_inliers",
+            RejectReason::SolversDisagree { .. } => "solvers_disagree",
+        }
+    }
+}
+
+/// How many correspondences survived each step.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct MatchCounts {
+    pub features_a: usize,
+    pub features_b: usize,
+    /// Brute-force nearest neighbours (one per feature of A).
+    pub matches: usize,
+    pub gms_inliers: usize,
+    /// GMS matches with a 3-D point in A (PnP input).
+    pub pnp_input: usize,
+    pub pnp_inliers: usize,
+    /// GMS matches with 3-D points in both (3-D–3-D input).
+    pub icp_input: usize,
+    pub icp_inliers: usize,
+}
+
+/// One solver's body pose.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PoseSolution {
+    /// Body A ← body B.
+    pub a_t_b: Isometry3<f64>,
+    pub inliers: usize,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum LoopVerdict {
+    Accepted {
+        /// Body A ← body B: the PnP solution (it uses only A's depths, so it is the less noisy one).
+        a_t_b: Isometry3<f64>,
+        pnp: PoseSolution,
+        icp: PoseSolution,
+        /// Difference between the two solutions.
+        disagreement_m: f64,
+        disagreement_deg: f64,
+        counts: MatchCounts,
+    },
+    Rejected {
+        reason: RejectReason,
+        counts: MatchCounts,
+    },
+}
+
+impl LoopVerdict {
+    pub fn counts(&self) -> &MatchCounts {
+        match self {
+            LoopVerdict::Accepted { counts, .. } | LoopVerdict::Rejected { counts, .. } => counts,
+        }
+    }
+
+    pub fn is_accepted(&self) -> bool {
+        matches!(self, LoopVerdict::Accepted { .. })
+    }
+}
+
+/// Wall time of each stage (ms), for `relocd bench relpose`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StageTimes {
+    pub rectify_ms: f64,
+    pub orb_ms: f64,
+    pub stereo_ms: f64,
+    pub match_ms: f64,
+    pub gms_ms: f64,
+    pub pnp_ms: f64,
+    pub icp_ms: f64,
+}
+
+impl StageTimes {
+    pub fn total_ms(&self) -> f64 {
+        self.rectify_ms
+            + self.orb_ms
+            + self.stereo_ms
+            + self.match_ms
+            + self.gms_ms
+            + self.pnp_ms
+            + self.icp_ms
+    }
+
+    pub fn add(&mut self, o: &StageTimes) {
+        self.rectify_ms += o.rectify_ms;
+        self.orb_ms += o.orb_ms;
+        self.stereo_ms += o.stereo_ms;
+        self.match_ms += o.match_ms;
+        self.gms_ms += o.gms_ms;
+        self.pnp_ms += o.pnp_ms;
+        self.icp_ms += o.icp_ms;
+    }
+}
+
+pub(crate) fn ms_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Translation (m) and rotation (deg) between two poses.
+pub fn pose_difference(x: &Isometry3<f64>, y: &Isometry3<f64>) -> (f64, f64) {
+    let d = x.inverse() * y;
+    (
+        (x.translation.vector - y.translation.vector).norm(),
+        d.rotation.angle().to_degrees(),
+    )
+}
+
+/// Body A ← body B from a solver's rectified-camera pose `cam_b_t_cam_a`.
+fn body_pose(
+    a: &KeyframeFeatures,
+    b: &KeyframeFeatures,
+    cam_b_t_cam_a: &Isometry3<f64>,
+) -> Isometry3<f64> {
+    a.camera().body_t_cam * cam_b_t_cam_a.inverse() * b.camera().body_t_cam.inverse()
+}
+
+/// Verifies a loop candidate and computes the body pose of B in A. See the module docs.
+pub fn relative_pose(
+    a: &KeyframeFeatures,
+    b: &KeyframeFeatures,
+    params: &GeometryParams,
+) -> Result<LoopVerdict, GeometryError> {
+    relative_pose_timed(a, b, params).map(|(v, _)| v)
+}
+
+/// [`relative_pose`] with the time of each stage.
+pub fn relative_pose_timed(
+    a: &KeyframeFeatures,
+    b: &KeyframeFeatures,
+    params: &GeometryParams,
+) -> Result<(LoopVerdict, StageTimes), GeometryError> {
+    let mut times = StageTimes::default();
+    let mut counts = MatchCounts {
+        features_a: a.len(),
+        features_b: b.len(),
+        ..MatchCounts::default()
+    };
+    let min_inliers = params.min_pnp_inliers as usize;
+    let reject = |reason, counts, times| Ok((LoopVerdict::Rejected { reason, counts }, times));
+    if a.len() < min_inliers || b.len() < min_inliers {
+        return reject(RejectReason::TooFewFeatures, counts, times);
+    }
+
+    let t = Instant::now();
+    let nearest = brute_force_match(a, b)?;
+    counts.matches = nearest.len();
+    times.match_ms = ms_since(t);
+
+    let t = Instant::now();
+    let point_matches: Vec<gms::PointMatch> = nearest
+        .iter()
+        .map(|&(ia, ib)| gms::PointMatch {
+            a_px: a.keypoints_px()[ia],
+            b_px: b.keypoints_px()[ib],
+        })
+        .collect();
+    let cfg = gms::GmsConfig {
+        threshold_factor: params.gms_threshold,
+        with_rotation: params.gms_rotation,
+        with_scale: params.gms_scale,
+    };
+    let keep = gms::filter(
+        &point_matches,
+        (a.camera().width_px, a.camera().height_px),
+        (b.camera().width_px, b.camera().height_px),
+        &cfg,
+    );
+    let good: Vec<(usize, usize)> = nearest
+        .iter()
+        .zip(&keep)
+        .filter(|(_, k)| **k)
+        .map(|(m, _)| *m)
+        .collect();
+    counts.gms_inliers = good.len();
+    times.gms_ms = ms_since(t);
+    if good.len() < min_inliers {
+        return reject(RejectReason::TooFewMatches, counts, times);
+    }
+
+    let t = Instant::now();
+    let (mut pts_a, mut px_b) = (Vec::new(), Vec::new());
+    for &(ia, ib) in &good {
+        if let Some(p) = a.point_cam_m(ia) {
+            pts_a.push(p);
+            let k = b.keypoints_px()[ib];
+            px_b.push([f64::from(k[0]), f64::from(k[1])]);
+        }
+    }
+    counts.pnp_input = pts_a.len();
+    if pts_a.len() < min_inliers {
+        times.pnp_ms = ms_since(t);
+        return reject(RejectReason::TooFewPoints3d, counts, times);
+    }
+    let pnp = pose::pnp_ransac(
+        &pts_a,
+        &px_b,
+        b.camera(),
+        params.pnp_reprojection_px,
+        params.pnp_iterations,
+    )
+    .map_err(cv_err("solving PnP RANSAC"))?;
+    times.pnp_ms = ms_since(t);
+    let Some(pnp) = pnp else {
+        return reject(RejectReason::PnpFailed, counts, times);
+    };
+    counts.pnp_inliers = pnp.inliers.len();
+    if pnp.inliers.len() < min_inliers {
+        return reject(RejectReason::TooFewPnpInliers, counts, times);
+    }
+
+    let t = Instant::now();
+    let (mut a3, mut b3) = (Vec::new(), Vec::new());
+    for &(ia, ib) in &good {
+        if let (Some(pa), Some(pb)) = (a.point_cam_m(ia), b.point_cam_m(ib)) {
+            a3.push(pa);
+            b3.push(pb);
+        }
+    }
+    counts.icp_input = a3.len();
+    let icp = pose::rigid_ransac(
+        &a3,
+        &b3,
+        a.camera(),
+        b.camera(),
+        params.icp_error_px,
+        params.icp_iterations,
+    );
+    times.icp_ms = ms_since(t);
+    let icp = match icp {
+        Some(s) if s.inliers.len() >= params.min_icp_inliers as usize => s,
+        other => {
+            counts.icp_inliers = other.map_or(0, |s| s.inliers.len());
+            return reject(RejectReason::TooFewIcpInliers, counts, times);
+        }
+    };
+    counts.icp_inliers = icp.inliers.len();
+
+    let pnp_pose = body_pose(a, b, &pnp.cam_b_t_cam_a);
+    let icp_pose = body_pose(a, b, &icp.cam_b_t_cam_a);
+    let (dt, dr) = pose_difference(&pnp_pose, &icp_pose);
+    if dt > params.max_disagree_m || dr > params.max_disagree_deg {
+        return reject(
+            RejectReason::SolversDisagree {
+                translation_m: dt,
+                rotation_deg: dr,
+            },
+            counts,
+            times,
+        );
+    }
+    tracing::debug!(?counts, dt, dr, "loop pair accepted");
+    Ok((
+        LoopVerdict::Accepted {
+            a_t_b: pnp_pose,
+            pnp: PoseSolution {
+                a_t_b: pnp_pose,
+                inliers: counts.pnp_inliers,
+            },
+            icp: PoseSolution {
+                a_t_b: icp_pose,
+                inliers: counts.icp_inliers,
+            },
+            disagreement_m: dt,
+            disagreement_deg: dr,
+            counts,
+        },
+        times,
+    ))
+}
+
+/// Nearest neighbour in B of every descriptor of A (OpenCV brute force, Hamming distance).
+fn brute_force_match(
+    a: &KeyframeFeatures,
+    b: &KeyframeFeatures,
+) -> Result<Vec<(usize, usize)>, GeometryError> {
+    let desc = |f: &KeyframeFeatures| -> Result<Mat, GeometryError> {
+        let flat = f.descriptors().as_flattened();
+        Mat::new_rows_cols_with_data::<u8>(f.len() as i32, 32, flat)
+            .map(|m| m.clone_pointee())
+            .map_err(cv_err("wrapping descriptors"))
+    };
+    let (da, db) = (desc(a)?, desc(b)?);
+    let matcher = opencv::features2d::BFMatcher::new(opencv::core::NORM_HAMMING, false)
+        .map_err(cv_err("creating the matcher"))?;
+    let mut out: Vector<DMatch> = Vector::new();
+    matcher
+        .train_match_def(&da, &db, &mut out)
+        .map_err(cv_err("matching descriptors"))?;
+    Ok(out
+        .iter()
+        .filter_map(|m| {
+            Some((
+                usize::try_from(m.query_idx).ok()?,
+                usize::try_from(m.train_idx).ok()?,
+            ))
+        })
+        .filter(|&(ia, ib)| ia < a.len() && ib < b.len())
+        .collect())
+}
+
+/// Back-projects a rectified pixel with depth into the camera frame.
+fn back_project(cam: &RectifiedCamera, px: [f32; 2], depth_m: f32) -> Vector3<f64> {
+    let z = f64::from(depth_m);
+    Vector3::new(
+        (f64::from(px[0]) - cam.cx_px) * z / cam.f_px,
+        (f64::from(px[1]) - cam.cy_px) * z / cam.f_px,
+        z,
+    )
+}

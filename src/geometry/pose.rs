@@ -1,0 +1,356 @@
+//! The two relative-pose solvers: PnP RANSAC (OpenCV) from A's stereo points to B's pixels, and
+//! a closed-form 3-D–3-D rigid fit (Kabsch/Horn via SVD) inside RANSAC. Both return
+//! `cam_b_t_cam_a` (points of A's camera frame into B's) in rectified camera frames.
+
+use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use opencv::core::{Mat, Point2f, Point3f, TermCriteria, Vector};
+use opencv::prelude::*;
+
+use super::RectifiedCamera;
+
+/// A solved pose and the indices of the correspondences agreeing with it.
+#[derive(Clone, Debug)]
+pub struct Solved {
+    pub cam_b_t_cam_a: Isometry3<f64>,
+    pub inliers: Vec<usize>,
+}
+
+fn project(cam: &RectifiedCamera, p: &Vector3<f64>) -> Option<[f64; 2]> {
+    (p.z > 1e-6).then(|| {
+        [
+            cam.f_px * p.x / p.z + cam.cx_px,
+            cam.f_px * p.y / p.z + cam.cy_px,
+        ]
+    })
+}
+
+/// Reprojection error (px) of a point of A in B's image under `b_t_a`.
+fn pixel_error(
+    cam_b: &RectifiedCamera,
+    b_t_a: &Isometry3<f64>,
+    point_a: &Vector3<f64>,
+    pixel_b: [f64; 2],
+) -> f64 {
+    match project(cam_b, &(b_t_a * Point3::from(*point_a)).coords) {
+        Some(uv) => (uv[0] - pixel_b[0]).hypot(uv[1] - pixel_b[1]),
+        None => f64::INFINITY,
+    }
+}
+
+fn isometry_from_rt(rvec: &Mat, tvec: &Mat) -> Result<Isometry3<f64>, opencv::Error> {
+    let r = |m: &Mat, i: i32| m.at::<f64>(i).copied();
+    let axis_angle = Vector3::new(r(rvec, 0)?, r(rvec, 1)?, r(rvec, 2)?);
+    let t = Vector3::new(r(tvec, 0)?, r(tvec, 1)?, r(tvec, 2)?);
+    Ok(Isometry3::from_parts(
+        Translation3::from(t),
+        UnitQuaternion::from_scaled_axis(axis_angle),
+    ))
+}
+
+/// PnP RANSAC (AP3P minimal solver), then Levenberg–Marquardt on the inliers, then the inliers
+/// recounted under the refined pose. `None` when RANSAC finds no model.
+pub fn pnp_ransac(
+    points_a_m: &[Vector3<f64>],
+    pixels_b: &[[f64; 2]],
+    cam_b: &RectifiedCamera,
+    reprojection_px: f64,
+    iterations: u32,
+) -> Result<Option<Solved>, opencv::Error> {
+    if points_a_m.len() < 6 {
+        return Ok(None);
+    }
+    let obj: Vector<Point3f> = points_a_m
+        .iter()
+        .map(|p| Point3f::new(p.x as f32, p.y as f32, p.z as f32))
+        .collect();
+    let img: Vector<Point2f> = pixels_b
+        .iter()
+        .map(|p| Point2f::new(p[0] as f32, p[1] as f32))
+        .collect();
+    let k = Mat::from_slice_2d(&[
+        [cam_b.f_px, 0.0, cam_b.cx_px],
+        [0.0, cam_b.f_px, cam_b.cy_px],
+        [0.0, 0.0, 1.0],
+    ])?;
+    let no_distortion = Mat::default();
+    let (mut rvec, mut tvec) = (Mat::default(), Mat::default());
+    let mut ransac_inliers: Vector<i32> = Vector::new();
+    let found = opencv::calib3d::solve_pnp_ransac(
+        &obj,
+        &img,
+        &k,
+        &no_distortion,
+        &mut rvec,
+        &mut tvec,
+        false,
+        iterations as i32,
+        reprojection_px as f32,
+        0.999,
+        &mut ransac_inliers,
+        opencv::calib3d::SOLVEPNP_AP3P,
+    )?;
+    if !found || ransac_inliers.len() < 4 {
+        return Ok(None);
+    }
+    let criteria = TermCriteria::new(
+        opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
+        30,
+        1e-10,
+    )?;
+    let inliers_of = |pose: &Isometry3<f64>| -> Vec<usize> {
+        (0..points_a_m.len())
+            .filter(|&i| pixel_error(cam_b, pose, &points_a_m[i], pixels_b[i]) <= reprojection_px)
+            .collect()
+    };
+    let mut inliers: Vec<usize> = ransac_inliers
+        .iter()
+        .filter_map(|i| usize::try_from(i).ok())
+        .collect();
+    let mut pose = isometry_from_rt(&rvec, &tvec)?;
+    // Refine, recount, refine again on the final set.
+    for _ in 0..2 {
+        let o: Vector<Point3f> = inliers
+            .iter()
+            .map(|&i| obj.get(i))
+            .collect::<Result<_, _>>()?;
+        let p: Vector<Point2f> = inliers
+            .iter()
+            .map(|&i| img.get(i))
+            .collect::<Result<_, _>>()?;
+        opencv::calib3d::solve_pnp_refine_lm(
+            &o,
+            &p,
+            &k,
+            &no_distortion,
+            &mut rvec,
+            &mut tvec,
+            criteria,
+        )?;
+        pose = isometry_from_rt(&rvec, &tvec)?;
+        let next = inliers_of(&pose);
+        if next.len() < 4 {
+            return Ok(None);
+        }
+        inliers = next;
+    }
+    Ok(Some(Solved {
+        cam_b_t_cam_a: pose,
+        inliers,
+    }))
+}
+
+/// Least-squares rigid transform `b ≈ R a + t` over weighted point pairs (Kabsch).
+fn kabsch(
+    a: &[Vector3<f64>],
+    b: &[Vector3<f64>],
+    w: &[f64],
+    idx: &[usize],
+) -> Option<Isometry3<f64>> {
+    let total: f64 = idx.iter().map(|&i| w[i]).sum();
+    if idx.len() < 3 || total <= 0.0 {
+        return None;
+    }
+    let ca = idx.iter().map(|&i| a[i] * w[i]).sum::<Vector3<f64>>() / total;
+    let cb = idx.iter().map(|&i| b[i] * w[i]).sum::<Vector3<f64>>() / total;
+    let mut h = Matrix3::zeros();
+    for &i in idx {
+        h += w[i] * (a[i] - ca) * (b[i] - cb).transpose();
+    }
+    let svd = h.svd(true, true);
+    let (u, v_t) = (svd.u?, svd.v_t?);
+    let mut d = Matrix3::identity();
+    if (v_t.transpose() * u.transpose()).determinant() < 0.0 {
+        d[(2, 2)] = -1.0;
+    }
+    let r = v_t.transpose() * d * u.transpose();
+    let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+    let t = cb - rot * ca;
+    Some(Isometry3::from_parts(Translation3::from(t), rot))
+}
+
+/// Stereo measurement (u, v, disparity) of a point in a rectified camera.
+fn stereo_measurement(cam: &RectifiedCamera, p: &Vector3<f64>) -> Option<Vector3<f64>> {
+    let uv = project(cam, p)?;
+    Some(Vector3::new(uv[0], uv[1], cam.f_px * cam.baseline_m / p.z))
+}
+
+/// Small deterministic generator for RANSAC samples (reproducible verdicts).
+struct SplitMix(u64);
+
+impl SplitMix {
+    fn below(&mut self, n: usize) -> usize {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) % n as u64) as usize
+    }
+}
+
+/// Gauss–Newton refinement of `b_t_a` on the stereo measurement errors of the pairs `idx`, in
+/// both keyframes: B's (u, v, disparity) of its point vs of A's moved point, and the same in A.
+/// Stereo noise is about isotropic in those pixel units, while in metres it grows with depth
+/// squared along the viewing ray, which a plain 3-D least-squares fit ignores.
+fn refine_stereo(
+    a: &[Vector3<f64>],
+    b: &[Vector3<f64>],
+    cam_a: &RectifiedCamera,
+    cam_b: &RectifiedCamera,
+    idx: &[usize],
+    start: Isometry3<f64>,
+) -> Isometry3<f64> {
+    let meas_a: Vec<Option<Vector3<f64>>> =
+        a.iter().map(|p| stereo_measurement(cam_a, p)).collect();
+    let meas_b: Vec<Option<Vector3<f64>>> =
+        b.iter().map(|p| stereo_measurement(cam_b, p)).collect();
+    let residuals = |pose: &Isometry3<f64>| -> Vec<f64> {
+        let inv = pose.inverse();
+        let mut r = Vec::with_capacity(idx.len() * 6);
+        for &i in idx {
+            let to_b = stereo_measurement(cam_b, &(pose * Point3::from(a[i])).coords);
+            let to_a = stereo_measurement(cam_a, &(inv * Point3::from(b[i])).coords);
+            for (m, own) in [(to_b, meas_b[i]), (to_a, meas_a[i])] {
+                let d = match (m, own) {
+                    (Some(m), Some(o)) => m - o,
+                    _ => Vector3::zeros(),
+                };
+                r.extend_from_slice(d.as_slice());
+            }
+        }
+        r
+    };
+    let perturb = |pose: &Isometry3<f64>, delta: &nalgebra::Vector6<f64>| {
+        Isometry3::new(
+            delta.fixed_rows::<3>(0).into_owned(),
+            delta.fixed_rows::<3>(3).into_owned(),
+        ) * pose
+    };
+    let mut pose = start;
+    let mut r = residuals(&pose);
+    let mut cost: f64 = r.iter().map(|x| x * x).sum();
+    for _ in 0..10 {
+        let eps = 1e-6;
+        let mut jac = nalgebra::DMatrix::<f64>::zeros(r.len(), 6);
+        for k in 0..6 {
+            let mut d = nalgebra::Vector6::zeros();
+            d[k] = eps;
+            let rk = residuals(&perturb(&pose, &d));
+            for (row, (x, y)) in rk.iter().zip(&r).enumerate() {
+                jac[(row, k)] = (x - y) / eps;
+            }
+        }
+        let rv = nalgebra::DVector::from_column_slice(&r);
+        let jtj = jac.transpose() * &jac;
+        let jtr = jac.transpose() * rv;
+        let Some(step) = jtj.cholesky().map(|c| c.solve(&(-jtr))) else {
+            break;
+        };
+        let step = nalgebra::Vector6::from_column_slice(step.as_slice());
+        let next = perturb(&pose, &step);
+        let rn = residuals(&next);
+        let cn: f64 = rn.iter().map(|x| x * x).sum();
+        if !(cn < cost) {
+            break;
+        }
+        let converged = cost - cn < 1e-9 * cost;
+        pose = next;
+        r = rn;
+        cost = cn;
+        if converged {
+            break;
+        }
+    }
+    pose
+}
+
+/// 3-D–3-D alignment of A's points onto B's inside RANSAC (closed-form Kabsch on 3-point
+/// samples). Errors are measured where stereo noise is about isotropic: as the distance (px)
+/// between B's stereo measurements (u, v, disparity) of its own point and of A's moved point.
+/// The inliers' fit is then refined by [`refine_stereo`].
+pub fn rigid_ransac(
+    points_a_m: &[Vector3<f64>],
+    points_b_m: &[Vector3<f64>],
+    cam_a: &RectifiedCamera,
+    cam_b: &RectifiedCamera,
+    max_error_px: f64,
+    iterations: u32,
+) -> Option<Solved> {
+    let n = points_a_m.len();
+    if n < 3 {
+        return None;
+    }
+    let meas_b: Vec<Option<Vector3<f64>>> = points_b_m
+        .iter()
+        .map(|p| stereo_measurement(cam_b, p))
+        .collect();
+    let inliers_of = |pose: &Isometry3<f64>| -> Vec<usize> {
+        (0..n)
+            .filter(|&i| {
+                let moved = (pose * Point3::from(points_a_m[i])).coords;
+                match (stereo_measurement(cam_b, &moved), meas_b[i]) {
+                    (Some(m), Some(mb)) => (m - mb).norm() <= max_error_px,
+                    _ => false,
+                }
+            })
+            .collect()
+    };
+    let unit = vec![1.0; n];
+    let mut rng = SplitMix(0x5EED);
+    let mut best: Vec<usize> = Vec::new();
+    for _ in 0..iterations {
+        let s = [rng.below(n), rng.below(n), rng.below(n)];
+        if s[0] == s[1] || s[1] == s[2] || s[0] == s[2] {
+            continue;
+        }
+        let Some(pose) = kabsch(points_a_m, points_b_m, &unit, &s) else {
+            continue;
+        };
+        let inl = inliers_of(&pose);
+        if inl.len() > best.len() {
+            best = inl;
+        }
+    }
+    let mut pose = kabsch(points_a_m, points_b_m, &unit, &best)?;
+    for _ in 0..2 {
+        pose = refine_stereo(points_a_m, points_b_m, cam_a, cam_b, &best, pose);
+        best = inliers_of(&pose);
+        if best.len() < 3 {
+            return None;
+        }
+    }
+    Some(Solved {
+        cam_b_t_cam_a: pose,
+        inliers: best,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kabsch_recovers_a_known_motion() {
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.3, -0.1, 0.2),
+            UnitQuaternion::from_euler_angles(0.1, -0.2, 0.7),
+        );
+        let a: Vec<Vector3<f64>> = (0..20)
+            .map(|i| {
+                Vector3::new(
+                    (i % 5) as f64 - 2.0,
+                    (i / 5) as f64 - 1.5,
+                    3.0 + (i % 3) as f64,
+                )
+            })
+            .collect();
+        let b: Vec<Vector3<f64>> = a
+            .iter()
+            .map(|p| (truth * Point3::from(*p)).coords)
+            .collect();
+        let idx: Vec<usize> = (0..a.len()).collect();
+        let got = kabsch(&a, &b, &vec![1.0; a.len()], &idx).map(|g| {
+            (g.inverse() * truth).translation.vector.norm() + (g.inverse() * truth).rotation.angle()
+        });
+        assert!(got.is_some_and(|e| e < 1e-9), "{got:?}");
+    }
+}

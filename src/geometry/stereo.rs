@@ -1,0 +1,184 @@
+//! Depth of left-image features from a rectified stereo pair.
+//!
+//! Each left ORB keypoint is matched to the right keypoints lying on (nearly) the same rectified
+//! row with a plausible disparity, by Hamming distance; the disparity is then refined to a
+//! fraction of a pixel by matching an image patch along the row (sum of absolute differences,
+//! parabola through the three best costs), the scheme ORB-SLAM2 uses (Mur-Artal & Tardós, T-RO
+//! 2017). Matches whose patch cost is far above the typical one are dropped as outliers.
+
+/// A keypoint as the stereo matcher needs it.
+#[derive(Clone, Copy, Debug)]
+pub struct StereoKeypoint {
+    pub x_px: f32,
+    pub y_px: f32,
+    /// ORB pyramid level the keypoint was found on.
+    pub octave: i32,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct StereoConfig {
+    /// Row tolerance at pyramid level 0 (grows with the level's scale).
+    pub max_row_diff_px: f32,
+    pub max_hamming: u32,
+    pub min_disparity_px: f32,
+    pub max_disparity_px: f32,
+    /// ORB's pyramid scale factor.
+    pub pyramid_scale: f32,
+}
+
+/// A rectified mono8 image borrowed as rows of bytes.
+#[derive(Clone, Copy)]
+pub struct GrayView<'a> {
+    pub data: &'a [u8],
+    pub width: usize,
+    pub height: usize,
+}
+
+/// Half the side of the refinement patch (11×11 pixels).
+const PATCH_HALF: i32 = 5;
+/// How far (px) the patch search goes either side of the descriptor match.
+const SEARCH_HALF: i32 = 5;
+
+pub fn hamming(a: &[u8; 32], b: &[u8; 32]) -> u32 {
+    a.chunks_exact(8)
+        .zip(b.chunks_exact(8))
+        .map(|(x, y)| {
+            let xa = u64::from_le_bytes([x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7]]);
+            let ya = u64::from_le_bytes([y[0], y[1], y[2], y[3], y[4], y[5], y[6], y[7]]);
+            (xa ^ ya).count_ones()
+        })
+        .sum()
+}
+
+/// `len` pixels of row `y` of `v` starting at column `x0` (the caller keeps them inside).
+fn patch_row(v: GrayView<'_>, x0: i32, y: i32, len: usize) -> &[u8] {
+    let start = y as usize * v.width + x0 as usize;
+    &v.data[start..start + len]
+}
+
+/// Mean-removed sum of absolute differences between the patch of `left` centred on `(xl, y)`
+/// and the patch of `right` centred on `(xr, y)`; `None` when a patch leaves the image.
+fn patch_cost(left: GrayView<'_>, right: GrayView<'_>, xl: i32, xr: i32, y: i32) -> Option<u32> {
+    let h = PATCH_HALF;
+    let inside = |v: GrayView<'_>, x: i32| {
+        x - h >= 0 && (x + h) < v.width as i32 && y - h >= 0 && (y + h) < v.height as i32
+    };
+    if !inside(left, xl) || !inside(right, xr) {
+        return None;
+    }
+    let side = (2 * h + 1) as usize;
+    let (mut sum_l, mut sum_r) = (0i32, 0i32);
+    for dy in -h..=h {
+        sum_l += patch_row(left, xl - h, y + dy, side)
+            .iter()
+            .map(|p| i32::from(*p))
+            .sum::<i32>();
+        sum_r += patch_row(right, xr - h, y + dy, side)
+            .iter()
+            .map(|p| i32::from(*p))
+            .sum::<i32>();
+    }
+    let n = (2 * h + 1) * (2 * h + 1);
+    let offset = (sum_l - sum_r) / n;
+    let mut cost = 0u32;
+    for dy in -h..=h {
+        for (a, b) in
+            patch_row(left, xl - h, y + dy, side)
+                .iter()
+                .zip(patch_row(right, xr - h, y + dy, side))
+        {
+            cost += (i32::from(*a) - i32::from(*b) - offset).unsigned_abs();
+        }
+    }
+    Some(cost)
+}
+
+/// Disparity (px) of each left keypoint, `None` where no reliable right match exists.
+pub fn disparities(
+    left: GrayView<'_>,
+    right: GrayView<'_>,
+    left_kps: &[StereoKeypoint],
+    left_desc: &[[u8; 32]],
+    right_kps: &[StereoKeypoint],
+    right_desc: &[[u8; 32]],
+    cfg: &StereoConfig,
+) -> Vec<Option<f32>> {
+    let scale = |octave: i32| cfg.pyramid_scale.powi(octave.clamp(0, 16));
+    // Right keypoints listed under every row they may match.
+    let mut rows: Vec<Vec<usize>> = vec![Vec::new(); right.height];
+    for (i, kp) in right_kps.iter().enumerate() {
+        let band = cfg.max_row_diff_px * scale(kp.octave);
+        let lo = (kp.y_px - band).floor().max(0.0) as usize;
+        let hi = ((kp.y_px + band).ceil().max(0.0) as usize).min(right.height.saturating_sub(1));
+        for row in rows.iter_mut().take(hi + 1).skip(lo) {
+            row.push(i);
+        }
+    }
+    let mut found: Vec<Option<(f32, u32)>> = vec![None; left_kps.len()];
+    for (i, kp) in left_kps.iter().enumerate() {
+        let y = kp.y_px.round();
+        if y < 0.0 || y as usize >= rows.len() {
+            continue;
+        }
+        let mut best: Option<(usize, u32)> = None;
+        for &j in &rows[y as usize] {
+            let r = &right_kps[j];
+            let d = kp.x_px - r.x_px;
+            if d < cfg.min_disparity_px
+                || d > cfg.max_disparity_px
+                || (r.octave - kp.octave).abs() > 1
+            {
+                continue;
+            }
+            let dist = hamming(&left_desc[i], &right_desc[j]);
+            if dist <= cfg.max_hamming && best.is_none_or(|(_, bd)| dist < bd) {
+                best = Some((j, dist));
+            }
+        }
+        let Some((j, _)) = best else { continue };
+        // Patch search around the descriptor match, at pyramid level 0.
+        let (xl, yl) = (kp.x_px.round() as i32, y as i32);
+        let xr0 = right_kps[j].x_px.round() as i32;
+        let costs: Vec<Option<u32>> = (-SEARCH_HALF..=SEARCH_HALF)
+            .map(|o| patch_cost(left, right, xl, xr0 + o, yl))
+            .collect();
+        let Some((k, c0)) = costs
+            .iter()
+            .enumerate()
+            .filter_map(|(k, c)| c.map(|c| (k, c)))
+            .min_by_key(|(_, c)| *c)
+        else {
+            continue;
+        };
+        // A minimum at the search border is not a minimum.
+        if k == 0 || k + 1 == costs.len() {
+            continue;
+        }
+        let (Some(cm), Some(cp)) = (costs[k - 1], costs[k + 1]) else {
+            continue;
+        };
+        let (cm, c0f, cp) = (cm as f32, c0 as f32, cp as f32);
+        let denom = 2.0 * (cm + cp - 2.0 * c0f);
+        let delta = if denom > 0.0 { (cm - cp) / denom } else { 0.0 };
+        if delta.abs() > 1.0 {
+            continue;
+        }
+        let xr = (xr0 + k as i32 - SEARCH_HALF) as f32 + delta;
+        let disparity = xl as f32 - xr;
+        if disparity >= cfg.min_disparity_px && disparity <= cfg.max_disparity_px {
+            found[i] = Some((disparity, c0));
+        }
+    }
+    // Outliers: patch costs far above the median of the accepted ones.
+    let mut costs: Vec<u32> = found.iter().flatten().map(|(_, c)| *c).collect();
+    if costs.is_empty() {
+        return vec![None; left_kps.len()];
+    }
+    let mid = costs.len() / 2;
+    let median = *costs.select_nth_unstable(mid).1 as f32;
+    let limit = 2.1 * median.max(1.0);
+    found
+        .into_iter()
+        .map(|f| f.and_then(|(d, c)| ((c as f32) <= limit).then_some(d)))
+        .collect()
+}
