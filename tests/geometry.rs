@@ -9,14 +9,18 @@ use std::path::PathBuf;
 use geometry_support::euroc_stereo;
 use nalgebra::Isometry3;
 use relocd::geometry::eval::{self, PairSet};
-use relocd::geometry::{GeometryError, LoopVerdict, RejectReason, StereoFrontend, pose_difference, relative_pose};
+use relocd::geometry::{
+    GeometryError, LoopVerdict, RejectReason, StereoFrontend, pose_difference, relative_pose,
+};
 use relocd::params::GeometryParams;
 
 fn data(sub: &str, what: &str) -> Option<PathBuf> {
     match common::shared_data() {
         Some(d) => Some(d.join(sub)),
         None => {
-            eprintln!("SKIPPED: {what} needs ../shared/data: real EuRoC stereo frames with ground truth");
+            eprintln!(
+                "SKIPPED: {what} needs ../shared/data: real EuRoC stereo frames with ground truth"
+            );
             None
         }
     }
@@ -30,7 +34,9 @@ fn load(dir: &std::path::Path) -> PairSet {
 /// both solvers within 8 cm / 2.5° of the Vicon ground truth in poses.csv.
 #[test]
 fn real_loop_pairs_match_vicon_ground_truth() {
-    let Some(dir) = data("euroc/lcd_pairs", "loop-pair accuracy") else { return };
+    let Some(dir) = data("euroc/lcd_pairs", "loop-pair accuracy") else {
+        return;
+    };
     let mut set = load(&dir);
     let imu_gt = dir.join("../V1_01_easy_micro/mav0/state_groundtruth_estimate0/data.csv");
     if let Ok(traj) = eval::load_euroc_ground_truth(&imu_gt) {
@@ -57,7 +63,13 @@ fn real_loop_pairs_match_vicon_ground_truth() {
         // The truth's bodies are really apart: the estimate is not identity by luck.
         assert!(r.truth_a_t_b.translation.vector.norm() > 0.3);
         if let Some([pt, pr, it, ir]) = r.imu_errors() {
-            eprintln!("    vs the IMU-frame ground truth: PnP {:.1} cm {:.2} deg, 3-D-3-D {:.1} cm {:.2} deg", pt * 100.0, pr, it * 100.0, ir);
+            eprintln!(
+                "    vs the IMU-frame ground truth: PnP {:.1} cm {:.2} deg, 3-D-3-D {:.1} cm {:.2} deg",
+                pt * 100.0,
+                pr,
+                it * 100.0,
+                ir
+            );
             assert!(pt < 0.04 && pr < 1.0 && it < 0.04 && ir < 1.0);
         }
     }
@@ -66,7 +78,9 @@ fn real_loop_pairs_match_vicon_ground_truth() {
 /// Every ordered combination of keyframes from the two different places is rejected.
 #[test]
 fn non_matching_real_pairs_are_rejected() {
-    let Some(dir) = data("euroc/lcd_pairs", "negative pairs") else { return };
+    let Some(dir) = data("euroc/lcd_pairs", "negative pairs") else {
+        return;
+    };
     let set = load(&dir);
     assert_eq!(set.negatives.len(), 8);
     let report = eval::evaluate(&set, &GeometryParams::default()).unwrap_or_else(|e| panic!("{e}"));
@@ -80,7 +94,9 @@ fn non_matching_real_pairs_are_rejected() {
 /// V1_01's first seconds are static: every pair of its keyframes gives identity.
 #[test]
 fn static_frames_give_identity() {
-    let Some(dir) = data("euroc/V1_01_easy_micro", "static identity") else { return };
+    let Some(dir) = data("euroc/V1_01_easy_micro", "static identity") else {
+        return;
+    };
     let set = load(&dir);
     assert_eq!(set.frames.len(), 4);
     assert_eq!(set.positives.len(), 6);
@@ -91,7 +107,13 @@ fn static_frames_give_identity() {
         };
         for (name, sol) in [("PnP", &pnp.a_t_b), ("3-D-3-D", &icp.a_t_b)] {
             let (t, deg) = pose_difference(sol, &Isometry3::identity());
-            eprintln!("{} -> {} {name}: {:.2} cm {:.3} deg from identity", r.a, r.b, t * 100.0, deg);
+            eprintln!(
+                "{} -> {} {name}: {:.2} cm {:.3} deg from identity",
+                r.a,
+                r.b,
+                t * 100.0,
+                deg
+            );
             assert!(t < 0.01 && deg < 0.2, "{name} {t} m {deg} deg");
         }
     }
@@ -100,44 +122,76 @@ fn static_frames_give_identity() {
 /// What a keyframe keeps stays within the end-to-end budget (64 KB on average) and has depth.
 #[test]
 fn keyframe_features_are_compact_and_have_depth() {
-    let Some(dir) = data("euroc/lcd_pairs", "keyframe size") else { return };
+    let Some(dir) = data("euroc/lcd_pairs", "keyframe size") else {
+        return;
+    };
     let set = load(&dir);
     let params = GeometryParams::default();
-    let mut frontend = StereoFrontend::new(&set.calibration, &params).unwrap_or_else(|e| panic!("{e}"));
+    let mut frontend =
+        StereoFrontend::new(&set.calibration, &params).unwrap_or_else(|e| panic!("{e}"));
     for f in &set.frames {
-        let kf = frontend.keyframe_features(&f.left, &f.right, f.width, f.height).unwrap_or_else(|e| panic!("{e}"));
-        eprintln!("{}: {} features, {} with depth, {} bytes", f.name, kf.len(), kf.with_depth(), kf.stored_bytes());
+        let kf = frontend
+            .keyframe_features(&f.left, &f.right, f.width, f.height)
+            .unwrap_or_else(|e| panic!("{e}"));
+        eprintln!(
+            "{}: {} features, {} with depth, {} bytes",
+            f.name,
+            kf.len(),
+            kf.with_depth(),
+            kf.stored_bytes()
+        );
         assert!(kf.len() <= params.orb_features as usize && kf.len() > 500);
         assert!(kf.stored_bytes() <= 64 * 1024);
         assert!(kf.with_depth() > 200);
         // Depths of an indoor room: between 0.3 m and 30 m.
-        assert!(kf.depths_m().iter().filter(|d| d.is_finite()).all(|d| *d > 0.3 && *d < 30.0));
+        assert!(
+            kf.depths_m()
+                .iter()
+                .filter(|d| d.is_finite())
+                .all(|d| *d > 0.3 && *d < 30.0)
+        );
     }
 }
 
 fn frontend() -> StereoFrontend {
-    StereoFrontend::new(&euroc_stereo(), &GeometryParams::default()).unwrap_or_else(|e| panic!("{e}"))
+    StereoFrontend::new(&euroc_stereo(), &GeometryParams::default())
+        .unwrap_or_else(|e| panic!("{e}"))
 }
 
 #[test]
 fn black_frames_are_rejected() {
     let mut fe = frontend();
     let black = vec![0u8; 752 * 480];
-    let a = fe.keyframe_features(&black, &black, 752, 480).unwrap_or_else(|e| panic!("{e}"));
+    let a = fe
+        .keyframe_features(&black, &black, 752, 480)
+        .unwrap_or_else(|e| panic!("{e}"));
     assert!(a.is_empty());
     let v = relative_pose(&a, &a, &GeometryParams::default()).unwrap_or_else(|e| panic!("{e}"));
-    assert!(matches!(v, LoopVerdict::Rejected { reason: RejectReason::TooFewFeatures, .. }), "{v:?}");
+    assert!(
+        matches!(
+            v,
+            LoopVerdict::Rejected {
+                reason: RejectReason::TooFewFeatures,
+                ..
+            }
+        ),
+        "{v:?}"
+    );
 }
 
 #[test]
 fn textureless_frames_are_rejected() {
     let mut fe = frontend();
     // A smooth horizontal ramp: no corners anywhere.
-    let ramp: Vec<u8> = (0..480).flat_map(|_| (0..752).map(|x| (x / 3) as u8)).collect();
+    let ramp: Vec<u8> = (0..480)
+        .flat_map(|_| (0..752).map(|x| (x / 3) as u8))
+        .collect();
     let grey = vec![128u8; 752 * 480];
     let params = GeometryParams::default();
     for img in [&ramp, &grey] {
-        let a = fe.keyframe_features(img, img, 752, 480).unwrap_or_else(|e| panic!("{e}"));
+        let a = fe
+            .keyframe_features(img, img, 752, 480)
+            .unwrap_or_else(|e| panic!("{e}"));
         let v = relative_pose(&a, &a, &params).unwrap_or_else(|e| panic!("{e}"));
         assert!(!v.is_accepted(), "{v:?}");
     }
@@ -149,11 +203,15 @@ fn mismatched_image_sizes_are_errors() {
     let img = vec![0u8; 752 * 480];
     let small = vec![0u8; 640 * 480];
     match fe.keyframe_features(&small, &small, 640, 480) {
-        Err(e @ GeometryError::ImageSize { .. }) => assert!(e.to_string().contains("752x480"), "{e}"),
+        Err(e @ GeometryError::ImageSize { .. }) => {
+            assert!(e.to_string().contains("752x480"), "{e}")
+        }
         other => panic!("{other:?}"),
     }
     match fe.keyframe_features(&img, &small, 752, 480) {
-        Err(e @ GeometryError::ImageBytes { which: "right", .. }) => assert!(e.to_string().contains("right"), "{e}"),
+        Err(e @ GeometryError::ImageBytes { which: "right", .. }) => {
+            assert!(e.to_string().contains("right"), "{e}")
+        }
         other => panic!("{other:?}"),
     }
 }
@@ -161,13 +219,28 @@ fn mismatched_image_sizes_are_errors() {
 #[test]
 fn broken_calibration_in_a_pair_folder_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
-    std::fs::write(dir.path().join("poses.csv"), "match1,0,1,1,0,0,0,0,0,0\n").unwrap_or_else(|e| panic!("{e}"));
-    let err = eval::load_pairs(dir.path()).err().map(|e| e.to_string()).unwrap_or_default();
+    std::fs::write(dir.path().join("poses.csv"), "match1,0,1,1,0,0,0,0,0,0\n")
+        .unwrap_or_else(|e| panic!("{e}"));
+    let err = eval::load_pairs(dir.path())
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
     assert!(err.contains("sensorLeft.yaml"), "{err}");
-    std::fs::write(dir.path().join("sensorLeft.yaml"), "%YAML:1.0\nresolution: [752, 480]\n").unwrap_or_else(|e| panic!("{e}"));
-    std::fs::write(dir.path().join("sensorRight.yaml"), "%YAML:1.0\n").unwrap_or_else(|e| panic!("{e}"));
-    let err = eval::load_pairs(dir.path()).err().map(|e| e.to_string()).unwrap_or_default();
-    assert!(err.contains("sensorLeft.yaml") && err.contains("T_BS") && err.contains("missing"), "{err}");
+    std::fs::write(
+        dir.path().join("sensorLeft.yaml"),
+        "%YAML:1.0\nresolution: [752, 480]\n",
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    std::fs::write(dir.path().join("sensorRight.yaml"), "%YAML:1.0\n")
+        .unwrap_or_else(|e| panic!("{e}"));
+    let err = eval::load_pairs(dir.path())
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+    assert!(
+        err.contains("sensorLeft.yaml") && err.contains("T_BS") && err.contains("missing"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -175,36 +248,66 @@ fn corrupt_image_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
     let file = dir.path().join("left_img_0.png");
     std::fs::write(&file, b"\x89PNG\r\n\x1a\nthis is not a png").unwrap_or_else(|e| panic!("{e}"));
-    let err = eval::read_mono8(&file).err().map(|e| e.to_string()).unwrap_or_default();
-    assert!(err.contains("left_img_0.png") && err.contains("cannot decode"), "{err}");
+    let err = eval::read_mono8(&file)
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+    assert!(
+        err.contains("left_img_0.png") && err.contains("cannot decode"),
+        "{err}"
+    );
 }
 
 #[test]
 fn inconsistent_stored_features_are_refused() {
     let cam = frontend().camera().clone();
-    let r = relocd::geometry::KeyframeFeatures::from_parts(cam.clone(), vec![[1.0, 1.0]], vec![], vec![f32::NAN]);
+    let r = relocd::geometry::KeyframeFeatures::from_parts(
+        cam.clone(),
+        vec![[1.0, 1.0]],
+        vec![],
+        vec![f32::NAN],
+    );
     assert!(matches!(r, Err(GeometryError::Features(_))));
-    let r = relocd::geometry::KeyframeFeatures::from_parts(cam, vec![[800.0, 1.0]], vec![[0; 32]], vec![2.0]);
+    let r = relocd::geometry::KeyframeFeatures::from_parts(
+        cam,
+        vec![[800.0, 1.0]],
+        vec![[0; 32]],
+        vec![2.0],
+    );
     assert!(matches!(r, Err(GeometryError::Features(_))));
 }
 
 /// `relocd eval relpose --json` ends with one JSON object carrying the keys.
 #[test]
 fn eval_command_prints_the_json_keys() {
-    let Some(dir) = data("euroc/lcd_pairs", "eval relpose command") else { return };
+    let Some(dir) = data("euroc/lcd_pairs", "eval relpose command") else {
+        return;
+    };
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_relocd"))
         .args(["eval", "relpose", "--pairs"])
         .arg(&dir)
         .arg("--json")
         .output()
         .unwrap_or_else(|e| panic!("{e}"));
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let stdout = String::from_utf8_lossy(&out.stdout);
     let last = stdout.lines().last().unwrap_or_default();
     let v: serde_json::Value = serde_json::from_str(last).unwrap_or_else(|e| panic!("{e}: {last}"));
     assert_eq!(v["pairs"], 2);
     assert_eq!(v["negatives"], 8);
     assert_eq!(v["false_accepts"], 0);
-    assert!(v["max_translation_error_m"].as_f64().is_some_and(|x| x > 0.0 && x < 0.08));
-    assert!(v["max_rotation_error_deg"].as_f64().is_some_and(|x| x > 0.0 && x < 2.5));
+    assert!(
+        v["max_translation_error_m"]
+            .as_f64()
+            .is_some_and(|x| x > 0.0 && x < 0.08)
+    );
+    assert!(
+        v["max_rotation_error_deg"]
+            .as_f64()
+            .is_some_and(|x| x > 0.0 && x < 2.5)
+    );
 }

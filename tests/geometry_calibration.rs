@@ -24,10 +24,15 @@ fn euroc_sensor_yaml_with_opencv_directive_parses() {
 
 #[test]
 fn rectification_gives_a_horizontal_baseline_and_shared_intrinsics() {
-    let rect = euroc_stereo().rectification().unwrap_or_else(|e| panic!("{e}"));
+    let rect = euroc_stereo()
+        .rectification()
+        .unwrap_or_else(|e| panic!("{e}"));
     assert!((rect.baseline_m - 0.110).abs() < 0.002, "{rect:?}");
     assert!(rect.f_px > 350.0 && rect.f_px < 470.0, "{rect:?}");
-    assert!((rect.cx_px - 376.0).abs() < 40.0 && (rect.cy_px - 240.0).abs() < 40.0, "{rect:?}");
+    assert!(
+        (rect.cx_px - 376.0).abs() < 40.0 && (rect.cy_px - 240.0).abs() < 40.0,
+        "{rect:?}"
+    );
     // The rectified left camera stays close to cam0: its optical axis in the body frame is
     // within a couple of degrees of cam0's.
     let cam0 = euroc_stereo().left.body_t_sensor;
@@ -39,18 +44,38 @@ fn rectification_gives_a_horizontal_baseline_and_shared_intrinsics() {
 #[test]
 fn kalibr_camchain_matches_the_euroc_files() {
     let euroc = euroc_stereo();
-    let row = |m: nalgebra::Matrix4<f64>, i: usize| format!("[{}, {}, {}, {}]", m[(i, 0)], m[(i, 1)], m[(i, 2)], m[(i, 3)]);
+    let row = |m: nalgebra::Matrix4<f64>, i: usize| {
+        format!(
+            "[{}, {}, {}, {}]",
+            m[(i, 0)],
+            m[(i, 1)],
+            m[(i, 2)],
+            m[(i, 3)]
+        )
+    };
     let cam = |c: &CameraCalibration, name: &str| {
         let m = c.body_t_sensor.inverse().to_homogeneous();
         let k = c.intrinsics_px;
         let d = c.distortion;
         format!(
             "{name}:\n  T_cam_imu:\n  - {}\n  - {}\n  - {}\n  - {}\n  camera_model: pinhole\n  distortion_coeffs: [{}, {}, {}, {}]\n  distortion_model: radtan\n  intrinsics: [{}, {}, {}, {}]\n  resolution: [752, 480]\n  rostopic: /{name}/image_raw\n",
-            row(m, 0), row(m, 1), row(m, 2), row(m, 3), d[0], d[1], d[2], d[3], k[0], k[1], k[2], k[3]
+            row(m, 0),
+            row(m, 1),
+            row(m, 2),
+            row(m, 3),
+            d[0],
+            d[1],
+            d[2],
+            d[3],
+            k[0],
+            k[1],
+            k[2],
+            k[3]
         )
     };
     let text = format!("{}{}", cam(&euroc.left, "cam0"), cam(&euroc.right, "cam1"));
-    let kalibr = StereoCalibration::from_kalibr_str(&text, "camchain.yaml").unwrap_or_else(|e| panic!("{e}\n{text}"));
+    let kalibr = StereoCalibration::from_kalibr_str(&text, "camchain.yaml")
+        .unwrap_or_else(|e| panic!("{e}\n{text}"));
     assert_eq!(kalibr.left.intrinsics_px, euroc.left.intrinsics_px);
     assert_eq!(kalibr.right.distortion, euroc.right.distortion);
     let d = kalibr.left.body_t_sensor.inverse() * euroc.left.body_t_sensor;
@@ -59,7 +84,11 @@ fn kalibr_camchain_matches_the_euroc_files() {
 
 fn field_error(text: &str) -> (String, String) {
     match CameraCalibration::from_euroc_str(text, "broken.yaml") {
-        Err(CalibrationError::Field { file, field, message }) => {
+        Err(CalibrationError::Field {
+            file,
+            field,
+            message,
+        }) => {
             assert_eq!(file, "broken.yaml");
             (field, message)
         }
@@ -71,17 +100,24 @@ fn field_error(text: &str) -> (String, String) {
 fn broken_calibrations_name_the_field() {
     let (f, _) = field_error(&EUROC_CAM0.replace("T_BS:", "T_XX:"));
     assert_eq!(f, "T_BS");
-    let (f, m) = field_error(&EUROC_CAM0.replace("intrinsics: [458.654, 457.296, 367.215, 248.375]", "intrinsics: [458.654, 457.296, 367.215]"));
+    let (f, m) = field_error(&EUROC_CAM0.replace(
+        "intrinsics: [458.654, 457.296, 367.215, 248.375]",
+        "intrinsics: [458.654, 457.296, 367.215]",
+    ));
     assert_eq!(f, "intrinsics");
     assert!(m.contains("expected 4 numbers, found 3"), "{m}");
     let (f, m) = field_error(&EUROC_CAM0.replace("radial-tangential", "equidistant"));
     assert_eq!(f, "distortion_model");
     assert!(m.contains("equidistant"), "{m}");
     // A T_BS whose rotation block is scaled is no rigid transform.
-    let (f, m) = field_error(&EUROC_CAM0.replace("data: [0.0148655429818, -0.999880929698", "data: [0.5148655429818, -0.999880929698"));
+    let (f, m) = field_error(&EUROC_CAM0.replace(
+        "data: [0.0148655429818, -0.999880929698",
+        "data: [0.5148655429818, -0.999880929698",
+    ));
     assert_eq!(f, "T_BS.data");
     assert!(m.contains("not a rotation"), "{m}");
-    let (f, _) = field_error(&EUROC_CAM0.replace("resolution: [752, 480]", "resolution: [752.5, 480]"));
+    let (f, _) =
+        field_error(&EUROC_CAM0.replace("resolution: [752, 480]", "resolution: [752.5, 480]"));
     assert_eq!(f, "resolution");
     assert!(matches!(
         CameraCalibration::from_euroc_str("%YAML:1.0\nT_BS: [unclosed", "bad.yaml"),
@@ -93,7 +129,11 @@ fn broken_calibrations_name_the_field() {
 fn missing_calibration_file_is_a_read_error_naming_it() {
     let missing = Path::new("/nonexistent/relocd/sensorLeft.yaml");
     match StereoCalibration::from_euroc_files(missing, missing) {
-        Err(e @ CalibrationError::Read { .. }) => assert!(e.to_string().contains("/nonexistent/relocd/sensorLeft.yaml"), "{e}"),
+        Err(e @ CalibrationError::Read { .. }) => assert!(
+            e.to_string()
+                .contains("/nonexistent/relocd/sensorLeft.yaml"),
+            "{e}"
+        ),
         other => panic!("{other:?}"),
     }
 }
@@ -103,7 +143,10 @@ fn a_stereo_pair_needs_equal_resolutions_and_a_baseline() {
     let cal = euroc_stereo();
     let mut small = cal.right.clone();
     small.width_px = 640;
-    assert!(matches!(StereoCalibration::new(cal.left.clone(), small), Err(CalibrationError::Stereo { .. })));
+    assert!(matches!(
+        StereoCalibration::new(cal.left.clone(), small),
+        Err(CalibrationError::Stereo { .. })
+    ));
     assert!(matches!(
         StereoCalibration::new(cal.left.clone(), cal.left.clone()),
         Err(CalibrationError::Stereo { .. })

@@ -130,38 +130,40 @@ impl CellStatistics {
             .unwrap_or(0)
     }
 
-    /// For each cell of A, the cell of B it is verified to move to under rotation `pattern`.
-    fn verified_pairs(
-        &self,
-        grid_a: Grid,
-        grid_b: Grid,
-        pattern: &[usize; 9],
-        factor: f64,
-    ) -> Vec<Option<usize>> {
-        (0..grid_a.cells())
-            .map(|a| {
-                // The most popular cell of B (the first one on ties).
+    /// For each cell of A, the cell of B receiving most of its matches (the first one on ties).
+    fn popular_pairs(&self) -> Vec<Option<usize>> {
+        self.pairs
+            .iter()
+            .map(|list| {
                 let mut best: Option<(usize, u32)> = None;
-                for &(b, c) in &self.pairs[a] {
+                for &(b, c) in list {
                     if best.is_none_or(|(_, bc)| c > bc) {
                         best = Some((b, c));
                     }
                 }
-                let (b, _) = best?;
-                let nb_a = grid_a.neighbours(a);
-                let nb_b = grid_b.neighbours(b);
-                let (mut score, mut support, mut used) = (0u32, 0u32, 0u32);
-                for k in 0..9 {
-                    if let (Some(la), Some(lb)) = (nb_a[k], nb_b[pattern[k]]) {
-                        score += self.count(la, lb);
-                        support += self.per_cell_a[la];
-                        used += 1;
-                    }
-                }
-                let threshold = factor * (f64::from(support) / f64::from(used.max(1))).sqrt();
-                (f64::from(score) >= threshold).then_some(b)
+                best.map(|(b, _)| b)
             })
             .collect()
+    }
+
+    /// Whether the pairing `a -> b` has enough support in the neighbourhood under rotation `pattern`.
+    fn verified(
+        &self,
+        nb_a: &[Option<usize>; 9],
+        nb_b: &[Option<usize>; 9],
+        pattern: &[usize; 9],
+        factor: f64,
+    ) -> bool {
+        let (mut score, mut support, mut used) = (0u32, 0u32, 0u32);
+        for k in 0..9 {
+            if let (Some(la), Some(lb)) = (nb_a[k], nb_b[pattern[k]]) {
+                score += self.count(la, lb);
+                support += self.per_cell_a[la];
+                used += 1;
+            }
+        }
+        let threshold = factor * (f64::from(support) / f64::from(used.max(1))).sqrt();
+        f64::from(score) >= threshold
     }
 }
 
@@ -187,6 +189,8 @@ pub fn filter(
     let cells_a: Vec<Vec<Option<usize>>> = (0..4u8)
         .map(|shift| pa.iter().map(|p| grid_a.cell(*p, shift)).collect())
         .collect();
+    let neighbours_a: Vec<[Option<usize>; 9]> =
+        (0..grid_a.cells()).map(|c| grid_a.neighbours(c)).collect();
     let scales: &[f64] = if config.with_scale {
         &SCALE_RATIOS
     } else {
@@ -207,9 +211,21 @@ pub fn filter(
         let mut masks = vec![vec![false; matches.len()]; rotations];
         for shifted in &cells_a {
             let stats = CellStatistics::new(shifted, &cells_b, grid_a.cells());
+            let popular = stats.popular_pairs();
+            let neighbours_b: Vec<Option<[Option<usize>; 9]>> = popular
+                .iter()
+                .map(|b| b.map(|b| grid_b.neighbours(b)))
+                .collect();
             for (mask, pattern) in masks.iter_mut().zip(&patterns) {
-                let verified =
-                    stats.verified_pairs(grid_a, grid_b, pattern, config.threshold_factor);
+                let verified: Vec<Option<usize>> = (0..grid_a.cells())
+                    .map(|a| {
+                        let b = popular[a]?;
+                        let nb_b = neighbours_b[a].as_ref()?;
+                        stats
+                            .verified(&neighbours_a[a], nb_b, pattern, config.threshold_factor)
+                            .then_some(b)
+                    })
+                    .collect();
                 for (i, keep) in mask.iter_mut().enumerate() {
                     if let (Some(a), Some(b)) = (shifted[i], cells_b[i]) {
                         if verified[a] == Some(b) {

@@ -16,6 +16,7 @@
 pub mod eval;
 mod frontend;
 pub mod gms;
+pub mod hamming;
 mod pose;
 pub mod stereo;
 
@@ -24,8 +25,6 @@ pub use frontend::{KeyframeFeatures, StereoFrontend};
 use std::time::Instant;
 
 use nalgebra::{Isometry3, Vector3};
-use opencv::core::{DMatch, Mat, Vector};
-use opencv::prelude::*;
 
 use crate::params::GeometryParams;
 
@@ -248,7 +247,11 @@ pub fn relative_pose_timed(
     }
 
     let t = Instant::now();
-    let nearest = brute_force_match(a, b)?;
+    let nearest: Vec<(usize, usize)> =
+        hamming::nearest_neighbours(a.descriptors(), b.descriptors())
+            .into_iter()
+            .map(|(i, j, _)| (i, j))
+            .collect();
     counts.matches = nearest.len();
     times.match_ms = ms_since(t);
 
@@ -372,36 +375,6 @@ pub fn relative_pose_timed(
         },
         times,
     ))
-}
-
-/// Nearest neighbour in B of every descriptor of A (OpenCV brute force, Hamming distance).
-fn brute_force_match(
-    a: &KeyframeFeatures,
-    b: &KeyframeFeatures,
-) -> Result<Vec<(usize, usize)>, GeometryError> {
-    let desc = |f: &KeyframeFeatures| -> Result<Mat, GeometryError> {
-        let flat = f.descriptors().as_flattened();
-        Mat::new_rows_cols_with_data::<u8>(f.len() as i32, 32, flat)
-            .map(|m| m.clone_pointee())
-            .map_err(cv_err("wrapping descriptors"))
-    };
-    let (da, db) = (desc(a)?, desc(b)?);
-    let matcher = opencv::features2d::BFMatcher::new(opencv::core::NORM_HAMMING, false)
-        .map_err(cv_err("creating the matcher"))?;
-    let mut out: Vector<DMatch> = Vector::new();
-    matcher
-        .train_match_def(&da, &db, &mut out)
-        .map_err(cv_err("matching descriptors"))?;
-    Ok(out
-        .iter()
-        .filter_map(|m| {
-            Some((
-                usize::try_from(m.query_idx).ok()?,
-                usize::try_from(m.train_idx).ok()?,
-            ))
-        })
-        .filter(|&(ia, ib)| ia < a.len() && ib < b.len())
-        .collect())
 }
 
 /// Back-projects a rectified pixel with depth into the camera frame.

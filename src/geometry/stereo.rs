@@ -6,6 +6,8 @@
 //! parabola through the three best costs), the scheme ORB-SLAM2 uses (Mur-Artal & Tardós, T-RO
 //! 2017). Matches whose patch cost is far above the typical one are dropped as outliers.
 
+use super::hamming::hamming;
+
 /// A keypoint as the stereo matcher needs it.
 #[derive(Clone, Copy, Debug)]
 pub struct StereoKeypoint {
@@ -38,17 +40,6 @@ pub struct GrayView<'a> {
 const PATCH_HALF: i32 = 5;
 /// How far (px) the patch search goes either side of the descriptor match.
 const SEARCH_HALF: i32 = 5;
-
-pub fn hamming(a: &[u8; 32], b: &[u8; 32]) -> u32 {
-    a.chunks_exact(8)
-        .zip(b.chunks_exact(8))
-        .map(|(x, y)| {
-            let xa = u64::from_le_bytes([x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7]]);
-            let ya = u64::from_le_bytes([y[0], y[1], y[2], y[3], y[4], y[5], y[6], y[7]]);
-            (xa ^ ya).count_ones()
-        })
-        .sum()
-}
 
 /// `len` pixels of row `y` of `v` starting at column `x0` (the caller keeps them inside).
 fn patch_row(v: GrayView<'_>, x0: i32, y: i32, len: usize) -> &[u8] {

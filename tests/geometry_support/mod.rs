@@ -47,4 +47,3 @@ pub fn euroc_stereo() -> StereoCalibration {
         (l, r) => panic!("{l:?} {r:?}"),
     }
 }
-
