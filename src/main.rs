@@ -219,7 +219,8 @@ fn bench_relpose(
     opencv::core::set_num_threads(1).context("making OpenCV single-threaded")?;
     let set =
         eval::load_pairs(&dir).with_context(|| format!("loading pairs from {}", dir.display()))?;
-    let (t, n) = eval::bench(&set, &params.geometry, rounds).context("timing relative poses")?;
+    let report = eval::bench(&set, &params.geometry, rounds).context("timing relative poses")?;
+    let t = &report.per_pair;
     let size = set
         .frames
         .first()
@@ -235,7 +236,8 @@ fn bench_relpose(
         ("icp", t.icp_ms),
     ];
     println!(
-        "{n} pairs at {}x{}, 1 thread: {:.2} ms per pair (both keyframes' features + check)",
+        "{} pairs at {}x{}, 1 thread: {:.2} ms per pair from raw images (both keyframes' features + check)",
+        report.pairs,
         size.0,
         size.1,
         t.total_ms()
@@ -243,9 +245,19 @@ fn bench_relpose(
     for (name, ms) in stages {
         println!("  {name:<8} {ms:>7.2} ms");
     }
+    println!(
+        "  = {:.2} ms per arriving keyframe (features, once) + {:.2} ms per loop candidate (check on stored features)",
+        report.keyframe_ms, report.check_ms
+    );
     if json {
         let mut o = serde_json::json!({
-            "ms_per_pair": t.total_ms(), "pairs": n, "width": size.0, "height": size.1, "threads": 1,
+            "ms_per_pair": t.total_ms(),
+            "ms_keyframe_features": report.keyframe_ms,
+            "ms_pair_check": report.check_ms,
+            "pairs": report.pairs,
+            "width": size.0,
+            "height": size.1,
+            "threads": 1,
         });
         for (name, ms) in stages {
             o[format!("ms_{name}")] = ms.into();

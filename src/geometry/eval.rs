@@ -499,15 +499,25 @@ pub fn evaluate(set: &PairSet, params: &GeometryParams) -> Result<EvalReport, Ev
     })
 }
 
-/// Mean per-stage times of processing a pair from raw images (both keyframes' features and the
-/// pair check), over `rounds` repetitions of every positive pair.
+/// Mean times of `relocd bench relpose`.
+pub struct BenchReport {
+    /// Per stage, for one pair from raw images: both keyframes' features and the pair check.
+    pub per_pair: StageTimes,
+    pub pairs: usize,
+    /// One keyframe's features (what each arriving keyframe costs once).
+    pub keyframe_ms: f64,
+    /// The pair check alone on stored features (what each loop candidate costs).
+    pub check_ms: f64,
+}
+
+/// Times every positive pair from raw images, `rounds` times over.
 pub fn bench(
     set: &PairSet,
     params: &GeometryParams,
     rounds: u32,
-) -> Result<(StageTimes, usize), EvalError> {
+) -> Result<BenchReport, EvalError> {
     let mut frontend = StereoFrontend::new(&set.calibration, params)?;
-    let mut sum = StageTimes::default();
+    let (mut sum, mut check) = (StageTimes::default(), StageTimes::default());
     let mut n = 0usize;
     for _ in 0..rounds.max(1) {
         for &(i, j) in &set.positives {
@@ -520,22 +530,19 @@ pub fn bench(
             sum.add(&ta);
             sum.add(&tb);
             sum.add(&tp);
+            check.add(&tp);
             n += 1;
         }
     }
     let k = 1.0 / n.max(1) as f64;
-    Ok((
-        StageTimes {
-            rectify_ms: sum.rectify_ms * k,
-            orb_ms: sum.orb_ms * k,
-            stereo_ms: sum.stereo_ms * k,
-            match_ms: sum.match_ms * k,
-            gms_ms: sum.gms_ms * k,
-            pnp_ms: sum.pnp_ms * k,
-            icp_ms: sum.icp_ms * k,
-        },
-        n,
-    ))
+    let per_pair = sum.scaled(k);
+    let check_ms = check.total_ms() * k;
+    Ok(BenchReport {
+        per_pair,
+        pairs: n,
+        keyframe_ms: (per_pair.total_ms() - check_ms) / 2.0,
+        check_ms,
+    })
 }
 
 /// Where `relocd bench relpose` finds its default pairs: `$RELOCD_SHARED_DATA` or `../shared/data`

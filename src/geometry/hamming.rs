@@ -2,8 +2,8 @@
 //!
 //! Written here rather than taken from OpenCV's `BFMatcher` because Debian builds OpenCV for an
 //! SSE2 baseline, where its Hamming norm counts bits by table lookup (about 10x slower than the
-//! `popcnt` instruction). The same code is compiled a second time with `popcnt` and AVX2 enabled
-//! and picked at run time when the CPU has them.
+//! `popcnt` instruction). The same code is compiled a second time with `popcnt` enabled and
+//! picked at run time when the CPU has it.
 
 /// Bits that differ between two descriptors.
 #[inline(always)]
@@ -16,35 +16,58 @@ pub fn hamming(a: &[u8; 32], b: &[u8; 32]) -> u32 {
     (0..4).map(|i| (word(a, i) ^ word(b, i)).count_ones()).sum()
 }
 
-/// Distances to all of `b` first (a loop the compiler vectorises), then the smallest.
+#[inline(always)]
+fn words(d: &[u8; 32]) -> [u64; 4] {
+    let mut w = [0u64; 4];
+    for (k, chunk) in d.chunks_exact(8).enumerate() {
+        let mut b = [0u8; 8];
+        b.copy_from_slice(chunk);
+        w[k] = u64::from_le_bytes(b);
+    }
+    w
+}
+
+/// Plain loops without closures: closures are separate functions that would not inherit the
+/// `popcnt` feature of the caller.
 #[inline(always)]
 fn nearest_generic(a: &[[u8; 32]], b: &[[u8; 32]]) -> Vec<(usize, usize, u32)> {
-    let mut dist = vec![0u32; b.len()];
-    a.iter()
-        .enumerate()
-        .filter_map(|(i, da)| {
-            for (d, db) in dist.iter_mut().zip(b) {
-                *d = hamming(da, db);
+    let mut wb = Vec::with_capacity(b.len());
+    for d in b {
+        wb.push(words(d));
+    }
+    let mut out = Vec::with_capacity(a.len());
+    for (i, da) in a.iter().enumerate() {
+        let x = words(da);
+        let (mut best_j, mut best_d) = (usize::MAX, u32::MAX);
+        for (j, y) in wb.iter().enumerate() {
+            let d = (x[0] ^ y[0]).count_ones()
+                + (x[1] ^ y[1]).count_ones()
+                + (x[2] ^ y[2]).count_ones()
+                + (x[3] ^ y[3]).count_ones();
+            if d < best_d {
+                (best_j, best_d) = (j, d);
             }
-            let (j, d) = dist.iter().enumerate().min_by_key(|(_, d)| **d)?;
-            Some((i, j, *d))
-        })
-        .collect()
+        }
+        if best_j != usize::MAX {
+            out.push((i, best_j, best_d));
+        }
+    }
+    out
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "popcnt,avx2")]
-fn nearest_avx2(a: &[[u8; 32]], b: &[[u8; 32]]) -> Vec<(usize, usize, u32)> {
+#[target_feature(enable = "popcnt")]
+fn nearest_popcnt(a: &[[u8; 32]], b: &[[u8; 32]]) -> Vec<(usize, usize, u32)> {
     nearest_generic(a, b)
 }
 
-/// For every descriptor of `a`, its nearest descriptor in `b`: `(index in a, index in b, distance)`.
+/// For every descriptor of `a`, its nearest descriptor in `b` (the first on ties):
+/// `(index in a, index in b, distance)`.
 pub fn nearest_neighbours(a: &[[u8; 32]], b: &[[u8; 32]]) -> Vec<(usize, usize, u32)> {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("popcnt") && std::arch::is_x86_feature_detected!("avx2")
-    {
-        // SAFETY: the CPU supports the features `nearest_avx2` is compiled for (checked above).
-        return unsafe { nearest_avx2(a, b) };
+    if std::arch::is_x86_feature_detected!("popcnt") {
+        // SAFETY: the CPU has the `popcnt` instruction `nearest_popcnt` is compiled for.
+        return unsafe { nearest_popcnt(a, b) };
     }
     nearest_generic(a, b)
 }

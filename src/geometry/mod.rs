@@ -186,6 +186,18 @@ impl StageTimes {
             + self.icp_ms
     }
 
+    pub fn scaled(&self, k: f64) -> StageTimes {
+        StageTimes {
+            rectify_ms: self.rectify_ms * k,
+            orb_ms: self.orb_ms * k,
+            stereo_ms: self.stereo_ms * k,
+            match_ms: self.match_ms * k,
+            gms_ms: self.gms_ms * k,
+            pnp_ms: self.pnp_ms * k,
+            icp_ms: self.icp_ms * k,
+        }
+    }
+
     pub fn add(&mut self, o: &StageTimes) {
         self.rectify_ms += o.rectify_ms;
         self.orb_ms += o.orb_ms;
