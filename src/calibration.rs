@@ -264,13 +264,13 @@ fn camera_from_fields(
     distortion_key: &str,
     body_t_sensor: Isometry3<f64>,
 ) -> Result<CameraCalibration, CalibrationError> {
-    if let Some(model) = f.opt_text("camera_model")? {
-        if model != "pinhole" {
-            return Err(f.err(
-                "camera_model",
-                format!("only pinhole is supported, found {model:?}"),
-            ));
-        }
+    if let Some(model) = f.opt_text("camera_model")?
+        && model != "pinhole"
+    {
+        return Err(f.err(
+            "camera_model",
+            format!("only pinhole is supported, found {model:?}"),
+        ));
     }
     match f.opt_text("distortion_model")? {
         Some("radial-tangential" | "radtan") | None => {}

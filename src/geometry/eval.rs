@@ -357,7 +357,7 @@ impl Trajectory {
 /// IMU-frame (body) ground truth.
 pub fn load_euroc_ground_truth(gt_file: &Path) -> Result<Trajectory, EvalError> {
     let mut gt = Vec::new();
-    for (n, line) in read_text(&gt_file)?.lines().enumerate() {
+    for (n, line) in read_text(gt_file)?.lines().enumerate() {
         if line.starts_with('#') || line.trim().is_empty() {
             continue;
         }
@@ -374,7 +374,7 @@ pub fn load_euroc_ground_truth(gt_file: &Path) -> Result<Trajectory, EvalError> 
             line: n + 1,
             message: format!("{:?} is not a timestamp in ns", f[0]),
         })?;
-        let v = numbers(&f[1..8], &gt_file, n + 1)?;
+        let v = numbers(&f[1..8], gt_file, n + 1)?;
         gt.push((t, pose_wxyz([v[3], v[4], v[5], v[6]], [v[0], v[1], v[2]])));
     }
     gt.sort_by_key(|(t, _)| *t);
@@ -399,7 +399,13 @@ fn load_euroc(mav0: &Path) -> Result<PairSet, EvalError> {
             line: n + 1,
             message: format!("{:?} is not a timestamp in ns", f[0]),
         })?;
-        let name = f.get(1).copied().unwrap_or_default();
+        let Some(name) = f.get(1).copied().filter(|n| !n.is_empty()) else {
+            return Err(EvalError::Csv {
+                file: cam0_csv.display().to_string(),
+                line: n + 1,
+                message: "expected timestamp_ns,filename".to_string(),
+            });
+        };
         let right_path = mav0.join("cam1/data").join(name);
         let Some(world_t_body) = traj.at(t) else {
             tracing::warn!(t, "frame outside the ground truth; skipped");

@@ -57,7 +57,7 @@ impl KeyframeFeatures {
         }
         if let Some(d) = depth_m
             .iter()
-            .find(|d| !d.is_nan() && !(d.is_finite() && **d > 0.0))
+            .find(|d| !d.is_nan() && (!d.is_finite() || **d <= 0.0))
         {
             return Err(GeometryError::Features(format!(
                 "depth {d} m is neither positive nor NaN"

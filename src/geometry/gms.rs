@@ -227,10 +227,10 @@ pub fn filter(
                     })
                     .collect();
                 for (i, keep) in mask.iter_mut().enumerate() {
-                    if let (Some(a), Some(b)) = (shifted[i], cells_b[i]) {
-                        if verified[a] == Some(b) {
-                            *keep = true;
-                        }
+                    if let (Some(a), Some(b)) = (shifted[i], cells_b[i])
+                        && verified[a] == Some(b)
+                    {
+                        *keep = true;
                     }
                 }
             }

@@ -249,7 +249,8 @@ fn refine_stereo(
         let next = perturb(&pose, &step);
         let rn = residuals(&next);
         let cn: f64 = rn.iter().map(|x| x * x).sum();
-        if !(cn < cost) {
+        // Stop unless the step lowered the cost (a NaN cost stops as well).
+        if cn.partial_cmp(&cost) != Some(std::cmp::Ordering::Less) {
             break;
         }
         let converged = cost - cn < 1e-9 * cost;
