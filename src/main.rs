@@ -249,6 +249,11 @@ fn bench_relpose(
         "  = {:.2} ms per arriving keyframe (features, once) + {:.2} ms per loop candidate (check on stored features)",
         report.keyframe_ms, report.check_ms
     );
+    if let Some(cpu) = report.cpu_ms_per_pair {
+        println!(
+            "  on-CPU time {cpu:.2} ms per pair (excludes waiting for a core on a loaded machine)"
+        );
+    }
     if json {
         let mut o = serde_json::json!({
             "ms_per_pair": t.total_ms(),
@@ -258,6 +263,7 @@ fn bench_relpose(
             "width": size.0,
             "height": size.1,
             "threads": 1,
+            "cpu_ms_per_pair": report.cpu_ms_per_pair,
         });
         for (name, ms) in stages {
             o[format!("ms_{name}")] = ms.into();

@@ -514,6 +514,15 @@ pub struct BenchReport {
     pub keyframe_ms: f64,
     /// The pair check alone on stored features (what each loop candidate costs).
     pub check_ms: f64,
+    /// On-CPU time per pair (Linux `/proc/thread-self/schedstat`), which leaves out the time
+    /// the thread waited for a core on a loaded machine; `None` where unavailable.
+    pub cpu_ms_per_pair: Option<f64>,
+}
+
+/// Nanoseconds this thread has run on a CPU.
+fn thread_cpu_ns() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    text.split_whitespace().next()?.parse().ok()
 }
 
 /// Times every positive pair from raw images, `rounds` times over.
@@ -525,6 +534,7 @@ pub fn bench(
     let mut frontend = StereoFrontend::new(&set.calibration, params)?;
     let (mut sum, mut check) = (StageTimes::default(), StageTimes::default());
     let mut n = 0usize;
+    let cpu_start = thread_cpu_ns();
     for _ in 0..rounds.max(1) {
         for &(i, j) in &set.positives {
             let (a, b) = (&set.frames[i], &set.frames[j]);
@@ -541,6 +551,10 @@ pub fn bench(
         }
     }
     let k = 1.0 / n.max(1) as f64;
+    let cpu_ms_per_pair = match (cpu_start, thread_cpu_ns()) {
+        (Some(a), Some(b)) => Some(b.saturating_sub(a) as f64 * 1e-6 * k),
+        _ => None,
+    };
     let per_pair = sum.scaled(k);
     let check_ms = check.total_ms() * k;
     Ok(BenchReport {
@@ -548,6 +562,7 @@ pub fn bench(
         pairs: n,
         keyframe_ms: (per_pair.total_ms() - check_ms) / 2.0,
         check_ms,
+        cpu_ms_per_pair,
     })
 }
 
