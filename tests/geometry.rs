@@ -75,6 +75,52 @@ fn real_loop_pairs_match_vicon_ground_truth() {
     }
 }
 
+/// The check works both ways round: B against A gives the inverse pose.
+#[test]
+fn real_loop_pairs_reversed_give_the_inverse_pose() {
+    let Some(dir) = data("euroc/lcd_pairs", "reversed loop pairs") else {
+        return;
+    };
+    let set = load(&dir);
+    let params = GeometryParams::default();
+    let mut frontend =
+        StereoFrontend::new(&set.calibration, &params).unwrap_or_else(|e| panic!("{e}"));
+    let features: Vec<_> = set
+        .frames
+        .iter()
+        .map(|f| {
+            frontend
+                .keyframe_features(&f.left, &f.right, f.width, f.height)
+                .unwrap_or_else(|e| panic!("{e}"))
+        })
+        .collect();
+    for &(i, j) in &set.positives {
+        let forward =
+            relative_pose(&features[i], &features[j], &params).unwrap_or_else(|e| panic!("{e}"));
+        let backward =
+            relative_pose(&features[j], &features[i], &params).unwrap_or_else(|e| panic!("{e}"));
+        let (LoopVerdict::Accepted { a_t_b: ab, .. }, LoopVerdict::Accepted { a_t_b: ba, .. }) =
+            (&forward, &backward)
+        else {
+            panic!("{forward:?}\n{backward:?}");
+        };
+        let truth = set.frames[j].world_t_body.inverse() * set.frames[i].world_t_body;
+        let (t, deg) = pose_difference(ba, &truth);
+        let (ct, cdeg) = pose_difference(&ab.inverse(), ba);
+        eprintln!(
+            "{} -> {}: {:.1} cm {:.2} deg from truth; {:.1} cm {:.2} deg from the inverted forward pose",
+            set.frames[j].name,
+            set.frames[i].name,
+            t * 100.0,
+            deg,
+            ct * 100.0,
+            cdeg
+        );
+        assert!(t < 0.08 && deg < 2.5);
+        assert!(ct < 0.05 && cdeg < 1.0);
+    }
+}
+
 /// Every ordered combination of keyframes from the two different places is rejected.
 #[test]
 fn non_matching_real_pairs_are_rejected() {
