@@ -236,18 +236,20 @@ fn bench_relpose(
         ("icp", t.icp_ms),
     ];
     println!(
-        "{} pairs at {}x{}, 1 thread: {:.2} ms per pair from raw images (both keyframes' features + check)",
+        "{} pairs at {}x{}, 1 thread: {:.2} ms per pair = one keyframe's features {:.2} ms (the candidate's are stored) + check {:.2} ms",
         report.pairs,
         size.0,
         size.1,
-        t.total_ms()
+        t.total_ms(),
+        report.keyframe_ms,
+        report.check_ms
     );
     for (name, ms) in stages {
         println!("  {name:<8} {ms:>7.2} ms");
     }
     println!(
-        "  = {:.2} ms per arriving keyframe (features, once) + {:.2} ms per loop candidate (check on stored features)",
-        report.keyframe_ms, report.check_ms
+        "  both keyframes from raw images + check: {:.2} ms",
+        report.raw_pair_ms
     );
     if let Some(cpu) = report.cpu_ms_per_pair {
         println!(
@@ -259,6 +261,7 @@ fn bench_relpose(
             "ms_per_pair": t.total_ms(),
             "ms_keyframe_features": report.keyframe_ms,
             "ms_pair_check": report.check_ms,
+            "ms_per_pair_both_raw": report.raw_pair_ms,
             "pairs": report.pairs,
             "width": size.0,
             "height": size.1,
