@@ -205,6 +205,27 @@ fn frontend() -> StereoFrontend {
 }
 
 #[test]
+fn contradictory_disparity_limits_are_refused() {
+    let params = GeometryParams {
+        min_disparity_px: 50.0,
+        max_disparity_px: 40.0,
+        ..GeometryParams::default()
+    };
+    match StereoFrontend::new(&euroc_stereo(), &params) {
+        Err(e @ GeometryError::Params(_)) => {
+            assert!(e.to_string().contains("min_disparity_px"), "{e}")
+        }
+        Err(e) => panic!("{e}"),
+        Ok(_) => panic!("accepted min_disparity_px > max_disparity_px"),
+    }
+    let mut fe = frontend();
+    assert!(matches!(
+        fe.set_params(&params),
+        Err(GeometryError::Params(_))
+    ));
+}
+
+#[test]
 fn black_frames_are_rejected() {
     let mut fe = frontend();
     let black = vec![0u8; 752 * 480];

@@ -136,12 +136,24 @@ fn make_orb(features: u32) -> Result<Ptr<ORB>, GeometryError> {
     .map_err(cv_err("creating the ORB detector"))
 }
 
+/// Relations between parameters that their individual ranges cannot express.
+fn check_params(params: &GeometryParams) -> Result<(), GeometryError> {
+    if params.min_disparity_px >= params.max_disparity_px {
+        return Err(GeometryError::Params(format!(
+            "geometry.min_disparity_px ({}) must be below geometry.max_disparity_px ({})",
+            params.min_disparity_px, params.max_disparity_px
+        )));
+    }
+    Ok(())
+}
+
 impl StereoFrontend {
     /// Computes the rectification once and prepares the ORB detector.
     pub fn new(
         calibration: &StereoCalibration,
         params: &GeometryParams,
     ) -> Result<Self, GeometryError> {
+        check_params(params)?;
         let rectification = calibration.rectification()?;
         let camera = RectifiedCamera {
             width_px: rectification.width_px,
@@ -166,6 +178,7 @@ impl StereoFrontend {
 
     /// Applies changed (live) parameters to later keyframes.
     pub fn set_params(&mut self, params: &GeometryParams) -> Result<(), GeometryError> {
+        check_params(params)?;
         if params.orb_features != self.params.orb_features {
             self.orb = make_orb(params.orb_features)?;
         }

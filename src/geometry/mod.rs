@@ -45,6 +45,8 @@ pub enum GeometryError {
         calib_width: u32,
         calib_height: u32,
     },
+    #[error("geometry parameters: {0}")]
+    Params(String),
     #[error("keyframe features are inconsistent: {0}")]
     Features(String),
     #[error(transparent)]
