@@ -86,7 +86,7 @@ geometry:
   # PnP RANSAC iterations
   # unit: iterations; range: [10, 10000]; default: 200; [GEO_PNP_ITER]; (live)
   pnp_iterations: 200
-  # PnP RANSAC inliers below which a candidate is rejected (paper: 200 with about 10k features)
+  # PnP RANSAC inliers below which a candidate is rejected (paper: 200; this default suits about 1000 stored features)
   # unit: correspondences; range: [6, 10000]; default: 60; [GEO_MIN_INLIERS]; (live)
   min_pnp_inliers: 60
   # 3-D-3-D inlier threshold: distance of the two stereo measurements (u, v, disparity) in keyframe B

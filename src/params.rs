@@ -492,7 +492,7 @@ define_params! {
             doc: "PnP RANSAC iterations";
         min_pnp_inliers: u32 = 60,
             kind: Kind::Int { min: 6, max: 10000 }, unit: "correspondences", mav: Some("GEO_MIN_INLIERS"), live: true,
-            doc: "PnP RANSAC inliers below which a candidate is rejected (paper: 200 with about 10k features)";
+            doc: "PnP RANSAC inliers below which a candidate is rejected (paper: 200; this default suits about 1000 stored features)";
         icp_error_px: f64 = 3.0,
             kind: Kind::Real { min: 0.1, max: 50.0 }, unit: "px", mav: Some("GEO_ICP_PX"), live: true,
             doc: "3-D-3-D inlier threshold: distance of the two stereo measurements (u, v, disparity) in keyframe B";
