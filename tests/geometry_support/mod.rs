@@ -1,6 +1,5 @@
 //! Test fixtures shared by the geometry tests: the EuRoC stereo calibration as text (so tests of
 //! parsing and of bad input need no data files).
-#![allow(dead_code)]
 
 use relocd::calibration::{CameraCalibration, StereoCalibration};
 
