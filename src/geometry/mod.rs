@@ -18,7 +18,7 @@ mod frontend;
 pub mod gms;
 pub mod hamming;
 mod pose;
-pub mod stereo;
+mod stereo;
 
 pub use frontend::{KeyframeFeatures, StereoFrontend};
 
