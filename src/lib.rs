@@ -8,9 +8,11 @@
 //! One module per pipeline stage; each has its own typed error.
 
 pub mod bench_io;
+pub mod calibration;
 pub mod dataset;
 pub mod descriptor;
 pub mod fc_link;
+pub mod geometry;
 pub mod ipc;
 pub mod onnx_runtime;
 pub mod params;

@@ -9,10 +9,22 @@ use relocd::params::Params;
 use relocd::place_eval;
 use relocd::sitl::mission::Mission;
 
-use super::{in_project, machine};
+use super::{in_project, load_params, machine};
 
 #[derive(Subcommand)]
 pub enum BenchAction {
+    /// Milliseconds per loop pair from raw 752x480 stereo images, one thread, per stage.
+    Relpose {
+        /// Pairs to time (default: $RELOCD_SHARED_DATA or ../shared/data, euroc/lcd_pairs).
+        #[arg(long)]
+        pairs: Option<PathBuf>,
+        #[arg(long, default_value_t = 20)]
+        rounds: u32,
+        #[arg(long)]
+        params: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
     /// ms per frame (one thread) of the 512-D, 1536-D and VGG16-shaped networks.
     Descriptor {
         /// Folder holding the built networks.
@@ -63,6 +75,12 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
     );
     let mut print = |line: &str| println!("{line}");
     let (figures, json) = match action {
+        BenchAction::Relpose {
+            pairs,
+            rounds,
+            params,
+            json,
+        } => return relpose(pairs, rounds, &params, json),
         BenchAction::Descriptor {
             models,
             iterations,
@@ -138,4 +156,74 @@ fn load_average() -> String {
         .ok()
         .and_then(|s| s.split_whitespace().next().map(str::to_string))
         .unwrap_or_else(|| "unknown".to_string())
+}
+
+/// Per-stage times of the loop-pair geometry, one thread.
+fn relpose(
+    dir: Option<PathBuf>,
+    rounds: u32,
+    params: &Option<PathBuf>,
+    json: bool,
+) -> anyhow::Result<ExitCode> {
+    use relocd::geometry::eval;
+    let params = load_params(params)?;
+    let dir = dir.unwrap_or_else(eval::default_pairs_dir);
+    opencv::core::set_num_threads(1).context("making OpenCV single-threaded")?;
+    let set =
+        eval::load_pairs(&dir).with_context(|| format!("loading pairs from {}", dir.display()))?;
+    let report = eval::bench(&set, &params.geometry, rounds).context("timing relative poses")?;
+    let t = &report.per_pair;
+    let size = set
+        .frames
+        .first()
+        .map(|f| (f.width, f.height))
+        .unwrap_or_default();
+    let stages = [
+        ("rectify", t.rectify_ms),
+        ("orb", t.orb_ms),
+        ("stereo", t.stereo_ms),
+        ("match", t.match_ms),
+        ("gms", t.gms_ms),
+        ("pnp", t.pnp_ms),
+        ("icp", t.icp_ms),
+    ];
+    println!(
+        "{} pairs at {}x{}, 1 thread: {:.2} ms per pair = one keyframe's features {:.2} ms (the candidate's are stored) + check {:.2} ms",
+        report.pairs,
+        size.0,
+        size.1,
+        t.total_ms(),
+        report.keyframe_ms,
+        report.check_ms
+    );
+    for (name, ms) in stages {
+        println!("  {name:<8} {ms:>7.2} ms");
+    }
+    println!(
+        "  both keyframes from raw images + check: {:.2} ms",
+        report.raw_pair_ms
+    );
+    if let Some(cpu) = report.cpu_ms_per_pair {
+        println!(
+            "  on-CPU time {cpu:.2} ms per pair (excludes waiting for a core on a loaded machine)"
+        );
+    }
+    if json {
+        let mut o = serde_json::json!({
+            "ms_per_pair": t.total_ms(),
+            "ms_keyframe_features": report.keyframe_ms,
+            "ms_pair_check": report.check_ms,
+            "ms_per_pair_both_raw": report.raw_pair_ms,
+            "pairs": report.pairs,
+            "width": size.0,
+            "height": size.1,
+            "threads": 1,
+            "cpu_ms_per_pair": report.cpu_ms_per_pair,
+        });
+        for (name, ms) in stages {
+            o[format!("ms_{name}")] = ms.into();
+        }
+        println!("{o}");
+    }
+    Ok(ExitCode::SUCCESS)
 }

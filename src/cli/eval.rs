@@ -12,6 +12,22 @@ use super::{in_project, load_params};
 
 #[derive(Subcommand)]
 pub enum EvalAction {
+    /// Loop-pair relative pose vs ground truth, and false accepts over non-matching pairs.
+    Relpose {
+        /// Loop-closure fixture (poses.csv, left_img_i.png, ...) or EuRoC sequence (mav0/).
+        #[arg(long)]
+        pairs: PathBuf,
+        /// A second ground truth in the IMU (body) frame, EuRoC state_groundtruth_estimate0
+        /// data.csv, looked up by the frames' timestamps; errors are also reported against it.
+        #[arg(long)]
+        imu_truth: Option<PathBuf>,
+        /// Parameters file (defaults otherwise).
+        #[arg(long)]
+        params: Option<PathBuf>,
+        /// Print one JSON object as the last line.
+        #[arg(long)]
+        json: bool,
+    },
     /// Recall@1/@5 and PR-AUC on a VPR-Bench folder (query/, ref/, ground_truth.csv).
     Vpr {
         #[arg(long)]
@@ -28,6 +44,12 @@ pub enum EvalAction {
 
 pub fn command(action: EvalAction) -> anyhow::Result<ExitCode> {
     match action {
+        EvalAction::Relpose {
+            pairs,
+            imu_truth,
+            params,
+            json,
+        } => return relpose(&pairs, imu_truth.as_deref(), &params, json),
         EvalAction::Vpr {
             dataset,
             params,
@@ -65,6 +87,75 @@ pub fn command(action: EvalAction) -> anyhow::Result<ExitCode> {
                 );
             }
         }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Loop-pair geometry against ground truth, and false accepts over the non-matching pairs.
+fn relpose(
+    dir: &std::path::Path,
+    imu_truth: Option<&std::path::Path>,
+    params: &Option<PathBuf>,
+    json: bool,
+) -> anyhow::Result<ExitCode> {
+    use relocd::geometry::eval;
+    let params = load_params(params)?;
+    let mut set =
+        eval::load_pairs(dir).with_context(|| format!("loading pairs from {}", dir.display()))?;
+    if let Some(file) = imu_truth {
+        let traj = eval::load_euroc_ground_truth(file)
+            .with_context(|| format!("loading {}", file.display()))?;
+        set.add_imu_truth(&traj);
+    }
+    let report = eval::evaluate(&set, &params.geometry).context("evaluating relative poses")?;
+    for r in &report.results {
+        let c = r.verdict.counts();
+        let outcome = match (&r.verdict, r.errors()) {
+            (_, Some(e)) => format!(
+                "accepted  PnP {:.1} cm {:.2} deg | 3-D-3-D {:.1} cm {:.2} deg",
+                e[0] * 100.0,
+                e[1],
+                e[2] * 100.0,
+                e[3]
+            ),
+            (relocd::geometry::LoopVerdict::Rejected { reason, .. }, None) => {
+                format!("rejected ({reason:?})")
+            }
+            _ => String::new(),
+        };
+        println!(
+            "{} {:>22} -> {:<22} gms {:>4} pnp {:>4} icp {:>4} {:>6.1} ms  {outcome}",
+            if r.positive { "pos" } else { "neg" },
+            r.a,
+            r.b,
+            c.gms_inliers,
+            c.pnp_inliers,
+            c.icp_inliers,
+            r.match_ms
+        );
+        if let Some(e) = r.imu_errors() {
+            println!(
+                "    vs IMU-frame truth: PnP {:.1} cm {:.2} deg | 3-D-3-D {:.1} cm {:.2} deg",
+                e[0] * 100.0,
+                e[1],
+                e[2] * 100.0,
+                e[3]
+            );
+        }
+    }
+    let (mt, mr) = report.max_errors();
+    println!(
+        "positives {} (rejected {}), max error {:.1} cm / {:.2} deg; negatives {}, false accepts {}; features {:.1} ms per keyframe",
+        report.positives().count(),
+        report.rejected_positives(),
+        mt * 100.0,
+        mr,
+        report.negatives(),
+        report.false_accepts(),
+        report.features_ms
+    );
+    if json {
+        println!("{}", report.to_json());
     }
     Ok(ExitCode::SUCCESS)
 }
