@@ -9,3 +9,6 @@
 
 pub mod onnx_runtime;
 pub mod params;
+pub mod pose_graph;
+pub mod trajectory;
+pub mod worlds;

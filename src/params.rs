@@ -484,6 +484,30 @@ define_params! {
         reset_jump_deg: f64 = 2.0,
             kind: Kind::Real { min: 0.0, max: 180.0 }, unit: "deg", mav: Some("PG_RESET_DEG"), live: true,
             doc: "a correction that turns the sent attitude by more than this counts as a jump (reset_counter steps)";
+        odom_sigma_m: f64 = 0.01,
+            kind: Kind::Real { min: 1e-6, max: 10.0 }, unit: "m", mav: Some("PG_ODOM_M"), live: false,
+            doc: "VIO translation noise per keyframe step; a chain of n steps gets sqrt(n) times this";
+        odom_sigma_deg: f64 = 0.1,
+            kind: Kind::Real { min: 1e-6, max: 90.0 }, unit: "deg", mav: Some("PG_ODOM_DEG"), live: false,
+            doc: "VIO rotation noise per keyframe step; a chain of n steps gets sqrt(n) times this";
+        loop_sigma_m: f64 = 0.05,
+            kind: Kind::Real { min: 1e-6, max: 10.0 }, unit: "m", mav: Some("PG_LOOP_M"), live: false,
+            doc: "translation noise of a verified loop's relative pose";
+        loop_sigma_deg: f64 = 1.0,
+            kind: Kind::Real { min: 1e-6, max: 90.0 }, unit: "deg", mav: Some("PG_LOOP_DEG"), live: false,
+            doc: "rotation noise of a verified loop's relative pose";
+        switch_prior_sigma: f64 = 1.0,
+            kind: Kind::Real { min: 0.01, max: 100.0 }, unit: "", mav: Some("PG_SW_SIGMA"), live: false,
+            doc: "std of the prior holding each loop's switch at 1 (Sunderhauf & Protzel: 1); smaller trusts loops more";
+        switch_off_below: f64 = 0.5,
+            kind: Kind::Real { min: 0.0, max: 1.0 }, unit: "", mav: Some("PG_SW_OFF"), live: false,
+            doc: "a loop whose optimised switch falls below this is reported as switched off";
+        max_iterations: u32 = 10,
+            kind: Kind::Int { min: 1, max: 1000 }, unit: "iterations", mav: Some("PG_MAX_ITER"), live: false,
+            doc: "Levenberg-Marquardt iterations per graph update (warm-started from the previous solution)";
+        min_loop_gap: u32 = 20,
+            kind: Kind::Int { min: 1, max: 1000000 }, unit: "keyframes", mav: Some("PG_MIN_GAP"), live: false,
+            doc: "a loop inside one world must span at least this many keyframes (shorter ones repeat the odometry)";
     }
     /// MAVLink link to the flight controller.
     mavlink: MavlinkParams {

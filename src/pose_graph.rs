@@ -1,0 +1,1127 @@
+//! Multi-world pose graph with switchable loop constraints.
+//!
+//! Keyframes are SE(3) nodes (or x, y, z and a yaw correction in the 4-DoF variant), joined by
+//! VIO odometry inside their world and by verified loops within and across worlds. Every loop
+//! carries a switch variable `s` (Sünderhauf & Protzel, *Switchable Constraints for Robust Pose
+//! Graph SLAM*, IROS 2012): a prior `(1 − s)/Ξ` and the loop residual scaled by `s`, so a loop
+//! that contradicts the rest of the graph is switched off instead of bending the map. The first
+//! node of each set's reference world is held by a tight prior; the other worlds start from
+//! their breadth-first world poses (see [`crate::worlds`]).
+//!
+//! To stay fast on long runs the graph is reduced: only the first and last keyframe of every
+//! world and the keyframes that carry loops are nodes, and the VIO odometry between consecutive
+//! nodes of a world is condensed into one edge (the VIO poses compose exactly; the noise grows
+//! with the square root of the keyframe steps). Keyframes between nodes get their correction by
+//! interpolating the corrections of the neighbouring nodes. Each update is warm-started from the
+//! previous solution and runs a few Levenberg–Marquardt iterations ([`factrs`]).
+//!
+//! [`GraphSolver`] runs this in its own thread and publishes the newest per-world corrections on
+//! a `tokio::sync::watch` channel, which the output stage reads without waiting on the solver.
+
+// Frames are spelled as in the maths: `a_T_b` is the pose of frame b in frame a.
+#![allow(non_snake_case)]
+
+use std::collections::{HashMap, HashSet};
+use std::sync::Arc;
+use std::sync::mpsc;
+use std::thread::JoinHandle;
+
+use factrs::{
+    assign_symbols,
+    containers::{FactorBuilder, Graph, Values},
+    linalg::{ForwardProp, Numeric, VectorX},
+    noise::GaussianNoise,
+    optimizers::{LevenMarquardt, OptError, Optimizer},
+    residuals::{BetweenResidual, PriorResidual, Residual2, Residual3},
+    variables::{SE3, SO3, Variable, VectorVar1, VectorVar4},
+};
+use nalgebra::{Const, Isometry3, Matrix3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use tokio::sync::watch;
+
+use crate::params::{GraphDof, PoseGraphParams};
+use crate::trajectory::is_finite_pose;
+use crate::worlds::{Merge, NewWorldCause, WorldId, Worlds, WorldsError};
+
+/// Keyframe ids as the keyframe stream numbers them.
+pub type KeyframeId = u64;
+
+assign_symbols!(X: SE3; P: VectorVar4; S: VectorVar1);
+
+/// One keyframe as the pose graph needs it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Keyframe {
+    pub id: KeyframeId,
+    pub t_ns: i64,
+    /// VIO session id; a change means the VIO re-initialised in a new frame (a new world).
+    pub vio_session: u64,
+    /// VIO pose of the body in the VIO's world frame (ENU/FLU from the VIO).
+    pub world_T_body: Isometry3<f64>,
+}
+
+/// A verified loop between two keyframes.
+///
+/// `query_T_matched` is the pose of the matched keyframe's body in the query keyframe's body
+/// frame: a point `p` in matched-body coordinates is `query_T_matched · p` in query-body
+/// coordinates. (This is `T_ij` of the issue, with `i` the query and `j` the matched keyframe.)
+#[derive(Clone, Debug, PartialEq)]
+pub struct LoopMeasurement {
+    pub query: KeyframeId,
+    pub matched: KeyframeId,
+    pub query_T_matched: Isometry3<f64>,
+    /// Geometric-check inliers (informational; the graph weights loops by `loop_sigma_*`).
+    pub inliers: u32,
+}
+
+/// Why the graph refused an input or could not be solved.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum PoseGraphError {
+    #[error("keyframe {id}: world_T_body is not finite")]
+    NonFiniteKeyframe { id: KeyframeId },
+    #[error("keyframe {id} was already added")]
+    DuplicateKeyframe { id: KeyframeId },
+    #[error("keyframe {id}: t_ns {t_ns} is before the previous keyframe's {last_ns}")]
+    KeyframeTimeBackwards {
+        id: KeyframeId,
+        t_ns: i64,
+        last_ns: i64,
+    },
+    #[error("loop {query}→{matched}: {role} keyframe {id} is unknown")]
+    UnknownKeyframe {
+        query: KeyframeId,
+        matched: KeyframeId,
+        role: &'static str,
+        id: KeyframeId,
+    },
+    #[error("loop {query}→{matched}: query_T_matched is not finite")]
+    NonFiniteLoop {
+        query: KeyframeId,
+        matched: KeyframeId,
+    },
+    #[error("loop {id}→{id}: a keyframe cannot close a loop with itself")]
+    SelfLoop { id: KeyframeId },
+    #[error(
+        "loop {query}→{matched}: both in world {world} only {gap} keyframes apart (pose_graph.min_loop_gap = {min}); it repeats the odometry"
+    )]
+    TooClose {
+        query: KeyframeId,
+        matched: KeyframeId,
+        world: WorldId,
+        gap: u32,
+        min: u32,
+    },
+    #[error("loop {query}→{matched} was already added")]
+    DuplicateLoop {
+        query: KeyframeId,
+        matched: KeyframeId,
+    },
+    #[error("pose graph solver failed: {0}")]
+    Solver(String),
+    #[error(transparent)]
+    Worlds(#[from] WorldsError),
+}
+
+/// What the graph reports to the rest of the daemon.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Event {
+    /// The VIO lost its features for the hold time: nothing from now on ties to earlier frames.
+    KidnapDetected { t_ns: i64 },
+    WorldCreated {
+        world: WorldId,
+        t_ns: i64,
+        cause: NewWorldCause,
+    },
+    /// A world joined another set; `link` says whether its pose came direct or by BFS chaining.
+    WorldsMerged(Merge),
+    /// The optimised switch of this loop fell below `pose_graph.switch_off_below`.
+    LoopSwitchedOff {
+        query: KeyframeId,
+        matched: KeyframeId,
+        switch: f64,
+    },
+    /// An input the graph refused (from [`GraphSolver`], which has nobody to return it to).
+    InputRejected { reason: String },
+}
+
+/// The newest correction of one world.
+#[derive(Clone, Debug, PartialEq)]
+pub struct WorldCorrection {
+    pub world: WorldId,
+    /// The reference (oldest) world of the world's set: the frame the corrected pose is in.
+    pub reference: WorldId,
+    /// `T_ref←world`: maps the world's VIO poses into the reference frame, taken at the world's
+    /// newest graph node.
+    pub ref_T_world: Isometry3<f64>,
+}
+
+/// Corrections of every world after one graph update.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Corrections {
+    /// Counts graph updates; 0 before the first.
+    pub version: u64,
+    /// Keyframes and loops the solution covers.
+    pub keyframes: usize,
+    pub loops: usize,
+    /// Indexed by world id.
+    pub worlds: Vec<WorldCorrection>,
+}
+
+impl Corrections {
+    pub fn get(&self, world: WorldId) -> Option<&WorldCorrection> {
+        self.worlds.get(world.0 as usize)
+    }
+}
+
+/// Figures of one graph update.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SolveReport {
+    pub nodes: usize,
+    pub loops: usize,
+    pub factors: usize,
+    pub iterations: usize,
+    pub error_before: f64,
+    pub error_after: f64,
+    pub events: Vec<Event>,
+}
+
+/// A keyframe's pose after correction.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CorrectedKeyframe {
+    pub id: KeyframeId,
+    pub world: WorldId,
+    pub reference: WorldId,
+    pub ref_T_body: Isometry3<f64>,
+}
+
+#[derive(Clone, Debug)]
+struct KeyframeRecord {
+    id: KeyframeId,
+    t_ns: i64,
+    world: WorldId,
+    /// Position in the world's keyframe sequence.
+    seq: u32,
+    world_T_body: Isometry3<f64>,
+}
+
+#[derive(Clone, Debug)]
+struct LoopRecord {
+    query: usize,
+    matched: usize,
+    query_T_matched: Isometry3<f64>,
+    switch: f64,
+    off: bool,
+}
+
+/// The graph's state: keyframes, worlds, loops and the last solution.
+#[derive(Debug)]
+pub struct PoseGraph {
+    params: PoseGraphParams,
+    worlds: Worlds,
+    world_session: Vec<Option<u64>>,
+    keyframes: Vec<KeyframeRecord>,
+    index: HashMap<KeyframeId, usize>,
+    world_keyframes: Vec<Vec<usize>>,
+    loops: Vec<LoopRecord>,
+    loop_pairs: HashSet<(usize, usize)>,
+    /// Optimised `ref_T_body` of the last solve's nodes, by keyframe index.
+    solved: HashMap<usize, Isometry3<f64>>,
+    /// Nodes of the last solve per world, as (seq, keyframe index), sorted.
+    solved_nodes: Vec<Vec<(u32, usize)>>,
+    /// Reference world each world's solved values are expressed in.
+    solved_reference: Vec<Option<WorldId>>,
+    version: u64,
+    dirty: bool,
+}
+
+fn to_se3(p: &Isometry3<f64>) -> SE3 {
+    let q = p.rotation;
+    SE3::from_rot_trans(SO3::from_xyzw(q.i, q.j, q.k, q.w), p.translation.vector)
+}
+
+fn from_se3(x: &SE3) -> Isometry3<f64> {
+    let v = x.rot().xyzw;
+    Isometry3::from_parts(
+        Translation3::from(x.xyz().into_owned()),
+        UnitQuaternion::new_normalize(Quaternion::new(v[3], v[0], v[1], v[2])),
+    )
+}
+
+/// Yaw of a rotation that is (close to) a rotation about z.
+fn yaw_of(r: &Matrix3<f64>) -> f64 {
+    r[(1, 0)].atan2(r[(0, 0)])
+}
+
+fn rot_z(yaw: f64) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw)
+}
+
+/// Switched SE(3) loop: `s · ((T_q · Z) ⊖ T_m)`.
+#[derive(Clone, Debug)]
+struct SwitchedBetween6 {
+    query_T_matched: SE3,
+}
+
+#[factrs::mark]
+impl Residual3 for SwitchedBetween6 {
+    type Differ = ForwardProp<Const<13>>;
+    type V1 = SE3;
+    type V2 = SE3;
+    type V3 = VectorVar1;
+    type DimIn = Const<13>;
+    type DimOut = Const<6>;
+
+    fn residual3<T: Numeric>(&self, q: SE3<T>, m: SE3<T>, s: VectorVar1<T>) -> VectorX<T> {
+        q.compose(&self.query_T_matched.cast::<T>()).ominus(&m) * s.0[0]
+    }
+}
+
+/// Relative 4-DoF constraint between nodes `i` and `j` whose attitude is `Rz(a) · R_vio`
+/// (roll and pitch stay the VIO's, observable from gravity): the translation of `j` in `i`'s
+/// body frame and the difference of the yaw corrections (after Qin et al., VINS-Mono, 4-DoF
+/// pose graph).
+#[derive(Clone, Debug)]
+struct Relative4 {
+    r_vio_i: Matrix3<f64>,
+    i_t_j: Vector3<f64>,
+    yaw_ij: f64,
+}
+
+impl Relative4 {
+    fn new(vio_i: &Isometry3<f64>, vio_j: &Isometry3<f64>, i_T_j: &Isometry3<f64>) -> Self {
+        let r_i = vio_i.rotation.to_rotation_matrix().into_inner();
+        let r_j = vio_j.rotation.to_rotation_matrix().into_inner();
+        let r_ij = i_T_j.rotation.to_rotation_matrix().into_inner();
+        Self {
+            r_vio_i: r_i,
+            i_t_j: i_T_j.translation.vector,
+            yaw_ij: yaw_of(&(r_i * r_ij * r_j.transpose())),
+        }
+    }
+
+    fn error<T: Numeric>(&self, i: &VectorVar4<T>, j: &VectorVar4<T>) -> VectorX<T> {
+        let (c, s) = (i.0[3].cos(), i.0[3].sin());
+        let d = Vector3::new(j.0[0] - i.0[0], j.0[1] - i.0[1], j.0[2] - i.0[2]);
+        let rz_t_d = Vector3::new(c * d.x + s * d.y, c * d.y - s * d.x, d.z);
+        let t = self.r_vio_i.cast::<T>().transpose() * rz_t_d - self.i_t_j.cast::<T>();
+        let dyaw = j.0[3] - i.0[3] - T::from(self.yaw_ij);
+        let dyaw = dyaw.sin().atan2(dyaw.cos());
+        VectorX::from_vec(vec![t.x, t.y, t.z, dyaw])
+    }
+}
+
+#[factrs::mark]
+impl Residual2 for Relative4 {
+    type Differ = ForwardProp<Const<8>>;
+    type V1 = VectorVar4;
+    type V2 = VectorVar4;
+    type DimIn = Const<8>;
+    type DimOut = Const<4>;
+
+    fn residual2<T: Numeric>(&self, i: VectorVar4<T>, j: VectorVar4<T>) -> VectorX<T> {
+        self.error(&i, &j)
+    }
+}
+
+/// Switched 4-DoF loop: `s · Relative4`.
+#[derive(Clone, Debug)]
+struct SwitchedRelative4(Relative4);
+
+#[factrs::mark]
+impl Residual3 for SwitchedRelative4 {
+    type Differ = ForwardProp<Const<9>>;
+    type V1 = VectorVar4;
+    type V2 = VectorVar4;
+    type V3 = VectorVar1;
+    type DimIn = Const<9>;
+    type DimOut = Const<4>;
+
+    fn residual3<T: Numeric>(
+        &self,
+        i: VectorVar4<T>,
+        j: VectorVar4<T>,
+        s: VectorVar1<T>,
+    ) -> VectorX<T> {
+        self.0.error(&i, &j) * s.0[0]
+    }
+}
+
+/// Std of the prior holding a set's first reference node (m and rad): "fixed" for the solver.
+const FIXED_SIGMA: f64 = 1e-5;
+/// Std of the weak prior on the first node of every other world (m and rad); it only keeps a
+/// world whose every loop is switched off from leaving the solver's system singular.
+const LOOSE_SIGMA_M: f64 = 1e3;
+const LOOSE_SIGMA_RAD: f64 = 3.0;
+/// Relative error decrease below which the iterations stop early.
+const REL_TOL: f64 = 1e-9;
+
+impl PoseGraph {
+    pub fn new(params: PoseGraphParams) -> Self {
+        Self {
+            params,
+            worlds: Worlds::new(),
+            world_session: Vec::new(),
+            keyframes: Vec::new(),
+            index: HashMap::new(),
+            world_keyframes: Vec::new(),
+            loops: Vec::new(),
+            loop_pairs: HashSet::new(),
+            solved: HashMap::new(),
+            solved_nodes: Vec::new(),
+            solved_reference: Vec::new(),
+            version: 0,
+            dirty: false,
+        }
+    }
+
+    pub fn params(&self) -> &PoseGraphParams {
+        &self.params
+    }
+
+    pub fn worlds(&self) -> &Worlds {
+        &self.worlds
+    }
+
+    pub fn keyframe_count(&self) -> usize {
+        self.keyframes.len()
+    }
+
+    pub fn loop_count(&self) -> usize {
+        self.loops.len()
+    }
+
+    /// Whether inputs arrived since the last solve.
+    pub fn dirty(&self) -> bool {
+        self.dirty
+    }
+
+    /// Starts a new world for the keyframes that follow (a kidnap or a VIO re-initialisation).
+    pub fn start_world(&mut self, t_ns: i64, cause: NewWorldCause) -> Vec<Event> {
+        let mut events = Vec::new();
+        if matches!(cause, NewWorldCause::FeatureCollapse { .. }) {
+            events.push(Event::KidnapDetected { t_ns });
+        }
+        let world = self.worlds.create(t_ns, cause);
+        self.world_session.push(None);
+        self.world_keyframes.push(Vec::new());
+        self.solved_nodes.push(Vec::new());
+        self.solved_reference.push(None);
+        self.dirty = true;
+        tracing::info!(%world, ?cause, "world created");
+        events.push(Event::WorldCreated { world, t_ns, cause });
+        events
+    }
+
+    /// Adds a keyframe to the current world; a first keyframe or a new VIO session starts a
+    /// world first.
+    pub fn add_keyframe(&mut self, kf: Keyframe) -> Result<Vec<Event>, PoseGraphError> {
+        if !is_finite_pose(&kf.world_T_body) {
+            return Err(PoseGraphError::NonFiniteKeyframe { id: kf.id });
+        }
+        if self.index.contains_key(&kf.id) {
+            return Err(PoseGraphError::DuplicateKeyframe { id: kf.id });
+        }
+        let mut events = Vec::new();
+        match self.worlds.current() {
+            None => events.extend(self.start_world(kf.t_ns, NewWorldCause::Start)),
+            Some(w) => {
+                if let Some(from) = self.world_session[w.0 as usize]
+                    && from != kf.vio_session
+                {
+                    events.extend(self.start_world(
+                        kf.t_ns,
+                        NewWorldCause::SessionChange {
+                            from,
+                            to: kf.vio_session,
+                        },
+                    ));
+                }
+            }
+        }
+        let Some(world) = self.worlds.current() else {
+            return Err(PoseGraphError::Worlds(WorldsError::UnknownWorld(WorldId(
+                0,
+            ))));
+        };
+        let wi = world.0 as usize;
+        if let Some(&last) = self.world_keyframes[wi].last() {
+            let last_ns = self.keyframes[last].t_ns;
+            if kf.t_ns < last_ns {
+                return Err(PoseGraphError::KeyframeTimeBackwards {
+                    id: kf.id,
+                    t_ns: kf.t_ns,
+                    last_ns,
+                });
+            }
+        }
+        self.world_session[wi] = Some(kf.vio_session);
+        let idx = self.keyframes.len();
+        self.keyframes.push(KeyframeRecord {
+            id: kf.id,
+            t_ns: kf.t_ns,
+            world,
+            seq: self.world_keyframes[wi].len() as u32,
+            world_T_body: kf.world_T_body,
+        });
+        self.world_keyframes[wi].push(idx);
+        self.index.insert(kf.id, idx);
+        Ok(events)
+    }
+
+    /// Adds a verified loop. Degenerate loops are refused with the reason; an inter-world loop
+    /// links the two worlds and may merge their sets.
+    pub fn add_loop(&mut self, l: &LoopMeasurement) -> Result<Vec<Event>, PoseGraphError> {
+        let (query, matched) = (l.query, l.matched);
+        if query == matched {
+            return Err(PoseGraphError::SelfLoop { id: query });
+        }
+        let find = |role: &'static str, id: KeyframeId| {
+            self.index
+                .get(&id)
+                .copied()
+                .ok_or(PoseGraphError::UnknownKeyframe {
+                    query,
+                    matched,
+                    role,
+                    id,
+                })
+        };
+        let qi = find("query", query)?;
+        let mi = find("matched", matched)?;
+        if !is_finite_pose(&l.query_T_matched) {
+            return Err(PoseGraphError::NonFiniteLoop { query, matched });
+        }
+        let (q, m) = (&self.keyframes[qi], &self.keyframes[mi]);
+        if q.world == m.world {
+            let gap = q.seq.abs_diff(m.seq);
+            if gap < self.params.min_loop_gap {
+                return Err(PoseGraphError::TooClose {
+                    query,
+                    matched,
+                    world: q.world,
+                    gap,
+                    min: self.params.min_loop_gap,
+                });
+            }
+        }
+        let pair = (qi.min(mi), qi.max(mi));
+        if self.loop_pairs.contains(&pair) {
+            return Err(PoseGraphError::DuplicateLoop { query, matched });
+        }
+        let mut events = Vec::new();
+        if q.world != m.world {
+            let a_T_b = q.world_T_body * l.query_T_matched * m.world_T_body.inverse();
+            for merge in self
+                .worlds
+                .link(q.world, m.world, a_T_b, (query, matched))?
+            {
+                tracing::info!(world = %merge.world, reference = %merge.reference,
+                    link = ?merge.link, query, matched, "worlds merged");
+                events.push(Event::WorldsMerged(merge));
+            }
+        }
+        self.loop_pairs.insert(pair);
+        self.loops.push(LoopRecord {
+            query: qi,
+            matched: mi,
+            query_T_matched: l.query_T_matched,
+            switch: 1.0,
+            off: false,
+        });
+        self.dirty = true;
+        Ok(events)
+    }
+
+    /// `T_ref←world` of world `w` from the breadth-first chaining of direct world links alone
+    /// (no optimisation), with its reference world.
+    pub fn world_pose_bfs(
+        &mut self,
+        w: WorldId,
+    ) -> Result<(WorldId, Isometry3<f64>), PoseGraphError> {
+        let (reference, pose, _) = self.worlds.pose_in_reference(w)?;
+        Ok((reference, pose))
+    }
+
+    pub fn reference_of(&mut self, w: WorldId) -> Result<WorldId, PoseGraphError> {
+        Ok(self.worlds.reference(w)?)
+    }
+
+    /// Switch value of every loop, in the order the loops were added.
+    pub fn loop_switches(&self) -> Vec<(KeyframeId, KeyframeId, f64)> {
+        self.loops
+            .iter()
+            .map(|l| {
+                (
+                    self.keyframes[l.query].id,
+                    self.keyframes[l.matched].id,
+                    l.switch,
+                )
+            })
+            .collect()
+    }
+
+    /// Correction `T_ref←world` at position `seq` of world `w`, interpolated between the last
+    /// solve's nodes (linear in translation, slerp in rotation); `None` before any solve of `w`.
+    fn correction_at(&self, w: usize, seq: u32) -> Option<Isometry3<f64>> {
+        let nodes = self.solved_nodes.get(w)?;
+        let corr = |k: usize| -> Option<Isometry3<f64>> {
+            Some(self.solved.get(&k)? * self.keyframes[k].world_T_body.inverse())
+        };
+        let pos = nodes.partition_point(|&(s, _)| s <= seq);
+        if pos == 0 {
+            return corr(nodes.first()?.1);
+        }
+        let (sa, ka) = nodes[pos - 1];
+        if pos == nodes.len() || sa == seq {
+            return corr(ka);
+        }
+        let (sb, kb) = nodes[pos];
+        let alpha = f64::from(seq - sa) / f64::from(sb - sa);
+        let (ca, cb) = (corr(ka)?, corr(kb)?);
+        Some(Isometry3::from_parts(
+            Translation3::from(ca.translation.vector.lerp(&cb.translation.vector, alpha)),
+            ca.rotation.slerp(&cb.rotation, alpha),
+        ))
+    }
+
+    /// Every keyframe's corrected pose `ref_T_body` with its world and reference, in the order
+    /// added (keyframes of worlds never solved keep their VIO pose in their own frame).
+    pub fn corrected_keyframes(&mut self) -> Result<Vec<CorrectedKeyframe>, PoseGraphError> {
+        let mut out = Vec::with_capacity(self.keyframes.len());
+        for k in &self.keyframes {
+            let wi = k.world.0 as usize;
+            let (reference, corr) = match (self.solved_reference[wi], self.correction_at(wi, k.seq))
+            {
+                (Some(r), Some(c)) => (r, c),
+                _ => (k.world, Isometry3::identity()),
+            };
+            out.push(CorrectedKeyframe {
+                id: k.id,
+                world: k.world,
+                reference,
+                ref_T_body: corr * k.world_T_body,
+            });
+        }
+        Ok(out)
+    }
+
+    /// The newest correction of every world.
+    pub fn corrections(&self) -> Corrections {
+        let worlds = (0..self.world_keyframes.len())
+            .map(|wi| {
+                let world = WorldId(wi as u32);
+                let last_seq = self.world_keyframes[wi].len().saturating_sub(1) as u32;
+                match (self.solved_reference[wi], self.correction_at(wi, last_seq)) {
+                    (Some(reference), Some(ref_T_world)) => WorldCorrection {
+                        world,
+                        reference,
+                        ref_T_world,
+                    },
+                    _ => WorldCorrection {
+                        world,
+                        reference: world,
+                        ref_T_world: Isometry3::identity(),
+                    },
+                }
+            })
+            .collect();
+        Corrections {
+            version: self.version,
+            keyframes: self.keyframes.len(),
+            loops: self.loops.len(),
+            worlds,
+        }
+    }
+
+    /// Optimises the reduced graph, warm-started from the previous solution.
+    pub fn solve(&mut self) -> Result<SolveReport, PoseGraphError> {
+        self.dirty = false;
+        self.version += 1;
+        let nw = self.world_keyframes.len();
+        let mut refs = Vec::with_capacity(nw);
+        for w in 0..nw {
+            refs.push(self.worlds.reference(WorldId(w as u32))?);
+        }
+        // Nodes: loop keyframes, plus the first and last keyframe of every world whose set has
+        // a loop (a set without loops has nothing to correct).
+        let mut seqs: Vec<Vec<u32>> = vec![Vec::new(); nw];
+        let mut set_has_loop = vec![false; nw];
+        for l in &self.loops {
+            for k in [l.query, l.matched] {
+                let r = &self.keyframes[k];
+                seqs[r.world.0 as usize].push(r.seq);
+                set_has_loop[refs[r.world.0 as usize].0 as usize] = true;
+            }
+        }
+        let mut in_graph = vec![false; nw];
+        for w in 0..nw {
+            let n = self.world_keyframes[w].len() as u32;
+            if n == 0 || !set_has_loop[refs[w].0 as usize] {
+                seqs[w].clear();
+                continue;
+            }
+            in_graph[w] = true;
+            seqs[w].push(0);
+            seqs[w].push(n - 1);
+            seqs[w].sort_unstable();
+            seqs[w].dedup();
+        }
+        // Initial values in each world's current reference frame.
+        let mut bfs: HashMap<WorldId, HashMap<WorldId, (Isometry3<f64>, Vec<WorldId>)>> =
+            HashMap::new();
+        let mut nodes: Vec<usize> = Vec::new();
+        let mut node_of: HashMap<usize, u32> = HashMap::new();
+        let mut init: Vec<Isometry3<f64>> = Vec::new();
+        for w in 0..nw {
+            if !in_graph[w] {
+                continue;
+            }
+            let reference = refs[w];
+            let poses = bfs
+                .entry(reference)
+                .or_insert_with(|| self.worlds.poses_in(reference));
+            let from_bfs = poses
+                .get(&WorldId(w as u32))
+                .map(|(p, _)| *p)
+                .unwrap_or_else(Isometry3::identity);
+            let shift = self.solved_reference[w].and_then(|old| poses.get(&old).map(|(p, _)| *p));
+            for &s in &seqs[w] {
+                let k = self.world_keyframes[w][s as usize];
+                let vio = self.keyframes[k].world_T_body;
+                let pose = match shift {
+                    Some(ref_T_old) => match self.solved.get(&k) {
+                        Some(p) => ref_T_old * p,
+                        None => match self.correction_at(w, s) {
+                            Some(c) => ref_T_old * c * vio,
+                            None => from_bfs * vio,
+                        },
+                    },
+                    None => from_bfs * vio,
+                };
+                node_of.insert(k, nodes.len() as u32);
+                nodes.push(k);
+                init.push(pose);
+            }
+        }
+        let mut report = SolveReport {
+            nodes: nodes.len(),
+            loops: self.loops.len(),
+            ..SolveReport::default()
+        };
+        if nodes.is_empty() {
+            return Ok(report);
+        }
+        let (graph, values) = self.build(&refs, &seqs, &in_graph, &nodes, &node_of, &init);
+        report.factors = graph.len();
+        let max_iterations = self.params.max_iterations as usize;
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            optimise(graph, values, max_iterations)
+        }))
+        .map_err(|_| PoseGraphError::Solver("the factor graph solver panicked".to_string()))??;
+        let (values, iterations, before, after) = outcome;
+        report.iterations = iterations;
+        report.error_before = before;
+        report.error_after = after;
+        // Read back the nodes and switches.
+        self.solved.clear();
+        for (n, &k) in nodes.iter().enumerate() {
+            let vio = &self.keyframes[k].world_T_body;
+            let pose = match self.params.dof {
+                GraphDof::Six => values.get(X(n as u32)).map(from_se3),
+                GraphDof::Four => values.get(P(n as u32)).map(|v: &VectorVar4| {
+                    Isometry3::from_parts(
+                        Translation3::new(v.0[0], v.0[1], v.0[2]),
+                        rot_z(v.0[3]) * vio.rotation,
+                    )
+                }),
+            };
+            if let Some(p) = pose {
+                self.solved.insert(k, p);
+            }
+        }
+        for w in 0..nw {
+            if in_graph[w] {
+                self.solved_nodes[w] = seqs[w]
+                    .iter()
+                    .map(|&s| (s, self.world_keyframes[w][s as usize]))
+                    .collect();
+                self.solved_reference[w] = Some(refs[w]);
+            } else {
+                self.solved_nodes[w].clear();
+                self.solved_reference[w] = None;
+            }
+        }
+        let off_below = self.params.switch_off_below;
+        for (i, l) in self.loops.iter_mut().enumerate() {
+            if let Some(s) = values.get(S(i as u32)) {
+                l.switch = s.0[0];
+            }
+            if l.switch < off_below && !l.off {
+                l.off = true;
+                let (query, matched) = (self.keyframes[l.query].id, self.keyframes[l.matched].id);
+                tracing::warn!(query, matched, switch = l.switch, "loop switched off");
+                report.events.push(Event::LoopSwitchedOff {
+                    query,
+                    matched,
+                    switch: l.switch,
+                });
+            } else if l.switch >= off_below {
+                l.off = false;
+            }
+        }
+        Ok(report)
+    }
+
+    /// The factrs graph and initial values of the reduced problem.
+    fn build(
+        &self,
+        refs: &[WorldId],
+        seqs: &[Vec<u32>],
+        in_graph: &[bool],
+        nodes: &[usize],
+        node_of: &HashMap<usize, u32>,
+        init: &[Isometry3<f64>],
+    ) -> (Graph, Values) {
+        let p = &self.params;
+        let odom_rad = p.odom_sigma_deg.to_radians();
+        let loop_rad = p.loop_sigma_deg.to_radians();
+        let mut graph = Graph::new();
+        let mut values = Values::new();
+        let vio = |k: usize| &self.keyframes[k].world_T_body;
+        for (n, pose) in init.iter().enumerate() {
+            match p.dof {
+                GraphDof::Six => {
+                    values.insert(X(n as u32), to_se3(pose));
+                }
+                GraphDof::Four => {
+                    let k = nodes[n];
+                    let r = pose.rotation * vio(k).rotation.inverse();
+                    let t = pose.translation.vector;
+                    let yaw = yaw_of(r.to_rotation_matrix().matrix());
+                    values.insert(P(n as u32), VectorVar4::new(t.x, t.y, t.z, yaw));
+                }
+            }
+        }
+        for w in 0..seqs.len() {
+            if !in_graph[w] {
+                continue;
+            }
+            let kfs = &self.world_keyframes[w];
+            let first = kfs[seqs[w][0] as usize];
+            let n0 = node_of[&first];
+            let is_reference = refs[w].0 as usize == w;
+            let (prior_pose, rad, m) = if is_reference {
+                (*vio(first), FIXED_SIGMA, FIXED_SIGMA)
+            } else {
+                (init[n0 as usize], LOOSE_SIGMA_RAD, LOOSE_SIGMA_M)
+            };
+            match p.dof {
+                GraphDof::Six => graph.add_factor(
+                    FactorBuilder::<6>::new1(PriorResidual::new(to_se3(&prior_pose)), X(n0))
+                        .noise(GaussianNoise::<6>::from_split_sigma(rad, m))
+                        .build(),
+                ),
+                GraphDof::Four => {
+                    let r = prior_pose.rotation * vio(first).rotation.inverse();
+                    let t = prior_pose.translation.vector;
+                    let yaw = yaw_of(r.to_rotation_matrix().matrix());
+                    graph.add_factor(
+                        FactorBuilder::<4>::new1(
+                            PriorResidual::new(VectorVar4::new(t.x, t.y, t.z, yaw)),
+                            P(n0),
+                        )
+                        .noise(GaussianNoise::<4>::from_diag_sigmas(m, m, m, rad))
+                        .build(),
+                    )
+                }
+            }
+            for pair in seqs[w].windows(2) {
+                let (a, b) = (kfs[pair[0] as usize], kfs[pair[1] as usize]);
+                let (na, nb) = (node_of[&a], node_of[&b]);
+                let steps = f64::from(pair[1] - pair[0]).sqrt();
+                let (rad, m) = (odom_rad * steps, p.odom_sigma_m * steps);
+                let a_T_b = vio(a).inverse() * vio(b);
+                match p.dof {
+                    GraphDof::Six => graph.add_factor(
+                        FactorBuilder::<6>::new2(
+                            BetweenResidual::new(to_se3(&a_T_b)),
+                            X(na),
+                            X(nb),
+                        )
+                        .noise(GaussianNoise::<6>::from_split_sigma(rad, m))
+                        .build(),
+                    ),
+                    GraphDof::Four => graph.add_factor(
+                        FactorBuilder::<4>::new2(
+                            Relative4::new(vio(a), vio(b), &a_T_b),
+                            P(na),
+                            P(nb),
+                        )
+                        .noise(GaussianNoise::<4>::from_diag_sigmas(m, m, m, rad))
+                        .build(),
+                    ),
+                }
+            }
+        }
+        for (i, l) in self.loops.iter().enumerate() {
+            let (Some(&nq), Some(&nm)) = (node_of.get(&l.query), node_of.get(&l.matched)) else {
+                continue;
+            };
+            let s = S(i as u32);
+            values.insert(s, VectorVar1::new(l.switch));
+            graph.add_factor(
+                FactorBuilder::<1>::new1(PriorResidual::new(VectorVar1::new(1.0)), s)
+                    .noise(GaussianNoise::<1>::from_scalar_sigma(p.switch_prior_sigma))
+                    .build(),
+            );
+            match p.dof {
+                GraphDof::Six => graph.add_factor(
+                    FactorBuilder::<6>::new3(
+                        SwitchedBetween6 {
+                            query_T_matched: to_se3(&l.query_T_matched),
+                        },
+                        X(nq),
+                        X(nm),
+                        s,
+                    )
+                    .noise(GaussianNoise::<6>::from_split_sigma(
+                        loop_rad,
+                        p.loop_sigma_m,
+                    ))
+                    .build(),
+                ),
+                GraphDof::Four => graph.add_factor(
+                    FactorBuilder::<4>::new3(
+                        SwitchedRelative4(Relative4::new(
+                            vio(l.query),
+                            vio(l.matched),
+                            &l.query_T_matched,
+                        )),
+                        P(nq),
+                        P(nm),
+                        s,
+                    )
+                    .noise(GaussianNoise::<4>::from_diag_sigmas(
+                        p.loop_sigma_m,
+                        p.loop_sigma_m,
+                        p.loop_sigma_m,
+                        loop_rad,
+                    ))
+                    .build(),
+                ),
+            }
+        }
+        (graph, values)
+    }
+}
+
+/// Runs at most `max_iterations` Levenberg–Marquardt steps; returns the values, the steps
+/// taken and the error before and after. A step LM cannot make (the damping ran out) ends the
+/// iterations with the values reached so far.
+fn optimise(
+    graph: Graph,
+    mut values: Values,
+    max_iterations: usize,
+) -> Result<(Values, usize, f64, f64), PoseGraphError> {
+    let mut opt: LevenMarquardt = LevenMarquardt::new_default(graph);
+    opt.init(&values);
+    let before = opt.error(&values);
+    let mut error = before;
+    let mut iterations = 0;
+    for i in 1..=max_iterations {
+        match opt.step(values.clone(), i) {
+            Ok((next, _)) => {
+                let e = opt.error(&next);
+                values = next;
+                iterations = i;
+                let decrease = (error - e) / error.max(f64::MIN_POSITIVE);
+                error = e;
+                if decrease.abs() < REL_TOL {
+                    break;
+                }
+            }
+            Err(OptError::FailedToStep) => break,
+            Err(other) => return Err(PoseGraphError::Solver(format!("{other:?}"))),
+        }
+    }
+    if !error.is_finite() {
+        return Err(PoseGraphError::Solver(format!(
+            "the graph error became {error}"
+        )));
+    }
+    Ok((values, iterations, before, error))
+}
+
+/// Inputs of the solver thread, applied in the order sent.
+#[derive(Clone, Debug)]
+pub enum GraphInput {
+    /// From [`crate::worlds::KidnapDetector`]: start a new world.
+    NewWorld {
+        t_ns: i64,
+        cause: NewWorldCause,
+    },
+    Keyframe(Keyframe),
+    Loop(LoopMeasurement),
+}
+
+/// The pose graph in its own thread: inputs go in over a channel, and after each batch that
+/// changed the graph the newest corrections are published on a watch channel.
+pub struct GraphSolver {
+    input: Option<mpsc::Sender<GraphInput>>,
+    corrections: watch::Receiver<Arc<Corrections>>,
+    events: mpsc::Receiver<Event>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl GraphSolver {
+    pub fn spawn(params: PoseGraphParams) -> Result<Self, PoseGraphError> {
+        let (input, rx) = mpsc::channel::<GraphInput>();
+        let (events_tx, events) = mpsc::channel();
+        let (publish, corrections) = watch::channel(Arc::new(Corrections::default()));
+        let thread = std::thread::Builder::new()
+            .name("pose-graph".to_string())
+            .spawn(move || solver_loop(PoseGraph::new(params), rx, publish, events_tx))
+            .map_err(|e| PoseGraphError::Solver(format!("cannot start the solver thread: {e}")))?;
+        Ok(Self {
+            input: Some(input),
+            corrections,
+            events,
+            thread: Some(thread),
+        })
+    }
+
+    /// Queues an input; fails only when the solver thread has ended.
+    pub fn send(&self, input: GraphInput) -> Result<(), PoseGraphError> {
+        self.input
+            .as_ref()
+            .and_then(|tx| tx.send(input).ok())
+            .ok_or_else(|| PoseGraphError::Solver("the solver thread has ended".to_string()))
+    }
+
+    /// A receiver of the newest corrections; `borrow()` never waits on a solve.
+    pub fn corrections(&self) -> watch::Receiver<Arc<Corrections>> {
+        self.corrections.clone()
+    }
+
+    /// Events produced since the last call.
+    pub fn drain_events(&self) -> Vec<Event> {
+        self.events.try_iter().collect()
+    }
+}
+
+impl Drop for GraphSolver {
+    fn drop(&mut self) {
+        self.input.take();
+        if let Some(t) = self.thread.take()
+            && t.join().is_err()
+        {
+            tracing::error!("pose graph thread panicked");
+        }
+    }
+}
+
+fn solver_loop(
+    mut graph: PoseGraph,
+    rx: mpsc::Receiver<GraphInput>,
+    publish: watch::Sender<Arc<Corrections>>,
+    events: mpsc::Sender<Event>,
+) {
+    let emit = |list: Vec<Event>| {
+        for e in list {
+            let _ = events.send(e);
+        }
+    };
+    while let Ok(first) = rx.recv() {
+        for input in std::iter::once(first).chain(rx.try_iter()) {
+            let outcome = match input {
+                GraphInput::NewWorld { t_ns, cause } => Ok(graph.start_world(t_ns, cause)),
+                GraphInput::Keyframe(kf) => graph.add_keyframe(kf),
+                GraphInput::Loop(l) => graph.add_loop(&l),
+            };
+            match outcome {
+                Ok(list) => emit(list),
+                Err(e) => {
+                    tracing::warn!(error = %e, "pose graph input rejected");
+                    emit(vec![Event::InputRejected {
+                        reason: e.to_string(),
+                    }]);
+                }
+            }
+        }
+        if !graph.dirty() {
+            continue;
+        }
+        match graph.solve() {
+            Ok(report) => {
+                tracing::debug!(
+                    nodes = report.nodes,
+                    iterations = report.iterations,
+                    error = report.error_after,
+                    "pose graph solved"
+                );
+                emit(report.events);
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "pose graph update failed; keeping the last corrections")
+            }
+        }
+        publish.send_replace(Arc::new(graph.corrections()));
+    }
+}
+
+/// A VIO pose mapped into its set's reference frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CorrectedPose {
+    pub reference: WorldId,
+    /// `T_ref←body = T_ref←world · T_world←body`.
+    pub ref_T_body: Isometry3<f64>,
+    /// The output frame changed (another world or reference) or the correction moved the pose
+    /// by more than `pose_graph.reset_jump_m` / `reset_jump_deg`: the MAVLink stage steps
+    /// `reset_counter`.
+    pub reset: bool,
+}
+
+/// Applies the newest correction to VIO samples and tells the output stage when it jumped.
+#[derive(Clone, Debug)]
+pub struct PoseCorrector {
+    reset_jump_m: f64,
+    reset_jump_deg: f64,
+    last: Option<(WorldId, WorldId, Isometry3<f64>)>,
+}
+
+impl PoseCorrector {
+    pub fn new(params: &PoseGraphParams) -> Self {
+        Self {
+            reset_jump_m: params.reset_jump_m,
+            reset_jump_deg: params.reset_jump_deg,
+            last: None,
+        }
+    }
+
+    /// Corrects a VIO sample of `world`; `None` when `corrections` has no entry for the world
+    /// yet (it was created after the last update): the world's frame is not known to be tied
+    /// to any reference.
+    pub fn correct(
+        &mut self,
+        corrections: &Corrections,
+        world: WorldId,
+        world_T_body: &Isometry3<f64>,
+    ) -> Option<CorrectedPose> {
+        let c = corrections.get(world)?;
+        let ref_T_body = c.ref_T_world * world_T_body;
+        let reset = match &self.last {
+            None => false,
+            Some((w, r, _)) if *w != world || *r != c.reference => true,
+            Some((_, _, old)) => {
+                let before = old * world_T_body;
+                let moved_m = (ref_T_body.translation.vector - before.translation.vector).norm();
+                let turned_deg = ref_T_body.rotation.angle_to(&before.rotation).to_degrees();
+                moved_m > self.reset_jump_m || turned_deg > self.reset_jump_deg
+            }
+        };
+        self.last = Some((world, c.reference, c.ref_T_world));
+        Some(CorrectedPose {
+            reference: c.reference,
+            ref_T_body,
+            reset,
+        })
+    }
+}

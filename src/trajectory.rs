@@ -1,0 +1,211 @@
+//! Trajectories: TUM files, absolute trajectory error, and a seeded noise source for the
+//! scripted trajectories of tests and benchmarks.
+//!
+//! TUM format (Sturm et al., IROS 2012): one pose per line, `t[s] x y z qx qy qz qw`, the pose
+//! being `world_T_body`; `#` starts a comment.
+
+// Frames are spelled as in the maths: `a_T_b` is the pose of frame b in frame a.
+#![allow(non_snake_case)]
+
+use std::path::Path;
+
+use nalgebra::{Isometry3, Matrix3, Quaternion, Translation3, UnitQuaternion, Vector3};
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrajectoryError {
+    #[error("cannot read trajectory {file}: {source}")]
+    Read {
+        file: String,
+        source: std::io::Error,
+    },
+    #[error("{file}:{line}: {message}")]
+    Parse {
+        file: String,
+        line: usize,
+        message: String,
+    },
+    #[error(
+        "ATE needs matching, non-empty trajectories (estimate {estimate}, truth {truth} poses)"
+    )]
+    Mismatch { estimate: usize, truth: usize },
+}
+
+/// One pose of a trajectory: time in ns and `world_T_body`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StampedPose {
+    pub t_ns: i64,
+    pub world_T_body: Isometry3<f64>,
+}
+
+/// True when every component of the pose is finite (a NaN quaternion stays "unit" in nalgebra).
+pub fn is_finite_pose(p: &Isometry3<f64>) -> bool {
+    p.translation.vector.iter().all(|x| x.is_finite())
+        && p.rotation.coords.iter().all(|x| x.is_finite())
+}
+
+/// Reads a TUM trajectory. The quaternion is normalised; a zero-length one is an error.
+pub fn read_tum(path: &Path) -> Result<Vec<StampedPose>, TrajectoryError> {
+    let file = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|source| TrajectoryError::Read {
+        file: file.clone(),
+        source,
+    })?;
+    parse_tum(&text, &file)
+}
+
+/// Parses TUM text; `file` names the source in errors.
+pub fn parse_tum(text: &str, file: &str) -> Result<Vec<StampedPose>, TrajectoryError> {
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let err = |message: String| TrajectoryError::Parse {
+            file: file.to_string(),
+            line: i + 1,
+            message,
+        };
+        let v: Vec<f64> = line
+            .split_whitespace()
+            .map(|f| {
+                f.parse::<f64>()
+                    .map_err(|_| err(format!("{f:?} is not a number")))
+            })
+            .collect::<Result<_, _>>()?;
+        if v.len() != 8 {
+            return Err(err(format!(
+                "expected 8 fields `t x y z qx qy qz qw`, found {}",
+                v.len()
+            )));
+        }
+        if v.iter().any(|x| !x.is_finite()) {
+            return Err(err("fields must be finite".to_string()));
+        }
+        let q = Quaternion::new(v[7], v[4], v[5], v[6]);
+        if q.norm() < 1e-9 {
+            return Err(err("quaternion has zero length".to_string()));
+        }
+        out.push(StampedPose {
+            t_ns: (v[0] * 1e9).round() as i64,
+            world_T_body: Isometry3::from_parts(
+                Translation3::new(v[1], v[2], v[3]),
+                UnitQuaternion::from_quaternion(q),
+            ),
+        });
+    }
+    Ok(out)
+}
+
+/// Rigid transform `T` minimising `Σ |truth_i − T·estimate_i|²` (Horn 1987 / Umeyama 1991
+/// without scale), found from the SVD of the cross-covariance.
+pub fn align_rigid(
+    estimate: &[Vector3<f64>],
+    truth: &[Vector3<f64>],
+) -> Result<Isometry3<f64>, TrajectoryError> {
+    if estimate.is_empty() || estimate.len() != truth.len() {
+        return Err(TrajectoryError::Mismatch {
+            estimate: estimate.len(),
+            truth: truth.len(),
+        });
+    }
+    let n = estimate.len() as f64;
+    let mu_e = estimate.iter().sum::<Vector3<f64>>() / n;
+    let mu_t = truth.iter().sum::<Vector3<f64>>() / n;
+    let mut cov = Matrix3::zeros();
+    for (e, t) in estimate.iter().zip(truth) {
+        cov += (t - mu_t) * (e - mu_e).transpose();
+    }
+    let svd = cov.svd(true, true);
+    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
+        return Ok(Isometry3::translation(
+            mu_t.x - mu_e.x,
+            mu_t.y - mu_e.y,
+            mu_t.z - mu_e.z,
+        ));
+    };
+    let mut s = Matrix3::identity();
+    if (u * v_t).determinant() < 0.0 {
+        s[(2, 2)] = -1.0;
+    }
+    let r = u * s * v_t;
+    let rot = UnitQuaternion::from_matrix(&r);
+    let t = mu_t - rot * mu_e;
+    Ok(Isometry3::from_parts(Translation3::from(t), rot))
+}
+
+/// Absolute trajectory error: RMSE of positions (m) after the best rigid alignment.
+pub fn ate_rmse_m(
+    estimate: &[Vector3<f64>],
+    truth: &[Vector3<f64>],
+) -> Result<f64, TrajectoryError> {
+    let t = align_rigid(estimate, truth)?;
+    let sum: f64 = estimate
+        .iter()
+        .zip(truth)
+        .map(|(e, g)| (t * nalgebra::Point3::from(*e) - nalgebra::Point3::from(*g)).norm_squared())
+        .sum();
+    Ok((sum / estimate.len() as f64).sqrt())
+}
+
+/// SplitMix64 (Steele, Lea & Flood 2014): a small seeded generator so that scripted drift and
+/// loops are reproducible without a dependency.
+#[derive(Clone, Debug)]
+pub struct SimRng(u64);
+
+impl SimRng {
+    pub fn new(seed: u64) -> Self {
+        Self(seed)
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// Uniform integer in [0, n); n must be > 0.
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.uniform() * n as f64) as usize % n.max(1)
+    }
+
+    /// Standard normal (Box–Muller).
+    pub fn normal(&mut self) -> f64 {
+        let u1 = self.uniform().max(1e-300);
+        let u2 = self.uniform();
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn alignment_recovers_a_rigid_motion() {
+        let mut rng = SimRng::new(3);
+        let truth: Vec<Vector3<f64>> = (0..50)
+            .map(|_| Vector3::new(rng.normal(), rng.normal(), rng.normal()))
+            .collect();
+        let t = Isometry3::new(Vector3::new(1.0, -2.0, 0.5), Vector3::new(0.1, 0.4, -1.2));
+        let est: Vec<Vector3<f64>> = truth
+            .iter()
+            .map(|p| (t.inverse() * nalgebra::Point3::from(*p)).coords)
+            .collect();
+        let ate = ate_rmse_m(&est, &truth).unwrap_or(f64::NAN);
+        assert!(ate < 1e-9, "ate {ate}");
+    }
+
+    #[test]
+    fn tum_errors_name_the_line() {
+        let e = parse_tum("# c\n0 1 2 3 0 0 0 1\n1 2 3\n", "x.tum");
+        assert!(matches!(e, Err(TrajectoryError::Parse { line: 3, .. })));
+    }
+}
