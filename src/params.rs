@@ -490,6 +490,12 @@ define_params! {
         odom_sigma_deg: f64 = 0.1,
             kind: Kind::Real { min: 1e-6, max: 90.0 }, unit: "deg", mav: Some("PG_ODOM_DEG"), live: false,
             doc: "VIO rotation noise per keyframe step; a chain of n steps gets sqrt(n) times this";
+        odom_drift_pct: f64 = 2.0,
+            kind: Kind::Real { min: 0.0, max: 100.0 }, unit: "% of distance", mav: Some("PG_DRIFT_PCT"), live: false,
+            doc: "systematic VIO translation drift; adds this share of the distance travelled to an odometry chain's noise";
+        odom_yaw_drift_deg_per_m: f64 = 0.3,
+            kind: Kind::Real { min: 0.0, max: 90.0 }, unit: "deg/m", mav: Some("PG_DRIFT_YAW"), live: false,
+            doc: "systematic VIO rotation drift per metre travelled, added to an odometry chain's noise";
         loop_sigma_m: f64 = 0.05,
             kind: Kind::Real { min: 1e-6, max: 10.0 }, unit: "m", mav: Some("PG_LOOP_M"), live: false,
             doc: "translation noise of a verified loop's relative pose";

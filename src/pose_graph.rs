@@ -199,6 +199,8 @@ struct KeyframeRecord {
     world: WorldId,
     /// Position in the world's keyframe sequence.
     seq: u32,
+    /// VIO path length from the world's first keyframe (m).
+    path_m: f64,
     world_T_body: Isometry3<f64>,
 }
 
@@ -453,12 +455,18 @@ impl PoseGraph {
             }
         }
         self.world_session[wi] = Some(kf.vio_session);
+        let path_m = self.world_keyframes[wi].last().map_or(0.0, |&last| {
+            let prev = &self.keyframes[last];
+            prev.path_m
+                + (kf.world_T_body.translation.vector - prev.world_T_body.translation.vector).norm()
+        });
         let idx = self.keyframes.len();
         self.keyframes.push(KeyframeRecord {
             id: kf.id,
             t_ns: kf.t_ns,
             world,
             seq: self.world_keyframes[wi].len() as u32,
+            path_m,
             world_T_body: kf.world_T_body,
         });
         self.world_keyframes[wi].push(idx);
@@ -770,6 +778,18 @@ impl PoseGraph {
         Ok(report)
     }
 
+    /// Std (rad, m) of a condensed odometry edge over `steps` keyframe steps from keyframe `a`
+    /// to `b`: a random walk per step plus a drift proportional to the distance travelled.
+    fn odometry_sigmas(&self, a: usize, b: usize, steps: f64) -> (f64, f64) {
+        let p = &self.params;
+        let dist = (self.keyframes[b].path_m - self.keyframes[a].path_m).abs();
+        let walk_rad = p.odom_sigma_deg.to_radians() * steps.sqrt();
+        let walk_m = p.odom_sigma_m * steps.sqrt();
+        let drift_rad = p.odom_yaw_drift_deg_per_m.to_radians() * dist;
+        let drift_m = p.odom_drift_pct * 0.01 * dist;
+        (walk_rad.hypot(drift_rad), walk_m.hypot(drift_m))
+    }
+
     /// The factrs graph and initial values of the reduced problem.
     fn build(
         &self,
@@ -781,7 +801,6 @@ impl PoseGraph {
         init: &[Isometry3<f64>],
     ) -> (Graph, Values) {
         let p = &self.params;
-        let odom_rad = p.odom_sigma_deg.to_radians();
         let loop_rad = p.loop_sigma_deg.to_radians();
         let mut graph = Graph::new();
         let mut values = Values::new();
@@ -836,8 +855,7 @@ impl PoseGraph {
             for pair in seqs[w].windows(2) {
                 let (a, b) = (kfs[pair[0] as usize], kfs[pair[1] as usize]);
                 let (na, nb) = (node_of[&a], node_of[&b]);
-                let steps = f64::from(pair[1] - pair[0]).sqrt();
-                let (rad, m) = (odom_rad * steps, p.odom_sigma_m * steps);
+                let (rad, m) = self.odometry_sigmas(a, b, f64::from(pair[1] - pair[0]));
                 let a_T_b = vio(a).inverse() * vio(b);
                 match p.dof {
                     GraphDof::Six => graph.add_factor(

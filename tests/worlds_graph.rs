@@ -1,0 +1,260 @@
+//! Pose graph inputs, the solver thread and the corrected output on small scripted runs (no
+//! data files needed).
+
+// Frames are spelled as in the maths: `a_T_b` is the pose of frame b in frame a.
+#![allow(non_snake_case)]
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use relocd::params::PoseGraphParams;
+use relocd::pose_graph::{
+    Corrections, Event, GraphInput, GraphSolver, Keyframe, LoopMeasurement, PoseCorrector,
+    PoseGraph, PoseGraphError, WorldCorrection,
+};
+use relocd::worlds::{MergeLink, NewWorldCause, WorldId};
+
+/// Ground truth on a circle of radius 3 m, one keyframe every 5 degrees, facing along the path.
+fn circle(i: usize) -> Isometry3<f64> {
+    let a = (i as f64 * 5.0).to_radians();
+    Isometry3::from_parts(
+        Translation3::new(3.0 * a.cos(), 3.0 * a.sin(), 1.0),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), a + std::f64::consts::FRAC_PI_2),
+    )
+}
+
+fn keyframe(id: u64, session: u64, world_T_body: Isometry3<f64>) -> Keyframe {
+    Keyframe {
+        id,
+        t_ns: id as i64 * 100_000_000,
+        vio_session: session,
+        world_T_body,
+    }
+}
+
+fn graph_with_one_world(n: usize) -> PoseGraph {
+    let mut g = PoseGraph::new(PoseGraphParams::default());
+    for i in 0..n {
+        g.add_keyframe(keyframe(i as u64, 1, circle(i)))
+            .expect("valid keyframe");
+    }
+    g
+}
+
+#[test]
+fn degenerate_input_is_rejected_with_a_reason() {
+    let mut g = graph_with_one_world(100);
+    let identity = Isometry3::identity();
+    let lp = |query, matched, query_T_matched| LoopMeasurement {
+        query,
+        matched,
+        query_T_matched,
+        inliers: 80,
+    };
+    let self_loop = g.add_loop(&lp(50, 50, identity));
+    assert_eq!(self_loop, Err(PoseGraphError::SelfLoop { id: 50 }));
+    let adjacent = g.add_loop(&lp(51, 50, identity));
+    assert!(
+        matches!(adjacent, Err(PoseGraphError::TooClose { gap: 1, .. })),
+        "{adjacent:?}"
+    );
+    let mut nan = identity;
+    nan.translation.vector.x = f64::NAN;
+    let e = g.add_loop(&lp(90, 10, nan)).expect_err("NaN loop");
+    assert!(e.to_string().contains("query_T_matched"), "{e}");
+    let e = g.add_loop(&lp(90, 777, identity)).expect_err("unknown");
+    assert_eq!(
+        e,
+        PoseGraphError::UnknownKeyframe {
+            query: 90,
+            matched: 777,
+            role: "matched",
+            id: 777
+        }
+    );
+    assert!(
+        e.to_string().contains("matched keyframe 777 is unknown"),
+        "{e}"
+    );
+    let mut nan_kf = keyframe(500, 1, identity);
+    nan_kf.world_T_body.rotation =
+        UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(f64::NAN, 0.0, 0.0, 0.0));
+    assert_eq!(
+        g.add_keyframe(nan_kf),
+        Err(PoseGraphError::NonFiniteKeyframe { id: 500 })
+    );
+    assert_eq!(
+        g.add_keyframe(keyframe(3, 1, identity)),
+        Err(PoseGraphError::DuplicateKeyframe { id: 3 })
+    );
+    assert_eq!(g.loop_count(), 0, "rejected loops leave no trace");
+    // A genuine loop is still accepted and the graph solves.
+    let truth = circle(90).inverse() * circle(18);
+    g.add_loop(&lp(90, 18, truth)).expect("valid loop");
+    assert_eq!(
+        g.add_loop(&lp(18, 90, truth.inverse())),
+        Err(PoseGraphError::DuplicateLoop {
+            query: 18,
+            matched: 90
+        })
+    );
+    let report = g.solve().expect("solve");
+    assert_eq!((report.nodes, report.loops), (4, 1));
+}
+
+#[test]
+fn a_new_vio_session_starts_a_world() {
+    let mut g = graph_with_one_world(10);
+    let events = g
+        .add_keyframe(keyframe(10, 2, Isometry3::identity()))
+        .expect("valid keyframe");
+    assert_eq!(
+        events,
+        vec![Event::WorldCreated {
+            world: WorldId(1),
+            t_ns: 1_000_000_000,
+            cause: NewWorldCause::SessionChange { from: 1, to: 2 }
+        }]
+    );
+    assert_eq!(g.worlds().current(), Some(WorldId(1)));
+}
+
+/// Waits until the published corrections cover `loops` loops.
+fn wait_for(solver: &GraphSolver, loops: usize) -> Arc<Corrections> {
+    let rx = solver.corrections();
+    let start = Instant::now();
+    loop {
+        let c = rx.borrow().clone();
+        if c.loops == loops && c.version > 0 {
+            return c;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(20),
+            "solver did not publish"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+#[test]
+fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
+    let solver = GraphSolver::spawn(PoseGraphParams::default()).expect("spawn");
+    let params = PoseGraphParams::default();
+    let mut corrector = PoseCorrector::new(&params);
+    // World 0: keyframes 0..60 in the ground-truth frame.
+    for i in 0..60 {
+        solver
+            .send(GraphInput::Keyframe(keyframe(i, 1, circle(i as usize))))
+            .expect("send");
+    }
+    // Kidnap: world 1's VIO frame is the truth frame moved by w1_T_gt.
+    let w1_T_gt = Isometry3::new(Vector3::new(5.0, -2.0, 0.0), Vector3::new(0.0, 0.0, 1.2));
+    solver
+        .send(GraphInput::NewWorld {
+            t_ns: 6_000_000_000,
+            cause: NewWorldCause::FeatureCollapse {
+                features: 0,
+                below_for_s: 0.5,
+            },
+        })
+        .expect("send");
+    for i in 60..140 {
+        solver
+            .send(GraphInput::Keyframe(keyframe(
+                i,
+                1,
+                w1_T_gt * circle(i as usize),
+            )))
+            .expect("send");
+    }
+    // One lap is 72 keyframes. A loop inside world 1 (keyframe 139 revisits 67): world 1 is
+    // still on its own.
+    solver
+        .send(GraphInput::Loop(LoopMeasurement {
+            query: 139,
+            matched: 67,
+            query_T_matched: circle(139).inverse() * circle(67),
+            inliers: 90,
+        }))
+        .expect("send");
+    let before = wait_for(&solver, 1);
+    let vio_now = w1_T_gt * circle(139);
+    let p = corrector
+        .correct(&before, WorldId(1), &vio_now)
+        .expect("world 1 known");
+    assert_eq!(p.reference, WorldId(1));
+    // Keyframe 130 (world 1) revisits keyframe 58 (world 0): the worlds merge.
+    solver
+        .send(GraphInput::Loop(LoopMeasurement {
+            query: 130,
+            matched: 58,
+            query_T_matched: circle(130).inverse() * circle(58),
+            inliers: 90,
+        }))
+        .expect("send");
+    let after = wait_for(&solver, 2);
+    let c = after.get(WorldId(1)).expect("w1");
+    assert_eq!(c.reference, WorldId(0));
+    let err = c.ref_T_world * w1_T_gt;
+    assert!(
+        err.translation.vector.norm() < 1e-3 && err.rotation.angle() < 1e-4,
+        "T_ref←w1 off truth by {} m",
+        err.translation.vector.norm()
+    );
+    let p = corrector
+        .correct(&after, WorldId(1), &vio_now)
+        .expect("world 1 known");
+    assert!(p.reset, "a change of reference frame is a reset");
+    assert!((p.ref_T_body.translation.vector - circle(139).translation.vector).norm() < 1e-3);
+    let events = solver.drain_events();
+    assert!(events.contains(&Event::KidnapDetected {
+        t_ns: 6_000_000_000
+    }));
+    assert!(events.iter().any(|e| matches!(e,
+        Event::WorldsMerged(m) if m.world == WorldId(1) && m.link == MergeLink::Direct
+            && m.via_loop == (130, 58))));
+}
+
+#[test]
+fn corrector_flags_jumps_beyond_the_thresholds() {
+    let params = PoseGraphParams {
+        reset_jump_m: 0.1,
+        reset_jump_deg: 2.0,
+        ..PoseGraphParams::default()
+    };
+    let corrections = |ref_T_world: Isometry3<f64>| Corrections {
+        version: 1,
+        keyframes: 1,
+        loops: 0,
+        worlds: vec![WorldCorrection {
+            world: WorldId(0),
+            reference: WorldId(0),
+            ref_T_world,
+        }],
+    };
+    let body = Isometry3::translation(2.0, 0.0, 0.0);
+    let mut c = PoseCorrector::new(&params);
+    let first = c.correct(&corrections(Isometry3::identity()), WorldId(0), &body);
+    assert_eq!(first.map(|p| p.reset), Some(false));
+    let small = c.correct(
+        &corrections(Isometry3::translation(0.05, 0.0, 0.0)),
+        WorldId(0),
+        &body,
+    );
+    assert_eq!(small.map(|p| p.reset), Some(false));
+    // 3 degrees of yaw about the origin move the body at 2 m by about 0.1 m and turn it 3 deg.
+    let turned = c.correct(
+        &corrections(Isometry3::new(
+            Vector3::new(0.05, 0.0, 0.0),
+            Vector3::new(0.0, 0.0, 3f64.to_radians()),
+        )),
+        WorldId(0),
+        &body,
+    );
+    assert_eq!(turned.map(|p| p.reset), Some(true));
+    assert!(
+        c.correct(&corrections(Isometry3::identity()), WorldId(4), &body)
+            .is_none()
+    );
+}
