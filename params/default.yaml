@@ -71,15 +71,48 @@ geometry:
 
 # Worlds and the pose graph.
 pose_graph:
-  # degrees of freedom of the optimised corrections
-  # range: 6dof | 4dof; default: "6dof"; [PG_DOF]
-  dof: "6dof"
+  # degrees of freedom of the optimised corrections (4dof keeps the VIO's gravity-observed roll and pitch, and updates about twice as fast)
+  # range: 6dof | 4dof; default: "4dof"; [PG_DOF]
+  dof: "4dof"
   # a correction that moves the sent position by more than this counts as a jump (reset_counter steps)
   # unit: m; range: [0, 100]; default: 0.1; [PG_RESET_M]; (live)
   reset_jump_m: 0.1
   # a correction that turns the sent attitude by more than this counts as a jump (reset_counter steps)
   # unit: deg; range: [0, 180]; default: 2.0; [PG_RESET_DEG]; (live)
   reset_jump_deg: 2.0
+  # VIO translation noise per keyframe step; a chain of n steps gets sqrt(n) times this
+  # unit: m; range: [0.000001, 10]; default: 0.01; [PG_ODOM_M]
+  odom_sigma_m: 0.01
+  # VIO rotation noise per keyframe step; a chain of n steps gets sqrt(n) times this
+  # unit: deg; range: [0.000001, 90]; default: 0.1; [PG_ODOM_DEG]
+  odom_sigma_deg: 0.1
+  # systematic VIO translation drift; adds this share of the distance travelled to an odometry chain's noise
+  # unit: % of distance; range: [0, 100]; default: 2.0; [PG_DRIFT_PCT]
+  odom_drift_pct: 2.0
+  # systematic VIO rotation drift per metre travelled, added to an odometry chain's noise
+  # unit: deg/m; range: [0, 90]; default: 0.3; [PG_DRIFT_YAW]
+  odom_yaw_drift_deg_per_m: 0.3
+  # translation noise of a verified loop's relative pose
+  # unit: m; range: [0.000001, 10]; default: 0.05; [PG_LOOP_M]
+  loop_sigma_m: 0.05
+  # rotation noise of a verified loop's relative pose
+  # unit: deg; range: [0.000001, 90]; default: 1.0; [PG_LOOP_DEG]
+  loop_sigma_deg: 1.0
+  # std of the prior holding each loop's switch at 1 (Sunderhauf & Protzel: 1); smaller trusts loops more
+  # range: [0.01, 100]; default: 1.0; [PG_SW_SIGMA]
+  switch_prior_sigma: 1.0
+  # a loop whose optimised switch falls below this is reported as switched off
+  # range: [0, 1]; default: 0.5; [PG_SW_OFF]
+  switch_off_below: 0.5
+  # Levenberg-Marquardt iterations per graph update (warm-started from the previous solution)
+  # unit: iterations; range: [1, 1000]; default: 10; [PG_MAX_ITER]
+  max_iterations: 10
+  # an update stops iterating once an iteration lowers the graph error by less than this fraction
+  # range: [0, 1]; default: 0.001; [PG_STOP_REL]
+  stop_rel_decrease: 0.001
+  # a loop inside one world must span at least this many keyframes (shorter ones repeat the odometry)
+  # unit: keyframes; range: [1, 1000000]; default: 20; [PG_MIN_GAP]
+  min_loop_gap: 20
 
 # MAVLink link to the flight controller.
 mavlink:

@@ -21,10 +21,39 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Benchmarks that print figures.
+    Bench {
+        #[command(subcommand)]
+        what: BenchWhat,
+    },
     /// Parameter files: check, list, print defaults.
     Params {
         #[command(subcommand)]
         action: ParamsAction,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchWhat {
+    /// Pose graph update time on a scripted multi-world run (one loop added, graph re-solved).
+    Graph {
+        #[arg(long, default_value_t = 50)]
+        worlds: usize,
+        #[arg(long, default_value_t = 20_000)]
+        keyframes: usize,
+        /// Loops in the graph before the timed updates.
+        #[arg(long, default_value_t = 400)]
+        loops: usize,
+        #[arg(long, default_value_t = 50)]
+        updates: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Parameters file (pose_graph section used); defaults otherwise.
+        #[arg(long)]
+        params: Option<PathBuf>,
+        /// Print one JSON object as the last line.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -65,6 +94,61 @@ fn main() -> ExitCode {
 fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Params { action } => params_command(action),
+        Command::Bench { what } => bench_command(what),
+    }
+}
+
+fn bench_command(what: BenchWhat) -> anyhow::Result<ExitCode> {
+    match what {
+        BenchWhat::Graph {
+            worlds,
+            keyframes,
+            loops,
+            updates,
+            seed,
+            params,
+            json,
+        } => {
+            let params = match &params {
+                Some(f) => Params::load(f).with_context(|| "loading parameters for the bench")?,
+                None => Params::default(),
+            };
+            let config = relocd::pose_graph::GraphBenchConfig {
+                worlds,
+                keyframes,
+                initial_loops: loops,
+                updates,
+                seed,
+            };
+            let r = relocd::pose_graph::bench_graph(params.pose_graph, &config)
+                .context("pose graph benchmark")?;
+            println!(
+                "pose graph ({}): {} worlds ({} joined to w0), {} keyframes, {} loops; reduced graph {} nodes, {} factors",
+                r.dof,
+                r.worlds,
+                r.worlds_in_reference_set,
+                r.keyframes,
+                r.loops,
+                r.graph_nodes,
+                r.graph_factors
+            );
+            println!(
+                "first solve {:.1} ms; per update over {}: median {:.2} ms, p90 {:.2} ms, max {:.2} ms, median {} iterations",
+                r.ms_first_solve,
+                r.updates,
+                r.ms_per_update_median,
+                r.ms_per_update_p90,
+                r.ms_per_update_max,
+                r.iterations_median
+            );
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string(&r).context("encoding the report")?
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
     }
 }
 

@@ -475,9 +475,9 @@ define_params! {
     }
     /// Worlds and the pose graph.
     pose_graph: PoseGraphParams {
-        dof: GraphDof = GraphDof::Six,
+        dof: GraphDof = GraphDof::Four,
             kind: Kind::Choice(GraphDof::WORDS), unit: "", mav: Some("PG_DOF"), live: false,
-            doc: "degrees of freedom of the optimised corrections";
+            doc: "degrees of freedom of the optimised corrections (4dof keeps the VIO's gravity-observed roll and pitch, and updates about twice as fast)";
         reset_jump_m: f64 = 0.1,
             kind: Kind::Real { min: 0.0, max: 100.0 }, unit: "m", mav: Some("PG_RESET_M"), live: true,
             doc: "a correction that moves the sent position by more than this counts as a jump (reset_counter steps)";
@@ -511,6 +511,9 @@ define_params! {
         max_iterations: u32 = 10,
             kind: Kind::Int { min: 1, max: 1000 }, unit: "iterations", mav: Some("PG_MAX_ITER"), live: false,
             doc: "Levenberg-Marquardt iterations per graph update (warm-started from the previous solution)";
+        stop_rel_decrease: f64 = 1e-3,
+            kind: Kind::Real { min: 0.0, max: 1.0 }, unit: "", mav: Some("PG_STOP_REL"), live: false,
+            doc: "an update stops iterating once an iteration lowers the graph error by less than this fraction";
         min_loop_gap: u32 = 20,
             kind: Kind::Int { min: 1, max: 1000000 }, unit: "keyframes", mav: Some("PG_MIN_GAP"), live: false,
             doc: "a loop inside one world must span at least this many keyframes (shorter ones repeat the odometry)";

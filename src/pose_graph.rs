@@ -28,14 +28,16 @@ use std::thread::JoinHandle;
 
 use factrs::{
     assign_symbols,
-    containers::{FactorBuilder, Graph, Values},
-    linalg::{ForwardProp, Numeric, VectorX},
+    containers::{FactorBuilder, Graph, Key, Values},
+    linalg::{DiffResult, ForwardProp, MatrixX, Numeric, VectorX},
     noise::GaussianNoise,
     optimizers::{LevenMarquardt, OptError, Optimizer},
-    residuals::{BetweenResidual, PriorResidual, Residual2, Residual3},
-    variables::{SE3, SO3, Variable, VectorVar1, VectorVar4},
+    residuals::{PriorResidual, Residual2, Residual3},
+    variables::{MatrixLieGroup, SE3, SO3, Variable, VectorVar1, VectorVar4},
 };
-use nalgebra::{Const, Isometry3, Matrix3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{
+    Const, Isometry3, Matrix3, Matrix6, Quaternion, Translation3, UnitQuaternion, Vector3,
+};
 use tokio::sync::watch;
 
 use crate::params::{GraphDof, PoseGraphParams};
@@ -256,6 +258,64 @@ fn rot_z(yaw: f64) -> UnitQuaternion<f64> {
     UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw)
 }
 
+/// `r = (T_i · Z) ⊖ T_j = log(T_j⁻¹ · T_i · Z)` (factrs' right convention, rotation first) with
+/// its Jacobians for right perturbations `T ← T · exp(δ)`:
+/// `∂r/∂δ_i = J_r⁻¹(r) · Ad(Z⁻¹)` and `∂r/∂δ_j = −J_r⁻¹(r) · Ad(E⁻¹)`, `E = T_j⁻¹ T_i Z`, with
+/// `J_r⁻¹(r) ≈ I + ½ ad(r)` (Solà et al., *A micro Lie theory*, 2018). Written out because
+/// forward-mode dual numbers over SE(3) made each update several times slower.
+fn between6(ti: &SE3, tj: &SE3, z: &SE3) -> (VectorX, Matrix6<f64>, Matrix6<f64>) {
+    let e = tj.inverse().compose(ti).compose(z);
+    let r = e.log();
+    let mut ad = Matrix6::zeros();
+    let w = Vector3::new(r[0], r[1], r[2]);
+    let v = Vector3::new(r[3], r[4], r[5]);
+    let (wx, vx) = (w.cross_matrix(), v.cross_matrix());
+    ad.fixed_view_mut::<3, 3>(0, 0).copy_from(&wx);
+    ad.fixed_view_mut::<3, 3>(3, 3).copy_from(&wx);
+    ad.fixed_view_mut::<3, 3>(3, 0).copy_from(&vx);
+    let jr_inv = Matrix6::identity() + ad * 0.5;
+    let ji = jr_inv * z.inverse().adjoint();
+    let jj = -(jr_inv * e.inverse().adjoint());
+    (r, ji, jj)
+}
+
+/// SE(3) odometry between two nodes: `(T_i · Z) ⊖ T_j`.
+#[derive(Clone, Debug)]
+struct Between6 {
+    i_T_j: SE3,
+}
+
+#[factrs::mark]
+impl Residual2 for Between6 {
+    type Differ = ForwardProp<Const<12>>;
+    type V1 = SE3;
+    type V2 = SE3;
+    type DimIn = Const<12>;
+    type DimOut = Const<6>;
+
+    fn residual2<T: Numeric>(&self, i: SE3<T>, j: SE3<T>) -> VectorX<T> {
+        i.compose(&self.i_T_j.cast::<T>()).ominus(&j)
+    }
+
+    fn residual2_jacobian(&self, values: &Values, keys: &[Key]) -> DiffResult<VectorX, MatrixX> {
+        let (Some(i), Some(j)) = (
+            values.get_unchecked::<_, SE3>(keys[0]),
+            values.get_unchecked::<_, SE3>(keys[1]),
+        ) else {
+            // The graph is built with every key present; nothing to linearise otherwise.
+            return DiffResult {
+                value: VectorX::zeros(6),
+                diff: MatrixX::zeros(6, 12),
+            };
+        };
+        let (r, ji, jj) = between6(i, j, &self.i_T_j);
+        let mut diff = MatrixX::zeros(6, 12);
+        diff.view_mut((0, 0), (6, 6)).copy_from(&ji);
+        diff.view_mut((0, 6), (6, 6)).copy_from(&jj);
+        DiffResult { value: r, diff }
+    }
+}
+
 /// Switched SE(3) loop: `s · ((T_q · Z) ⊖ T_m)`.
 #[derive(Clone, Debug)]
 struct SwitchedBetween6 {
@@ -273,6 +333,26 @@ impl Residual3 for SwitchedBetween6 {
 
     fn residual3<T: Numeric>(&self, q: SE3<T>, m: SE3<T>, s: VectorVar1<T>) -> VectorX<T> {
         q.compose(&self.query_T_matched.cast::<T>()).ominus(&m) * s.0[0]
+    }
+
+    fn residual3_jacobian(&self, values: &Values, keys: &[Key]) -> DiffResult<VectorX, MatrixX> {
+        let (Some(q), Some(m), Some(s)) = (
+            values.get_unchecked::<_, SE3>(keys[0]),
+            values.get_unchecked::<_, SE3>(keys[1]),
+            values.get_unchecked::<_, VectorVar1>(keys[2]),
+        ) else {
+            return DiffResult {
+                value: VectorX::zeros(6),
+                diff: MatrixX::zeros(6, 13),
+            };
+        };
+        let s = s.0[0];
+        let (r, jq, jm) = between6(q, m, &self.query_T_matched);
+        let mut diff = MatrixX::zeros(6, 13);
+        diff.view_mut((0, 0), (6, 6)).copy_from(&(jq * s));
+        diff.view_mut((0, 6), (6, 6)).copy_from(&(jm * s));
+        diff.view_mut((0, 12), (6, 1)).copy_from(&r);
+        DiffResult { value: r * s, diff }
     }
 }
 
@@ -352,8 +432,6 @@ const FIXED_SIGMA: f64 = 1e-5;
 /// world whose every loop is switched off from leaving the solver's system singular.
 const LOOSE_SIGMA_M: f64 = 1e3;
 const LOOSE_SIGMA_RAD: f64 = 3.0;
-/// Relative error decrease below which the iterations stop early.
-const REL_TOL: f64 = 1e-9;
 
 impl PoseGraph {
     pub fn new(params: PoseGraphParams) -> Self {
@@ -720,8 +798,9 @@ impl PoseGraph {
         let (graph, values) = self.build(&refs, &seqs, &in_graph, &nodes, &node_of, &init);
         report.factors = graph.len();
         let max_iterations = self.params.max_iterations as usize;
+        let stop = self.params.stop_rel_decrease;
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            optimise(graph, values, max_iterations)
+            optimise(graph, values, max_iterations, stop)
         }))
         .map_err(|_| PoseGraphError::Solver("the factor graph solver panicked".to_string()))??;
         let (values, iterations, before, after) = outcome;
@@ -860,7 +939,9 @@ impl PoseGraph {
                 match p.dof {
                     GraphDof::Six => graph.add_factor(
                         FactorBuilder::<6>::new2(
-                            BetweenResidual::new(to_se3(&a_T_b)),
+                            Between6 {
+                                i_T_j: to_se3(&a_T_b),
+                            },
                             X(na),
                             X(nb),
                         )
@@ -938,6 +1019,7 @@ fn optimise(
     graph: Graph,
     mut values: Values,
     max_iterations: usize,
+    stop_rel_decrease: f64,
 ) -> Result<(Values, usize, f64, f64), PoseGraphError> {
     let mut opt: LevenMarquardt = LevenMarquardt::new_default(graph);
     opt.init(&values);
@@ -951,8 +1033,9 @@ fn optimise(
                 values = next;
                 iterations = i;
                 let decrease = (error - e) / error.max(f64::MIN_POSITIVE);
+                tracing::trace!(iteration = i, error = e, decrease, "pose graph step");
                 error = e;
-                if decrease.abs() < REL_TOL {
+                if decrease.abs() < stop_rel_decrease {
                     break;
                 }
             }
@@ -1141,5 +1224,209 @@ impl PoseCorrector {
             ref_T_body,
             reset,
         })
+    }
+}
+
+/// Settings of `relocd bench graph`.
+#[derive(Clone, Debug)]
+pub struct GraphBenchConfig {
+    pub worlds: usize,
+    pub keyframes: usize,
+    /// Loops in the graph before the timed updates (one per world links it to an older world).
+    pub initial_loops: usize,
+    /// Timed updates: each adds one loop from the newest world and re-solves.
+    pub updates: usize,
+    pub seed: u64,
+}
+
+/// Figures of `relocd bench graph`.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct GraphBenchReport {
+    pub dof: &'static str,
+    pub worlds: usize,
+    pub keyframes: usize,
+    pub loops: usize,
+    /// Nodes and factors of the reduced graph at the last update.
+    pub graph_nodes: usize,
+    pub graph_factors: usize,
+    pub updates: usize,
+    pub ms_first_solve: f64,
+    pub ms_per_update_median: f64,
+    pub ms_per_update_p90: f64,
+    pub ms_per_update_max: f64,
+    pub iterations_median: usize,
+    pub worlds_in_reference_set: usize,
+}
+
+/// Ground truth of the benchmark: a smooth closed curve over a 20 m × 16 m area.
+fn bench_truth(i: usize) -> Isometry3<f64> {
+    let s = i as f64;
+    let p = Vector3::new(
+        10.0 * (0.0031 * s).sin(),
+        8.0 * (0.0047 * s + 1.0).sin(),
+        1.5 + 0.5 * (0.011 * s).sin(),
+    );
+    let v = Vector3::new(
+        0.031 * (0.0031 * s).cos(),
+        0.0376 * (0.0047 * s + 1.0).cos(),
+        0.0,
+    );
+    Isometry3::from_parts(Translation3::from(p), rot_z(v.y.atan2(v.x)))
+}
+
+/// Times graph updates on a scripted multi-world run: `worlds` VIO frames with seeded drift,
+/// loops with the true relative pose plus noise, the graph solved once, then `updates` times
+/// "add a loop, solve" timed on their own.
+pub fn bench_graph(
+    params: PoseGraphParams,
+    cfg: &GraphBenchConfig,
+) -> Result<GraphBenchReport, PoseGraphError> {
+    use crate::trajectory::SimRng;
+    let mut rng = SimRng::new(cfg.seed);
+    let worlds = cfg.worlds.max(1);
+    let per_world = (cfg.keyframes / worlds).max(2);
+    let dof = params.dof;
+    let mut graph = PoseGraph::new(params);
+    let mut truth: Vec<Isometry3<f64>> = Vec::with_capacity(per_world * worlds);
+    for w in 0..worlds {
+        let offset = Isometry3::from_parts(
+            Translation3::new(5.0 * rng.normal(), 5.0 * rng.normal(), 0.0),
+            rot_z(std::f64::consts::PI * (2.0 * rng.uniform() - 1.0)),
+        );
+        let start = w * per_world;
+        let mut drifted = bench_truth(start);
+        let mut yaw = 0.0;
+        for i in start..start + per_world {
+            let gt = bench_truth(i);
+            if i > start {
+                yaw += 0.0002 + 0.0005 * rng.normal();
+                let step = gt.translation.vector - truth[i - 1].translation.vector;
+                let noise = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.003;
+                drifted = Isometry3::from_parts(
+                    Translation3::from(drifted.translation.vector + rot_z(yaw) * step + noise),
+                    rot_z(yaw) * gt.rotation,
+                );
+            }
+            truth.push(gt);
+            if i == start && w > 0 {
+                graph.start_world(
+                    i as i64 * 200_000_000,
+                    NewWorldCause::SessionChange {
+                        from: w as u64,
+                        to: w as u64 + 1,
+                    },
+                );
+            }
+            graph.add_keyframe(Keyframe {
+                id: i as u64,
+                t_ns: i as i64 * 200_000_000,
+                vio_session: w as u64 + 1,
+                world_T_body: offset * drifted,
+            })?;
+        }
+    }
+    let min_gap = graph.params.min_loop_gap as usize;
+    let add = |graph: &mut PoseGraph, rng: &mut SimRng, q: usize, m: usize| {
+        let noise = Isometry3::new(
+            Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.01,
+            Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.003,
+        );
+        let l = LoopMeasurement {
+            query: q as u64,
+            matched: m as u64,
+            query_T_matched: noise * truth[q].inverse() * truth[m],
+            inliers: 100,
+        };
+        // Random pairs may repeat or fall too close; those are skipped like any rejected loop.
+        graph.add_loop(&l).is_ok()
+    };
+    let mut loops = 0;
+    let mut attempts = 0;
+    for w in 1..worlds {
+        let other = rng.below(w);
+        let q = w * per_world + rng.below(per_world);
+        let m = other * per_world + rng.below(per_world);
+        loops += usize::from(add(&mut graph, &mut rng, q, m));
+    }
+    while loops < cfg.initial_loops && attempts < 100 * cfg.initial_loops {
+        attempts += 1;
+        let w = rng.below(worlds);
+        let q = w * per_world + rng.below(per_world);
+        let m = w * per_world + rng.below(per_world);
+        if q.abs_diff(m) >= min_gap {
+            loops += usize::from(add(&mut graph, &mut rng, q.max(m), q.min(m)));
+        }
+    }
+    let t0 = std::time::Instant::now();
+    graph.solve()?;
+    let ms_first_solve = t0.elapsed().as_secs_f64() * 1e3;
+    let newest = (worlds - 1) * per_world;
+    let mut times = Vec::with_capacity(cfg.updates);
+    let mut iterations = Vec::with_capacity(cfg.updates);
+    let mut last = SolveReport::default();
+    attempts = 0;
+    while times.len() < cfg.updates && attempts < 100 * cfg.updates {
+        attempts += 1;
+        let q = newest + rng.below(per_world);
+        let m = rng.below(truth.len());
+        let t = std::time::Instant::now();
+        if !add(&mut graph, &mut rng, q, m) {
+            continue;
+        }
+        last = graph.solve()?;
+        let _published = Arc::new(graph.corrections());
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+        iterations.push(last.iterations);
+    }
+    let mut sorted = times.clone();
+    sorted.sort_by(f64::total_cmp);
+    iterations.sort_unstable();
+    let pick = |q: f64| {
+        sorted
+            .get(((sorted.len() as f64 - 1.0) * q).round() as usize)
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
+    let in_reference = (0..worlds as u32)
+        .filter(|&w| graph.reference_of(WorldId(w)) == Ok(WorldId(0)))
+        .count();
+    Ok(GraphBenchReport {
+        dof: dof.word(),
+        worlds,
+        keyframes: graph.keyframe_count(),
+        loops: graph.loop_count(),
+        graph_nodes: last.nodes,
+        graph_factors: last.factors,
+        updates: times.len(),
+        ms_first_solve,
+        ms_per_update_median: pick(0.5),
+        ms_per_update_p90: pick(0.9),
+        ms_per_update_max: sorted.last().copied().unwrap_or(f64::NAN),
+        iterations_median: iterations.get(iterations.len() / 2).copied().unwrap_or(0),
+        worlds_in_reference_set: in_reference,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use factrs::residuals::BetweenResidual;
+
+    #[test]
+    fn analytic_between_jacobian_matches_autodiff() {
+        let ti = Isometry3::new(Vector3::new(1.0, 2.0, 0.5), Vector3::new(0.2, -0.1, 0.7));
+        let z = Isometry3::new(Vector3::new(0.3, -0.4, 0.1), Vector3::new(0.05, 0.1, -0.2));
+        // T_j close to T_i · Z: a small residual, where J_r⁻¹ ≈ I + ½ ad(r) is accurate.
+        let tj =
+            ti * z * Isometry3::new(Vector3::new(0.01, 0.0, -0.02), Vector3::new(0.0, 0.01, 0.0));
+        let mut values = Values::new();
+        values.insert(X(0), to_se3(&ti));
+        values.insert(X(1), to_se3(&tj));
+        let keys = [Key::from(X(0)), Key::from(X(1))];
+        let ours = Between6 { i_T_j: to_se3(&z) }.residual2_jacobian(&values, &keys);
+        let auto = BetweenResidual::new(to_se3(&z)).residual2_jacobian(&values, &keys);
+        assert!((ours.value - auto.value).norm() < 1e-12);
+        let err = (ours.diff - auto.diff).abs().max();
+        assert!(err < 1e-3, "Jacobians differ by {err}");
     }
 }
