@@ -42,7 +42,7 @@ use tokio::sync::watch;
 
 use crate::params::{GraphDof, PoseGraphParams};
 use crate::trajectory::is_finite_pose;
-use crate::worlds::{Merge, NewWorldCause, WorldId, Worlds, WorldsError};
+use crate::worlds::{Merge, NewWorldCause, WorldId, WorldPoses, Worlds, WorldsError};
 
 /// Keyframe ids as the keyframe stream numbers them.
 pub type KeyframeId = u64;
@@ -474,6 +474,8 @@ impl PoseGraph {
     }
 
     /// Starts a new world for the keyframes that follow (a kidnap or a VIO re-initialisation).
+    /// Keyframes taken while [`crate::worlds::TrackingState::Kidnapped`] should not be added:
+    /// the VIO pose is not trustworthy until its features recover.
     pub fn start_world(&mut self, t_ns: i64, cause: NewWorldCause) -> Vec<Event> {
         let mut events = Vec::new();
         if matches!(cause, NewWorldCause::FeatureCollapse { .. }) {
@@ -670,7 +672,7 @@ impl PoseGraph {
 
     /// Every keyframe's corrected pose `ref_T_body` with its world and reference, in the order
     /// added (keyframes of worlds never solved keep their VIO pose in their own frame).
-    pub fn corrected_keyframes(&mut self) -> Result<Vec<CorrectedKeyframe>, PoseGraphError> {
+    pub fn corrected_keyframes(&self) -> Vec<CorrectedKeyframe> {
         let mut out = Vec::with_capacity(self.keyframes.len());
         for k in &self.keyframes {
             let wi = k.world.0 as usize;
@@ -686,7 +688,7 @@ impl PoseGraph {
                 ref_T_body: corr * k.world_T_body,
             });
         }
-        Ok(out)
+        out
     }
 
     /// The newest correction of every world.
@@ -751,8 +753,7 @@ impl PoseGraph {
             seqs[w].dedup();
         }
         // Initial values in each world's current reference frame.
-        let mut bfs: HashMap<WorldId, HashMap<WorldId, (Isometry3<f64>, Vec<WorldId>)>> =
-            HashMap::new();
+        let mut bfs: HashMap<WorldId, WorldPoses> = HashMap::new();
         let mut nodes: Vec<usize> = Vec::new();
         let mut node_of: HashMap<usize, u32> = HashMap::new();
         let mut init: Vec<Isometry3<f64>> = Vec::new();

@@ -247,6 +247,9 @@ pub struct Merge {
     pub link: MergeLink,
 }
 
+/// BFS result: for every reachable world its pose in the root world and the world path.
+pub type WorldPoses = HashMap<WorldId, (Isometry3<f64>, Vec<WorldId>)>;
+
 /// Per-world bookkeeping, the disjoint set and the world graph.
 #[derive(Clone, Debug, Default)]
 pub struct Worlds {
@@ -326,14 +329,11 @@ impl Worlds {
         } else {
             ((b.0, a.0), a_T_b.inverse())
         };
-        if !self.links.contains_key(&key) {
-            self.links.insert(
-                key,
-                WorldLink {
-                    a_T_b: link,
-                    via_loop,
-                },
-            );
+        if let std::collections::hash_map::Entry::Vacant(e) = self.links.entry(key) {
+            e.insert(WorldLink {
+                a_T_b: link,
+                via_loop,
+            });
             self.neighbours[key.0 as usize].push(key.1);
             self.neighbours[key.1 as usize].push(key.0);
         }
@@ -380,7 +380,7 @@ impl Worlds {
 
     /// Breadth-first search of the world graph from `root`: for every reachable world its pose
     /// `T_{root,w}` chained along the BFS tree, and the world path root..w.
-    pub fn poses_in(&self, root: WorldId) -> HashMap<WorldId, (Isometry3<f64>, Vec<WorldId>)> {
+    pub fn poses_in(&self, root: WorldId) -> WorldPoses {
         let mut out = HashMap::new();
         if root.0 as usize >= self.created.len() {
             return out;

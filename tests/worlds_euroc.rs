@@ -242,8 +242,8 @@ fn run(sc: &Scenario, params: PoseGraphParams) -> (PoseGraph, Vec<Event>) {
 }
 
 /// ATE of the corrected keyframes (one rigid alignment for the whole run, all in w0's frame).
-fn ate_optimised(graph: &mut PoseGraph, sc: &Scenario) -> f64 {
-    let kfs = graph.corrected_keyframes().expect("corrected keyframes");
+fn ate_optimised(graph: &PoseGraph, sc: &Scenario) -> f64 {
+    let kfs = graph.corrected_keyframes();
     assert!(kfs.iter().all(|k| k.reference == WorldId(0)), "all in w0");
     let est: Vec<Vector3<f64>> = kfs
         .iter()
@@ -336,7 +336,7 @@ fn drift_scenario(dof: GraphDof) -> Option<()> {
     assert_eq!(w2.path, vec![WorldId(0), WorldId(1), WorldId(2)]);
     let drifted = ate_drifted(&sc);
     let per_world = ate_drifted_per_world(&sc);
-    let optimised = ate_optimised(&mut graph, &sc);
+    let optimised = ate_optimised(&graph, &sc);
     eprintln!(
         "{dof:?}: {} keyframes, loops per (query world, matched world) {:?}; ATE drifted {drifted:.3} m (each world aligned alone: {per_world:.3} m), optimised {optimised:.3} m",
         sc.vio.len(),
@@ -392,9 +392,12 @@ fn bfs_chaining_is_exact_without_drift() {
     );
 }
 
-#[test]
-fn false_loops_are_switched_off() {
-    let Some(all) = load_truth() else { return };
+fn false_loop_scenario(dof: GraphDof) -> Option<()> {
+    let all = load_truth()?;
+    let params = PoseGraphParams {
+        dof,
+        ..PoseGraphParams::default()
+    };
     let config = |false_ratio| Config {
         drift: true,
         false_ratio,
@@ -402,10 +405,10 @@ fn false_loops_are_switched_off() {
     };
     let clean = build(&all, &config(0.0));
     let dirty = build(&all, &config(0.1));
-    let (mut g_clean, _) = run(&clean, PoseGraphParams::default());
-    let (mut g_dirty, events) = run(&dirty, PoseGraphParams::default());
-    let ate_clean = ate_optimised(&mut g_clean, &clean);
-    let ate_dirty = ate_optimised(&mut g_dirty, &dirty);
+    let (g_clean, _) = run(&clean, params.clone());
+    let (g_dirty, events) = run(&dirty, params);
+    let ate_clean = ate_optimised(&g_clean, &clean);
+    let ate_dirty = ate_optimised(&g_dirty, &dirty);
     let switches = g_dirty.loop_switches();
     let mut false_switches = Vec::new();
     let mut true_switches = Vec::new();
@@ -424,7 +427,7 @@ fn false_loops_are_switched_off() {
     let max_false = false_switches.iter().cloned().fold(0.0, f64::max);
     let true_mean = true_switches.iter().sum::<f64>() / true_switches.len() as f64;
     eprintln!(
-        "{} loops, {} false: ATE clean {ate_clean:.3} m, with false loops {ate_dirty:.3} m; false switches {false_switches:.3?}; true switches mean {true_mean:.3}; {off_events} switched-off events",
+        "{dof:?}: {} loops, {} false: ATE clean {ate_clean:.3} m, with false loops {ate_dirty:.3} m; false switches {false_switches:.3?}; true switches mean {true_mean:.3}; {off_events} switched-off events",
         dirty.loops.len(),
         false_switches.len()
     );
@@ -435,4 +438,15 @@ fn false_loops_are_switched_off() {
     );
     assert!(max_false < 0.1, "a false loop kept switch {max_false:.3}");
     assert!(off_events >= false_switches.len());
+    Some(())
+}
+
+#[test]
+fn false_loops_are_switched_off() {
+    false_loop_scenario(GraphDof::Six);
+}
+
+#[test]
+fn false_loops_are_switched_off_in_4dof() {
+    false_loop_scenario(GraphDof::Four);
 }
