@@ -110,6 +110,9 @@ pose_graph:
   # an update stops iterating once an iteration lowers the graph error by less than this fraction
   # range: [0, 1]; default: 0.001; [PG_STOP_REL]
   stop_rel_decrease: 0.001
+  # a loop keyframe this close after a graph node is attached to that node (fewer nodes, faster updates); keep it below min_loop_gap
+  # unit: keyframes; range: [0, 10000]; default: 5; [PG_NODE_MERGE]
+  node_merge_kf: 5
   # a loop inside one world must span at least this many keyframes (shorter ones repeat the odometry)
   # unit: keyframes; range: [1, 1000000]; default: 20; [PG_MIN_GAP]
   min_loop_gap: 20

@@ -514,6 +514,9 @@ define_params! {
         stop_rel_decrease: f64 = 1e-3,
             kind: Kind::Real { min: 0.0, max: 1.0 }, unit: "", mav: Some("PG_STOP_REL"), live: false,
             doc: "an update stops iterating once an iteration lowers the graph error by less than this fraction";
+        node_merge_kf: u32 = 5,
+            kind: Kind::Int { min: 0, max: 10000 }, unit: "keyframes", mav: Some("PG_NODE_MERGE"), live: false,
+            doc: "a loop keyframe this close after a graph node is attached to that node (fewer nodes, faster updates); keep it below min_loop_gap";
         min_loop_gap: u32 = 20,
             kind: Kind::Int { min: 1, max: 1000000 }, unit: "keyframes", mav: Some("PG_MIN_GAP"), live: false,
             doc: "a loop inside one world must span at least this many keyframes (shorter ones repeat the odometry)";

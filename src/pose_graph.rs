@@ -728,8 +728,9 @@ impl PoseGraph {
         for w in 0..nw {
             refs.push(self.worlds.reference(WorldId(w as u32))?);
         }
-        // Nodes: loop keyframes, plus the first and last keyframe of every world whose set has
-        // a loop (a set without loops has nothing to correct).
+        // Nodes: loop keyframes (those within `node_merge_kf` of the previous node share it),
+        // plus the first and last keyframe of every world whose set has a loop (a set without
+        // loops has nothing to correct).
         let mut seqs: Vec<Vec<u32>> = vec![Vec::new(); nw];
         let mut set_has_loop = vec![false; nw];
         for l in &self.loops {
@@ -747,10 +748,20 @@ impl PoseGraph {
                 continue;
             }
             in_graph[w] = true;
-            seqs[w].push(0);
-            seqs[w].push(n - 1);
             seqs[w].sort_unstable();
-            seqs[w].dedup();
+            let mut merged = vec![0];
+            for &q in &seqs[w] {
+                if merged
+                    .last()
+                    .is_some_and(|&last| q > last + self.params.node_merge_kf)
+                {
+                    merged.push(q);
+                }
+            }
+            if merged.last() != Some(&(n - 1)) {
+                merged.push(n - 1);
+            }
+            seqs[w] = merged;
         }
         // Initial values in each world's current reference frame.
         let mut bfs: HashMap<WorldId, WorldPoses> = HashMap::new();
@@ -858,6 +869,17 @@ impl PoseGraph {
         Ok(report)
     }
 
+    /// The graph node keyframe `k` is attached to: the last node at or before it in its world.
+    fn node_at(&self, seqs: &[Vec<u32>], k: usize) -> usize {
+        let r = &self.keyframes[k];
+        let w = r.world.0 as usize;
+        let nodes = &seqs[w];
+        match nodes.partition_point(|&s| s <= r.seq).checked_sub(1) {
+            Some(i) => self.world_keyframes[w][nodes[i] as usize],
+            None => k,
+        }
+    }
+
     /// Std (rad, m) of a condensed odometry edge over `steps` keyframe steps from keyframe `a`
     /// to `b`: a random walk per step plus a drift proportional to the distance travelled.
     fn odometry_sigmas(&self, a: usize, b: usize, steps: f64) -> (f64, f64) {
@@ -962,9 +984,25 @@ impl PoseGraph {
             }
         }
         for (i, l) in self.loops.iter().enumerate() {
-            let (Some(&nq), Some(&nm)) = (node_of.get(&l.query), node_of.get(&l.matched)) else {
+            let (kq, km) = (self.node_at(seqs, l.query), self.node_at(seqs, l.matched));
+            let (Some(&nq), Some(&nm)) = (node_of.get(&kq), node_of.get(&km)) else {
                 continue;
             };
+            if nq == nm {
+                continue;
+            }
+            // The loop moved onto the nodes: Z' = T_nq←q · Z · T_nm←m⁻¹ from the VIO, and the
+            // odometry noise of those few steps added to the loop's.
+            let nq_T_q = vio(kq).inverse() * vio(l.query);
+            let nm_T_m = vio(km).inverse() * vio(l.matched);
+            let z = nq_T_q * l.query_T_matched * nm_T_m.inverse();
+            let steps = |a: usize, b: usize| {
+                f64::from(self.keyframes[a].seq.abs_diff(self.keyframes[b].seq))
+            };
+            let (rq, mq) = self.odometry_sigmas(kq, l.query, steps(kq, l.query));
+            let (rm, mm) = self.odometry_sigmas(km, l.matched, steps(km, l.matched));
+            let sigma_rad = loop_rad.hypot(rq).hypot(rm);
+            let sigma_m = p.loop_sigma_m.hypot(mq).hypot(mm);
             let s = S(i as u32);
             values.insert(s, VectorVar1::new(l.switch));
             graph.add_factor(
@@ -976,34 +1014,24 @@ impl PoseGraph {
                 GraphDof::Six => graph.add_factor(
                     FactorBuilder::<6>::new3(
                         SwitchedBetween6 {
-                            query_T_matched: to_se3(&l.query_T_matched),
+                            query_T_matched: to_se3(&z),
                         },
                         X(nq),
                         X(nm),
                         s,
                     )
-                    .noise(GaussianNoise::<6>::from_split_sigma(
-                        loop_rad,
-                        p.loop_sigma_m,
-                    ))
+                    .noise(GaussianNoise::<6>::from_split_sigma(sigma_rad, sigma_m))
                     .build(),
                 ),
                 GraphDof::Four => graph.add_factor(
                     FactorBuilder::<4>::new3(
-                        SwitchedRelative4(Relative4::new(
-                            vio(l.query),
-                            vio(l.matched),
-                            &l.query_T_matched,
-                        )),
+                        SwitchedRelative4(Relative4::new(vio(kq), vio(km), &z)),
                         P(nq),
                         P(nm),
                         s,
                     )
                     .noise(GaussianNoise::<4>::from_diag_sigmas(
-                        p.loop_sigma_m,
-                        p.loop_sigma_m,
-                        p.loop_sigma_m,
-                        loop_rad,
+                        sigma_m, sigma_m, sigma_m, sigma_rad,
                     ))
                     .build(),
                 ),
