@@ -141,11 +141,21 @@ fn bench_command(what: BenchWhat) -> anyhow::Result<ExitCode> {
                 r.ms_per_update_max,
                 r.iterations_median
             );
+            // The machine is shared: the load beside the figures says how much to trust them.
+            let load_1m = std::fs::read_to_string("/proc/loadavg").ok().and_then(|t| {
+                t.split_whitespace()
+                    .next()
+                    .and_then(|x| x.parse::<f64>().ok())
+            });
+            if let Some(l) = load_1m {
+                println!("load average (1 min) at the end: {l:.2}");
+            }
             if json {
-                println!(
-                    "{}",
-                    serde_json::to_string(&r).context("encoding the report")?
-                );
+                let mut v = serde_json::to_value(&r).context("encoding the report")?;
+                if let Some(obj) = v.as_object_mut() {
+                    obj.insert("load_average_1m".to_string(), serde_json::json!(load_1m));
+                }
+                println!("{v}");
             }
             Ok(ExitCode::SUCCESS)
         }
