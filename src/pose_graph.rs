@@ -1209,6 +1209,38 @@ pub struct CorrectedPose {
     pub reset: bool,
 }
 
+/// What the output stage does with a corrected pose.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OutputDecision {
+    Send,
+    /// Send with the worst quality (`ODOMETRY.quality` 0 / large covariance) and let the
+    /// autopilot weigh it down.
+    SendDegraded,
+    Withhold,
+}
+
+/// The kidnap policy (`mavlink.kidnap_output`): a pose is only tied to the frame the autopilot
+/// knows when the VIO tracks and the pose's reference is w0, the first world. Otherwise
+/// `stop` sends nothing, and both EKFs then time the vision source out: without another
+/// position source PX4 (EKF2) and ArduPilot (EKF3) lose their position estimate and run their
+/// failsafe (ArduPilot's `FS_EKF_ACTION`, PX4's position-loss failsafe), which is the safe
+/// outcome for a vehicle that does not know where it is; `dead_reckon` keeps sending the new
+/// world's pose, degraded, for setups that would rather drift than fail safe.
+pub fn output_decision(
+    state: crate::worlds::TrackingState,
+    reference: WorldId,
+    policy: crate::params::KidnapOutput,
+) -> OutputDecision {
+    use crate::params::KidnapOutput;
+    use crate::worlds::TrackingState;
+    let trusted = state == TrackingState::Tracking && reference == WorldId(0);
+    match (trusted, policy) {
+        (true, _) => OutputDecision::Send,
+        (false, KidnapOutput::Stop) => OutputDecision::Withhold,
+        (false, KidnapOutput::DeadReckon) => OutputDecision::SendDegraded,
+    }
+}
+
 /// Applies the newest correction to VIO samples and tells the output stage when it jumped.
 #[derive(Clone, Debug)]
 pub struct PoseCorrector {

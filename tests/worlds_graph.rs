@@ -8,12 +8,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
-use relocd::params::PoseGraphParams;
+use relocd::params::{KidnapOutput, PoseGraphParams};
 use relocd::pose_graph::{
-    Corrections, Event, GraphInput, GraphSolver, Keyframe, LoopMeasurement, PoseCorrector,
-    PoseGraph, PoseGraphError, WorldCorrection,
+    Corrections, Event, GraphInput, GraphSolver, Keyframe, LoopMeasurement, OutputDecision,
+    PoseCorrector, PoseGraph, PoseGraphError, WorldCorrection, output_decision,
 };
-use relocd::worlds::{MergeLink, NewWorldCause, WorldId};
+use relocd::worlds::{MergeLink, NewWorldCause, TrackingState, WorldId};
 
 /// Ground truth on a circle of radius 3 m, one keyframe every 5 degrees, facing along the path.
 fn circle(i: usize) -> Isometry3<f64> {
@@ -257,4 +257,33 @@ fn corrector_flags_jumps_beyond_the_thresholds() {
         c.correct(&corrections(Isometry3::identity()), WorldId(4), &body)
             .is_none()
     );
+}
+
+#[test]
+fn kidnap_policy_withholds_or_degrades_untied_poses() {
+    use OutputDecision::*;
+    let cases = [
+        (TrackingState::Tracking, 0, KidnapOutput::Stop, Send),
+        (TrackingState::Tracking, 2, KidnapOutput::Stop, Withhold),
+        (TrackingState::Kidnapped, 0, KidnapOutput::Stop, Withhold),
+        (
+            TrackingState::Tracking,
+            2,
+            KidnapOutput::DeadReckon,
+            SendDegraded,
+        ),
+        (
+            TrackingState::Kidnapped,
+            0,
+            KidnapOutput::DeadReckon,
+            SendDegraded,
+        ),
+    ];
+    for (state, reference, policy, expected) in cases {
+        assert_eq!(
+            output_decision(state, WorldId(reference), policy),
+            expected,
+            "{state:?} in w{reference} with {policy:?}"
+        );
+    }
 }
