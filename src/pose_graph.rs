@@ -29,7 +29,7 @@ use std::thread::JoinHandle;
 use factrs::{
     assign_symbols,
     containers::{FactorBuilder, Graph, Key, Values},
-    linalg::{DiffResult, ForwardProp, MatrixX, Numeric, VectorX},
+    linalg::{DiffResult, ForwardProp, MatrixX, Numeric, Vector, VectorX},
     noise::GaussianNoise,
     optimizers::{LevenMarquardt, OptError, Optimizer},
     residuals::{PriorResidual, Residual2, Residual3},
@@ -316,7 +316,20 @@ impl Residual2 for Between6 {
     }
 }
 
-/// Switched SE(3) loop: `s · ((T_q · Z) ⊖ T_m)`.
+/// Appends the switch prior's residual `1 − s` (whitened by Ξ through the factor's noise) to a
+/// loop residual scaled by `s`: Sünderhauf & Protzel's switched loop and switch prior in one
+/// factor, which halves the factors the solver handles per loop.
+fn switched<T: Numeric>(r: VectorX<T>, s: T) -> VectorX<T> {
+    let n = r.len();
+    VectorX::from_iterator(
+        n + 1,
+        r.iter()
+            .map(|x| *x * s)
+            .chain(std::iter::once(T::from(1.0) - s)),
+    )
+}
+
+/// Switched SE(3) loop with its switch prior: `[s · ((T_q · Z) ⊖ T_m); 1 − s]`.
 #[derive(Clone, Debug)]
 struct SwitchedBetween6 {
     query_T_matched: SE3,
@@ -329,10 +342,13 @@ impl Residual3 for SwitchedBetween6 {
     type V2 = SE3;
     type V3 = VectorVar1;
     type DimIn = Const<13>;
-    type DimOut = Const<6>;
+    type DimOut = Const<7>;
 
     fn residual3<T: Numeric>(&self, q: SE3<T>, m: SE3<T>, s: VectorVar1<T>) -> VectorX<T> {
-        q.compose(&self.query_T_matched.cast::<T>()).ominus(&m) * s.0[0]
+        switched(
+            q.compose(&self.query_T_matched.cast::<T>()).ominus(&m),
+            s.0[0],
+        )
     }
 
     fn residual3_jacobian(&self, values: &Values, keys: &[Key]) -> DiffResult<VectorX, MatrixX> {
@@ -342,17 +358,21 @@ impl Residual3 for SwitchedBetween6 {
             values.get_unchecked::<_, VectorVar1>(keys[2]),
         ) else {
             return DiffResult {
-                value: VectorX::zeros(6),
-                diff: MatrixX::zeros(6, 13),
+                value: VectorX::zeros(7),
+                diff: MatrixX::zeros(7, 13),
             };
         };
         let s = s.0[0];
         let (r, jq, jm) = between6(q, m, &self.query_T_matched);
-        let mut diff = MatrixX::zeros(6, 13);
+        let mut diff = MatrixX::zeros(7, 13);
         diff.view_mut((0, 0), (6, 6)).copy_from(&(jq * s));
         diff.view_mut((0, 6), (6, 6)).copy_from(&(jm * s));
         diff.view_mut((0, 12), (6, 1)).copy_from(&r);
-        DiffResult { value: r * s, diff }
+        diff[(6, 12)] = -1.0;
+        DiffResult {
+            value: switched(r, s),
+            diff,
+        }
     }
 }
 
@@ -403,7 +423,7 @@ impl Residual2 for Relative4 {
     }
 }
 
-/// Switched 4-DoF loop: `s · Relative4`.
+/// Switched 4-DoF loop with its switch prior: `[s · Relative4; 1 − s]`.
 #[derive(Clone, Debug)]
 struct SwitchedRelative4(Relative4);
 
@@ -414,7 +434,7 @@ impl Residual3 for SwitchedRelative4 {
     type V2 = VectorVar4;
     type V3 = VectorVar1;
     type DimIn = Const<9>;
-    type DimOut = Const<4>;
+    type DimOut = Const<5>;
 
     fn residual3<T: Numeric>(
         &self,
@@ -422,7 +442,7 @@ impl Residual3 for SwitchedRelative4 {
         j: VectorVar4<T>,
         s: VectorVar1<T>,
     ) -> VectorX<T> {
-        self.0.error(&i, &j) * s.0[0]
+        switched(self.0.error(&i, &j), s.0[0])
     }
 }
 
@@ -862,7 +882,9 @@ impl PoseGraph {
                     matched,
                     switch: l.switch,
                 });
-            } else if l.switch >= off_below {
+            } else if l.switch >= 0.5 * (1.0 + off_below) {
+                // Re-armed only once well back on, so a switch hovering at the threshold does
+                // not report again at every update.
                 l.off = false;
             }
         }
@@ -1005,14 +1027,10 @@ impl PoseGraph {
             let sigma_m = p.loop_sigma_m.hypot(mq).hypot(mm);
             let s = S(i as u32);
             values.insert(s, VectorVar1::new(l.switch));
-            graph.add_factor(
-                FactorBuilder::<1>::new1(PriorResidual::new(VectorVar1::new(1.0)), s)
-                    .noise(GaussianNoise::<1>::from_scalar_sigma(p.switch_prior_sigma))
-                    .build(),
-            );
+            let xi = p.switch_prior_sigma;
             match p.dof {
                 GraphDof::Six => graph.add_factor(
-                    FactorBuilder::<6>::new3(
+                    FactorBuilder::<7>::new3(
                         SwitchedBetween6 {
                             query_T_matched: to_se3(&z),
                         },
@@ -1020,18 +1038,23 @@ impl PoseGraph {
                         X(nm),
                         s,
                     )
-                    .noise(GaussianNoise::<6>::from_split_sigma(sigma_rad, sigma_m))
+                    .noise(GaussianNoise::<7>::from_vec_sigma(
+                        Vector::<7>::from_column_slice(&[
+                            sigma_rad, sigma_rad, sigma_rad, sigma_m, sigma_m, sigma_m, xi,
+                        ])
+                        .as_view(),
+                    ))
                     .build(),
                 ),
                 GraphDof::Four => graph.add_factor(
-                    FactorBuilder::<4>::new3(
+                    FactorBuilder::<5>::new3(
                         SwitchedRelative4(Relative4::new(vio(kq), vio(km), &z)),
                         P(nq),
                         P(nm),
                         s,
                     )
-                    .noise(GaussianNoise::<4>::from_diag_sigmas(
-                        sigma_m, sigma_m, sigma_m, sigma_rad,
+                    .noise(GaussianNoise::<5>::from_diag_sigmas(
+                        sigma_m, sigma_m, sigma_m, sigma_rad, xi,
                     ))
                     .build(),
                 ),
@@ -1489,5 +1512,25 @@ mod tests {
         assert!((ours.value - auto.value).norm() < 1e-12);
         let err = (ours.diff - auto.diff).abs().max();
         assert!(err < 1e-3, "Jacobians differ by {err}");
+
+        values.insert(S(0), VectorVar1::new(0.7));
+        let keys = [Key::from(X(0)), Key::from(X(1)), Key::from(S(0))];
+        let res = SwitchedBetween6 {
+            query_T_matched: to_se3(&z),
+        };
+        let ours = res.residual3_jacobian(&values, &keys);
+        let (Some(q), Some(m), Some(sw)) = (values.get(X(0)), values.get(X(1)), values.get(S(0)))
+        else {
+            panic!("values missing");
+        };
+        let auto = <ForwardProp<Const<13>> as factrs::linalg::Diff>::jacobian_3(
+            |a, b, c| res.residual3(a, b, c),
+            q,
+            m,
+            sw,
+        );
+        assert!((ours.value - auto.value).norm() < 1e-12);
+        let err = (ours.diff - auto.diff).abs().max();
+        assert!(err < 1e-3, "switched Jacobians differ by {err}");
     }
 }
