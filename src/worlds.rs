@@ -113,9 +113,15 @@ impl KidnapDetector {
         if let Some(from) = previous
             && from != session
         {
-            // A re-initialised VIO tracks again in a fresh frame: not kidnapped, but a new world.
+            // A re-initialised VIO runs in a fresh frame: a new world, tracking as its features
+            // say (a re-initialisation while still blind stays kidnapped until they recover,
+            // without starting yet another world).
             self.low_since_ns = None;
-            self.state = TrackingState::Tracking;
+            self.state = if features >= self.min_features {
+                TrackingState::Tracking
+            } else {
+                TrackingState::Kidnapped
+            };
             return Ok(Some(KidnapSignal::NewWorld {
                 t_ns,
                 cause: NewWorldCause::SessionChange { from, to: session },
@@ -473,5 +479,16 @@ mod tests {
             }))
         ));
         assert!(d.update(850 * ms, 8, 50).is_err());
+        // Re-initialised while still blind: one new world, kidnapped until features return.
+        assert!(matches!(
+            d.update(1000 * ms, 9, 0),
+            Ok(Some(KidnapSignal::NewWorld { .. }))
+        ));
+        assert_eq!(d.state(), TrackingState::Kidnapped);
+        assert_eq!(d.update(2000 * ms, 9, 0), Ok(None));
+        assert!(matches!(
+            d.update(2100 * ms, 9, 40),
+            Ok(Some(KidnapSignal::Recovered { .. }))
+        ));
     }
 }
