@@ -876,7 +876,7 @@ impl PoseGraph {
             if l.switch < off_below && !l.off {
                 l.off = true;
                 let (query, matched) = (self.keyframes[l.query].id, self.keyframes[l.matched].id);
-                tracing::warn!(query, matched, switch = l.switch, "loop switched off");
+                tracing::info!(query, matched, switch = l.switch, "loop switched off");
                 report.events.push(Event::LoopSwitchedOff {
                     query,
                     matched,
