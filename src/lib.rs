@@ -19,4 +19,7 @@ pub mod params;
 pub mod pipeline;
 pub mod place_eval;
 pub mod place_recognition;
+pub mod pose_graph;
 pub mod sitl;
+pub mod trajectory;
+pub mod worlds;

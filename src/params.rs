@@ -532,15 +532,51 @@ define_params! {
     }
     /// Worlds and the pose graph.
     pose_graph: PoseGraphParams {
-        dof: GraphDof = GraphDof::Six,
+        dof: GraphDof = GraphDof::Four,
             kind: Kind::Choice(GraphDof::WORDS), unit: "", mav: Some("PG_DOF"), live: false,
-            doc: "degrees of freedom of the optimised corrections";
+            doc: "degrees of freedom of the optimised corrections (4dof keeps the VIO's gravity-observed roll and pitch, and updates about twice as fast)";
         reset_jump_m: f64 = 0.1,
             kind: Kind::Real { min: 0.0, max: 100.0 }, unit: "m", mav: Some("PG_RESET_M"), live: true,
             doc: "a correction that moves the sent position by more than this counts as a jump (reset_counter steps)";
         reset_jump_deg: f64 = 2.0,
             kind: Kind::Real { min: 0.0, max: 180.0 }, unit: "deg", mav: Some("PG_RESET_DEG"), live: true,
             doc: "a correction that turns the sent attitude by more than this counts as a jump (reset_counter steps)";
+        odom_sigma_m: f64 = 0.01,
+            kind: Kind::Real { min: 1e-6, max: 10.0 }, unit: "m", mav: Some("PG_ODOM_M"), live: false,
+            doc: "VIO translation noise per keyframe step; a chain of n steps gets sqrt(n) times this";
+        odom_sigma_deg: f64 = 0.1,
+            kind: Kind::Real { min: 1e-6, max: 90.0 }, unit: "deg", mav: Some("PG_ODOM_DEG"), live: false,
+            doc: "VIO rotation noise per keyframe step; a chain of n steps gets sqrt(n) times this";
+        odom_drift_pct: f64 = 2.0,
+            kind: Kind::Real { min: 0.0, max: 100.0 }, unit: "% of distance", mav: Some("PG_DRIFT_PCT"), live: false,
+            doc: "systematic VIO translation drift; adds this share of the distance travelled to an odometry chain's noise";
+        odom_yaw_drift_deg_per_m: f64 = 0.3,
+            kind: Kind::Real { min: 0.0, max: 90.0 }, unit: "deg/m", mav: Some("PG_DRIFT_YAW"), live: false,
+            doc: "systematic VIO rotation drift per metre travelled, added to an odometry chain's noise";
+        loop_sigma_m: f64 = 0.05,
+            kind: Kind::Real { min: 1e-6, max: 10.0 }, unit: "m", mav: Some("PG_LOOP_M"), live: false,
+            doc: "translation noise of a verified loop's relative pose";
+        loop_sigma_deg: f64 = 1.0,
+            kind: Kind::Real { min: 1e-6, max: 90.0 }, unit: "deg", mav: Some("PG_LOOP_DEG"), live: false,
+            doc: "rotation noise of a verified loop's relative pose";
+        switch_prior_sigma: f64 = 1.0,
+            kind: Kind::Real { min: 0.01, max: 100.0 }, unit: "", mav: Some("PG_SW_SIGMA"), live: false,
+            doc: "std of the prior holding each loop's switch at 1 (Sunderhauf & Protzel: 1); smaller trusts loops more";
+        switch_off_below: f64 = 0.5,
+            kind: Kind::Real { min: 0.0, max: 1.0 }, unit: "", mav: Some("PG_SW_OFF"), live: false,
+            doc: "a loop whose optimised switch falls below this is reported as switched off";
+        max_iterations: u32 = 10,
+            kind: Kind::Int { min: 1, max: 1000 }, unit: "iterations", mav: Some("PG_MAX_ITER"), live: false,
+            doc: "Levenberg-Marquardt iterations per graph update (warm-started from the previous solution)";
+        stop_rel_decrease: f64 = 1e-3,
+            kind: Kind::Real { min: 0.0, max: 1.0 }, unit: "", mav: Some("PG_STOP_REL"), live: false,
+            doc: "an update stops iterating once an iteration lowers the graph error by less than this fraction";
+        node_merge_kf: u32 = 5,
+            kind: Kind::Int { min: 0, max: 10000 }, unit: "keyframes", mav: Some("PG_NODE_MERGE"), live: false,
+            doc: "a loop keyframe this close after a graph node is attached to that node (fewer nodes, faster updates); keep it below min_loop_gap";
+        min_loop_gap: u32 = 20,
+            kind: Kind::Int { min: 1, max: 1000000 }, unit: "keyframes", mav: Some("PG_MIN_GAP"), live: false,
+            doc: "a loop inside one world must span at least this many keyframes (shorter ones repeat the odometry)";
     }
     /// MAVLink link to the flight controller.
     mavlink: MavlinkParams {

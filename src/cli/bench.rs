@@ -13,6 +13,26 @@ use super::{in_project, load_params, machine};
 
 #[derive(Subcommand)]
 pub enum BenchAction {
+    /// Pose graph update time on a scripted multi-world run (one loop added, graph re-solved).
+    Graph {
+        #[arg(long, default_value_t = 50)]
+        worlds: usize,
+        #[arg(long, default_value_t = 20_000)]
+        keyframes: usize,
+        /// Loops in the graph before the timed updates.
+        #[arg(long, default_value_t = 400)]
+        loops: usize,
+        #[arg(long, default_value_t = 50)]
+        updates: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Parameters file (pose_graph section used); defaults otherwise.
+        #[arg(long)]
+        params: Option<PathBuf>,
+        /// Print one JSON object as the last line.
+        #[arg(long)]
+        json: bool,
+    },
     /// Milliseconds per loop pair from raw 752x480 stereo images, one thread, per stage.
     Relpose {
         /// Pairs to time (default: $RELOCD_SHARED_DATA or ../shared/data, euroc/lcd_pairs).
@@ -75,6 +95,46 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
     );
     let mut print = |line: &str| println!("{line}");
     let (figures, json) = match action {
+        BenchAction::Graph {
+            worlds,
+            keyframes,
+            loops,
+            updates,
+            seed,
+            params,
+            json,
+        } => {
+            let params = load_params(&params)?;
+            let config = relocd::pose_graph::GraphBenchConfig {
+                worlds,
+                keyframes,
+                initial_loops: loops,
+                updates,
+                seed,
+            };
+            let r = relocd::pose_graph::bench_graph(params.pose_graph, &config)
+                .context("pose graph benchmark")?;
+            println!(
+                "pose graph ({}): {} worlds ({} joined to w0), {} keyframes, {} loops; reduced graph {} nodes, {} factors",
+                r.dof,
+                r.worlds,
+                r.worlds_in_reference_set,
+                r.keyframes,
+                r.loops,
+                r.graph_nodes,
+                r.graph_factors
+            );
+            println!(
+                "first solve {:.1} ms; per update over {}: median {:.2} ms, p90 {:.2} ms, max {:.2} ms, median {} iterations",
+                r.ms_first_solve,
+                r.updates,
+                r.ms_per_update_median,
+                r.ms_per_update_p90,
+                r.ms_per_update_max,
+                r.iterations_median
+            );
+            (serde_json::to_value(&r)?, json)
+        }
         BenchAction::Relpose {
             pairs,
             rounds,

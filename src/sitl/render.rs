@@ -16,9 +16,10 @@ use opencv::imgcodecs;
 use opencv::prelude::*;
 use rayon::prelude::*;
 
+use super::flight;
 use super::mission::Mission;
-use super::trajectory;
-use crate::dataset::{AslWriter, CameraInfo, DatasetError, StampedPose};
+use crate::dataset::{AslWriter, CameraInfo, DatasetError};
+use crate::trajectory::{SimRng, StampedPose, TrajectoryError};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
@@ -28,6 +29,8 @@ pub enum RenderError {
     Texture { file: PathBuf },
     #[error(transparent)]
     Dataset(#[from] DatasetError),
+    #[error(transparent)]
+    Trajectory(#[from] TrajectoryError),
     #[error("cannot encode {file}: {message}")]
     Encode { file: PathBuf, message: String },
 }
@@ -124,31 +127,18 @@ pub fn euroc_cameras(rate_hz: f64) -> [CameraInfo; 2] {
     ]
 }
 
-/// splitmix64: a small, well-mixed counter-based generator (Steele et al. 2014).
-fn mix(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+/// A counter-based hash: the same input always gives the same well-mixed 64 bits, so noise
+/// does not depend on the order pixels are rendered in.
+fn mix(z: u64) -> u64 {
+    SimRng::new(z).next_u64()
 }
 
 fn unit(h: u64) -> f64 {
     (h >> 11) as f64 / (1u64 << 53) as f64
 }
 
-/// A sequential generator for the scene layout.
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f64 {
-        self.0 = mix(self.0);
-        unit(self.0)
-    }
-    fn range(&mut self, a: f64, b: f64) -> f64 {
-        a + (b - a) * self.next()
-    }
-    fn index(&mut self, n: usize) -> usize {
-        ((self.next() * n as f64) as usize).min(n - 1)
-    }
+fn range(rng: &mut SimRng, a: f64, b: f64) -> f64 {
+    a + (b - a) * rng.uniform()
 }
 
 struct Level {
@@ -297,7 +287,7 @@ impl Scene {
         let box_t = load(BOX_SURFACE)?;
         let spec = &mission.scene;
         let size = Vector3::from(spec.room_size_m);
-        let mut rng = Rng(mix(spec.seed));
+        let mut rng = SimRng::new(mix(spec.seed));
         let plain = |texture, span_m| Material {
             texture,
             span_m,
@@ -320,22 +310,22 @@ impl Scene {
                 if deck.is_empty() {
                     deck = pictures.clone();
                     for i in (1..deck.len()).rev() {
-                        deck.swap(i, rng.index(i + 1));
+                        deck.swap(i, rng.below(i + 1));
                     }
                 }
                 let texture = deck.pop().unwrap_or(pictures[0]);
-                let crop_size = rng.range(0.55, 1.0);
+                let crop_size = range(&mut rng, 0.55, 1.0);
                 walls[w].push(Panel {
                     material: Material {
                         texture,
                         span_m: 1.0,
                         crop_origin: (
-                            rng.range(0.0, 1.0 - crop_size),
-                            rng.range(0.0, 1.0 - crop_size),
+                            range(&mut rng, 0.0, 1.0 - crop_size),
+                            range(&mut rng, 0.0, 1.0 - crop_size),
                         ),
                         crop_size,
-                        mirror: rng.next() < 0.5,
-                        gain: rng.range(0.75, 1.2) as f32,
+                        mirror: rng.uniform() < 0.5,
+                        gain: range(&mut rng, 0.75, 1.2) as f32,
                     },
                 });
             }
@@ -348,10 +338,18 @@ impl Scene {
             let mut tries = 0;
             while placed < count && tries < 2000 {
                 tries += 1;
-                let half = if pillar { 0.18 } else { rng.range(0.2, 0.45) };
-                let height = if pillar { size.z } else { rng.range(0.4, 1.2) };
-                let cx = rng.range(0.8 + half, size.x - 0.8 - half);
-                let cy = rng.range(0.8 + half, size.y - 0.8 - half);
+                let half = if pillar {
+                    0.18
+                } else {
+                    range(&mut rng, 0.2, 0.45)
+                };
+                let height = if pillar {
+                    size.z
+                } else {
+                    range(&mut rng, 0.4, 1.2)
+                };
+                let cx = range(&mut rng, 0.8 + half, size.x - 0.8 - half);
+                let cy = range(&mut rng, 0.8 + half, size.y - 0.8 - half);
                 let min = Vector3::new(cx - half, cy - half, 0.0);
                 let max = Vector3::new(cx + half, cy + half, height);
                 let clear = keep_clear.iter().all(|p| {
@@ -371,13 +369,13 @@ impl Scene {
                 if clear && apart {
                     let mut material = plain(
                         if pillar {
-                            pictures[rng.index(pictures.len())]
+                            pictures[rng.below(pictures.len())]
                         } else {
                             box_t
                         },
                         0.7,
                     );
-                    material.gain = rng.range(0.7, 1.1) as f32;
+                    material.gain = range(&mut rng, 0.7, 1.1) as f32;
                     obstacles.push(Obstacle { min, max, material });
                     placed += 1;
                 }
@@ -574,16 +572,16 @@ impl Scene {
             .collect()
     }
 
-    /// Renders one mono8 image of camera `cam` for a rig at `world_t_body`.
+    /// Renders one mono8 image of camera `cam` for a rig at `world_T_body`.
     pub fn render(
         &self,
         cam: &CameraInfo,
-        world_t_body: &Isometry3<f64>,
+        body_pose: &Isometry3<f64>,
         noise: &NoiseSpec,
         frame: u64,
         cam_index: u64,
     ) -> Vec<u8> {
-        let world_t_cam = world_t_body * cam.t_bs;
+        let world_t_cam = body_pose * cam.t_bs;
         let [fu, fv, cu, cv] = cam.intrinsics;
         let o = Point3::from(world_t_cam.translation.vector);
         let r = world_t_cam.rotation.to_rotation_matrix();
@@ -662,11 +660,11 @@ pub fn render_sequence(
     max_frames: Option<usize>,
 ) -> Result<RenderSummary, RenderError> {
     let started = std::time::Instant::now();
-    let all = trajectory::body_poses(mission)?;
+    let all = flight::body_poses(mission)?;
     // Obstacles keep clear of the whole flight, so a partial render shows the same scene.
     let keep_clear: Vec<Vector3<f64>> = all
         .iter()
-        .map(|p| p.world_t_body.translation.vector)
+        .map(|p| p.world_T_body.translation.vector)
         .collect();
     let scene = Scene::build(mission, texture_dir, &keep_clear)?;
     let poses = &all[..max_frames.unwrap_or(all.len()).min(all.len())];
@@ -684,7 +682,7 @@ pub fn render_sequence(
         .enumerate()
         .try_for_each(|(i, p): (usize, &StampedPose)| {
             for (c, cam) in cams.iter().enumerate() {
-                let px = scene.render(cam, &p.world_t_body, &noise, i as u64, c as u64);
+                let px = scene.render(cam, &p.world_T_body, &noise, i as u64, c as u64);
                 write_png(&writer.image_path(c, p.t_ns), cam.width, cam.height, &px)?;
             }
             let n = done.fetch_add(1, Ordering::Relaxed) + 1;
@@ -693,7 +691,7 @@ pub fn render_sequence(
             }
             Ok::<(), RenderError>(())
         })?;
-    let stamps: Vec<u64> = poses.iter().map(|p| p.t_ns).collect();
+    let stamps: Vec<i64> = poses.iter().map(|p| p.t_ns).collect();
     writer.write_index(0, &stamps)?;
     writer.write_index(1, &stamps)?;
     writer.write_groundtruth(&poses)?;

@@ -7,10 +7,10 @@
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 use super::mission::{Mission, TrajectorySpec, Waypoint};
-use crate::dataset::{self, DatasetError, StampedPose};
+use crate::trajectory::{self, StampedPose, TrajectoryError};
 
 /// Time of the first frame, ns: a plausible UNIX time like EuRoC's stamps.
-pub const FIRST_FRAME_NS: u64 = 1_700_000_000_000_000_000;
+pub const FIRST_FRAME_NS: i64 = 1_700_000_000_000_000_000;
 
 /// FLU vehicle body ← EuRoC IMU body: IMU x = up, y = right, z = forward.
 pub fn flu_t_imu() -> Isometry3<f64> {
@@ -76,18 +76,18 @@ pub fn waypoint_pose(w: &[Waypoint], t_s: f64) -> Isometry3<f64> {
 }
 
 /// The rig body (EuRoC IMU frame) at every camera time of the mission.
-pub fn body_poses(mission: &Mission) -> Result<Vec<StampedPose>, DatasetError> {
-    let period_ns = (1e9 / mission.camera_rate_hz).round() as u64;
+pub fn body_poses(mission: &Mission) -> Result<Vec<StampedPose>, TrajectoryError> {
+    let period_ns = (1e9 / mission.camera_rate_hz).round() as i64;
     match &mission.trajectory {
         TrajectorySpec::Waypoints(w) => {
             let duration = w.last().map(|p| p.t_s).unwrap_or(0.0);
-            let frames = (duration * mission.camera_rate_hz).floor() as u64 + 1;
+            let frames = (duration * mission.camera_rate_hz).floor() as i64 + 1;
             Ok((0..frames)
                 .map(|i| {
                     let t_s = i as f64 / mission.camera_rate_hz;
                     StampedPose {
                         t_ns: FIRST_FRAME_NS + i * period_ns,
-                        world_t_body: waypoint_pose(w, t_s) * flu_t_imu(),
+                        world_T_body: waypoint_pose(w, t_s) * flu_t_imu(),
                     }
                 })
                 .collect())
@@ -97,10 +97,10 @@ pub fn body_poses(mission: &Mission) -> Result<Vec<StampedPose>, DatasetError> {
             offset_m,
             duration_s,
         } => {
-            let gt = dataset::read_tum(file)?;
+            let gt = trajectory::read_tum(file)?;
             let t0 = gt[0].t_ns;
             let end = gt[gt.len() - 1].t_ns;
-            let end = duration_s.map_or(end, |d| end.min(t0 + (d * 1e9) as u64));
+            let end = duration_s.map_or(end, |d| end.min(t0 + (d * 1e9) as i64));
             let offset = Vector3::from(*offset_m);
             let mut out = Vec::new();
             let mut k = 0;
@@ -112,15 +112,15 @@ pub fn body_poses(mission: &Mission) -> Result<Vec<StampedPose>, DatasetError> {
                 let (a, b) = (&gt[k], &gt[k + 1]);
                 let s = ((t - a.t_ns) as f64 / (b.t_ns - a.t_ns) as f64).clamp(0.0, 1.0);
                 let p = a
-                    .world_t_body
+                    .world_T_body
                     .translation
                     .vector
-                    .lerp(&b.world_t_body.translation.vector, s)
+                    .lerp(&b.world_T_body.translation.vector, s)
                     + offset;
-                let q = a.world_t_body.rotation.slerp(&b.world_t_body.rotation, s);
+                let q = a.world_T_body.rotation.slerp(&b.world_T_body.rotation, s);
                 out.push(StampedPose {
                     t_ns: FIRST_FRAME_NS + (t - t0),
-                    world_t_body: Isometry3::from_parts(Translation3::from(p), q),
+                    world_T_body: Isometry3::from_parts(Translation3::from(p), q),
                 });
                 t += period_ns;
             }
