@@ -12,12 +12,15 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use mavlink::dialects::ardupilotmega::MavSeverity;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use tokio::sync::{mpsc, watch};
 
 use crate::fc_link::{self, Event, LinkConfig, LinkInputs, LinkState, LinkStats, PoseOut};
 use crate::ipc::{self, IpcError, Validator, VioSample};
 use crate::params::Params;
+use crate::pose_graph::{OutputDecision, output_decision};
+use crate::worlds::{KidnapDetector, KidnapSignal, NewWorldCause, TrackingState};
 
 /// The correction applied to the VIO pose of the current world: `T_ref←world`, and an epoch
 /// that the publisher increments whenever applying the new correction makes the sent pose jump.
@@ -46,6 +49,9 @@ pub struct InputStats {
     pub dropped: std::collections::BTreeMap<&'static str, u64>,
     pub vio_sessions: u64,
     pub reset_counter: u8,
+    pub kidnaps: u64,
+    /// Samples not sent because the VIO had lost track (`mavlink.kidnap_output: stop`).
+    pub poses_withheld: u64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -252,6 +258,7 @@ fn input_thread(
     let mut stats = InputStats::default();
     let mut validator = Validator::default();
     let mut resets = ResetTracker::default();
+    let mut detector = KidnapDetector::new(&params.borrow().vio);
     let mut last_cleanup = Instant::now();
     while !stop.load(Ordering::Relaxed) {
         if last_cleanup.elapsed() >= DEAD_NODE_CLEANUP {
@@ -284,26 +291,71 @@ fn input_thread(
                 continue;
             };
             stats.vio_accepted += 1;
-            let previous_session = resets.session;
+            let signal = detector.update(
+                sample.timestamp_ns as i64,
+                u64::from(sample.session_id),
+                sample.tracked_features,
+            );
+            match signal {
+                Ok(Some(KidnapSignal::NewWorld { cause, .. })) => {
+                    let (severity, text) = match cause {
+                        NewWorldCause::FeatureCollapse {
+                            features,
+                            below_for_s,
+                        } => {
+                            stats.kidnaps += 1;
+                            (
+                                MavSeverity::MAV_SEVERITY_CRITICAL,
+                                format!(
+                                    "relocd: kidnap detected ({features} features for {below_for_s:.1} s)"
+                                ),
+                            )
+                        }
+                        NewWorldCause::SessionChange { to, .. } => (
+                            MavSeverity::MAV_SEVERITY_WARNING,
+                            format!("relocd: VIO re-initialised (session {to}), new world"),
+                        ),
+                        NewWorldCause::Start => (
+                            MavSeverity::MAV_SEVERITY_INFO,
+                            "relocd: first world".to_string(),
+                        ),
+                    };
+                    tracing::warn!(%text, "world change");
+                    let _ = event_tx.try_send(Event { severity, text });
+                }
+                Ok(Some(KidnapSignal::Recovered { .. })) => {
+                    let _ = event_tx.try_send(Event {
+                        severity: MavSeverity::MAV_SEVERITY_NOTICE,
+                        text: "relocd: VIO tracking again".to_string(),
+                    });
+                }
+                Ok(None) => {}
+                // The validator already dropped samples that go back in time.
+                Err(e) => tracing::debug!(error = %e, "kidnap detector"),
+            }
             let correction = corrections.borrow().clone();
             let counter = resets.update(sample.session_id, correction.epoch);
-            if previous_session.is_some_and(|s| s != sample.session_id) {
-                let _ = event_tx.try_send(Event {
-                    severity: mavlink::dialects::ardupilotmega::MavSeverity::MAV_SEVERITY_WARNING,
-                    text: format!("relocd: VIO re-initialised (session {})", sample.session_id),
-                });
-            }
-            pose_tx.send_replace(Some(corrected_pose(
-                &sample,
-                &correction,
-                received,
-                counter,
-            )));
+            let tracking = detector.state();
+            let policy = params.borrow().mavlink.kidnap_output;
+            let link_state = match tracking {
+                TrackingState::Tracking => LinkState::Active,
+                TrackingState::Kidnapped => LinkState::Critical,
+            };
             state_tx.send_if_modified(|s| {
-                let changed = *s != LinkState::Active;
-                *s = LinkState::Active;
+                let changed = *s != link_state;
+                *s = link_state;
                 changed
             });
+            let mut pose = corrected_pose(&sample, &correction, received, counter);
+            match output_decision(tracking, policy) {
+                OutputDecision::Send => {}
+                OutputDecision::SendDegraded => pose.quality_percent = 1,
+                OutputDecision::Withhold => {
+                    stats.poses_withheld += 1;
+                    continue;
+                }
+            }
+            pose_tx.send_replace(Some(pose));
         }
         loop {
             match kf_sub.receive() {

@@ -1242,25 +1242,24 @@ pub enum OutputDecision {
     Withhold,
 }
 
-/// The kidnap policy (`mavlink.kidnap_output`): a pose is only tied to the frame the autopilot
-/// knows when the VIO tracks and the pose's reference is w0, the first world. Otherwise
-/// `stop` sends nothing, and both EKFs then time the vision source out: without another
-/// position source PX4 (EKF2) and ArduPilot (EKF3) lose their position estimate and run their
-/// failsafe (ArduPilot's `FS_EKF_ACTION`, PX4's position-loss failsafe), which is the safe
-/// outcome for a vehicle that does not know where it is; `dead_reckon` keeps sending the new
-/// world's pose, degraded, for setups that would rather drift than fail safe.
+/// The kidnap policy (`mavlink.kidnap_output`) while the VIO has lost track. A world that is
+/// not merged yet is still sent: the VIO re-initialised into it, the MAVLink stage stepped
+/// `reset_counter` for it, and both autopilots re-anchor their vision fusion on that step.
+/// While the features are collapsed, `stop` sends nothing: both EKFs then time the vision
+/// source out, and without another position source PX4 (EKF2) and ArduPilot (EKF3) lose their
+/// position estimate and run their failsafe (ArduPilot's `FS_EKF_ACTION`, PX4's position-loss
+/// failsafe), the safe outcome for a vehicle that does not know where it is; `dead_reckon`
+/// keeps sending the VIO's pose, degraded, for setups that would rather drift than fail safe.
 pub fn output_decision(
     state: crate::worlds::TrackingState,
-    reference: WorldId,
     policy: crate::params::KidnapOutput,
 ) -> OutputDecision {
     use crate::params::KidnapOutput;
     use crate::worlds::TrackingState;
-    let trusted = state == TrackingState::Tracking && reference == WorldId(0);
-    match (trusted, policy) {
-        (true, _) => OutputDecision::Send,
-        (false, KidnapOutput::Stop) => OutputDecision::Withhold,
-        (false, KidnapOutput::DeadReckon) => OutputDecision::SendDegraded,
+    match (state, policy) {
+        (TrackingState::Tracking, _) => OutputDecision::Send,
+        (TrackingState::Kidnapped, KidnapOutput::Stop) => OutputDecision::Withhold,
+        (TrackingState::Kidnapped, KidnapOutput::DeadReckon) => OutputDecision::SendDegraded,
     }
 }
 

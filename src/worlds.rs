@@ -103,8 +103,10 @@ impl KidnapDetector {
         session: u64,
         features: u32,
     ) -> Result<Option<KidnapSignal>, WorldsError> {
+        // A re-initialised VIO may restart its clock: time only has to increase within a session.
         if let Some(last_ns) = self.last_t_ns
             && t_ns < last_ns
+            && self.session == Some(session)
         {
             return Err(WorldsError::TimeBackwards { t_ns, last_ns });
         }

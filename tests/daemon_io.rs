@@ -570,3 +570,120 @@ fn a_publisher_that_crashes_and_restarts_is_received_again() {
         "only {accepted} samples accepted across the restart: {summary}"
     );
 }
+
+fn with_features(mut s: VioSample, features: u32) -> VioSample {
+    s.tracked_features = features;
+    s
+}
+
+/// 1 s tracking, 1 s with the features collapsed (kidnapped after `vio.kidnap_hold_s` = 0.5 s),
+/// then the VIO re-initialises (session 2) and tracks again for 1 s; 50 Hz throughout.
+fn kidnap_flight() -> Vec<VioSample> {
+    (0..150)
+        .map(|i| {
+            let (session, features) = match i {
+                0..50 => (1, 120),
+                50..100 => (1, 0),
+                _ => (2, 120),
+            };
+            with_features(sample(i, session, [1.0, 2.0, 3.0]), features)
+        })
+        .collect()
+}
+
+#[test]
+fn kidnap_is_reported_and_no_pose_is_sent_while_kidnapped() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let port = common::free_port();
+    let service = service_name("kidnap_stop");
+    let params = write_params(
+        dir.path(),
+        &service,
+        &format!("udpout:127.0.0.1:{port}"),
+        "",
+    );
+    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 5.0, "[]");
+    let daemon = Daemon::start(&params);
+    publish(&service, kidnap_flight(), 50.0);
+    std::thread::sleep(Duration::from_millis(1200));
+    let summary = daemon.stop();
+    let msgs = standin.messages();
+
+    assert_eq!(summary["input"]["kidnaps"], 1, "{summary}");
+    // 0.5 s of low features before the kidnap is declared, then 0.5 s withheld.
+    let withheld = summary["input"]["poses_withheld"].as_u64().unwrap_or(0);
+    assert!(
+        (20..=30).contains(&withheld),
+        "{withheld} samples withheld: {summary}"
+    );
+    let texts: Vec<&str> = of_type(&msgs, "STATUSTEXT")
+        .iter()
+        .filter_map(|m| m["text"].as_str())
+        .collect();
+    assert!(
+        texts.iter().any(|t| t.contains("kidnap detected")),
+        "{texts:?}"
+    );
+    assert!(
+        texts.iter().any(|t| t.contains("re-initialised")),
+        "{texts:?}"
+    );
+    let hb: Vec<_> = of_type(&msgs, "HEARTBEAT")
+        .into_iter()
+        .filter(|m| m["src"] == serde_json::json!([1, 197]))
+        .collect();
+    assert!(
+        hb.iter().any(|m| m["system_status"] == 5),
+        "no MAV_STATE_CRITICAL heartbeat while kidnapped"
+    );
+    // A gap in the poses while kidnapped, and the new world's poses after it with one step.
+    let vpe = of_type(&msgs, "VISION_POSITION_ESTIMATE");
+    let gaps: Vec<f64> = vpe
+        .windows(2)
+        .map(|w| w[1]["t"].as_f64().unwrap_or(0.0) - w[0]["t"].as_f64().unwrap_or(0.0))
+        .collect();
+    assert!(
+        gaps.iter().any(|g| *g > 0.4),
+        "no gap in the poses while kidnapped"
+    );
+    let resets: Vec<u64> = vpe
+        .iter()
+        .map(|m| m["reset_counter"].as_u64().unwrap_or(99))
+        .collect();
+    assert_eq!(resets.first(), Some(&0));
+    assert_eq!(resets.last(), Some(&1), "{resets:?}");
+}
+
+#[test]
+fn dead_reckon_policy_keeps_sending_with_worst_quality() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let port = common::free_port();
+    let service = service_name("kidnap_dr");
+    let params = write_params(
+        dir.path(),
+        &service,
+        &format!("udpout:127.0.0.1:{port}"),
+        "  pose_message: \"odometry\"\n  kidnap_output: \"dead_reckon\"\n",
+    );
+    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 4.5, "[]");
+    let daemon = Daemon::start(&params);
+    publish(&service, kidnap_flight(), 50.0);
+    std::thread::sleep(Duration::from_millis(800));
+    let summary = daemon.stop();
+    let msgs = standin.messages();
+    assert_eq!(summary["input"]["poses_withheld"], 0, "{summary}");
+    let quality: Vec<i64> = of_type(&msgs, "ODOMETRY")
+        .iter()
+        .map(|m| m["quality"].as_i64().unwrap_or(-5))
+        .collect();
+    assert!(
+        quality.iter().any(|q| *q == 1),
+        "no degraded pose while kidnapped: {quality:?}"
+    );
+    assert_eq!(quality.first(), Some(&100));
+    assert_eq!(
+        quality.last(),
+        Some(&100),
+        "full quality again after the re-initialisation"
+    );
+}

@@ -260,30 +260,23 @@ fn corrector_flags_jumps_beyond_the_thresholds() {
 }
 
 #[test]
-fn kidnap_policy_withholds_or_degrades_untied_poses() {
+fn kidnap_policy_withholds_or_degrades_poses_while_kidnapped() {
     use OutputDecision::*;
     let cases = [
-        (TrackingState::Tracking, 0, KidnapOutput::Stop, Send),
-        (TrackingState::Tracking, 2, KidnapOutput::Stop, Withhold),
-        (TrackingState::Kidnapped, 0, KidnapOutput::Stop, Withhold),
-        (
-            TrackingState::Tracking,
-            2,
-            KidnapOutput::DeadReckon,
-            SendDegraded,
-        ),
+        (TrackingState::Tracking, KidnapOutput::Stop, Send),
+        (TrackingState::Kidnapped, KidnapOutput::Stop, Withhold),
+        (TrackingState::Tracking, KidnapOutput::DeadReckon, Send),
         (
             TrackingState::Kidnapped,
-            0,
             KidnapOutput::DeadReckon,
             SendDegraded,
         ),
     ];
-    for (state, reference, policy, expected) in cases {
+    for (state, policy, expected) in cases {
         assert_eq!(
-            output_decision(state, WorldId(reference), policy),
+            output_decision(state, policy),
             expected,
-            "{state:?} in w{reference} with {policy:?}"
+            "{state:?} with {policy:?}"
         );
     }
 }

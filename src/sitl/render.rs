@@ -477,11 +477,9 @@ impl Scene {
                     continue;
                 }
                 let (a, b) = ((ob.min[i] - o[i]) * inv[i], (ob.max[i] - o[i]) * inv[i]);
-                let (near, far) = if a < b { (a, b) } else { (b, a) };
-                if near > tmin {
-                    tmin = near;
-                    axis = i;
-                }
+                let (near, far) = (a.min(b), a.max(b));
+                axis = if near > tmin { i } else { axis };
+                tmin = tmin.max(near);
                 tmax = tmax.min(far);
             }
             if tmin <= tmax && tmin > 1e-6 && tmin < best_t {
@@ -635,7 +633,12 @@ pub fn write_png(path: &Path, w: u32, h: u32, px: &[u8]) -> Result<(), RenderErr
     };
     let mat =
         Mat::new_rows_cols_with_data(h as i32, w as i32, px).map_err(|e| enc(e.to_string()))?;
-    let params = Vector::<i32>::from_slice(&[imgcodecs::IMWRITE_PNG_COMPRESSION, 1]);
+    // Huffman-only deflate: noisy camera images gain little from LZ matching, and it is several
+    // times faster than even level 1.
+    let params = Vector::<i32>::from_slice(&[
+        imgcodecs::IMWRITE_PNG_STRATEGY,
+        imgcodecs::IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+    ]);
     let ok = imgcodecs::imwrite(path, &mat, &params).map_err(|e| enc(e.to_string()))?;
     if !ok {
         return Err(enc("imwrite returned false".to_string()));
