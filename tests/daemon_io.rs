@@ -324,6 +324,29 @@ fn bad_input_is_dropped_and_counted_and_the_daemon_lives() {
         orientation_world_body_xyzw: [0.0, 0.0, 0.0, 1.0],
     };
     sample.write_from_fn(|_| 0u8).send().expect("send kf");
+    // A well-formed 752x480 EuRoC-size stereo keyframe through its own publisher.
+    let len = 2 * 752 * 480;
+    let publisher = kf
+        .publisher_builder()
+        .initial_max_slice_len(len)
+        .create()
+        .expect("kf publisher");
+    let mut sample = publisher.loan_slice_uninit(len).expect("loan");
+    *sample.user_header_mut() = KeyframeHeader {
+        timestamp_ns: 2,
+        session_id: 1,
+        width: 752,
+        height: 480,
+        stride_bytes: 752,
+        pixel_format: ipc::PIXEL_FORMAT_MONO8,
+        tracked_features: 100,
+        position_world_m: [0.0; 3],
+        orientation_world_body_xyzw: [0.0, 0.0, 0.0, 1.0],
+    };
+    sample
+        .write_from_fn(|i| (i % 251) as u8)
+        .send()
+        .expect("send kf");
     std::thread::sleep(Duration::from_millis(500));
     assert!(daemon.is_running(), "bad input stopped the daemon");
     let summary = daemon.stop();
@@ -336,7 +359,8 @@ fn bad_input_is_dropped_and_counted_and_the_daemon_lives() {
     assert_eq!(dropped["absurd_jump"], 1, "{summary}");
     assert_eq!(dropped["image_size"], 1, "{summary}");
     assert_eq!(summary["input"]["vio_accepted"], 4);
-    assert_eq!(summary["input"]["keyframes_accepted"], 0);
+    assert_eq!(summary["input"]["keyframes_received"], 2);
+    assert_eq!(summary["input"]["keyframes_accepted"], 1);
     // Poses kept flowing after the bad ones, and none of them carried a bad value.
     let vpe = of_type(&msgs, "VISION_POSITION_ESTIMATE");
     assert!(!vpe.is_empty());

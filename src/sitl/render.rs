@@ -141,10 +141,11 @@ fn range(rng: &mut SimRng, a: f64, b: f64) -> f64 {
     a + (b - a) * rng.uniform()
 }
 
+/// One mip level, 8-bit: a quarter of the memory of f32 keeps the textures in cache.
 struct Level {
     w: usize,
     h: usize,
-    px: Vec<f32>,
+    px: Vec<u8>,
 }
 
 /// A grey texture with its mip pyramid (2×2 box filter per level).
@@ -165,7 +166,7 @@ impl Texture {
         let mut px = Vec::with_capacity(w * h);
         for r in 0..h {
             let row = img.at_row::<u8>(r as i32).map_err(|_| missing())?;
-            px.extend(row.iter().map(|&v| f32::from(v) / 255.0));
+            px.extend_from_slice(row);
         }
         let mut levels = vec![Level { w, h, px }];
         while let Some(l) = levels.last().filter(|l| l.w >= 2 && l.h >= 2) {
@@ -173,8 +174,9 @@ impl Texture {
             let mut px = Vec::with_capacity(nw * nh);
             for y in 0..nh {
                 for x in 0..nw {
-                    let at = |dx: usize, dy: usize| l.px[(2 * y + dy) * l.w + 2 * x + dx];
-                    px.push(0.25 * (at(0, 0) + at(1, 0) + at(0, 1) + at(1, 1)));
+                    let at =
+                        |dx: usize, dy: usize| u32::from(l.px[(2 * y + dy) * l.w + 2 * x + dx]);
+                    px.push(((at(0, 0) + at(1, 0) + at(0, 1) + at(1, 1) + 2) / 4) as u8);
                 }
             }
             levels.push(Level { w: nw, h: nh, px });
@@ -202,9 +204,10 @@ impl Texture {
             &l.px[ya * l.w..(ya + 1) * l.w],
             &l.px[yb * l.w..(yb + 1) * l.w],
         );
-        let top = ra[xa] + (ra[xb] - ra[xa]) * fx;
-        let bottom = rb[xa] + (rb[xb] - rb[xa]) * fx;
-        top + (bottom - top) * fy
+        let f = |v: u8| f32::from(v);
+        let top = f(ra[xa]) + (f(ra[xb]) - f(ra[xa])) * fx;
+        let bottom = f(rb[xa]) + (f(rb[xb]) - f(rb[xa])) * fx;
+        (top + (bottom - top) * fy) * (1.0 / 255.0)
     }
 
     /// Bilinear sample from the mip level nearest to a footprint of `texels` level-0 texels
@@ -590,17 +593,24 @@ impl Scene {
             1.0 + noise.exposure_jitter * (2.0 * unit(mix(noise.seed ^ mix(frame))) - 1.0);
         let screen = self.screen_rects(&world_t_cam, cam);
         let mut out = vec![0u8; w * h];
+        // Ray directions step linearly across the image: d(x, y) = d00 + x·dx + y·dy.
+        let dx = r * Vector3::new(1.0 / fu, 0.0, 0.0);
+        let dy = r * Vector3::new(0.0, 1.0 / fv, 0.0);
+        let d00 = r * Vector3::new(-cu / fu, -cv / fv, 1.0);
+        let noise_scale = 6f64.sqrt() * noise.std_dn;
         for (y, row) in out.chunks_mut(w).enumerate() {
+            // OpenCV's convention: pixel (0, 0) is centred on image coordinates (0, 0).
+            let d_row = d00 + dy * y as f64;
             for (x, px) in row.iter_mut().enumerate() {
-                // OpenCV's convention: pixel (0, 0) is centred on image coordinates (0, 0).
-                let d_cam = Vector3::new((x as f64 - cu) / fu, (y as f64 - cv) / fv, 1.0);
-                let d = (r * d_cam).normalize();
+                let d = (d_row + dx * x as f64).normalize();
                 let radiance =
                     f64::from(self.trace(&o, &d, pixel_angle, &screen, (x as f64, y as f64)))
                         * exposure;
                 let hsh = mix(frame_key ^ ((y * w + x) as u64));
-                // Sum of two uniforms: a triangular approximation of Gaussian noise.
-                let n = (unit(hsh) + unit(mix(hsh)) - 1.0) * 6f64.sqrt() * noise.std_dn;
+                // Sum of two uniforms (the hash's two 32-bit halves): a triangular
+                // approximation of Gaussian noise.
+                let (u1, u2) = ((hsh >> 32) as f64, (hsh & 0xFFFF_FFFF) as f64);
+                let n = ((u1 + u2) / 4_294_967_296.0 - 1.0) * noise_scale;
                 *px = (radiance * 255.0 + n).round().clamp(0.0, 255.0) as u8;
             }
         }
