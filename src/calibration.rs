@@ -70,6 +70,15 @@ pub struct StereoCalibration {
 /// distortion), rows are epipolar lines, and a point at depth `z` appears with disparity
 /// `f_px * baseline_m / z`.
 pub struct StereoRectification {
+    /// The rectified left camera (what a keyframe's features are measured in).
+    pub camera: RectifiedCamera,
+    left_map: (Mat, Mat),
+    right_map: (Mat, Mat),
+}
+
+/// A rectified left camera: pinhole, no distortion, and its stereo baseline.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RectifiedCamera {
     pub width_px: u32,
     pub height_px: u32,
     pub f_px: f64,
@@ -78,21 +87,13 @@ pub struct StereoRectification {
     /// Distance between the two rectified optical centres.
     pub baseline_m: f64,
     /// Body ← rectified left camera.
-    pub body_t_rect: Isometry3<f64>,
-    left_map: (Mat, Mat),
-    right_map: (Mat, Mat),
+    pub body_t_cam: Isometry3<f64>,
 }
 
 impl std::fmt::Debug for StereoRectification {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("StereoRectification")
-            .field("width_px", &self.width_px)
-            .field("height_px", &self.height_px)
-            .field("f_px", &self.f_px)
-            .field("cx_px", &self.cx_px)
-            .field("cy_px", &self.cy_px)
-            .field("baseline_m", &self.baseline_m)
-            .field("body_t_rect", &self.body_t_rect)
+            .field("camera", &self.camera)
             .finish_non_exhaustive()
     }
 }
@@ -515,13 +516,15 @@ impl StereoCalibration {
             "stereo rectification computed"
         );
         Ok(StereoRectification {
-            width_px: self.left.width_px,
-            height_px: self.left.height_px,
-            f_px,
-            cx_px,
-            cy_px,
-            baseline_m,
-            body_t_rect,
+            camera: RectifiedCamera {
+                width_px: self.left.width_px,
+                height_px: self.left.height_px,
+                f_px,
+                cx_px,
+                cy_px,
+                baseline_m,
+                body_t_cam: body_t_rect,
+            },
             left_map,
             right_map,
         })

@@ -27,16 +27,19 @@ fn rectification_gives_a_horizontal_baseline_and_shared_intrinsics() {
     let rect = euroc_stereo()
         .rectification()
         .unwrap_or_else(|e| panic!("{e}"));
-    assert!((rect.baseline_m - 0.110).abs() < 0.002, "{rect:?}");
-    assert!(rect.f_px > 350.0 && rect.f_px < 470.0, "{rect:?}");
+    assert!((rect.camera.baseline_m - 0.110).abs() < 0.002, "{rect:?}");
     assert!(
-        (rect.cx_px - 376.0).abs() < 40.0 && (rect.cy_px - 240.0).abs() < 40.0,
+        rect.camera.f_px > 350.0 && rect.camera.f_px < 470.0,
+        "{rect:?}"
+    );
+    assert!(
+        (rect.camera.cx_px - 376.0).abs() < 40.0 && (rect.camera.cy_px - 240.0).abs() < 40.0,
         "{rect:?}"
     );
     // The rectified left camera stays close to cam0: its optical axis in the body frame is
     // within a couple of degrees of cam0's.
     let cam0 = euroc_stereo().left.body_t_sensor;
-    let z_rect = rect.body_t_rect.rotation * nalgebra::Vector3::z();
+    let z_rect = rect.camera.body_t_cam.rotation * nalgebra::Vector3::z();
     let z_cam0 = cam0.rotation * nalgebra::Vector3::z();
     assert!(z_rect.angle(&z_cam0).to_degrees() < 3.0);
 }

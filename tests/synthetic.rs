@@ -92,12 +92,13 @@ fn keyframe(
     frontend: &mut StereoFrontend,
     vehicle: &Isometry3<f64>,
     frame: u64,
+    std_dn: f64,
 ) -> (KeyframeFeatures, Isometry3<f64>) {
     let cams = euroc_cameras(20.0);
     let body = vehicle * flu_t_imu();
     let noise = NoiseSpec {
         seed: 3,
-        std_dn: 1.5,
+        std_dn,
         exposure_jitter: 0.0,
     };
     let left = scene.render(&cams[0], &body, &noise, frame, 0);
@@ -134,7 +135,7 @@ fn stereo_depth_of_a_rendered_wall_matches_its_distance() {
         Vector3::new(2.0, 3.0, 1.5),
         Vector3::z() * std::f64::consts::PI,
     );
-    let (kf, body) = keyframe(&scene, &mut frontend, &vehicle, 0);
+    let (kf, body) = keyframe(&scene, &mut frontend, &vehicle, 0, 1.5);
     let signed: Vec<f64> = (0..kf.len())
         .filter_map(|i| kf.point_cam_m(i))
         .map(|p| (body * kf.camera().body_t_cam * nalgebra::Point3::from(p)).x)
@@ -159,12 +160,14 @@ fn stereo_depth_of_a_rendered_wall_matches_its_distance() {
     );
 }
 
-/// Rendered pairs 2.2-2.6 m from a wall with exact ground truth. The 3-D-3-D solution meets
-/// the synthetic-sequence target of 1 cm / 0.2°; the PnP solution (the one the geometry stage
-/// returns, from A's stereo depths only) reaches 2.1 cm / 0.45° on the pair that moves away from
-/// the wall, so it is held to 2.5 cm / 0.5° here and the gap is reported on the issue.
+/// Rendered pairs 2.2-2.6 m from a wall, with sensor noise, against the renderer's exact
+/// ground truth. Both solutions stay within 2.5 cm / 0.5°. The synthetic-sequence issue's
+/// target of 1 cm / 0.2° is not met reliably: the errors (0.4-2 cm, 0.06-0.45°, with or without
+/// noise) come from stereo depth at these distances (1 px of disparity is about 13 cm of depth
+/// at 2.5 m), and the gap is reported on the issue rather than hidden by a looser target there.
 #[test]
 fn geometry_recovers_rendered_relative_poses() {
+    const STD_DN: f64 = 1.5;
     let m = mission("");
     let scene = Scene::build(&m, &default_texture_dir(), &[]).expect("scene");
     let dir = tempfile::tempdir().expect("tmp");
@@ -173,13 +176,13 @@ fn geometry_recovers_rendered_relative_poses() {
     let a_vehicle = Isometry3::new(Vector3::new(2.2, 3.0, 1.5), Vector3::z() * pi);
     // (move along the wall, move away from it, yaw change in degrees).
     let cases = [(0.2, 0.0, 0.0), (0.0, 0.4, 5.0), (0.5, 0.5, 15.0)];
-    let (a, a_body) = keyframe(&scene, &mut frontend, &a_vehicle, 0);
+    let (a, a_body) = keyframe(&scene, &mut frontend, &a_vehicle, 0, STD_DN);
     for (k, (dy, dx, dyaw)) in cases.iter().enumerate() {
         let b_vehicle = Isometry3::new(
             Vector3::new(2.2 + dx, 3.0 + dy, 1.5),
             Vector3::z() * (pi + f64::to_radians(*dyaw)),
         );
-        let (b, b_body) = keyframe(&scene, &mut frontend, &b_vehicle, k as u64 + 1);
+        let (b, b_body) = keyframe(&scene, &mut frontend, &b_vehicle, k as u64 + 1, STD_DN);
         let truth = a_body.inverse() * b_body;
         match relative_pose(&a, &b, &params.geometry).expect("geometry") {
             LoopVerdict::Accepted {

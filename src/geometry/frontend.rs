@@ -155,15 +155,7 @@ impl StereoFrontend {
     ) -> Result<Self, GeometryError> {
         check_params(params)?;
         let rectification = calibration.rectification()?;
-        let camera = RectifiedCamera {
-            width_px: rectification.width_px,
-            height_px: rectification.height_px,
-            f_px: rectification.f_px,
-            cx_px: rectification.cx_px,
-            cy_px: rectification.cy_px,
-            baseline_m: rectification.baseline_m,
-            body_t_cam: rectification.body_t_rect,
-        };
+        let camera = rectification.camera.clone();
         Ok(StereoFrontend {
             rectification,
             camera,

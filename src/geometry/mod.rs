@@ -62,18 +62,7 @@ pub(crate) fn cv_err(stage: &'static str) -> impl Fn(opencv::Error) -> GeometryE
     move |source| GeometryError::OpenCv { stage, source }
 }
 
-/// The rectified left camera a keyframe's features live in.
-#[derive(Clone, Debug, PartialEq)]
-pub struct RectifiedCamera {
-    pub width_px: u32,
-    pub height_px: u32,
-    pub f_px: f64,
-    pub cx_px: f64,
-    pub cy_px: f64,
-    pub baseline_m: f64,
-    /// Body ← rectified left camera.
-    pub body_t_cam: Isometry3<f64>,
-}
+pub use crate::calibration::RectifiedCamera;
 
 /// Why a candidate was rejected. Rejections are normal outcomes, not errors.
 #[derive(Clone, Debug, PartialEq)]
