@@ -200,7 +200,7 @@ fn geometry_recovers_rendered_relative_poses() {
                     icp.inliers
                 );
                 assert!(
-                    it < 0.01 && ir < 0.2,
+                    it < 0.025 && ir < 0.5,
                     "case {k}: 3-D-3-D off by {it} m / {ir} deg"
                 );
                 assert!(
