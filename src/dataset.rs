@@ -1,10 +1,15 @@
 //! Datasets on disk in the EuRoC MAV "ASL" folder layout, written by the synthetic renderer so
 //! that one reader serves rendered and real sequences. Poses are `world_T_body`; time is ns.
+//!
+//! Layout (Burri et al., IJRR 2016): `mav0/camN/data.csv` (`timestamp [ns],filename`) with the
+//! images in `mav0/camN/data/`, and `mav0/state_groundtruth_estimate0/data.csv` (17 columns:
+//! time ns, position xyz m, quaternion wxyz, velocity, gyro and accelerometer biases); the body
+//! is the IMU frame.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Isometry3, Vector3};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 
 use crate::trajectory::StampedPose;
 
@@ -19,6 +24,14 @@ pub enum DatasetError {
     Write {
         file: PathBuf,
         source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Layout { path: PathBuf, message: String },
+    #[error("{file}: line {line}: {message}")]
+    Parse {
+        file: PathBuf,
+        line: usize,
+        message: String,
     },
 }
 
@@ -149,4 +162,198 @@ fn sensor_yaml(index: usize, cam: &CameraInfo) -> String {
         cam.width,
         cam.height
     )
+}
+
+/// Columns of an EuRoC `state_groundtruth_estimate0/data.csv` line.
+const GROUNDTRUTH_COLUMNS: usize = 17;
+
+/// Ground-truth poses further apart than this are not interpolated (a gap in the recording).
+pub const GROUNDTRUTH_MAX_GAP_NS: i64 = 100_000_000;
+
+/// One image of a camera's `data.csv`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AslFrame {
+    pub t_ns: i64,
+    pub image: PathBuf,
+}
+
+/// Ground truth `world_T_body` in time order, interpolated between samples.
+#[derive(Clone, Debug)]
+pub struct GroundTruth {
+    pub poses: Vec<StampedPose>,
+}
+
+impl GroundTruth {
+    /// `world_T_body` at `t_ns` (linear in position, slerp in rotation); `None` outside the
+    /// recording or across a gap of more than [`GROUNDTRUTH_MAX_GAP_NS`].
+    pub fn at(&self, t_ns: i64) -> Option<Isometry3<f64>> {
+        let i = self.poses.partition_point(|p| p.t_ns <= t_ns);
+        let a = self.poses.get(i.checked_sub(1)?)?;
+        if a.t_ns == t_ns {
+            return Some(a.world_T_body);
+        }
+        let b = self.poses.get(i)?;
+        if b.t_ns - a.t_ns > GROUNDTRUTH_MAX_GAP_NS {
+            return None;
+        }
+        let s = (t_ns - a.t_ns) as f64 / (b.t_ns - a.t_ns) as f64;
+        Some(a.world_T_body.lerp_slerp(&b.world_T_body, s))
+    }
+}
+
+/// Reads a sequence in the EuRoC ASL layout under `root/mav0/`.
+pub struct AslReader {
+    mav0: PathBuf,
+}
+
+fn read_file(path: &Path) -> Result<String, DatasetError> {
+    std::fs::read_to_string(path).map_err(|source| DatasetError::Read {
+        file: path.to_path_buf(),
+        source,
+    })
+}
+
+/// The data lines of a csv: 1-based line number and comma-separated, trimmed fields; `#` lines
+/// (the header) and blank lines are skipped.
+fn csv_rows(text: &str) -> impl Iterator<Item = (usize, Vec<&str>)> {
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'))
+        .map(|(n, l)| (n + 1, l.split(',').map(str::trim).collect()))
+}
+
+impl AslReader {
+    /// A reader of `root/mav0`; fails when that folder does not exist.
+    pub fn open(root: &Path) -> Result<AslReader, DatasetError> {
+        let mav0 = root.join("mav0");
+        if !mav0.is_dir() {
+            return Err(DatasetError::Layout {
+                path: mav0,
+                message: "no such folder; expected an EuRoC ASL sequence (mav0/cam0/data.csv, ...)"
+                    .to_string(),
+            });
+        }
+        Ok(AslReader { mav0 })
+    }
+
+    /// `mav0/cam<cam>/sensor.yaml`.
+    pub fn sensor_yaml(&self, cam: usize) -> PathBuf {
+        self.mav0.join(format!("cam{cam}")).join("sensor.yaml")
+    }
+
+    /// The frames of `mav0/cam<cam>/data.csv` (`timestamp [ns],filename`), strictly increasing
+    /// in time. Image files are not opened here.
+    pub fn camera_frames(&self, cam: usize) -> Result<Vec<AslFrame>, DatasetError> {
+        let dir = self.mav0.join(format!("cam{cam}"));
+        let file = dir.join("data.csv");
+        let text = read_file(&file)?;
+        let mut frames: Vec<AslFrame> = Vec::new();
+        for (line, f) in csv_rows(&text) {
+            let bad = |message: String| DatasetError::Parse {
+                file: file.clone(),
+                line,
+                message,
+            };
+            let [t, name] = f.as_slice() else {
+                return Err(bad(format!(
+                    "expected 2 fields, timestamp [ns],filename; found {}",
+                    f.len()
+                )));
+            };
+            let t_ns: i64 = t
+                .parse()
+                .map_err(|_| bad(format!("{t:?} is not a timestamp in ns")))?;
+            if name.is_empty() {
+                return Err(bad("empty filename".to_string()));
+            }
+            if let Some(prev) = frames.last()
+                && t_ns <= prev.t_ns
+            {
+                return Err(bad(format!(
+                    "timestamp {t_ns} ns is not after the previous line's {} ns",
+                    prev.t_ns
+                )));
+            }
+            frames.push(AslFrame {
+                t_ns,
+                image: dir.join("data").join(name),
+            });
+        }
+        if frames.is_empty() {
+            return Err(DatasetError::Layout {
+                path: file,
+                message: "no frames (only comments or blank lines)".to_string(),
+            });
+        }
+        Ok(frames)
+    }
+
+    /// `mav0/state_groundtruth_estimate0/data.csv` (see [`read_groundtruth_csv`]).
+    pub fn groundtruth(&self) -> Result<GroundTruth, DatasetError> {
+        read_groundtruth_csv(
+            &self
+                .mav0
+                .join("state_groundtruth_estimate0")
+                .join("data.csv"),
+        )
+    }
+}
+
+/// Reads an EuRoC `state_groundtruth_estimate0/data.csv`: 17 numeric columns per line (time ns,
+/// p xyz, q wxyz, v xyz, gyro and accelerometer biases), strictly increasing times, non-zero
+/// finite quaternions (normalised here). The body is EuRoC's IMU frame.
+pub fn read_groundtruth_csv(file: &Path) -> Result<GroundTruth, DatasetError> {
+    let file = file.to_path_buf();
+    let text = read_file(&file)?;
+    let mut poses: Vec<StampedPose> = Vec::new();
+    for (line, f) in csv_rows(&text) {
+        let bad = |message: String| DatasetError::Parse {
+            file: file.clone(),
+            line,
+            message,
+        };
+        if f.len() != GROUNDTRUTH_COLUMNS {
+            return Err(bad(format!(
+                "expected {GROUNDTRUTH_COLUMNS} fields (time ns, p xyz, q wxyz, v xyz, gyro bias xyz, accel bias xyz), found {}",
+                f.len()
+            )));
+        }
+        let t_ns: i64 = f[0]
+            .parse()
+            .map_err(|_| bad(format!("{:?} is not a timestamp in ns", f[0])))?;
+        let mut v = [0f64; GROUNDTRUTH_COLUMNS - 1];
+        for (i, (x, s)) in v.iter_mut().zip(&f[1..]).enumerate() {
+            *x = s
+                .parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| bad(format!("field {}: {s:?} is not a finite number", i + 2)))?;
+        }
+        let q = Quaternion::new(v[3], v[4], v[5], v[6]);
+        if q.norm() < 1e-9 {
+            return Err(bad("zero-length quaternion".to_string()));
+        }
+        if let Some(prev) = poses.last()
+            && t_ns <= prev.t_ns
+        {
+            return Err(bad(format!(
+                "timestamp {t_ns} ns is not after the previous line's {} ns",
+                prev.t_ns
+            )));
+        }
+        poses.push(StampedPose {
+            t_ns,
+            world_T_body: Isometry3::from_parts(
+                Translation3::new(v[0], v[1], v[2]),
+                UnitQuaternion::from_quaternion(q),
+            ),
+        });
+    }
+    if poses.is_empty() {
+        return Err(DatasetError::Layout {
+            path: file,
+            message: "no ground-truth poses (only comments or blank lines)".to_string(),
+        });
+    }
+    Ok(GroundTruth { poses })
 }

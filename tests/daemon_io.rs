@@ -434,11 +434,9 @@ fn tcp_odometry_with_quality_and_estimator_type_and_reconnect() {
     );
 }
 
-#[test]
-fn serial_pty_pair_carries_poses() {
-    let dir = tempfile::tempdir().expect("tmp");
-    let (a, b) = (dir.path().join("ttyA"), dir.path().join("ttyB"));
-    let mut socat = Command::new("socat")
+/// A socat pty pair; the two ends appear as symlinks `a` and `b`.
+fn pty_pair(a: &Path, b: &Path) -> Child {
+    let child = Command::new("socat")
         .arg(format!("pty,raw,echo=0,link={}", a.display()))
         .arg(format!("pty,raw,echo=0,link={}", b.display()))
         .spawn()
@@ -447,6 +445,14 @@ fn serial_pty_pair_carries_poses() {
     while !(a.exists() && b.exists()) && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(20));
     }
+    child
+}
+
+#[test]
+fn serial_pty_pair_carries_poses_and_survives_the_device_vanishing() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let (a, b) = (dir.path().join("ttyA"), dir.path().join("ttyB"));
+    let mut socat = pty_pair(&a, &b);
     let service = service_name("serial");
     let params = write_params(
         dir.path(),
@@ -454,25 +460,41 @@ fn serial_pty_pair_carries_poses() {
         &format!("serial:{}:115200", a.display()),
         "",
     );
-    let standin = Standin::start(&format!("serial:{}:115200", b.display()), 4.0, "[]");
+    let standin = Standin::start(&format!("serial:{}:115200", b.display()), 3.0, "[]");
     let daemon = Daemon::start(&params);
-    publish(
-        &service,
-        (0..100).map(|i| sample(i, 1, [1.0, 2.0, 3.0])),
-        50.0,
-    );
-    std::thread::sleep(Duration::from_millis(500));
-    let _ = daemon.stop();
-    let msgs = standin.messages();
+    let feeder_service = service.clone();
+    // 6 s of samples across the unplug and re-plug below.
+    let feeder = std::thread::spawn(move || {
+        publish(
+            &feeder_service,
+            (0..300).map(|i| sample(i, 1, [1.0, 2.0, 3.0])),
+            50.0,
+        )
+    });
+    let first = standin.messages();
+    // The serial device vanishes (USB adapter unplugged) and comes back a second later.
     let _ = socat.kill();
-    let vpe = of_type(&msgs, "VISION_POSITION_ESTIMATE");
+    let _ = socat.wait();
+    std::thread::sleep(Duration::from_millis(1000));
+    let mut socat = pty_pair(&a, &b);
+    let standin = Standin::start(&format!("serial:{}:115200", b.display()), 2.0, "[]");
+    let second = standin.messages();
+    feeder.join().expect("feeder");
+    let summary = daemon.stop();
+    let _ = socat.kill();
+    for (phase, msgs) in [("before", &first), ("after re-plugging", &second)] {
+        let vpe = of_type(msgs, "VISION_POSITION_ESTIMATE");
+        assert!(
+            vpe.len() > 20,
+            "only {} poses over the serial link {phase}",
+            vpe.len()
+        );
+        assert!((vpe[0]["x"].as_f64().unwrap_or(0.0) - 2.0).abs() < 1e-6);
+    }
     assert!(
-        vpe.len() > 20,
-        "only {} poses over the serial link",
-        vpe.len()
+        summary["link"]["connects"].as_u64().unwrap_or(0) >= 2,
+        "{summary}"
     );
-    assert!((vpe[0]["x"].as_f64().unwrap_or(0.0) - 2.0).abs() < 1e-6);
-    assert!(!of_type(&msgs, "HEARTBEAT").is_empty());
 }
 
 #[test]

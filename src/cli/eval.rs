@@ -40,6 +40,25 @@ pub enum EvalAction {
         #[arg(long)]
         json: bool,
     },
+    /// Loop-detection precision/recall (configured threshold, consistency rule) and PR-AUC on an
+    /// EuRoC sequence with ground truth (mav0/cam0, mav0/state_groundtruth_estimate0).
+    Loops {
+        #[arg(long)]
+        sequence: PathBuf,
+        #[arg(long)]
+        params: Option<PathBuf>,
+        /// Where the precision-recall PNG goes.
+        #[arg(long, default_value = "build/eval/loops_pr.png")]
+        plot: PathBuf,
+        /// Same place by ground truth: left-camera centres at most this far apart, metres.
+        #[arg(long, default_value_t = place_eval::SAME_PLACE_MAX_DISTANCE_M)]
+        max_distance_m: f64,
+        /// Same place by ground truth: optical axes at most this angle apart, degrees.
+        #[arg(long, default_value_t = place_eval::SAME_PLACE_MAX_ANGLE_DEG)]
+        max_angle_deg: f64,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 pub fn command(action: EvalAction) -> anyhow::Result<ExitCode> {
@@ -87,6 +106,75 @@ pub fn command(action: EvalAction) -> anyhow::Result<ExitCode> {
                 );
             }
         }
+        EvalAction::Loops {
+            sequence,
+            params,
+            plot,
+            max_distance_m,
+            max_angle_deg,
+            json,
+        } => {
+            let same = place_eval::SamePlace {
+                max_distance_m,
+                max_angle_deg,
+            };
+            return loops(&sequence, &params, &plot, same, json);
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Loop detection over a sequence against its ground truth, with the PR plot.
+fn loops(
+    sequence: &std::path::Path,
+    params: &Option<PathBuf>,
+    plot: &std::path::Path,
+    same: place_eval::SamePlace,
+    json: bool,
+) -> anyhow::Result<ExitCode> {
+    let p = load_params(params)?;
+    let mut d = Descriptor::load(&p.descriptor).context("loading the descriptor model")?;
+    let r = place_eval::eval_loops(&mut d, sequence, &p.place_recognition, same, &mut |line| {
+        println!("{line}")
+    })
+    .with_context(|| format!("evaluating loops on {}", sequence.display()))?;
+    let pr = &p.place_recognition;
+    let precision = r
+        .precision
+        .map_or_else(|| "n/a (no candidate)".to_string(), |v| format!("{v:.3}"));
+    println!(
+        "{} frames, {:.1} ms per frame (PNG read + {}x{} descriptor); {} queries with a revisit, {} same-place pairs",
+        r.frames,
+        r.ms_per_frame,
+        p.descriptor.input_width,
+        p.descriptor.input_height,
+        r.queries_with_revisit,
+        r.same_place_pairs
+    );
+    println!(
+        "threshold {} with {} consistent queries: precision {precision} ({} of {} candidates correct), recall {:.3}",
+        pr.threshold, pr.consistent_queries, r.correct_candidates, r.candidates, r.recall
+    );
+    let plot = in_project(plot);
+    let title = format!(
+        "{}: best-match PR-AUC {:.3} (threshold swept)",
+        sequence
+            .file_name()
+            .map(|n| n.to_string_lossy())
+            .unwrap_or_default(),
+        r.pr_auc
+    );
+    place_eval::write_pr_png(&r.pr_curve, &title, &plot).context("writing the PR plot")?;
+    println!(
+        "PR-AUC {:.3} (best match per query, threshold swept, no consistency rule); PR curve: {}",
+        r.pr_auc,
+        plot.display()
+    );
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({"precision": r.precision, "recall": r.recall, "pr_auc": r.pr_auc})
+        );
     }
     Ok(ExitCode::SUCCESS)
 }

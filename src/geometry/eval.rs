@@ -19,6 +19,7 @@ use super::{
     GeometryError, LoopVerdict, StageTimes, StereoFrontend, pose_difference, relative_pose_timed,
 };
 use crate::calibration::{CalibrationError, StereoCalibration};
+use crate::dataset::{DatasetError, GroundTruth};
 use crate::params::GeometryParams;
 
 /// EuRoC frame pairs closer than this (and [`POSITIVE_MAX_DEG`]) must be accepted.
@@ -47,6 +48,8 @@ pub enum EvalError {
     Layout { dir: String, message: String },
     #[error(transparent)]
     Calibration(#[from] CalibrationError),
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
     #[error(transparent)]
     Geometry(#[from] GeometryError),
 }
@@ -333,52 +336,9 @@ fn load_lcd_fixture(dir: &Path) -> Result<PairSet, EvalError> {
     })
 }
 
-/// Ground truth `time_ns -> world ← body`, linearly interpolated (slerp for rotation).
-pub struct Trajectory(Vec<(i64, Isometry3<f64>)>);
-
-impl Trajectory {
-    /// Pose at `t_ns`; `None` outside the trajectory or across a gap of more than 100 ms.
-    pub fn at(&self, t_ns: i64) -> Option<Isometry3<f64>> {
-        let i = self.0.partition_point(|(t, _)| *t <= t_ns);
-        let (t0, p0) = self.0.get(i.checked_sub(1)?)?;
-        if *t0 == t_ns {
-            return Some(*p0);
-        }
-        let (t1, p1) = self.0.get(i)?;
-        if t1 - t0 > 100_000_000 {
-            return None;
-        }
-        let s = (t_ns - t0) as f64 / (t1 - t0) as f64;
-        Some(p0.lerp_slerp(p1, s))
-    }
-}
-
-/// Reads an EuRoC `state_groundtruth_estimate0/data.csv` (time ns, p xyz, q wxyz, ...), the
-/// IMU-frame (body) ground truth.
-pub fn load_euroc_ground_truth(gt_file: &Path) -> Result<Trajectory, EvalError> {
-    let mut gt = Vec::new();
-    for (n, line) in read_text(gt_file)?.lines().enumerate() {
-        if line.starts_with('#') || line.trim().is_empty() {
-            continue;
-        }
-        let f: Vec<&str> = line.split(',').collect();
-        if f.len() < 8 {
-            return Err(EvalError::Csv {
-                file: gt_file.display().to_string(),
-                line: n + 1,
-                message: "expected time,px,py,pz,qw,qx,qy,qz,...".to_string(),
-            });
-        }
-        let t: i64 = f[0].trim().parse().map_err(|_| EvalError::Csv {
-            file: gt_file.display().to_string(),
-            line: n + 1,
-            message: format!("{:?} is not a timestamp in ns", f[0]),
-        })?;
-        let v = numbers(&f[1..8], gt_file, n + 1)?;
-        gt.push((t, pose_wxyz([v[3], v[4], v[5], v[6]], [v[0], v[1], v[2]])));
-    }
-    gt.sort_by_key(|(t, _)| *t);
-    Ok(Trajectory(gt))
+/// Reads an EuRoC `state_groundtruth_estimate0/data.csv`, the IMU-frame (body) ground truth.
+pub fn load_euroc_ground_truth(gt_file: &Path) -> Result<GroundTruth, EvalError> {
+    Ok(crate::dataset::read_groundtruth_csv(gt_file)?)
 }
 
 fn load_euroc(mav0: &Path) -> Result<PairSet, EvalError> {
@@ -386,25 +346,14 @@ fn load_euroc(mav0: &Path) -> Result<PairSet, EvalError> {
         &mav0.join("cam0/sensor.yaml"),
         &mav0.join("cam1/sensor.yaml"),
     )?;
-    let traj = load_euroc_ground_truth(&mav0.join("state_groundtruth_estimate0/data.csv"))?;
-    let cam0_csv = mav0.join("cam0/data.csv");
+    let root = mav0.parent().unwrap_or(Path::new("."));
+    let reader = crate::dataset::AslReader::open(root)?;
+    let traj = reader.groundtruth()?;
     let mut frames = Vec::new();
-    for (n, line) in read_text(&cam0_csv)?.lines().enumerate() {
-        if line.starts_with('#') || line.trim().is_empty() {
+    for frame in reader.camera_frames(0)? {
+        let (t, left_path) = (frame.t_ns, frame.image);
+        let Some(name) = left_path.file_name() else {
             continue;
-        }
-        let f: Vec<&str> = line.split(',').map(str::trim).collect();
-        let t: i64 = f[0].parse().map_err(|_| EvalError::Csv {
-            file: cam0_csv.display().to_string(),
-            line: n + 1,
-            message: format!("{:?} is not a timestamp in ns", f[0]),
-        })?;
-        let Some(name) = f.get(1).copied().filter(|n| !n.is_empty()) else {
-            return Err(EvalError::Csv {
-                file: cam0_csv.display().to_string(),
-                line: n + 1,
-                message: "expected timestamp_ns,filename".to_string(),
-            });
         };
         let right_path = mav0.join("cam1/data").join(name);
         let Some(world_t_body) = traj.at(t) else {
@@ -415,7 +364,7 @@ fn load_euroc(mav0: &Path) -> Result<PairSet, EvalError> {
             tracing::warn!(file = %right_path.display(), "no right image; frame skipped");
             continue;
         }
-        let (left, width, height) = read_mono8(&mav0.join("cam0/data").join(name))?;
+        let (left, width, height) = read_mono8(&left_path)?;
         let (right, _, _) = read_mono8(&right_path)?;
         frames.push(Frame {
             name: t.to_string(),
@@ -457,7 +406,7 @@ fn load_euroc(mav0: &Path) -> Result<PairSet, EvalError> {
 impl PairSet {
     /// Looks up every frame's timestamp in a second, IMU-frame ground truth, so errors are also
     /// reported against it (the loop-closure fixture's poses are Vicon marker poses).
-    pub fn add_imu_truth(&mut self, traj: &Trajectory) {
+    pub fn add_imu_truth(&mut self, traj: &GroundTruth) {
         for f in &mut self.frames {
             f.imu_world_t_body = f.timestamp_ns.and_then(|t| traj.at(t));
         }
