@@ -142,6 +142,8 @@ pub async fn run_daemon(
     let (pose_tx, pose_rx) = watch::channel::<Option<PoseOut>>(None);
     let (state_tx, state_rx) = watch::channel(LinkState::Standby);
     let (event_tx, event_rx) = mpsc::channel::<Event>(64);
+    // The pose-graph stage will publish its corrections here once the image stages feed it
+    // loops (end-to-end issue); until then every world keeps the identity correction.
     let (_correction_tx, correction_rx) = watch::channel(Correction::default());
     let link_shutdown = shutdown.clone();
 
