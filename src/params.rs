@@ -71,7 +71,7 @@ impl Kind {
             Kind::Real { .. } => format!("a number in {}", self.range_text()),
             Kind::Int { .. } => format!("an integer in {}", self.range_text()),
             Kind::Bool => "true or false".to_string(),
-            Kind::Text { .. } => format!("{}", self.range_text()),
+            Kind::Text { .. } => self.range_text(),
             Kind::Choice(_) => format!("one of {}", self.range_text()),
         }
     }

@@ -201,10 +201,19 @@ pub async fn run_daemon(
     ));
     let _ = shutdown.wait_for(|s| *s).await;
     stop.store(true, Ordering::Relaxed);
-    let link_stats = link.await.unwrap_or_default();
-    let input_stats = tokio::task::spawn_blocking(move || input.join().unwrap_or_default())
+    // A stage that panicked loses only its counters; say so rather than report zeros silently.
+    let link_stats = link.await.unwrap_or_else(|e| {
+        tracing::error!(error = %e, "MAVLink link task failed; its counters are lost");
+        LinkStats::default()
+    });
+    let input_stats = tokio::task::spawn_blocking(move || input.join())
         .await
-        .unwrap_or_default();
+        .ok()
+        .and_then(Result::ok)
+        .unwrap_or_else(|| {
+            tracing::error!("VIO input thread failed; its counters are lost");
+            InputStats::default()
+        });
     Ok(RunSummary {
         input: input_stats,
         link: link_stats,

@@ -482,6 +482,7 @@ fn serial_pty_pair_carries_poses_and_survives_the_device_vanishing() {
     feeder.join().expect("feeder");
     let summary = daemon.stop();
     let _ = socat.kill();
+    let _ = socat.wait();
     for (phase, msgs) in [("before", &first), ("after re-plugging", &second)] {
         let vpe = of_type(msgs, "VISION_POSITION_ESTIMATE");
         assert!(
@@ -723,7 +724,7 @@ fn dead_reckon_policy_keeps_sending_with_worst_quality() {
         .map(|m| m["quality"].as_i64().unwrap_or(-5))
         .collect();
     assert!(
-        quality.iter().any(|q| *q == 1),
+        quality.contains(&1),
         "no degraded pose while kidnapped: {quality:?}"
     );
     assert_eq!(quality.first(), Some(&100));

@@ -699,7 +699,7 @@ pub fn render_sequence(
                 write_png(&writer.image_path(c, p.t_ns), cam.width, cam.height, &px)?;
             }
             let n = done.fetch_add(1, Ordering::Relaxed) + 1;
-            if n % (total / 10).max(1) == 0 || n == total {
+            if n.is_multiple_of((total / 10).max(1)) || n == total {
                 tracing::info!(frames = n, of = total, "rendering");
             }
             Ok::<(), RenderError>(())
@@ -707,7 +707,7 @@ pub fn render_sequence(
     let stamps: Vec<i64> = poses.iter().map(|p| p.t_ns).collect();
     writer.write_index(0, &stamps)?;
     writer.write_index(1, &stamps)?;
-    writer.write_groundtruth(&poses)?;
+    writer.write_groundtruth(poses)?;
     let seconds = started.elapsed().as_secs_f64();
     Ok(RenderSummary {
         frames: total,
