@@ -734,3 +734,28 @@ fn dead_reckon_policy_keeps_sending_with_worst_quality() {
         "full quality again after the re-initialisation"
     );
 }
+
+#[test]
+fn a_corrupt_descriptor_model_fails_start_up_with_one_clear_error() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let model = dir.path().join("broken.onnx");
+    std::fs::write(&model, b"not an onnx model").expect("write");
+    let params = write_params(
+        dir.path(),
+        &service_name("bad_model"),
+        "udpout:127.0.0.1:9",
+        &format!("descriptor:\n  model_path: \"{}\"\n", model.display()),
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_relocd"))
+        .args(["run", "--params", params.to_str().expect("path")])
+        .output()
+        .expect("run relocd");
+    assert!(!out.status.success(), "relocd started with a corrupt model");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let errors: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error:")).collect();
+    assert_eq!(errors.len(), 1, "{stderr}");
+    assert!(
+        errors[0].contains("broken.onnx") && errors[0].contains("descriptor"),
+        "{stderr}"
+    );
+}

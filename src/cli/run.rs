@@ -12,6 +12,11 @@ pub fn command(params_file: PathBuf, mavlink: Option<String>) -> anyhow::Result<
     if let Some(url) = mavlink {
         params.mavlink.connection = url;
     }
+    // Fail at start-up, with one clear error, when ONNX Runtime or the descriptor model cannot be
+    // used, rather than at the first keyframe.
+    relocd::descriptor::Descriptor::load(&params.descriptor)
+        .context("start-up check of the descriptor model (descriptor.model_path)")?;
+    tracing::info!(model = %params.descriptor.model_path, "descriptor model loads");
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
