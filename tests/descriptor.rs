@@ -87,8 +87,8 @@ fn rust_descriptor_matches_python_reference() {
             .expect("read corridor image");
             images.push(("corridor 160x120", real));
         }
-        None => eprintln!(
-            "SKIPPED: the real-image part of the Rust-vs-Python check needs ../shared/data (vpr/corridor)"
+        None => common::skip_without_shared(
+            "the real-image part of the Rust-vs-Python check (vpr/corridor)",
         ),
     }
     let resized: Vec<Mat> = images

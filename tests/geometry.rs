@@ -18,9 +18,7 @@ fn data(sub: &str, what: &str) -> Option<PathBuf> {
     match common::shared_data() {
         Some(d) => Some(d.join(sub)),
         None => {
-            eprintln!(
-                "SKIPPED: {what} needs ../shared/data: real EuRoC stereo frames with ground truth"
-            );
+            common::skip_without_shared(what);
             None
         }
     }

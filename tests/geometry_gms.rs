@@ -43,7 +43,7 @@ fn orb(img: &Mat) -> (Vec<[f32; 2]>, Vec<[u8; 32]>) {
 #[test]
 fn rotation_and_scale_variants_keep_true_matches_under_a_quarter_turn() {
     let Some(data) = common::shared_data() else {
-        eprintln!("SKIPPED: GMS rotation test needs ../shared/data: a real EuRoC image");
+        common::skip_without_shared("the GMS rotation test (a real EuRoC image)");
         return;
     };
     let (bytes, w, h) =

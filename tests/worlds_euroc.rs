@@ -40,9 +40,7 @@ struct Scenario {
 
 fn load_truth() -> Option<Vec<StampedPose>> {
     let Some(dir) = common::shared_data() else {
-        eprintln!(
-            "SKIPPED: EuRoC kidnap tests need ../shared/data: set RELOCD_SHARED_DATA or place the shared data beside the checkout"
-        );
+        common::skip_without_shared("the EuRoC kidnap tests (V1_01 ground truth)");
         return None;
     };
     let path = dir.join("euroc/groundtruth_20hz/V1_01_easy.tum");

@@ -12,11 +12,16 @@ pub fn shared_data() -> Option<PathBuf> {
     dir.is_dir().then_some(dir)
 }
 
-/// Prints the notice for a test that cannot run without `../shared/data`.
+/// Prints the notice for a test that cannot run without `../shared/data`. It writes to the
+/// process's stderr directly, past the test harness's output capture, so the notice shows in a
+/// plain `cargo test` run.
 pub fn skip_without_shared(what: &str) {
-    eprintln!(
-        "SKIPPED: {what} needs ../shared/data (real EuRoC/VPR data), which is not beside this checkout"
+    use std::io::Write;
+    // One write of the whole line, so parallel tests do not interleave inside it.
+    let line = format!(
+        "SKIPPED: {what} needs ../shared/data (real EuRoC/VPR data), which is not beside this checkout\n"
     );
+    let _ = std::io::stderr().lock().write_all(line.as_bytes());
 }
 
 /// The project's virtualenv Python (made by setup.sh), which carries pymavlink, onnx and numpy.
