@@ -92,6 +92,8 @@ pub struct LinkInputs {
 const BACKOFF_MIN: Duration = Duration::from_millis(200);
 const BACKOFF_MAX: Duration = Duration::from_secs(5);
 const HEARTBEAT_PERIOD: Duration = Duration::from_secs(1);
+/// TIMESYNC request period until the autopilot's clock is known (then HEARTBEAT_PERIOD).
+const TIMESYNC_UNSYNCED_PERIOD: Duration = Duration::from_millis(200);
 /// STATUSTEXT carries at most 50 characters per chunk.
 const STATUSTEXT_LEN: usize = 50;
 
@@ -162,15 +164,25 @@ pub async fn run(config: LinkConfig, mut inputs: LinkInputs) -> LinkStats {
             stats: &mut stats,
         };
         let mut heartbeat = tokio::time::interval(HEARTBEAT_PERIOD);
+        let mut timesync_tick = tokio::time::interval(TIMESYNC_UNSYNCED_PERIOD);
+        let mut last_timesync: Option<Instant> = None;
         let mut last_pose_sent: Option<Instant> = None;
         let reason = loop {
             tokio::select! {
                 _ = heartbeat.tick() => {
                     let state = *inputs.state.borrow();
                     link.send_heartbeat(state).await;
-                    link.send(&MavMessage::TIMESYNC(apm::TIMESYNC_DATA {
-                        tc1: 0, ts1: now_mono_ns(t0), target_system: 0, target_component: 0,
-                    })).await;
+                }
+                _ = timesync_tick.tick() => {
+                    // Fast until the first round trip is accepted, then at the heartbeat rate.
+                    let due = timesync.offset_ns.is_none()
+                        || last_timesync.is_none_or(|t: Instant| t.elapsed() >= HEARTBEAT_PERIOD);
+                    if due {
+                        last_timesync = Some(Instant::now());
+                        link.send(&MavMessage::TIMESYNC(apm::TIMESYNC_DATA {
+                            tc1: 0, ts1: now_mono_ns(t0), target_system: 0, target_component: 0,
+                        })).await;
+                    }
                 }
                 changed = inputs.pose.changed() => {
                     if changed.is_err() { break "pose source closed"; }
