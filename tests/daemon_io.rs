@@ -638,23 +638,41 @@ fn kidnap_flight() -> Vec<VioSample> {
         .collect()
 }
 
-#[test]
-fn kidnap_is_reported_and_no_pose_is_sent_while_kidnapped() {
+/// Runs the daemon over UDP with `extra` mavlink parameters, publishes `samples` at 50 Hz, lets
+/// it run `tail` longer, and returns its exit summary and what the stand-in received.
+fn fly_over_udp(
+    test: &str,
+    extra: &str,
+    samples: Vec<VioSample>,
+    standin_s: f64,
+    tail: Duration,
+) -> (Value, Vec<Value>) {
     let dir = tempfile::tempdir().expect("tmp");
     let port = common::free_port();
-    let service = service_name("kidnap_stop");
+    let service = service_name(test);
     let params = write_params(
         dir.path(),
         &service,
         &format!("udpout:127.0.0.1:{port}"),
-        "",
+        extra,
     );
-    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 5.0, "[]");
+    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), standin_s, "[]");
     let daemon = Daemon::start(&params);
-    publish(&service, kidnap_flight(), 50.0);
-    std::thread::sleep(Duration::from_millis(1200));
+    publish(&service, samples, 50.0);
+    std::thread::sleep(tail);
     let summary = daemon.stop();
-    let msgs = standin.messages();
+    (summary, standin.messages())
+}
+
+#[test]
+fn kidnap_is_reported_and_no_pose_is_sent_while_kidnapped() {
+    let (summary, msgs) = fly_over_udp(
+        "kidnap_stop",
+        "",
+        kidnap_flight(),
+        5.0,
+        Duration::from_millis(1200),
+    );
 
     assert_eq!(summary["input"]["kidnaps"], 1, "{summary}");
     // 0.5 s of low features before the kidnap is declared, then 0.5 s withheld.
@@ -703,21 +721,13 @@ fn kidnap_is_reported_and_no_pose_is_sent_while_kidnapped() {
 
 #[test]
 fn dead_reckon_policy_keeps_sending_with_worst_quality() {
-    let dir = tempfile::tempdir().expect("tmp");
-    let port = common::free_port();
-    let service = service_name("kidnap_dr");
-    let params = write_params(
-        dir.path(),
-        &service,
-        &format!("udpout:127.0.0.1:{port}"),
+    let (summary, msgs) = fly_over_udp(
+        "kidnap_dr",
         "  pose_message: \"odometry\"\n  kidnap_output: \"dead_reckon\"\n",
+        kidnap_flight(),
+        4.5,
+        Duration::from_millis(800),
     );
-    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 4.5, "[]");
-    let daemon = Daemon::start(&params);
-    publish(&service, kidnap_flight(), 50.0);
-    std::thread::sleep(Duration::from_millis(800));
-    let summary = daemon.stop();
-    let msgs = standin.messages();
     assert_eq!(summary["input"]["poses_withheld"], 0, "{summary}");
     let quality: Vec<i64> = of_type(&msgs, "ODOMETRY")
         .iter()
