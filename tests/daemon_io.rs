@@ -4,7 +4,7 @@
 mod common;
 
 use std::io::{BufRead, BufReader};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -54,6 +54,11 @@ impl Daemon {
         assert!(out.status.success(), "relocd exited with {}", out.status);
         let stdout = String::from_utf8_lossy(&out.stdout);
         serde_json::from_str(stdout.lines().last().expect("summary line")).expect("summary JSON")
+    }
+
+    fn stop_after(self, d: Duration) -> Value {
+        std::thread::sleep(d);
+        self.stop()
     }
 
     fn is_running(&mut self) -> bool {
@@ -114,6 +119,21 @@ fn write_params(dir: &Path, service: &str, connection: &str, extra: &str) -> std
     path
 }
 
+/// A test's temporary folder (kept alive by the caller), a free loopback port, its own
+/// iceoryx2 service names, and a params file whose MAVLink connection is `scheme` to that port.
+fn rig(test: &str, scheme: &str, extra: &str) -> (tempfile::TempDir, u16, String, PathBuf) {
+    let dir = tempfile::tempdir().expect("tmp");
+    let port = common::free_port();
+    let service = service_name(test);
+    let params = write_params(
+        dir.path(),
+        &service,
+        &format!("{scheme}:127.0.0.1:{port}"),
+        extra,
+    );
+    (dir, port, service, params)
+}
+
 fn sample(i: u64, session: u32, position: [f64; 3]) -> VioSample {
     VioSample {
         timestamp_ns: 1_000_000_000 + i * 20_000_000,
@@ -151,15 +171,7 @@ fn service_name(test: &str) -> String {
 
 #[test]
 fn udp_vision_position_estimate_frames_rate_heartbeat_and_reset_counter() {
-    let dir = tempfile::tempdir().expect("tmp");
-    let port = common::free_port();
-    let service = service_name("udp_vpe");
-    let params = write_params(
-        dir.path(),
-        &service,
-        &format!("udpout:127.0.0.1:{port}"),
-        "",
-    );
+    let (_dir, port, service, params) = rig("udp_vpe", "udpout", "");
     let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 6.0, "[]");
     let daemon = Daemon::start(&params);
     // Session 1 for 2 s, then the VIO re-initialises (session 2) for 2 s, all at 50 Hz.
@@ -266,15 +278,7 @@ fn udp_vision_position_estimate_frames_rate_heartbeat_and_reset_counter() {
 
 #[test]
 fn bad_input_is_dropped_and_counted_and_the_daemon_lives() {
-    let dir = tempfile::tempdir().expect("tmp");
-    let port = common::free_port();
-    let service = service_name("bad_input");
-    let params = write_params(
-        dir.path(),
-        &service,
-        &format!("udpout:127.0.0.1:{port}"),
-        "",
-    );
+    let (_dir, port, service, params) = rig("bad_input", "udpout", "");
     let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 4.0, "[]");
     let mut daemon = Daemon::start(&params);
     let good = |i| sample(i, 1, [0.0, 0.0, 1.0]);
@@ -373,15 +377,7 @@ fn bad_input_is_dropped_and_counted_and_the_daemon_lives() {
 
 #[test]
 fn tcp_odometry_with_quality_and_estimator_type_and_reconnect() {
-    let dir = tempfile::tempdir().expect("tmp");
-    let port = common::free_port();
-    let service = service_name("tcp_odom");
-    let params = write_params(
-        dir.path(),
-        &service,
-        &format!("tcpout:127.0.0.1:{port}"),
-        "  pose_message: \"odometry\"\n",
-    );
+    let (_dir, port, service, params) = rig("tcp_odom", "tcpout", "  pose_message: \"odometry\"\n");
     // The daemon starts before the autopilot listens: it must retry, not give up.
     let daemon = Daemon::start(&params);
     std::thread::sleep(Duration::from_millis(500));
@@ -500,15 +496,7 @@ fn serial_pty_pair_carries_poses_and_survives_the_device_vanishing() {
 
 #[test]
 fn ground_station_parameters_list_read_set_reject_and_persist() {
-    let dir = tempfile::tempdir().expect("tmp");
-    let port = common::free_port();
-    let service = service_name("params");
-    let params = write_params(
-        dir.path(),
-        &service,
-        &format!("udpout:127.0.0.1:{port}"),
-        "",
-    );
+    let (_dir, port, _, params) = rig("params", "udpout", "");
     let count = relocd::params::Params::mav_params().count();
     let actions = r#"[
         {"at_s": 0.3, "do": "param_list"},
@@ -574,24 +562,9 @@ fn ground_station_parameters_list_read_set_reject_and_persist() {
     assert_eq!(read[0]["param_value"], 25.0);
 }
 
-impl Daemon {
-    fn stop_after(self, d: Duration) -> Value {
-        std::thread::sleep(d);
-        self.stop()
-    }
-}
-
 #[test]
 fn a_publisher_that_crashes_and_restarts_is_received_again() {
-    let dir = tempfile::tempdir().expect("tmp");
-    let port = common::free_port();
-    let service = service_name("restart");
-    let params = write_params(
-        dir.path(),
-        &service,
-        &format!("udpout:127.0.0.1:{port}"),
-        "",
-    );
+    let (_dir, _, service, params) = rig("restart", "udpout", "");
     let daemon = Daemon::start(&params);
     let vio = format!("{service}/vio");
     // The reference publisher dies by SIGKILL halfway (no clean-up of its iceoryx2 resources)...
@@ -647,15 +620,7 @@ fn fly_over_udp(
     standin_s: f64,
     tail: Duration,
 ) -> (Value, Vec<Value>) {
-    let dir = tempfile::tempdir().expect("tmp");
-    let port = common::free_port();
-    let service = service_name(test);
-    let params = write_params(
-        dir.path(),
-        &service,
-        &format!("udpout:127.0.0.1:{port}"),
-        extra,
-    );
+    let (_dir, port, service, params) = rig(test, "udpout", extra);
     let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), standin_s, "[]");
     let daemon = Daemon::start(&params);
     publish(&service, samples, 50.0);

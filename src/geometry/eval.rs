@@ -308,26 +308,23 @@ fn load_lcd_fixture(dir: &Path) -> Result<PairSet, EvalError> {
             imu_world_t_body: None,
         });
     }
-    let mut positives = Vec::new();
-    let mut negatives = Vec::new();
-    for (i, ri) in roles.iter().enumerate() {
-        for (j, rj) in roles.iter().enumerate() {
-            if i == j {
-                continue;
-            }
-            let same = ri
-                .strip_prefix("match")
-                .is_some_and(|k| rj.strip_prefix("query") == Some(k));
-            let same_rev = ri
-                .strip_prefix("query")
-                .is_some_and(|k| rj.strip_prefix("match") == Some(k));
-            if same {
-                positives.push((i, j));
-            } else if !same_rev {
-                negatives.push((i, j));
-            }
+    let (positives, negatives) = label_pairs(roles.len(), |i, j| {
+        let (ri, rj) = (&roles[i], &roles[j]);
+        let same = ri
+            .strip_prefix("match")
+            .is_some_and(|k| rj.strip_prefix("query") == Some(k));
+        let same_rev = ri
+            .strip_prefix("query")
+            .is_some_and(|k| rj.strip_prefix("match") == Some(k));
+        // The reversed genuine pair (query -> match) is neither: it is the same place.
+        if same {
+            Some(true)
+        } else if same_rev {
+            None
+        } else {
+            Some(false)
         }
-    }
+    });
     Ok(PairSet {
         calibration,
         frames,
@@ -377,30 +374,48 @@ fn load_euroc(mav0: &Path) -> Result<PairSet, EvalError> {
             imu_world_t_body: None,
         });
     }
-    let (mut positives, mut negatives) = (Vec::new(), Vec::new());
-    for i in 0..frames.len() {
-        for j in 0..frames.len() {
-            if i == j {
-                continue;
-            }
-            let rel = frames[i].world_t_body.inverse() * frames[j].world_t_body;
-            let (dt, dr) = (
-                rel.translation.vector.norm(),
-                rel.rotation.angle().to_degrees(),
-            );
-            if i < j && dt <= POSITIVE_MAX_M && dr <= POSITIVE_MAX_DEG {
-                positives.push((i, j));
-            } else if dt >= NEGATIVE_MIN_M || dr >= NEGATIVE_MIN_DEG {
-                negatives.push((i, j));
-            }
+    let (positives, negatives) = label_pairs(frames.len(), |i, j| {
+        let rel = frames[i].world_t_body.inverse() * frames[j].world_t_body;
+        let (dt, dr) = (
+            rel.translation.vector.norm(),
+            rel.rotation.angle().to_degrees(),
+        );
+        if i < j && dt <= POSITIVE_MAX_M && dr <= POSITIVE_MAX_DEG {
+            Some(true)
+        } else if dt >= NEGATIVE_MIN_M || dr >= NEGATIVE_MIN_DEG {
+            Some(false)
+        } else {
+            None
         }
-    }
+    });
     Ok(PairSet {
         calibration,
         frames,
         positives,
         negatives,
     })
+}
+
+/// Indices (a, b) of two frames of a [`PairSet`].
+type FramePair = (usize, usize);
+
+/// Labels every ordered pair (i, j), i ≠ j, of `n` frames: `Some(true)` a positive,
+/// `Some(false)` a negative, `None` neither (too ambiguous to count).
+fn label_pairs(
+    n: usize,
+    label: impl Fn(usize, usize) -> Option<bool>,
+) -> (Vec<FramePair>, Vec<FramePair>) {
+    let (mut positives, mut negatives) = (Vec::new(), Vec::new());
+    for i in 0..n {
+        for j in (0..n).filter(|&j| j != i) {
+            match label(i, j) {
+                Some(true) => positives.push((i, j)),
+                Some(false) => negatives.push((i, j)),
+                None => {}
+            }
+        }
+    }
+    (positives, negatives)
 }
 
 impl PairSet {
