@@ -11,6 +11,36 @@ ipc:
   # iceoryx2 service name of the stereo keyframe stream
   # range: non-empty text; default: "relocd/keyframes"
   keyframe_service: "relocd/keyframes"
+  # iceoryx2 service on which the daemon publishes how much input it has fully handled (the SITL replay's lockstep); empty: vio_service + "/progress"
+  # range: text (may be empty); default: ""
+  progress_service: ""
+
+# The stereo camera of the keyframes and the image stages' queue.
+camera:
+  # stereo calibration: a Kalibr camchain YAML or an EuRoC mav0 folder (cam0/ and cam1/sensor.yaml); relative paths against the project directory; empty: keyframes are validated and counted but no loops are closed
+  # range: text (may be empty); default: ""
+  calibration: ""
+  # x (forward) of the calibration's body frame in the VIO's FLU body frame
+  # unit: m; range: [-10, 10]; default: 0.0
+  body_x_m: 0.0
+  # y (left) of the calibration's body frame in the VIO's FLU body frame
+  # unit: m; range: [-10, 10]; default: 0.0
+  body_y_m: 0.0
+  # z (up) of the calibration's body frame in the VIO's FLU body frame
+  # unit: m; range: [-10, 10]; default: 0.0
+  body_z_m: 0.0
+  # roll of the calibration's body frame in the VIO's FLU body frame (Z-Y-X Euler angles: yaw, then pitch, then roll)
+  # unit: deg; range: [-180, 180]; default: 0.0
+  body_roll_deg: 0.0
+  # pitch of the calibration's body frame in the VIO's FLU body frame
+  # unit: deg; range: [-90, 90]; default: 0.0
+  body_pitch_deg: 0.0
+  # yaw of the calibration's body frame in the VIO's FLU body frame
+  # unit: deg; range: [-180, 180]; default: 0.0
+  body_yaw_deg: 0.0
+  # keyframes waiting for the image stages; when full the oldest waiting one is dropped (and counted) so VIO output never waits
+  # unit: keyframes; range: [1, 1000]; default: 8
+  queue_keyframes: 8
 
 # Validation of VIO input and kidnap detection.
 vio:

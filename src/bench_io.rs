@@ -83,6 +83,7 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
         DaemonConfig {
             params,
             params_file: None,
+            image_stages: None,
         },
         stop_rx,
     ));

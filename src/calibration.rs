@@ -377,6 +377,23 @@ impl StereoCalibration {
         )
     }
 
+    /// Reads the calibration `path` names: an EuRoC `mav0` folder (or the sequence folder
+    /// holding it) with `cam0/sensor.yaml` and `cam1/sensor.yaml`, or a Kalibr camchain file.
+    pub fn load(path: &Path) -> Result<Self, CalibrationError> {
+        if !path.is_dir() {
+            return Self::from_kalibr_file(path);
+        }
+        let mav0 = if path.join("mav0").is_dir() {
+            path.join("mav0")
+        } else {
+            path.to_path_buf()
+        };
+        Self::from_euroc_files(
+            &mav0.join("cam0/sensor.yaml"),
+            &mav0.join("cam1/sensor.yaml"),
+        )
+    }
+
     /// Reads a Kalibr `camchain.yaml` (or `camchain-imucam.yaml`): `cam0` is the left camera,
     /// `cam1` the right; `T_cam_imu` gives each camera's pose (body = IMU).
     pub fn from_kalibr_file(path: &Path) -> Result<Self, CalibrationError> {

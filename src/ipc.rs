@@ -157,6 +157,42 @@ pub fn keyframe_service(
 /// stages drop oldest-first rather than block the VIO publisher.
 pub const KEYFRAME_BUFFER: usize = 8;
 
+/// How much input the daemon has fully handled, published on `ipc.progress_service` whenever it
+/// changes. A VIO sample is handled once it was dropped, withheld or taken by the MAVLink link;
+/// a keyframe once it was dropped, skipped (kidnapped) or went through every image stage and the
+/// pose-graph update that followed. The SITL replay's deterministic mode waits on it; a
+/// monitoring tool can read it to see whether the daemon keeps up.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("relocd::Progress")]
+pub struct Progress {
+    /// VIO samples received and handled since the daemon started.
+    pub vio_handled: u64,
+    /// Keyframes received and handled since the daemon started.
+    pub keyframes_handled: u64,
+}
+
+/// The progress service: only the newest value matters, so a late subscriber gets it at once.
+pub fn progress_service(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, Progress, ()>,
+    IpcError,
+> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<Progress>()
+        .subscriber_max_buffer_size(PROGRESS_BUFFER)
+        .history_size(1)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| port_err("open_or_create", name)(format!("{e:?}")))
+}
+
+/// Progress values a subscriber buffers; older ones are overwritten, which loses nothing since
+/// each value supersedes the previous.
+pub const PROGRESS_BUFFER: usize = 4;
+
 #[cfg(test)]
 mod tests {
     use super::*;

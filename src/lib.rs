@@ -14,6 +14,8 @@ pub mod descriptor;
 pub mod fc_link;
 pub mod geometry;
 pub mod ipc;
+pub mod keyframe_stages;
+pub mod metrics;
 pub mod onnx_runtime;
 pub mod params;
 pub mod pipeline;

@@ -30,6 +30,10 @@ enum Command {
         /// Override `mavlink.connection` (e.g. udpout:127.0.0.1:14540, serial:/dev/ttyACM0:921600).
         #[arg(long)]
         mavlink: Option<String>,
+        /// On shutdown, write the pose graph's final keyframe trajectory here (CSV: t_ns, id,
+        /// world, reference world, position ENU m, quaternion xyzw of the FLU body).
+        #[arg(long)]
+        trajectory_out: Option<PathBuf>,
     },
     /// Software-in-the-loop: render the synthetic sequence of a mission.
     Sitl {
@@ -67,7 +71,11 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let result = match Cli::parse().command {
-        Command::Run { params, mavlink } => cli::run::command(params, mavlink),
+        Command::Run {
+            params,
+            mavlink,
+            trajectory_out,
+        } => cli::run::command(params, mavlink, trajectory_out),
         Command::Sitl { action } => cli::sitl::command(action),
         Command::Eval { action } => cli::eval::command(action),
         Command::Bench { action } => cli::bench::command(action),

@@ -427,6 +427,36 @@ define_params! {
         keyframe_service: String = "relocd/keyframes".to_string(),
             kind: Kind::Text { non_empty: true }, unit: "", mav: None, live: false,
             doc: "iceoryx2 service name of the stereo keyframe stream";
+        progress_service: String = String::new(),
+            kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
+            doc: "iceoryx2 service on which the daemon publishes how much input it has fully handled (the SITL replay's lockstep); empty: vio_service + \"/progress\"";
+    }
+    /// The stereo camera of the keyframes and the image stages' queue.
+    camera: CameraParams {
+        calibration: String = String::new(),
+            kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
+            doc: "stereo calibration: a Kalibr camchain YAML or an EuRoC mav0 folder (cam0/ and cam1/sensor.yaml); relative paths against the project directory; empty: keyframes are validated and counted but no loops are closed";
+        body_x_m: f64 = 0.0,
+            kind: Kind::Real { min: -10.0, max: 10.0 }, unit: "m", mav: None, live: false,
+            doc: "x (forward) of the calibration's body frame in the VIO's FLU body frame";
+        body_y_m: f64 = 0.0,
+            kind: Kind::Real { min: -10.0, max: 10.0 }, unit: "m", mav: None, live: false,
+            doc: "y (left) of the calibration's body frame in the VIO's FLU body frame";
+        body_z_m: f64 = 0.0,
+            kind: Kind::Real { min: -10.0, max: 10.0 }, unit: "m", mav: None, live: false,
+            doc: "z (up) of the calibration's body frame in the VIO's FLU body frame";
+        body_roll_deg: f64 = 0.0,
+            kind: Kind::Real { min: -180.0, max: 180.0 }, unit: "deg", mav: None, live: false,
+            doc: "roll of the calibration's body frame in the VIO's FLU body frame (Z-Y-X Euler angles: yaw, then pitch, then roll)";
+        body_pitch_deg: f64 = 0.0,
+            kind: Kind::Real { min: -90.0, max: 90.0 }, unit: "deg", mav: None, live: false,
+            doc: "pitch of the calibration's body frame in the VIO's FLU body frame";
+        body_yaw_deg: f64 = 0.0,
+            kind: Kind::Real { min: -180.0, max: 180.0 }, unit: "deg", mav: None, live: false,
+            doc: "yaw of the calibration's body frame in the VIO's FLU body frame";
+        queue_keyframes: u32 = 8,
+            kind: Kind::Int { min: 1, max: 1000 }, unit: "keyframes", mav: None, live: false,
+            doc: "keyframes waiting for the image stages; when full the oldest waiting one is dropped (and counted) so VIO output never waits";
     }
     /// Validation of VIO input and kidnap detection.
     vio: VioParams {
@@ -598,6 +628,17 @@ define_params! {
         kidnap_output: KidnapOutput = KidnapOutput::Stop,
             kind: Kind::Choice(KidnapOutput::WORDS), unit: "", mav: Some("FC_KIDNAP_OUT"), live: true,
             doc: "what is sent while kidnapped";
+    }
+}
+
+impl IpcParams {
+    /// The progress service's name (`progress_service`, or derived from `vio_service`).
+    pub fn progress_service_name(&self) -> String {
+        if self.progress_service.trim().is_empty() {
+            format!("{}/progress", self.vio_service)
+        } else {
+            self.progress_service.clone()
+        }
     }
 }
 

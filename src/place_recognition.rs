@@ -425,6 +425,11 @@ impl LoopDetector {
         self.keyframes.is_empty()
     }
 
+    /// Heap bytes of the stored descriptors and keyframe records.
+    pub fn memory_bytes(&self) -> usize {
+        self.index.memory_bytes() + self.keyframes.capacity() * std::mem::size_of::<KeyframeRef>()
+    }
+
     pub fn keyframe(&self, row: usize) -> Option<&KeyframeRef> {
         self.keyframes.get(row)
     }

@@ -163,6 +163,9 @@ pub struct Corrections {
     /// Keyframes and loops the solution covers.
     pub keyframes: usize,
     pub loops: usize,
+    /// Inputs the solver thread has taken (applied or refused) when this was published: a
+    /// sender that counts what it sent knows when its inputs are reflected here.
+    pub inputs: u64,
     /// Indexed by world id.
     pub worlds: Vec<WorldCorrection>,
 }
@@ -189,6 +192,7 @@ pub struct SolveReport {
 #[derive(Clone, Debug, PartialEq)]
 pub struct CorrectedKeyframe {
     pub id: KeyframeId,
+    pub t_ns: i64,
     pub world: WorldId,
     pub reference: WorldId,
     pub ref_T_body: Isometry3<f64>,
@@ -703,6 +707,7 @@ impl PoseGraph {
             };
             out.push(CorrectedKeyframe {
                 id: k.id,
+                t_ns: k.t_ns,
                 world: k.world,
                 reference,
                 ref_T_body: corr * k.world_T_body,
@@ -735,6 +740,7 @@ impl PoseGraph {
             version: self.version,
             keyframes: self.keyframes.len(),
             loops: self.loops.len(),
+            inputs: 0,
             worlds,
         }
     }
@@ -1121,7 +1127,7 @@ pub struct GraphSolver {
     input: Option<mpsc::Sender<GraphInput>>,
     corrections: watch::Receiver<Arc<Corrections>>,
     events: mpsc::Receiver<Event>,
-    thread: Option<JoinHandle<()>>,
+    thread: Option<JoinHandle<PoseGraph>>,
 }
 
 impl GraphSolver {
@@ -1158,6 +1164,18 @@ impl GraphSolver {
     pub fn drain_events(&self) -> Vec<Event> {
         self.events.try_iter().collect()
     }
+
+    /// Applies every queued input, stops the thread and hands back the graph (for the final
+    /// trajectory) with the events not drained yet.
+    pub fn finish(mut self) -> Result<(PoseGraph, Vec<Event>), PoseGraphError> {
+        self.input.take();
+        let thread = self.thread.take();
+        let graph = thread
+            .ok_or_else(|| PoseGraphError::Solver("the solver thread was already joined".into()))?
+            .join()
+            .map_err(|_| PoseGraphError::Solver("the solver thread panicked".to_string()))?;
+        Ok((graph, self.drain_events()))
+    }
 }
 
 impl Drop for GraphSolver {
@@ -1176,14 +1194,17 @@ fn solver_loop(
     rx: mpsc::Receiver<GraphInput>,
     publish: watch::Sender<Arc<Corrections>>,
     events: mpsc::Sender<Event>,
-) {
+) -> PoseGraph {
     let emit = |list: Vec<Event>| {
         for e in list {
             let _ = events.send(e);
         }
     };
+    let mut inputs: u64 = 0;
+    let mut last = Arc::new(graph.corrections());
     while let Ok(first) = rx.recv() {
         for input in std::iter::once(first).chain(rx.try_iter()) {
+            inputs += 1;
             let outcome = match input {
                 GraphInput::NewWorld { t_ns, cause } => Ok(graph.start_world(t_ns, cause)),
                 GraphInput::Keyframe(kf) => graph.add_keyframe(kf),
@@ -1200,6 +1221,11 @@ fn solver_loop(
             }
         }
         if !graph.dirty() {
+            last = Arc::new(Corrections {
+                inputs,
+                ..(*last).clone()
+            });
+            publish.send_replace(last.clone());
             continue;
         }
         match graph.solve() {
@@ -1216,8 +1242,13 @@ fn solver_loop(
                 tracing::error!(error = %e, "pose graph update failed; keeping the last corrections")
             }
         }
-        publish.send_replace(Arc::new(graph.corrections()));
+        last = Arc::new(Corrections {
+            inputs,
+            ..graph.corrections()
+        });
+        publish.send_replace(last.clone());
     }
+    graph
 }
 
 /// A VIO pose mapped into its set's reference frame.
@@ -1280,16 +1311,21 @@ impl PoseCorrector {
         }
     }
 
-    /// Corrects a VIO sample of `world`; `None` when `corrections` has no entry for the world
-    /// yet (it was created after the last update): the world's frame is not known to be tied
-    /// to any reference.
+    /// Corrects a VIO sample of `world`. A world the corrections do not cover yet (created
+    /// after the last update) is not tied to any other: it is its own reference, uncorrected,
+    /// exactly what the solver publishes for it later, so its arrival there is no jump.
     pub fn correct(
         &mut self,
         corrections: &Corrections,
         world: WorldId,
         world_T_body: &Isometry3<f64>,
-    ) -> Option<CorrectedPose> {
-        let c = corrections.get(world)?;
+    ) -> CorrectedPose {
+        let own = WorldCorrection {
+            world,
+            reference: world,
+            ref_T_world: Isometry3::identity(),
+        };
+        let c = corrections.get(world).unwrap_or(&own);
         let ref_T_body = c.ref_T_world * world_T_body;
         let reset = match &self.last {
             None => false,
@@ -1302,11 +1338,11 @@ impl PoseCorrector {
             }
         };
         self.last = Some((world, c.reference, c.ref_T_world));
-        Some(CorrectedPose {
+        CorrectedPose {
             reference: c.reference,
             ref_T_body,
             reset,
-        })
+        }
     }
 }
 

@@ -180,9 +180,7 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
         .expect("send");
     let before = wait_for(&solver, 1);
     let vio_now = w1_T_gt * circle(139);
-    let p = corrector
-        .correct(&before, WorldId(1), &vio_now)
-        .expect("world 1 known");
+    let p = corrector.correct(&before, WorldId(1), &vio_now);
     assert_eq!(p.reference, WorldId(1));
     // Keyframe 130 (world 1) revisits keyframe 58 (world 0): the worlds merge.
     solver
@@ -202,9 +200,7 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
         "T_ref←w1 off truth by {} m",
         err.translation.vector.norm()
     );
-    let p = corrector
-        .correct(&after, WorldId(1), &vio_now)
-        .expect("world 1 known");
+    let p = corrector.correct(&after, WorldId(1), &vio_now);
     assert!(p.reset, "a change of reference frame is a reset");
     assert!((p.ref_T_body.translation.vector - circle(139).translation.vector).norm() < 1e-3);
     let events = solver.drain_events();
@@ -227,6 +223,7 @@ fn corrector_flags_jumps_beyond_the_thresholds() {
         version: 1,
         keyframes: 1,
         loops: 0,
+        inputs: 1,
         worlds: vec![WorldCorrection {
             world: WorldId(0),
             reference: WorldId(0),
@@ -236,13 +233,13 @@ fn corrector_flags_jumps_beyond_the_thresholds() {
     let body = Isometry3::translation(2.0, 0.0, 0.0);
     let mut c = PoseCorrector::new(&params);
     let first = c.correct(&corrections(Isometry3::identity()), WorldId(0), &body);
-    assert_eq!(first.map(|p| p.reset), Some(false));
+    assert!(!first.reset);
     let small = c.correct(
         &corrections(Isometry3::translation(0.05, 0.0, 0.0)),
         WorldId(0),
         &body,
     );
-    assert_eq!(small.map(|p| p.reset), Some(false));
+    assert!(!small.reset);
     // 3 degrees of yaw about the origin move the body at 2 m by about 0.1 m and turn it 3 deg.
     let turned = c.correct(
         &corrections(Isometry3::new(
@@ -252,11 +249,25 @@ fn corrector_flags_jumps_beyond_the_thresholds() {
         WorldId(0),
         &body,
     );
-    assert_eq!(turned.map(|p| p.reset), Some(true));
-    assert!(
-        c.correct(&corrections(Isometry3::identity()), WorldId(4), &body)
-            .is_none()
-    );
+    assert!(turned.reset);
+    // A world the corrections do not know yet is its own, uncorrected reference; moving to
+    // it from world 0 changes the output frame, which is a reset.
+    let unknown = c.correct(&corrections(Isometry3::identity()), WorldId(4), &body);
+    assert_eq!(unknown.reference, WorldId(4));
+    assert_eq!(unknown.ref_T_body, body);
+    assert!(unknown.reset);
+    // Its arrival in the corrections, still uncorrected, is not another jump.
+    let arrived = Corrections {
+        worlds: (0..5)
+            .map(|w| WorldCorrection {
+                world: WorldId(w),
+                reference: WorldId(w),
+                ref_T_world: Isometry3::identity(),
+            })
+            .collect(),
+        ..corrections(Isometry3::identity())
+    };
+    assert!(!c.correct(&arrived, WorldId(4), &body).reset);
 }
 
 #[test]

@@ -1,28 +1,39 @@
 //! `relocd run`: the daemon.
 
-use std::path::PathBuf;
+use std::io::Write;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
 use relocd::params::Params;
+use relocd::pose_graph::CorrectedKeyframe;
 
-pub fn command(params_file: PathBuf, mavlink: Option<String>) -> anyhow::Result<ExitCode> {
+pub fn command(
+    params_file: PathBuf,
+    mavlink: Option<String>,
+    trajectory_out: Option<PathBuf>,
+) -> anyhow::Result<ExitCode> {
     let mut params = Params::load(&params_file)
         .with_context(|| format!("loading parameters from {}", params_file.display()))?;
     if let Some(url) = mavlink {
         params.mavlink.connection = url;
     }
-    // Fail at start-up, with one clear error, when ONNX Runtime or the descriptor model cannot be
-    // used, rather than at the first keyframe.
-    relocd::descriptor::Descriptor::load(&params.descriptor)
+    // Fail at start-up, with one clear error, when anything the daemon needs cannot be used,
+    // rather than at the first keyframe.
+    relocd::fc_link::check_connection(&params.mavlink.connection)
+        .map_err(|e| anyhow::anyhow!("mavlink.connection: {e}"))?;
+    let descriptor = relocd::descriptor::Descriptor::load(&params.descriptor)
         .context("start-up check of the descriptor model (descriptor.model_path)")?;
     tracing::info!(model = %params.descriptor.model_path, "descriptor model loads");
+    let calibration = relocd::keyframe_stages::load_calibration(&params)
+        .context("start-up check of the stereo calibration")?;
+    let image_stages = calibration.map(|c| (descriptor, c));
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
         .context("starting the async runtime")?;
-    let summary = runtime.block_on(async {
+    let outcome = runtime.block_on(async {
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
             wait_for_signal().await;
@@ -33,16 +44,39 @@ pub fn command(params_file: PathBuf, mavlink: Option<String>) -> anyhow::Result<
             relocd::pipeline::DaemonConfig {
                 params,
                 params_file: Some(params_file),
+                image_stages,
             },
             stop_rx,
         )
         .await
     })?;
+    if let Some(path) = trajectory_out {
+        write_trajectory(&path, &outcome.trajectory)
+            .with_context(|| format!("writing the keyframe trajectory to {}", path.display()))?;
+    }
     println!(
         "{}",
-        serde_json::to_string(&summary).context("summary as JSON")?
+        serde_json::to_string(&outcome.summary).context("summary as JSON")?
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// Header of the `--trajectory-out` CSV.
+pub const TRAJECTORY_HEADER: &str = "t_ns,id,world,reference,x_m,y_m,z_m,qx,qy,qz,qw";
+
+fn write_trajectory(path: &Path, keyframes: &[CorrectedKeyframe]) -> std::io::Result<()> {
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
+    writeln!(f, "{TRAJECTORY_HEADER}")?;
+    for k in keyframes {
+        let p = k.ref_T_body.translation.vector;
+        let q = k.ref_T_body.rotation.coords;
+        writeln!(
+            f,
+            "{},{},{},{},{:.6},{:.6},{:.6},{:.9},{:.9},{:.9},{:.9}",
+            k.t_ns, k.id, k.world.0, k.reference.0, p.x, p.y, p.z, q.x, q.y, q.z, q.w
+        )?;
+    }
+    f.flush()
 }
 
 /// SIGINT or SIGTERM (what systemd and Ctrl-C send).

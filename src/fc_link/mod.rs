@@ -8,6 +8,7 @@ pub mod params_protocol;
 
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
@@ -24,6 +25,12 @@ pub struct PoseOut {
     /// When the VIO sample arrived, on this process's monotonic clock; `time_usec` is derived
     /// from it (mapped to the autopilot's clock once TIMESYNC converged).
     pub received: Instant,
+    /// The VIO sample's own time (ns, VIO clock): the rate cap counts in it, so a replay
+    /// faster than real time is thinned exactly as the live stream would be.
+    pub vio_t_ns: i64,
+    /// Number of the VIO sample this came from (counted from 1 by the input stage); the link
+    /// stores the newest one it took in [`LinkInputs::taken`].
+    pub seq: u64,
     pub position_enu_m: Vector3<f64>,
     pub attitude_enu_flu: UnitQuaternion<f64>,
     pub velocity_enu_mps: Vector3<f64>,
@@ -54,7 +61,7 @@ pub struct Event {
 }
 
 /// Counters of the link, for logs and the shutdown summary.
-#[derive(Clone, Debug, Default, serde::Serialize)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct LinkStats {
     pub poses_sent: u64,
     pub heartbeats_sent: u64,
@@ -82,6 +89,8 @@ pub struct LinkInputs {
     pub pose: watch::Receiver<Option<PoseOut>>,
     pub state: watch::Receiver<LinkState>,
     pub events: mpsc::Receiver<Event>,
+    /// `seq` of the newest pose the link has taken (sent or skipped by the rate cap).
+    pub taken: Arc<AtomicU64>,
     /// Live parameters: the link reads the pose message and rate cap from it and writes
     /// accepted ground-station changes into it.
     pub params: watch::Sender<Params>,
@@ -101,6 +110,28 @@ type Conn = Arc<mavlink::AsyncConnection<MavMessage>>;
 
 fn now_mono_ns(t0: Instant) -> i64 {
     t0.elapsed().as_nanos() as i64
+}
+
+/// Checks the form of a connection string (`udpout:HOST:PORT`, `udpin:`, `udpbcast:`,
+/// `tcpout:`, `tcpin:`, `serial:DEVICE:BAUD`) so that a typo fails at start-up instead of
+/// being retried for ever; whether the peer is there is the link's business at run time.
+pub fn check_connection(url: &str) -> Result<(), String> {
+    let expected = "expected udpout:HOST:PORT, udpin:HOST:PORT, udpbcast:HOST:PORT, tcpout:HOST:PORT, tcpin:HOST:PORT or serial:DEVICE:BAUD";
+    let Some((scheme, rest)) = url.split_once(':') else {
+        return Err(format!("{url:?}: no scheme; {expected}"));
+    };
+    let Some((left, number)) = rest.rsplit_once(':') else {
+        return Err(format!("{url:?}: missing ':PORT' or ':BAUD'; {expected}"));
+    };
+    let number_ok = match scheme {
+        "udpout" | "udpin" | "udpbcast" | "tcpout" | "tcpin" => number.parse::<u16>().is_ok(),
+        "serial" => number.parse::<u32>().is_ok_and(|b| b > 0),
+        _ => return Err(format!("{url:?}: unknown scheme {scheme:?}; {expected}")),
+    };
+    if left.is_empty() || !number_ok {
+        return Err(format!("{url:?}: bad host/device or port/baud; {expected}"));
+    }
+    Ok(())
 }
 
 /// Runs the link until shutdown; returns its counters.
@@ -166,7 +197,7 @@ pub async fn run(config: LinkConfig, mut inputs: LinkInputs) -> LinkStats {
         let mut heartbeat = tokio::time::interval(HEARTBEAT_PERIOD);
         let mut timesync_tick = tokio::time::interval(TIMESYNC_UNSYNCED_PERIOD);
         let mut last_timesync: Option<Instant> = None;
-        let mut last_pose_sent: Option<Instant> = None;
+        let mut last_pose_sent_ns: Option<i64> = None;
         let reason = loop {
             tokio::select! {
                 _ = heartbeat.tick() => {
@@ -187,13 +218,17 @@ pub async fn run(config: LinkConfig, mut inputs: LinkInputs) -> LinkStats {
                 changed = inputs.pose.changed() => {
                     if changed.is_err() { break "pose source closed"; }
                     let Some(pose) = inputs.pose.borrow_and_update().clone() else { continue };
+                    inputs.taken.store(pose.seq, Ordering::Release);
                     let (message, rate_hz) = {
                         let p = inputs.params.borrow();
                         (p.mavlink.pose_message, p.mavlink.pose_rate_hz)
                     };
-                    let min_gap = Duration::from_secs_f64(1.0 / rate_hz);
-                    if last_pose_sent.is_some_and(|t| t.elapsed() < min_gap) { continue; }
-                    last_pose_sent = Some(Instant::now());
+                    let min_gap_ns = (1e9 / rate_hz) as i64;
+                    // A VIO clock that restarts (new session) sends at once.
+                    if last_pose_sent_ns.is_some_and(|t| (0..min_gap_ns).contains(&(pose.vio_t_ns - t))) {
+                        continue;
+                    }
+                    last_pose_sent_ns = Some(pose.vio_t_ns);
                     let usec = timesync.autopilot_usec(pose.received, t0);
                     link.send_pose(&pose, message, usec).await;
                 }

@@ -1,0 +1,179 @@
+//! Run-time figures of the daemon: per-stage latency histograms and the process's CPU time and
+//! peak memory, for the periodic log line and the shutdown summary (which the SITL report reads).
+
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+/// Bucket edges grow by this factor: 2^(1/4), about 19 % wide, so a percentile read from the
+/// histogram is within about 10 % of the true value.
+const BUCKET_GROWTH: f64 = 1.189_207_115;
+/// The first bucket's upper edge.
+const FIRST_EDGE_MS: f64 = 0.01;
+/// 10 µs · 2^(96/4) ≈ 168 s: anything slower lands in the last bucket.
+const BUCKETS: usize = 96;
+
+/// A fixed-size log-bucket latency histogram (no allocation per sample).
+#[derive(Clone, Debug)]
+pub struct LatencyHistogram {
+    counts: [u64; BUCKETS],
+    total: u64,
+    sum_ms: f64,
+    max_ms: f64,
+}
+
+impl Default for LatencyHistogram {
+    fn default() -> Self {
+        Self {
+            counts: [0; BUCKETS],
+            total: 0,
+            sum_ms: 0.0,
+            max_ms: 0.0,
+        }
+    }
+}
+
+/// Percentiles of one histogram, in milliseconds.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LatencySummary {
+    pub count: u64,
+    pub mean_ms: f64,
+    pub p50_ms: f64,
+    pub p90_ms: f64,
+    pub p99_ms: f64,
+    pub max_ms: f64,
+}
+
+impl LatencyHistogram {
+    pub fn record(&mut self, d: Duration) {
+        self.record_ms(d.as_secs_f64() * 1e3);
+    }
+
+    pub fn record_ms(&mut self, ms: f64) {
+        let ms = if ms.is_finite() { ms.max(0.0) } else { 0.0 };
+        let bucket = if ms <= FIRST_EDGE_MS {
+            0
+        } else {
+            ((ms / FIRST_EDGE_MS).ln() / BUCKET_GROWTH.ln()).ceil() as usize
+        };
+        self.counts[bucket.min(BUCKETS - 1)] += 1;
+        self.total += 1;
+        self.sum_ms += ms;
+        self.max_ms = self.max_ms.max(ms);
+    }
+
+    /// Upper edge of the bucket holding quantile `q` (0..1), capped at the largest sample.
+    fn quantile_ms(&self, q: f64) -> f64 {
+        if self.total == 0 {
+            return 0.0;
+        }
+        let rank = (q * self.total as f64).ceil().max(1.0) as u64;
+        let mut seen = 0;
+        for (i, c) in self.counts.iter().enumerate() {
+            seen += c;
+            if seen >= rank {
+                return (FIRST_EDGE_MS * BUCKET_GROWTH.powi(i as i32)).min(self.max_ms);
+            }
+        }
+        self.max_ms
+    }
+
+    pub fn summary(&self) -> LatencySummary {
+        LatencySummary {
+            count: self.total,
+            mean_ms: if self.total == 0 {
+                0.0
+            } else {
+                self.sum_ms / self.total as f64
+            },
+            p50_ms: self.quantile_ms(0.5),
+            p90_ms: self.quantile_ms(0.9),
+            p99_ms: self.quantile_ms(0.99),
+            max_ms: self.max_ms,
+        }
+    }
+}
+
+/// Latency histograms by stage name.
+#[derive(Clone, Debug, Default)]
+pub struct StageLatencies(BTreeMap<&'static str, LatencyHistogram>);
+
+impl StageLatencies {
+    pub fn record(&mut self, stage: &'static str, d: Duration) {
+        self.0.entry(stage).or_default().record(d);
+    }
+
+    pub fn merge(&mut self, other: &StageLatencies) {
+        for (k, h) in &other.0 {
+            let mine = self.0.entry(k).or_default();
+            for (a, b) in mine.counts.iter_mut().zip(h.counts.iter()) {
+                *a += b;
+            }
+            mine.total += h.total;
+            mine.sum_ms += h.sum_ms;
+            mine.max_ms = mine.max_ms.max(h.max_ms);
+        }
+    }
+
+    pub fn summaries(&self) -> BTreeMap<String, LatencySummary> {
+        self.0
+            .iter()
+            .map(|(k, h)| (k.to_string(), h.summary()))
+            .collect()
+    }
+}
+
+/// Linux's `USER_HZ`, the unit of the CPU times in `/proc/<pid>/stat`: fixed at 100 by the
+/// kernel ABI on every architecture relocd targets.
+const USER_HZ: f64 = 100.0;
+
+/// CPU time (user + system, all threads) this process has used so far, seconds; `None` where
+/// `/proc` is not readable.
+pub fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name (which may contain spaces).
+    let rest = stat.rsplit_once(')')?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    // utime and stime are fields 14 and 15 of the whole line, 12 and 13 after the name.
+    let utime: f64 = fields.get(11)?.parse().ok()?;
+    let stime: f64 = fields.get(12)?.parse().ok()?;
+    Some((utime + stime) / USER_HZ)
+}
+
+/// Peak resident memory of this process (`VmHWM`), MiB.
+pub fn peak_rss_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_land_within_a_bucket_of_the_truth() {
+        let mut h = LatencyHistogram::default();
+        for i in 1..=1000 {
+            h.record_ms(i as f64 * 0.1);
+        }
+        let s = h.summary();
+        assert_eq!(s.count, 1000);
+        assert!((s.mean_ms - 50.05).abs() < 1e-9);
+        for (got, truth) in [(s.p50_ms, 50.0), (s.p90_ms, 90.0), (s.p99_ms, 99.0)] {
+            assert!(
+                got >= truth && got <= truth * BUCKET_GROWTH * 1.001,
+                "{got} vs {truth}"
+            );
+        }
+        assert_eq!(s.max_ms, 100.0);
+    }
+
+    #[test]
+    fn process_figures_are_readable_here() {
+        let cpu = process_cpu_seconds().expect("cpu");
+        assert!(cpu >= 0.0);
+        let rss = peak_rss_mb().expect("rss");
+        assert!(rss > 1.0, "{rss} MiB");
+    }
+}
