@@ -170,6 +170,8 @@ pub struct Progress {
     pub vio_handled: u64,
     /// Keyframes received and handled since the daemon started.
     pub keyframes_handled: u64,
+    /// Poses sent to the flight controller since the daemon started.
+    pub poses_sent: u64,
 }
 
 /// The progress service: only the newest value matters, so a late subscriber gets it at once.

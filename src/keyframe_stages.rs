@@ -551,16 +551,8 @@ fn verify_loop(
     let mut latency = StageLatencies::default();
     let mut sent: u64 = 0;
     let mut feature_bytes = 0usize;
-    let send = |input: GraphInput, sent: &mut u64| match solver.send(input) {
-        Ok(()) => {
-            *sent += 1;
-            true
-        }
-        Err(e) => {
-            tracing::error!(error = %e, "pose graph gone; keyframes are no longer fused");
-            false
-        }
-    };
+    // Inputs of one keyframe (and the world starts before it) go to the graph as one batch.
+    let mut batch: Vec<GraphInput> = Vec::new();
     let handle_events = |list: Vec<Event>,
                          stats: &mut StageStats,
                          store: &HashMap<u64, StoredKeyframe>| {
@@ -614,7 +606,7 @@ fn verify_loop(
     while let Ok(item) = rx.recv() {
         let kf = match item {
             Verified::NewWorld { t_ns, cause } => {
-                send(GraphInput::NewWorld { t_ns, cause }, &mut sent);
+                batch.push(GraphInput::NewWorld { t_ns, cause });
                 continue;
             }
             Verified::Keyframe(kf) => kf,
@@ -630,27 +622,22 @@ fn verify_loop(
             candidate,
         } = *kf;
         if let Some(features) = features {
-            let added = send(
-                GraphInput::Keyframe(Keyframe {
-                    id: job_seq,
+            batch.push(GraphInput::Keyframe(Keyframe {
+                id: job_seq,
+                t_ns,
+                vio_session,
+                world_T_body,
+            }));
+            stats.keyframes_in_graph += 1;
+            feature_bytes += features.stored_bytes();
+            store.insert(
+                job_seq,
+                StoredKeyframe {
+                    features,
                     t_ns,
-                    vio_session,
-                    world_T_body,
-                }),
-                &mut sent,
+                    world,
+                },
             );
-            if added {
-                stats.keyframes_in_graph += 1;
-                feature_bytes += features.stored_bytes();
-                store.insert(
-                    job_seq,
-                    StoredKeyframe {
-                        features,
-                        t_ns,
-                        world,
-                    },
-                );
-            }
             if let Some(c) = candidate {
                 stats.candidates += 1;
                 let t = Instant::now();
@@ -675,15 +662,12 @@ fn verify_loop(
                             score: c.score,
                             pnp_inliers: pnp.inliers as u32,
                         });
-                        send(
-                            GraphInput::Loop(LoopMeasurement {
-                                query: c.query.id,
-                                matched: c.matched.id,
-                                query_T_matched,
-                                inliers: pnp.inliers as u32,
-                            }),
-                            &mut sent,
-                        );
+                        batch.push(GraphInput::Loop(LoopMeasurement {
+                            query: c.query.id,
+                            matched: c.matched.id,
+                            query_T_matched,
+                            inliers: pnp.inliers as u32,
+                        }));
                     }
                     Some(Ok(LoopVerdict::Rejected { reason, .. })) => {
                         *stats
@@ -701,6 +685,15 @@ fn verify_loop(
                             .entry("features_missing".to_string())
                             .or_default() += 1;
                     }
+                }
+            }
+        }
+        if !batch.is_empty() {
+            let n = batch.len() as u64;
+            match solver.send_batch(std::mem::take(&mut batch)) {
+                Ok(()) => sent += n,
+                Err(e) => {
+                    tracing::error!(error = %e, "pose graph gone; keyframes are no longer fused")
                 }
             }
         }

@@ -13,7 +13,7 @@
 
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::ardupilotmega::MavSeverity;
@@ -22,7 +22,9 @@ use tokio::sync::{mpsc, watch};
 
 use crate::calibration::StereoCalibration;
 use crate::descriptor::Descriptor;
-use crate::fc_link::{self, Event, LinkConfig, LinkInputs, LinkState, LinkStats, PoseOut};
+use crate::fc_link::{
+    self, Event, LinkConfig, LinkInputs, LinkProgress, LinkState, LinkStats, PoseOut,
+};
 use crate::ipc::{self, IpcError, KeyframeHeader, Progress, Validator, VioSample};
 use crate::keyframe_stages::{
     Completion, ImageStages, KeyframeJob, StageError, StageItem, StageOutcome, StageStats, settled,
@@ -217,7 +219,7 @@ pub async fn run_daemon(
     let (pose_tx, pose_rx) = watch::channel::<Option<PoseOut>>(None);
     let (state_tx, state_rx) = watch::channel(LinkState::Standby);
     let (event_tx, event_rx) = mpsc::channel::<Event>(64);
-    let taken = Arc::new(AtomicU64::new(0));
+    let link_progress = Arc::new(LinkProgress::default());
     let link_shutdown = shutdown.clone();
 
     let stages = match config.image_stages {
@@ -242,7 +244,7 @@ pub async fn run_daemon(
         let ends = InputEnds {
             params: params_rx.clone(),
             pose_tx,
-            taken: taken.clone(),
+            link_progress: link_progress.clone(),
             state_tx,
             event_tx,
             stop: stop.clone(),
@@ -279,7 +281,7 @@ pub async fn run_daemon(
             pose: pose_rx,
             state: state_rx,
             events: event_rx,
-            taken,
+            progress: link_progress,
             params: params_tx,
             shutdown: link_shutdown,
         },
@@ -326,7 +328,7 @@ pub async fn run_daemon(
 struct InputEnds {
     params: watch::Receiver<Params>,
     pose_tx: watch::Sender<Option<PoseOut>>,
-    taken: Arc<AtomicU64>,
+    link_progress: Arc<LinkProgress>,
     state_tx: watch::Sender<LinkState>,
     event_tx: mpsc::Sender<Event>,
     stop: Arc<AtomicBool>,
@@ -388,7 +390,8 @@ struct InputState {
     /// `seq` of the last pose handed to the link, and the number of the last sample received.
     last_put: u64,
     keyframe_latency: LatencyHistogram,
-    progress: Progress,
+    /// The last value published (`None`: nothing yet, so the first loop announces the daemon).
+    progress: Option<Progress>,
 }
 
 fn input_thread(
@@ -423,7 +426,7 @@ fn input_thread(
             session: None,
             last_put: 0,
             keyframe_latency: LatencyHistogram::default(),
-            progress: Progress::default(),
+            progress: None,
         }
     };
     let mut last_cleanup = Instant::now();
@@ -514,7 +517,7 @@ fn settle(st: &mut InputState, c: &Completion) {
 /// Publishes how far the daemon got, when that changed.
 fn publish_progress(st: &mut InputState, ends: &InputEnds, publisher: &Publisher<Progress>) {
     // A sample is handled once the link took it or a later one (the watch keeps the newest).
-    let taken = ends.taken.load(Ordering::Acquire);
+    let taken = ends.link_progress.taken.load(Ordering::Acquire);
     let vio_handled = if taken >= st.last_put {
         st.stats.vio_received
     } else {
@@ -523,12 +526,13 @@ fn publish_progress(st: &mut InputState, ends: &InputEnds, publisher: &Publisher
     let now = Progress {
         vio_handled,
         keyframes_handled: st.stats.keyframes_handled,
+        poses_sent: ends.link_progress.sent.load(Ordering::Acquire),
     };
-    if now == st.progress {
+    if st.progress == Some(now) {
         return;
     }
     match publisher.send_copy(now) {
-        Ok(_) => st.progress = now,
+        Ok(_) => st.progress = Some(now),
         Err(e) => tracing::debug!(error = ?e, "progress not published"),
     }
 }

@@ -246,6 +246,15 @@ impl CameraView {
 }
 
 impl SamePlace {
+    /// Whether two left cameras, `world_T_cam` in one ground-truth frame, see the same place.
+    pub fn cameras(&self, a: &nalgebra::Isometry3<f64>, b: &nalgebra::Isometry3<f64>) -> bool {
+        let view = |t: &nalgebra::Isometry3<f64>| CameraView {
+            centre_m: t.translation.vector,
+            axis: t.rotation * Vector3::z(),
+        };
+        self.holds(&view(a), &view(b))
+    }
+
     fn holds(&self, a: &CameraView, b: &CameraView) -> bool {
         (a.centre_m - b.centre_m).norm() <= self.max_distance_m
             && a.angle_deg(b) <= self.max_angle_deg

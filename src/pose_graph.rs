@@ -1124,7 +1124,7 @@ pub enum GraphInput {
 /// The pose graph in its own thread: inputs go in over a channel, and after each batch that
 /// changed the graph the newest corrections are published on a watch channel.
 pub struct GraphSolver {
-    input: Option<mpsc::Sender<GraphInput>>,
+    input: Option<mpsc::Sender<Vec<GraphInput>>>,
     corrections: watch::Receiver<Arc<Corrections>>,
     events: mpsc::Receiver<Event>,
     thread: Option<JoinHandle<PoseGraph>>,
@@ -1132,7 +1132,7 @@ pub struct GraphSolver {
 
 impl GraphSolver {
     pub fn spawn(params: PoseGraphParams) -> Result<Self, PoseGraphError> {
-        let (input, rx) = mpsc::channel::<GraphInput>();
+        let (input, rx) = mpsc::channel::<Vec<GraphInput>>();
         let (events_tx, events) = mpsc::channel();
         let (publish, corrections) = watch::channel(Arc::new(Corrections::default()));
         let thread = std::thread::Builder::new()
@@ -1149,9 +1149,15 @@ impl GraphSolver {
 
     /// Queues an input; fails only when the solver thread has ended.
     pub fn send(&self, input: GraphInput) -> Result<(), PoseGraphError> {
+        self.send_batch(vec![input])
+    }
+
+    /// Queues inputs that are applied together before the next solve (so the solves, and
+    /// hence the corrections, do not depend on how the solver thread was scheduled).
+    pub fn send_batch(&self, inputs: Vec<GraphInput>) -> Result<(), PoseGraphError> {
         self.input
             .as_ref()
-            .and_then(|tx| tx.send(input).ok())
+            .and_then(|tx| tx.send(inputs).ok())
             .ok_or_else(|| PoseGraphError::Solver("the solver thread has ended".to_string()))
     }
 
@@ -1191,7 +1197,7 @@ impl Drop for GraphSolver {
 
 fn solver_loop(
     mut graph: PoseGraph,
-    rx: mpsc::Receiver<GraphInput>,
+    rx: mpsc::Receiver<Vec<GraphInput>>,
     publish: watch::Sender<Arc<Corrections>>,
     events: mpsc::Sender<Event>,
 ) -> PoseGraph {
@@ -1203,7 +1209,7 @@ fn solver_loop(
     let mut inputs: u64 = 0;
     let mut last = Arc::new(graph.corrections());
     while let Ok(first) = rx.recv() {
-        for input in std::iter::once(first).chain(rx.try_iter()) {
+        for input in std::iter::once(first).chain(rx.try_iter()).flatten() {
             inputs += 1;
             let outcome = match input {
                 GraphInput::NewWorld { t_ns, cause } => Ok(graph.start_world(t_ns, cause)),

@@ -183,6 +183,82 @@ pub fn ate_rmse_m(
     Ok((sum / estimate.len() as f64).sqrt())
 }
 
+/// One row of the daemon's final keyframe trajectory (`relocd run --trajectory-out`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct KeyframeRow {
+    pub t_ns: i64,
+    pub id: u64,
+    pub world: u32,
+    /// The reference (oldest) world of the keyframe's set: the frame of `ref_T_body`.
+    pub reference: u32,
+    /// FLU body in the reference world (ENU).
+    pub ref_T_body: Isometry3<f64>,
+}
+
+/// Header line of the keyframe CSV.
+pub const KEYFRAME_CSV_HEADER: &str = "t_ns,id,world,reference,x_m,y_m,z_m,qx,qy,qz,qw";
+
+pub fn write_keyframes_csv(path: &Path, rows: &[KeyframeRow]) -> Result<(), TrajectoryError> {
+    let mut text = format!("{KEYFRAME_CSV_HEADER}\n");
+    for k in rows {
+        let p = k.ref_T_body.translation.vector;
+        let q = k.ref_T_body.rotation.coords;
+        text.push_str(&format!(
+            "{},{},{},{},{:.6},{:.6},{:.6},{:.9},{:.9},{:.9},{:.9}\n",
+            k.t_ns, k.id, k.world, k.reference, p.x, p.y, p.z, q.x, q.y, q.z, q.w
+        ));
+    }
+    std::fs::write(path, text).map_err(|source| TrajectoryError::Write {
+        file: path.display().to_string(),
+        source,
+    })
+}
+
+pub fn read_keyframes_csv(path: &Path) -> Result<Vec<KeyframeRow>, TrajectoryError> {
+    let file = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|source| TrajectoryError::Read {
+        file: file.clone(),
+        source,
+    })?;
+    let mut rows = Vec::new();
+    for (n, line) in text.lines().enumerate().skip(1) {
+        let bad = |message: String| TrajectoryError::Parse {
+            file: file.clone(),
+            line: n + 1,
+            message,
+        };
+        let f: Vec<&str> = line.split(',').map(str::trim).collect();
+        if f.len() != 11 {
+            return Err(bad(format!(
+                "expected 11 fields ({KEYFRAME_CSV_HEADER}), found {}",
+                f.len()
+            )));
+        }
+        let num = |i: usize| -> Result<f64, TrajectoryError> {
+            f[i].parse::<f64>()
+                .map_err(|_| bad(format!("field {} is not a number: {:?}", i + 1, f[i])))
+        };
+        let int = |i: usize| -> Result<i64, TrajectoryError> {
+            f[i].parse::<i64>()
+                .map_err(|_| bad(format!("field {} is not an integer: {:?}", i + 1, f[i])))
+        };
+        let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            num(10)?,
+            num(7)?,
+            num(8)?,
+            num(9)?,
+        ));
+        rows.push(KeyframeRow {
+            t_ns: int(0)?,
+            id: int(1)? as u64,
+            world: int(2)? as u32,
+            reference: int(3)? as u32,
+            ref_T_body: Isometry3::from_parts(Translation3::new(num(4)?, num(5)?, num(6)?), q),
+        });
+    }
+    Ok(rows)
+}
+
 /// SplitMix64 (Steele, Lea & Flood 2014): a small seeded generator so that scripted drift and
 /// loops are reproducible without a dependency.
 #[derive(Clone, Debug)]

@@ -75,10 +75,7 @@ impl Standin {
     /// Starts the stand-in and waits until its end of the link is open.
     fn start(url: &str, duration_s: f64, actions: &str) -> Standin {
         let mut child = Command::new(common::venv_python())
-            .arg(concat!(
-                env!("CARGO_MANIFEST_DIR"),
-                "/tests/peers/fc_standin.py"
-            ))
+            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/sitl/fc_standin.py"))
             .args([url, &duration_s.to_string(), actions])
             .stdout(Stdio::piped())
             .spawn()

@@ -1,12 +1,11 @@
 //! `relocd run`: the daemon.
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
 use relocd::params::Params;
-use relocd::pose_graph::CorrectedKeyframe;
+use relocd::trajectory::KeyframeRow;
 
 pub fn command(
     params_file: PathBuf,
@@ -51,32 +50,25 @@ pub fn command(
         .await
     })?;
     if let Some(path) = trajectory_out {
-        write_trajectory(&path, &outcome.trajectory)
-            .with_context(|| format!("writing the keyframe trajectory to {}", path.display()))?;
+        let rows: Vec<KeyframeRow> = outcome
+            .trajectory
+            .iter()
+            .map(|k| KeyframeRow {
+                t_ns: k.t_ns,
+                id: k.id,
+                world: k.world.0,
+                reference: k.reference.0,
+                ref_T_body: k.ref_T_body,
+            })
+            .collect();
+        relocd::trajectory::write_keyframes_csv(&path, &rows)
+            .context("writing the keyframe trajectory (--trajectory-out)")?;
     }
     println!(
         "{}",
         serde_json::to_string(&outcome.summary).context("summary as JSON")?
     );
     Ok(ExitCode::SUCCESS)
-}
-
-/// Header of the `--trajectory-out` CSV.
-pub const TRAJECTORY_HEADER: &str = "t_ns,id,world,reference,x_m,y_m,z_m,qx,qy,qz,qw";
-
-fn write_trajectory(path: &Path, keyframes: &[CorrectedKeyframe]) -> std::io::Result<()> {
-    let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
-    writeln!(f, "{TRAJECTORY_HEADER}")?;
-    for k in keyframes {
-        let p = k.ref_T_body.translation.vector;
-        let q = k.ref_T_body.rotation.coords;
-        writeln!(
-            f,
-            "{},{},{},{},{:.6},{:.6},{:.6},{:.9},{:.9},{:.9},{:.9}",
-            k.t_ns, k.id, k.world.0, k.reference.0, p.x, p.y, p.z, q.x, q.y, q.z, q.w
-        )?;
-    }
-    f.flush()
 }
 
 /// SIGINT or SIGTERM (what systemd and Ctrl-C send).

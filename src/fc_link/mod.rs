@@ -73,6 +73,15 @@ pub struct LinkStats {
     pub timesync_offset_ns: Option<i64>,
 }
 
+/// What the link has done with the poses, for the daemon's progress service: `seq` of the
+/// newest pose it took (sent, or skipped by the rate cap) and how many it sent, each updated
+/// after the send.
+#[derive(Debug, Default)]
+pub struct LinkProgress {
+    pub taken: AtomicU64,
+    pub sent: AtomicU64,
+}
+
 /// How the link is set up; fixed for the life of the task.
 #[derive(Clone, Debug)]
 pub struct LinkConfig {
@@ -89,8 +98,8 @@ pub struct LinkInputs {
     pub pose: watch::Receiver<Option<PoseOut>>,
     pub state: watch::Receiver<LinkState>,
     pub events: mpsc::Receiver<Event>,
-    /// `seq` of the newest pose the link has taken (sent or skipped by the rate cap).
-    pub taken: Arc<AtomicU64>,
+    /// How far the link got with the poses.
+    pub progress: Arc<LinkProgress>,
     /// Live parameters: the link reads the pose message and rate cap from it and writes
     /// accepted ground-station changes into it.
     pub params: watch::Sender<Params>,
@@ -218,7 +227,6 @@ pub async fn run(config: LinkConfig, mut inputs: LinkInputs) -> LinkStats {
                 changed = inputs.pose.changed() => {
                     if changed.is_err() { break "pose source closed"; }
                     let Some(pose) = inputs.pose.borrow_and_update().clone() else { continue };
-                    inputs.taken.store(pose.seq, Ordering::Release);
                     let (message, rate_hz) = {
                         let p = inputs.params.borrow();
                         (p.mavlink.pose_message, p.mavlink.pose_rate_hz)
@@ -226,11 +234,14 @@ pub async fn run(config: LinkConfig, mut inputs: LinkInputs) -> LinkStats {
                     let min_gap_ns = (1e9 / rate_hz) as i64;
                     // A VIO clock that restarts (new session) sends at once.
                     if last_pose_sent_ns.is_some_and(|t| (0..min_gap_ns).contains(&(pose.vio_t_ns - t))) {
+                        inputs.progress.taken.store(pose.seq, Ordering::Release);
                         continue;
                     }
                     last_pose_sent_ns = Some(pose.vio_t_ns);
                     let usec = timesync.autopilot_usec(pose.received, t0);
                     link.send_pose(&pose, message, usec).await;
+                    inputs.progress.sent.fetch_add(1, Ordering::AcqRel);
+                    inputs.progress.taken.store(pose.seq, Ordering::Release);
                 }
                 ev = inputs.events.recv() => {
                     match ev {

@@ -78,7 +78,15 @@ pub fn waypoint_pose(w: &[Waypoint], t_s: f64) -> Isometry3<f64> {
 /// The rig body (EuRoC IMU frame) at every camera time of the mission.
 pub fn body_poses(mission: &Mission) -> Result<Vec<StampedPose>, TrajectoryError> {
     let period_ns = (1e9 / mission.camera_rate_hz).round() as i64;
-    match &mission.trajectory {
+    let Some(spec) = &mission.trajectory else {
+        return Err(TrajectoryError::Parse {
+            file: mission.name.clone(),
+            line: 0,
+            message: "the mission has no trajectory to fly (it replays a recorded dataset)"
+                .to_string(),
+        });
+    };
+    match spec {
         TrajectorySpec::Waypoints(w) => {
             let duration = w.last().map(|p| p.t_s).unwrap_or(0.0);
             let frames = (duration * mission.camera_rate_hz).floor() as i64 + 1;

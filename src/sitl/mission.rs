@@ -29,12 +29,27 @@ pub struct Mission {
     /// Stereo frame rate, Hz.
     #[serde(default = "default_camera_rate_hz")]
     pub camera_rate_hz: f64,
-    pub scene: SceneSpec,
+    /// A recorded EuRoC ASL sequence (the folder holding `mav0/`, or `mav0` itself) to replay
+    /// instead of a rendered one; relative paths are resolved against the mission's folder.
+    /// Without it, `scene` and `trajectory` describe the sequence to render.
+    #[serde(default)]
+    pub dataset: Option<PathBuf>,
+    #[serde(default)]
+    pub scene: Option<SceneSpec>,
     /// `waypoints: [...]` or `euroc_groundtruth: {...}`.
-    #[serde(with = "serde_norway::with::singleton_map")]
-    pub trajectory: TrajectorySpec,
+    #[serde(default, with = "serde_norway::with::singleton_map")]
+    pub trajectory: Option<TrajectorySpec>,
     #[serde(default)]
     pub render: RenderSpec,
+    /// Where the replayed VIO comes from.
+    #[serde(default)]
+    pub vio: VioSpec,
+    #[serde(default)]
+    pub replay: ReplaySpec,
+    /// Daemon parameters for this mission, in the layout of `params/default.yaml` (keys not
+    /// given keep their defaults).
+    #[serde(default)]
+    pub params: Option<serde_norway::Value>,
     /// Time windows in which the camera is blocked and the VIO loses track; at the end of each,
     /// the VIO re-initialises in a new world frame.
     #[serde(default)]
@@ -130,6 +145,79 @@ impl Default for RenderSpec {
     }
 }
 
+/// The VIO the replay publishes: simulated from ground truth with drift, or a recorded estimate.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct VioSpec {
+    /// A recorded VIO trajectory (TUM: t[s] x y z qx qy qz qw of the IMU body in the VIO's
+    /// frame) to replay instead of simulating one; relative to the mission's folder.
+    #[serde(default)]
+    pub recorded: Option<PathBuf>,
+    /// Systematic position drift, % of the distance travelled (a typical stereo VIO: about 1).
+    #[serde(default = "default_drift_pct")]
+    pub drift_pct: f64,
+    /// Yaw drift rate, degrees per metre travelled (drawn once per VIO session with this std).
+    #[serde(default = "default_yaw_drift")]
+    pub yaw_drift_deg_per_m: f64,
+    /// Largest offset of a re-initialised VIO's origin from the room's, metres (its yaw is
+    /// uniform in 0-360 degrees).
+    #[serde(default = "default_reinit_offset")]
+    pub reinit_offset_m: f64,
+    /// Tracked features reported while the VIO tracks (0 during kidnaps).
+    #[serde(default = "default_features")]
+    pub tracked_features: u32,
+    /// Seeds the drift and the re-initialised frames.
+    #[serde(default = "default_render_seed")]
+    pub seed: u64,
+}
+
+fn default_drift_pct() -> f64 {
+    1.0
+}
+fn default_yaw_drift() -> f64 {
+    0.1
+}
+fn default_reinit_offset() -> f64 {
+    5.0
+}
+fn default_features() -> u32 {
+    150
+}
+
+impl Default for VioSpec {
+    fn default() -> Self {
+        VioSpec {
+            recorded: None,
+            drift_pct: default_drift_pct(),
+            yaw_drift_deg_per_m: default_yaw_drift(),
+            reinit_offset_m: default_reinit_offset(),
+            tracked_features: default_features(),
+            seed: default_render_seed(),
+        }
+    }
+}
+
+/// How the replay feeds the daemon.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ReplaySpec {
+    /// Every n-th camera frame is a keyframe (the VIO publishes a pose at every frame).
+    #[serde(default = "default_keyframe_every")]
+    pub keyframe_every: u32,
+}
+
+fn default_keyframe_every() -> u32 {
+    5
+}
+
+impl Default for ReplaySpec {
+    fn default() -> Self {
+        ReplaySpec {
+            keyframe_every: default_keyframe_every(),
+        }
+    }
+}
+
 #[derive(Clone, Debug, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct Kidnap {
@@ -145,10 +233,20 @@ impl Mission {
             source,
         })?;
         let mut mission = Self::parse(&text, path)?;
-        if let TrajectorySpec::EurocGroundtruth { file, .. } = &mut mission.trajectory
-            && file.is_relative()
-        {
-            *file = path.parent().unwrap_or(Path::new(".")).join(&*file);
+        let folder = path.parent().unwrap_or(Path::new("."));
+        let resolve = |file: &mut PathBuf| {
+            if file.is_relative() {
+                *file = folder.join(&*file);
+            }
+        };
+        if let Some(TrajectorySpec::EurocGroundtruth { file, .. }) = &mut mission.trajectory {
+            resolve(file);
+        }
+        if let Some(d) = &mut mission.dataset {
+            resolve(d);
+        }
+        if let Some(r) = &mut mission.vio.recorded {
+            resolve(r);
         }
         Ok(mission)
     }
@@ -168,10 +266,15 @@ impl Mission {
 
     /// Flight duration in seconds (for waypoints: the last waypoint's time).
     pub fn waypoint_duration_s(&self) -> Option<f64> {
-        match &self.trajectory {
+        match self.trajectory.as_ref()? {
             TrajectorySpec::Waypoints(w) => w.last().map(|w| w.t_s),
             TrajectorySpec::EurocGroundtruth { duration_s, .. } => *duration_s,
         }
+    }
+
+    /// The scene and trajectory of a mission that renders its sequence.
+    pub fn rendered(&self) -> Option<(&SceneSpec, &TrajectorySpec)> {
+        self.scene.as_ref().zip(self.trajectory.as_ref())
     }
 
     fn check(&self, file: &Path) -> Result<(), MissionError> {
@@ -186,14 +289,26 @@ impl Mission {
                 format!("{} Hz is outside [1, 200]", self.camera_rate_hz),
             ));
         }
-        let [sx, sy, sz] = self.scene.room_size_m;
+        let (scene, trajectory) = match (&self.dataset, self.rendered()) {
+            (Some(_), None) if self.scene.is_none() && self.trajectory.is_none() => {
+                return self.check_common(file);
+            }
+            (None, Some(x)) => x,
+            _ => {
+                return Err(bad(
+                    "dataset",
+                    "give either `dataset` (a recorded EuRoC sequence) or both `scene` and `trajectory` (a rendered one)".to_string(),
+                ));
+            }
+        };
+        let [sx, sy, sz] = scene.room_size_m;
         if [sx, sy, sz].iter().any(|s| !(1.0..=100.0).contains(s)) {
             return Err(bad(
                 "scene.room_size_m",
                 "each side must be within [1, 100] m".to_string(),
             ));
         }
-        if let TrajectorySpec::Waypoints(w) = &self.trajectory {
+        if let TrajectorySpec::Waypoints(w) = trajectory {
             if w.len() < 2 {
                 return Err(bad(
                     "trajectory.waypoints",
@@ -217,11 +332,48 @@ impl Mission {
                         &format!("trajectory.waypoints[{i}].position_m"),
                         format!(
                             "{:?} is not inside the room {:?}",
-                            p.position_m, self.scene.room_size_m
+                            p.position_m, scene.room_size_m
                         ),
                     ));
                 }
             }
+        }
+        if self.render.noise_std_dn < 0.0 || !(0.0..0.5).contains(&self.render.exposure_jitter) {
+            return Err(bad(
+                "render",
+                "noise_std_dn must be >= 0 and exposure_jitter in [0, 0.5)".to_string(),
+            ));
+        }
+        self.check_common(file)
+    }
+
+    /// Checks of the parts every mission has.
+    fn check_common(&self, file: &Path) -> Result<(), MissionError> {
+        let bad = |path: &str, message: String| MissionError::Invalid {
+            file: file.to_path_buf(),
+            path: path.to_string(),
+            message,
+        };
+        let v = &self.vio;
+        for (name, value, max) in [
+            ("vio.drift_pct", v.drift_pct, 100.0),
+            ("vio.yaw_drift_deg_per_m", v.yaw_drift_deg_per_m, 90.0),
+            ("vio.reinit_offset_m", v.reinit_offset_m, 1000.0),
+        ] {
+            if !(0.0..=max).contains(&value) {
+                return Err(bad(name, format!("{value} is outside [0, {max}]")));
+            }
+        }
+        if !(1..=1000).contains(&self.replay.keyframe_every) {
+            return Err(bad(
+                "replay.keyframe_every",
+                format!("{} is outside [1, 1000]", self.replay.keyframe_every),
+            ));
+        }
+        if let Some(p) = &self.params {
+            let text = serde_norway::to_string(p).map_err(|e| bad("params", e.to_string()))?;
+            crate::params::Params::from_yaml_str(&text, &format!("{} (params)", file.display()))
+                .map_err(|e| bad("params", e.to_string()))?;
         }
         let mut last_end = 0.0;
         for (i, k) in self.kidnaps.iter().enumerate() {
@@ -238,12 +390,6 @@ impl Mission {
                 ));
             }
             last_end = k.end_s;
-        }
-        if self.render.noise_std_dn < 0.0 || !(0.0..0.5).contains(&self.render.exposure_jitter) {
-            return Err(bad(
-                "render",
-                "noise_std_dn must be >= 0 and exposure_jitter in [0, 0.5)".to_string(),
-            ));
         }
         Ok(())
     }

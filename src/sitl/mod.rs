@@ -1,6 +1,10 @@
-//! Software-in-the-loop: mission files, the flight trajectory and the synthetic stereo
-//! renderer that writes EuRoC-layout sequences.
+//! Software-in-the-loop: missions, the synthetic sequence renderer, the simulated VIO, the
+//! replay through the real daemon and its report.
 
 pub mod flight;
 pub mod mission;
 pub mod render;
+pub mod replay;
+pub mod report;
+pub mod tlog;
+pub mod vio_sim;

@@ -33,6 +33,8 @@ pub enum RenderError {
     Trajectory(#[from] TrajectoryError),
     #[error("cannot encode {file}: {message}")]
     Encode { file: PathBuf, message: String },
+    #[error("mission {0} replays a recorded dataset: there is no scene to render")]
+    NotRendered(String),
 }
 
 /// Where `setup.sh` puts the texture photographs (from the scikit-image wheel).
@@ -288,7 +290,9 @@ impl Scene {
         let floor_t = load(FLOOR)?;
         let ceiling_t = load(CEILING)?;
         let box_t = load(BOX_SURFACE)?;
-        let spec = &mission.scene;
+        let Some(spec) = &mission.scene else {
+            return Err(RenderError::NotRendered(mission.name.clone()));
+        };
         let size = Vector3::from(spec.room_size_m);
         let mut rng = SimRng::new(mix(spec.seed));
         let plain = |texture, span_m| Material {

@@ -1,6 +1,6 @@
 """Flight-controller stand-in built on pymavlink (independent of relocd's MAVLink code).
 
-Usage: fc_standin.py CONNECTION DURATION_S [ACTIONS_JSON]
+Usage: fc_standin.py CONNECTION DURATION_S [ACTIONS_JSON] [--tlog FILE] [--quiet]
 
 Opens CONNECTION as pymavlink understands it (udpin:HOST:PORT, tcpin:HOST:PORT, or a serial
 device path with ?baud=N), answers TIMESYNC requests with its own clock like an autopilot, and
@@ -8,11 +8,17 @@ prints every message it receives as one JSON line: {"t": seconds since start, "m
 "src": [system, component], "mono_ns": receive time on CLOCK_MONOTONIC, ...fields}. ACTIONS_JSON is a list of
 {"at_s": T, "do": "param_list" | "param_read" | "param_set", "id": ..., "value": ...} sent to
 system 1, component 197 at their time (after the first message from relocd has arrived).
-The first line, {"msg": "READY"}, says the connection is open.
+The first line, {"msg": "READY"}, says the connection is open. With --tlog FILE every message
+received is also recorded in the MAVProxy/pymavlink telemetry-log format (per message: the
+receive time as a big-endian uint64 of microseconds since the UNIX epoch, then the raw
+MAVLink frame), flushed message by message so a SIGTERM loses nothing; --quiet stops the JSON
+lines (the SITL replay reads the .tlog instead).
 """
 import json
 import math
 import os
+import signal
+import struct
 import sys
 import time
 
@@ -42,8 +48,11 @@ def open_link(url):
     return mavutil.mavlink_connection(url, source_system=1, source_component=1)
 
 
-def main(url, duration_s, actions):
+def main(url, duration_s, actions, tlog_path=None, quiet=False):
     conn = open_link(url)
+    tlog = open(tlog_path, "wb") if tlog_path else None
+    # SIGTERM ends the loop normally, so the log is closed cleanly.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     print(json.dumps({"msg": "READY"}), flush=True)
     start = time.monotonic()
     first_seen = None
@@ -54,9 +63,13 @@ def main(url, duration_s, actions):
         if msg is not None and msg.get_type() != "BAD_DATA":
             if first_seen is None:
                 first_seen = now
-            d = {k: clean(v) for k, v in msg.to_dict().items() if k != "mavpackettype"}
-            print(json.dumps({"t": now, "mono_ns": time.monotonic_ns(), "msg": msg.get_type(),
-                              "src": [msg.get_srcSystem(), msg.get_srcComponent()], **d}), flush=True)
+            if tlog is not None:
+                tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(msg.get_msgbuf()))
+                tlog.flush()
+            if not quiet:
+                d = {k: clean(v) for k, v in msg.to_dict().items() if k != "mavpackettype"}
+                print(json.dumps({"t": now, "mono_ns": time.monotonic_ns(), "msg": msg.get_type(),
+                                  "src": [msg.get_srcSystem(), msg.get_srcComponent()], **d}), flush=True)
             if msg.get_type() == "TIMESYNC" and msg.tc1 == 0:
                 conn.mav.timesync_send(time.monotonic_ns() + CLOCK_OFFSET_NS, msg.ts1)
         while pending and first_seen is not None and now >= pending[0]["at_s"]:
@@ -72,5 +85,17 @@ def main(url, duration_s, actions):
 
 
 if __name__ == "__main__":
-    acts = json.loads(sys.argv[3]) if len(sys.argv) > 3 else []
-    sys.exit(main(sys.argv[1], float(sys.argv[2]), acts))
+    args = sys.argv[1:]
+    quiet = "--quiet" in args
+    args = [a for a in args if a != "--quiet"]
+    tlog_path = None
+    if "--tlog" in args:
+        i = args.index("--tlog")
+        if i + 1 >= len(args):
+            sys.exit("fc_standin.py: --tlog needs a file name")
+        tlog_path = args[i + 1]
+        del args[i:i + 2]
+    if len(args) < 2:
+        sys.exit(__doc__)
+    acts = json.loads(args[2]) if len(args) > 2 else []
+    sys.exit(main(args[0], float(args[1]), acts, tlog_path, quiet))

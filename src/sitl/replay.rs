@@ -1,0 +1,676 @@
+//! The SITL replay through the production path: the mission's sequence (rendered once and
+//! cached, or a recorded EuRoC one) and its VIO are published over iceoryx2 to a real
+//! `relocd run` child process, which talks MAVLink to a flight-controller stand-in (pymavlink,
+//! `sitl/fc_standin.py`) that records everything to a `.tlog`.
+//!
+//! Deterministic mode waits, after every message, until the daemon reports it handled (its
+//! progress service), so the daemon sees the same input in the same state on every run;
+//! real-time mode paces the messages on the wall clock and shows whether the daemon keeps up.
+
+// Frames are spelled as in the maths: `a_T_b` is the pose of frame b in frame a.
+#![allow(non_snake_case)]
+
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use nalgebra::Isometry3;
+
+use super::flight::flu_t_imu;
+use super::mission::Mission;
+use super::render::{self, RenderError};
+use super::vio_sim::{self, VioPose, VioSource};
+use crate::dataset::{AslReader, DatasetError};
+use crate::ipc::{self, KeyframeHeader, PIXEL_FORMAT_MONO8, Progress, VioSample};
+use crate::params::Params;
+use crate::pipeline::RunSummary;
+use crate::trajectory::{self, StampedPose, TrajectoryError};
+
+#[derive(Debug, thiserror::Error)]
+pub enum SitlError {
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error(transparent)]
+    Render(#[from] RenderError),
+    #[error(transparent)]
+    Trajectory(#[from] TrajectoryError),
+    #[error("{what} {path}: {source}")]
+    Io {
+        what: &'static str,
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("mission parameters: {0}")]
+    Params(String),
+    #[error("{0}")]
+    Setup(String),
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+    #[error("the daemon {0}; see daemon.log in the output folder")]
+    Daemon(String),
+}
+
+fn io<'a>(what: &'static str, path: &'a Path) -> impl Fn(std::io::Error) -> SitlError + 'a {
+    move |source| SitlError::Io {
+        what,
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Bumped whenever the renderer's output changes, so cached sequences are rendered again.
+const RENDER_CACHE_VERSION: u32 = 1;
+
+/// FNV-1a: a stable hash of the text that defines a rendered sequence, for the cache name.
+fn fnv1a(text: &str) -> u64 {
+    text.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
+/// One stereo frame of the sequence with the rig's true pose.
+#[derive(Clone, Debug)]
+pub struct Frame {
+    pub t_ns: i64,
+    pub left: PathBuf,
+    pub right: PathBuf,
+    /// IMU body in the room (rendered) or the Vicon/Leica frame (EuRoC).
+    pub truth_imu: Isometry3<f64>,
+}
+
+/// The sequence a mission replays.
+pub struct Sequence {
+    /// Folder holding `mav0/`.
+    pub root: PathBuf,
+    pub frames: Vec<Frame>,
+    /// Whether it was rendered just now (false: found in the cache, or recorded).
+    pub rendered_now: bool,
+}
+
+/// Finds (or renders into `cache`) the mission's sequence and pairs its frames with ground
+/// truth. Frames outside the ground truth are left out.
+pub fn prepare_sequence(
+    mission: &Mission,
+    cache: &Path,
+    textures: &Path,
+) -> Result<Sequence, SitlError> {
+    let (root, rendered_now) = match &mission.dataset {
+        Some(d) => {
+            let root = if d.file_name().is_some_and(|n| n == "mav0") {
+                d.parent().unwrap_or(Path::new(".")).to_path_buf()
+            } else {
+                d.clone()
+            };
+            (root, false)
+        }
+        None => {
+            let key = format!(
+                "{RENDER_CACHE_VERSION} {:?} {:?} {:?} {}",
+                mission.scene, mission.trajectory, mission.render, mission.camera_rate_hz
+            );
+            let root = cache.join(format!("{}-{:016x}", mission.name, fnv1a(&key)));
+            let fresh = !root.join("mav0/cam1/data.csv").is_file();
+            if fresh {
+                let partial = cache.join(format!(".partial-{}", std::process::id()));
+                let _ = std::fs::remove_dir_all(&partial);
+                tracing::info!(mission = %mission.name, into = %root.display(), "rendering the sequence (cached for later runs)");
+                render::render_sequence(mission, textures, &partial, None)?;
+                let _ = std::fs::remove_dir_all(&root);
+                std::fs::rename(&partial, &root).map_err(io("moving the render to", &root))?;
+            }
+            (root, fresh)
+        }
+    };
+    let reader = AslReader::open(&root)?;
+    let left = reader.camera_frames(0)?;
+    let right = reader.camera_frames(1)?;
+    let truth = reader.groundtruth()?;
+    let mut frames = Vec::with_capacity(left.len());
+    let mut j = 0;
+    for l in left {
+        while j < right.len() && right[j].t_ns < l.t_ns {
+            j += 1;
+        }
+        let Some(r) = right.get(j).filter(|r| r.t_ns == l.t_ns) else {
+            continue;
+        };
+        if let Some(truth_imu) = truth.at(l.t_ns) {
+            frames.push(Frame {
+                t_ns: l.t_ns,
+                left: l.image,
+                right: r.image.clone(),
+                truth_imu,
+            });
+        }
+    }
+    if frames.len() < 2 {
+        return Err(SitlError::Setup(format!(
+            "{}: fewer than two stereo frames with ground truth",
+            root.display()
+        )));
+    }
+    Ok(Sequence {
+        root,
+        frames,
+        rendered_now,
+    })
+}
+
+/// The VIO poses of the mission at every frame.
+pub fn vio_poses(mission: &Mission, seq: &Sequence) -> Result<Vec<VioPose>, SitlError> {
+    let t0 = seq.frames[0].t_ns;
+    match &mission.vio.recorded {
+        None => {
+            let truth: Vec<StampedPose> = seq
+                .frames
+                .iter()
+                .map(|f| StampedPose {
+                    t_ns: f.t_ns,
+                    world_T_body: f.truth_imu,
+                })
+                .collect();
+            Ok(vio_sim::simulate(
+                VioSource::Simulated { truth: &truth },
+                &mission.vio,
+                &mission.kidnaps,
+                t0,
+            ))
+        }
+        Some(file) => {
+            let recorded = crate::dataset::GroundTruth {
+                poses: trajectory::read_tum(file)?,
+            };
+            let estimate: Vec<StampedPose> = seq
+                .frames
+                .iter()
+                .map(|f| {
+                    recorded
+                        .at(f.t_ns)
+                        .map(|p| StampedPose {
+                            t_ns: f.t_ns,
+                            world_T_body: p,
+                        })
+                        .ok_or_else(|| {
+                            SitlError::Setup(format!(
+                                "{}: no recorded VIO pose at t = {} ns (the estimate must cover every frame of the sequence)",
+                                file.display(),
+                                f.t_ns
+                            ))
+                        })
+                })
+                .collect::<Result<_, _>>()?;
+            Ok(vio_sim::simulate(
+                VioSource::Recorded {
+                    estimate: &estimate,
+                },
+                &mission.vio,
+                &mission.kidnaps,
+                t0,
+            ))
+        }
+    }
+}
+
+/// How the replay is run.
+#[derive(Clone, Debug)]
+pub struct ReplayOptions {
+    pub out: PathBuf,
+    pub realtime: bool,
+    /// The `relocd` binary that runs the daemon.
+    pub daemon_bin: PathBuf,
+    /// Python with pymavlink, and the stand-in script.
+    pub python: PathBuf,
+    pub standin: PathBuf,
+}
+
+/// What was published, for the report.
+#[derive(Clone, Debug)]
+pub struct PublishedSample {
+    pub t_ns: i64,
+    /// Wall-clock time of publication, ns since the UNIX epoch (the `.tlog` clock).
+    pub wall_ns: i64,
+    pub vio: VioPose,
+    /// FLU body in the truth frame.
+    pub truth_T_body: Isometry3<f64>,
+    pub keyframe: bool,
+    /// Deterministic mode: the number (from 1) of the pose the daemon sent for this sample,
+    /// if it sent one; the `.tlog`'s poses are matched to samples by it.
+    pub pose_index: Option<u64>,
+}
+
+/// Everything a replay produced.
+pub struct ReplayRecord {
+    pub samples: Vec<PublishedSample>,
+    pub keyframes: u64,
+    /// Wall time of publishing (rendering excluded).
+    pub replay_s: f64,
+    pub summary: RunSummary,
+    pub trajectory_csv: PathBuf,
+    pub tlog: PathBuf,
+}
+
+/// The `camera.body_*` parameters that place the EuRoC IMU (the calibration's body) in FLU.
+fn set_imu_extrinsic(params: &mut Params) -> Result<(), SitlError> {
+    let flu_T_imu = flu_t_imu();
+    let (r, p, y) = flu_T_imu.rotation.euler_angles();
+    let c = &mut params.camera;
+    (c.body_roll_deg, c.body_pitch_deg, c.body_yaw_deg) =
+        (r.to_degrees(), p.to_degrees(), y.to_degrees());
+    let t = flu_T_imu.translation.vector;
+    (c.body_x_m, c.body_y_m, c.body_z_m) = (t.x, t.y, t.z);
+    // Euler angles at pitch -90 deg are degenerate; make sure the round trip holds.
+    let back = crate::keyframe_stages::vio_body_t_calibration(c);
+    if back.rotation.angle_to(&flu_T_imu.rotation) > 1e-9 {
+        return Err(SitlError::Setup(
+            "the IMU-to-FLU rotation does not survive its Euler angles".to_string(),
+        ));
+    }
+    Ok(())
+}
+
+/// The daemon's parameters for this replay: defaults, the mission's overrides, and the
+/// replay's own wiring (services, link, calibration, extrinsic).
+pub fn daemon_params(
+    mission: &Mission,
+    seq: &Sequence,
+    service: &str,
+    port: u16,
+) -> Result<Params, SitlError> {
+    let mut params = match &mission.params {
+        None => Params::default(),
+        Some(v) => {
+            let text = serde_norway::to_string(v).map_err(|e| SitlError::Params(e.to_string()))?;
+            Params::from_yaml_str(&text, "mission params")
+                .map_err(|e| SitlError::Params(e.to_string()))?
+        }
+    };
+    params.ipc.vio_service = format!("{service}/vio");
+    params.ipc.keyframe_service = format!("{service}/kf");
+    params.ipc.progress_service = format!("{service}/progress");
+    params.mavlink.connection = format!("udpout:127.0.0.1:{port}");
+    let abs = std::path::absolute(seq.root.join("mav0")).map_err(io("resolving", &seq.root))?;
+    params.camera.calibration = abs.display().to_string();
+    set_imu_extrinsic(&mut params)?;
+    Ok(params)
+}
+
+fn free_udp_port() -> Result<u16, SitlError> {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .and_then(|s| s.local_addr())
+        .map(|a| a.port())
+        .map_err(|e| SitlError::Setup(format!("no free UDP port on 127.0.0.1: {e}")))
+}
+
+/// A child process that is killed if the replay fails half-way.
+struct Guard(Option<Child>);
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        if let Some(c) = &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn signal(child: &Child, sig: &str) {
+    let _ = Command::new("kill")
+        .args([format!("-{sig}"), child.id().to_string()])
+        .status();
+}
+
+fn wall_ns() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as i64)
+}
+
+/// How long the daemon may take to start, to handle one message, and to finish the queue.
+const START_TIMEOUT: Duration = Duration::from_secs(30);
+const STEP_TIMEOUT: Duration = Duration::from_secs(30);
+const DRAIN_TIMEOUT: Duration = Duration::from_secs(120);
+/// The daemon's link sends what it took within a few ms; this leaves the last poses time to
+/// reach the stand-in before the daemon is stopped.
+const LINK_FLUSH: Duration = Duration::from_millis(300);
+const PROGRESS_LINE_PERIOD: Duration = Duration::from_secs(5);
+
+/// Runs the replay: stand-in, daemon, publishing, shutdown. `print` gets progress lines.
+pub fn run_replay(
+    mission: &Mission,
+    seq: &Sequence,
+    vio: &[VioPose],
+    options: &ReplayOptions,
+    print: &mut dyn FnMut(&str),
+) -> Result<ReplayRecord, SitlError> {
+    let out = &options.out;
+    std::fs::create_dir_all(out).map_err(io("creating", out))?;
+    let service = format!("relocd/sitl/{}/{}", std::process::id(), mission.name);
+    let port = free_udp_port()?;
+    let params = daemon_params(mission, seq, &service, port)?;
+    let params_file = out.join("params.yaml");
+    std::fs::write(&params_file, params.to_documented_yaml())
+        .map_err(io("writing", &params_file))?;
+    let tlog = out.join("flight.tlog");
+    let trajectory_csv = out.join("keyframes.csv");
+
+    let mut standin = Guard(Some(
+        Command::new(&options.python)
+            .arg(&options.standin)
+            .arg(format!("udpin:127.0.0.1:{port}"))
+            .arg("1e9")
+            .arg("--tlog")
+            .arg(&tlog)
+            .arg("--quiet")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .map_err(io(
+                "starting the flight-controller stand-in",
+                &options.python,
+            ))?,
+    ));
+    let ready = standin
+        .0
+        .as_mut()
+        .and_then(|c| c.stdout.take())
+        .and_then(|s| BufReader::new(s).lines().next())
+        .and_then(Result::ok);
+    if !ready.is_some_and(|l| l.contains("READY")) {
+        return Err(SitlError::Setup(format!(
+            "the flight-controller stand-in {} did not start (is pymavlink in {}? run ./setup.sh)",
+            options.standin.display(),
+            options.python.display()
+        )));
+    }
+
+    let log_file = out.join("daemon.log");
+    let log = std::fs::File::create(&log_file).map_err(io("creating", &log_file))?;
+    let mut daemon = Guard(Some(
+        Command::new(&options.daemon_bin)
+            .arg("run")
+            .arg("--params")
+            .arg(&params_file)
+            .arg("--trajectory-out")
+            .arg(&trajectory_csv)
+            .env(
+                "RUST_LOG",
+                std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()),
+            )
+            .stdout(Stdio::piped())
+            .stderr(log)
+            .spawn()
+            .map_err(io("starting the daemon", &options.daemon_bin))?,
+    ));
+
+    let ipc_err = |e: String| SitlError::Ipc(e);
+    let node = ipc::node().map_err(|e| ipc_err(e.to_string()))?;
+    let vio_pub = ipc::vio_service(&node, &params.ipc.vio_service)
+        .map_err(|e| ipc_err(e.to_string()))?
+        .publisher_builder()
+        .create()
+        .map_err(|e| ipc_err(format!("VIO publisher: {e:?}")))?;
+    let (w, h) = image_size(&seq.frames[0].left)?;
+    let kf_pub = ipc::keyframe_service(&node, &params.ipc.keyframe_service)
+        .map_err(|e| ipc_err(e.to_string()))?
+        .publisher_builder()
+        .initial_max_slice_len(2 * w * h)
+        .create()
+        .map_err(|e| ipc_err(format!("keyframe publisher: {e:?}")))?;
+    let progress = ipc::progress_service(&node, &params.ipc.progress_service)
+        .map_err(|e| ipc_err(e.to_string()))?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| ipc_err(format!("progress subscriber: {e:?}")))?;
+    let poll = |daemon: &mut Guard| -> Result<Option<Progress>, SitlError> {
+        let mut got = None;
+        while let Ok(Some(p)) = progress.receive() {
+            got = Some(*p.payload());
+        }
+        if let Some(c) = &mut daemon.0
+            && let Ok(Some(status)) = c.try_wait()
+        {
+            return Err(SitlError::Daemon(format!("exited early ({status})")));
+        }
+        Ok(got)
+    };
+    // The daemon announces itself on the progress service once its ports are open.
+    let start = Instant::now();
+    let mut latest = loop {
+        if let Some(p) = poll(&mut daemon)? {
+            break p;
+        }
+        if start.elapsed() > START_TIMEOUT {
+            return Err(SitlError::Daemon(format!(
+                "did not start within {} s",
+                START_TIMEOUT.as_secs()
+            )));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let wait_for = |daemon: &mut Guard,
+                    latest: &mut Progress,
+                    done: &dyn Fn(&Progress) -> bool,
+                    timeout: Duration,
+                    what: &str|
+     -> Result<(), SitlError> {
+        let since = Instant::now();
+        while !done(latest) {
+            if let Some(p) = poll(daemon)? {
+                *latest = p;
+                continue;
+            }
+            if since.elapsed() > timeout {
+                return Err(SitlError::Daemon(format!(
+                    "did not acknowledge {what} within {} s (progress {latest:?})",
+                    timeout.as_secs()
+                )));
+            }
+            std::thread::sleep(Duration::from_micros(100));
+        }
+        Ok(())
+    };
+
+    let flight_s = (seq.frames[seq.frames.len() - 1].t_ns - seq.frames[0].t_ns) as f64 * 1e-9;
+    let every = mission.replay.keyframe_every as usize;
+    let mut samples = Vec::with_capacity(vio.len());
+    let (mut sent_vio, mut sent_kf) = (0u64, 0u64);
+    let imu_T_flu = flu_t_imu().inverse();
+    let started = Instant::now();
+    let mut last_line = Instant::now();
+    let t_first = seq.frames[0].t_ns;
+    for (i, (frame, v)) in seq.frames.iter().zip(vio).enumerate() {
+        if options.realtime {
+            let due = Duration::from_nanos((frame.t_ns - t_first).max(0) as u64);
+            if let Some(wait) = due.checked_sub(started.elapsed()) {
+                std::thread::sleep(wait);
+            }
+        }
+        let sample = vio_sample(v);
+        vio_pub
+            .loan_uninit()
+            .map_err(|e| ipc_err(format!("VIO loan: {e:?}")))?
+            .write_payload(sample)
+            .send()
+            .map_err(|e| ipc_err(format!("VIO send: {e:?}")))?;
+        sent_vio += 1;
+        let keyframe = i % every == 0;
+        samples.push(PublishedSample {
+            t_ns: frame.t_ns,
+            wall_ns: wall_ns(),
+            vio: v.clone(),
+            truth_T_body: frame.truth_imu * imu_T_flu,
+            keyframe,
+            pose_index: None,
+        });
+        if !options.realtime {
+            let before = latest.poses_sent;
+            wait_for(
+                &mut daemon,
+                &mut latest,
+                &|p| p.vio_handled >= sent_vio,
+                STEP_TIMEOUT,
+                "a VIO sample",
+            )?;
+            if latest.poses_sent > before
+                && let Some(s) = samples.last_mut()
+            {
+                s.pose_index = Some(latest.poses_sent);
+            }
+        }
+        if keyframe {
+            publish_keyframe(&kf_pub, frame, v, w, h)?;
+            sent_kf += 1;
+            if !options.realtime {
+                wait_for(
+                    &mut daemon,
+                    &mut latest,
+                    &|p| p.keyframes_handled >= sent_kf,
+                    STEP_TIMEOUT,
+                    "a keyframe",
+                )?;
+            }
+        }
+        if last_line.elapsed() >= PROGRESS_LINE_PERIOD {
+            last_line = Instant::now();
+            let t = (frame.t_ns - t_first) as f64 * 1e-9;
+            print(&format!(
+                "replay: {t:.1} of {flight_s:.1} s flown, {sent_kf} keyframes, {:.1}x real time",
+                t / started.elapsed().as_secs_f64().max(1e-9)
+            ));
+        } else if options.realtime {
+            let _ = poll(&mut daemon)?.map(|p| latest = p);
+        }
+    }
+    wait_for(
+        &mut daemon,
+        &mut latest,
+        &|p| p.keyframes_handled >= sent_kf,
+        DRAIN_TIMEOUT,
+        "the last keyframes",
+    )?;
+    let replay_s = started.elapsed().as_secs_f64();
+    std::thread::sleep(LINK_FLUSH);
+
+    let mut child = daemon
+        .0
+        .take()
+        .ok_or_else(|| SitlError::Daemon("was already stopped".into()))?;
+    signal(&child, "TERM");
+    let mut stdout = String::new();
+    if let Some(mut s) = child.stdout.take() {
+        s.read_to_string(&mut stdout)
+            .map_err(io("reading the daemon's summary from", &options.daemon_bin))?;
+    }
+    let status = child
+        .wait()
+        .map_err(io("waiting for", &options.daemon_bin))?;
+    if !status.success() {
+        return Err(SitlError::Daemon(format!("failed on shutdown ({status})")));
+    }
+    let summary: RunSummary = stdout
+        .lines()
+        .rev()
+        .find_map(|l| serde_json::from_str(l).ok())
+        .ok_or_else(|| SitlError::Daemon("printed no summary on shutdown".to_string()))?;
+    if let Some(c) = standin.0.take() {
+        signal(&c, "TERM");
+        let mut c = Guard(Some(c));
+        if let Some(c) = c.0.as_mut() {
+            let _ = c.wait();
+        }
+        c.0 = None;
+    }
+    Ok(ReplayRecord {
+        samples,
+        keyframes: sent_kf,
+        replay_s,
+        summary,
+        trajectory_csv,
+        tlog,
+    })
+}
+
+fn vio_sample(v: &VioPose) -> VioSample {
+    let p = v.world_T_body.translation.vector;
+    let q = v.world_T_body.rotation.coords;
+    VioSample {
+        timestamp_ns: v.t_ns as u64,
+        session_id: v.session,
+        tracked_features: v.tracked_features,
+        position_world_m: [p.x, p.y, p.z],
+        orientation_world_body_xyzw: [q.x, q.y, q.z, q.w],
+        velocity_world_mps: [
+            v.velocity_world_mps.x,
+            v.velocity_world_mps.y,
+            v.velocity_world_mps.z,
+        ],
+        // 1 cm and 0.5 deg standard deviations: what a tracking stereo VIO reports.
+        pose_covariance_diag: [1e-4, 1e-4, 1e-4, 7.6e-5, 7.6e-5, 7.6e-5],
+    }
+}
+
+fn read_mono8(path: &Path) -> Result<(usize, usize, Vec<u8>), SitlError> {
+    use opencv::core::{Mat, MatTraitConst, MatTraitConstManual};
+    use opencv::imgcodecs;
+    let bad = |message: String| SitlError::Setup(format!("image {}: {message}", path.display()));
+    let img: Mat = imgcodecs::imread(&*path.to_string_lossy(), imgcodecs::IMREAD_GRAYSCALE)
+        .map_err(|e| bad(e.to_string()))?;
+    if img.empty() {
+        return Err(bad("missing or not a readable image".to_string()));
+    }
+    let (w, h) = (img.cols() as usize, img.rows() as usize);
+    let bytes = img.data_bytes().map_err(|e| bad(e.to_string()))?.to_vec();
+    Ok((w, h, bytes))
+}
+
+fn image_size(path: &Path) -> Result<(usize, usize), SitlError> {
+    read_mono8(path).map(|(w, h, _)| (w, h))
+}
+
+type KeyframePublisher =
+    iceoryx2::port::publisher::Publisher<iceoryx2::service::ipc::Service, [u8], KeyframeHeader>;
+
+fn publish_keyframe(
+    publisher: &KeyframePublisher,
+    frame: &Frame,
+    v: &VioPose,
+    w: usize,
+    h: usize,
+) -> Result<(), SitlError> {
+    // A blocked camera gives black images.
+    let (left, right) = if v.kidnapped {
+        (vec![0u8; w * h], vec![0u8; w * h])
+    } else {
+        let (lw, lh, l) = read_mono8(&frame.left)?;
+        let (rw, rh, r) = read_mono8(&frame.right)?;
+        if (lw, lh) != (w, h) || (rw, rh) != (w, h) {
+            return Err(SitlError::Setup(format!(
+                "{}: stereo images must all be {w}x{h}",
+                frame.left.display()
+            )));
+        }
+        (l, r)
+    };
+    let p = v.world_T_body.translation.vector;
+    let q = v.world_T_body.rotation.coords;
+    let mut sample = publisher
+        .loan_slice_uninit(2 * w * h)
+        .map_err(|e| SitlError::Ipc(format!("keyframe loan: {e:?}")))?;
+    *sample.user_header_mut() = KeyframeHeader {
+        timestamp_ns: v.t_ns as u64,
+        session_id: v.session,
+        width: w as u32,
+        height: h as u32,
+        stride_bytes: w as u32,
+        pixel_format: PIXEL_FORMAT_MONO8,
+        tracked_features: v.tracked_features,
+        position_world_m: [p.x, p.y, p.z],
+        orientation_world_body_xyzw: [q.x, q.y, q.z, q.w],
+    };
+    sample
+        .write_from_fn(|i| if i < w * h { left[i] } else { right[i - w * h] })
+        .send()
+        .map_err(|e| SitlError::Ipc(format!("keyframe send: {e:?}")))?;
+    Ok(())
+}
