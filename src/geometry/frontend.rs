@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use nalgebra::Vector3;
-use opencv::core::{KeyPoint, Mat, Ptr, Vector};
+use opencv::core::{KeyPoint, Mat, Point2f, Ptr, Vector};
 use opencv::features2d::ORB;
 use opencv::prelude::*;
 
@@ -279,6 +279,142 @@ fn gray_view(m: &Mat) -> Result<GrayView<'_>, GeometryError> {
     })
 }
 
+/// Harris constant and half window of OpenCV ORB's corner score (`HARRIS_K`, 7×7 block).
+const HARRIS_K: f32 = 0.04;
+const HARRIS_HALF: i32 = 3;
+/// Pixel steps a keypoint may climb towards a higher Harris response before the sub-pixel fit:
+/// FAST's corner is not always the Harris maximum, and a fit away from the maximum is no fit.
+const CLIMB_STEPS: usize = 2;
+
+/// The images ORB detects in: level `k` is `cvRound(size / 1.2^k)` pixels, resized from level
+/// `k − 1` with bilinear interpolation, as OpenCV's ORB builds them. Level 0 is the image.
+fn orb_pyramid(img: &Mat) -> Result<Vec<Mat>, GeometryError> {
+    let mut levels: Vec<Mat> = Vec::with_capacity(ORB_LEVELS as usize);
+    for k in 1..ORB_LEVELS {
+        let scale = orb_level_scale(k);
+        let size = opencv::core::Size::new(
+            (img.cols() as f32 * (1.0 / scale)).round() as i32,
+            (img.rows() as f32 * (1.0 / scale)).round() as i32,
+        );
+        let mut next = Mat::default();
+        opencv::imgproc::resize(
+            levels.last().unwrap_or(img),
+            &mut next,
+            size,
+            0.0,
+            0.0,
+            opencv::imgproc::INTER_LINEAR_EXACT,
+        )
+        .map_err(cv_err("building the ORB pyramid"))?;
+        levels.push(next);
+    }
+    Ok(levels)
+}
+
+/// OpenCV's `getScale`: `pow(scaleFactor, level)` in double precision, stored as float.
+fn orb_level_scale(octave: i32) -> f32 {
+    f64::from(ORB_SCALE).powi(octave) as f32
+}
+
+/// Harris response at pixel (`x`, `y`) with central-difference gradients over a 7×7 block;
+/// `None` where the block leaves the image.
+fn harris(v: GrayView<'_>, x: i32, y: i32) -> Option<f32> {
+    let reach = HARRIS_HALF + 1;
+    if x < reach || y < reach || x + reach >= v.width as i32 || y + reach >= v.height as i32 {
+        return None;
+    }
+    let at = |x: i32, y: i32| f32::from(v.data[y as usize * v.width + x as usize]);
+    let (mut xx, mut yy, mut xy) = (0.0f32, 0.0f32, 0.0f32);
+    for py in y - HARRIS_HALF..=y + HARRIS_HALF {
+        for px in x - HARRIS_HALF..=x + HARRIS_HALF {
+            let gx = at(px + 1, py) - at(px - 1, py);
+            let gy = at(px, py + 1) - at(px, py - 1);
+            xx += gx * gx;
+            yy += gy * gy;
+            xy += gx * gy;
+        }
+    }
+    Some(xx * yy - xy * xy - HARRIS_K * (xx + yy) * (xx + yy))
+}
+
+/// The sub-pixel Harris maximum near an integer keypoint of a level image: climb to the
+/// locally highest response, then fit a parabola along each axis. `None` when no maximum is
+/// reached within [`CLIMB_STEPS`] or the window leaves the image.
+///
+/// ORB's keypoints lie on the level's pixel grid, so a feature moving by a fraction of a pixel
+/// between two views moves its keypoint by 0 or 1 level pixels (up to 3.6 px at level 7): on a
+/// flat wall seen under a small motion every keypoint rounds the same way, an error that does
+/// not average out over many matches. The Harris maximum moves with the image content.
+fn harris_maximum(v: GrayView<'_>, p: [f32; 2]) -> Option<[f32; 2]> {
+    let (mut x, mut y) = (p[0].round() as i32, p[1].round() as i32);
+    for _ in 0..=CLIMB_STEPS {
+        let mut r = [[0f32; 3]; 3];
+        for (dy, row) in r.iter_mut().enumerate() {
+            for (dx, cell) in row.iter_mut().enumerate() {
+                *cell = harris(v, x + dx as i32 - 1, y + dy as i32 - 1)?;
+            }
+        }
+        let mut best = (1usize, 1usize);
+        for (dy, row) in r.iter().enumerate() {
+            for (dx, cell) in row.iter().enumerate() {
+                if *cell > r[best.0][best.1] {
+                    best = (dy, dx);
+                }
+            }
+        }
+        if best == (1, 1) {
+            // Vertex of the parabola through (-1, m), (0, c), (1, p); within ±½ because c is
+            // the largest of the three.
+            let vertex = |m: f32, c: f32, p: f32| {
+                let curvature = m - 2.0 * c + p;
+                if curvature < 0.0 {
+                    0.5 * (m - p) / curvature
+                } else {
+                    0.0
+                }
+            };
+            return Some([
+                x as f32 + vertex(r[1][0], r[1][1], r[1][2]),
+                y as f32 + vertex(r[0][1], r[1][1], r[2][1]),
+            ]);
+        }
+        x += best.1 as i32 - 1;
+        y += best.0 as i32 - 1;
+    }
+    None
+}
+
+/// The full-resolution position of a keypoint ORB reported at `reported` on level `octave`,
+/// refined to its sub-pixel Harris maximum (see [`harris_maximum`]) where one is found.
+///
+/// OpenCV's ORB reports a level's pixel `p` as `p · 1.2^octave`, which puts pixel centres on the
+/// wrong grid: level pixel `p` is centred on `(p + ½) · size / level_size − ½` of the full image
+/// (centre-aligned resizing). The difference grows to about 1.3 px at level 7 towards the image
+/// origin, by an amount that depends on the level, which biases poses from keypoints matched
+/// across levels (a viewpoint moving closer or further).
+fn level0_position(
+    reported: Point2f,
+    octave: i32,
+    full: GrayView<'_>,
+    levels: &[Mat],
+) -> Result<[f32; 2], GeometryError> {
+    let octave = octave.clamp(0, ORB_LEVELS - 1);
+    let scale = orb_level_scale(octave);
+    let level_px = [reported.x / scale, reported.y / scale];
+    let view = match octave.checked_sub(1).and_then(|k| levels.get(k as usize)) {
+        Some(level) => gray_view(level)?,
+        None => full,
+    };
+    let [x, y] = harris_maximum(view, level_px).unwrap_or(level_px);
+    let axis = |p: f32, full_px: usize, level_px: usize| {
+        (p + 0.5) * (full_px as f32 / level_px.max(1) as f32) - 0.5
+    };
+    Ok([
+        axis(x, full.width, view.width),
+        axis(y, full.height, view.height),
+    ])
+}
+
 /// ORB keypoints and descriptors of one image, at most `cap` (strongest first when ORB returns more).
 fn detect(
     orb: &mut Ptr<ORB>,
@@ -303,24 +439,26 @@ fn detect(
             desc.cols()
         )));
     }
+    let levels = orb_pyramid(img)?;
+    let full = gray_view(img)?;
     let mut all: Vec<(f32, StereoKeypoint, [u8; 32])> = kps
         .iter()
         .zip(bytes.chunks_exact(32))
         .map(|(k, d)| {
             let mut arr = [0u8; 32];
             arr.copy_from_slice(d);
-            let p = k.pt();
-            (
+            let [x_px, y_px] = level0_position(k.pt(), k.octave(), full, &levels)?;
+            Ok((
                 k.response(),
                 StereoKeypoint {
-                    x_px: p.x,
-                    y_px: p.y,
+                    x_px,
+                    y_px,
                     octave: k.octave(),
                 },
                 arr,
-            )
+            ))
         })
-        .collect();
+        .collect::<Result<_, GeometryError>>()?;
     if all.len() > cap {
         all.sort_by(|a, b| b.0.total_cmp(&a.0));
         all.truncate(cap);

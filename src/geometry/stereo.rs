@@ -84,6 +84,75 @@ fn patch_cost(left: GrayView<'_>, right: GrayView<'_>, xl: i32, xr: i32, y: i32)
     Some(cost)
 }
 
+/// Gauss–Newton steps of [`align_along_row`]; it converges in two or three.
+const ALIGN_STEPS: usize = 6;
+/// Step (px) below which the alignment has converged.
+const ALIGN_CONVERGED_PX: f32 = 1e-3;
+
+/// The sub-pixel column of the right patch that matches the left patch centred on (`xl`, `y`):
+/// Gauss–Newton on the mean-removed squared difference, the right image interpolated linearly
+/// along the row, starting at `xr` (the parabola through the three best SAD costs). `None` when
+/// the patch leaves the image or the alignment moves more than a pixel from its start.
+///
+/// A parabola through SAD costs is biased towards whole pixels by up to about 0.1 px ("pixel
+/// locking"); on a surface seen at one depth every point has the same fractional disparity,
+/// so the bias does not average out and warps the stereo points.
+fn align_along_row(
+    left: GrayView<'_>,
+    right: GrayView<'_>,
+    xl: i32,
+    y: i32,
+    xr: f32,
+) -> Option<f32> {
+    let h = PATCH_HALF;
+    let side = (2 * h + 1) as usize;
+    let n = (side * side) as f32;
+    let start = xr;
+    let mut xr = xr;
+    for _ in 0..ALIGN_STEPS {
+        let x0 = xr.floor() as i32;
+        let f = xr - x0 as f32;
+        if xl - h < 0
+            || x0 - h < 0
+            || x0 + h + 1 >= right.width as i32
+            || xl + h >= left.width as i32
+            || y - h < 0
+            || y + h >= left.height as i32
+        {
+            return None;
+        }
+        // e(xr) = L − R(xr) and its derivative g = −dR/dxr, both mean-removed per patch.
+        let (mut se, mut sg, mut sgg, mut seg) = (0f32, 0f32, 0f32, 0f32);
+        for dy in -h..=h {
+            let l = patch_row(left, xl - h, y + dy, side);
+            let r = patch_row(right, x0 - h, y + dy, side + 1);
+            for (i, lv) in l.iter().enumerate() {
+                let (ra, rb) = (f32::from(r[i]), f32::from(r[i + 1]));
+                let e = f32::from(*lv) - (ra + (rb - ra) * f);
+                let g = rb - ra;
+                se += e;
+                sg += g;
+                sgg += g * g;
+                seg += e * g;
+            }
+        }
+        let var_g = sgg - sg * sg / n;
+        if var_g <= f32::EPSILON {
+            return None;
+        }
+        // Minimise Σ (e' − g'·step)², e' and g' mean-removed: R moves by g·step.
+        let step = (seg - se * sg / n) / var_g;
+        xr += step;
+        if (xr - start).abs() > 1.0 {
+            return None;
+        }
+        if step.abs() < ALIGN_CONVERGED_PX {
+            break;
+        }
+    }
+    Some(xr)
+}
+
 /// Disparity (px) of each left keypoint, `None` where no reliable right match exists.
 pub fn disparities(
     left: GrayView<'_>,
@@ -154,7 +223,15 @@ pub fn disparities(
         if delta.abs() > 1.0 {
             continue;
         }
-        let xr = (xr0 + k as i32 - SEARCH_HALF) as f32 + delta;
+        let Some(xr) = align_along_row(
+            left,
+            right,
+            xl,
+            yl,
+            (xr0 + k as i32 - SEARCH_HALF) as f32 + delta,
+        ) else {
+            continue;
+        };
         let disparity = xl as f32 - xr;
         if disparity >= cfg.min_disparity_px && disparity <= cfg.max_disparity_px {
             found[i] = Some((disparity, c0));
