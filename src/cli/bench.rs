@@ -195,12 +195,19 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             let r = relocd::sitl::render::render_sequence(&m, &textures, out.path(), Some(frames))
                 .context("rendering")?;
             print(&format!(
-                "bench render: {} stereo frames 752x480 in {:.2} s: {:.1} frames/s on {} threads",
+                "bench render: {} stereo frames 752x480 in {:.2} s: {:.1} frames/s on {} threads; 1-minute load average {} at the end",
                 r.frames,
                 r.seconds,
                 r.frames_per_second,
                 rayon::current_num_threads(),
+                load_average(),
             ));
+            if let Some(cpu) = r.cpu_seconds_per_frame {
+                print(&format!(
+                    "  CPU time {:.1} ms per stereo frame (user + system, all threads; set-up and PNG writing included)",
+                    cpu * 1e3
+                ));
+            }
             (serde_json::to_value(&r)?, json)
         }
     };

@@ -137,6 +137,18 @@ fn unit(h: u64) -> f64 {
     (h >> 11) as f64 / (1u64 << 53) as f64
 }
 
+/// `x.floor()` for |x| < 2^63, inlined: on x86-64's baseline (no SSE4.1 `roundsd`)
+/// `f64::floor` is a libm call, and the renderer floors several times per pixel.
+fn floor(x: f64) -> f64 {
+    let t = x as i64 as f64;
+    if t > x { t - 1.0 } else { t }
+}
+
+/// The fractional part in [0, 1) (what `rem_euclid(1.0)` gives, without its `fmod` call).
+fn fract(x: f64) -> f64 {
+    x - floor(x)
+}
+
 fn range(rng: &mut SimRng, a: f64, b: f64) -> f64 {
     a + (b - a) * rng.uniform()
 }
@@ -188,16 +200,25 @@ impl Texture {
         self.levels[0].w
     }
 
+    /// Bilinear sample at `u`, `v` in [0, 1] (texture units; the texture wraps at its edges).
     fn bilinear(l: &Level, u: f64, v: f64) -> f32 {
-        // u, v repeat with period 1; texel centres sit at half-integers.
-        let x = (u - u.floor()) * l.w as f64 - 0.5;
-        let y = (v - v.floor()) * l.h as f64 - 0.5;
-        let (x0, y0) = (x.floor(), y.floor());
-        let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
-        // x0 lies in [-1, w - 1]: wrapping needs no modulo.
-        let (xa, ya) = (x0 as isize, y0 as isize);
-        let xa = if xa < 0 { l.w - 1 } else { xa as usize };
-        let ya = if ya < 0 { l.h - 1 } else { ya as usize };
+        // Texel centres sit at half-integers, so x lies in [-0.5, w - 0.5]: x + 1 is positive
+        // and truncation floors it.
+        let x = u * l.w as f64 - 0.5;
+        let y = v * l.h as f64 - 0.5;
+        let (xa, ya) = ((x + 1.0) as isize - 1, (y + 1.0) as isize - 1);
+        let (fx, fy) = ((x - xa as f64) as f32, (y - ya as f64) as f32);
+        // xa lies in [-1, w - 1]: wrapping needs no modulo.
+        let xa = if xa < 0 {
+            l.w - 1
+        } else {
+            (xa as usize).min(l.w - 1)
+        };
+        let ya = if ya < 0 {
+            l.h - 1
+        } else {
+            (ya as usize).min(l.h - 1)
+        };
         let xb = if xa + 1 >= l.w { 0 } else { xa + 1 };
         let yb = if ya + 1 >= l.h { 0 } else { ya + 1 };
         let (ra, rb) = (
@@ -210,8 +231,8 @@ impl Texture {
         (top + (bottom - top) * fy) * (1.0 / 255.0)
     }
 
-    /// Bilinear sample from the mip level nearest to a footprint of `texels` level-0 texels
-    /// per pixel: the mip chain removes the aliasing of distant texture at half the cost of
+    /// Bilinear sample at `u`, `v` in [0, 1] from the mip level nearest to a footprint of
+    /// `texels` level-0 texels per pixel: the mip chain removes the aliasing of distant texture at half the cost of
     /// trilinear filtering.
     fn sample(&self, u: f64, v: f64, texels: f64) -> f32 {
         // round(log2(texels)) is the binary exponent of texels·√2.
@@ -225,8 +246,8 @@ impl Texture {
 #[derive(Clone, Copy)]
 struct Material {
     texture: usize,
-    /// Metres one texture repeat spans.
-    span_m: f64,
+    /// Texture repeats per metre (the inverse of the span of one repeat).
+    repeats_per_m: f64,
     /// Crop of the texture shown (origin and size in texture units), for panels.
     crop_origin: (f64, f64),
     crop_size: f64,
@@ -255,13 +276,49 @@ const FRAME_M: f64 = 0.04;
 /// Target panel width, metres; each wall is split into equal cells near this width.
 const PANEL_CELL_M: f64 = 1.3;
 
+/// How a wall of length `len` is split into two rows of framed panels.
+struct WallLayout {
+    cells: usize,
+    cell_w: f64,
+    inv_cell_w: f64,
+    cell_h: f64,
+    inv_cell_h: f64,
+    inv_len: f64,
+    /// Outer size of a panel's frame.
+    inner_w: f64,
+    inner_h: f64,
+    /// Metres the picture spans (the frame's larger inner side).
+    picture_span_m: f64,
+}
+
+impl WallLayout {
+    fn new(len: f64, height: f64) -> WallLayout {
+        let cells = ((len / PANEL_CELL_M).round() as usize).max(1);
+        let cell_w = len / cells as f64;
+        let cell_h = height / 2.0;
+        let inner_w = cell_w - 2.0 * PANEL_MARGIN_M;
+        let inner_h = cell_h - 2.0 * PANEL_MARGIN_M;
+        WallLayout {
+            cells,
+            cell_w,
+            inv_cell_w: 1.0 / cell_w,
+            cell_h,
+            inv_cell_h: 1.0 / cell_h,
+            inv_len: 1.0 / len,
+            inner_w,
+            inner_h,
+            picture_span_m: (inner_w - 2.0 * FRAME_M).max(inner_h - 2.0 * FRAME_M),
+        }
+    }
+}
+
 /// The room: walls x=0, x=X, y=0, y=Y (in that order), floor, ceiling, obstacles, light.
 pub struct Scene {
     size: Vector3<f64>,
     textures: Vec<Texture>,
     /// Per wall: cells along the wall × 2 rows.
     walls: [Vec<Panel>; 4],
-    wall_cells: [usize; 4],
+    layouts: [WallLayout; 4],
     floor: Material,
     ceiling: Material,
     obstacles: Vec<Obstacle>,
@@ -291,9 +348,9 @@ impl Scene {
         let spec = &mission.scene;
         let size = Vector3::from(spec.room_size_m);
         let mut rng = SimRng::new(mix(spec.seed));
-        let plain = |texture, span_m| Material {
+        let plain = |texture, span_m: f64| Material {
             texture,
-            span_m,
+            repeats_per_m: 1.0 / span_m,
             crop_origin: (0.0, 0.0),
             crop_size: 1.0,
             mirror: false,
@@ -305,10 +362,9 @@ impl Scene {
         let lengths = [size.y, size.y, size.x, size.x];
         let mut deck: Vec<usize> = Vec::new();
         let mut walls: [Vec<Panel>; 4] = Default::default();
-        let mut wall_cells = [0usize; 4];
-        for (w, len) in lengths.iter().enumerate() {
-            let cells = ((len / PANEL_CELL_M).round() as usize).max(1);
-            wall_cells[w] = cells;
+        let layouts = lengths.map(|len| WallLayout::new(len, size.z));
+        for (w, layout) in layouts.iter().enumerate() {
+            let cells = layout.cells;
             for _ in 0..cells * 2 {
                 if deck.is_empty() {
                     deck = pictures.clone();
@@ -321,7 +377,8 @@ impl Scene {
                 walls[w].push(Panel {
                     material: Material {
                         texture,
-                        span_m: 1.0,
+                        // The picture fills the frame: its span is the frame's larger side.
+                        repeats_per_m: 1.0 / layout.picture_span_m,
                         crop_origin: (
                             range(&mut rng, 0.0, 1.0 - crop_size),
                             range(&mut rng, 0.0, 1.0 - crop_size),
@@ -388,7 +445,7 @@ impl Scene {
             size,
             textures,
             walls,
-            wall_cells,
+            layouts,
             floor: plain(floor_t, 1.1),
             ceiling: plain(ceiling_t, 1.6),
             obstacles,
@@ -399,46 +456,64 @@ impl Scene {
     /// Albedo of a material at surface coordinates (metres) with a pixel footprint (metres).
     fn albedo(&self, m: &Material, s: f64, t: f64, footprint_m: f64) -> f32 {
         let tex = &self.textures[m.texture];
-        let texels_per_m = tex.width() as f64 * m.crop_size / m.span_m;
-        let (mut u, v) = (s / m.span_m, t / m.span_m);
+        let texels_per_m = tex.width() as f64 * m.crop_size * m.repeats_per_m;
+        let (mut u, v) = (s * m.repeats_per_m, t * m.repeats_per_m);
         if m.mirror {
             u = -u;
         }
-        let u = m.crop_origin.0 + u.rem_euclid(1.0) * m.crop_size;
-        let v = m.crop_origin.1 + v.rem_euclid(1.0) * m.crop_size;
+        let u = m.crop_origin.0 + fract(u) * m.crop_size;
+        let v = m.crop_origin.1 + fract(v) * m.crop_size;
         tex.sample(u, v, footprint_m * texels_per_m) * m.gain
     }
 
     /// Albedo on wall `w` at distance `s` along it and height `h`.
     fn wall_albedo(&self, w: usize, s: f64, h: f64, footprint_m: f64) -> f32 {
-        let len = if w < 2 { self.size.y } else { self.size.x };
-        let cells = self.wall_cells[w];
-        let cell_w = len / cells as f64;
-        let cell_h = self.size.z / 2.0;
+        let l = &self.layouts[w];
         let (cx, cy) = (
-            ((s / cell_w) as usize).min(cells - 1),
-            ((h / cell_h) as usize).min(1),
+            ((s * l.inv_cell_w) as usize).min(l.cells - 1),
+            ((h * l.inv_cell_h) as usize).min(1),
         );
-        let (ls, lh) = (s - cx as f64 * cell_w, h - cy as f64 * cell_h);
-        let inner_w = cell_w - 2.0 * PANEL_MARGIN_M;
-        let inner_h = cell_h - 2.0 * PANEL_MARGIN_M;
-        let (ps, ph) = (ls - PANEL_MARGIN_M, lh - PANEL_MARGIN_M);
-        if ps < 0.0 || ph < 0.0 || ps > inner_w || ph > inner_h {
-            // Paint with a faint gradient along the wall so bare wall is not perfectly flat.
-            return WALL_PAINT * (0.9 + 0.2 * (s / len) as f32);
+        // Position in the panel's frame (the frame's outer corner is the origin).
+        let ps = s - cx as f64 * l.cell_w - PANEL_MARGIN_M;
+        let ph = h - cy as f64 * l.cell_h - PANEL_MARGIN_M;
+        let picture_at = || {
+            let m = &self.walls[w][cy * l.cells + cx].material;
+            self.albedo(m, ps - FRAME_M, l.inner_h - FRAME_M - ph, footprint_m)
+        };
+        let half = 0.5 * footprint_m;
+        // Most pixels of a panel see only the picture.
+        if ps - half > FRAME_M
+            && ph - half > FRAME_M
+            && ps + half < l.inner_w - FRAME_M
+            && ph + half < l.inner_h - FRAME_M
+        {
+            return picture_at();
         }
-        if ps < FRAME_M || ph < FRAME_M || ps > inner_w - FRAME_M || ph > inner_h - FRAME_M {
-            return FRAME;
+        // Paint with a faint gradient along the wall so bare wall is not perfectly flat.
+        let paint = WALL_PAINT * (0.9 + 0.2 * (s * l.inv_len) as f32);
+        // The frame's edges are box-filtered over the pixel footprint (the fraction of the
+        // footprint each region covers): a hard edge would sit on whole pixels, and stereo
+        // matching and corner detection would lock onto it.
+        let per_m = 1.0 / footprint_m;
+        let cover = |x: f64, lo: f64, hi: f64| {
+            (((x + half).min(hi) - (x - half).max(lo)) * per_m).clamp(0.0, 1.0) as f32
+        };
+        let panel = cover(ps, 0.0, l.inner_w) * cover(ph, 0.0, l.inner_h);
+        if panel == 0.0 {
+            return paint;
         }
-        let panel = &self.walls[w][cy * cells + cx];
-        // The picture fills the frame: scale its span to the frame's larger side.
-        let mut m = panel.material;
-        m.span_m = (inner_w - 2.0 * FRAME_M).max(inner_h - 2.0 * FRAME_M);
-        self.albedo(&m, ps - FRAME_M, inner_h - FRAME_M - ph, footprint_m)
+        let picture =
+            cover(ps, FRAME_M, l.inner_w - FRAME_M) * cover(ph, FRAME_M, l.inner_h - FRAME_M);
+        let mut albedo = paint * (1.0 - panel) + FRAME * (panel - picture);
+        if picture > 0.0 {
+            albedo += picture * picture_at();
+        }
+        albedo
     }
 
-    /// Traces one ray; returns radiance in [0, ~1.3] before exposure. Only the obstacles whose
-    /// screen rectangle contains pixel (`px`, `py`) are tested.
+    /// Traces one ray from `o` along `d` (any length); returns radiance in [0, ~1.3] before
+    /// exposure. Only the obstacles whose screen rectangle contains pixel (`px`, `py`) are
+    /// tested.
     fn trace(
         &self,
         o: &Point3<f64>,
@@ -469,26 +544,20 @@ impl Scene {
             if px < rect.x0 || px > rect.x1 || py < rect.y0 || py > rect.y1 {
                 continue;
             }
-            let k = rect.obstacle;
-            let ob = &self.obstacles[k];
-            let (mut tmin, mut tmax, mut axis) = (0.0f64, f64::INFINITY, 0usize);
-            for i in 0..3 {
-                if d[i].abs() < 1e-12 {
-                    if o[i] < ob.min[i] || o[i] > ob.max[i] {
-                        tmin = f64::INFINITY;
-                    }
+            // A ray enters a convex box through at most one of the faces towards the camera.
+            for f in &rect.faces[..rect.face_count] {
+                let t = (f.at - o[f.axis]) * inv[f.axis];
+                // Also false for the NaN of a ray parallel to the face.
+                if !(t > 1e-6 && t < best_t) {
                     continue;
                 }
-                let (a, b) = ((ob.min[i] - o[i]) * inv[i], (ob.max[i] - o[i]) * inv[i]);
-                let (near, far) = (a.min(b), a.max(b));
-                axis = if near > tmin { i } else { axis };
-                tmin = tmin.max(near);
-                tmax = tmax.min(far);
-            }
-            if tmin <= tmax && tmin > 1e-6 && tmin < best_t {
-                best_t = tmin;
-                best_axis = axis;
-                hit_obstacle = Some(k);
+                let (pj, pk) = (o[f.j] + d[f.j] * t, o[f.k] + d[f.k] * t);
+                if pj >= f.lo.0 && pj <= f.hi.0 && pk >= f.lo.1 && pk <= f.hi.1 {
+                    best_t = t;
+                    best_axis = f.axis;
+                    hit_obstacle = Some(rect.obstacle);
+                    break;
+                }
             }
         }
         if !best_t.is_finite() {
@@ -497,8 +566,10 @@ impl Scene {
         let p = o + d * best_t;
         let mut n = Vector3::zeros();
         n[best_axis] = -d[best_axis].signum();
-        let cos = n.dot(d).abs().max(0.05);
-        let footprint = best_t * pixel_angle / cos;
+        // `d` is not normalised: `best_t · |d|` is the distance, `|d_axis| / |d|` the cosine.
+        let len = d.norm();
+        let cos = (d[best_axis].abs() / len).max(0.05);
+        let footprint = best_t * len * pixel_angle / cos;
         let albedo = match hit_obstacle {
             Some(k) => {
                 let m = &self.obstacles[k].material;
@@ -520,7 +591,7 @@ impl Scene {
         };
         let l = self.light - p;
         let dist2 = l.norm_squared();
-        let diffuse = (n.dot(&l) / dist2.sqrt()).max(0.0) / (1.0 + 0.03 * dist2);
+        let diffuse = n.dot(&l).max(0.0) / (dist2.sqrt() * (1.0 + 0.03 * dist2));
         albedo * (0.35 + 0.9 * diffuse as f32)
     }
 
@@ -529,16 +600,40 @@ impl Scene {
     fn screen_rects(&self, world_t_cam: &Isometry3<f64>, cam: &CameraInfo) -> Vec<ScreenRect> {
         let [fu, fv, cu, cv] = cam.intrinsics;
         let cam_t_world = world_t_cam.inverse();
+        let o = world_t_cam.translation.vector;
         self.obstacles
             .iter()
             .enumerate()
             .map(|(k, ob)| {
+                let mut faces = [Face::default(); 3];
+                let mut face_count = 0;
+                for axis in 0..3 {
+                    let at = if o[axis] < ob.min[axis] {
+                        ob.min[axis]
+                    } else if o[axis] > ob.max[axis] {
+                        ob.max[axis]
+                    } else {
+                        continue;
+                    };
+                    let (j, k) = ((axis + 1) % 3, (axis + 2) % 3);
+                    faces[face_count] = Face {
+                        axis,
+                        at,
+                        j,
+                        k,
+                        lo: (ob.min[j], ob.min[k]),
+                        hi: (ob.max[j], ob.max[k]),
+                    };
+                    face_count += 1;
+                }
                 let mut r = ScreenRect {
                     obstacle: k,
                     x0: f64::INFINITY,
                     x1: f64::NEG_INFINITY,
                     y0: f64::INFINITY,
                     y1: f64::NEG_INFINITY,
+                    faces,
+                    face_count,
                 };
                 for c in 0..8 {
                     let corner = Point3::new(
@@ -549,11 +644,11 @@ impl Scene {
                     let p = cam_t_world * corner;
                     if p.z <= 1e-3 {
                         return ScreenRect {
-                            obstacle: k,
                             x0: f64::NEG_INFINITY,
                             x1: f64::INFINITY,
                             y0: f64::NEG_INFINITY,
                             y1: f64::INFINITY,
+                            ..r
                         };
                     }
                     let (u, v) = (fu * p.x / p.z + cu, fv * p.y / p.z + cv);
@@ -602,7 +697,7 @@ impl Scene {
             // OpenCV's convention: pixel (0, 0) is centred on image coordinates (0, 0).
             let d_row = d00 + dy * y as f64;
             for (x, px) in row.iter_mut().enumerate() {
-                let d = (d_row + dx * x as f64).normalize();
+                let d = d_row + dx * x as f64;
                 let radiance =
                     f64::from(self.trace(&o, &d, pixel_angle, &screen, (x as f64, y as f64)))
                         * exposure;
@@ -611,20 +706,35 @@ impl Scene {
                 // approximation of Gaussian noise.
                 let (u1, u2) = ((hsh >> 32) as f64, (hsh & 0xFFFF_FFFF) as f64);
                 let n = ((u1 + u2) / 4_294_967_296.0 - 1.0) * noise_scale;
-                *px = (radiance * 255.0 + n).round().clamp(0.0, 255.0) as u8;
+                // Round half up: the value is clamped to [0, 255] first, so truncation floors.
+                *px = (radiance * 255.0 + n + 0.5).clamp(0.0, 255.0) as u8;
             }
         }
         out
     }
 }
 
-/// Where an obstacle can appear in an image.
+/// Where an obstacle can appear in an image, and its faces towards the camera.
 struct ScreenRect {
     obstacle: usize,
     x0: f64,
     x1: f64,
     y0: f64,
     y1: f64,
+    faces: [Face; 3],
+    face_count: usize,
+}
+
+/// A box face towards the camera: the plane `axis` = `at`, bounded by `lo` and `hi` on the
+/// two other axes `j` and `k`.
+#[derive(Clone, Copy, Default)]
+struct Face {
+    axis: usize,
+    at: f64,
+    j: usize,
+    k: usize,
+    lo: (f64, f64),
+    hi: (f64, f64),
 }
 
 /// Sensor effects of the rendering.
@@ -662,6 +772,23 @@ pub struct RenderSummary {
     pub frames: usize,
     pub seconds: f64,
     pub frames_per_second: f64,
+    /// Process CPU time (user + system, all threads) per stereo frame, PNG writing and scene
+    /// set-up included: unlike the wall time, it hardly changes when other work shares the
+    /// cores. `None` where `/proc/self/stat` is unavailable.
+    pub cpu_seconds_per_frame: Option<f64>,
+}
+
+/// Units of the times in `/proc/self/stat`: Linux's `USER_HZ`, 100 in its user-space ABI.
+const PROC_STAT_TICKS_PER_S: f64 = 100.0;
+
+/// CPU time (user + system, all threads) this process has used so far, in seconds.
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // The command name (field 2) is parenthesised and may hold spaces; after it come field 3
+    // (state) onwards, so utime (field 14) and stime (field 15) are the 12th and 13th.
+    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    let ticks = |i: usize| fields.get(i)?.parse::<f64>().ok();
+    Some((ticks(11)? + ticks(12)?) / PROC_STAT_TICKS_PER_S)
 }
 
 /// Renders the mission's flight (its first `max_frames`, or all) into `out` in the EuRoC ASL
@@ -673,6 +800,7 @@ pub fn render_sequence(
     max_frames: Option<usize>,
 ) -> Result<RenderSummary, RenderError> {
     let started = std::time::Instant::now();
+    let cpu_at_start = process_cpu_seconds();
     let all = flight::body_poses(mission)?;
     // Obstacles keep clear of the whole flight, so a partial render shows the same scene.
     let keep_clear: Vec<Vector3<f64>> = all
@@ -709,9 +837,13 @@ pub fn render_sequence(
     writer.write_index(1, &stamps)?;
     writer.write_groundtruth(poses)?;
     let seconds = started.elapsed().as_secs_f64();
+    let cpu_seconds = process_cpu_seconds()
+        .zip(cpu_at_start)
+        .map(|(end, start)| end - start);
     Ok(RenderSummary {
         frames: total,
         seconds,
         frames_per_second: total as f64 / seconds,
+        cpu_seconds_per_frame: cpu_seconds.map(|c| c / total.max(1) as f64),
     })
 }
