@@ -93,11 +93,12 @@ fn keyframe(
     vehicle: &Isometry3<f64>,
     frame: u64,
     std_dn: f64,
+    noise_seed: u64,
 ) -> (KeyframeFeatures, Isometry3<f64>) {
     let cams = euroc_cameras(20.0);
     let body = vehicle * flu_t_imu();
     let noise = NoiseSpec {
-        seed: 3,
+        seed: noise_seed,
         std_dn,
         exposure_jitter: 0.0,
     };
@@ -135,7 +136,7 @@ fn stereo_depth_of_a_rendered_wall_matches_its_distance() {
         Vector3::new(2.0, 3.0, 1.5),
         Vector3::z() * std::f64::consts::PI,
     );
-    let (kf, body) = keyframe(&scene, &mut frontend, &vehicle, 0, 1.5);
+    let (kf, body) = keyframe(&scene, &mut frontend, &vehicle, 0, 1.5, 3);
     let signed: Vec<f64> = (0..kf.len())
         .filter_map(|i| kf.point_cam_m(i))
         .map(|p| (body * kf.camera().body_t_cam * nalgebra::Point3::from(p)).x)
@@ -154,20 +155,27 @@ fn stereo_depth_of_a_rendered_wall_matches_its_distance() {
         median,
         p90
     );
+    // Measured: median 1.8 mm, p90 6.1 mm.
     assert!(
-        median < 0.01 && p90 < 0.03,
+        median < 0.004 && p90 < 0.012,
         "the wall is at x = 0: median {median}, p90 {p90}"
     );
 }
 
-/// Rendered pairs 2.2-2.6 m from a wall, with sensor noise, against the renderer's exact
-/// ground truth. Both solutions stay within 2.5 cm / 0.5°. The synthetic-sequence issue's
-/// target of 1 cm / 0.2° is not met reliably: the errors (0.4-2 cm, 0.06-0.45°, with or without
-/// noise) come from stereo depth at these distances (1 px of disparity is about 13 cm of depth
-/// at 2.5 m), and the gap is reported on the issue rather than hidden by a looser target there.
+/// Rendered pairs 2.2-2.6 m from a wall, with sensor noise (four noise seeds), against the
+/// renderer's exact ground truth. The issue's target of 1 cm / 0.2° holds for the median pair
+/// (about 0.3 cm / 0.07°) but not for every one: the largest move (0.7 m with 15° of yaw) reaches
+/// 1.0-1.4 cm / 0.2-0.3°, from the detector's keypoint positions rather than from stereo depth
+/// (the same pairs with exact depths give 0.4-0.5 cm). Every solution stays within 1.6 cm /
+/// 0.35°.
 #[test]
 fn geometry_recovers_rendered_relative_poses() {
     const STD_DN: f64 = 1.5;
+    const NOISE_SEEDS: [u64; 4] = [3, 4, 5, 6];
+    const TARGET_M: f64 = 0.01;
+    const TARGET_DEG: f64 = 0.2;
+    const EVERY_M: f64 = 0.016;
+    const EVERY_DEG: f64 = 0.35;
     let m = mission("");
     let scene = Scene::build(&m, &default_texture_dir(), &[]).expect("scene");
     let dir = tempfile::tempdir().expect("tmp");
@@ -176,41 +184,68 @@ fn geometry_recovers_rendered_relative_poses() {
     let a_vehicle = Isometry3::new(Vector3::new(2.2, 3.0, 1.5), Vector3::z() * pi);
     // (move along the wall, move away from it, yaw change in degrees).
     let cases = [(0.2, 0.0, 0.0), (0.0, 0.4, 5.0), (0.5, 0.5, 15.0)];
-    let (a, a_body) = keyframe(&scene, &mut frontend, &a_vehicle, 0, STD_DN);
-    for (k, (dy, dx, dyaw)) in cases.iter().enumerate() {
-        let b_vehicle = Isometry3::new(
-            Vector3::new(2.2 + dx, 3.0 + dy, 1.5),
-            Vector3::z() * (pi + f64::to_radians(*dyaw)),
-        );
-        let (b, b_body) = keyframe(&scene, &mut frontend, &b_vehicle, k as u64 + 1, STD_DN);
-        let truth = a_body.inverse() * b_body;
-        match relative_pose(&a, &b, &params.geometry).expect("geometry") {
-            LoopVerdict::Accepted {
-                a_t_b, pnp, icp, ..
-            } => {
-                let (dt, dr) = pose_difference(&a_t_b, &truth);
-                let (it, ir) = pose_difference(&icp.a_t_b, &truth);
-                eprintln!(
-                    "case {k}: PnP {:.2} cm {:.3} deg ({} inliers), 3-D-3-D {:.2} cm {:.3} deg ({} inliers)",
-                    dt * 100.0,
-                    dr,
-                    pnp.inliers,
-                    it * 100.0,
-                    ir,
-                    icp.inliers
-                );
-                assert!(
-                    it < 0.025 && ir < 0.5,
-                    "case {k}: 3-D-3-D off by {it} m / {ir} deg"
-                );
-                assert!(
-                    dt < 0.025 && dr < 0.5,
-                    "case {k}: PnP off by {dt} m / {dr} deg"
-                );
-            }
-            LoopVerdict::Rejected { reason, counts } => {
-                panic!("case {k} rejected: {reason:?} {counts:?}")
+    let (mut pnp_m, mut pnp_deg) = (Vec::new(), Vec::new());
+    for seed in NOISE_SEEDS {
+        let (a, a_body) = keyframe(&scene, &mut frontend, &a_vehicle, 0, STD_DN, seed);
+        for (k, (dy, dx, dyaw)) in cases.iter().enumerate() {
+            let b_vehicle = Isometry3::new(
+                Vector3::new(2.2 + dx, 3.0 + dy, 1.5),
+                Vector3::z() * (pi + f64::to_radians(*dyaw)),
+            );
+            let (b, b_body) = keyframe(
+                &scene,
+                &mut frontend,
+                &b_vehicle,
+                k as u64 + 1,
+                STD_DN,
+                seed,
+            );
+            let truth = a_body.inverse() * b_body;
+            match relative_pose(&a, &b, &params.geometry).expect("geometry") {
+                LoopVerdict::Accepted {
+                    a_t_b, pnp, icp, ..
+                } => {
+                    let (dt, dr) = pose_difference(&a_t_b, &truth);
+                    let (it, ir) = pose_difference(&icp.a_t_b, &truth);
+                    eprintln!(
+                        "seed {seed} case {k}: PnP {:.2} cm {:.3} deg ({} inliers), 3-D-3-D {:.2} cm {:.3} deg ({} inliers)",
+                        dt * 100.0,
+                        dr,
+                        pnp.inliers,
+                        it * 100.0,
+                        ir,
+                        icp.inliers
+                    );
+                    assert!(
+                        it < EVERY_M && ir < EVERY_DEG,
+                        "seed {seed} case {k}: 3-D-3-D off by {it} m / {ir} deg"
+                    );
+                    assert!(
+                        dt < EVERY_M && dr < EVERY_DEG,
+                        "seed {seed} case {k}: PnP off by {dt} m / {dr} deg"
+                    );
+                    pnp_m.push(dt);
+                    pnp_deg.push(dr);
+                }
+                LoopVerdict::Rejected { reason, counts } => {
+                    panic!("seed {seed} case {k} rejected: {reason:?} {counts:?}")
+                }
             }
         }
     }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (mt, mr) = (median(&mut pnp_m), median(&mut pnp_deg));
+    eprintln!(
+        "median PnP error over {} pairs: {:.2} cm {:.3} deg",
+        pnp_m.len(),
+        mt * 100.0,
+        mr
+    );
+    assert!(
+        mt < TARGET_M && mr < TARGET_DEG,
+        "median PnP error {mt} m / {mr} deg above the 1 cm / 0.2 deg target"
+    );
 }
