@@ -725,3 +725,46 @@ fn verify_loop(
         feature_bytes,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn job(seq: u64) -> StageItem {
+        StageItem::Keyframe(KeyframeJob {
+            seq,
+            t_ns: seq as i64,
+            world: WorldId(0),
+            vio_session: 1,
+            world_T_body: Isometry3::identity(),
+            width: 1,
+            height: 1,
+            left: vec![0],
+            right: vec![0],
+            enqueued: Instant::now(),
+        })
+    }
+
+    #[test]
+    fn a_full_queue_drops_the_oldest_keyframe_and_keeps_world_markers() {
+        let q = StageQueue::new(2);
+        assert_eq!(q.push(job(1)), None);
+        q.push(StageItem::NewWorld {
+            world: WorldId(1),
+            t_ns: 2,
+            cause: NewWorldCause::Start,
+        });
+        assert_eq!(q.push(job(2)), None);
+        assert_eq!(q.push(job(3)), Some(1), "oldest keyframe dropped");
+        assert_eq!(q.depth(), 2);
+        q.close();
+        let order: Vec<String> = std::iter::from_fn(|| q.pop())
+            .map(|i| match i {
+                StageItem::Keyframe(j) => format!("kf{}", j.seq),
+                StageItem::NewWorld { world, .. } => format!("{world}"),
+            })
+            .collect();
+        assert_eq!(order, ["w1", "kf2", "kf3"]);
+        assert_eq!(q.figures(), (1, 2));
+    }
+}

@@ -35,10 +35,15 @@ enum Command {
         #[arg(long)]
         trajectory_out: Option<PathBuf>,
     },
-    /// Software-in-the-loop: render the synthetic sequence of a mission.
+    /// Software-in-the-loop: replay a mission through the real daemon and report
+    /// (`relocd sitl MISSION --out DIR`), or only render its synthetic sequence
+    /// (`relocd sitl render MISSION --out DIR`).
+    #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
     Sitl {
+        #[command(flatten)]
+        replay: cli::sitl::ReplayArgs,
         #[command(subcommand)]
-        action: cli::sitl::SitlAction,
+        action: Option<cli::sitl::SitlAction>,
     },
     /// Evaluations that print accuracy figures.
     Eval {
@@ -76,7 +81,7 @@ fn main() -> ExitCode {
             mavlink,
             trajectory_out,
         } => cli::run::command(params, mavlink, trajectory_out),
-        Command::Sitl { action } => cli::sitl::command(action),
+        Command::Sitl { replay, action } => cli::sitl::command(replay, action),
         Command::Eval { action } => cli::eval::command(action),
         Command::Bench { action } => cli::bench::command(action),
         Command::Model { action } => cli::model::command(action),

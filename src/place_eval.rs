@@ -183,6 +183,76 @@ pub fn eval_vpr(d: &mut Descriptor, dataset: &Path) -> Result<VprReport, EvalErr
     })
 }
 
+/// Figures of `eval vpr-flight`.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct VprFlightReport {
+    pub keyframes: usize,
+    /// Second-traversal keyframes that have a ground-truth reference.
+    pub revisits: usize,
+    pub candidates: usize,
+    pub correct: usize,
+    /// Correct candidates over all candidates.
+    pub precision: f64,
+    /// Revisits that got a correct candidate.
+    pub recall: f64,
+    pub exclude_recent: u32,
+    pub threshold: f64,
+    pub consistent_queries: u32,
+}
+
+/// Replays a VPR set as one flight through the [`LoopDetector`]: the reference traversal, then
+/// the query traversal, one world, one keyframe per image (monocular, no geometric check). A
+/// candidate is correct when its query image's ground truth lists the matched reference.
+pub fn eval_vpr_flight(
+    d: &mut Descriptor,
+    dataset: &Path,
+    params: &PlaceRecognitionParams,
+) -> Result<VprFlightReport, EvalError> {
+    let query_files = list_images(&dataset.join("query"))?;
+    let ref_files = list_images(&dataset.join("ref"))?;
+    let gt = read_ground_truth(
+        &dataset.join("ground_truth.csv"),
+        query_files.len(),
+        ref_files.len(),
+    )?;
+    let mut detector = LoopDetector::new(d.dim(), params);
+    let (mut candidates, mut correct) = (0, 0);
+    let mut found = HashSet::new();
+    let n_ref = ref_files.len();
+    for (i, f) in ref_files.iter().chain(&query_files).enumerate() {
+        let kf = KeyframeRef {
+            id: i as u64,
+            world: 0,
+            t_ns: i as i64 * 100_000_000,
+        };
+        let Some(c) = detector.add(kf, &describe_file(d, f)?)? else {
+            continue;
+        };
+        candidates += 1;
+        let (q, m) = (c.query.id as usize, c.matched.id as usize);
+        if q >= n_ref && m < n_ref && gt[q - n_ref].contains(&m) {
+            correct += 1;
+            found.insert(q);
+        }
+    }
+    let revisits = gt.iter().filter(|g| !g.is_empty()).count();
+    Ok(VprFlightReport {
+        keyframes: n_ref + query_files.len(),
+        revisits,
+        candidates,
+        correct,
+        precision: if candidates == 0 {
+            0.0
+        } else {
+            correct as f64 / candidates as f64
+        },
+        recall: found.len() as f64 / revisits.max(1) as f64,
+        exclude_recent: params.exclude_recent,
+        threshold: params.threshold,
+        consistent_queries: params.consistent_queries,
+    })
+}
+
 /// Precision-recall of accepting a query's best match when its score reaches a threshold, swept
 /// over every score: `best` holds one (score, match is correct) per query, `positives` counts the
 /// queries that have a correct answer at all. Returns the step-integrated area (average

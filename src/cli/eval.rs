@@ -40,6 +40,20 @@ pub enum EvalAction {
         #[arg(long)]
         json: bool,
     },
+    /// A VPR-Bench folder replayed as one flight (ref traversal, then query traversal) through
+    /// the loop detector with its consistency rule: candidates, precision and recall.
+    VprFlight {
+        #[arg(long)]
+        dataset: PathBuf,
+        #[arg(long)]
+        params: Option<PathBuf>,
+        /// Override `place_recognition.exclude_recent` (keyframes): a VPR set has far fewer
+        /// frames per metre than a VIO's keyframes, so the paper's 150 would hide the first pass.
+        #[arg(long, default_value_t = VPR_FLIGHT_EXCLUDE_RECENT)]
+        exclude_recent: u32,
+        #[arg(long)]
+        json: bool,
+    },
     /// Loop-detection precision/recall (configured threshold, consistency rule) and PR-AUC on an
     /// EuRoC sequence with ground truth (mav0/cam0, mav0/state_groundtruth_estimate0).
     Loops {
@@ -61,8 +75,42 @@ pub enum EvalAction {
     },
 }
 
+/// `eval vpr-flight`'s exclusion window: shorter than one traversal of the corridor set (111
+/// images), so the second traversal can find the first.
+const VPR_FLIGHT_EXCLUDE_RECENT: u32 = 30;
+
 pub fn command(action: EvalAction) -> anyhow::Result<ExitCode> {
     match action {
+        EvalAction::VprFlight {
+            dataset,
+            params,
+            exclude_recent,
+            json,
+        } => {
+            let p = load_params(&params)?;
+            let mut d = Descriptor::load(&p.descriptor).context("loading the descriptor model")?;
+            let mut pr = p.place_recognition.clone();
+            pr.exclude_recent = exclude_recent;
+            let r = place_eval::eval_vpr_flight(&mut d, &dataset, &pr)
+                .with_context(|| format!("replaying {} as a flight", dataset.display()))?;
+            println!(
+                "vpr flight {}: {} keyframes, {} revisits; {} candidates ({} correct): precision {:.3}, recall {:.3} (threshold {}, {} consistent queries, latest {} excluded)",
+                dataset.display(),
+                r.keyframes,
+                r.revisits,
+                r.candidates,
+                r.correct,
+                r.precision,
+                r.recall,
+                r.threshold,
+                r.consistent_queries,
+                r.exclude_recent
+            );
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            }
+            return Ok(ExitCode::SUCCESS);
+        }
         EvalAction::Relpose {
             pairs,
             imu_truth,

@@ -1,11 +1,39 @@
-//! `relocd sitl`: software-in-the-loop.
+//! `relocd sitl`: software-in-the-loop replay through the real daemon, and rendering.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
-use clap::Subcommand;
+use clap::{Args, Subcommand};
+use relocd::onnx_runtime::project_dir;
 use relocd::sitl::mission::Mission;
+use relocd::sitl::replay::{self, ReplayOptions};
+use relocd::sitl::report;
+
+use super::in_project;
+
+#[derive(Args)]
+pub struct ReplayArgs {
+    /// Mission file (see missions/).
+    #[arg(required = true)]
+    mission: Option<PathBuf>,
+    /// Folder for the report, the .tlog, the TUM files and the plots.
+    #[arg(long, required = true)]
+    out: Option<PathBuf>,
+    /// Pace the replay on the wall clock (default: deterministic lockstep, as fast as the
+    /// daemon goes).
+    #[arg(long)]
+    realtime: bool,
+    /// Where rendered sequences are cached.
+    #[arg(long, default_value = "build/sitl/cache")]
+    cache: PathBuf,
+    /// Folder of texture photographs (default: build/textures from ./setup.sh).
+    #[arg(long)]
+    textures: Option<PathBuf>,
+    /// Print the report as one JSON object on the last line.
+    #[arg(long)]
+    json: bool,
+}
 
 #[derive(Subcommand)]
 pub enum SitlAction {
@@ -22,14 +50,14 @@ pub enum SitlAction {
     },
 }
 
-pub fn command(action: SitlAction) -> anyhow::Result<ExitCode> {
+pub fn command(replay: ReplayArgs, action: Option<SitlAction>) -> anyhow::Result<ExitCode> {
     match action {
-        SitlAction::Render {
+        Some(SitlAction::Render {
             mission,
             out,
             textures,
             json,
-        } => {
+        }) => {
             let m = Mission::load(&mission).with_context(|| "loading the mission")?;
             let textures = textures.unwrap_or_else(relocd::sitl::render::default_texture_dir);
             let r = relocd::sitl::render::render_sequence(&m, &textures, &out, None).with_context(
@@ -53,5 +81,58 @@ pub fn command(action: SitlAction) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        None => run_replay(replay),
     }
+}
+
+fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
+    let (Some(mission_file), Some(out)) = (args.mission, args.out) else {
+        anyhow::bail!("relocd sitl needs a MISSION file and --out DIR");
+    };
+    let mission = Mission::load(&mission_file).context("loading the mission")?;
+    let textures = args
+        .textures
+        .unwrap_or_else(relocd::sitl::render::default_texture_dir);
+    let cache = in_project(&args.cache);
+    let seq = replay::prepare_sequence(&mission, &cache, &textures)
+        .with_context(|| format!("preparing the sequence of {}", mission_file.display()))?;
+    println!(
+        "sequence {}: {} stereo frames{}",
+        seq.root.display(),
+        seq.frames.len(),
+        if seq.rendered_now {
+            " (rendered now)"
+        } else {
+            ""
+        }
+    );
+    let vio = replay::vio_poses(&mission, &seq).context("the mission's VIO")?;
+    let options = ReplayOptions {
+        out: out.clone(),
+        realtime: args.realtime,
+        daemon_bin: std::env::current_exe().context("finding the relocd binary")?,
+        python: project_dir().join(".venv/bin/python"),
+        standin: project_dir().join("sitl/fc_standin.py"),
+    };
+    let record = replay::run_replay(&mission, &seq, &vio, &options, &mut |l| println!("{l}"))
+        .context("replaying the mission through the daemon")?;
+    let r = report::build_report(&mission, &seq, &record, args.realtime, &out)
+        .context("building the report")?;
+    let json = serde_json::to_string_pretty(&r)?;
+    std::fs::write(out.join("report.json"), &json)
+        .with_context(|| format!("writing {}", out.join("report.json").display()))?;
+    for line in report::summary_lines(&r) {
+        println!("{line}");
+    }
+    println!("report, .tlog, TUM files and plots in {}", out.display());
+    if args.json {
+        // The headline timing figures also at the top level, beside the accuracy ones.
+        let mut v = serde_json::to_value(&r)?;
+        if let Some(obj) = v.as_object_mut() {
+            obj.insert("realtime_factor".into(), r.timing.realtime_factor.into());
+            obj.insert("peak_rss_mb".into(), r.timing.peak_rss_mb.into());
+        }
+        println!("{v}");
+    }
+    Ok(ExitCode::SUCCESS)
 }

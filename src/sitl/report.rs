@@ -346,7 +346,9 @@ pub fn build_report(
     };
     let online: Vec<(&PublishedSample, &OutputPose)> = matched
         .iter()
-        .filter(|(s, _)| merged_at(world_of_session(s.vio.session)).is_some_and(|t| s.t_ns >= t))
+        // The VIO sample stamped like the merging keyframe is published before it, so it is
+        // still sent in the unmerged frame: only later samples count.
+        .filter(|(s, _)| merged_at(world_of_session(s.vio.session)).is_some_and(|t| s.t_ns > t))
         .copied()
         .collect();
     let est: Vec<Isometry3<f64>> = online.iter().map(|(_, o)| o.ref_T_body).collect();

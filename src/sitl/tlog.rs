@@ -60,6 +60,14 @@ pub fn parse_tlog(bytes: &[u8], file: &Path) -> Result<Vec<TlogRecord>, TlogErro
         stamp.copy_from_slice(&bytes[at..at + 8]);
         let t_us = u64::from_be_bytes(stamp);
         let f = &bytes[at + 8..];
+        let header_len = match f[0] {
+            V2_MAGIC => 10,
+            V1_MAGIC => 6,
+            _ => 0,
+        };
+        if header_len > 0 && f.len() < header_len {
+            break;
+        }
         let (version, header, len, system, component, msgid, trailer) = match f[0] {
             V2_MAGIC if f.len() >= 10 => {
                 let signed = f[2] & V2_SIGNED != 0;

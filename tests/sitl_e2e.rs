@@ -1,0 +1,153 @@
+//! End to end: the default mission (one minute in the rendered room, three kidnaps, one of them
+//! chained) replayed through a real `relocd run` over iceoryx2, with a pymavlink stand-in as the
+//! flight controller, twice in deterministic mode. Needs ./setup.sh (textures, model, .venv).
+
+use std::path::Path;
+use std::process::Command;
+
+use serde_json::Value;
+
+fn replay(out: &Path) -> Value {
+    let output = Command::new(env!("CARGO_BIN_EXE_relocd"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["sitl", "missions/default.yaml", "--json", "--out"])
+        .arg(out)
+        .output()
+        .expect("run relocd sitl");
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "relocd sitl failed: {}\n{stdout}\n{}",
+        output.status,
+        String::from_utf8_lossy(&output.stderr)
+    );
+    eprintln!("{stdout}");
+    serde_json::from_str(stdout.lines().last().expect("a JSON line")).expect("JSON report")
+}
+
+#[test]
+fn default_mission_recovers_every_kidnap_through_the_real_daemon_and_repeats_exactly() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let first = replay(&dir.path().join("a"));
+    let r = &first;
+    let f = |k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k} in {r}"));
+
+    assert_eq!(r["worlds_created"], 4, "first world and one per kidnap");
+    assert_eq!(r["worlds_unmerged"], 0, "every world merged: {r}");
+    let kidnaps = r["kidnaps"].as_array().expect("kidnaps");
+    assert_eq!(kidnaps.len(), 3);
+    for k in kidnaps {
+        let delay = k["merge_delay_from_revisit_s"].as_f64();
+        assert!(
+            delay.is_some_and(|d| (0.0..=2.0).contains(&d)),
+            "merge within 2 s of the first revisit: {k}"
+        );
+    }
+    assert_eq!(
+        kidnaps[1]["merge_link"], "chained",
+        "world 2 only revisits world 1's places"
+    );
+    assert!(f("ate_corrected_m") <= 0.10, "{r}");
+    assert!(f("ate_output_m") <= 0.10, "{r}");
+    assert!(f("loops_accepted") >= 3.0);
+    // One step per VIO re-initialisation and one per merge of the world being flown, and no
+    // jump of the sent pose that the autopilot is not told about.
+    assert_eq!(r["reset_steps"], r["expected_reset_steps"], "{r}");
+    assert_eq!(r["reset_steps"], 6, "{r}");
+    assert_eq!(r["unflagged_jumps"], 0, "{r}");
+    assert!(f("bytes_per_keyframe") > 0.0 && f("bytes_per_keyframe") <= 64.0 * 1024.0);
+    for file in [
+        "report.json",
+        "flight.tlog",
+        "gt.tum",
+        "out.tum",
+        "trajectory.png",
+        "error.png",
+    ] {
+        assert!(dir.path().join("a").join(file).is_file(), "{file} written");
+    }
+
+    // Deterministic mode: the same report again, apart from the wall-clock figures.
+    let second = replay(&dir.path().join("b"));
+    let strip = |v: &Value| {
+        let mut v = v.clone();
+        for k in ["timing", "realtime_factor", "peak_rss_mb"] {
+            v.as_object_mut().expect("object").remove(k);
+        }
+        v
+    };
+    assert_eq!(strip(&first), strip(&second));
+}
+
+#[path = "common/mod.rs"]
+mod common;
+
+#[test]
+fn a_recorded_euroc_sequence_replays_through_the_daemon() {
+    let Some(shared) = common::shared_data() else {
+        common::skip_without_shared("EuRoC-layout SITL replay");
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mission = dir.path().join("micro.yaml");
+    let dataset = shared.join("euroc/V1_01_easy_micro");
+    std::fs::write(
+        &mission,
+        format!(
+            "name: micro\ndataset: {}\nreplay: {{keyframe_every: 1}}\n",
+            dataset.display()
+        ),
+    )
+    .expect("mission");
+    let out = dir.path().join("out");
+    let output = Command::new(env!("CARGO_BIN_EXE_relocd"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .arg("sitl")
+        .arg(&mission)
+        .arg("--json")
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .expect("run relocd sitl");
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let r: Value = serde_json::from_str(stdout.lines().last().expect("line")).expect("JSON");
+    // The four real stereo frames of the micro sequence, every one a keyframe the daemon
+    // described, stored and put into the graph, and a pose out for each VIO sample.
+    assert_eq!(r["vio_samples"], 4, "{r}");
+    assert_eq!(r["keyframes"], 4);
+    assert_eq!(r["keyframes_in_graph"], 4);
+    assert_eq!(r["output_poses"], 4);
+    assert_eq!(r["worlds_created"], 1);
+}
+
+#[test]
+fn a_mission_must_say_what_it_replays() {
+    use relocd::sitl::mission::Mission;
+    let both = "name: x\ndataset: /data\nscene: {room_size_m: [8, 6, 3], seed: 1}\n\
+                trajectory:\n  waypoints:\n    - {t_s: 0, position_m: [1, 1, 1], yaw_deg: 0}\n    - {t_s: 1, position_m: [2, 1, 1], yaw_deg: 0}\n";
+    let e = Mission::parse(both, Path::new("m.yaml")).expect_err("both sources");
+    assert!(e.to_string().contains("m.yaml: dataset"), "{e}");
+    let neither = "name: x\n";
+    assert!(Mission::parse(neither, Path::new("m.yaml")).is_err());
+    let bad_params = "name: x\ndataset: /data\nparams: {geometry: {orb_features: 5}}\n";
+    let e = Mission::parse(bad_params, Path::new("m.yaml")).expect_err("out of range");
+    assert!(e.to_string().contains("geometry.orb_features"), "{e}");
+    // A dataset that is not there is named in the error.
+    let absent = Mission::parse(
+        "name: x\ndataset: /nonexistent/MH_01_easy\n",
+        Path::new("m.yaml"),
+    )
+    .expect("parses");
+    let e = relocd::sitl::replay::prepare_sequence(&absent, Path::new("/tmp"), Path::new("/tmp"))
+        .err()
+        .expect("no such dataset");
+    assert!(
+        e.to_string().contains("/nonexistent/MH_01_easy/mav0"),
+        "{e}"
+    );
+}
