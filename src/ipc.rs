@@ -216,6 +216,14 @@ mod tests {
     }
 
     #[test]
+    fn progress_layout_is_fixed() {
+        assert_eq!(offset_of!(Progress, vio_handled), 0);
+        assert_eq!(offset_of!(Progress, keyframes_handled), 8);
+        assert_eq!(offset_of!(Progress, poses_sent), 16);
+        assert_eq!(size_of::<Progress>(), 24);
+    }
+
+    #[test]
     fn keyframe_header_layout_is_fixed() {
         assert_eq!(offset_of!(KeyframeHeader, timestamp_ns), 0);
         assert_eq!(offset_of!(KeyframeHeader, session_id), 8);

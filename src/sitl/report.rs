@@ -11,7 +11,7 @@
 #![allow(non_snake_case)]
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use mavlink::dialects::ardupilotmega::MavMessage;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
@@ -395,7 +395,7 @@ pub fn build_report(
         .count() as u64;
     let expected_reset_steps = (sessions.len() as u64).saturating_sub(1) + flown_merges;
 
-    write_files(out, samples, &merged_rows, &online, &corrected_align)?;
+    write_files(out, samples, &merged_rows, &online)?;
     plot_trajectory(
         &out.join("trajectory.png"),
         samples,
@@ -501,7 +501,6 @@ fn write_files(
     samples: &[PublishedSample],
     rows: &[&KeyframeRow],
     online: &[(&PublishedSample, &OutputPose)],
-    _align: &Isometry3<f64>,
 ) -> Result<(), SitlError> {
     tum(
         &out.join("gt.tum"),
@@ -600,7 +599,7 @@ impl Canvas {
 /// Top-down view: ground truth in grey, the final keyframe trajectory coloured by world,
 /// verified loops as thin lines between their keyframes.
 fn plot_trajectory(
-    path: &PathBuf,
+    path: &Path,
     samples: &[PublishedSample],
     rows: &[KeyframeRow],
     align: &Isometry3<f64>,
@@ -699,7 +698,12 @@ fn plot_errors(
         })
         .collect();
     let t_max = errors.iter().map(|e| e.0).fold(1.0, f64::max);
-    let e_max = errors.iter().map(|e| e.1).fold(0.1, f64::max).min(5.0);
+    // Scaled to the merged output; unmerged samples (another frame) run off the top.
+    let e_max = errors
+        .iter()
+        .filter(|e| e.2)
+        .map(|e| e.1 * 1.2)
+        .fold(0.05, f64::max);
     let (m, w, h) = (c.margin, c.w, c.h);
     let px = |t: f64, e: f64| {
         Point::new(
