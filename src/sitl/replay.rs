@@ -479,6 +479,16 @@ pub fn run_replay(
     let started = Instant::now();
     let mut last_line = Instant::now();
     let t_first = seq.frames[0].t_ns;
+    let decoded = decode_ahead(
+        seq.frames
+            .iter()
+            .zip(vio)
+            .step_by(every)
+            .map(|(f, v)| (f.clone(), v.kidnapped))
+            .collect(),
+        w,
+        h,
+    );
     for (i, (frame, v)) in seq.frames.iter().zip(vio).enumerate() {
         if options.realtime {
             let due = Duration::from_nanos((frame.t_ns - t_first).max(0) as u64);
@@ -519,7 +529,10 @@ pub fn run_replay(
             }
         }
         if keyframe {
-            publish_keyframe(&kf_pub, frame, v, w, h)?;
+            let images = decoded
+                .recv()
+                .map_err(|_| SitlError::Setup("the image decoder stopped".to_string()))??;
+            publish_keyframe(&kf_pub, images, v, w, h)?;
             sent_kf += 1;
             if !options.realtime {
                 wait_for(
@@ -631,15 +644,37 @@ fn image_size(path: &Path) -> Result<(usize, usize), SitlError> {
 type KeyframePublisher =
     iceoryx2::port::publisher::Publisher<iceoryx2::service::ipc::Service, [u8], KeyframeHeader>;
 
-fn publish_keyframe(
-    publisher: &KeyframePublisher,
-    frame: &Frame,
-    v: &VioPose,
+/// Decoded stereo images of a keyframe.
+type StereoImages = (Vec<u8>, Vec<u8>);
+
+/// The keyframes' images, decoded by a thread that runs ahead of the publishing loop (PNG
+/// decoding would otherwise sit on the replay's critical path).
+fn decode_ahead(
+    frames: Vec<(Frame, bool)>,
     w: usize,
     h: usize,
-) -> Result<(), SitlError> {
+) -> std::sync::mpsc::Receiver<Result<StereoImages, SitlError>> {
+    /// Keyframes decoded ahead: enough to hide the decoding, a few MB of memory.
+    const AHEAD: usize = 4;
+    let (tx, rx) = std::sync::mpsc::sync_channel(AHEAD);
+    std::thread::spawn(move || {
+        for (frame, kidnapped) in frames {
+            if tx.send(stereo_images(&frame, kidnapped, w, h)).is_err() {
+                break;
+            }
+        }
+    });
+    rx
+}
+
+fn stereo_images(
+    frame: &Frame,
+    kidnapped: bool,
+    w: usize,
+    h: usize,
+) -> Result<StereoImages, SitlError> {
     // A blocked camera gives black images.
-    let (left, right) = if v.kidnapped {
+    Ok(if kidnapped {
         (vec![0u8; w * h], vec![0u8; w * h])
     } else {
         let (lw, lh, l) = read_mono8(&frame.left)?;
@@ -651,7 +686,16 @@ fn publish_keyframe(
             )));
         }
         (l, r)
-    };
+    })
+}
+
+fn publish_keyframe(
+    publisher: &KeyframePublisher,
+    (left, right): StereoImages,
+    v: &VioPose,
+    w: usize,
+    h: usize,
+) -> Result<(), SitlError> {
     let p = v.world_T_body.translation.vector;
     let q = v.world_T_body.rotation.coords;
     let mut sample = publisher

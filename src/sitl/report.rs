@@ -337,18 +337,24 @@ pub fn build_report(
     let records = read_tlog(&record.tlog).map_err(|e| err(e.to_string()))?;
     let outputs = output_poses(&records);
     let matched = match_outputs(samples, &outputs, realtime);
+    // A world's output is in the first world's frame from the `reset_counter` step that
+    // follows its merging keyframe: the VIO sample stamped like that keyframe is published
+    // before it, and in real time the correction also takes the stages' latency to arrive.
     let merged_at = |world: u32| -> Option<i64> {
         if world == 0 {
-            Some(i64::MIN)
-        } else {
-            first_merge(world).map(|m| m.t_ns)
+            return Some(i64::MIN);
         }
+        let merge_t = first_merge(world)?.t_ns;
+        let step = matched.windows(2).find(|p| {
+            p[1].0.t_ns > merge_t
+                && world_of_session(p[1].0.vio.session) == world
+                && p[1].1.reset_counter != p[0].1.reset_counter
+        });
+        Some(step.map_or(merge_t + 1, |p| p[1].0.t_ns))
     };
     let online: Vec<(&PublishedSample, &OutputPose)> = matched
         .iter()
-        // The VIO sample stamped like the merging keyframe is published before it, so it is
-        // still sent in the unmerged frame: only later samples count.
-        .filter(|(s, _)| merged_at(world_of_session(s.vio.session)).is_some_and(|t| s.t_ns > t))
+        .filter(|(s, _)| merged_at(world_of_session(s.vio.session)).is_some_and(|t| s.t_ns >= t))
         .copied()
         .collect();
     let est: Vec<Isometry3<f64>> = online.iter().map(|(_, o)| o.ref_T_body).collect();
