@@ -133,23 +133,45 @@ def vgg16_layers(seed=16):
 HEAD_ARRAYS = ("squash_weight", "squash_bias", "centroids_512", "centroids_1536")
 
 
+# Trained heads (model/train.py) carry free soft-assignment weights w_k, b_k; fitted heads
+# (fit.py) only an alpha, from which the assignment is derived (see load_head).
+ASSIGN_ARRAYS = ("assign_weight_512", "assign_bias_512")
+
+
+def _coupled_assignment(centroids, alpha):
+    """The fitted head's soft assignment as (w, b): logits alpha * (c_k/|c_k|) . x, no bias."""
+    unit = centroids / np.linalg.norm(centroids, axis=1, keepdims=True)
+    return (alpha * unit).astype(np.float32), np.zeros(len(centroids), np.float32)
+
+
 def load_head(head_dir):
+    """Loads a head. arrays["assign_512"] / ["assign_1536"] are the soft-assignment (w [K, D],
+    b [K]) of the two NetVLAD variants: from assign_*_512.npy when the head is trained, else
+    derived from the centroids and head.json's alpha."""
     with open(os.path.join(head_dir, "head.json")) as f:
         meta = json.load(f)
-    arrays = {name: np.load(os.path.join(head_dir, f"{name}.npy")) for name in HEAD_ARRAYS}
+    trained = all(os.path.isfile(os.path.join(head_dir, f"{n}.npy")) for n in ASSIGN_ARRAYS)
+    names = HEAD_ARRAYS + (ASSIGN_ARRAYS if trained else ())
+    arrays = {name: np.load(os.path.join(head_dir, f"{name}.npy")) for name in names}
     expect = {
         "squash_weight": (SQUASH_DIM, BACKBONE_DIM),
         "squash_bias": (SQUASH_DIM,),
         "centroids_512": (NUM_CLUSTERS, SQUASH_DIM),
         "centroids_1536": (NUM_CLUSTERS, BACKBONE_DIM),
+        "assign_weight_512": (NUM_CLUSTERS, SQUASH_DIM),
+        "assign_bias_512": (NUM_CLUSTERS,),
     }
-    for name, shape in expect.items():
+    for name in names:
+        shape = expect[name]
         if arrays[name].shape != shape or arrays[name].dtype != np.float32:
             raise ValueError(
                 f"{head_dir}/{name}.npy: expected float32 {shape}, found {arrays[name].dtype} {arrays[name].shape}"
             )
-    arrays["alpha_512"] = float(meta["alpha_512"])
-    arrays["alpha_1536"] = float(meta["alpha_1536"])
+    if trained:
+        arrays["assign_512"] = (arrays.pop("assign_weight_512"), arrays.pop("assign_bias_512"))
+    else:
+        arrays["assign_512"] = _coupled_assignment(arrays["centroids_512"], float(meta["alpha_512"]))
+    arrays["assign_1536"] = _coupled_assignment(arrays["centroids_1536"], float(meta["alpha_1536"]))
     return arrays, meta
 
 
@@ -215,15 +237,15 @@ def _add_layers(g, x, steps):
     return x
 
 
-def _add_netvlad(g, x, centroids, alpha):
+def _add_netvlad(g, x, centroids, assign):
     """NetVLAD on features x [1, D, h, w]: per-location L2 normalisation, soft assignment
-    softmax(alpha * c_k/|c_k| . x), residual sum V_k = sum_i a_k(x_i)(x_i - c_k), intra
-    (per-cluster) normalisation, then the global L2 normalisation."""
+    softmax(w_k . x + b_k) with assign = (w, b), residual sum V_k = sum_i a_k(x_i)(x_i - c_k),
+    intra (per-cluster) normalisation, then the global L2 normalisation."""
     k, d = centroids.shape
+    w, b = assign
     x = g.l2_normalise(x, 1)
-    unit = centroids / np.linalg.norm(centroids, axis=1, keepdims=True)
     logits = g.op(
-        "Conv", [x, g.const((alpha * unit)[:, :, None, None].astype(np.float32), "assign_w")],
+        "Conv", [x, g.const(w[:, :, None, None].astype(np.float32), "assign_w"), g.const(b.astype(np.float32), "assign_b")],
         kernel_shape=[1, 1],
     )
     a = g.op("Softmax", [logits], axis=1)
@@ -250,17 +272,17 @@ def build_graph(kind, sd, head):
         rng = np.random.default_rng(32)
         w = rng.normal(0, np.sqrt(1.0 / channels), (SQUASH_DIM, channels, 1, 1)).astype(np.float32)
         x = g.op("Conv", [x, g.const(w, "squash_w")], kernel_shape=[1, 1])
-        out, dim = _add_netvlad(g, x, head["centroids_512"], head["alpha_512"])
+        out, dim = _add_netvlad(g, x, head["centroids_512"], head["assign_512"])
     else:
         x = _add_layers(g, x, mobilenet_layers(sd))
         if kind == "backbone":
             out, dim = x, None
         elif kind == "netvlad_1536":
-            out, dim = _add_netvlad(g, x, head["centroids_1536"], head["alpha_1536"])
+            out, dim = _add_netvlad(g, x, head["centroids_1536"], head["assign_1536"])
         elif kind == "netvlad_512":
             w = head["squash_weight"][:, :, None, None]
             x = g.op("Conv", [x, g.const(w, "squash_w"), g.const(head["squash_bias"], "squash_b")], kernel_shape=[1, 1])
-            out, dim = _add_netvlad(g, x, head["centroids_512"], head["alpha_512"])
+            out, dim = _add_netvlad(g, x, head["centroids_512"], head["assign_512"])
         else:
             raise ValueError(f"unknown network kind {kind!r}")
     g.nodes.append(helper.make_node("Identity", [out], ["features" if dim is None else "descriptor"]))
@@ -319,13 +341,13 @@ def reference_backbone(image, sd):
     return x
 
 
-def reference_netvlad(features, centroids, alpha):
-    """NetVLAD on features [D, h, w] (see _add_netvlad for the steps)."""
+def reference_netvlad(features, centroids, assign):
+    """NetVLAD on features [D, h, w] with assign = (w, b) (see _add_netvlad for the steps)."""
     d = features.shape[0]
     x = features.reshape(d, -1).T  # [N, D]
     x = x / np.sqrt((x * x).sum(1, keepdims=True) + NORM_EPS)
     c = centroids.astype(np.float64)
-    logits = alpha * x @ (c / np.linalg.norm(c, axis=1, keepdims=True)).T  # [N, K]
+    logits = x @ assign[0].astype(np.float64).T + assign[1].astype(np.float64)  # [N, K]
     logits -= logits.max(1, keepdims=True)
     a = np.exp(logits)
     a /= a.sum(1, keepdims=True)
@@ -339,11 +361,11 @@ def reference_descriptor(kind, image, sd, head):
     """The numpy reference of netvlad_512 / netvlad_1536 on image [3, H, W] in [0, 1]."""
     f = reference_backbone(image, sd)
     if kind == "netvlad_1536":
-        return reference_netvlad(f, head["centroids_1536"], head["alpha_1536"])
+        return reference_netvlad(f, head["centroids_1536"], head["assign_1536"])
     if kind != "netvlad_512":
         raise ValueError(f"no numpy reference for {kind!r}")
     s = np.einsum("oc,chw->ohw", head["squash_weight"].astype(np.float64), f) + head["squash_bias"][:, None, None]
-    return reference_netvlad(s, head["centroids_512"], head["alpha_512"])
+    return reference_netvlad(s, head["centroids_512"], head["assign_512"])
 
 
 def gray_to_input(gray_u8):
