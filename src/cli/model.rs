@@ -27,6 +27,13 @@ pub enum ModelAction {
         #[arg(long, default_value = "build/models")]
         out: PathBuf,
     },
+    /// Train the head (squash + NetVLAD) with the all-pair and/or triplet loss on cached backbone
+    /// features (model/train/config.toml documents the keys); writes metrics, plots and the
+    /// trained heads under the config's output dir, never model/head.
+    Train {
+        #[arg(long)]
+        config: PathBuf,
+    },
     /// Load the descriptor model as the daemon would and print its contract.
     Info {
         /// Model file (default: descriptor.model_path).
@@ -82,6 +89,19 @@ pub fn command(action: ModelAction) -> anyhow::Result<ExitCode> {
                     head.as_os_str(),
                     "--out".as_ref(),
                     in_project(&out).as_os_str(),
+                ],
+            )?;
+        }
+        ModelAction::Train { config } => {
+            // The script renders missing scenes and scores the heads with this same binary.
+            let relocd = std::env::current_exe().context("locating the relocd binary")?;
+            run_model_tool(
+                "train.py",
+                &[
+                    "--config".as_ref(),
+                    config.as_os_str(),
+                    "--relocd".as_ref(),
+                    relocd.as_os_str(),
                 ],
             )?;
         }
