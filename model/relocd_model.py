@@ -150,7 +150,12 @@ def load_head(head_dir):
     derived from the centroids and head.json's alpha."""
     with open(os.path.join(head_dir, "head.json")) as f:
         meta = json.load(f)
-    trained = all(os.path.isfile(os.path.join(head_dir, f"{n}.npy")) for n in ASSIGN_ARRAYS)
+    present = [os.path.isfile(os.path.join(head_dir, f"{n}.npy")) for n in ASSIGN_ARRAYS]
+    if any(present) and not all(present):
+        raise ValueError(f"{head_dir}: a trained head needs both {' and '.join(n + '.npy' for n in ASSIGN_ARRAYS)}")
+    trained = all(present)
+    if not trained and "alpha_512" not in meta:
+        raise ValueError(f"{head_dir}/head.json: alpha_512 missing (and no {ASSIGN_ARRAYS[0]}.npy)")
     names = HEAD_ARRAYS + (ASSIGN_ARRAYS if trained else ())
     arrays = {name: np.load(os.path.join(head_dir, f"{name}.npy")) for name in names}
     expect = {
