@@ -113,6 +113,11 @@ def main():
     os.makedirs(args.out, exist_ok=True)
     for name, a in arrays.items():
         np.save(os.path.join(args.out, f"{name}.npy"), a)
+    for name in rm.ASSIGN_ARRAYS:  # a trained head's assignment would otherwise override the fit
+        stale = os.path.join(args.out, f"{name}.npy")
+        if os.path.exists(stale):
+            os.remove(stale)
+            print(f"fit: removed {stale} of the previous (trained) head")
     meta.update(
         {
             "format": "relocd NetVLAD head v1; arrays in the .npy files beside this one (see README.md)",

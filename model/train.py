@@ -385,7 +385,7 @@ def run(cfg, args):
         head_dir = os.path.join(out_dir, kind, "head")
         export_head(params, cfg["data"]["init_head"], head_dir, {
             "trained_loss": kind,
-            "init_head": cfg["data"]["init_head"],
+            "init_head": os.path.relpath(cfg["data"]["init_head"], PROJECT),
             "init_alpha_512": alpha,
             "epochs": cfg["train"]["epochs"],
             "train_sequences": train.names,
