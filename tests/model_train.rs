@@ -31,7 +31,7 @@ train_missions = ["{m}"]
 val_missions = ["{m}"]
 corridor = ""
 backbone = "build/models/relocd_mobilenetv2_f13.onnx"
-init_head = "model/train/init_head"
+init_head = "model/head"
 cache_dir = "{d}/cache"
 [tuples]
 positives = 6
