@@ -358,7 +358,7 @@ def main():
     try:
         cfg = load_config(args.config)
         run(cfg, args)
-    except (ConfigError, td.DataError) as e:
+    except (ConfigError, td.DataError, RuntimeError, ValueError, OSError) as e:  # each names its file
         sys.exit(f"train: {e}")
 
 
