@@ -726,6 +726,121 @@ fn verify_loop(
     }
 }
 
+/// Figures of `relocd bench memory`.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct MemoryReport {
+    pub keyframes: usize,
+    pub features_per_keyframe: usize,
+    /// What the stores say they hold, per keyframe.
+    pub bytes_per_keyframe: f64,
+    /// Resident memory before and after filling the stores, and the process's peak (MiB).
+    pub rss_before_mb: f64,
+    pub rss_after_mb: f64,
+    pub peak_rss_mb: f64,
+}
+
+fn rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kib| kib / 1024.0)
+}
+
+/// Fills the stores a long flight fills (the loop detector's descriptors, the `verify` stage's
+/// keyframe features, the pose graph's keyframes) with `keyframes` keyframes of the given
+/// size, with the daemon's own types, and measures the process's resident memory.
+pub fn bench_memory(
+    params: &Params,
+    keyframes: usize,
+    features: usize,
+    dim: usize,
+) -> Result<MemoryReport, StageError> {
+    let before = rss_mb();
+    let camera = crate::calibration::RectifiedCamera {
+        width_px: 752,
+        height_px: 480,
+        f_px: 435.0,
+        cx_px: 367.0,
+        cy_px: 252.0,
+        baseline_m: 0.11,
+        body_t_cam: Isometry3::identity(),
+    };
+    let mut rng = crate::trajectory::SimRng::new(7);
+    let mut detector = LoopDetector::new(dim, &params.place_recognition);
+    let mut graph = crate::pose_graph::PoseGraph::new(params.pose_graph.clone());
+    let mut store: HashMap<u64, StoredKeyframe> = HashMap::new();
+    let mut feature_bytes = 0;
+    for k in 0..keyframes {
+        let mut d: Vec<f32> = (0..dim).map(|_| rng.normal() as f32).collect();
+        let n = d.iter().map(|x| x * x).sum::<f32>().sqrt();
+        d.iter_mut().for_each(|x| *x /= n);
+        let t_ns = k as i64 * 100_000_000;
+        let kf = KeyframeRef {
+            id: k as u64,
+            world: 0,
+            t_ns,
+        };
+        detector.add(kf, &d).map_err(|e| StageError::Thread {
+            stage: "bench",
+            source: std::io::Error::other(e.to_string()),
+        })?;
+        graph.add_keyframe(Keyframe {
+            id: k as u64,
+            t_ns,
+            vio_session: 1,
+            world_T_body: Isometry3::translation(k as f64 * 0.1, 0.0, 0.0),
+        })?;
+        let f = KeyframeFeatures::from_parts(
+            camera.clone(),
+            (0..features)
+                .map(|_| {
+                    [
+                        (rng.uniform() * 751.0) as f32,
+                        (rng.uniform() * 479.0) as f32,
+                    ]
+                })
+                .collect(),
+            (0..features).map(|_| [rng.below(256) as u8; 32]).collect(),
+            (0..features)
+                .map(|i| {
+                    if i % 2 == 0 {
+                        1.0 + rng.uniform() as f32
+                    } else {
+                        f32::NAN
+                    }
+                })
+                .collect(),
+        )
+        .map_err(|source| StageError::Geometry {
+            path: "bench".to_string(),
+            source,
+        })?;
+        feature_bytes += f.stored_bytes();
+        store.insert(
+            k as u64,
+            StoredKeyframe {
+                features: f,
+                t_ns,
+                world: WorldId(0),
+            },
+        );
+    }
+    let held = feature_bytes + detector.memory_bytes();
+    let after = rss_mb();
+    Ok(MemoryReport {
+        keyframes,
+        features_per_keyframe: features,
+        bytes_per_keyframe: held as f64 / keyframes.max(1) as f64,
+        rss_before_mb: before,
+        rss_after_mb: after,
+        peak_rss_mb: crate::metrics::peak_rss_mb().unwrap_or(after),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

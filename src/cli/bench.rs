@@ -75,6 +75,16 @@ pub enum BenchAction {
         #[arg(long)]
         json: bool,
     },
+    /// Resident memory of the keyframe stores (descriptors, features, graph) after a long flight.
+    Memory {
+        #[arg(long, default_value_t = 20_000)]
+        keyframes: usize,
+        /// Stored features per keyframe (geometry.orb_features caps it; 1000 by default).
+        #[arg(long, default_value_t = 1000)]
+        features: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Synthetic rendering speed: stereo frames per second, PNGs written, all cores.
     Render {
         #[arg(long, default_value = "missions/default.yaml")]
@@ -180,6 +190,25 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
                 r.latency_ms_p50,
                 r.latency_ms_p99,
                 r.latency_ms_max,
+            ));
+            (serde_json::to_value(&r)?, json)
+        }
+        BenchAction::Memory {
+            keyframes,
+            features,
+            json,
+        } => {
+            let params = relocd::params::Params::default();
+            let r = relocd::keyframe_stages::bench_memory(&params, keyframes, features, 512)
+                .context("filling the keyframe stores")?;
+            print(&format!(
+                "bench memory: {} keyframes with {} features and a 512-D descriptor: {:.0} bytes per keyframe held; resident {:.0} MB before, {:.0} MB after, peak {:.0} MB",
+                r.keyframes,
+                r.features_per_keyframe,
+                r.bytes_per_keyframe,
+                r.rss_before_mb,
+                r.rss_after_mb,
+                r.peak_rss_mb
             ));
             (serde_json::to_value(&r)?, json)
         }
