@@ -316,25 +316,45 @@ fn orb_level_scale(octave: i32) -> f32 {
     f64::from(ORB_SCALE).powi(octave) as f32
 }
 
-/// Harris response at pixel (`x`, `y`) with central-difference gradients over a 7×7 block;
-/// `None` where the block leaves the image.
-fn harris(v: GrayView<'_>, x: i32, y: i32) -> Option<f32> {
-    let reach = HARRIS_HALF + 1;
+/// Side of the gradient patch that covers the 7×7 Harris blocks of a 3×3 neighbourhood.
+const PATCH: usize = 2 * HARRIS_HALF as usize + 3;
+
+/// Harris responses of the 3×3 pixels around (`x`, `y`), each over a 7×7 block of
+/// central-difference gradients. The nine blocks overlap, so the gradient products are computed
+/// once over their 9×9 union and summed per block; `None` where a block leaves the image.
+fn harris_3x3(v: GrayView<'_>, x: i32, y: i32) -> Option<[[f32; 3]; 3]> {
+    let reach = HARRIS_HALF + 2;
     if x < reach || y < reach || x + reach >= v.width as i32 || y + reach >= v.height as i32 {
         return None;
     }
     let at = |x: i32, y: i32| f32::from(v.data[y as usize * v.width + x as usize]);
-    let (mut xx, mut yy, mut xy) = (0.0f32, 0.0f32, 0.0f32);
-    for py in y - HARRIS_HALF..=y + HARRIS_HALF {
-        for px in x - HARRIS_HALF..=x + HARRIS_HALF {
+    let mut products = [[[0f32; 3]; PATCH]; PATCH];
+    let r = HARRIS_HALF + 1;
+    for (j, row) in products.iter_mut().enumerate() {
+        let py = y - r + j as i32;
+        for (i, cell) in row.iter_mut().enumerate() {
+            let px = x - r + i as i32;
             let gx = at(px + 1, py) - at(px - 1, py);
             let gy = at(px, py + 1) - at(px, py - 1);
-            xx += gx * gx;
-            yy += gy * gy;
-            xy += gx * gy;
+            *cell = [gx * gx, gy * gy, gx * gy];
         }
     }
-    Some(xx * yy - xy * xy - HARRIS_K * (xx + yy) * (xx + yy))
+    let side = 2 * HARRIS_HALF as usize + 1;
+    let mut out = [[0f32; 3]; 3];
+    for (dy, out_row) in out.iter_mut().enumerate() {
+        for (dx, cell) in out_row.iter_mut().enumerate() {
+            let (mut xx, mut yy, mut xy) = (0.0f32, 0.0f32, 0.0f32);
+            for row in &products[dy..dy + side] {
+                for p in &row[dx..dx + side] {
+                    xx += p[0];
+                    yy += p[1];
+                    xy += p[2];
+                }
+            }
+            *cell = xx * yy - xy * xy - HARRIS_K * (xx + yy) * (xx + yy);
+        }
+    }
+    Some(out)
 }
 
 /// The sub-pixel Harris maximum near an integer keypoint of a level image: climb to the
@@ -348,12 +368,7 @@ fn harris(v: GrayView<'_>, x: i32, y: i32) -> Option<f32> {
 fn harris_maximum(v: GrayView<'_>, p: [f32; 2]) -> Option<[f32; 2]> {
     let (mut x, mut y) = (p[0].round() as i32, p[1].round() as i32);
     for _ in 0..=CLIMB_STEPS {
-        let mut r = [[0f32; 3]; 3];
-        for (dy, row) in r.iter_mut().enumerate() {
-            for (dx, cell) in row.iter_mut().enumerate() {
-                *cell = harris(v, x + dx as i32 - 1, y + dy as i32 - 1)?;
-            }
-        }
+        let r = harris_3x3(v, x, y)?;
         let mut best = (1usize, 1usize);
         for (dy, row) in r.iter().enumerate() {
             for (dx, cell) in row.iter().enumerate() {
