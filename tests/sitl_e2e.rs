@@ -82,12 +82,8 @@ fn default_mission_recovers_every_kidnap_through_the_real_daemon_and_repeats_exa
 #[path = "common/mod.rs"]
 mod common;
 
-#[test]
-fn a_recorded_euroc_sequence_replays_through_the_daemon() {
-    let Some(shared) = common::shared_data() else {
-        common::skip_without_shared("EuRoC-layout SITL replay");
-        return;
-    };
+/// Replays the four real stereo frames of `V1_01_easy_micro` (spanning about 4.75 s).
+fn replay_micro(shared: &Path, extra: &[&str]) -> Value {
     let dir = tempfile::tempdir().expect("tempdir");
     let mission = dir.path().join("micro.yaml");
     let dataset = shared.join("euroc/V1_01_easy_micro");
@@ -99,14 +95,14 @@ fn a_recorded_euroc_sequence_replays_through_the_daemon() {
         ),
     )
     .expect("mission");
-    let out = dir.path().join("out");
     let output = Command::new(env!("CARGO_BIN_EXE_relocd"))
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .arg("sitl")
         .arg(&mission)
+        .args(extra)
         .arg("--json")
         .arg("--out")
-        .arg(&out)
+        .arg(dir.path().join("out"))
         .output()
         .expect("run relocd sitl");
     let stdout = String::from_utf8_lossy(&output.stdout);
@@ -115,7 +111,34 @@ fn a_recorded_euroc_sequence_replays_through_the_daemon() {
         "{stdout}\n{}",
         String::from_utf8_lossy(&output.stderr)
     );
-    let r: Value = serde_json::from_str(stdout.lines().last().expect("line")).expect("JSON");
+    serde_json::from_str(stdout.lines().last().expect("line")).expect("JSON")
+}
+
+#[test]
+fn real_time_mode_paces_the_replay_on_the_wall_clock() {
+    let Some(shared) = common::shared_data() else {
+        common::skip_without_shared("real-time SITL replay");
+        return;
+    };
+    let r = replay_micro(&shared, &["--realtime"]);
+    assert_eq!(r["mode"], "realtime");
+    assert_eq!(r["keyframes_in_graph"], 4, "{r}");
+    // Paced on the recording's own time stamps: as long as the flight, not faster.
+    let flight = r["flight_s"].as_f64().expect("flight_s");
+    let replay = r["timing"]["replay_s"].as_f64().expect("replay_s");
+    assert!(
+        flight > 1.0 && replay >= flight * 0.95,
+        "{flight} s flown in {replay} s"
+    );
+}
+
+#[test]
+fn a_recorded_euroc_sequence_replays_through_the_daemon() {
+    let Some(shared) = common::shared_data() else {
+        common::skip_without_shared("EuRoC-layout SITL replay");
+        return;
+    };
+    let r = replay_micro(&shared, &[]);
     // The four real stereo frames of the micro sequence, every one a keyframe the daemon
     // described, stored and put into the graph, and a pose out for each VIO sample.
     assert_eq!(r["vio_samples"], 4, "{r}");
