@@ -731,3 +731,43 @@ fn a_corrupt_descriptor_model_fails_start_up_with_one_clear_error() {
         "{stderr}"
     );
 }
+
+#[test]
+fn an_unusable_calibration_or_link_string_fails_start_up_with_one_clear_error() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let broken = dir.path().join("camchain.yaml");
+    std::fs::write(&broken, "cam0: {intrinsics: [1, 2]}\n").expect("write");
+    for (name, connection, extra, expect) in [
+        (
+            "missing_calib",
+            "udpout:127.0.0.1:9",
+            "camera:\n  calibration: \"/nonexistent/mav0\"\n".to_string(),
+            "/nonexistent/mav0",
+        ),
+        (
+            "broken_calib",
+            "udpout:127.0.0.1:9",
+            format!("camera:\n  calibration: \"{}\"\n", broken.display()),
+            "camchain.yaml",
+        ),
+        (
+            "bad_link",
+            "udp:127.0.0.1",
+            String::new(),
+            "mavlink.connection",
+        ),
+    ] {
+        let sub = dir.path().join(name);
+        std::fs::create_dir_all(&sub).expect("dir");
+        let params = write_params(&sub, &service_name(name), connection, &extra);
+        let out = Command::new(env!("CARGO_BIN_EXE_relocd"))
+            .args(["run", "--params", params.to_str().expect("path")])
+            .output()
+            .expect("run relocd");
+        assert!(!out.status.success(), "{name}: relocd started");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        let errors: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error:")).collect();
+        assert_eq!(errors.len(), 1, "{name}: {stderr}");
+        assert!(errors[0].contains(expect), "{name}: {stderr}");
+    }
+}
