@@ -255,6 +255,14 @@ pub fn build_report(
         let t: Vec<i64> = part.iter().map(|s| s.t_ns).collect();
         raw_rpe.extend(rpe_squares(&est, &truth, &vec![0; est.len()], &t));
     }
+    let worlds_started = record.summary.input.worlds_started;
+    if worlds_started != sessions.len() as u64 {
+        tracing::warn!(
+            worlds = worlds_started,
+            sessions = sessions.len(),
+            "the daemon started a different number of worlds than the VIO had sessions; per-kidnap figures assume world k is session k + 1"
+        );
+    }
     let raw_n: usize = raw_sq.iter().map(|x| x.1).sum();
     let ate_raw_m =
         (raw_sq.iter().map(|(s, n)| s * *n as f64).sum::<f64>() / raw_n.max(1) as f64).sqrt();
