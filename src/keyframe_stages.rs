@@ -56,6 +56,8 @@ pub enum StageError {
     },
     #[error(transparent)]
     Graph(#[from] PoseGraphError),
+    #[error(transparent)]
+    Place(#[from] crate::place_recognition::PlaceError),
 }
 
 /// One accepted keyframe on its way through the stages; the images are freed in `describe`.
@@ -784,10 +786,7 @@ pub fn bench_memory(
             world: 0,
             t_ns,
         };
-        detector.add(kf, &d).map_err(|e| StageError::Thread {
-            stage: "bench",
-            source: std::io::Error::other(e.to_string()),
-        })?;
+        detector.add(kf, &d)?;
         graph.add_keyframe(Keyframe {
             id: k as u64,
             t_ns,
