@@ -741,17 +741,6 @@ pub struct MemoryReport {
     pub peak_rss_mb: f64,
 }
 
-fn rss_mb() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmRSS:"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
-        })
-        .map_or(0.0, |kib| kib / 1024.0)
-}
-
 /// Fills the stores a long flight fills (the loop detector's descriptors, the `verify` stage's
 /// keyframe features, the pose graph's keyframes) with `keyframes` keyframes of the given
 /// size, with the daemon's own types, and measures the process's resident memory.
@@ -761,7 +750,7 @@ pub fn bench_memory(
     features: usize,
     dim: usize,
 ) -> Result<MemoryReport, StageError> {
-    let before = rss_mb();
+    let before = crate::metrics::rss_mb().unwrap_or(0.0);
     let camera = crate::calibration::RectifiedCamera {
         width_px: 752,
         height_px: 480,
@@ -829,7 +818,7 @@ pub fn bench_memory(
         );
     }
     let held = feature_bytes + detector.memory_bytes();
-    let after = rss_mb();
+    let after = crate::metrics::rss_mb().unwrap_or(0.0);
     Ok(MemoryReport {
         keyframes,
         features_per_keyframe: features,

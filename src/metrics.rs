@@ -139,12 +139,22 @@ pub fn process_cpu_seconds() -> Option<f64> {
     Some((utime + stime) / USER_HZ)
 }
 
-/// Peak resident memory of this process (`VmHWM`), MiB.
-pub fn peak_rss_mb() -> Option<f64> {
+/// A memory figure of this process from `/proc/self/status` (its `kB` value), MiB.
+fn status_mb(field: &str) -> Option<f64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let line = status.lines().find(|l| l.starts_with(field))?;
     let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kib / 1024.0)
+}
+
+/// Peak resident memory of this process (`VmHWM`), MiB.
+pub fn peak_rss_mb() -> Option<f64> {
+    status_mb("VmHWM:")
+}
+
+/// Resident memory of this process now (`VmRSS`), MiB.
+pub fn rss_mb() -> Option<f64> {
+    status_mb("VmRSS:")
 }
 
 #[cfg(test)]

@@ -140,15 +140,34 @@ pub struct VprReport {
     pub pr_curve: Vec<(f64, f64)>,
 }
 
+/// A VPR-Bench folder: its query and reference images and, per query, the matching references.
+struct VprSet {
+    queries: Vec<PathBuf>,
+    refs: Vec<PathBuf>,
+    truth: Vec<HashSet<usize>>,
+}
+
+impl VprSet {
+    fn open(dataset: &Path) -> Result<Self, EvalError> {
+        let queries = list_images(&dataset.join("query"))?;
+        let refs = list_images(&dataset.join("ref"))?;
+        let truth =
+            read_ground_truth(&dataset.join("ground_truth.csv"), queries.len(), refs.len())?;
+        Ok(VprSet {
+            queries,
+            refs,
+            truth,
+        })
+    }
+}
+
 /// Describes every query and reference image and ranks the references for each query.
 pub fn eval_vpr(d: &mut Descriptor, dataset: &Path) -> Result<VprReport, EvalError> {
-    let query_files = list_images(&dataset.join("query"))?;
-    let ref_files = list_images(&dataset.join("ref"))?;
-    let gt = read_ground_truth(
-        &dataset.join("ground_truth.csv"),
-        query_files.len(),
-        ref_files.len(),
-    )?;
+    let VprSet {
+        queries: query_files,
+        refs: ref_files,
+        truth: gt,
+    } = VprSet::open(dataset)?;
     let mut index = DescriptorIndex::new(d.dim(), IndexMode::Exact, 1);
     for f in &ref_files {
         index.push(&describe_file(d, f)?)?;
@@ -208,13 +227,11 @@ pub fn eval_vpr_flight(
     dataset: &Path,
     params: &PlaceRecognitionParams,
 ) -> Result<VprFlightReport, EvalError> {
-    let query_files = list_images(&dataset.join("query"))?;
-    let ref_files = list_images(&dataset.join("ref"))?;
-    let gt = read_ground_truth(
-        &dataset.join("ground_truth.csv"),
-        query_files.len(),
-        ref_files.len(),
-    )?;
+    let VprSet {
+        queries: query_files,
+        refs: ref_files,
+        truth: gt,
+    } = VprSet::open(dataset)?;
     let mut detector = LoopDetector::new(d.dim(), params);
     let (mut candidates, mut correct) = (0, 0);
     let mut found = HashSet::new();

@@ -80,23 +80,8 @@ fn run_train(config: &Path) -> (bool, String) {
 
 #[test]
 fn losses_and_gradients_match_explicit_loops_and_finite_differences() {
-    let out = Command::new(model_support::venv_python())
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("model/test_train.py"))
-        .arg("--gradients")
-        .output()
-        .expect("run .venv/bin/python (run ./setup.sh first)");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    eprintln!("{text}");
-    assert!(out.status.success(), "model/test_train.py failed:\n{text}");
-    assert_eq!(
-        text.matches(" ok\n").count(),
-        4,
-        "expected loss and gradient checks of both losses:\n{text}"
-    );
+    // Loss and gradient checks of both losses.
+    model_support::run_checks("test_train.py", &["--gradients"], 4);
 }
 
 #[test]

@@ -586,13 +586,10 @@ pub fn run_replay(
         .rev()
         .find_map(|l| serde_json::from_str(l).ok())
         .ok_or_else(|| SitlError::Daemon("printed no summary on shutdown".to_string()))?;
-    if let Some(c) = standin.0.take() {
+    if let Some(mut c) = standin.0.take() {
+        // SIGTERM lets it close the .tlog cleanly.
         signal(&c, "TERM");
-        let mut c = Guard(Some(c));
-        if let Some(c) = c.0.as_mut() {
-            let _ = c.wait();
-        }
-        c.0 = None;
+        let _ = c.wait();
     }
     Ok(ReplayRecord {
         samples,

@@ -409,7 +409,7 @@ pub fn build_report(
         .count() as u64;
     let expected_reset_steps = (sessions.len() as u64).saturating_sub(1) + flown_merges;
 
-    write_files(out, samples, &merged_rows, &online)?;
+    write_files(out, samples, &by_time, &merged_rows, &online)?;
     plot_trajectory(
         &out.join("trajectory.png"),
         samples,
@@ -513,6 +513,7 @@ fn tum(path: &Path, poses: impl Iterator<Item = (i64, Isometry3<f64>)>) -> Resul
 fn write_files(
     out: &Path,
     samples: &[PublishedSample],
+    by_time: &HashMap<i64, &PublishedSample>,
     rows: &[&KeyframeRow],
     online: &[(&PublishedSample, &OutputPose)],
 ) -> Result<(), SitlError> {
@@ -524,7 +525,6 @@ fn write_files(
         &out.join("out.tum"),
         online.iter().map(|(s, o)| (s.t_ns, o.ref_T_body)),
     )?;
-    let by_time: HashMap<i64, &PublishedSample> = samples.iter().map(|s| (s.t_ns, s)).collect();
     tum(
         &out.join("gt_keyframes.tum"),
         rows.iter().map(|r| (r.t_ns, by_time[&r.t_ns].truth_T_body)),

@@ -84,7 +84,8 @@ pub fn simulate(
     };
     new_session_drift(&mut rng, &mut drift_direction, &mut yaw_rate_rad_per_m);
     let mut was_kidnapped = false;
-    let mut previous: Option<(i64, Isometry3<f64>)> = None;
+    // The previous frame's true body pose in the room (none at a session start).
+    let mut previous: Option<Isometry3<f64>> = None;
     for p in poses {
         let t_s = (p.t_ns - t0_ns) as f64 * 1e-9;
         let kidnapped = in_kidnap(kidnaps, t_s).is_some();
@@ -96,7 +97,7 @@ pub fn simulate(
         }
         was_kidnapped = kidnapped;
         let body = p.world_T_body * imu_T_flu;
-        if simulate_drift && let Some((_, last_room)) = &previous {
+        if simulate_drift && let Some(last_room) = &previous {
             // The drift grows with the distance travelled: a small translation along a slowly
             // wandering direction, and a yaw turn about the vehicle's current position (so the
             // pose stays continuous and only the path ahead bends).
@@ -120,7 +121,7 @@ pub fn simulate(
             }
             _ => Vector3::zeros(),
         };
-        previous = Some((p.t_ns, body));
+        previous = Some(body);
         out.push(VioPose {
             t_ns: p.t_ns,
             session,
