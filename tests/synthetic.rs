@@ -162,70 +162,56 @@ fn stereo_depth_of_a_rendered_wall_matches_its_distance() {
     );
 }
 
-/// Rendered pairs 2.2-2.6 m from a wall, with sensor noise (four noise seeds), against the
-/// renderer's exact ground truth. The target of 1 cm / 0.2° holds for the median pair
-/// (about 0.3 cm / 0.07°) but not for every one: the largest move (0.7 m with 15° of yaw) reaches
-/// 1.0-1.4 cm / 0.2-0.3°, from the detector's keypoint positions rather than from stereo depth
-/// (the same pairs with exact depths give 0.4-0.5 cm). Every solution stays within 1.6 cm /
-/// 0.35°.
-#[test]
-fn geometry_recovers_rendered_relative_poses() {
+/// PnP (the accepted pose) and 3-D–3-D (the check) errors, in m and degrees.
+struct PairErrors {
+    pnp: (f64, f64),
+    check: (f64, f64),
+}
+
+/// Renders keyframe A at `a_vehicle` and, for each noise seed, each case's keyframe B (moved by
+/// (dx, dy) m in the world and turned by dyaw degrees), and compares the geometry stage's
+/// relative pose with the renderer's exact one. Every pair must be accepted.
+fn rendered_pair_errors(
+    scene: &Scene,
+    a_vehicle: &Isometry3<f64>,
+    cases: &[(f64, f64, f64)],
+    noise_seeds: std::ops::Range<u64>,
+) -> Vec<PairErrors> {
     const STD_DN: f64 = 1.5;
-    const NOISE_SEEDS: [u64; 4] = [3, 4, 5, 6];
-    const TARGET_M: f64 = 0.01;
-    const TARGET_DEG: f64 = 0.2;
-    const EVERY_M: f64 = 0.016;
-    const EVERY_DEG: f64 = 0.35;
-    let m = mission("");
-    let scene = Scene::build(&m, &default_texture_dir(), &[]).expect("scene");
     let dir = tempfile::tempdir().expect("tmp");
     let (mut frontend, params) = rig(dir.path());
-    let pi = std::f64::consts::PI;
-    let a_vehicle = Isometry3::new(Vector3::new(2.2, 3.0, 1.5), Vector3::z() * pi);
-    // (move along the wall, move away from it, yaw change in degrees).
-    let cases = [(0.2, 0.0, 0.0), (0.0, 0.4, 5.0), (0.5, 0.5, 15.0)];
-    let (mut pnp_m, mut pnp_deg) = (Vec::new(), Vec::new());
-    for seed in NOISE_SEEDS {
-        let (a, a_body) = keyframe(&scene, &mut frontend, &a_vehicle, 0, STD_DN, seed);
-        for (k, (dy, dx, dyaw)) in cases.iter().enumerate() {
-            let b_vehicle = Isometry3::new(
-                Vector3::new(2.2 + dx, 3.0 + dy, 1.5),
-                Vector3::z() * (pi + f64::to_radians(*dyaw)),
+    let mut out = Vec::new();
+    for seed in noise_seeds {
+        let (a, a_body) = keyframe(scene, &mut frontend, a_vehicle, 0, STD_DN, seed);
+        for (k, (dx, dy, dyaw)) in cases.iter().enumerate() {
+            let b_vehicle = Isometry3::from_parts(
+                nalgebra::Translation3::from(
+                    a_vehicle.translation.vector + Vector3::new(*dx, *dy, 0.0),
+                ),
+                nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), dyaw.to_radians())
+                    * a_vehicle.rotation,
             );
-            let (b, b_body) = keyframe(
-                &scene,
-                &mut frontend,
-                &b_vehicle,
-                k as u64 + 1,
-                STD_DN,
-                seed,
-            );
+            let (b, b_body) =
+                keyframe(scene, &mut frontend, &b_vehicle, k as u64 + 1, STD_DN, seed);
             let truth = a_body.inverse() * b_body;
             match relative_pose(&a, &b, &params.geometry).expect("geometry") {
                 LoopVerdict::Accepted {
                     a_t_b, pnp, icp, ..
                 } => {
-                    let (dt, dr) = pose_difference(&a_t_b, &truth);
-                    let (it, ir) = pose_difference(&icp.a_t_b, &truth);
+                    let e = PairErrors {
+                        pnp: pose_difference(&a_t_b, &truth),
+                        check: pose_difference(&icp.a_t_b, &truth),
+                    };
                     eprintln!(
                         "seed {seed} case {k}: PnP {:.2} cm {:.3} deg ({} inliers), 3-D-3-D {:.2} cm {:.3} deg ({} inliers)",
-                        dt * 100.0,
-                        dr,
+                        e.pnp.0 * 100.0,
+                        e.pnp.1,
                         pnp.inliers,
-                        it * 100.0,
-                        ir,
+                        e.check.0 * 100.0,
+                        e.check.1,
                         icp.inliers
                     );
-                    assert!(
-                        it < EVERY_M && ir < EVERY_DEG,
-                        "seed {seed} case {k}: 3-D-3-D off by {it} m / {ir} deg"
-                    );
-                    assert!(
-                        dt < EVERY_M && dr < EVERY_DEG,
-                        "seed {seed} case {k}: PnP off by {dt} m / {dr} deg"
-                    );
-                    pnp_m.push(dt);
-                    pnp_deg.push(dr);
+                    out.push(e);
                 }
                 LoopVerdict::Rejected { reason, counts } => {
                     panic!("seed {seed} case {k} rejected: {reason:?} {counts:?}")
@@ -233,19 +219,73 @@ fn geometry_recovers_rendered_relative_poses() {
             }
         }
     }
-    let median = |v: &mut Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    let (mt, mr) = (median(&mut pnp_m), median(&mut pnp_deg));
+    out
+}
+
+/// The bound for the accepted pose, for every pair; the 3-D–3-D check solver, which
+/// uses both keyframes' noisier depths, gets a looser one.
+const EVERY_M: f64 = 0.01;
+const EVERY_DEG: f64 = 0.2;
+const CHECK_M: f64 = 0.015;
+const CHECK_DEG: f64 = 0.3;
+
+fn assert_within_bounds(errors: &[PairErrors], what: &str) {
+    let worst = |f: fn(&PairErrors) -> f64| errors.iter().map(f).fold(0.0, f64::max);
+    let mut pnp_m: Vec<f64> = errors.iter().map(|e| e.pnp.0).collect();
+    pnp_m.sort_by(f64::total_cmp);
     eprintln!(
-        "median PnP error over {} pairs: {:.2} cm {:.3} deg",
-        pnp_m.len(),
-        mt * 100.0,
-        mr
+        "{what}, {} pairs: PnP median {:.2} cm, worst {:.2} cm / {:.3} deg; 3-D-3-D worst {:.2} cm / {:.3} deg",
+        errors.len(),
+        pnp_m[pnp_m.len() / 2] * 100.0,
+        worst(|e| e.pnp.0) * 100.0,
+        worst(|e| e.pnp.1),
+        worst(|e| e.check.0) * 100.0,
+        worst(|e| e.check.1)
     );
-    assert!(
-        mt < TARGET_M && mr < TARGET_DEG,
-        "median PnP error {mt} m / {mr} deg above the 1 cm / 0.2 deg target"
+    for (i, e) in errors.iter().enumerate() {
+        assert!(
+            e.pnp.0 < EVERY_M && e.pnp.1 < EVERY_DEG,
+            "{what}, pair {i}: PnP off by {} m / {} deg",
+            e.pnp.0,
+            e.pnp.1
+        );
+        assert!(
+            e.check.0 < CHECK_M && e.check.1 < CHECK_DEG,
+            "{what}, pair {i}: 3-D-3-D off by {} m / {} deg",
+            e.check.0,
+            e.check.1
+        );
+    }
+}
+
+/// Rendered pairs 2.2-2.7 m from one flat wall, with sensor noise (16 noise seeds, 48 pairs),
+/// against the renderer's exact ground truth. A single plane is the hardest view for PnP: a
+/// sideways move and a matching turn look almost alike, so small keypoint errors show up there
+/// first (the largest move, 0.7 m with 15° of yaw, is the worst case). Measured: worst PnP pair
+/// 0.69 cm / 0.147°, median 0.36 cm.
+#[test]
+fn geometry_recovers_rendered_relative_poses_facing_a_wall() {
+    let scene = Scene::build(&mission(""), &default_texture_dir(), &[]).expect("scene");
+    let a_vehicle = Isometry3::new(
+        Vector3::new(2.2, 3.0, 1.5),
+        Vector3::z() * std::f64::consts::PI,
     );
+    // (move towards +x = away from the wall, move along it, yaw change in degrees).
+    let cases = [(0.0, 0.2, 0.0), (0.4, 0.0, 5.0), (0.5, 0.5, 15.0)];
+    let errors = rendered_pair_errors(&scene, &a_vehicle, &cases, 3..19);
+    assert_within_bounds(&errors, "facing a wall");
+}
+
+/// The same in a room corner (two walls at different depths), 8 noise seeds.
+/// Measured: worst PnP pair 0.68 cm / 0.152°, median 0.21 cm.
+#[test]
+fn geometry_recovers_rendered_relative_poses_facing_a_corner() {
+    let scene = Scene::build(&mission(""), &default_texture_dir(), &[]).expect("scene");
+    let a_vehicle = Isometry3::new(
+        Vector3::new(5.5, 2.5, 1.5),
+        Vector3::z() * (-30f64).to_radians(),
+    );
+    let cases = [(0.0, 0.2, 0.0), (0.4, 0.0, 5.0), (0.5, 0.5, 15.0)];
+    let errors = rendered_pair_errors(&scene, &a_vehicle, &cases, 3..11);
+    assert_within_bounds(&errors, "facing a corner");
 }

@@ -235,8 +235,11 @@ impl StereoFrontend {
 
         let t = Instant::now();
         let cap = self.params.orb_features as usize;
-        let (l_kps, l_desc) = detect(&mut self.orb, &l_rect, cap)?;
-        let (r_kps, r_desc) = detect(&mut self.orb, &r_rect, cap)?;
+        let (l_kps, l_desc) = detect(&mut self.orb, &l_rect, cap, Placement::CornerPoint)?;
+        // Right keypoints only pick the stereo match (same row, within the disparity range) and
+        // seed its search, which measures the disparity itself: the Harris maximum keeps them
+        // on their row, the corner point would add nothing.
+        let (r_kps, r_desc) = detect(&mut self.orb, &r_rect, cap, Placement::Harris)?;
         times.orb_ms = ms_since(t);
 
         let t = Instant::now();
@@ -399,35 +402,122 @@ fn harris_maximum(v: GrayView<'_>, p: [f32; 2]) -> Option<[f32; 2]> {
     None
 }
 
-/// The full-resolution position of a keypoint ORB reported at `reported` on level `octave`,
-/// refined to its sub-pixel Harris maximum (see [`harris_maximum`]) where one is found.
+/// Half side of the corner-point window (7×7, the Harris block) and how far (level px) the
+/// corner point may lie from the Harris maximum before it is not trusted.
+const CORNER_HALF: i32 = HARRIS_HALF;
+const CORNER_MAX_MOVE_PX: f32 = 1.5;
+/// cornerSubPix stops after this many iterations or a step below this (level px).
+const CORNER_ITERATIONS: i32 = 8;
+const CORNER_EPS_PX: f64 = 0.01;
+
+/// Moves each point of one level image to its corner point (OpenCV `cornerSubPix`: the
+/// least-squares point that the image gradients around it point at). The Harris maximum depends
+/// on how the square window lies over the texture, which changes when a surface is seen from
+/// another angle; where two edges meet, the corner point stays on the junction, because
+/// perspective keeps the edges straight. On the 48 rendered wall pairs of `tests/synthetic.rs`
+/// this cut the worst PnP error from 1.00 cm / 0.20° to 0.69 cm / 0.15° (with the robust PnP
+/// refinement of `pose.rs`). Points near the border, or whose corner point lies more than
+/// [`CORNER_MAX_MOVE_PX`] away (no junction there), keep their Harris position.
+fn corner_points(level: &Mat, points: &mut [[f32; 2]]) -> Result<(), GeometryError> {
+    let margin = (CORNER_HALF + 2) as f32;
+    let (w, h) = (level.cols() as f32, level.rows() as f32);
+    let inside: Vec<usize> = (0..points.len())
+        .filter(|&i| {
+            let [x, y] = points[i];
+            x >= margin && y >= margin && x < w - margin - 1.0 && y < h - margin - 1.0
+        })
+        .collect();
+    if inside.is_empty() {
+        return Ok(());
+    }
+    let mut corners: Vector<Point2f> = inside
+        .iter()
+        .map(|&i| Point2f::new(points[i][0], points[i][1]))
+        .collect();
+    let criteria = opencv::core::TermCriteria::new(
+        opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
+        CORNER_ITERATIONS,
+        CORNER_EPS_PX,
+    )
+    .map_err(cv_err("refining corner points"))?;
+    opencv::imgproc::corner_sub_pix(
+        level,
+        &mut corners,
+        opencv::core::Size::new(CORNER_HALF, CORNER_HALF),
+        opencv::core::Size::new(-1, -1),
+        criteria,
+    )
+    .map_err(cv_err("refining corner points"))?;
+    for (&i, c) in inside.iter().zip(corners.iter()) {
+        let [x, y] = points[i];
+        if c.x.is_finite() && c.y.is_finite() && (c.x - x).hypot(c.y - y) <= CORNER_MAX_MOVE_PX {
+            points[i] = [c.x, c.y];
+        }
+    }
+    Ok(())
+}
+
+/// How keypoints are placed at full resolution.
+#[derive(Clone, Copy, PartialEq)]
+enum Placement {
+    /// The sub-pixel Harris maximum on the keypoint's level.
+    Harris,
+    /// The Harris maximum, then the corner point.
+    CornerPoint,
+}
+
+/// Full-resolution positions of ORB keypoints, placed on their level as `placement` says (see
+/// [`harris_maximum`] and [`corner_points`]) and mapped to level 0.
 ///
 /// OpenCV's ORB reports a level's pixel `p` as `p · 1.2^octave`, which puts pixel centres on the
 /// wrong grid: level pixel `p` is centred on `(p + ½) · size / level_size − ½` of the full image
 /// (centre-aligned resizing). The difference grows to about 1.3 px at level 7 towards the image
 /// origin, by an amount that depends on the level, which biases poses from keypoints matched
 /// across levels (a viewpoint moving closer or further).
-fn level0_position(
-    reported: Point2f,
-    octave: i32,
-    full: GrayView<'_>,
-    levels: &[Mat],
-) -> Result<[f32; 2], GeometryError> {
-    let octave = octave.clamp(0, ORB_LEVELS - 1);
-    let scale = orb_level_scale(octave);
-    let level_px = [reported.x / scale, reported.y / scale];
-    let view = match octave.checked_sub(1).and_then(|k| levels.get(k as usize)) {
-        Some(level) => gray_view(level)?,
-        None => full,
-    };
-    let [x, y] = harris_maximum(view, level_px).unwrap_or(level_px);
-    let axis = |p: f32, full_px: usize, level_px: usize| {
-        (p + 0.5) * (full_px as f32 / level_px.max(1) as f32) - 0.5
-    };
-    Ok([
-        axis(x, full.width, view.width),
-        axis(y, full.height, view.height),
-    ])
+fn level0_positions(
+    kps: &Vector<KeyPoint>,
+    img: &Mat,
+    placement: Placement,
+) -> Result<Vec<[f32; 2]>, GeometryError> {
+    let levels = orb_pyramid(img)?;
+    let octaves: Vec<i32> = kps
+        .iter()
+        .map(|k| k.octave().clamp(0, ORB_LEVELS - 1))
+        .collect();
+    let mut out = vec![[0f32; 2]; kps.len()];
+    for octave in 0..ORB_LEVELS {
+        let members: Vec<usize> = (0..kps.len()).filter(|&i| octaves[i] == octave).collect();
+        if members.is_empty() {
+            continue;
+        }
+        let level = match octave.checked_sub(1) {
+            Some(k) => levels.get(k as usize).unwrap_or(img),
+            None => img,
+        };
+        let view = gray_view(level)?;
+        let scale = orb_level_scale(octave);
+        let mut points: Vec<[f32; 2]> = members
+            .iter()
+            .map(|&i| {
+                let p = kps.get(i).map_err(cv_err("reading ORB keypoints"))?.pt();
+                let level_px = [p.x / scale, p.y / scale];
+                Ok(harris_maximum(view, level_px).unwrap_or(level_px))
+            })
+            .collect::<Result<_, GeometryError>>()?;
+        if placement == Placement::CornerPoint {
+            corner_points(level, &mut points)?;
+        }
+        let axis = |p: f32, full_px: i32, level_px: usize| {
+            (p + 0.5) * (full_px as f32 / level_px.max(1) as f32) - 0.5
+        };
+        for (&i, [x, y]) in members.iter().zip(points) {
+            out[i] = [
+                axis(x, img.cols(), view.width),
+                axis(y, img.rows(), view.height),
+            ];
+        }
+    }
+    Ok(out)
 }
 
 /// ORB keypoints and descriptors of one image, at most `cap` (strongest first when ORB returns more).
@@ -435,6 +525,7 @@ fn detect(
     orb: &mut Ptr<ORB>,
     img: &Mat,
     cap: usize,
+    placement: Placement,
 ) -> Result<(Vec<StereoKeypoint>, Vec<[u8; 32]>), GeometryError> {
     let mut kps: Vector<KeyPoint> = Vector::new();
     let mut desc = Mat::default();
@@ -454,16 +545,15 @@ fn detect(
             desc.cols()
         )));
     }
-    let levels = orb_pyramid(img)?;
-    let full = gray_view(img)?;
+    let positions = level0_positions(&kps, img, placement)?;
     let mut all: Vec<(f32, StereoKeypoint, [u8; 32])> = kps
         .iter()
         .zip(bytes.chunks_exact(32))
-        .map(|(k, d)| {
+        .zip(positions)
+        .map(|((k, d), [x_px, y_px])| {
             let mut arr = [0u8; 32];
             arr.copy_from_slice(d);
-            let [x_px, y_px] = level0_position(k.pt(), k.octave(), full, &levels)?;
-            Ok((
+            (
                 k.response(),
                 StereoKeypoint {
                     x_px,
@@ -471,9 +561,9 @@ fn detect(
                     octave: k.octave(),
                 },
                 arr,
-            ))
+            )
         })
-        .collect::<Result<_, GeometryError>>()?;
+        .collect();
     if all.len() > cap {
         all.sort_by(|a, b| b.0.total_cmp(&a.0));
         all.truncate(cap);

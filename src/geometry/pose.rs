@@ -1,9 +1,13 @@
-//! The two relative-pose solvers: PnP RANSAC (OpenCV) from A's stereo points to B's pixels, and
-//! a closed-form 3-D–3-D rigid fit (Kabsch/Horn via SVD) inside RANSAC. Both return
+//! The two relative-pose solvers: PnP RANSAC (OpenCV's minimal solver, then a robust refinement)
+//! from A's stereo points to B's pixels, and a closed-form 3-D–3-D rigid fit (Kabsch/Horn via
+//! SVD) inside RANSAC. Both return
 //! `cam_b_t_cam_a` (points of A's camera frame into B's) in rectified camera frames.
 
-use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
-use opencv::core::{Mat, Point2f, Point3f, TermCriteria, Vector};
+use nalgebra::{
+    Isometry3, Matrix2x3, Matrix3, Matrix3x6, Matrix6, Point3, Rotation3, Translation3,
+    UnitQuaternion, Vector2, Vector3, Vector6,
+};
+use opencv::core::{Mat, Point2f, Point3f, Vector};
 use opencv::prelude::*;
 
 use super::RectifiedCamera;
@@ -47,8 +51,121 @@ fn isometry_from_rt(rvec: &Mat, tvec: &Mat) -> Result<Isometry3<f64>, opencv::Er
     ))
 }
 
-/// PnP RANSAC (AP3P minimal solver), then Levenberg–Marquardt on the inliers, then the inliers
-/// recounted under the refined pose. `None` when RANSAC finds no model.
+/// The PnP refinement weighs reprojection errors with a Cauchy kernel whose scale follows the
+/// pair's own noise. Keypoint positions of matched ORB features are heavy-tailed: on rendered
+/// pairs with exact ground truth, correct matches reproject with a median error of 0.5 px but a
+/// 90th percentile of 1.6 px. Least squares lets that tail pull the pose along its weakest
+/// direction (sideways with a matching turn, when the view is mostly one wall) by 1-3 cm; the
+/// kernel bounds each match's pull. Real EuRoC pairs have larger residuals (median about 1 px),
+/// hence a scale measured per pair rather than a fixed one. On the 48 rendered wall pairs of
+/// `tests/synthetic.rs` the worst PnP error is 1.11 cm / 0.24° with least squares and 0.69 cm /
+/// 0.15° with this kernel (on its 24 corner pairs, 0.56 cm / 0.12° and 0.68 cm / 0.15°).
+///
+/// c = 2.385 σ is the Cauchy tuning with 95 % efficiency under Gaussian noise (Zhang, "Parameter
+/// estimation techniques", 1997); σ is estimated from the median reprojection error, which is
+/// σ·√(2 ln 2) for a 2-D Gaussian.
+const CAUCHY_C_PER_SIGMA: f64 = 2.385;
+const MEDIAN_PER_SIGMA: f64 = 1.177_410_022_515_474_7;
+/// Median norm per σ of a 3-D Gaussian error (a stereo measurement u, v, disparity).
+const STEREO_MEDIAN_PER_SIGMA: f64 = 1.538;
+/// Floor of the kernel scale (px): exact correspondences (tests, noise-free renders) would
+/// otherwise shrink it to zero.
+const MIN_CAUCHY_SCALE_PX: f64 = 0.1;
+
+/// The Cauchy scale (px) for errors whose median norm is `median_per_sigma` σ; reorders
+/// `errors`.
+fn cauchy_scale(errors: &mut [f64], median_per_sigma: f64) -> f64 {
+    if errors.is_empty() {
+        return MIN_CAUCHY_SCALE_PX;
+    }
+    let mid = errors.len() / 2;
+    let median = *errors.select_nth_unstable_by(mid, f64::total_cmp).1;
+    (CAUCHY_C_PER_SIGMA * median / median_per_sigma).max(MIN_CAUCHY_SCALE_PX)
+}
+
+/// Gauss–Newton iterations per refinement, and the step norm that counts as converged.
+const REFINE_ITERATIONS: usize = 15;
+const REFINE_CONVERGED: f64 = 1e-10;
+/// Refine-and-recount rounds after RANSAC: the inlier set settles in two or three.
+const REFINE_ROUNDS: usize = 3;
+
+/// How the reprojection errors are weighted.
+#[derive(Clone, Copy)]
+enum Kernel {
+    LeastSquares,
+    /// Weight 1 / (1 + (r / c)²) for an error of r px, with the scale c (px).
+    Cauchy(f64),
+}
+
+/// Gauss–Newton (iteratively reweighted) on the reprojection errors (px) of `points_a_m` in B's
+/// image, over the correspondences `idx`, from `start`. The pose is perturbed on the left,
+/// `exp(δ)·T`, with the analytic Jacobian of the pinhole projection.
+fn refine_reprojection(
+    points_a_m: &[Vector3<f64>],
+    pixels_b: &[[f64; 2]],
+    cam_b: &RectifiedCamera,
+    idx: &[usize],
+    start: Isometry3<f64>,
+    kernel: Kernel,
+) -> Isometry3<f64> {
+    let f = cam_b.f_px;
+    let mut pose = start;
+    for _ in 0..REFINE_ITERATIONS {
+        let mut h = Matrix6::<f64>::zeros();
+        let mut g = Vector6::<f64>::zeros();
+        for &i in idx {
+            let q = pose * Point3::from(points_a_m[i]);
+            if q.z <= 1e-6 {
+                continue;
+            }
+            let iz = 1.0 / q.z;
+            let r = Vector2::new(
+                f * q.x * iz + cam_b.cx_px - pixels_b[i][0],
+                f * q.y * iz + cam_b.cy_px - pixels_b[i][1],
+            );
+            let d_pixel_d_q = Matrix2x3::new(
+                f * iz,
+                0.0,
+                -f * q.x * iz * iz,
+                0.0,
+                f * iz,
+                -f * q.y * iz * iz,
+            );
+            let mut d_q_d_delta = Matrix3x6::<f64>::zeros();
+            d_q_d_delta
+                .fixed_view_mut::<3, 3>(0, 0)
+                .copy_from(&Matrix3::identity());
+            d_q_d_delta
+                .fixed_view_mut::<3, 3>(0, 3)
+                .copy_from(&(-q.coords.cross_matrix()));
+            let j = d_pixel_d_q * d_q_d_delta;
+            let w = match kernel {
+                Kernel::LeastSquares => 1.0,
+                Kernel::Cauchy(c) => 1.0 / (1.0 + r.norm_squared() / (c * c)),
+            };
+            h += w * j.transpose() * j;
+            g += w * j.transpose() * r;
+        }
+        let Some(step) = h.cholesky().map(|c| c.solve(&(-g))) else {
+            break;
+        };
+        if !step.iter().all(|x| x.is_finite()) {
+            break;
+        }
+        pose = Isometry3::new(
+            step.fixed_rows::<3>(0).into_owned(),
+            step.fixed_rows::<3>(3).into_owned(),
+        ) * pose;
+        if step.norm() < REFINE_CONVERGED {
+            break;
+        }
+    }
+    pose
+}
+
+/// PnP RANSAC (AP3P minimal solver), then a least-squares fit on its inliers and robust
+/// (Cauchy) refits, recounting the inliers under each refined pose. `None` when RANSAC finds no
+/// model or the pose leaves fewer than four inliers.
 pub fn pnp_ransac(
     points_a_m: &[Vector3<f64>],
     pixels_b: &[[f64; 2]],
@@ -72,14 +189,13 @@ pub fn pnp_ransac(
         [0.0, cam_b.f_px, cam_b.cy_px],
         [0.0, 0.0, 1.0],
     ])?;
-    let no_distortion = Mat::default();
     let (mut rvec, mut tvec) = (Mat::default(), Mat::default());
     let mut ransac_inliers: Vector<i32> = Vector::new();
     let found = opencv::calib3d::solve_pnp_ransac(
         &obj,
         &img,
         &k,
-        &no_distortion,
+        &Mat::default(),
         &mut rvec,
         &mut tvec,
         false,
@@ -92,11 +208,6 @@ pub fn pnp_ransac(
     if !found || ransac_inliers.len() < 4 {
         return Ok(None);
     }
-    let criteria = TermCriteria::new(
-        opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
-        30,
-        1e-10,
-    )?;
     let inliers_of = |pose: &Isometry3<f64>| -> Vec<usize> {
         (0..points_a_m.len())
             .filter(|&i| pixel_error(cam_b, pose, &points_a_m[i], pixels_b[i]) <= reprojection_px)
@@ -106,32 +217,39 @@ pub fn pnp_ransac(
         .iter()
         .filter_map(|i| usize::try_from(i).ok())
         .collect();
-    let mut pose = isometry_from_rt(&rvec, &tvec)?;
-    // Refine, recount, refine again on the final set.
-    for _ in 0..2 {
-        let o: Vector<Point3f> = inliers
-            .iter()
-            .map(|&i| obj.get(i))
-            .collect::<Result<_, _>>()?;
-        let p: Vector<Point2f> = inliers
-            .iter()
-            .map(|&i| img.get(i))
-            .collect::<Result<_, _>>()?;
-        opencv::calib3d::solve_pnp_refine_lm(
-            &o,
-            &p,
-            &k,
-            &no_distortion,
-            &mut rvec,
-            &mut tvec,
-            criteria,
-        )?;
-        pose = isometry_from_rt(&rvec, &tvec)?;
-        let next = inliers_of(&pose);
-        if next.len() < 4 {
+    let start = isometry_from_rt(&rvec, &tvec)?;
+    // The minimal-sample pose can be rough: a least-squares fit first, so that the Cauchy
+    // refits start inside their basin.
+    let mut pose = refine_reprojection(
+        points_a_m,
+        pixels_b,
+        cam_b,
+        &inliers,
+        start,
+        Kernel::LeastSquares,
+    );
+    for _ in 0..REFINE_ROUNDS {
+        inliers = inliers_of(&pose);
+        if inliers.len() < 4 {
             return Ok(None);
         }
-        inliers = next;
+        let mut errors: Vec<f64> = inliers
+            .iter()
+            .map(|&i| pixel_error(cam_b, &pose, &points_a_m[i], pixels_b[i]))
+            .collect();
+        let scale = cauchy_scale(&mut errors, MEDIAN_PER_SIGMA);
+        pose = refine_reprojection(
+            points_a_m,
+            pixels_b,
+            cam_b,
+            &inliers,
+            pose,
+            Kernel::Cauchy(scale),
+        );
+    }
+    let inliers = inliers_of(&pose);
+    if inliers.len() < 4 {
+        return Ok(None);
     }
     Ok(Some(Solved {
         cam_b_t_cam_a: pose,
@@ -225,10 +343,31 @@ fn refine_stereo(
             delta.fixed_rows::<3>(3).into_owned(),
         ) * pose
     };
+    // Iteratively reweighted: a Cauchy weight per stereo measurement (3 residuals), its scale
+    // from the median error as in the PnP refinement (the median norm of a 3-D Gaussian is
+    // 1.538 σ).
+    let weights = |r: &[f64]| -> Vec<f64> {
+        let mut norms: Vec<f64> = r
+            .chunks_exact(3)
+            .map(|c| (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt())
+            .collect();
+        let scale = cauchy_scale(&mut norms.clone(), STEREO_MEDIAN_PER_SIGMA);
+        norms
+            .iter_mut()
+            .map(|n| 1.0 / (1.0 + (*n / scale).powi(2)))
+            .collect()
+    };
+    let weighted_cost = |r: &[f64], w: &[f64]| -> f64 {
+        r.chunks_exact(3)
+            .zip(w)
+            .map(|(c, w)| w * (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]))
+            .sum()
+    };
     let mut pose = start;
     let mut r = residuals(&pose);
-    let mut cost: f64 = r.iter().map(|x| x * x).sum();
     for _ in 0..10 {
+        let w = weights(&r);
+        let cost = weighted_cost(&r, &w);
         let eps = 1e-6;
         let mut jac = nalgebra::DMatrix::<f64>::zeros(r.len(), 6);
         for k in 0..6 {
@@ -236,10 +375,13 @@ fn refine_stereo(
             d[k] = eps;
             let rk = residuals(&perturb(&pose, &d));
             for (row, (x, y)) in rk.iter().zip(&r).enumerate() {
-                jac[(row, k)] = (x - y) / eps;
+                jac[(row, k)] = (x - y) / eps * w[row / 3].sqrt();
             }
         }
-        let rv = nalgebra::DVector::from_column_slice(&r);
+        let rv = nalgebra::DVector::from_iterator(
+            r.len(),
+            r.iter().enumerate().map(|(row, x)| x * w[row / 3].sqrt()),
+        );
         let jtj = jac.transpose() * &jac;
         let jtr = jac.transpose() * rv;
         let Some(step) = jtj.cholesky().map(|c| c.solve(&(-jtr))) else {
@@ -248,7 +390,7 @@ fn refine_stereo(
         let step = nalgebra::Vector6::from_column_slice(step.as_slice());
         let next = perturb(&pose, &step);
         let rn = residuals(&next);
-        let cn: f64 = rn.iter().map(|x| x * x).sum();
+        let cn = weighted_cost(&rn, &w);
         // Stop unless the step lowered the cost (a NaN cost stops as well).
         if cn.partial_cmp(&cost) != Some(std::cmp::Ordering::Less) {
             break;
@@ -256,7 +398,6 @@ fn refine_stereo(
         let converged = cost - cn < 1e-9 * cost;
         pose = next;
         r = rn;
-        cost = cn;
         if converged {
             break;
         }
@@ -328,6 +469,73 @@ pub fn rigid_ransac(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn camera() -> RectifiedCamera {
+        RectifiedCamera {
+            width_px: 752,
+            height_px: 480,
+            f_px: 450.0,
+            cx_px: 376.0,
+            cy_px: 240.0,
+            baseline_m: 0.11,
+            body_t_cam: Isometry3::identity(),
+        }
+    }
+
+    /// A wall 2.5 m ahead seen from A, and B moved sideways and turned.
+    fn wall_scene() -> (Vec<Vector3<f64>>, Isometry3<f64>, Vec<[f64; 2]>) {
+        let cam = camera();
+        let truth = Isometry3::new(Vector3::new(0.3, -0.05, 0.1), Vector3::new(0.0, 0.2, 0.02));
+        let points: Vec<Vector3<f64>> = (0..400)
+            .map(|i| {
+                Vector3::new(
+                    (i % 20) as f64 * 0.15 - 1.5,
+                    (i / 20) as f64 * 0.1 - 1.0,
+                    2.5,
+                )
+            })
+            .collect();
+        let pixels = points
+            .iter()
+            .map(|p| project(&cam, &(truth * Point3::from(*p)).coords).unwrap_or([0.0, 0.0]))
+            .collect();
+        (points, truth, pixels)
+    }
+
+    #[test]
+    fn refinement_converges_to_exact_correspondences() {
+        let (points, truth, pixels) = wall_scene();
+        let idx: Vec<usize> = (0..points.len()).collect();
+        let start = Isometry3::new(
+            Vector3::new(0.02, 0.01, -0.03),
+            Vector3::new(0.01, -0.01, 0.0),
+        ) * truth;
+        for kernel in [Kernel::LeastSquares, Kernel::Cauchy(0.5)] {
+            let got = refine_reprojection(&points, &pixels, &camera(), &idx, start, kernel);
+            let d = got.inverse() * truth;
+            assert!(
+                d.translation.vector.norm() < 1e-9 && d.rotation.angle() < 1e-9,
+                "{d:?}"
+            );
+        }
+    }
+
+    /// A tenth of the matches sit 1.8 px off, all the same way (inside the 2 px inlier gate):
+    /// least squares follows them, the Cauchy kernel barely does.
+    #[test]
+    fn cauchy_refinement_resists_a_tail_of_shifted_keypoints() {
+        let (points, truth, mut pixels) = wall_scene();
+        for p in pixels.iter_mut().step_by(10) {
+            p[0] += 1.8;
+        }
+        let idx: Vec<usize> = (0..points.len()).collect();
+        let error = |kernel| {
+            let got = refine_reprojection(&points, &pixels, &camera(), &idx, truth, kernel);
+            (got.inverse() * truth).translation.vector.norm()
+        };
+        let (ls, robust) = (error(Kernel::LeastSquares), error(Kernel::Cauchy(0.5)));
+        assert!(robust < ls / 5.0, "least squares {ls} m, Cauchy {robust} m");
+    }
 
     #[test]
     fn kabsch_recovers_a_known_motion() {
