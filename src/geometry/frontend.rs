@@ -417,7 +417,10 @@ const CORNER_EPS_PX: f64 = 0.01;
 /// perspective keeps the edges straight. On the 48 rendered wall pairs of `tests/synthetic.rs`
 /// this cut the worst PnP error from 1.00 cm / 0.20° to 0.69 cm / 0.15° (with the robust PnP
 /// refinement of `pose.rs`). Points near the border, or whose corner point lies more than
-/// [`CORNER_MAX_MOVE_PX`] away (no junction there), keep their Harris position.
+/// [`CORNER_MAX_MOVE_PX`] away, keep their Harris position. That bound also drops the corner
+/// point of a sharp, high-contrast corner, whose Harris maximum lies a few pixels inside it;
+/// allowing 3 px, or starting from ORB's pixel instead of the Harris maximum, both measured
+/// worse on the rendered pairs, whose corners are mostly photograph texture.
 fn corner_points(level: &Mat, points: &mut [[f32; 2]]) -> Result<(), GeometryError> {
     let margin = (CORNER_HALF + 2) as f32;
     let (w, h) = (level.cols() as f32, level.rows() as f32);
@@ -569,4 +572,63 @@ fn detect(
         all.truncate(cap);
     }
     Ok(all.into_iter().map(|(_, k, d)| (k, d)).unzip())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A bright quadrant under an affine warp (a frame corner seen at an angle), box-filtered
+    /// over each pixel by 8×8 supersampling. Returns the image, its side and the junction (px).
+    fn warped_corner() -> (Vec<u8>, usize, [f32; 2]) {
+        let side = 64usize;
+        let junction = [31.3f64, 30.6f64];
+        // Image → pattern coordinates: foreshortened along x and sheared.
+        let (a, b, c, d) = (0.9, 0.15, -0.05, 1.0);
+        let mut img = vec![0u8; side * side];
+        for y in 0..side {
+            for x in 0..side {
+                let mut bright = 0u32;
+                for sy in 0..8 {
+                    for sx in 0..8 {
+                        let px = x as f64 - 0.5 + (f64::from(sx) + 0.5) / 8.0 - junction[0];
+                        let py = y as f64 - 0.5 + (f64::from(sy) + 0.5) / 8.0 - junction[1];
+                        if a * px + b * py > 0.0 && c * px + d * py > 0.0 {
+                            bright += 1;
+                        }
+                    }
+                }
+                img[y * side + x] = (40.0 + 160.0 * f64::from(bright) / 64.0).round() as u8;
+            }
+        }
+        (img, side, [junction[0] as f32, junction[1] as f32])
+    }
+
+    #[test]
+    fn corner_point_lands_on_a_warped_junction() {
+        let (img, side, truth) = warped_corner();
+        let mat = Mat::new_rows_cols_with_data::<u8>(side as i32, side as i32, &img)
+            .and_then(|m| m.try_clone())
+            .unwrap_or_default();
+        let view = GrayView {
+            data: &img,
+            width: side,
+            height: side,
+        };
+        let off = |p: [f32; 2]| (p[0] - truth[0]).hypot(p[1] - truth[1]);
+        // Starts within a pixel of the junction, as a FAST corner is. Measured: 0.20 px off from
+        // both.
+        for start in [[31.0, 31.0], [32.0, 30.0]] {
+            let mut points = [start];
+            assert!(corner_points(&mat, &mut points).is_ok());
+            assert!(
+                off(points[0]) < 0.25,
+                "from {start:?}: corner point {:?}, junction {truth:?}",
+                points[0]
+            );
+        }
+        // The Harris maximum of the same corner sits well inside the bright wedge (2.9 px off).
+        let harris = harris_maximum(view, [31.0, 31.0]).unwrap_or([31.0, 31.0]);
+        assert!(off(harris) > 1.0, "Harris maximum {harris:?}");
+    }
 }
