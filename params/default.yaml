@@ -122,7 +122,7 @@ geometry:
   # PnP RANSAC inlier threshold on the reprojection error in keyframe B
   # unit: px; range: [0.1, 20]; default: 2.0; [GEO_PNP_PX]; (live)
   pnp_reprojection_px: 2.0
-  # PnP RANSAC iterations
+  # PnP RANSAC samples at most (fewer once a clean sample is 99.9 % certain)
   # unit: iterations; range: [10, 10000]; default: 200; [GEO_PNP_ITER]; (live)
   pnp_iterations: 200
   # PnP RANSAC inliers below which a candidate is rejected (paper: 200; this default suits about 1000 stored features)

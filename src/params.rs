@@ -540,7 +540,7 @@ define_params! {
             doc: "PnP RANSAC inlier threshold on the reprojection error in keyframe B";
         pnp_iterations: u32 = 200,
             kind: Kind::Int { min: 10, max: 10000 }, unit: "iterations", mav: Some("GEO_PNP_ITER"), live: true,
-            doc: "PnP RANSAC iterations";
+            doc: "PnP RANSAC samples at most (fewer once a clean sample is 99.9 % certain)";
         min_pnp_inliers: u32 = 60,
             kind: Kind::Int { min: 6, max: 10000 }, unit: "correspondences", mav: Some("GEO_MIN_INLIERS"), live: true,
             doc: "PnP RANSAC inliers below which a candidate is rejected (paper: 200; this default suits about 1000 stored features)";

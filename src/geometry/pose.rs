@@ -163,8 +163,68 @@ fn refine_reprojection(
     pose
 }
 
-/// PnP RANSAC (AP3P minimal solver), then a least-squares fit on its inliers and robust
-/// (Cauchy) refits, recounting the inliers under each refined pose. `None` when RANSAC finds no
+/// Points per PnP sample: AP3P solves from three and keeps the solution the fourth agrees with.
+const PNP_SAMPLE: usize = 4;
+/// RANSAC stops once a sample of inliers only has been drawn with this probability.
+const RANSAC_CONFIDENCE: f64 = 0.999;
+
+/// Samples needed to draw one of inliers only with [`RANSAC_CONFIDENCE`], for an inlier
+/// fraction `w` and samples of `size`.
+fn samples_needed(w: f64, size: usize) -> usize {
+    let all_inliers = w.powi(size as i32);
+    if all_inliers >= 1.0 {
+        return 1;
+    }
+    if all_inliers <= 0.0 {
+        return usize::MAX;
+    }
+    ((1.0 - RANSAC_CONFIDENCE).ln() / (1.0 - all_inliers).ln()).ceil() as usize
+}
+
+/// The AP3P pose (OpenCV) of one sample, `None` where the sample is degenerate.
+fn minimal_pnp(
+    points_a_m: &[Vector3<f64>],
+    pixels_b: &[[f64; 2]],
+    sample: &[usize; PNP_SAMPLE],
+    k: &Mat,
+) -> Result<Option<Isometry3<f64>>, opencv::Error> {
+    let obj: Vector<Point3f> = sample
+        .iter()
+        .map(|&i| {
+            let p = points_a_m[i];
+            Point3f::new(p.x as f32, p.y as f32, p.z as f32)
+        })
+        .collect();
+    let img: Vector<Point2f> = sample
+        .iter()
+        .map(|&i| Point2f::new(pixels_b[i][0] as f32, pixels_b[i][1] as f32))
+        .collect();
+    let (mut rvec, mut tvec) = (Mat::default(), Mat::default());
+    let found = opencv::calib3d::solve_pnp(
+        &obj,
+        &img,
+        k,
+        &Mat::default(),
+        &mut rvec,
+        &mut tvec,
+        false,
+        opencv::calib3d::SOLVEPNP_AP3P,
+    )?;
+    if !found {
+        return Ok(None);
+    }
+    let pose = isometry_from_rt(&rvec, &tvec)?;
+    Ok(pose
+        .translation
+        .vector
+        .iter()
+        .chain(pose.rotation.coords.iter())
+        .all(|x| x.is_finite())
+        .then_some(pose))
+}
+
+/// PnP RANSAC (at most `iterations` AP3P samples), then a least-squares fit on its inliers and
+/// robust (Cauchy) refits, recounting the inliers under each refined pose. `None` when RANSAC finds no
 /// model or the pose leaves fewer than four inliers.
 pub fn pnp_ransac(
     points_a_m: &[Vector3<f64>],
@@ -173,39 +233,46 @@ pub fn pnp_ransac(
     reprojection_px: f64,
     iterations: u32,
 ) -> Result<Option<Solved>, opencv::Error> {
-    if points_a_m.len() < 6 {
+    let n = points_a_m.len();
+    if n < 6 {
         return Ok(None);
     }
-    let obj: Vector<Point3f> = points_a_m
-        .iter()
-        .map(|p| Point3f::new(p.x as f32, p.y as f32, p.z as f32))
-        .collect();
-    let img: Vector<Point2f> = pixels_b
-        .iter()
-        .map(|p| Point2f::new(p[0] as f32, p[1] as f32))
-        .collect();
     let k = Mat::from_slice_2d(&[
         [cam_b.f_px, 0.0, cam_b.cx_px],
         [0.0, cam_b.f_px, cam_b.cy_px],
         [0.0, 0.0, 1.0],
     ])?;
-    let (mut rvec, mut tvec) = (Mat::default(), Mat::default());
-    let mut ransac_inliers: Vector<i32> = Vector::new();
-    let found = opencv::calib3d::solve_pnp_ransac(
-        &obj,
-        &img,
-        &k,
-        &Mat::default(),
-        &mut rvec,
-        &mut tvec,
-        false,
-        iterations as i32,
-        reprojection_px as f32,
-        0.999,
-        &mut ransac_inliers,
-        opencv::calib3d::SOLVEPNP_AP3P,
-    )?;
-    if !found || ransac_inliers.len() < 4 {
+    let count_inliers = |pose: &Isometry3<f64>| {
+        (0..n)
+            .filter(|&i| pixel_error(cam_b, pose, &points_a_m[i], pixels_b[i]) <= reprojection_px)
+            .count()
+    };
+    // RANSAC over AP3P samples, scored here, with the sample count adapted to the best inlier
+    // fraction so far. The samples come from a fixed seed, so a pair gets the same verdict
+    // whatever ran before it (OpenCV's solvePnPRansac draws from a thread-wide generator).
+    let mut rng = SplitMix(0x0A93_9F3D);
+    let mut best: Option<(Isometry3<f64>, usize)> = None;
+    let mut needed = iterations as usize;
+    let mut drawn = 0;
+    while drawn < needed {
+        drawn += 1;
+        let sample: [usize; PNP_SAMPLE] = std::array::from_fn(|_| rng.below(n));
+        if (1..PNP_SAMPLE).any(|j| sample[..j].contains(&sample[j])) {
+            continue;
+        }
+        let Some(pose) = minimal_pnp(points_a_m, pixels_b, &sample, &k)? else {
+            continue;
+        };
+        let count = count_inliers(&pose);
+        if best.as_ref().is_none_or(|(_, c)| count > *c) {
+            best = Some((pose, count));
+            needed = needed.min(samples_needed(count as f64 / n as f64, PNP_SAMPLE));
+        }
+    }
+    let Some((start, count)) = best else {
+        return Ok(None);
+    };
+    if count < 4 {
         return Ok(None);
     }
     let inliers_of = |pose: &Isometry3<f64>| -> Vec<usize> {
@@ -213,11 +280,7 @@ pub fn pnp_ransac(
             .filter(|&i| pixel_error(cam_b, pose, &points_a_m[i], pixels_b[i]) <= reprojection_px)
             .collect()
     };
-    let mut inliers: Vec<usize> = ransac_inliers
-        .iter()
-        .filter_map(|i| usize::try_from(i).ok())
-        .collect();
-    let start = isometry_from_rt(&rvec, &tvec)?;
+    let mut inliers = inliers_of(&start);
     // The minimal-sample pose can be rough: a least-squares fit first, so that the Cauchy
     // refits start inside their basin.
     let mut pose = refine_reprojection(
