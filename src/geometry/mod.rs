@@ -309,8 +309,7 @@ pub fn relative_pose_timed(
         b.camera(),
         params.pnp_reprojection_px,
         params.pnp_iterations,
-    )
-    .map_err(cv_err("solving PnP RANSAC"))?;
+    );
     times.pnp_ms = ms_since(t);
     let Some(pnp) = pnp else {
         return reject(RejectReason::PnpFailed, counts, times);

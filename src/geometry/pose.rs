@@ -1,14 +1,12 @@
-//! The two relative-pose solvers: PnP RANSAC (OpenCV's minimal solver, then a robust refinement)
-//! from A's stereo points to B's pixels, and a closed-form 3-D–3-D rigid fit (Kabsch/Horn via
-//! SVD) inside RANSAC. Both return
-//! `cam_b_t_cam_a` (points of A's camera frame into B's) in rectified camera frames.
+//! The two relative-pose solvers: PnP RANSAC (Grunert's three-point pose, then a robust
+//! refinement) from A's stereo points to B's pixels, and a closed-form 3-D–3-D rigid fit
+//! (Kabsch/Horn via SVD) inside RANSAC. Both return `cam_b_t_cam_a` (points of A's camera frame
+//! into B's) in rectified camera frames.
 
 use nalgebra::{
     Isometry3, Matrix2x3, Matrix3, Matrix3x6, Matrix6, Point3, Rotation3, Translation3,
     UnitQuaternion, Vector2, Vector3, Vector6,
 };
-use opencv::core::{Mat, Point2f, Point3f, Vector};
-use opencv::prelude::*;
 
 use super::RectifiedCamera;
 
@@ -39,16 +37,6 @@ fn pixel_error(
         Some(uv) => (uv[0] - pixel_b[0]).hypot(uv[1] - pixel_b[1]),
         None => f64::INFINITY,
     }
-}
-
-fn isometry_from_rt(rvec: &Mat, tvec: &Mat) -> Result<Isometry3<f64>, opencv::Error> {
-    let r = |m: &Mat, i: i32| m.at::<f64>(i).copied();
-    let axis_angle = Vector3::new(r(rvec, 0)?, r(rvec, 1)?, r(rvec, 2)?);
-    let t = Vector3::new(r(tvec, 0)?, r(tvec, 1)?, r(tvec, 2)?);
-    Ok(Isometry3::from_parts(
-        Translation3::from(t),
-        UnitQuaternion::from_scaled_axis(axis_angle),
-    ))
 }
 
 /// The PnP refinement weighs reprojection errors with a Cauchy kernel whose scale follows the
@@ -163,7 +151,7 @@ fn refine_reprojection(
     pose
 }
 
-/// Points per PnP sample: AP3P solves from three and keeps the solution the fourth agrees with.
+/// Points per PnP sample: three for the pose, one to choose among its solutions.
 const PNP_SAMPLE: usize = 4;
 /// RANSAC stops once a sample of inliers only has been drawn with this probability.
 const RANSAC_CONFIDENCE: f64 = 0.999;
@@ -181,49 +169,129 @@ fn samples_needed(w: f64, size: usize) -> usize {
     ((1.0 - RANSAC_CONFIDENCE).ln() / (1.0 - all_inliers).ln()).ceil() as usize
 }
 
-/// The AP3P pose (OpenCV) of one sample, `None` where the sample is degenerate.
-fn minimal_pnp(
-    points_a_m: &[Vector3<f64>],
-    pixels_b: &[[f64; 2]],
-    sample: &[usize; PNP_SAMPLE],
-    k: &Mat,
-) -> Result<Option<Isometry3<f64>>, opencv::Error> {
-    let obj: Vector<Point3f> = sample
-        .iter()
-        .map(|&i| {
-            let p = points_a_m[i];
-            Point3f::new(p.x as f32, p.y as f32, p.z as f32)
-        })
-        .collect();
-    let img: Vector<Point2f> = sample
-        .iter()
-        .map(|&i| Point2f::new(pixels_b[i][0] as f32, pixels_b[i][1] as f32))
-        .collect();
-    let (mut rvec, mut tvec) = (Mat::default(), Mat::default());
-    let found = opencv::calib3d::solve_pnp(
-        &obj,
-        &img,
-        k,
-        &Mat::default(),
-        &mut rvec,
-        &mut tvec,
-        false,
-        opencv::calib3d::SOLVEPNP_AP3P,
-    )?;
-    if !found {
-        return Ok(None);
+/// Real roots of `c[4]·x⁴ + c[3]·x³ + c[2]·x² + c[1]·x + c[0]`, from the eigenvalues of its
+/// companion matrix, each polished by two Newton steps.
+fn quartic_roots(c: [f64; 5]) -> Vec<f64> {
+    let largest = c.iter().map(|x| x.abs()).fold(0.0, f64::max);
+    // Also true for NaN coefficients.
+    if c[4].abs().partial_cmp(&(1e-12 * largest)) != Some(std::cmp::Ordering::Greater) {
+        return Vec::new();
     }
-    let pose = isometry_from_rt(&rvec, &tvec)?;
-    Ok(pose
-        .translation
-        .vector
+    let m = nalgebra::Matrix4::new(
+        0.0,
+        0.0,
+        0.0,
+        -c[0] / c[4],
+        1.0,
+        0.0,
+        0.0,
+        -c[1] / c[4],
+        0.0,
+        1.0,
+        0.0,
+        -c[2] / c[4],
+        0.0,
+        0.0,
+        1.0,
+        -c[3] / c[4],
+    );
+    let value = |x: f64| (((c[4] * x + c[3]) * x + c[2]) * x + c[1]) * x + c[0];
+    let slope = |x: f64| ((4.0 * c[4] * x + 3.0 * c[3]) * x + 2.0 * c[2]) * x + c[1];
+    m.complex_eigenvalues()
         .iter()
-        .chain(pose.rotation.coords.iter())
-        .all(|x| x.is_finite())
-        .then_some(pose))
+        .filter(|z| z.im.abs() <= 1e-6 * (1.0 + z.re.abs()))
+        .map(|z| {
+            let mut x = z.re;
+            for _ in 0..2 {
+                let d = slope(x);
+                if d.abs() > 1e-15 {
+                    x -= value(x) / d;
+                }
+            }
+            x
+        })
+        .filter(|x| x.is_finite())
+        .collect()
 }
 
-/// PnP RANSAC (at most `iterations` AP3P samples), then a least-squares fit on its inliers and
+/// Grunert's three-point pose (as reviewed by Haralick et al., IJCV 1994): the poses
+/// `cam_t_world` that put `points[i]` on the unit bearing `bearings[i]`, up to four.
+fn p3p_grunert(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) -> Vec<Isometry3<f64>> {
+    let a2 = (points[1] - points[2]).norm_squared();
+    let b2 = (points[0] - points[2]).norm_squared();
+    let c2 = (points[0] - points[1]).norm_squared();
+    if b2.is_nan() || b2 <= 1e-12 {
+        return Vec::new();
+    }
+    let cos_a = bearings[1].dot(&bearings[2]);
+    let cos_b = bearings[0].dot(&bearings[2]);
+    let cos_g = bearings[0].dot(&bearings[1]);
+    let (amc, apc, bmc, bma) = (
+        (a2 - c2) / b2,
+        (a2 + c2) / b2,
+        (b2 - c2) / b2,
+        (b2 - a2) / b2,
+    );
+    let (ca2, cb2, cg2) = (cos_a * cos_a, cos_b * cos_b, cos_g * cos_g);
+    let coefficients = [
+        (1.0 + amc).powi(2) - 4.0 * a2 / b2 * cg2,
+        4.0 * (-amc * (1.0 + amc) * cos_b + 2.0 * a2 / b2 * cg2 * cos_b
+            - (1.0 - apc) * cos_a * cos_g),
+        2.0 * (amc * amc - 1.0 + 2.0 * amc * amc * cb2 + 2.0 * bmc * ca2
+            - 4.0 * apc * cos_a * cos_b * cos_g
+            + 2.0 * bma * cg2),
+        4.0 * (amc * (1.0 - amc) * cos_b - (1.0 - apc) * cos_a * cos_g
+            + 2.0 * c2 / b2 * ca2 * cos_b),
+        (amc - 1.0).powi(2) - 4.0 * c2 / b2 * ca2,
+    ];
+    let world: Vec<Vector3<f64>> = points.to_vec();
+    let all = [0, 1, 2];
+    let unit = [1.0; 3];
+    quartic_roots(coefficients)
+        .into_iter()
+        .filter_map(|v| {
+            let denominator = 2.0 * (cos_g - v * cos_a);
+            let u = ((amc - 1.0) * v * v - 2.0 * amc * cos_b * v + 1.0 + amc) / denominator;
+            let d1 = 1.0 + v * v - 2.0 * v * cos_b;
+            if !(u > 0.0 && v > 0.0 && d1 > 0.0 && u.is_finite()) {
+                return None;
+            }
+            let s1 = (b2 / d1).sqrt();
+            let cam: Vec<Vector3<f64>> = [s1, u * s1, v * s1]
+                .iter()
+                .zip(bearings)
+                .map(|(s, j)| j * *s)
+                .collect();
+            kabsch(&world, &cam, &unit, &all)
+        })
+        .collect()
+}
+
+/// The pose of one sample: Grunert's solutions for its first three points, the one that puts
+/// the fourth nearest its pixel. `None` where the sample is degenerate.
+fn minimal_pnp(
+    points_a_m: &[Vector3<f64>],
+    bearings_b: &[Vector3<f64>],
+    pixels_b: &[[f64; 2]],
+    cam_b: &RectifiedCamera,
+    sample: &[usize; PNP_SAMPLE],
+) -> Option<Isometry3<f64>> {
+    let [i, j, k, check] = *sample;
+    p3p_grunert(
+        &[bearings_b[i], bearings_b[j], bearings_b[k]],
+        &[points_a_m[i], points_a_m[j], points_a_m[k]],
+    )
+    .into_iter()
+    .map(|pose| {
+        let e = pixel_error(cam_b, &pose, &points_a_m[check], pixels_b[check]);
+        (pose, e)
+    })
+    .filter(|(_, e)| e.is_finite())
+    .min_by(|x, y| x.1.total_cmp(&y.1))
+    .map(|(pose, _)| pose)
+}
+
+/// PnP RANSAC (at most `iterations` three-point samples), then a least-squares fit on its inliers and
 /// robust (Cauchy) refits, recounting the inliers under each refined pose. `None` when RANSAC finds no
 /// model or the pose leaves fewer than four inliers.
 pub fn pnp_ransac(
@@ -232,24 +300,32 @@ pub fn pnp_ransac(
     cam_b: &RectifiedCamera,
     reprojection_px: f64,
     iterations: u32,
-) -> Result<Option<Solved>, opencv::Error> {
+) -> Option<Solved> {
     let n = points_a_m.len();
     if n < 6 {
-        return Ok(None);
+        return None;
     }
-    let k = Mat::from_slice_2d(&[
-        [cam_b.f_px, 0.0, cam_b.cx_px],
-        [0.0, cam_b.f_px, cam_b.cy_px],
-        [0.0, 0.0, 1.0],
-    ])?;
+    let bearings_b: Vec<Vector3<f64>> = pixels_b
+        .iter()
+        .map(|p| {
+            Vector3::new(
+                (p[0] - cam_b.cx_px) / cam_b.f_px,
+                (p[1] - cam_b.cy_px) / cam_b.f_px,
+                1.0,
+            )
+            .normalize()
+        })
+        .collect();
     let count_inliers = |pose: &Isometry3<f64>| {
         (0..n)
             .filter(|&i| pixel_error(cam_b, pose, &points_a_m[i], pixels_b[i]) <= reprojection_px)
             .count()
     };
-    // RANSAC over AP3P samples, scored here, with the sample count adapted to the best inlier
+    // RANSAC over three-point samples, with the sample count adapted to the best inlier
     // fraction so far. The samples come from a fixed seed, so a pair gets the same verdict
-    // whatever ran before it (OpenCV's solvePnPRansac draws from a thread-wide generator).
+    // whatever ran before it (OpenCV's solvePnPRansac, used before, draws from a thread-wide
+    // generator), and the minimal solver runs in place: OpenCV's AP3P call cost about 50 µs
+    // per sample.
     let mut rng = SplitMix(0x0A93_9F3D);
     let mut best: Option<(Isometry3<f64>, usize)> = None;
     let mut needed = iterations as usize;
@@ -260,7 +336,7 @@ pub fn pnp_ransac(
         if (1..PNP_SAMPLE).any(|j| sample[..j].contains(&sample[j])) {
             continue;
         }
-        let Some(pose) = minimal_pnp(points_a_m, pixels_b, &sample, &k)? else {
+        let Some(pose) = minimal_pnp(points_a_m, &bearings_b, pixels_b, cam_b, &sample) else {
             continue;
         };
         let count = count_inliers(&pose);
@@ -269,11 +345,9 @@ pub fn pnp_ransac(
             needed = needed.min(samples_needed(count as f64 / n as f64, PNP_SAMPLE));
         }
     }
-    let Some((start, count)) = best else {
-        return Ok(None);
-    };
+    let (start, count) = best?;
     if count < 4 {
-        return Ok(None);
+        return None;
     }
     let inliers_of = |pose: &Isometry3<f64>| -> Vec<usize> {
         (0..points_a_m.len())
@@ -294,7 +368,7 @@ pub fn pnp_ransac(
     for _ in 0..REFINE_ROUNDS {
         inliers = inliers_of(&pose);
         if inliers.len() < 4 {
-            return Ok(None);
+            return None;
         }
         let mut errors: Vec<f64> = inliers
             .iter()
@@ -312,12 +386,12 @@ pub fn pnp_ransac(
     }
     let inliers = inliers_of(&pose);
     if inliers.len() < 4 {
-        return Ok(None);
+        return None;
     }
-    Ok(Some(Solved {
+    Some(Solved {
         cam_b_t_cam_a: pose,
         inliers,
-    }))
+    })
 }
 
 /// Least-squares rigid transform `b ≈ R a + t` over weighted point pairs (Kabsch).
@@ -563,6 +637,36 @@ mod tests {
             .map(|p| project(&cam, &(truth * Point3::from(*p)).coords).unwrap_or([0.0, 0.0]))
             .collect();
         (points, truth, pixels)
+    }
+
+    /// Grunert's solver on random well-spread samples: one of its solutions is the true pose.
+    #[test]
+    fn three_point_pose_recovers_random_poses() {
+        let mut rng = SplitMix(11);
+        let mut uniform = |lo: f64, hi: f64| lo + (hi - lo) * rng.below(1_000_000) as f64 / 1e6;
+        let mut found = 0;
+        let trials = 200;
+        for _ in 0..trials {
+            let truth = Isometry3::new(
+                Vector3::new(uniform(-0.5, 0.5), uniform(-0.5, 0.5), uniform(-0.5, 0.5)),
+                Vector3::new(uniform(-0.4, 0.4), uniform(-0.4, 0.4), uniform(-0.4, 0.4)),
+            );
+            let points: [Vector3<f64>; 3] = std::array::from_fn(|_| {
+                Vector3::new(uniform(-1.5, 1.5), uniform(-1.0, 1.0), uniform(2.0, 4.0))
+            });
+            let bearings = points.map(|p| (truth * Point3::from(p)).coords.normalize());
+            let best = p3p_grunert(&bearings, &points)
+                .iter()
+                .map(|g| {
+                    let d = g.inverse() * truth;
+                    d.translation.vector.norm() + d.rotation.angle()
+                })
+                .fold(f64::INFINITY, f64::min);
+            if best < 1e-6 {
+                found += 1;
+            }
+        }
+        assert_eq!(found, trials, "true pose among the solutions");
     }
 
     #[test]
