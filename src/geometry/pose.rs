@@ -177,24 +177,16 @@ fn quartic_roots(c: [f64; 5]) -> Vec<f64> {
     if c[4].abs().partial_cmp(&(1e-12 * largest)) != Some(std::cmp::Ordering::Greater) {
         return Vec::new();
     }
-    let m = nalgebra::Matrix4::new(
-        0.0,
-        0.0,
-        0.0,
-        -c[0] / c[4],
-        1.0,
-        0.0,
-        0.0,
-        -c[1] / c[4],
-        0.0,
-        1.0,
-        0.0,
-        -c[2] / c[4],
-        0.0,
-        0.0,
-        1.0,
-        -c[3] / c[4],
-    );
+    // Ones below the diagonal, the negated monic coefficients in the last column.
+    let m = nalgebra::Matrix4::from_fn(|row, col| {
+        if col == 3 {
+            -c[row] / c[4]
+        } else if row == col + 1 {
+            1.0
+        } else {
+            0.0
+        }
+    });
     let value = |x: f64| (((c[4] * x + c[3]) * x + c[2]) * x + c[1]) * x + c[0];
     let slope = |x: f64| ((4.0 * c[4] * x + 3.0 * c[3]) * x + 2.0 * c[2]) * x + c[1];
     m.complex_eigenvalues()
@@ -316,10 +308,14 @@ pub fn pnp_ransac(
             .normalize()
         })
         .collect();
-    let count_inliers = |pose: &Isometry3<f64>| {
+    let error_of =
+        |pose: &Isometry3<f64>, i: usize| pixel_error(cam_b, pose, &points_a_m[i], pixels_b[i]);
+    // The inliers of a pose and their errors (px).
+    let inliers_of = |pose: &Isometry3<f64>| -> (Vec<usize>, Vec<f64>) {
         (0..n)
-            .filter(|&i| pixel_error(cam_b, pose, &points_a_m[i], pixels_b[i]) <= reprojection_px)
-            .count()
+            .map(|i| (i, error_of(pose, i)))
+            .filter(|(_, e)| *e <= reprojection_px)
+            .unzip()
     };
     // RANSAC over three-point samples, with the sample count adapted to the best inlier
     // fraction so far. The samples come from a fixed seed, so a pair gets the same verdict
@@ -339,22 +335,19 @@ pub fn pnp_ransac(
         let Some(pose) = minimal_pnp(points_a_m, &bearings_b, pixels_b, cam_b, &sample) else {
             continue;
         };
-        let count = count_inliers(&pose);
+        let count = (0..n)
+            .filter(|&i| error_of(&pose, i) <= reprojection_px)
+            .count();
         if best.as_ref().is_none_or(|(_, c)| count > *c) {
             best = Some((pose, count));
             needed = needed.min(samples_needed(count as f64 / n as f64, PNP_SAMPLE));
         }
     }
-    let (start, count) = best?;
-    if count < 4 {
+    let (start, _) = best?;
+    let (inliers, _) = inliers_of(&start);
+    if inliers.len() < 4 {
         return None;
     }
-    let inliers_of = |pose: &Isometry3<f64>| -> Vec<usize> {
-        (0..points_a_m.len())
-            .filter(|&i| pixel_error(cam_b, pose, &points_a_m[i], pixels_b[i]) <= reprojection_px)
-            .collect()
-    };
-    let mut inliers = inliers_of(&start);
     // The minimal-sample pose can be rough: a least-squares fit first, so that the Cauchy
     // refits start inside their basin.
     let mut pose = refine_reprojection(
@@ -366,14 +359,10 @@ pub fn pnp_ransac(
         Kernel::LeastSquares,
     );
     for _ in 0..REFINE_ROUNDS {
-        inliers = inliers_of(&pose);
+        let (inliers, mut errors) = inliers_of(&pose);
         if inliers.len() < 4 {
             return None;
         }
-        let mut errors: Vec<f64> = inliers
-            .iter()
-            .map(|&i| pixel_error(cam_b, &pose, &points_a_m[i], pixels_b[i]))
-            .collect();
         let scale = cauchy_scale(&mut errors, MEDIAN_PER_SIGMA);
         pose = refine_reprojection(
             points_a_m,
@@ -384,7 +373,7 @@ pub fn pnp_ransac(
             Kernel::Cauchy(scale),
         );
     }
-    let inliers = inliers_of(&pose);
+    let (inliers, _) = inliers_of(&pose);
     if inliers.len() < 4 {
         return None;
     }
@@ -484,14 +473,14 @@ fn refine_stereo(
     // from the median error as in the PnP refinement (the median norm of a 3-D Gaussian is
     // 1.538 σ).
     let weights = |r: &[f64]| -> Vec<f64> {
-        let mut norms: Vec<f64> = r
+        let norms: Vec<f64> = r
             .chunks_exact(3)
             .map(|c| (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt())
             .collect();
         let scale = cauchy_scale(&mut norms.clone(), STEREO_MEDIAN_PER_SIGMA);
         norms
-            .iter_mut()
-            .map(|n| 1.0 / (1.0 + (*n / scale).powi(2)))
+            .into_iter()
+            .map(|n| 1.0 / (1.0 + (n / scale).powi(2)))
             .collect()
     };
     let weighted_cost = |r: &[f64], w: &[f64]| -> f64 {
