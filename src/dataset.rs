@@ -1,5 +1,5 @@
 //! Datasets on disk in the EuRoC MAV "ASL" folder layout, written by the synthetic renderer so
-//! that one reader serves rendered and real sequences. Poses are `world_T_body`; time is ns.
+//! that one reader serves rendered and real sequences. Poses are `world_from_body`; time is ns.
 //!
 //! Layout (Burri et al., IJRR 2016): `mav0/camN/data.csv` (`timestamp [ns],filename`) with the
 //! images in `mav0/camN/data/`, and `mav0/state_groundtruth_estimate0/data.csv` (17 columns:
@@ -115,12 +115,12 @@ impl AslWriter {
             );
             let dt = (b.t_ns - a.t_ns) as f64 * 1e-9;
             let v = if dt > 0.0 {
-                (b.world_T_body.translation.vector - a.world_T_body.translation.vector) / dt
+                (b.world_from_body.translation.vector - a.world_from_body.translation.vector) / dt
             } else {
                 Vector3::zeros()
             };
-            let t = p.world_T_body.translation.vector;
-            let q = p.world_T_body.rotation.coords;
+            let t = p.world_from_body.translation.vector;
+            let q = p.world_from_body.rotation.coords;
             let _ = writeln!(
                 s,
                 "{},{:.9},{:.9},{:.9},{:.9},{:.9},{:.9},{:.9},{:.9},{:.9},{:.9},0,0,0,0,0,0",
@@ -177,27 +177,27 @@ pub struct AslFrame {
     pub image: PathBuf,
 }
 
-/// Ground truth `world_T_body` in time order, interpolated between samples.
+/// Ground truth `world_from_body` in time order, interpolated between samples.
 #[derive(Clone, Debug)]
 pub struct GroundTruth {
     pub poses: Vec<StampedPose>,
 }
 
 impl GroundTruth {
-    /// `world_T_body` at `t_ns` (linear in position, slerp in rotation); `None` outside the
+    /// `world_from_body` at `t_ns` (linear in position, slerp in rotation); `None` outside the
     /// recording or across a gap of more than [`GROUNDTRUTH_MAX_GAP_NS`].
     pub fn at(&self, t_ns: i64) -> Option<Isometry3<f64>> {
         let i = self.poses.partition_point(|p| p.t_ns <= t_ns);
         let a = self.poses.get(i.checked_sub(1)?)?;
         if a.t_ns == t_ns {
-            return Some(a.world_T_body);
+            return Some(a.world_from_body);
         }
         let b = self.poses.get(i)?;
         if b.t_ns - a.t_ns > GROUNDTRUTH_MAX_GAP_NS {
             return None;
         }
         let s = (t_ns - a.t_ns) as f64 / (b.t_ns - a.t_ns) as f64;
-        Some(a.world_T_body.lerp_slerp(&b.world_T_body, s))
+        Some(a.world_from_body.lerp_slerp(&b.world_from_body, s))
     }
 }
 
@@ -343,7 +343,7 @@ pub fn read_groundtruth_csv(file: &Path) -> Result<GroundTruth, DatasetError> {
         }
         poses.push(StampedPose {
             t_ns,
-            world_T_body: Isometry3::from_parts(
+            world_from_body: Isometry3::from_parts(
                 Translation3::new(v[0], v[1], v[2]),
                 UnitQuaternion::from_quaternion(q),
             ),

@@ -5,23 +5,21 @@
 //! propose loop candidates, stereo geometry verifies them, and a multi-world pose graph turns
 //! verified loops into corrections of the VIO pose sent to the flight controller.
 //!
-//! One module per pipeline stage; each has its own typed error.
+//! The daemon's stages ([`ipc`], [`place`], [`geometry`], [`pose_graph`], [`fc_link`]) are wired
+//! by [`daemon`]; the tooling around it ([`sitl`], [`eval`], [`bench`], [`dataset`]) imports the
+//! daemon, never the other way round. `docs/architecture.md` tables the layers. Each module has
+//! its own typed error.
 
-pub mod bench_io;
-pub mod calibration;
+pub mod bench;
+pub mod daemon;
 pub mod dataset;
-pub mod descriptor;
+pub mod eval;
 pub mod fc_link;
 pub mod geometry;
 pub mod ipc;
-pub mod keyframe_stages;
-pub mod metrics;
-pub mod onnx_runtime;
 pub mod params;
-pub mod pipeline;
-pub mod place_eval;
-pub mod place_recognition;
+pub mod place;
 pub mod pose_graph;
 pub mod sitl;
 pub mod trajectory;
-pub mod worlds;
+pub mod util;

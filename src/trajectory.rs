@@ -1,11 +1,7 @@
-//! Trajectories: TUM files, absolute trajectory error, and a seeded noise source for the
-//! scripted trajectories of tests and benchmarks.
+//! Trajectories: TUM files, absolute trajectory error and the keyframe trajectory CSV.
 //!
 //! TUM format (Sturm et al., IROS 2012): one pose per line, `t[s] x y z qx qy qz qw`, the pose
-//! being `world_T_body`; `#` starts a comment.
-
-// Frames are spelled as in the maths: `a_T_b` is the pose of frame b in frame a.
-#![allow(non_snake_case)]
+//! being `world_from_body`; `#` starts a comment.
 
 use std::path::Path;
 
@@ -35,11 +31,11 @@ pub enum TrajectoryError {
     Mismatch { estimate: usize, truth: usize },
 }
 
-/// One pose of a trajectory: time in ns and `world_T_body`.
+/// One pose of a trajectory: time in ns and `world_from_body`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct StampedPose {
     pub t_ns: i64,
-    pub world_T_body: Isometry3<f64>,
+    pub world_from_body: Isometry3<f64>,
 }
 
 /// True when every component of the pose is finite (a NaN quaternion stays "unit" in nalgebra).
@@ -97,7 +93,7 @@ pub fn parse_tum(text: &str, file: &str) -> Result<Vec<StampedPose>, TrajectoryE
         }
         out.push(StampedPose {
             t_ns,
-            world_T_body: Isometry3::from_parts(
+            world_from_body: Isometry3::from_parts(
                 Translation3::new(v[1], v[2], v[3]),
                 UnitQuaternion::from_quaternion(q),
             ),
@@ -109,10 +105,10 @@ pub fn parse_tum(text: &str, file: &str) -> Result<Vec<StampedPose>, TrajectoryE
 /// Writes a TUM trajectory (what `evo_ape tum` reads).
 pub fn write_tum(path: &Path, poses: &[StampedPose]) -> Result<(), TrajectoryError> {
     use std::fmt::Write as _;
-    let mut s = String::from("# t[s] x y z qx qy qz qw (world_T_body)\n");
+    let mut s = String::from("# t[s] x y z qx qy qz qw (world_from_body)\n");
     for p in poses {
-        let t = p.world_T_body.translation.vector;
-        let q = p.world_T_body.rotation.coords;
+        let t = p.world_from_body.translation.vector;
+        let q = p.world_from_body.rotation.coords;
         let _ = writeln!(
             s,
             "{:.9} {:.6} {:.6} {:.6} {:.9} {:.9} {:.9} {:.9}",
@@ -189,10 +185,10 @@ pub struct KeyframeRow {
     pub t_ns: i64,
     pub id: u64,
     pub world: u32,
-    /// The reference (oldest) world of the keyframe's set: the frame of `ref_T_body`.
+    /// The reference (oldest) world of the keyframe's set: the frame of `ref_from_body`.
     pub reference: u32,
     /// FLU body in the reference world (ENU).
-    pub ref_T_body: Isometry3<f64>,
+    pub ref_from_body: Isometry3<f64>,
 }
 
 /// Header line of the keyframe CSV.
@@ -201,8 +197,8 @@ pub const KEYFRAME_CSV_HEADER: &str = "t_ns,id,world,reference,x_m,y_m,z_m,qx,qy
 pub fn write_keyframes_csv(path: &Path, rows: &[KeyframeRow]) -> Result<(), TrajectoryError> {
     let mut text = format!("{KEYFRAME_CSV_HEADER}\n");
     for k in rows {
-        let p = k.ref_T_body.translation.vector;
-        let q = k.ref_T_body.rotation.coords;
+        let p = k.ref_from_body.translation.vector;
+        let q = k.ref_from_body.rotation.coords;
         text.push_str(&format!(
             "{},{},{},{},{:.6},{:.6},{:.6},{:.9},{:.9},{:.9},{:.9}\n",
             k.t_ns, k.id, k.world, k.reference, p.x, p.y, p.z, q.x, q.y, q.z, q.w
@@ -242,62 +238,23 @@ pub fn read_keyframes_csv(path: &Path) -> Result<Vec<KeyframeRow>, TrajectoryErr
             f[i].parse::<i64>()
                 .map_err(|_| bad(format!("field {} is not an integer: {:?}", i + 1, f[i])))
         };
-        let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-            num(10)?,
-            num(7)?,
-            num(8)?,
-            num(9)?,
-        ));
+        let q =
+            UnitQuaternion::from_quaternion(Quaternion::new(num(10)?, num(7)?, num(8)?, num(9)?));
         rows.push(KeyframeRow {
             t_ns: int(0)?,
             id: int(1)? as u64,
             world: int(2)? as u32,
             reference: int(3)? as u32,
-            ref_T_body: Isometry3::from_parts(Translation3::new(num(4)?, num(5)?, num(6)?), q),
+            ref_from_body: Isometry3::from_parts(Translation3::new(num(4)?, num(5)?, num(6)?), q),
         });
     }
     Ok(rows)
 }
 
-/// SplitMix64 (Steele, Lea & Flood 2014): a small seeded generator so that scripted drift and
-/// loops are reproducible without a dependency.
-#[derive(Clone, Debug)]
-pub struct SimRng(u64);
-
-impl SimRng {
-    pub fn new(seed: u64) -> Self {
-        Self(seed)
-    }
-
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [0, 1).
-    pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-
-    /// Uniform integer in [0, n); n must be > 0.
-    pub fn below(&mut self, n: usize) -> usize {
-        (self.uniform() * n as f64) as usize % n.max(1)
-    }
-
-    /// Standard normal (Box–Muller).
-    pub fn normal(&mut self) -> f64 {
-        let u1 = self.uniform().max(1e-300);
-        let u2 = self.uniform();
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::util::rng::SimRng;
 
     #[test]
     fn tum_round_trips_and_reports_bad_lines() {
@@ -307,7 +264,7 @@ mod tests {
             .iter()
             .map(|&(t_ns, x)| StampedPose {
                 t_ns,
-                world_T_body: Isometry3::new(Vector3::new(x, 2.0, 3.0), Vector3::z() * 0.3),
+                world_from_body: Isometry3::new(Vector3::new(x, 2.0, 3.0), Vector3::z() * 0.3),
             })
             .collect();
         write_tum(&path, &poses).expect("write");
@@ -315,7 +272,8 @@ mod tests {
         assert_eq!(back.len(), 2);
         assert_eq!(back[1].t_ns, 1_050_000_000);
         assert!(
-            (back[0].world_T_body.translation.vector - Vector3::new(1.0, 2.0, 3.0)).norm() < 1e-6
+            (back[0].world_from_body.translation.vector - Vector3::new(1.0, 2.0, 3.0)).norm()
+                < 1e-6
         );
         let e = parse_tum("1.0 0 0 0 0 0 0 1\n0.5 0 0 0 0 0 0 1\n", "t.tum")
             .err()

@@ -1,7 +1,7 @@
 //! The place-recognition commands as a user runs them: start-up errors for a missing or broken
 //! ONNX Runtime, `model info`, and `eval vpr` on a small dataset made here.
 
-mod model_support;
+mod common;
 
 use std::path::Path;
 use std::process::Command;
@@ -50,7 +50,7 @@ fn missing_or_broken_onnx_runtime_is_one_clear_error() {
 
 #[test]
 fn model_info_prints_the_contract() {
-    let models = model_support::build_models(&["netvlad_512"]);
+    let models = common::build_models(&["netvlad_512"]);
     let model = models.path().join("relocd_netvlad_512.onnx");
     let (ok, out, err) = stderr_of(
         relocd()
@@ -89,7 +89,7 @@ fn scene(seed: i32, path: &Path) {
 
 #[test]
 fn eval_vpr_on_identical_traversals_is_perfect_and_bad_ground_truth_is_named() {
-    let models = model_support::build_models(&["netvlad_512"]);
+    let models = common::build_models(&["netvlad_512"]);
     let params = models.path().join("params.yaml");
     std::fs::write(
         &params,

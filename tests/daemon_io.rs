@@ -107,7 +107,7 @@ fn of_type<'a>(msgs: &'a [Value], t: &str) -> Vec<&'a Value> {
     msgs.iter().filter(|m| m["msg"] == t).collect()
 }
 
-fn write_params(dir: &Path, service: &str, connection: &str, extra: &str) -> std::path::PathBuf {
+fn write_params(dir: &Path, service: &str, connection: &str, extra: &str) -> PathBuf {
     let path = dir.join("params.yaml");
     let yaml = format!(
         "ipc:\n  vio_service: \"{service}/vio\"\n  keyframe_service: \"{service}/kf\"\nmavlink:\n  connection: \"{connection}\"\n{extra}"

@@ -2,14 +2,13 @@
 //! start-up errors for bad models.
 
 mod common;
-mod model_support;
 
 use std::path::Path;
 
 use opencv::core::{CV_8UC3, Mat, Scalar};
 use opencv::prelude::*;
-use relocd::descriptor::{Descriptor, DescriptorError};
-use relocd::onnx_runtime::OnnxError;
+use relocd::place::descriptor::{Descriptor, DescriptorError};
+use relocd::place::onnx_runtime::OnnxError;
 
 /// A textured test image of any size (smooth gradients plus a checker pattern).
 fn pattern(width: i32, height: i32) -> Mat {
@@ -28,7 +27,7 @@ fn pattern(width: i32, height: i32) -> Mat {
 /// The numpy-reference descriptors (model/describe.py) of already resized mono8 images.
 fn python_reference(grays: &[Mat], width: u32, height: u32) -> Vec<Vec<f32>> {
     let dir = tempfile::tempdir().expect("temporary folder");
-    let mut cmd = std::process::Command::new(model_support::venv_python());
+    let mut cmd = std::process::Command::new(common::venv_python());
     cmd.arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("model/describe.py"))
         .args([
             "--width",
@@ -64,7 +63,7 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 
 #[test]
 fn rust_descriptor_matches_python_reference() {
-    let models = model_support::build_models(&["netvlad_512"]);
+    let models = common::build_models(&["netvlad_512"]);
     let mut d = Descriptor::open(
         &models.path().join("relocd_netvlad_512.onnx"),
         "",
@@ -112,7 +111,7 @@ fn rust_descriptor_matches_python_reference() {
 
 #[test]
 fn startup_rejects_corrupt_model_wrong_shape_and_bad_images() {
-    let models = model_support::build_models(&["netvlad_512", "backbone"]);
+    let models = common::build_models(&["netvlad_512", "backbone"]);
     let corrupt = models.path().join("corrupt.onnx");
     std::fs::write(&corrupt, b"this is not an ONNX protobuf").expect("write");
     match Descriptor::open(&corrupt, "", 320, 240, 1) {

@@ -2,7 +2,7 @@
 //! ASL reader it uses: ground-truth interpolation and errors that name the file and line.
 //! Needs the textures that ./setup.sh extracts into build/textures and the project's Python.
 
-mod model_support;
+mod common;
 
 use std::path::Path;
 use std::process::Command;
@@ -57,7 +57,7 @@ fn replace_line(file: &Path, line: usize, with: &str) -> String {
 
 #[test]
 fn eval_loops_finds_the_revisit_of_a_rendered_loop_and_names_bad_lines() {
-    let models = model_support::build_models(&["netvlad_512"]);
+    let models = common::build_models(&["netvlad_512"]);
     let dir = tempfile::tempdir().expect("temporary folder");
     let mission = Mission::parse(LOOP_MISSION, Path::new("loop.yaml")).expect("mission");
     let seq = dir.path().join("loop");

@@ -8,11 +8,12 @@ use std::path::PathBuf;
 
 use geometry_support::euroc_stereo;
 use nalgebra::Isometry3;
-use relocd::geometry::eval::{self, PairSet};
+use relocd::eval::relpose::{self, PairSet};
 use relocd::geometry::{
     GeometryError, LoopVerdict, RejectReason, StereoFrontend, pose_difference, relative_pose,
 };
 use relocd::params::GeometryParams;
+use relocd::util::image::read_mono8;
 
 fn data(sub: &str, what: &str) -> Option<PathBuf> {
     match common::shared_data() {
@@ -25,7 +26,7 @@ fn data(sub: &str, what: &str) -> Option<PathBuf> {
 }
 
 fn load(dir: &std::path::Path) -> PairSet {
-    eval::load_pairs(dir).unwrap_or_else(|e| panic!("{e}"))
+    relpose::load_pairs(dir).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// The revisit pair (about 98 s and 0.41 m apart) and the 0.5 s pair of Kimera-VIO's fixture:
@@ -37,11 +38,12 @@ fn real_loop_pairs_match_vicon_ground_truth() {
     };
     let mut set = load(&dir);
     let imu_gt = dir.join("../V1_01_easy_micro/mav0/state_groundtruth_estimate0/data.csv");
-    if let Ok(traj) = eval::load_euroc_ground_truth(&imu_gt) {
+    if let Ok(traj) = relpose::load_euroc_ground_truth(&imu_gt) {
         set.add_imu_truth(&traj);
     }
     assert_eq!(set.positives.len(), 2);
-    let report = eval::evaluate(&set, &GeometryParams::default()).unwrap_or_else(|e| panic!("{e}"));
+    let report =
+        relpose::evaluate(&set, &GeometryParams::default()).unwrap_or_else(|e| panic!("{e}"));
     for r in report.positives() {
         let Some([pt, pr, it, ir]) = r.errors() else {
             panic!("{} -> {} rejected: {:?}", r.a, r.b, r.verdict);
@@ -59,7 +61,7 @@ fn real_loop_pairs_match_vicon_ground_truth() {
         assert!(pt < 0.08 && pr < 2.5, "PnP error {pt} m {pr} deg");
         assert!(it < 0.08 && ir < 2.5, "3-D-3-D error {it} m {ir} deg");
         // The truth's bodies are really apart: the estimate is not identity by luck.
-        assert!(r.truth_a_t_b.translation.vector.norm() > 0.3);
+        assert!(r.truth_a_from_b.translation.vector.norm() > 0.3);
         if let Some([pt, pr, it, ir]) = r.imu_errors() {
             eprintln!(
                 "    vs the IMU-frame ground truth: PnP {:.1} cm {:.2} deg, 3-D-3-D {:.1} cm {:.2} deg",
@@ -97,12 +99,14 @@ fn real_loop_pairs_reversed_give_the_inverse_pose() {
             relative_pose(&features[i], &features[j], &params).unwrap_or_else(|e| panic!("{e}"));
         let backward =
             relative_pose(&features[j], &features[i], &params).unwrap_or_else(|e| panic!("{e}"));
-        let (LoopVerdict::Accepted { a_t_b: ab, .. }, LoopVerdict::Accepted { a_t_b: ba, .. }) =
-            (&forward, &backward)
+        let (
+            LoopVerdict::Accepted { a_from_b: ab, .. },
+            LoopVerdict::Accepted { a_from_b: ba, .. },
+        ) = (&forward, &backward)
         else {
             panic!("{forward:?}\n{backward:?}");
         };
-        let truth = set.frames[j].world_t_body.inverse() * set.frames[i].world_t_body;
+        let truth = set.frames[j].world_from_body.inverse() * set.frames[i].world_from_body;
         let (t, deg) = pose_difference(ba, &truth);
         let (ct, cdeg) = pose_difference(&ab.inverse(), ba);
         eprintln!(
@@ -127,7 +131,8 @@ fn non_matching_real_pairs_are_rejected() {
     };
     let set = load(&dir);
     assert_eq!(set.negatives.len(), 8);
-    let report = eval::evaluate(&set, &GeometryParams::default()).unwrap_or_else(|e| panic!("{e}"));
+    let report =
+        relpose::evaluate(&set, &GeometryParams::default()).unwrap_or_else(|e| panic!("{e}"));
     for r in report.results.iter().filter(|r| !r.positive) {
         eprintln!("{} -> {}: {:?}", r.a, r.b, r.verdict);
         assert!(!r.verdict.is_accepted(), "{} -> {} accepted", r.a, r.b);
@@ -144,12 +149,13 @@ fn static_frames_give_identity() {
     let set = load(&dir);
     assert_eq!(set.frames.len(), 4);
     assert_eq!(set.positives.len(), 6);
-    let report = eval::evaluate(&set, &GeometryParams::default()).unwrap_or_else(|e| panic!("{e}"));
+    let report =
+        relpose::evaluate(&set, &GeometryParams::default()).unwrap_or_else(|e| panic!("{e}"));
     for r in report.positives() {
         let LoopVerdict::Accepted { pnp, icp, .. } = &r.verdict else {
             panic!("{} -> {} rejected: {:?}", r.a, r.b, r.verdict);
         };
-        for (name, sol) in [("PnP", &pnp.a_t_b), ("3-D-3-D", &icp.a_t_b)] {
+        for (name, sol) in [("PnP", &pnp.a_from_b), ("3-D-3-D", &icp.a_from_b)] {
             let (t, deg) = pose_difference(sol, &Isometry3::identity());
             eprintln!(
                 "{} -> {} {name}: {:.2} cm {:.3} deg from identity",
@@ -286,7 +292,7 @@ fn broken_calibration_in_a_pair_folder_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
     std::fs::write(dir.path().join("poses.csv"), "match1,0,1,1,0,0,0,0,0,0\n")
         .unwrap_or_else(|e| panic!("{e}"));
-    let err = eval::load_pairs(dir.path())
+    let err = relpose::load_pairs(dir.path())
         .err()
         .map(|e| e.to_string())
         .unwrap_or_default();
@@ -298,7 +304,7 @@ fn broken_calibration_in_a_pair_folder_is_a_clear_error() {
     .unwrap_or_else(|e| panic!("{e}"));
     std::fs::write(dir.path().join("sensorRight.yaml"), "%YAML:1.0\n")
         .unwrap_or_else(|e| panic!("{e}"));
-    let err = eval::load_pairs(dir.path())
+    let err = relpose::load_pairs(dir.path())
         .err()
         .map(|e| e.to_string())
         .unwrap_or_default();
@@ -313,7 +319,7 @@ fn corrupt_image_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
     let file = dir.path().join("left_img_0.png");
     std::fs::write(&file, b"\x89PNG\r\n\x1a\nthis is not a png").unwrap_or_else(|e| panic!("{e}"));
-    let err = eval::read_mono8(&file)
+    let err = read_mono8(&file)
         .err()
         .map(|e| e.to_string())
         .unwrap_or_default();

@@ -6,7 +6,7 @@ use std::path::Path;
 mod geometry_support;
 
 use geometry_support::{EUROC_CAM0, euroc_stereo};
-use relocd::calibration::{CalibrationError, CameraCalibration, StereoCalibration};
+use relocd::geometry::calibration::{CalibrationError, CameraCalibration, StereoCalibration};
 
 #[test]
 fn euroc_sensor_yaml_with_opencv_directive_parses() {
@@ -15,10 +15,10 @@ fn euroc_sensor_yaml_with_opencv_directive_parses() {
     assert_eq!(cal.left.intrinsics_px, [458.654, 457.296, 367.215, 248.375]);
     assert_eq!(cal.right.distortion[0], -0.28368365);
     // T_BS translation is carried over exactly.
-    let t = cal.left.body_t_sensor.translation.vector;
+    let t = cal.left.body_from_sensor.translation.vector;
     assert!((t.x + 0.0216401454975).abs() < 1e-12 && (t.y + 0.064676986768).abs() < 1e-12);
     // EuRoC's cameras sit about 11 cm apart along the body y axis.
-    let baseline = cal.right_t_left().translation.vector.norm();
+    let baseline = cal.right_from_left().translation.vector.norm();
     assert!((baseline - 0.110).abs() < 0.002, "baseline {baseline} m");
 }
 
@@ -38,8 +38,8 @@ fn rectification_gives_a_horizontal_baseline_and_shared_intrinsics() {
     );
     // The rectified left camera stays close to cam0: its optical axis in the body frame is
     // within a couple of degrees of cam0's.
-    let cam0 = euroc_stereo().left.body_t_sensor;
-    let z_rect = rect.camera.body_t_cam.rotation * nalgebra::Vector3::z();
+    let cam0 = euroc_stereo().left.body_from_sensor;
+    let z_rect = rect.camera.body_from_cam.rotation * nalgebra::Vector3::z();
     let z_cam0 = cam0.rotation * nalgebra::Vector3::z();
     assert!(z_rect.angle(&z_cam0).to_degrees() < 3.0);
 }
@@ -57,7 +57,7 @@ fn kalibr_camchain_matches_the_euroc_files() {
         )
     };
     let cam = |c: &CameraCalibration, name: &str| {
-        let m = c.body_t_sensor.inverse().to_homogeneous();
+        let m = c.body_from_sensor.inverse().to_homogeneous();
         let k = c.intrinsics_px;
         let d = c.distortion;
         format!(
@@ -81,7 +81,7 @@ fn kalibr_camchain_matches_the_euroc_files() {
         .unwrap_or_else(|e| panic!("{e}\n{text}"));
     assert_eq!(kalibr.left.intrinsics_px, euroc.left.intrinsics_px);
     assert_eq!(kalibr.right.distortion, euroc.right.distortion);
-    let d = kalibr.left.body_t_sensor.inverse() * euroc.left.body_t_sensor;
+    let d = kalibr.left.body_from_sensor.inverse() * euroc.left.body_from_sensor;
     assert!(d.translation.vector.norm() < 1e-9 && d.rotation.angle() < 1e-9);
 }
 

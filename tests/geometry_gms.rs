@@ -6,9 +6,9 @@ mod common;
 
 use opencv::core::{Mat, Size, Vector};
 use opencv::prelude::*;
-use relocd::geometry::eval::read_mono8;
 use relocd::geometry::gms::{self, GmsConfig, PointMatch};
 use relocd::geometry::hamming::nearest_neighbours;
+use relocd::util::image::{Mono8, read_mono8};
 
 fn orb(img: &Mat) -> (Vec<[f32; 2]>, Vec<[u8; 32]>) {
     let mut orb = opencv::features2d::ORB::create(
@@ -46,8 +46,11 @@ fn rotation_and_scale_variants_keep_true_matches_under_a_quarter_turn() {
         common::skip_without_shared("the GMS rotation test (a real EuRoC image)");
         return;
     };
-    let (bytes, w, h) =
-        read_mono8(&data.join("euroc/lcd_pairs/left_img_0.png")).unwrap_or_else(|e| panic!("{e}"));
+    let Mono8 {
+        width: w,
+        height: h,
+        data: bytes,
+    } = read_mono8(&data.join("euroc/lcd_pairs/left_img_0.png")).unwrap_or_else(|e| panic!("{e}"));
     let a = Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, &bytes)
         .unwrap_or_else(|e| panic!("{e}"))
         .clone_pointee();

@@ -2,7 +2,7 @@
 //! finite differences), a tiny real training run (render, cache, train, export) whose all-pair
 //! loss must fall, and the error for a malformed config.
 
-mod model_support;
+mod common;
 
 use std::path::Path;
 use std::process::Command;
@@ -81,7 +81,7 @@ fn run_train(config: &Path) -> (bool, String) {
 #[test]
 fn losses_and_gradients_match_explicit_loops_and_finite_differences() {
     // Loss and gradient checks of both losses.
-    model_support::run_checks("test_train.py", &["--gradients"], 4);
+    common::run_checks("test_train.py", &["--gradients"], 4);
 }
 
 #[test]
@@ -150,7 +150,7 @@ fn tiny_training_run_lowers_the_all_pair_loss_and_exports_the_onnx_contract() {
         .map(|e| e.path())
         .min()
         .expect("a frame");
-    let out = Command::new(model_support::venv_python())
+    let out = Command::new(common::venv_python())
         .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("model/test_train.py"))
         .arg("--export")
         .arg(run.join("all_pair"))

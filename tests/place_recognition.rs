@@ -1,7 +1,8 @@
 //! Loop-candidate rule on scripted scores, world-aware exclusion, and the index against brute force.
 
+use relocd::bench::place::SyntheticDescriptors;
 use relocd::params::{IndexMode, PlaceRecognitionParams};
-use relocd::place_recognition::{DescriptorIndex, KeyframeRef, LoopDetector, PlaceError};
+use relocd::place::detector::{DescriptorIndex, KeyframeRef, LoopDetector, PlaceError};
 
 const DIM: usize = 64;
 
@@ -133,22 +134,11 @@ fn bad_descriptors_and_time_order_are_errors() {
     ));
 }
 
-/// Deterministic pseudo-random unit vectors (xorshift), clustered like descriptors of places:
-/// noisy copies of a few hundred centres.
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f32 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        (self.0 >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-    }
-    fn unit_near(&mut self, centre: &[f32], noise: f32) -> Vec<f32> {
-        let mut v: Vec<f32> = centre.iter().map(|c| c + noise * self.next()).collect();
-        let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
-        v.iter_mut().for_each(|x| *x /= n);
-        v
-    }
+/// A noisy unit copy of `centre` from the crate's synthetic descriptor source.
+fn unit_near(rng: &mut SyntheticDescriptors, centre: &[f32], noise: f32) -> Vec<f32> {
+    let mut v = Vec::with_capacity(centre.len());
+    rng.unit_near(centre, noise, &mut v);
+    v
 }
 
 fn brute_force(db: &[Vec<f32>], q: &[f32], k: usize) -> Vec<(usize, f32)> {
@@ -173,14 +163,16 @@ fn brute_force(db: &[Vec<f32>], q: &[f32], k: usize) -> Vec<(usize, f32)> {
 #[test]
 fn index_modes_against_brute_force() {
     let dim = 512;
-    let mut rng = Rng(0x9E3779B97F4A7C15);
+    let mut rng = SyntheticDescriptors::new(0x9E37_79B9_7F4A_7C15);
     let centres: Vec<Vec<f32>> = (0..200)
-        .map(|_| rng.unit_near(&vec![0.0; dim], 1.0))
+        .map(|_| unit_near(&mut rng, &vec![0.0; dim], 1.0))
         .collect();
     let db: Vec<Vec<f32>> = (0..4000)
-        .map(|i| rng.unit_near(&centres[i % 200], 0.06))
+        .map(|i| unit_near(&mut rng, &centres[i % 200], 0.06))
         .collect();
-    let queries: Vec<Vec<f32>> = (0..100).map(|i| rng.unit_near(&db[i * 37], 0.04)).collect();
+    let queries: Vec<Vec<f32>> = (0..100)
+        .map(|i| unit_near(&mut rng, &db[i * 37], 0.04))
+        .collect();
     let mut exact = DescriptorIndex::new(dim, IndexMode::Exact, 1);
     let mut compact = DescriptorIndex::new(dim, IndexMode::Compact, 1);
     let mut approx = DescriptorIndex::new(dim, IndexMode::Approximate, 64);

@@ -6,7 +6,7 @@ mod common;
 use std::process::Command;
 
 use ndarray::{Array2, IxDyn};
-use relocd::onnx_runtime::{OnnxError, OnnxModel, runtime};
+use relocd::place::onnx_runtime::{OnnxError, OnnxModel, runtime};
 
 #[test]
 fn tiny_model_runs_and_matches_reference() {

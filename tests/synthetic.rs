@@ -5,12 +5,12 @@
 use std::path::Path;
 
 use nalgebra::{Isometry3, Vector3};
-use relocd::calibration::StereoCalibration;
 use relocd::dataset::AslWriter;
+use relocd::geometry::calibration::StereoCalibration;
 use relocd::geometry::{KeyframeFeatures, StereoFrontend};
 use relocd::geometry::{LoopVerdict, pose_difference, relative_pose};
 use relocd::params::Params;
-use relocd::sitl::flight::flu_t_imu;
+use relocd::sitl::flight::flu_from_imu;
 use relocd::sitl::mission::Mission;
 use relocd::sitl::render::{NoiseSpec, Scene, default_texture_dir, euroc_cameras, render_sequence};
 
@@ -96,7 +96,7 @@ fn keyframe(
     noise_seed: u64,
 ) -> (KeyframeFeatures, Isometry3<f64>) {
     let cams = euroc_cameras(20.0);
-    let body = vehicle * flu_t_imu();
+    let body = vehicle * flu_from_imu();
     let noise = NoiseSpec {
         seed: noise_seed,
         std_dn,
@@ -139,7 +139,7 @@ fn stereo_depth_of_a_rendered_wall_matches_its_distance() {
     let (kf, body) = keyframe(&scene, &mut frontend, &vehicle, 0, 1.5, 3);
     let signed: Vec<f64> = (0..kf.len())
         .filter_map(|i| kf.point_cam_m(i))
-        .map(|p| (body * kf.camera().body_t_cam * nalgebra::Point3::from(p)).x)
+        .map(|p| (body * kf.camera().body_from_cam * nalgebra::Point3::from(p)).x)
         .collect();
     eprintln!(
         "signed mean x {:.4} m",
@@ -196,11 +196,11 @@ fn rendered_pair_errors(
             let truth = a_body.inverse() * b_body;
             match relative_pose(&a, &b, &params.geometry).expect("geometry") {
                 LoopVerdict::Accepted {
-                    a_t_b, pnp, icp, ..
+                    a_from_b, pnp, icp, ..
                 } => {
                     let e = PairErrors {
-                        pnp: pose_difference(&a_t_b, &truth),
-                        check: pose_difference(&icp.a_t_b, &truth),
+                        pnp: pose_difference(&a_from_b, &truth),
+                        check: pose_difference(&icp.a_from_b, &truth),
                     };
                     eprintln!(
                         "seed {seed} case {k}: PnP {:.2} cm {:.3} deg ({} inliers), 3-D-3-D {:.2} cm {:.3} deg ({} inliers)",

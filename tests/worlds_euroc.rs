@@ -4,16 +4,15 @@
 //! seeded yaw and translation drift. Loops come from ground-truth revisits, with allowed world
 //! links w1–w0, w2–w1 and w3–w1 only, so w2 and w3 reach w0 solely through w1 (BFS chaining).
 
-// Frames are spelled as in the maths: `a_T_b` is the pose of frame b in frame a.
-#![allow(non_snake_case)]
-
 mod common;
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use relocd::daemon::kidnap::{KidnapDetector, KidnapSignal};
 use relocd::params::{GraphDof, PoseGraphParams, VioParams};
+use relocd::pose_graph::worlds::{MergeLink, WorldId};
 use relocd::pose_graph::{Event, Keyframe, LoopMeasurement, PoseGraph};
-use relocd::trajectory::{SimRng, StampedPose, ate_rmse_m, read_tum};
-use relocd::worlds::{KidnapDetector, KidnapSignal, MergeLink, WorldId};
+use relocd::trajectory::{StampedPose, ate_rmse_m, read_tum};
+use relocd::util::rng::SimRng;
 
 const WORLDS: usize = 4;
 /// World pairs (newer, older) that loops may join.
@@ -32,9 +31,9 @@ struct Scenario {
     truth: Vec<Isometry3<f64>>,
     world: Vec<usize>,
     vio: Vec<Isometry3<f64>>,
-    /// `world_k_T_gt`: where the ground-truth frame sits in each VIO world.
+    /// `world_k_from_gt`: where the ground-truth frame sits in each VIO world.
     offsets: Vec<Isometry3<f64>>,
-    /// (query, matched, query_T_matched, is_false), query newer than matched.
+    /// (query, matched, query_from_matched, is_false), query newer than matched.
     loops: Vec<(usize, usize, Isometry3<f64>, bool)>,
 }
 
@@ -75,7 +74,7 @@ fn build(all: &[StampedPose], cfg: &Config) -> Scenario {
     let t_ns: Vec<i64> = (0..n)
         .map(|i| poses[i].t_ns + world[i] as i64 * 2_000_000_000)
         .collect();
-    let truth: Vec<Isometry3<f64>> = poses.iter().map(|p| p.world_T_body).collect();
+    let truth: Vec<Isometry3<f64>> = poses.iter().map(|p| p.world_from_body).collect();
     // Drift per keyframe step (about 8 cm of travel): a per-world bias plus a random walk; the
     // bias alone is about 2.5 % of the distance travelled in translation and 0.3 deg/m in yaw,
     // a poor VIO (the default noise model assumes 2 % and 0.3 deg/m).
@@ -140,14 +139,14 @@ fn build(all: &[StampedPose], cfg: &Config) -> Scenario {
             .filter(|&(_, dist, ang)| dist < 1.0 && ang < 45f64.to_radians())
             .min_by(|a, b| a.1.total_cmp(&b.1));
         if let Some((m, _, _)) = best {
-            let mut q_T_m = truth[q].inverse() * truth[m];
+            let mut q_from_m = truth[q].inverse() * truth[m];
             if cfg.drift {
                 let dt = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.01;
                 let dr =
                     Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.3f64.to_radians();
-                q_T_m = Isometry3::new(dt, dr) * q_T_m;
+                q_from_m = Isometry3::new(dt, dr) * q_from_m;
             }
-            loops.push((q, m, q_T_m, false));
+            loops.push((q, m, q_from_m, false));
             last_q = Some(q);
         }
     }
@@ -217,7 +216,7 @@ fn run(sc: &Scenario, params: PoseGraphParams) -> (PoseGraph, Vec<Event>) {
                     id: 1000 + i as u64,
                     t_ns: sc.t_ns[i],
                     vio_session: session,
-                    world_T_body: sc.vio[i],
+                    world_from_body: sc.vio[i],
                 })
                 .expect("valid keyframe"),
         );
@@ -226,7 +225,7 @@ fn run(sc: &Scenario, params: PoseGraphParams) -> (PoseGraph, Vec<Event>) {
             let l = LoopMeasurement {
                 query: 1000 + q as u64,
                 matched: 1000 + m as u64,
-                query_T_matched: z,
+                query_from_matched: z,
                 inliers: 100,
             };
             events.extend(graph.add_loop(&l).expect("valid loop"));
@@ -245,7 +244,7 @@ fn ate_optimised(graph: &PoseGraph, sc: &Scenario) -> f64 {
     assert!(kfs.iter().all(|k| k.reference == WorldId(0)), "all in w0");
     let est: Vec<Vector3<f64>> = kfs
         .iter()
-        .map(|k| k.ref_T_body.translation.vector)
+        .map(|k| k.ref_from_body.translation.vector)
         .collect();
     let gt: Vec<Vector3<f64>> = sc.truth.iter().map(|t| t.translation.vector).collect();
     ate_rmse_m(&est, &gt).expect("ate")
@@ -309,10 +308,10 @@ fn drift_scenario(dof: GraphDof) -> Option<()> {
     };
     let (mut graph, events) = run(&sc, params);
     for w in 1..WORLDS as u32 {
-        assert_eq!(
-            graph.reference_of(WorldId(w)),
-            Ok(WorldId(0)),
-            "w{w} joined w0"
+        let reference = graph.reference_of(WorldId(w));
+        assert!(
+            matches!(reference, Ok(WorldId(0))),
+            "w{w} joined w0: {reference:?}"
         );
     }
     let created = events

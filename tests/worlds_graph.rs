@@ -1,19 +1,18 @@
 //! Pose graph inputs, the solver thread and the corrected output on small scripted runs (no
 //! data files needed).
 
-// Frames are spelled as in the maths: `a_T_b` is the pose of frame b in frame a.
-#![allow(non_snake_case)]
-
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use relocd::daemon::kidnap::TrackingState;
+use relocd::daemon::output::{OutputDecision, PoseCorrector, output_decision};
 use relocd::params::{KidnapOutput, PoseGraphParams};
+use relocd::pose_graph::worlds::{MergeLink, NewWorldCause, WorldId};
 use relocd::pose_graph::{
-    Corrections, Event, GraphInput, GraphSolver, Keyframe, LoopMeasurement, OutputDecision,
-    PoseCorrector, PoseGraph, PoseGraphError, WorldCorrection, output_decision,
+    Corrections, Event, GraphInput, GraphSolver, Keyframe, LoopMeasurement, PoseGraph,
+    PoseGraphError, WorldCorrection,
 };
-use relocd::worlds::{MergeLink, NewWorldCause, TrackingState, WorldId};
 
 /// Ground truth on a circle of radius 3 m, one keyframe every 5 degrees, facing along the path.
 fn circle(i: usize) -> Isometry3<f64> {
@@ -24,12 +23,12 @@ fn circle(i: usize) -> Isometry3<f64> {
     )
 }
 
-fn keyframe(id: u64, session: u64, world_T_body: Isometry3<f64>) -> Keyframe {
+fn keyframe(id: u64, session: u64, world_from_body: Isometry3<f64>) -> Keyframe {
     Keyframe {
         id,
         t_ns: id as i64 * 100_000_000,
         vio_session: session,
-        world_T_body,
+        world_from_body,
     }
 }
 
@@ -46,14 +45,17 @@ fn graph_with_one_world(n: usize) -> PoseGraph {
 fn degenerate_input_is_rejected_with_a_reason() {
     let mut g = graph_with_one_world(100);
     let identity = Isometry3::identity();
-    let lp = |query, matched, query_T_matched| LoopMeasurement {
+    let lp = |query, matched, query_from_matched| LoopMeasurement {
         query,
         matched,
-        query_T_matched,
+        query_from_matched,
         inliers: 80,
     };
     let self_loop = g.add_loop(&lp(50, 50, identity));
-    assert_eq!(self_loop, Err(PoseGraphError::SelfLoop { id: 50 }));
+    assert!(
+        matches!(self_loop, Err(PoseGraphError::SelfLoop { id: 50 })),
+        "{self_loop:?}"
+    );
     let adjacent = g.add_loop(&lp(51, 50, identity));
     assert!(
         matches!(adjacent, Err(PoseGraphError::TooClose { gap: 1, .. })),
@@ -62,43 +64,46 @@ fn degenerate_input_is_rejected_with_a_reason() {
     let mut nan = identity;
     nan.translation.vector.x = f64::NAN;
     let e = g.add_loop(&lp(90, 10, nan)).expect_err("NaN loop");
-    assert!(e.to_string().contains("query_T_matched"), "{e}");
+    assert!(e.to_string().contains("query_from_matched"), "{e}");
     let e = g.add_loop(&lp(90, 777, identity)).expect_err("unknown");
-    assert_eq!(
-        e,
-        PoseGraphError::UnknownKeyframe {
-            query: 90,
-            matched: 777,
-            role: "matched",
-            id: 777
-        }
+    assert!(
+        matches!(
+            e,
+            PoseGraphError::UnknownKeyframe {
+                query: 90,
+                matched: 777,
+                role: "matched",
+                id: 777
+            }
+        ),
+        "{e:?}"
     );
     assert!(
         e.to_string().contains("matched keyframe 777 is unknown"),
         "{e}"
     );
     let mut nan_kf = keyframe(500, 1, identity);
-    nan_kf.world_T_body.rotation =
+    nan_kf.world_from_body.rotation =
         UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(f64::NAN, 0.0, 0.0, 0.0));
-    assert_eq!(
+    assert!(matches!(
         g.add_keyframe(nan_kf),
         Err(PoseGraphError::NonFiniteKeyframe { id: 500 })
-    );
-    assert_eq!(
+    ));
+    assert!(matches!(
         g.add_keyframe(keyframe(3, 1, identity)),
         Err(PoseGraphError::DuplicateKeyframe { id: 3 })
-    );
+    ));
     assert_eq!(g.loop_count(), 0, "rejected loops leave no trace");
     // A genuine loop is still accepted and the graph solves.
     let truth = circle(90).inverse() * circle(18);
     g.add_loop(&lp(90, 18, truth)).expect("valid loop");
-    assert_eq!(
+    assert!(matches!(
         g.add_loop(&lp(18, 90, truth.inverse())),
         Err(PoseGraphError::DuplicateLoop {
             query: 18,
             matched: 90
         })
-    );
+    ));
     let report = g.solve().expect("solve");
     assert_eq!((report.nodes, report.loops), (4, 1));
 }
@@ -148,8 +153,8 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
             .send(GraphInput::Keyframe(keyframe(i, 1, circle(i as usize))))
             .expect("send");
     }
-    // Kidnap: world 1's VIO frame is the truth frame moved by w1_T_gt.
-    let w1_T_gt = Isometry3::new(Vector3::new(5.0, -2.0, 0.0), Vector3::new(0.0, 0.0, 1.2));
+    // Kidnap: world 1's VIO frame is the truth frame moved by w1_from_gt.
+    let w1_from_gt = Isometry3::new(Vector3::new(5.0, -2.0, 0.0), Vector3::new(0.0, 0.0, 1.2));
     solver
         .send(GraphInput::NewWorld {
             t_ns: 6_000_000_000,
@@ -164,7 +169,7 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
             .send(GraphInput::Keyframe(keyframe(
                 i,
                 1,
-                w1_T_gt * circle(i as usize),
+                w1_from_gt * circle(i as usize),
             )))
             .expect("send");
     }
@@ -174,12 +179,12 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
         .send(GraphInput::Loop(LoopMeasurement {
             query: 139,
             matched: 67,
-            query_T_matched: circle(139).inverse() * circle(67),
+            query_from_matched: circle(139).inverse() * circle(67),
             inliers: 90,
         }))
         .expect("send");
     let before = wait_for(&solver, 1);
-    let vio_now = w1_T_gt * circle(139);
+    let vio_now = w1_from_gt * circle(139);
     let p = corrector.correct(&before, WorldId(1), &vio_now);
     assert_eq!(p.reference, WorldId(1));
     // Keyframe 130 (world 1) revisits keyframe 58 (world 0): the worlds merge.
@@ -187,14 +192,14 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
         .send(GraphInput::Loop(LoopMeasurement {
             query: 130,
             matched: 58,
-            query_T_matched: circle(130).inverse() * circle(58),
+            query_from_matched: circle(130).inverse() * circle(58),
             inliers: 90,
         }))
         .expect("send");
     let after = wait_for(&solver, 2);
     let c = after.get(WorldId(1)).expect("w1");
     assert_eq!(c.reference, WorldId(0));
-    let err = c.ref_T_world * w1_T_gt;
+    let err = c.ref_from_world * w1_from_gt;
     assert!(
         err.translation.vector.norm() < 1e-3 && err.rotation.angle() < 1e-4,
         "T_ref←w1 off truth by {} m",
@@ -202,7 +207,7 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
     );
     let p = corrector.correct(&after, WorldId(1), &vio_now);
     assert!(p.reset, "a change of reference frame is a reset");
-    assert!((p.ref_T_body.translation.vector - circle(139).translation.vector).norm() < 1e-3);
+    assert!((p.ref_from_body.translation.vector - circle(139).translation.vector).norm() < 1e-3);
     let events = solver.drain_events();
     assert!(events.contains(&Event::KidnapDetected {
         t_ns: 6_000_000_000
@@ -219,7 +224,7 @@ fn corrector_flags_jumps_beyond_the_thresholds() {
         reset_jump_deg: 2.0,
         ..PoseGraphParams::default()
     };
-    let corrections = |ref_T_world: Isometry3<f64>| Corrections {
+    let corrections = |ref_from_world: Isometry3<f64>| Corrections {
         version: 1,
         keyframes: 1,
         loops: 0,
@@ -227,7 +232,7 @@ fn corrector_flags_jumps_beyond_the_thresholds() {
         worlds: vec![WorldCorrection {
             world: WorldId(0),
             reference: WorldId(0),
-            ref_T_world,
+            ref_from_world,
         }],
     };
     let body = Isometry3::translation(2.0, 0.0, 0.0);
@@ -254,7 +259,7 @@ fn corrector_flags_jumps_beyond_the_thresholds() {
     // it from world 0 changes the output frame, which is a reset.
     let unknown = c.correct(&corrections(Isometry3::identity()), WorldId(4), &body);
     assert_eq!(unknown.reference, WorldId(4));
-    assert_eq!(unknown.ref_T_body, body);
+    assert_eq!(unknown.ref_from_body, body);
     assert!(unknown.reset);
     // Its arrival in the corrections, still uncorrected, is not another jump.
     let arrived = Corrections {
@@ -262,7 +267,7 @@ fn corrector_flags_jumps_beyond_the_thresholds() {
             .map(|w| WorldCorrection {
                 world: WorldId(w),
                 reference: WorldId(w),
-                ref_T_world: Isometry3::identity(),
+                ref_from_world: Isometry3::identity(),
             })
             .collect(),
         ..corrections(Isometry3::identity())

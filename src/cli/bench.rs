@@ -5,8 +5,8 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Subcommand;
+use relocd::bench::place as place_bench;
 use relocd::params::Params;
-use relocd::place_eval;
 use relocd::sitl::mission::Mission;
 
 use super::{in_project, load_params, machine};
@@ -115,14 +115,14 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             json,
         } => {
             let params = load_params(&params)?;
-            let config = relocd::pose_graph::GraphBenchConfig {
+            let config = relocd::bench::graph::GraphBenchConfig {
                 worlds,
                 keyframes,
                 initial_loops: loops,
                 updates,
                 seed,
             };
-            let r = relocd::pose_graph::bench_graph(params.pose_graph, &config)
+            let r = relocd::bench::graph::bench_graph(params.pose_graph, &config)
                 .context("pose graph benchmark")?;
             println!(
                 "pose graph ({}): {} worlds ({} joined to w0), {} keyframes, {} loops; reduced graph {} nodes, {} factors",
@@ -157,7 +157,7 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             json,
         } => {
             let ort_library = Params::default().descriptor.ort_library;
-            let figures = place_eval::bench_descriptor(
+            let figures = place_bench::bench_descriptor(
                 &in_project(&models),
                 &ort_library,
                 iterations,
@@ -172,7 +172,7 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             json,
         } => {
             let shortlist = Params::default().place_recognition.approx_shortlist as usize;
-            let figures = place_eval::bench_index(large_rows, queries, shortlist, &mut print)
+            let figures = place_bench::bench_index(large_rows, queries, shortlist, &mut print)
                 .context("benchmarking the descriptor index")?;
             (figures, json)
         }
@@ -181,7 +181,7 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             rate_hz,
             json,
         } => {
-            let r = relocd::bench_io::run(samples, rate_hz).context("bench io")?;
+            let r = relocd::bench::io::run(samples, rate_hz).context("bench io")?;
             print(&format!(
                 "bench io: {} samples at {:.1} Hz, {} poses matched; latency p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
                 r.samples_sent,
@@ -198,8 +198,8 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             features,
             json,
         } => {
-            let params = relocd::params::Params::default();
-            let r = relocd::keyframe_stages::bench_memory(&params, keyframes, features, 512)
+            let params = Params::default();
+            let r = relocd::bench::memory::bench_memory(&params, keyframes, features, 512)
                 .context("filling the keyframe stores")?;
             print(&format!(
                 "bench memory: {} keyframes with {} features and a 512-D descriptor: {:.0} bytes per keyframe held; resident {:.0} MB before, {:.0} MB after, peak {:.0} MB",
@@ -261,13 +261,14 @@ fn relpose(
     params: &Option<PathBuf>,
     json: bool,
 ) -> anyhow::Result<ExitCode> {
-    use relocd::geometry::eval;
+    use relocd::eval::relpose;
     let params = load_params(params)?;
-    let dir = dir.unwrap_or_else(eval::default_pairs_dir);
+    let dir = dir.unwrap_or_else(relpose::default_pairs_dir);
     opencv::core::set_num_threads(1).context("making OpenCV single-threaded")?;
-    let set =
-        eval::load_pairs(&dir).with_context(|| format!("loading pairs from {}", dir.display()))?;
-    let report = eval::bench(&set, &params.geometry, rounds).context("timing relative poses")?;
+    let set = relpose::load_pairs(&dir)
+        .with_context(|| format!("loading pairs from {}", dir.display()))?;
+    let report = relocd::bench::relpose::bench_relpose(&set, &params.geometry, rounds)
+        .context("timing relative poses")?;
     let t = &report.per_pair;
     let size = set
         .frames

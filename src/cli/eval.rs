@@ -5,8 +5,8 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Subcommand;
-use relocd::descriptor::Descriptor;
-use relocd::place_eval;
+use relocd::eval::place as place_eval;
+use relocd::place::descriptor::Descriptor;
 
 use super::{in_project, load_params};
 
@@ -140,7 +140,7 @@ pub fn command(action: EvalAction) -> anyhow::Result<ExitCode> {
                 r.recall_at_5,
                 r.pr_auc
             );
-            place_eval::write_pr_png(&r.pr_curve, &title, &plot).context("writing the PR plot")?;
+            place_eval::plot_pr_curve(&r.pr_curve, &title, &plot).context("writing the PR plot")?;
             println!(
                 "{title} over {} queries; PR curve: {}",
                 r.queries,
@@ -212,7 +212,7 @@ fn loops(
             .unwrap_or_default(),
         r.pr_auc
     );
-    place_eval::write_pr_png(&r.pr_curve, &title, &plot).context("writing the PR plot")?;
+    place_eval::plot_pr_curve(&r.pr_curve, &title, &plot).context("writing the PR plot")?;
     println!(
         "PR-AUC {:.3} (best match per query, threshold swept, no consistency rule); PR curve: {}",
         r.pr_auc,
@@ -234,16 +234,16 @@ fn relpose(
     params: &Option<PathBuf>,
     json: bool,
 ) -> anyhow::Result<ExitCode> {
-    use relocd::geometry::eval;
+    use relocd::eval::relpose;
     let params = load_params(params)?;
-    let mut set =
-        eval::load_pairs(dir).with_context(|| format!("loading pairs from {}", dir.display()))?;
+    let mut set = relpose::load_pairs(dir)
+        .with_context(|| format!("loading pairs from {}", dir.display()))?;
     if let Some(file) = imu_truth {
-        let traj = eval::load_euroc_ground_truth(file)
+        let traj = relpose::load_euroc_ground_truth(file)
             .with_context(|| format!("loading {}", file.display()))?;
         set.add_imu_truth(&traj);
     }
-    let report = eval::evaluate(&set, &params.geometry).context("evaluating relative poses")?;
+    let report = relpose::evaluate(&set, &params.geometry).context("evaluating relative poses")?;
     for r in &report.results {
         let c = r.verdict.counts();
         let outcome = match (&r.verdict, r.errors()) {

@@ -10,8 +10,8 @@ pub mod sitl;
 use std::path::PathBuf;
 
 use anyhow::Context;
-use relocd::onnx_runtime::project_dir;
 use relocd::params::Params;
+use relocd::place::onnx_runtime::project_dir;
 
 pub fn load_params(file: &Option<PathBuf>) -> anyhow::Result<Params> {
     match file {

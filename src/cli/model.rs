@@ -5,8 +5,8 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Subcommand;
-use relocd::descriptor::{Descriptor, resolve_model_path};
-use relocd::onnx_runtime::project_dir;
+use relocd::place::descriptor::{Descriptor, resolve_model_path};
+use relocd::place::onnx_runtime::project_dir;
 
 use super::{in_project, load_params};
 

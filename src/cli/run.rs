@@ -21,10 +21,10 @@ pub fn command(
     // rather than at the first keyframe.
     relocd::fc_link::check_connection(&params.mavlink.connection)
         .map_err(|e| anyhow::anyhow!("mavlink.connection: {e}"))?;
-    let descriptor = relocd::descriptor::Descriptor::load(&params.descriptor)
+    let descriptor = relocd::place::descriptor::Descriptor::load(&params.descriptor)
         .context("start-up check of the descriptor model (descriptor.model_path)")?;
     tracing::info!(model = %params.descriptor.model_path, "descriptor model loads");
-    let calibration = relocd::keyframe_stages::load_calibration(&params)
+    let calibration = relocd::daemon::image_stages::load_calibration(&params)
         .context("start-up check of the stereo calibration")?;
     let image_stages = calibration.map(|c| (descriptor, c));
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -39,8 +39,8 @@ pub fn command(
             tracing::info!("shutting down");
             let _ = stop_tx.send(true);
         });
-        relocd::pipeline::run_daemon(
-            relocd::pipeline::DaemonConfig {
+        relocd::daemon::run_daemon(
+            relocd::daemon::DaemonConfig {
                 params,
                 params_file: Some(params_file),
                 image_stages,
@@ -58,7 +58,7 @@ pub fn command(
                 id: k.id,
                 world: k.world.0,
                 reference: k.reference.0,
-                ref_T_body: k.ref_T_body,
+                ref_from_body: k.ref_from_body,
             })
             .collect();
         relocd::trajectory::write_keyframes_csv(&path, &rows)

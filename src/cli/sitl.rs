@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use relocd::onnx_runtime::project_dir;
+use relocd::place::onnx_runtime::project_dir;
 use relocd::sitl::mission::Mission;
 use relocd::sitl::replay::{self, ReplayOptions};
 use relocd::sitl::report;

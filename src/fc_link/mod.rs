@@ -60,12 +60,54 @@ pub struct Event {
     pub text: String,
 }
 
+/// The sending end of the `STATUSTEXT` queue, one clone per stage. Sending never waits (the VIO
+/// path must not stall on the link): an event that finds the queue full or closed is dropped,
+/// logged and counted in [`LinkStats::events_dropped`].
+#[derive(Clone, Debug)]
+pub struct EventSender {
+    tx: mpsc::Sender<Event>,
+    dropped: Arc<AtomicU64>,
+}
+
+impl EventSender {
+    pub fn send(&self, severity: apm::MavSeverity, text: String) {
+        if let Err(e) = self.tx.try_send(Event { severity, text }) {
+            let dropped = self.dropped.fetch_add(1, Ordering::Relaxed) + 1;
+            let (mpsc::error::TrySendError::Full(event) | mpsc::error::TrySendError::Closed(event)) =
+                e;
+            tracing::warn!(text = %event.text, dropped, "STATUSTEXT event dropped: the link's queue is full or closed");
+        }
+    }
+}
+
+/// The receiving end of the `STATUSTEXT` queue, with the count of what its senders dropped.
+#[derive(Debug)]
+pub struct EventQueue {
+    rx: mpsc::Receiver<Event>,
+    dropped: Arc<AtomicU64>,
+}
+
+/// A `STATUSTEXT` queue holding up to `capacity` events.
+pub fn event_queue(capacity: usize) -> (EventSender, EventQueue) {
+    let (tx, rx) = mpsc::channel(capacity.max(1));
+    let dropped = Arc::new(AtomicU64::new(0));
+    (
+        EventSender {
+            tx,
+            dropped: dropped.clone(),
+        },
+        EventQueue { rx, dropped },
+    )
+}
+
 /// Counters of the link, for logs and the shutdown summary.
 #[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct LinkStats {
     pub poses_sent: u64,
     pub heartbeats_sent: u64,
     pub statustexts_sent: u64,
+    /// Events that found the `STATUSTEXT` queue full or closed ([`EventSender`]).
+    pub events_dropped: u64,
     pub send_errors: u64,
     pub connects: u64,
     pub params_set: u64,
@@ -97,7 +139,7 @@ pub struct LinkConfig {
 pub struct LinkInputs {
     pub pose: watch::Receiver<Option<PoseOut>>,
     pub state: watch::Receiver<LinkState>,
-    pub events: mpsc::Receiver<Event>,
+    pub events: EventQueue,
     /// How far the link got with the poses.
     pub progress: Arc<LinkProgress>,
     /// Live parameters: the link reads the pose message and rate cap from it and writes
@@ -144,7 +186,14 @@ pub fn check_connection(url: &str) -> Result<(), String> {
 }
 
 /// Runs the link until shutdown; returns its counters.
-pub async fn run(config: LinkConfig, mut inputs: LinkInputs) -> LinkStats {
+pub async fn run(config: LinkConfig, inputs: LinkInputs) -> LinkStats {
+    let dropped = inputs.events.dropped.clone();
+    let mut stats = serve(config, inputs).await;
+    stats.events_dropped = dropped.load(Ordering::Relaxed);
+    stats
+}
+
+async fn serve(config: LinkConfig, mut inputs: LinkInputs) -> LinkStats {
     let mut stats = LinkStats::default();
     let mut backoff = BACKOFF_MIN;
     let t0 = Instant::now();
@@ -243,7 +292,7 @@ pub async fn run(config: LinkConfig, mut inputs: LinkInputs) -> LinkStats {
                     inputs.progress.sent.fetch_add(1, Ordering::AcqRel);
                     inputs.progress.taken.store(pose.seq, Ordering::Release);
                 }
-                ev = inputs.events.recv() => {
+                ev = inputs.events.rx.recv() => {
                     match ev {
                         Some(ev) => link.send_statustext(&ev).await,
                         None => break "event source closed",

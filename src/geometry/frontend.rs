@@ -10,7 +10,7 @@ use opencv::prelude::*;
 
 use super::stereo::{self, GrayView, StereoConfig, StereoKeypoint};
 use super::{GeometryError, RectifiedCamera, StageTimes, back_project, cv_err, ms_since};
-use crate::calibration::{StereoCalibration, StereoRectification};
+use crate::geometry::calibration::{StereoCalibration, StereoRectification};
 use crate::params::GeometryParams;
 
 /// ORB's pyramid (OpenCV defaults: 8 levels, factor 1.2).

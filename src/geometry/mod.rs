@@ -8,12 +8,12 @@
 //!   depth of the left features, stored compactly as [`KeyframeFeatures`];
 //! - [`relative_pose`] (per loop candidate): brute-force Hamming matching, GMS filtering, PnP
 //!   RANSAC from A's 3-D points to B's pixels, a 3-D–3-D fit as an independent check, and the
-//!   body pose `a_t_b` when both agree.
+//!   body pose `a_from_b` when both agree.
 //!
 //! Frames: `body` is the vehicle's IMU frame of the calibration; `cam` is the rectified left
-//! camera (x right, y down, z forward). `a_t_b` maps points of body B into body A.
+//! camera (x right, y down, z forward). `a_from_b` maps points of body B into body A.
 
-pub mod eval;
+pub mod calibration;
 mod frontend;
 pub mod gms;
 pub mod hamming;
@@ -50,7 +50,7 @@ pub enum GeometryError {
     #[error("keyframe features are inconsistent: {0}")]
     Features(String),
     #[error(transparent)]
-    Calibration(#[from] crate::calibration::CalibrationError),
+    Calibration(#[from] calibration::CalibrationError),
     #[error("OpenCV failed while {stage}: {source}")]
     OpenCv {
         stage: &'static str,
@@ -62,7 +62,7 @@ pub(crate) fn cv_err(stage: &'static str) -> impl Fn(opencv::Error) -> GeometryE
     move |source| GeometryError::OpenCv { stage, source }
 }
 
-pub use crate::calibration::RectifiedCamera;
+pub use crate::geometry::calibration::RectifiedCamera;
 
 /// Why a candidate was rejected. Rejections are normal outcomes, not errors.
 #[derive(Clone, Debug, PartialEq)]
@@ -120,7 +120,7 @@ pub struct MatchCounts {
 #[derive(Clone, Debug, PartialEq)]
 pub struct PoseSolution {
     /// Body A ← body B.
-    pub a_t_b: Isometry3<f64>,
+    pub a_from_b: Isometry3<f64>,
     pub inliers: usize,
 }
 
@@ -128,7 +128,7 @@ pub struct PoseSolution {
 pub enum LoopVerdict {
     Accepted {
         /// Body A ← body B: the PnP solution (it uses only A's depths, so it is the less noisy one).
-        a_t_b: Isometry3<f64>,
+        a_from_b: Isometry3<f64>,
         pnp: PoseSolution,
         icp: PoseSolution,
         /// Difference between the two solutions.
@@ -213,13 +213,13 @@ pub fn pose_difference(x: &Isometry3<f64>, y: &Isometry3<f64>) -> (f64, f64) {
     )
 }
 
-/// Body A ← body B from a solver's rectified-camera pose `cam_b_t_cam_a`.
+/// Body A ← body B from a solver's rectified-camera pose `cam_b_from_cam_a`.
 fn body_pose(
     a: &KeyframeFeatures,
     b: &KeyframeFeatures,
-    cam_b_t_cam_a: &Isometry3<f64>,
+    cam_b_from_cam_a: &Isometry3<f64>,
 ) -> Isometry3<f64> {
-    a.camera().body_t_cam * cam_b_t_cam_a.inverse() * b.camera().body_t_cam.inverse()
+    a.camera().body_from_cam * cam_b_from_cam_a.inverse() * b.camera().body_from_cam.inverse()
 }
 
 /// Verifies a loop candidate and computes the body pose of B in A. See the module docs.
@@ -346,8 +346,8 @@ pub fn relative_pose_timed(
     };
     counts.icp_inliers = icp.inliers.len();
 
-    let pnp_pose = body_pose(a, b, &pnp.cam_b_t_cam_a);
-    let icp_pose = body_pose(a, b, &icp.cam_b_t_cam_a);
+    let pnp_pose = body_pose(a, b, &pnp.cam_b_from_cam_a);
+    let icp_pose = body_pose(a, b, &icp.cam_b_from_cam_a);
     let (dt, dr) = pose_difference(&pnp_pose, &icp_pose);
     if dt > params.max_disagree_m || dr > params.max_disagree_deg {
         return reject(
@@ -362,13 +362,13 @@ pub fn relative_pose_timed(
     tracing::debug!(?counts, dt, dr, "loop pair accepted");
     Ok((
         LoopVerdict::Accepted {
-            a_t_b: pnp_pose,
+            a_from_b: pnp_pose,
             pnp: PoseSolution {
-                a_t_b: pnp_pose,
+                a_from_b: pnp_pose,
                 inliers: counts.pnp_inliers,
             },
             icp: PoseSolution {
-                a_t_b: icp_pose,
+                a_from_b: icp_pose,
                 inliers: counts.icp_inliers,
             },
             disagreement_m: dt,

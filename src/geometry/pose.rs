@@ -1,6 +1,6 @@
 //! The two relative-pose solvers: PnP RANSAC (Grunert's three-point pose, then a robust
 //! refinement) from A's stereo points to B's pixels, and a closed-form 3-D–3-D rigid fit
-//! (Kabsch/Horn via SVD) inside RANSAC. Both return `cam_b_t_cam_a` (points of A's camera frame
+//! (Kabsch/Horn via SVD) inside RANSAC. Both return `cam_b_from_cam_a` (points of A's camera frame
 //! into B's) in rectified camera frames.
 
 use nalgebra::{
@@ -9,11 +9,12 @@ use nalgebra::{
 };
 
 use super::RectifiedCamera;
+use crate::util::rng::SimRng;
 
 /// A solved pose and the indices of the correspondences agreeing with it.
 #[derive(Clone, Debug)]
 pub struct Solved {
-    pub cam_b_t_cam_a: Isometry3<f64>,
+    pub cam_b_from_cam_a: Isometry3<f64>,
     pub inliers: Vec<usize>,
 }
 
@@ -26,14 +27,14 @@ fn project(cam: &RectifiedCamera, p: &Vector3<f64>) -> Option<[f64; 2]> {
     })
 }
 
-/// Reprojection error (px) of a point of A in B's image under `b_t_a`.
+/// Reprojection error (px) of a point of A in B's image under `b_from_a`.
 fn pixel_error(
     cam_b: &RectifiedCamera,
-    b_t_a: &Isometry3<f64>,
+    b_from_a: &Isometry3<f64>,
     point_a: &Vector3<f64>,
     pixel_b: [f64; 2],
 ) -> f64 {
-    match project(cam_b, &(b_t_a * Point3::from(*point_a)).coords) {
+    match project(cam_b, &(b_from_a * Point3::from(*point_a)).coords) {
         Some(uv) => (uv[0] - pixel_b[0]).hypot(uv[1] - pixel_b[1]),
         None => f64::INFINITY,
     }
@@ -207,7 +208,7 @@ fn quartic_roots(c: [f64; 5]) -> Vec<f64> {
 }
 
 /// Grunert's three-point pose (as reviewed by Haralick et al., IJCV 1994): the poses
-/// `cam_t_world` that put `points[i]` on the unit bearing `bearings[i]`, up to four.
+/// `cam_from_world` that put `points[i]` on the unit bearing `bearings[i]`, up to four.
 fn p3p_grunert(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) -> Vec<Isometry3<f64>> {
     let a2 = (points[1] - points[2]).norm_squared();
     let b2 = (points[0] - points[2]).norm_squared();
@@ -322,13 +323,13 @@ pub fn pnp_ransac(
     // whatever ran before it (OpenCV's solvePnPRansac, used before, draws from a thread-wide
     // generator), and the minimal solver runs in place: OpenCV's AP3P call cost about 50 µs
     // per sample.
-    let mut rng = SplitMix(0x0A93_9F3D);
+    let mut rng = SimRng::new(0x0A93_9F3D);
     let mut best: Option<(Isometry3<f64>, usize)> = None;
     let mut needed = iterations as usize;
     let mut drawn = 0;
     while drawn < needed {
         drawn += 1;
-        let sample: [usize; PNP_SAMPLE] = std::array::from_fn(|_| rng.below(n));
+        let sample: [usize; PNP_SAMPLE] = std::array::from_fn(|_| rng.index(n));
         if (1..PNP_SAMPLE).any(|j| sample[..j].contains(&sample[j])) {
             continue;
         }
@@ -378,7 +379,7 @@ pub fn pnp_ransac(
         return None;
     }
     Some(Solved {
-        cam_b_t_cam_a: pose,
+        cam_b_from_cam_a: pose,
         inliers,
     })
 }
@@ -418,20 +419,7 @@ fn stereo_measurement(cam: &RectifiedCamera, p: &Vector3<f64>) -> Option<Vector3
     Some(Vector3::new(uv[0], uv[1], cam.f_px * cam.baseline_m / p.z))
 }
 
-/// Small deterministic generator for RANSAC samples (reproducible verdicts).
-struct SplitMix(u64);
-
-impl SplitMix {
-    fn below(&mut self, n: usize) -> usize {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) % n as u64) as usize
-    }
-}
-
-/// Gauss–Newton refinement of `b_t_a` on the stereo measurement errors of the pairs `idx`, in
+/// Gauss–Newton refinement of `b_from_a` on the stereo measurement errors of the pairs `idx`, in
 /// both keyframes: B's (u, v, disparity) of its point vs of A's moved point, and the same in A.
 /// Stereo noise is about isotropic in those pixel units, while in metres it grows with depth
 /// squared along the viewing ray, which a plain 3-D least-squares fit ignores.
@@ -463,7 +451,7 @@ fn refine_stereo(
         }
         r
     };
-    let perturb = |pose: &Isometry3<f64>, delta: &nalgebra::Vector6<f64>| {
+    let perturb = |pose: &Isometry3<f64>, delta: &Vector6<f64>| {
         Isometry3::new(
             delta.fixed_rows::<3>(0).into_owned(),
             delta.fixed_rows::<3>(3).into_owned(),
@@ -497,7 +485,7 @@ fn refine_stereo(
         let eps = 1e-6;
         let mut jac = nalgebra::DMatrix::<f64>::zeros(r.len(), 6);
         for k in 0..6 {
-            let mut d = nalgebra::Vector6::zeros();
+            let mut d = Vector6::zeros();
             d[k] = eps;
             let rk = residuals(&perturb(&pose, &d));
             for (row, (x, y)) in rk.iter().zip(&r).enumerate() {
@@ -513,7 +501,7 @@ fn refine_stereo(
         let Some(step) = jtj.cholesky().map(|c| c.solve(&(-jtr))) else {
             break;
         };
-        let step = nalgebra::Vector6::from_column_slice(step.as_slice());
+        let step = Vector6::from_column_slice(step.as_slice());
         let next = perturb(&pose, &step);
         let rn = residuals(&next);
         let cn = weighted_cost(&rn, &w);
@@ -563,10 +551,10 @@ pub fn rigid_ransac(
             .collect()
     };
     let unit = vec![1.0; n];
-    let mut rng = SplitMix(0x5EED);
+    let mut rng = SimRng::new(0x5EED);
     let mut best: Vec<usize> = Vec::new();
     for _ in 0..iterations {
-        let s = [rng.below(n), rng.below(n), rng.below(n)];
+        let s = [rng.index(n), rng.index(n), rng.index(n)];
         if s[0] == s[1] || s[1] == s[2] || s[0] == s[2] {
             continue;
         }
@@ -587,7 +575,7 @@ pub fn rigid_ransac(
         }
     }
     Some(Solved {
-        cam_b_t_cam_a: pose,
+        cam_b_from_cam_a: pose,
         inliers: best,
     })
 }
@@ -604,7 +592,7 @@ mod tests {
             cx_px: 376.0,
             cy_px: 240.0,
             baseline_m: 0.11,
-            body_t_cam: Isometry3::identity(),
+            body_from_cam: Isometry3::identity(),
         }
     }
 
@@ -631,8 +619,8 @@ mod tests {
     /// Grunert's solver on random well-spread samples: one of its solutions is the true pose.
     #[test]
     fn three_point_pose_recovers_random_poses() {
-        let mut rng = SplitMix(11);
-        let mut uniform = |lo: f64, hi: f64| lo + (hi - lo) * rng.below(1_000_000) as f64 / 1e6;
+        let mut rng = SimRng::new(11);
+        let mut uniform = |lo: f64, hi: f64| lo + (hi - lo) * rng.index(1_000_000) as f64 / 1e6;
         let mut found = 0;
         let trials = 200;
         for _ in 0..trials {

@@ -13,7 +13,7 @@ use crate::trajectory::{self, StampedPose, TrajectoryError};
 pub const FIRST_FRAME_NS: i64 = 1_700_000_000_000_000_000;
 
 /// FLU vehicle body ← EuRoC IMU body: IMU x = up, y = right, z = forward.
-pub fn flu_t_imu() -> Isometry3<f64> {
+pub fn flu_from_imu() -> Isometry3<f64> {
     let r = Matrix3::from_columns(&[
         Vector3::new(0.0, 0.0, 1.0),
         Vector3::new(0.0, -1.0, 0.0),
@@ -95,7 +95,7 @@ pub fn body_poses(mission: &Mission) -> Result<Vec<StampedPose>, TrajectoryError
                     let t_s = i as f64 / mission.camera_rate_hz;
                     StampedPose {
                         t_ns: FIRST_FRAME_NS + i * period_ns,
-                        world_T_body: waypoint_pose(w, t_s) * flu_t_imu(),
+                        world_from_body: waypoint_pose(w, t_s) * flu_from_imu(),
                     }
                 })
                 .collect())
@@ -120,15 +120,18 @@ pub fn body_poses(mission: &Mission) -> Result<Vec<StampedPose>, TrajectoryError
                 let (a, b) = (&gt[k], &gt[k + 1]);
                 let s = ((t - a.t_ns) as f64 / (b.t_ns - a.t_ns) as f64).clamp(0.0, 1.0);
                 let p = a
-                    .world_T_body
+                    .world_from_body
                     .translation
                     .vector
-                    .lerp(&b.world_T_body.translation.vector, s)
+                    .lerp(&b.world_from_body.translation.vector, s)
                     + offset;
-                let q = a.world_T_body.rotation.slerp(&b.world_T_body.rotation, s);
+                let q = a
+                    .world_from_body
+                    .rotation
+                    .slerp(&b.world_from_body.rotation, s);
                 out.push(StampedPose {
                     t_ns: FIRST_FRAME_NS + (t - t0),
-                    world_T_body: Isometry3::from_parts(Translation3::from(p), q),
+                    world_from_body: Isometry3::from_parts(Translation3::from(p), q),
                 });
                 t += period_ns;
             }
@@ -178,9 +181,9 @@ mod tests {
     #[test]
     fn imu_frame_looks_forward() {
         // The IMU z axis (the camera's viewing direction) is the vehicle's forward x axis.
-        let z_in_flu = flu_t_imu().rotation * Vector3::z();
+        let z_in_flu = flu_from_imu().rotation * Vector3::z();
         assert!((z_in_flu - Vector3::x()).norm() < 1e-12);
-        let x_in_flu = flu_t_imu().rotation * Vector3::x();
+        let x_in_flu = flu_from_imu().rotation * Vector3::x();
         assert!((x_in_flu - Vector3::z()).norm() < 1e-12);
     }
 }

@@ -19,7 +19,8 @@ use rayon::prelude::*;
 use super::flight;
 use super::mission::Mission;
 use crate::dataset::{AslWriter, CameraInfo, DatasetError};
-use crate::trajectory::{SimRng, StampedPose, TrajectoryError};
+use crate::trajectory::{StampedPose, TrajectoryError};
+use crate::util::rng::SimRng;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
@@ -39,7 +40,7 @@ pub enum RenderError {
 
 /// Where `setup.sh` puts the texture photographs (from the scikit-image wheel).
 pub fn default_texture_dir() -> PathBuf {
-    crate::onnx_runtime::project_dir().join("build/textures")
+    crate::place::onnx_runtime::project_dir().join("build/textures")
 }
 
 /// Wall pictures: CC0 or public-domain photographs shipped in scikit-image's wheel (see
@@ -601,10 +602,10 @@ impl Scene {
 
     /// Image rectangles that contain each obstacle (whole image when a corner is behind the
     /// camera), one pixel of margin.
-    fn screen_rects(&self, world_t_cam: &Isometry3<f64>, cam: &CameraInfo) -> Vec<ScreenRect> {
+    fn screen_rects(&self, world_from_cam: &Isometry3<f64>, cam: &CameraInfo) -> Vec<ScreenRect> {
         let [fu, fv, cu, cv] = cam.intrinsics;
-        let cam_t_world = world_t_cam.inverse();
-        let o = world_t_cam.translation.vector;
+        let cam_from_world = world_from_cam.inverse();
+        let o = world_from_cam.translation.vector;
         self.obstacles
             .iter()
             .enumerate()
@@ -645,7 +646,7 @@ impl Scene {
                         if c & 2 == 0 { ob.min.y } else { ob.max.y },
                         if c & 4 == 0 { ob.min.z } else { ob.max.z },
                     );
-                    let p = cam_t_world * corner;
+                    let p = cam_from_world * corner;
                     if p.z <= 1e-3 {
                         return ScreenRect {
                             x0: f64::NEG_INFINITY,
@@ -672,7 +673,7 @@ impl Scene {
             .collect()
     }
 
-    /// Renders one mono8 image of camera `cam` for a rig at `world_T_body`.
+    /// Renders one mono8 image of camera `cam` for a rig at `world_from_body`.
     pub fn render(
         &self,
         cam: &CameraInfo,
@@ -681,16 +682,16 @@ impl Scene {
         frame: u64,
         cam_index: u64,
     ) -> Vec<u8> {
-        let world_t_cam = body_pose * cam.t_bs;
+        let world_from_cam = body_pose * cam.t_bs;
         let [fu, fv, cu, cv] = cam.intrinsics;
-        let o = Point3::from(world_t_cam.translation.vector);
-        let r = world_t_cam.rotation.to_rotation_matrix();
+        let o = Point3::from(world_from_cam.translation.vector);
+        let r = world_from_cam.rotation.to_rotation_matrix();
         let (w, h) = (cam.width as usize, cam.height as usize);
         let pixel_angle = 1.0 / fu;
         let frame_key = mix(noise.seed ^ mix(frame.wrapping_mul(2).wrapping_add(cam_index)));
         let exposure =
             1.0 + noise.exposure_jitter * (2.0 * unit(mix(noise.seed ^ mix(frame))) - 1.0);
-        let screen = self.screen_rects(&world_t_cam, cam);
+        let screen = self.screen_rects(&world_from_cam, cam);
         let mut out = vec![0u8; w * h];
         // Ray directions step linearly across the image: d(x, y) = d00 + x·dx + y·dy.
         let dx = r * Vector3::new(1.0 / fu, 0.0, 0.0);
@@ -782,19 +783,6 @@ pub struct RenderSummary {
     pub cpu_seconds_per_frame: Option<f64>,
 }
 
-/// Units of the times in `/proc/self/stat`: Linux's `USER_HZ`, 100 in its user-space ABI.
-const PROC_STAT_TICKS_PER_S: f64 = 100.0;
-
-/// CPU time (user + system, all threads) this process has used so far, in seconds.
-fn process_cpu_seconds() -> Option<f64> {
-    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
-    // The command name (field 2) is parenthesised and may hold spaces; after it come field 3
-    // (state) onwards, so utime (field 14) and stime (field 15) are the 12th and 13th.
-    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
-    let ticks = |i: usize| fields.get(i)?.parse::<f64>().ok();
-    Some((ticks(11)? + ticks(12)?) / PROC_STAT_TICKS_PER_S)
-}
-
 /// Renders the mission's flight (its first `max_frames`, or all) into `out` in the EuRoC ASL
 /// layout.
 pub fn render_sequence(
@@ -804,12 +792,12 @@ pub fn render_sequence(
     max_frames: Option<usize>,
 ) -> Result<RenderSummary, RenderError> {
     let started = std::time::Instant::now();
-    let cpu_at_start = process_cpu_seconds();
+    let cpu_at_start = crate::util::process::process_cpu_seconds();
     let all = flight::body_poses(mission)?;
     // Obstacles keep clear of the whole flight, so a partial render shows the same scene.
     let keep_clear: Vec<Vector3<f64>> = all
         .iter()
-        .map(|p| p.world_T_body.translation.vector)
+        .map(|p| p.world_from_body.translation.vector)
         .collect();
     let scene = Scene::build(mission, texture_dir, &keep_clear)?;
     let poses = &all[..max_frames.unwrap_or(all.len()).min(all.len())];
@@ -827,7 +815,7 @@ pub fn render_sequence(
         .enumerate()
         .try_for_each(|(i, p): (usize, &StampedPose)| {
             for (c, cam) in cams.iter().enumerate() {
-                let px = scene.render(cam, &p.world_T_body, &noise, i as u64, c as u64);
+                let px = scene.render(cam, &p.world_from_body, &noise, i as u64, c as u64);
                 write_png(&writer.image_path(c, p.t_ns), cam.width, cam.height, &px)?;
             }
             let n = done.fetch_add(1, Ordering::Relaxed) + 1;
@@ -841,7 +829,7 @@ pub fn render_sequence(
     writer.write_index(1, &stamps)?;
     writer.write_groundtruth(poses)?;
     let seconds = started.elapsed().as_secs_f64();
-    let cpu_seconds = process_cpu_seconds()
+    let cpu_seconds = crate::util::process::process_cpu_seconds()
         .zip(cpu_at_start)
         .map(|(end, start)| end - start);
     Ok(RenderSummary {

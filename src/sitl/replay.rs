@@ -7,9 +7,6 @@
 //! progress service), so the daemon sees the same input in the same state on every run;
 //! real-time mode paces the messages on the wall clock and shows whether the daemon keeps up.
 
-// Frames are spelled as in the maths: `a_T_b` is the pose of frame b in frame a.
-#![allow(non_snake_case)]
-
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -17,15 +14,17 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use nalgebra::Isometry3;
 
-use super::flight::flu_t_imu;
+use super::flight::flu_from_imu;
 use super::mission::Mission;
 use super::render::{self, RenderError};
 use super::vio_sim::{self, VioPose, VioSource};
+use crate::daemon::RunSummary;
 use crate::dataset::{AslReader, DatasetError};
 use crate::ipc::{self, KeyframeHeader, PIXEL_FORMAT_MONO8, Progress, VioSample};
 use crate::params::Params;
-use crate::pipeline::RunSummary;
 use crate::trajectory::{self, StampedPose, TrajectoryError};
+use crate::util::image::{ImageError, read_mono8};
+use crate::util::plot::PlotError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum SitlError {
@@ -35,6 +34,10 @@ pub enum SitlError {
     Render(#[from] RenderError),
     #[error(transparent)]
     Trajectory(#[from] TrajectoryError),
+    #[error(transparent)]
+    Image(#[from] ImageError),
+    #[error(transparent)]
+    Plot(#[from] PlotError),
     #[error("{what} {path}: {source}")]
     Io {
         what: &'static str,
@@ -45,6 +48,8 @@ pub enum SitlError {
     Params(String),
     #[error("{0}")]
     Setup(String),
+    #[error("no free UDP port on 127.0.0.1")]
+    NoUdpPort(#[source] std::io::Error),
     #[error("iceoryx2: {0}")]
     Ipc(String),
     #[error("the daemon {0}; see daemon.log in the output folder")]
@@ -167,7 +172,7 @@ pub fn vio_poses(mission: &Mission, seq: &Sequence) -> Result<Vec<VioPose>, Sitl
                 .iter()
                 .map(|f| StampedPose {
                     t_ns: f.t_ns,
-                    world_T_body: f.truth_imu,
+                    world_from_body: f.truth_imu,
                 })
                 .collect();
             Ok(vio_sim::simulate(
@@ -189,7 +194,7 @@ pub fn vio_poses(mission: &Mission, seq: &Sequence) -> Result<Vec<VioPose>, Sitl
                         .at(f.t_ns)
                         .map(|p| StampedPose {
                             t_ns: f.t_ns,
-                            world_T_body: p,
+                            world_from_body: p,
                         })
                         .ok_or_else(|| {
                             SitlError::Setup(format!(
@@ -232,7 +237,7 @@ pub struct PublishedSample {
     pub wall_ns: i64,
     pub vio: VioPose,
     /// FLU body in the truth frame.
-    pub truth_T_body: Isometry3<f64>,
+    pub truth_from_body: Isometry3<f64>,
     pub keyframe: bool,
     /// Deterministic mode: the number (from 1) of the pose the daemon sent for this sample,
     /// if it sent one; the `.tlog`'s poses are matched to samples by it.
@@ -252,16 +257,16 @@ pub struct ReplayRecord {
 
 /// The `camera.body_*` parameters that place the EuRoC IMU (the calibration's body) in FLU.
 fn set_imu_extrinsic(params: &mut Params) -> Result<(), SitlError> {
-    let flu_T_imu = flu_t_imu();
-    let (r, p, y) = flu_T_imu.rotation.euler_angles();
+    let flu_from_imu = flu_from_imu();
+    let (r, p, y) = flu_from_imu.rotation.euler_angles();
     let c = &mut params.camera;
     (c.body_roll_deg, c.body_pitch_deg, c.body_yaw_deg) =
         (r.to_degrees(), p.to_degrees(), y.to_degrees());
-    let t = flu_T_imu.translation.vector;
+    let t = flu_from_imu.translation.vector;
     (c.body_x_m, c.body_y_m, c.body_z_m) = (t.x, t.y, t.z);
     // Euler angles at pitch -90 deg are degenerate; make sure the round trip holds.
-    let back = crate::keyframe_stages::vio_body_t_calibration(c);
-    if back.rotation.angle_to(&flu_T_imu.rotation) > 1e-9 {
+    let back = crate::daemon::image_stages::vio_body_from_calibration(c);
+    if back.rotation.angle_to(&flu_from_imu.rotation) > 1e-9 {
         return Err(SitlError::Setup(
             "the IMU-to-FLU rotation does not survive its Euler angles".to_string(),
         ));
@@ -299,7 +304,7 @@ fn free_udp_port() -> Result<u16, SitlError> {
     std::net::UdpSocket::bind("127.0.0.1:0")
         .and_then(|s| s.local_addr())
         .map(|a| a.port())
-        .map_err(|e| SitlError::Setup(format!("no free UDP port on 127.0.0.1: {e}")))
+        .map_err(SitlError::NoUdpPort)
 }
 
 /// A child process that is killed if the replay fails half-way.
@@ -335,32 +340,106 @@ const DRAIN_TIMEOUT: Duration = Duration::from_secs(120);
 const LINK_FLUSH: Duration = Duration::from_millis(300);
 const PROGRESS_LINE_PERIOD: Duration = Duration::from_secs(5);
 
-/// Runs the replay: stand-in, daemon, publishing, shutdown. `print` gets progress lines.
-pub fn run_replay(
-    mission: &Mission,
-    seq: &Sequence,
-    vio: &[VioPose],
-    options: &ReplayOptions,
-    print: &mut dyn FnMut(&str),
-) -> Result<ReplayRecord, SitlError> {
-    let out = &options.out;
-    std::fs::create_dir_all(out).map_err(io("creating", out))?;
-    let service = format!("relocd/sitl/{}/{}", std::process::id(), mission.name);
-    let port = free_udp_port()?;
-    let params = daemon_params(mission, seq, &service, port)?;
-    let params_file = out.join("params.yaml");
-    std::fs::write(&params_file, params.to_documented_yaml())
-        .map_err(io("writing", &params_file))?;
-    let tlog = out.join("flight.tlog");
-    let trajectory_csv = out.join("keyframes.csv");
+type Service = iceoryx2::service::ipc::Service;
 
+/// The daemon child process and its progress service: the replay's view of how far it got.
+struct DaemonWatch {
+    child: Guard,
+    progress: iceoryx2::port::subscriber::Subscriber<Service, Progress, ()>,
+    latest: Progress,
+}
+
+impl DaemonWatch {
+    /// The newest progress published, if any; fails when the daemon has exited.
+    fn poll(&mut self) -> Result<Option<Progress>, SitlError> {
+        let mut got = None;
+        while let Ok(Some(p)) = self.progress.receive() {
+            got = Some(*p.payload());
+        }
+        if let Some(c) = &mut self.child.0
+            && let Ok(Some(status)) = c.try_wait()
+        {
+            return Err(SitlError::Daemon(format!("exited early ({status})")));
+        }
+        if let Some(p) = got {
+            self.latest = p;
+        }
+        Ok(got)
+    }
+
+    /// Waits for the daemon's first progress message, sent once its ports are open.
+    fn started(&mut self) -> Result<(), SitlError> {
+        let start = Instant::now();
+        while self.poll()?.is_none() {
+            if start.elapsed() > START_TIMEOUT {
+                return Err(SitlError::Daemon(format!(
+                    "did not start within {} s",
+                    START_TIMEOUT.as_secs()
+                )));
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        Ok(())
+    }
+
+    /// Waits until the progress satisfies `done`.
+    fn wait_for(
+        &mut self,
+        done: impl Fn(&Progress) -> bool,
+        timeout: Duration,
+        what: &str,
+    ) -> Result<(), SitlError> {
+        let since = Instant::now();
+        while !done(&self.latest) {
+            if self.poll()?.is_some() {
+                continue;
+            }
+            if since.elapsed() > timeout {
+                return Err(SitlError::Daemon(format!(
+                    "did not acknowledge {what} within {} s (progress {:?})",
+                    timeout.as_secs(),
+                    self.latest
+                )));
+            }
+            std::thread::sleep(Duration::from_micros(100));
+        }
+        Ok(())
+    }
+
+    /// Stops the daemon with SIGTERM and reads the JSON summary it prints last.
+    fn stop(mut self, daemon_bin: &Path) -> Result<RunSummary, SitlError> {
+        let mut child = self
+            .child
+            .0
+            .take()
+            .ok_or_else(|| SitlError::Daemon("was already stopped".into()))?;
+        signal(&child, "TERM");
+        let mut stdout = String::new();
+        if let Some(mut s) = child.stdout.take() {
+            s.read_to_string(&mut stdout)
+                .map_err(io("reading the daemon's summary from", daemon_bin))?;
+        }
+        let status = child.wait().map_err(io("waiting for", daemon_bin))?;
+        if !status.success() {
+            return Err(SitlError::Daemon(format!("failed on shutdown ({status})")));
+        }
+        stdout
+            .lines()
+            .rev()
+            .find_map(|l| serde_json::from_str(l).ok())
+            .ok_or_else(|| SitlError::Daemon("printed no summary on shutdown".to_string()))
+    }
+}
+
+/// Starts `sitl/fc_standin.py` on `udpin:127.0.0.1:PORT`, recording `tlog`; waits for READY.
+fn start_standin(options: &ReplayOptions, port: u16, tlog: &Path) -> Result<Guard, SitlError> {
     let mut standin = Guard(Some(
         Command::new(&options.python)
             .arg(&options.standin)
             .arg(format!("udpin:127.0.0.1:{port}"))
             .arg("1e9")
             .arg("--tlog")
-            .arg(&tlog)
+            .arg(tlog)
             .arg("--quiet")
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
@@ -383,16 +462,24 @@ pub fn run_replay(
             options.python.display()
         )));
     }
+    Ok(standin)
+}
 
-    let log_file = out.join("daemon.log");
+/// Starts `relocd run` on `params_file`, its log in `out/daemon.log`.
+fn start_daemon(
+    options: &ReplayOptions,
+    params_file: &Path,
+    trajectory_csv: &Path,
+) -> Result<Guard, SitlError> {
+    let log_file = options.out.join("daemon.log");
     let log = std::fs::File::create(&log_file).map_err(io("creating", &log_file))?;
-    let mut daemon = Guard(Some(
+    Ok(Guard(Some(
         Command::new(&options.daemon_bin)
             .arg("run")
             .arg("--params")
-            .arg(&params_file)
+            .arg(params_file)
             .arg("--trajectory-out")
-            .arg(&trajectory_csv)
+            .arg(trajectory_csv)
             .env(
                 "RUST_LOG",
                 std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()),
@@ -401,84 +488,127 @@ pub fn run_replay(
             .stderr(log)
             .spawn()
             .map_err(io("starting the daemon", &options.daemon_bin))?,
-    ));
+    )))
+}
 
-    let ipc_err = |e: String| SitlError::Ipc(e);
-    let node = ipc::node().map_err(|e| ipc_err(e.to_string()))?;
-    let vio_pub = ipc::vio_service(&node, &params.ipc.vio_service)
-        .map_err(|e| ipc_err(e.to_string()))?
+/// The replay's side of the iceoryx2 contract.
+struct ReplayPorts {
+    vio: iceoryx2::port::publisher::Publisher<Service, VioSample, ()>,
+    keyframes: KeyframePublisher,
+}
+
+fn ipc_err(what: &'static str) -> impl Fn(String) -> SitlError {
+    move |e| SitlError::Ipc(format!("{what}: {e}"))
+}
+
+/// Opens the publishers (keyframes of `w`×`h` stereo images) and the progress subscriber.
+fn open_ports(
+    params: &Params,
+    w: usize,
+    h: usize,
+) -> Result<
+    (
+        ReplayPorts,
+        iceoryx2::port::subscriber::Subscriber<Service, Progress, ()>,
+    ),
+    SitlError,
+> {
+    let node = ipc::node().map_err(|e| ipc_err("node")(e.to_string()))?;
+    let vio = ipc::vio_service(&node, &params.ipc.vio_service)
+        .map_err(|e| ipc_err("VIO service")(e.to_string()))?
         .publisher_builder()
         .create()
-        .map_err(|e| ipc_err(format!("VIO publisher: {e:?}")))?;
-    let (w, h) = image_size(&seq.frames[0].left)?;
-    let kf_pub = ipc::keyframe_service(&node, &params.ipc.keyframe_service)
-        .map_err(|e| ipc_err(e.to_string()))?
+        .map_err(|e| ipc_err("VIO publisher")(format!("{e:?}")))?;
+    let keyframes = ipc::keyframe_service(&node, &params.ipc.keyframe_service)
+        .map_err(|e| ipc_err("keyframe service")(e.to_string()))?
         .publisher_builder()
         .initial_max_slice_len(2 * w * h)
         .create()
-        .map_err(|e| ipc_err(format!("keyframe publisher: {e:?}")))?;
+        .map_err(|e| ipc_err("keyframe publisher")(format!("{e:?}")))?;
     let progress = ipc::progress_service(&node, &params.ipc.progress_service)
-        .map_err(|e| ipc_err(e.to_string()))?
+        .map_err(|e| ipc_err("progress service")(e.to_string()))?
         .subscriber_builder()
         .create()
-        .map_err(|e| ipc_err(format!("progress subscriber: {e:?}")))?;
-    let poll = |daemon: &mut Guard| -> Result<Option<Progress>, SitlError> {
-        let mut got = None;
-        while let Ok(Some(p)) = progress.receive() {
-            got = Some(*p.payload());
-        }
-        if let Some(c) = &mut daemon.0
-            && let Ok(Some(status)) = c.try_wait()
-        {
-            return Err(SitlError::Daemon(format!("exited early ({status})")));
-        }
-        Ok(got)
-    };
-    // The daemon announces itself on the progress service once its ports are open.
-    let start = Instant::now();
-    let mut latest = loop {
-        if let Some(p) = poll(&mut daemon)? {
-            break p;
-        }
-        if start.elapsed() > START_TIMEOUT {
-            return Err(SitlError::Daemon(format!(
-                "did not start within {} s",
-                START_TIMEOUT.as_secs()
-            )));
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    let wait_for = |daemon: &mut Guard,
-                    latest: &mut Progress,
-                    done: &dyn Fn(&Progress) -> bool,
-                    timeout: Duration,
-                    what: &str|
-     -> Result<(), SitlError> {
-        let since = Instant::now();
-        while !done(latest) {
-            if let Some(p) = poll(daemon)? {
-                *latest = p;
-                continue;
-            }
-            if since.elapsed() > timeout {
-                return Err(SitlError::Daemon(format!(
-                    "did not acknowledge {what} within {} s (progress {latest:?})",
-                    timeout.as_secs()
-                )));
-            }
-            std::thread::sleep(Duration::from_micros(100));
-        }
-        Ok(())
-    };
+        .map_err(|e| ipc_err("progress subscriber")(format!("{e:?}")))?;
+    Ok((ReplayPorts { vio, keyframes }, progress))
+}
 
-    let flight_s = (seq.frames[seq.frames.len() - 1].t_ns - seq.frames[0].t_ns) as f64 * 1e-9;
+/// Runs the replay: stand-in, daemon, publishing, shutdown. `print` gets progress lines.
+pub fn run_replay(
+    mission: &Mission,
+    seq: &Sequence,
+    vio: &[VioPose],
+    options: &ReplayOptions,
+    print: &mut dyn FnMut(&str),
+) -> Result<ReplayRecord, SitlError> {
+    let out = &options.out;
+    std::fs::create_dir_all(out).map_err(io("creating", out))?;
+    let service = format!("relocd/sitl/{}/{}", std::process::id(), mission.name);
+    let port = free_udp_port()?;
+    let params = daemon_params(mission, seq, &service, port)?;
+    let params_file = out.join("params.yaml");
+    std::fs::write(&params_file, params.to_documented_yaml())
+        .map_err(io("writing", &params_file))?;
+    let tlog = out.join("flight.tlog");
+    let trajectory_csv = out.join("keyframes.csv");
+
+    let mut standin = start_standin(options, port, &tlog)?;
+    let child = start_daemon(options, &params_file, &trajectory_csv)?;
+    let (w, h) = image_size(&seq.frames[0].left)?;
+    let (ports, progress) = open_ports(&params, w, h)?;
+    let mut daemon = DaemonWatch {
+        child,
+        progress,
+        latest: Progress::default(),
+    };
+    daemon.started()?;
+    let started = Instant::now();
+    let (samples, keyframes) =
+        publish_flight(mission, seq, vio, options, &ports, &mut daemon, print)?;
+    daemon.wait_for(
+        |p| p.keyframes_handled >= keyframes,
+        DRAIN_TIMEOUT,
+        "the last keyframes",
+    )?;
+    let replay_s = started.elapsed().as_secs_f64();
+    std::thread::sleep(LINK_FLUSH);
+    let summary = daemon.stop(&options.daemon_bin)?;
+    if let Some(mut c) = standin.0.take() {
+        // SIGTERM lets it close the .tlog cleanly.
+        signal(&c, "TERM");
+        let _ = c.wait();
+    }
+    Ok(ReplayRecord {
+        samples,
+        keyframes,
+        replay_s,
+        summary,
+        trajectory_csv,
+        tlog,
+    })
+}
+
+/// Publishes the flight: every VIO sample, and a keyframe every `replay.keyframe_every`
+/// frames. Deterministic mode waits for the daemon to handle each message; real-time mode
+/// paces on the recording's clock. Returns what was published and the keyframe count.
+fn publish_flight(
+    mission: &Mission,
+    seq: &Sequence,
+    vio: &[VioPose],
+    options: &ReplayOptions,
+    ports: &ReplayPorts,
+    daemon: &mut DaemonWatch,
+    print: &mut dyn FnMut(&str),
+) -> Result<(Vec<PublishedSample>, u64), SitlError> {
+    let (w, h) = image_size(&seq.frames[0].left)?;
+    let t_first = seq.frames[0].t_ns;
+    let flight_s = (seq.frames[seq.frames.len() - 1].t_ns - t_first) as f64 * 1e-9;
     let every = mission.replay.keyframe_every as usize;
     let mut samples = Vec::with_capacity(vio.len());
     let (mut sent_vio, mut sent_kf) = (0u64, 0u64);
-    let imu_T_flu = flu_t_imu().inverse();
+    let imu_from_flu = flu_from_imu().inverse();
     let started = Instant::now();
     let mut last_line = Instant::now();
-    let t_first = seq.frames[0].t_ns;
     let decoded = decode_ahead(
         seq.frames
             .iter()
@@ -496,49 +626,41 @@ pub fn run_replay(
                 std::thread::sleep(wait);
             }
         }
-        let sample = vio_sample(v);
-        vio_pub
+        ports
+            .vio
             .loan_uninit()
-            .map_err(|e| ipc_err(format!("VIO loan: {e:?}")))?
-            .write_payload(sample)
+            .map_err(|e| ipc_err("VIO loan")(format!("{e:?}")))?
+            .write_payload(vio_sample(v))
             .send()
-            .map_err(|e| ipc_err(format!("VIO send: {e:?}")))?;
+            .map_err(|e| ipc_err("VIO send")(format!("{e:?}")))?;
         sent_vio += 1;
         let keyframe = i % every == 0;
         samples.push(PublishedSample {
             t_ns: frame.t_ns,
             wall_ns: wall_ns(),
             vio: v.clone(),
-            truth_T_body: frame.truth_imu * imu_T_flu,
+            truth_from_body: frame.truth_imu * imu_from_flu,
             keyframe,
             pose_index: None,
         });
         if !options.realtime {
-            let before = latest.poses_sent;
-            wait_for(
-                &mut daemon,
-                &mut latest,
-                &|p| p.vio_handled >= sent_vio,
-                STEP_TIMEOUT,
-                "a VIO sample",
-            )?;
-            if latest.poses_sent > before
+            let before = daemon.latest.poses_sent;
+            daemon.wait_for(|p| p.vio_handled >= sent_vio, STEP_TIMEOUT, "a VIO sample")?;
+            if daemon.latest.poses_sent > before
                 && let Some(s) = samples.last_mut()
             {
-                s.pose_index = Some(latest.poses_sent);
+                s.pose_index = Some(daemon.latest.poses_sent);
             }
         }
         if keyframe {
             let images = decoded
                 .recv()
                 .map_err(|_| SitlError::Setup("the image decoder stopped".to_string()))??;
-            publish_keyframe(&kf_pub, images, v, w, h)?;
+            publish_keyframe(&ports.keyframes, images, v, w, h)?;
             sent_kf += 1;
             if !options.realtime {
-                wait_for(
-                    &mut daemon,
-                    &mut latest,
-                    &|p| p.keyframes_handled >= sent_kf,
+                daemon.wait_for(
+                    |p| p.keyframes_handled >= sent_kf,
                     STEP_TIMEOUT,
                     "a keyframe",
                 )?;
@@ -552,58 +674,15 @@ pub fn run_replay(
                 t / started.elapsed().as_secs_f64().max(1e-9)
             ));
         } else if options.realtime {
-            let _ = poll(&mut daemon)?.map(|p| latest = p);
+            daemon.poll()?;
         }
     }
-    wait_for(
-        &mut daemon,
-        &mut latest,
-        &|p| p.keyframes_handled >= sent_kf,
-        DRAIN_TIMEOUT,
-        "the last keyframes",
-    )?;
-    let replay_s = started.elapsed().as_secs_f64();
-    std::thread::sleep(LINK_FLUSH);
-
-    let mut child = daemon
-        .0
-        .take()
-        .ok_or_else(|| SitlError::Daemon("was already stopped".into()))?;
-    signal(&child, "TERM");
-    let mut stdout = String::new();
-    if let Some(mut s) = child.stdout.take() {
-        s.read_to_string(&mut stdout)
-            .map_err(io("reading the daemon's summary from", &options.daemon_bin))?;
-    }
-    let status = child
-        .wait()
-        .map_err(io("waiting for", &options.daemon_bin))?;
-    if !status.success() {
-        return Err(SitlError::Daemon(format!("failed on shutdown ({status})")));
-    }
-    let summary: RunSummary = stdout
-        .lines()
-        .rev()
-        .find_map(|l| serde_json::from_str(l).ok())
-        .ok_or_else(|| SitlError::Daemon("printed no summary on shutdown".to_string()))?;
-    if let Some(mut c) = standin.0.take() {
-        // SIGTERM lets it close the .tlog cleanly.
-        signal(&c, "TERM");
-        let _ = c.wait();
-    }
-    Ok(ReplayRecord {
-        samples,
-        keyframes: sent_kf,
-        replay_s,
-        summary,
-        trajectory_csv,
-        tlog,
-    })
+    Ok((samples, sent_kf))
 }
 
 fn vio_sample(v: &VioPose) -> VioSample {
-    let p = v.world_T_body.translation.vector;
-    let q = v.world_T_body.rotation.coords;
+    let p = v.world_from_body.translation.vector;
+    let q = v.world_from_body.rotation.coords;
     VioSample {
         timestamp_ns: v.t_ns as u64,
         session_id: v.session,
@@ -620,26 +699,12 @@ fn vio_sample(v: &VioPose) -> VioSample {
     }
 }
 
-fn read_mono8(path: &Path) -> Result<(usize, usize, Vec<u8>), SitlError> {
-    use opencv::core::{Mat, MatTraitConst, MatTraitConstManual};
-    use opencv::imgcodecs;
-    let bad = |message: String| SitlError::Setup(format!("image {}: {message}", path.display()));
-    let img: Mat = imgcodecs::imread(&*path.to_string_lossy(), imgcodecs::IMREAD_GRAYSCALE)
-        .map_err(|e| bad(e.to_string()))?;
-    if img.empty() {
-        return Err(bad("missing or not a readable image".to_string()));
-    }
-    let (w, h) = (img.cols() as usize, img.rows() as usize);
-    let bytes = img.data_bytes().map_err(|e| bad(e.to_string()))?.to_vec();
-    Ok((w, h, bytes))
-}
-
 fn image_size(path: &Path) -> Result<(usize, usize), SitlError> {
-    read_mono8(path).map(|(w, h, _)| (w, h))
+    let image = read_mono8(path)?;
+    Ok((image.width as usize, image.height as usize))
 }
 
-type KeyframePublisher =
-    iceoryx2::port::publisher::Publisher<iceoryx2::service::ipc::Service, [u8], KeyframeHeader>;
+type KeyframePublisher = iceoryx2::port::publisher::Publisher<Service, [u8], KeyframeHeader>;
 
 /// Decoded stereo images of a keyframe.
 type StereoImages = (Vec<u8>, Vec<u8>);
@@ -674,15 +739,15 @@ fn stereo_images(
     Ok(if kidnapped {
         (vec![0u8; w * h], vec![0u8; w * h])
     } else {
-        let (lw, lh, l) = read_mono8(&frame.left)?;
-        let (rw, rh, r) = read_mono8(&frame.right)?;
-        if (lw, lh) != (w, h) || (rw, rh) != (w, h) {
+        let (l, r) = (read_mono8(&frame.left)?, read_mono8(&frame.right)?);
+        let size = (w as u32, h as u32);
+        if (l.width, l.height) != size || (r.width, r.height) != size {
             return Err(SitlError::Setup(format!(
                 "{}: stereo images must all be {w}x{h}",
                 frame.left.display()
             )));
         }
-        (l, r)
+        (l.data, r.data)
     })
 }
 
@@ -693,8 +758,8 @@ fn publish_keyframe(
     w: usize,
     h: usize,
 ) -> Result<(), SitlError> {
-    let p = v.world_T_body.translation.vector;
-    let q = v.world_T_body.rotation.coords;
+    let p = v.world_from_body.translation.vector;
+    let q = v.world_from_body.rotation.coords;
     let mut sample = publisher
         .loan_slice_uninit(2 * w * h)
         .map_err(|e| SitlError::Ipc(format!("keyframe loan: {e:?}")))?;

@@ -7,25 +7,23 @@
 //! `evo_ape tum gt.tum out.tum -a` computes it; RPE is the RMSE of the translation error of
 //! relative poses [`RPE_SPAN_S`] apart within one world.
 
-// Frames are spelled as in the maths: `a_T_b` is the pose of frame b in frame a.
-#![allow(non_snake_case)]
-
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use mavlink::dialects::ardupilotmega::MavMessage;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
-use opencv::core::{CV_8UC3, Mat, Point, Scalar};
-use opencv::imgproc;
 
 use super::mission::Mission;
 use super::replay::{PublishedSample, ReplayRecord, Sequence, SitlError};
 use super::tlog::{TlogRecord, read_tlog};
-use crate::calibration::CameraCalibration;
+use crate::daemon::image_stages::StageStats;
+use crate::daemon::metrics::LatencySummary;
+use crate::daemon::verify::{LoopRecord, MergeRecord};
 use crate::dataset::AslReader;
-use crate::metrics::LatencySummary;
-use crate::place_eval::SamePlace;
+use crate::eval::place::SamePlace;
+use crate::geometry::calibration::CameraCalibration;
 use crate::trajectory::{self, KeyframeRow, StampedPose};
+use crate::util::plot;
 
 /// Span of the relative-pose error.
 pub const RPE_SPAN_S: f64 = 1.0;
@@ -156,7 +154,7 @@ fn rms(squares: &[f64]) -> f64 {
 struct OutputPose {
     t_us: u64,
     /// ENU/FLU as relocd meant it (converted back from NED/FRD).
-    ref_T_body: Isometry3<f64>,
+    ref_from_body: Isometry3<f64>,
     reset_counter: u8,
 }
 
@@ -182,7 +180,7 @@ fn output_poses(records: &[TlogRecord]) -> Vec<OutputPose> {
                 );
                 Some(OutputPose {
                     t_us: r.t_us,
-                    ref_T_body: ned_frd_to_enu_flu(
+                    ref_from_body: ned_frd_to_enu_flu(
                         f64::from(v.x),
                         f64::from(v.y),
                         f64::from(v.z),
@@ -200,7 +198,7 @@ fn output_poses(records: &[TlogRecord]) -> Vec<OutputPose> {
                 ));
                 Some(OutputPose {
                     t_us: r.t_us,
-                    ref_T_body: ned_frd_to_enu_flu(
+                    ref_from_body: ned_frd_to_enu_flu(
                         f64::from(o.x),
                         f64::from(o.y),
                         f64::from(o.z),
@@ -228,114 +226,21 @@ pub fn build_report(
         .map(|s| s.t_ns)
         .ok_or_else(|| err("the replay published nothing".to_string()))?;
     let flight_s = (samples[samples.len() - 1].t_ns - t0) as f64 * 1e-9;
-    let secs = |t_ns: i64| (t_ns - t0) as f64 * 1e-9;
     let stages = record.summary.stages.clone().unwrap_or_default();
     let by_time: HashMap<i64, &PublishedSample> = samples.iter().map(|s| (s.t_ns, s)).collect();
-    // World k is the VIO's session k + 1: the daemon starts a world at each re-initialisation
-    // (a collapse world is adopted by the re-initialisation that follows it).
-    let world_of_session = |session: u32| session.saturating_sub(1);
 
-    // Raw VIO: each session aligned on its own.
-    let mut raw_sq = Vec::new();
-    let mut raw_rpe = Vec::new();
-    let sessions: Vec<u32> = {
-        let mut s: Vec<u32> = samples.iter().map(|s| s.vio.session).collect();
-        s.dedup();
-        s
-    };
-    for &session in &sessions {
-        let part: Vec<&PublishedSample> = samples
-            .iter()
-            .filter(|s| s.vio.session == session && !s.vio.kidnapped)
-            .collect();
-        let est: Vec<Isometry3<f64>> = part.iter().map(|s| s.vio.world_T_body).collect();
-        let truth: Vec<Isometry3<f64>> = part.iter().map(|s| s.truth_T_body).collect();
-        let (rmse, _) = ate(&est, &truth)?;
-        raw_sq.push((rmse * rmse, est.len()));
-        let t: Vec<i64> = part.iter().map(|s| s.t_ns).collect();
-        raw_rpe.extend(rpe_squares(&est, &truth, &vec![0; est.len()], &t));
-    }
+    let raw = raw_vio_figures(samples)?;
     let worlds_started = record.summary.input.worlds_started;
-    if worlds_started != sessions.len() as u64 {
+    if worlds_started != raw.sessions as u64 {
         tracing::warn!(
             worlds = worlds_started,
-            sessions = sessions.len(),
+            sessions = raw.sessions,
             "the daemon started a different number of worlds than the VIO had sessions; per-kidnap figures assume world k is session k + 1"
         );
     }
-    let raw_n: usize = raw_sq.iter().map(|x| x.1).sum();
-    let ate_raw_m =
-        (raw_sq.iter().map(|(s, n)| s * *n as f64).sum::<f64>() / raw_n.max(1) as f64).sqrt();
-
-    // The daemon's final keyframe trajectory, one alignment for the whole flight.
     let rows = trajectory::read_keyframes_csv(&record.trajectory_csv)?;
-    let reference0 = rows
-        .iter()
-        .find(|r| r.world == 0)
-        .map_or(0, |r| r.reference);
-    let merged_rows: Vec<&KeyframeRow> = rows
-        .iter()
-        .filter(|r| r.reference == reference0 && by_time.contains_key(&r.t_ns))
-        .collect();
-    let est: Vec<Isometry3<f64>> = merged_rows.iter().map(|r| r.ref_T_body).collect();
-    let truth: Vec<Isometry3<f64>> = merged_rows
-        .iter()
-        .map(|r| by_time[&r.t_ns].truth_T_body)
-        .collect();
-    let (ate_corrected_m, corrected_align) = ate(&est, &truth)?;
-    let t_rows: Vec<i64> = merged_rows.iter().map(|r| r.t_ns).collect();
-    let rpe_corrected_m = rms(&rpe_squares(&est, &truth, &vec![0; est.len()], &t_rows));
-    let mut worlds_with_keyframes: Vec<u32> = rows.iter().map(|r| r.world).collect();
-    worlds_with_keyframes.sort_unstable();
-    worlds_with_keyframes.dedup();
-    let worlds_unmerged = worlds_with_keyframes
-        .iter()
-        .filter(|w| {
-            rows.iter()
-                .any(|r| r.world == **w && r.reference != reference0)
-        })
-        .count() as u64;
-
-    // Kidnaps: first revisit by ground truth, and the merge into the first world's set.
-    let cam0 = CameraCalibration::from_euroc_file(&AslReader::open(&seq.root)?.sensor_yaml(0))
-        .map_err(|e| err(e.to_string()))?;
-    let camera =
-        |s: &PublishedSample| s.truth_T_body * super::flight::flu_t_imu() * cam0.body_t_sensor;
-    let same = SamePlace::default();
-    let keyframes: Vec<&PublishedSample> = samples
-        .iter()
-        .filter(|s| s.keyframe && !s.vio.kidnapped)
-        .collect();
-    let first_merge = |world: u32| {
-        stages
-            .merges
-            .iter()
-            .find(|m| m.world == world && m.reference == reference0)
-    };
-    let mut kidnaps = Vec::new();
-    for (i, k) in mission.kidnaps.iter().enumerate() {
-        let world = i as u32 + 1;
-        let session = world + 1;
-        let first_revisit = keyframes.iter().find(|q| {
-            q.vio.session == session
-                && keyframes
-                    .iter()
-                    .any(|m| m.vio.session < session && same.cameras(&camera(q), &camera(m)))
-        });
-        let merge = first_merge(world);
-        let first_revisit_s = first_revisit.map(|q| secs(q.t_ns));
-        let merged_s = merge.map(|m| secs(m.t_ns));
-        kidnaps.push(KidnapOutcome {
-            start_s: k.start_s,
-            end_s: k.end_s,
-            world,
-            first_revisit_s,
-            merged_s,
-            merge_delay_from_end_s: merged_s.map(|m| m - k.end_s),
-            merge_delay_from_revisit_s: merged_s.zip(first_revisit_s).map(|(m, r)| m - r),
-            merge_link: merge.map(|m| m.link.clone()),
-        });
-    }
+    let corrected = corrected_figures(&rows, &by_time)?;
+    let kidnaps = kidnap_outcomes(mission, seq, samples, &stages, corrected.reference0, t0)?;
     let max_merge_delay_s = kidnaps
         .iter()
         .filter_map(|k| k.merge_delay_from_revisit_s)
@@ -345,56 +250,8 @@ pub fn build_report(
     let records = read_tlog(&record.tlog).map_err(|e| err(e.to_string()))?;
     let outputs = output_poses(&records);
     let matched = match_outputs(samples, &outputs, realtime);
-    // A world's output is in the first world's frame from the `reset_counter` step that
-    // follows its merging keyframe: the VIO sample stamped like that keyframe is published
-    // before it, and in real time the correction also takes the stages' latency to arrive.
-    let merged_at = |world: u32| -> Option<i64> {
-        if world == 0 {
-            return Some(i64::MIN);
-        }
-        let merge_t = first_merge(world)?.t_ns;
-        let step = matched.windows(2).find(|p| {
-            p[1].0.t_ns > merge_t
-                && world_of_session(p[1].0.vio.session) == world
-                && p[1].1.reset_counter != p[0].1.reset_counter
-        });
-        Some(step.map_or(merge_t + 1, |p| p[1].0.t_ns))
-    };
-    let online: Vec<(&PublishedSample, &OutputPose)> = matched
-        .iter()
-        .filter(|(s, _)| merged_at(world_of_session(s.vio.session)).is_some_and(|t| s.t_ns >= t))
-        .copied()
-        .collect();
-    let est: Vec<Isometry3<f64>> = online.iter().map(|(_, o)| o.ref_T_body).collect();
-    let truth: Vec<Isometry3<f64>> = online.iter().map(|(s, _)| s.truth_T_body).collect();
-    let (ate_output_m, rpe_output_m) = if est.len() >= 3 {
-        let t: Vec<i64> = online.iter().map(|(s, _)| s.t_ns).collect();
-        let group: Vec<u32> = online
-            .iter()
-            .map(|(_, o)| u32::from(o.reset_counter))
-            .collect();
-        (
-            Some(ate(&est, &truth)?.0),
-            Some(rms(&rpe_squares(&est, &truth, &group, &t))),
-        )
-    } else {
-        (None, None)
-    };
-    let mut reset_steps = 0;
-    let mut unflagged_jumps = 0;
-    for pair in matched.windows(2) {
-        let ((sa, a), (sb, b)) = (pair[0], pair[1]);
-        let stepped = a.reset_counter != b.reset_counter;
-        if stepped {
-            reset_steps += 1;
-        }
-        let moved = (b.ref_T_body.translation.vector - a.ref_T_body.translation.vector).norm();
-        let truly =
-            (sb.truth_T_body.translation.vector - sa.truth_T_body.translation.vector).norm();
-        if !stepped && moved - truly > JUMP_M {
-            unflagged_jumps += 1;
-        }
-    }
+    let online = merged_outputs(&matched, &stages, corrected.reference0);
+    let output = output_figures(&matched, &online)?;
     // Merges of the world being flown at the time move the sent pose; merges of older worlds
     // into another set do not.
     let flown_merges = stages
@@ -407,14 +264,14 @@ pub fn build_report(
                 .any(|l| l.query_id == m.query_id && l.query_world == m.world)
         })
         .count() as u64;
-    let expected_reset_steps = (sessions.len() as u64).saturating_sub(1) + flown_merges;
+    let expected_reset_steps = (raw.sessions as u64).saturating_sub(1) + flown_merges;
 
-    write_files(out, samples, &by_time, &merged_rows, &online)?;
+    write_files(out, samples, &by_time, &corrected.merged, &online)?;
     plot_trajectory(
         &out.join("trajectory.png"),
         samples,
         &rows,
-        &corrected_align,
+        &corrected.align,
         &stages.loops,
         &by_time,
     )?;
@@ -444,20 +301,20 @@ pub fn build_report(
         loops_rejected: stages.loops_rejected.values().sum(),
         loops_rejected_by_reason: stages.loops_rejected.clone(),
         worlds_created: summary.input.worlds_started,
-        worlds_unmerged,
+        worlds_unmerged: corrected.worlds_unmerged,
         kidnaps,
         max_merge_delay_s,
-        ate_raw_m,
-        ate_corrected_m,
-        ate_output_m,
-        rpe_raw_m: rms(&raw_rpe),
-        rpe_corrected_m,
-        rpe_output_m,
+        ate_raw_m: raw.ate_m,
+        ate_corrected_m: corrected.ate_m,
+        ate_output_m: output.ate_m,
+        rpe_raw_m: raw.rpe_m,
+        rpe_corrected_m: corrected.rpe_m,
+        rpe_output_m: output.rpe_m,
         output_poses_merged: online.len(),
         output_poses: matched.len(),
-        reset_steps,
+        reset_steps: output.reset_steps,
         expected_reset_steps,
-        unflagged_jumps,
+        unflagged_jumps: output.unflagged_jumps,
         bytes_per_keyframe: stages.bytes_per_keyframe,
         timing: TimingFigures {
             replay_s: record.replay_s,
@@ -466,6 +323,230 @@ pub fn build_report(
             peak_rss_mb: summary.process.peak_rss_mb,
             latency,
         },
+    })
+}
+
+/// World k is the VIO's session k + 1: the daemon starts a world at each re-initialisation (a
+/// collapse world is adopted by the re-initialisation that follows it).
+fn world_of_session(session: u32) -> u32 {
+    session.saturating_sub(1)
+}
+
+/// Accuracy of the raw VIO, each session aligned on its own.
+struct RawFigures {
+    sessions: usize,
+    ate_m: f64,
+    rpe_m: f64,
+}
+
+fn raw_vio_figures(samples: &[PublishedSample]) -> Result<RawFigures, SitlError> {
+    let mut sessions: Vec<u32> = samples.iter().map(|s| s.vio.session).collect();
+    sessions.dedup();
+    let (mut sq, mut n, mut rpe) = (0.0, 0usize, Vec::new());
+    for &session in &sessions {
+        let part: Vec<&PublishedSample> = samples
+            .iter()
+            .filter(|s| s.vio.session == session && !s.vio.kidnapped)
+            .collect();
+        let est: Vec<Isometry3<f64>> = part.iter().map(|s| s.vio.world_from_body).collect();
+        let truth: Vec<Isometry3<f64>> = part.iter().map(|s| s.truth_from_body).collect();
+        let (rmse, _) = ate(&est, &truth)?;
+        sq += rmse * rmse * est.len() as f64;
+        n += est.len();
+        let t: Vec<i64> = part.iter().map(|s| s.t_ns).collect();
+        rpe.extend(rpe_squares(&est, &truth, &vec![0; est.len()], &t));
+    }
+    Ok(RawFigures {
+        sessions: sessions.len(),
+        ate_m: (sq / n.max(1) as f64).sqrt(),
+        rpe_m: rms(&rpe),
+    })
+}
+
+/// Accuracy of the daemon's final keyframe trajectory, one alignment for the whole flight.
+struct CorrectedFigures<'a> {
+    /// The reference world of world 0's set: the frame of the merged keyframes.
+    reference0: u32,
+    /// Keyframes in that frame.
+    merged: Vec<&'a KeyframeRow>,
+    ate_m: f64,
+    rpe_m: f64,
+    /// `truth_from_reference`, the alignment of the merged keyframes.
+    align: Isometry3<f64>,
+    worlds_unmerged: u64,
+}
+
+fn corrected_figures<'a>(
+    rows: &'a [KeyframeRow],
+    by_time: &HashMap<i64, &PublishedSample>,
+) -> Result<CorrectedFigures<'a>, SitlError> {
+    let reference0 = rows
+        .iter()
+        .find(|r| r.world == 0)
+        .map_or(0, |r| r.reference);
+    let merged: Vec<&KeyframeRow> = rows
+        .iter()
+        .filter(|r| r.reference == reference0 && by_time.contains_key(&r.t_ns))
+        .collect();
+    let est: Vec<Isometry3<f64>> = merged.iter().map(|r| r.ref_from_body).collect();
+    let truth: Vec<Isometry3<f64>> = merged
+        .iter()
+        .map(|r| by_time[&r.t_ns].truth_from_body)
+        .collect();
+    let (ate_m, align) = ate(&est, &truth)?;
+    let t: Vec<i64> = merged.iter().map(|r| r.t_ns).collect();
+    let rpe_m = rms(&rpe_squares(&est, &truth, &vec![0; est.len()], &t));
+    let mut worlds: Vec<u32> = rows.iter().map(|r| r.world).collect();
+    worlds.sort_unstable();
+    worlds.dedup();
+    let worlds_unmerged = worlds
+        .iter()
+        .filter(|w| {
+            rows.iter()
+                .any(|r| r.world == **w && r.reference != reference0)
+        })
+        .count() as u64;
+    Ok(CorrectedFigures {
+        reference0,
+        merged,
+        ate_m,
+        rpe_m,
+        align,
+        worlds_unmerged,
+    })
+}
+
+/// The first merge of `world` into the set of world 0 (reference `reference0`).
+fn first_merge(stages: &StageStats, world: u32, reference0: u32) -> Option<&MergeRecord> {
+    stages
+        .merges
+        .iter()
+        .find(|m| m.world == world && m.reference == reference0)
+}
+
+/// Per kidnap: the first revisit by ground truth, and the merge into the first world's set.
+fn kidnap_outcomes(
+    mission: &Mission,
+    seq: &Sequence,
+    samples: &[PublishedSample],
+    stages: &StageStats,
+    reference0: u32,
+    t0: i64,
+) -> Result<Vec<KidnapOutcome>, SitlError> {
+    let secs = |t_ns: i64| (t_ns - t0) as f64 * 1e-9;
+    let cam0 = CameraCalibration::from_euroc_file(&AslReader::open(&seq.root)?.sensor_yaml(0))
+        .map_err(|e| err(e.to_string()))?;
+    let camera = |s: &PublishedSample| {
+        s.truth_from_body * super::flight::flu_from_imu() * cam0.body_from_sensor
+    };
+    let same = SamePlace::default();
+    let keyframes: Vec<&PublishedSample> = samples
+        .iter()
+        .filter(|s| s.keyframe && !s.vio.kidnapped)
+        .collect();
+    let mut kidnaps = Vec::new();
+    for (i, k) in mission.kidnaps.iter().enumerate() {
+        let world = i as u32 + 1;
+        let session = world + 1;
+        let first_revisit = keyframes.iter().find(|q| {
+            q.vio.session == session
+                && keyframes
+                    .iter()
+                    .any(|m| m.vio.session < session && same.cameras(&camera(q), &camera(m)))
+        });
+        let merge = first_merge(stages, world, reference0);
+        let first_revisit_s = first_revisit.map(|q| secs(q.t_ns));
+        let merged_s = merge.map(|m| secs(m.t_ns));
+        kidnaps.push(KidnapOutcome {
+            start_s: k.start_s,
+            end_s: k.end_s,
+            world,
+            first_revisit_s,
+            merged_s,
+            merge_delay_from_end_s: merged_s.map(|m| m - k.end_s),
+            merge_delay_from_revisit_s: merged_s.zip(first_revisit_s).map(|(m, r)| m - r),
+            merge_link: merge.map(|m| m.link.clone()),
+        });
+    }
+    Ok(kidnaps)
+}
+
+/// The received poses of worlds already in world 0's set. A world's output is in the first
+/// world's frame from the `reset_counter` step that follows its merging keyframe: the VIO
+/// sample stamped like that keyframe is published before it, and in real time the correction
+/// also takes the stages' latency to arrive.
+fn merged_outputs<'a>(
+    matched: &[(&'a PublishedSample, &'a OutputPose)],
+    stages: &StageStats,
+    reference0: u32,
+) -> Vec<(&'a PublishedSample, &'a OutputPose)> {
+    let merged_at = |world: u32| -> Option<i64> {
+        if world == 0 {
+            return Some(i64::MIN);
+        }
+        let merge_t = first_merge(stages, world, reference0)?.t_ns;
+        let step = matched.windows(2).find(|p| {
+            p[1].0.t_ns > merge_t
+                && world_of_session(p[1].0.vio.session) == world
+                && p[1].1.reset_counter != p[0].1.reset_counter
+        });
+        Some(step.map_or(merge_t + 1, |p| p[1].0.t_ns))
+    };
+    matched
+        .iter()
+        .filter(|(s, _)| merged_at(world_of_session(s.vio.session)).is_some_and(|t| s.t_ns >= t))
+        .copied()
+        .collect()
+}
+
+/// Accuracy and `reset_counter` behaviour of the output the autopilot received.
+struct OutputFigures {
+    ate_m: Option<f64>,
+    rpe_m: Option<f64>,
+    reset_steps: u64,
+    /// Jumps of the sent pose beyond [`JUMP_M`] with no `reset_counter` step.
+    unflagged_jumps: u64,
+}
+
+fn output_figures(
+    matched: &[(&PublishedSample, &OutputPose)],
+    online: &[(&PublishedSample, &OutputPose)],
+) -> Result<OutputFigures, SitlError> {
+    let est: Vec<Isometry3<f64>> = online.iter().map(|(_, o)| o.ref_from_body).collect();
+    let truth: Vec<Isometry3<f64>> = online.iter().map(|(s, _)| s.truth_from_body).collect();
+    let (ate_m, rpe_m) = if est.len() >= 3 {
+        let t: Vec<i64> = online.iter().map(|(s, _)| s.t_ns).collect();
+        let group: Vec<u32> = online
+            .iter()
+            .map(|(_, o)| u32::from(o.reset_counter))
+            .collect();
+        (
+            Some(ate(&est, &truth)?.0),
+            Some(rms(&rpe_squares(&est, &truth, &group, &t))),
+        )
+    } else {
+        (None, None)
+    };
+    let (mut reset_steps, mut unflagged_jumps) = (0, 0);
+    for pair in matched.windows(2) {
+        let ((sa, a), (sb, b)) = (pair[0], pair[1]);
+        let stepped = a.reset_counter != b.reset_counter;
+        if stepped {
+            reset_steps += 1;
+        }
+        let moved =
+            (b.ref_from_body.translation.vector - a.ref_from_body.translation.vector).norm();
+        let truly =
+            (sb.truth_from_body.translation.vector - sa.truth_from_body.translation.vector).norm();
+        if !stepped && moved - truly > JUMP_M {
+            unflagged_jumps += 1;
+        }
+    }
+    Ok(OutputFigures {
+        ate_m,
+        rpe_m,
+        reset_steps,
+        unflagged_jumps,
     })
 }
 
@@ -502,7 +583,10 @@ fn match_outputs<'a>(
 
 fn tum(path: &Path, poses: impl Iterator<Item = (i64, Isometry3<f64>)>) -> Result<(), SitlError> {
     let poses: Vec<StampedPose> = poses
-        .map(|(t_ns, world_T_body)| StampedPose { t_ns, world_T_body })
+        .map(|(t_ns, world_from_body)| StampedPose {
+            t_ns,
+            world_from_body,
+        })
         .collect();
     Ok(trajectory::write_tum(path, &poses)?)
 }
@@ -519,174 +603,113 @@ fn write_files(
 ) -> Result<(), SitlError> {
     tum(
         &out.join("gt.tum"),
-        online.iter().map(|(s, _)| (s.t_ns, s.truth_T_body)),
+        online.iter().map(|(s, _)| (s.t_ns, s.truth_from_body)),
     )?;
     tum(
         &out.join("out.tum"),
-        online.iter().map(|(s, o)| (s.t_ns, o.ref_T_body)),
+        online.iter().map(|(s, o)| (s.t_ns, o.ref_from_body)),
     )?;
     tum(
         &out.join("gt_keyframes.tum"),
-        rows.iter().map(|r| (r.t_ns, by_time[&r.t_ns].truth_T_body)),
+        rows.iter()
+            .map(|r| (r.t_ns, by_time[&r.t_ns].truth_from_body)),
     )?;
     tum(
         &out.join("corrected.tum"),
-        rows.iter().map(|r| (r.t_ns, r.ref_T_body)),
+        rows.iter().map(|r| (r.t_ns, r.ref_from_body)),
     )?;
     tum(
         &out.join("vio.tum"),
-        samples.iter().map(|s| (s.t_ns, s.vio.world_T_body)),
+        samples.iter().map(|s| (s.t_ns, s.vio.world_from_body)),
     )
 }
 
-/// Distinct colours (BGR) for worlds.
-const WORLD_COLOURS: [(f64, f64, f64); 6] = [
-    (200.0, 80.0, 30.0),
-    (40.0, 160.0, 40.0),
-    (30.0, 60.0, 220.0),
-    (180.0, 40.0, 180.0),
-    (20.0, 170.0, 200.0),
-    (120.0, 120.0, 20.0),
-];
-
-fn colour(world: u32) -> Scalar {
-    let (b, g, r) = WORLD_COLOURS[world as usize % WORLD_COLOURS.len()];
-    Scalar::new(b, g, r, 0.0)
-}
-
-fn cv(what: &'static str) -> impl Fn(opencv::Error) -> SitlError {
-    move |e| err(format!("plot: {what}: {e}"))
-}
-
-struct Canvas {
-    img: Mat,
-    w: i32,
-    h: i32,
-    margin: i32,
-}
-
-impl Canvas {
-    fn new(w: i32, h: i32) -> Result<Self, SitlError> {
-        Ok(Canvas {
-            img: Mat::new_rows_cols_with_default(h, w, CV_8UC3, Scalar::all(255.0))
-                .map_err(cv("canvas"))?,
-            w,
-            h,
-            margin: 50,
-        })
-    }
-
-    fn text(&mut self, s: &str, at: Point, size: f64) -> Result<(), SitlError> {
-        imgproc::put_text(
-            &mut self.img,
-            s,
-            at,
-            imgproc::FONT_HERSHEY_SIMPLEX,
-            size,
-            Scalar::all(0.0),
-            1,
-            imgproc::LINE_AA,
-            false,
-        )
-        .map_err(cv("text"))
-    }
-
-    fn line(&mut self, a: Point, b: Point, c: Scalar, t: i32) -> Result<(), SitlError> {
-        imgproc::line(&mut self.img, a, b, c, t, imgproc::LINE_AA, 0).map_err(cv("line"))
-    }
-
-    fn save(&self, path: &Path) -> Result<(), SitlError> {
-        let ok = opencv::imgcodecs::imwrite(
-            &*path.to_string_lossy(),
-            &self.img,
-            &opencv::core::Vector::new(),
-        )
-        .map_err(cv("writing"))?;
-        if ok {
-            Ok(())
-        } else {
-            Err(err(format!("plot: cannot write {}", path.display())))
-        }
-    }
-}
-
-/// Top-down view: ground truth in grey, the final keyframe trajectory coloured by world,
-/// verified loops as thin lines between their keyframes.
+/// Top-down view: ground truth, the final keyframe trajectory by world (aligned to the truth),
+/// and verified loops as thin lines between their keyframes.
 fn plot_trajectory(
     path: &Path,
     samples: &[PublishedSample],
     rows: &[KeyframeRow],
     align: &Isometry3<f64>,
-    loops: &[crate::keyframe_stages::LoopRecord],
+    loops: &[LoopRecord],
     by_time: &HashMap<i64, &PublishedSample>,
 ) -> Result<(), SitlError> {
-    let mut c = Canvas::new(720, 640)?;
-    let truth: Vec<Vector3<f64>> = samples
+    let xy = |p: &Vector3<f64>| (p.x, p.y);
+    let truth: Vec<(f64, f64)> = samples
         .iter()
-        .map(|s| s.truth_T_body.translation.vector)
+        .map(|s| xy(&s.truth_from_body.translation.vector))
         .collect();
-    let est: HashMap<i64, (u32, Vector3<f64>)> = rows
+    let est: HashMap<i64, (u32, (f64, f64))> = rows
         .iter()
         .map(|r| {
-            (
-                r.t_ns,
-                (
-                    r.world,
-                    (align * Point3::from(r.ref_T_body.translation.vector)).coords,
-                ),
-            )
+            let p = (align * Point3::from(r.ref_from_body.translation.vector)).coords;
+            (r.t_ns, (r.world, xy(&p)))
         })
         .collect();
-    let all: Vec<&Vector3<f64>> = truth.iter().chain(est.values().map(|(_, p)| p)).collect();
-    let (mut lo, mut hi) = (Vector3::repeat(f64::MAX), Vector3::repeat(f64::MIN));
-    for p in &all {
-        lo = lo.inf(p);
-        hi = hi.sup(p);
-    }
-    let span = (hi.x - lo.x).max(hi.y - lo.y).max(1e-3);
-    let scale = f64::from((c.w - 2 * c.margin).min(c.h - 2 * c.margin)) / span;
-    let (m, h) = (c.margin, c.h);
-    let px = |p: &Vector3<f64>| {
-        Point::new(
-            m + ((p.x - lo.x) * scale) as i32,
-            h - m - ((p.y - lo.y) * scale) as i32,
-        )
-    };
-    for w in truth.windows(2) {
-        c.line(px(&w[0]), px(&w[1]), Scalar::all(170.0), 1)?;
-    }
     let mut ordered: Vec<&KeyframeRow> = rows.iter().collect();
     ordered.sort_by_key(|r| r.t_ns);
-    for w in ordered.windows(2) {
-        if w[0].world == w[1].world {
-            c.line(
-                px(&est[&w[0].t_ns].1),
-                px(&est[&w[1].t_ns].1),
-                colour(w[0].world),
-                2,
-            )?;
-        }
-    }
-    for l in loops {
-        if let (Some(a), Some(b)) = (est.get(&l.query_t_ns), est.get(&l.matched_t_ns)) {
-            c.line(px(&a.1), px(&b.1), Scalar::new(0.0, 0.0, 0.0, 0.0), 1)?;
-        } else if let (Some(a), Some(b)) =
-            (by_time.get(&l.query_t_ns), by_time.get(&l.matched_t_ns))
+    let mut worlds: Vec<plot::Series> = Vec::new();
+    for r in ordered {
+        let p = est[&r.t_ns].1;
+        match worlds
+            .iter_mut()
+            .find(|s| s.label == format!("keyframes, world {}", r.world))
         {
-            c.line(
-                px(&a.truth_T_body.translation.vector),
-                px(&b.truth_T_body.translation.vector),
-                Scalar::new(0.0, 0.0, 0.0, 0.0),
-                1,
-            )?;
+            Some(s) => s.lines[0].push(p),
+            None => worlds.push(plot::Series {
+                label: format!("keyframes, world {}", r.world),
+                colour: plot::colour(r.world as usize),
+                width_px: 2,
+                lines: vec![vec![p]],
+            }),
         }
     }
-    c.text(
-        &format!("top-down (x east, y north), {span:.1} m across: truth grey, keyframes by world, loops black"),
-        Point::new(10, 25),
-        0.45,
-    )?;
-    c.save(path)
+    let loop_lines: Vec<Vec<(f64, f64)>> = loops
+        .iter()
+        .filter_map(
+            |l| match (est.get(&l.query_t_ns), est.get(&l.matched_t_ns)) {
+                (Some(a), Some(b)) => Some(vec![a.1, b.1]),
+                _ => match (by_time.get(&l.query_t_ns), by_time.get(&l.matched_t_ns)) {
+                    (Some(a), Some(b)) => Some(vec![
+                        xy(&a.truth_from_body.translation.vector),
+                        xy(&b.truth_from_body.translation.vector),
+                    ]),
+                    _ => None,
+                },
+            },
+        )
+        .collect();
+    let all = truth.iter().chain(est.values().map(|(_, p)| p));
+    let (mut lo, mut hi) = ((f64::MAX, f64::MAX), (f64::MIN, f64::MIN));
+    for p in all {
+        lo = (lo.0.min(p.0), lo.1.min(p.1));
+        hi = (hi.0.max(p.0), hi.1.max(p.1));
+    }
+    // Equal metres on both axes: a square span around the centre on a square plot area.
+    let span = (hi.0 - lo.0).max(hi.1 - lo.1).max(1e-3) * 1.1;
+    let centre = ((lo.0 + hi.0) / 2.0, (lo.1 + hi.1) / 2.0);
+    let mut series = vec![plot::Series {
+        label: "ground truth".to_string(),
+        colour: plot::RGBColor(160, 160, 160),
+        width_px: 1,
+        lines: vec![truth],
+    }];
+    series.extend(worlds);
+    series.push(plot::Series {
+        label: format!("verified loops ({})", loop_lines.len()),
+        colour: plot::RGBColor(0, 0, 0),
+        width_px: 1,
+        lines: loop_lines,
+    });
+    let chart = plot::Chart {
+        title: "Top-down trajectory (keyframes aligned to ground truth)",
+        x_label: "x east (m)",
+        y_label: "y north (m)",
+        x_range: (centre.0 - span / 2.0)..(centre.0 + span / 2.0),
+        y_range: (centre.1 - span / 2.0)..(centre.1 + span / 2.0),
+        size_px: (760, 720),
+    };
+    Ok(plot::draw(path, &chart, &[], &series)?)
 }
 
 /// Position error of the online output over flight time (after the output's alignment),
@@ -698,61 +721,70 @@ fn plot_errors(
     t0: i64,
     online: &[(&PublishedSample, &OutputPose)],
 ) -> Result<(), SitlError> {
-    let mut c = Canvas::new(800, 400)?;
-    let est: Vec<Isometry3<f64>> = online.iter().map(|(_, o)| o.ref_T_body).collect();
-    let truth: Vec<Isometry3<f64>> = online.iter().map(|(s, _)| s.truth_T_body).collect();
+    let est: Vec<Isometry3<f64>> = online.iter().map(|(_, o)| o.ref_from_body).collect();
+    let truth: Vec<Isometry3<f64>> = online.iter().map(|(s, _)| s.truth_from_body).collect();
     let align = ate(&est, &truth)?.1;
+    let merged_stamps: std::collections::HashSet<i64> =
+        online.iter().map(|(s, _)| s.t_ns).collect();
     let errors: Vec<(f64, f64, bool)> = matched
         .iter()
         .map(|(s, o)| {
-            let e = (align * Point3::from(o.ref_T_body.translation.vector)).coords
-                - s.truth_T_body.translation.vector;
-            let merged = online.iter().any(|(x, _)| x.t_ns == s.t_ns);
-            ((s.t_ns - t0) as f64 * 1e-9, e.norm(), merged)
+            let e = (align * Point3::from(o.ref_from_body.translation.vector)).coords
+                - s.truth_from_body.translation.vector;
+            (
+                (s.t_ns - t0) as f64 * 1e-9,
+                e.norm(),
+                merged_stamps.contains(&s.t_ns),
+            )
         })
         .collect();
     let t_max = errors.iter().map(|e| e.0).fold(1.0, f64::max);
-    // Scaled to the merged output; unmerged samples (another frame) run off the top.
+    // Scaled to the merged output; unmerged samples (another frame) are clipped at the top.
     let e_max = errors
         .iter()
         .filter(|e| e.2)
         .map(|e| e.1 * 1.2)
         .fold(0.05, f64::max);
-    let (m, w, h) = (c.margin, c.w, c.h);
-    let px = |t: f64, e: f64| {
-        Point::new(
-            m + (t / t_max * f64::from(w - 2 * m)) as i32,
-            h - m - (e.min(e_max) / e_max * f64::from(h - 2 * m)) as i32,
-        )
+    // Runs of merged and unmerged samples, each its own line.
+    let (mut merged, mut unmerged): (Vec<Vec<(f64, f64)>>, Vec<Vec<(f64, f64)>>) = (vec![], vec![]);
+    let mut last: Option<bool> = None;
+    for &(t, e, m) in &errors {
+        let runs = if m { &mut merged } else { &mut unmerged };
+        if last != Some(m) {
+            runs.push(Vec::new());
+        }
+        if let Some(run) = runs.last_mut() {
+            run.push((t, e.min(e_max)));
+        }
+        last = Some(m);
+    }
+    let series = [
+        plot::Series {
+            label: "merged into the first world".to_string(),
+            colour: plot::colour(1),
+            width_px: 1,
+            lines: merged,
+        },
+        plot::Series {
+            label: "not merged yet (own frame, clipped)".to_string(),
+            colour: plot::colour(2),
+            width_px: 1,
+            lines: unmerged,
+        },
+    ];
+    let bands = [plot::Band {
+        label: "kidnap (camera blocked)".to_string(),
+        x: mission.kidnaps.iter().map(|k| k.start_s..k.end_s).collect(),
+    }];
+    let chart = plot::Chart {
+        title: "Position error of the pose sent to the autopilot",
+        x_label: "flight time (s)",
+        y_label: "position error (m)",
+        x_range: 0.0..t_max,
+        y_range: 0.0..e_max,
+        size_px: (900, 420),
     };
-    for k in &mission.kidnaps {
-        imgproc::rectangle_points(
-            &mut c.img,
-            px(k.start_s, e_max),
-            px(k.end_s, 0.0),
-            Scalar::all(225.0),
-            -1,
-            imgproc::LINE_8,
-            0,
-        )
-        .map_err(cv("rectangle"))?;
-    }
-    c.line(px(0.0, 0.0), px(t_max, 0.0), Scalar::all(0.0), 1)?;
-    c.line(px(0.0, 0.0), px(0.0, e_max), Scalar::all(0.0), 1)?;
-    for p in errors.windows(2) {
-        let col = if p[1].2 {
-            Scalar::new(40.0, 160.0, 40.0, 0.0)
-        } else {
-            Scalar::new(30.0, 60.0, 220.0, 0.0)
-        };
-        c.line(px(p[0].0, p[0].1), px(p[1].0, p[1].1), col, 1)?;
-    }
-    c.text(
-        &format!("output position error (m, up to {e_max:.2}) over {t_max:.0} s: green merged, red not yet; grey kidnaps"),
-        Point::new(10, 25),
-        0.45,
-    )?;
-    c.save(path)
+    Ok(plot::draw(path, &chart, &bands, &series)?)
 }
 
 /// Human-readable lines of the report.

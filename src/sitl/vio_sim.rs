@@ -3,16 +3,14 @@
 //! re-initialising after each in a new world frame with a new session id, as a real VIO does.
 //!
 //! Frames: ground truth and recorded VIO are poses of the IMU body (EuRoC's convention); the
-//! published pose is the vehicle's FLU body ([`super::flight::flu_t_imu`]), as relocd expects.
-
-// Frames are spelled as in the maths: `a_T_b` is the pose of frame b in frame a.
-#![allow(non_snake_case)]
+//! published pose is the vehicle's FLU body ([`super::flight::flu_from_imu`]), as relocd expects.
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
-use super::flight::flu_t_imu;
+use super::flight::flu_from_imu;
 use super::mission::{Kidnap, VioSpec};
-use crate::trajectory::{SimRng, StampedPose};
+use crate::trajectory::StampedPose;
+use crate::util::rng::SimRng;
 
 /// One simulated VIO output at a camera frame.
 #[derive(Clone, Debug, PartialEq)]
@@ -22,7 +20,7 @@ pub struct VioPose {
     pub session: u32,
     pub tracked_features: u32,
     /// FLU body in the session's VIO world frame.
-    pub world_T_body: Isometry3<f64>,
+    pub world_from_body: Isometry3<f64>,
     pub velocity_world_mps: Vector3<f64>,
     /// Inside a kidnap window: images blanked, no features.
     pub kidnapped: bool,
@@ -66,7 +64,7 @@ pub fn simulate(
     t0_ns: i64,
 ) -> Vec<VioPose> {
     let mut rng = SimRng::new(spec.seed ^ 0x5649_4f5f_5349_4d00);
-    let imu_T_flu = flu_t_imu().inverse();
+    let imu_from_flu = flu_from_imu().inverse();
     let poses = match source {
         VioSource::Simulated { truth } | VioSource::Recorded { estimate: truth } => truth,
     };
@@ -75,7 +73,7 @@ pub fn simulate(
     let mut session = 1u32;
     // The first session starts in the room's frame, as a VIO initialised at take-off would;
     // re-initialisations start somewhere else.
-    let mut vio_T_room = Isometry3::identity();
+    let mut vio_from_room = Isometry3::identity();
     let mut drift_direction = Vector3::zeros();
     let mut yaw_rate_rad_per_m = 0.0;
     let new_session_drift = |rng: &mut SimRng, dir: &mut Vector3<f64>, yaw: &mut f64| {
@@ -91,12 +89,12 @@ pub fn simulate(
         let kidnapped = in_kidnap(kidnaps, t_s).is_some();
         if was_kidnapped && !kidnapped {
             session += 1;
-            vio_T_room = random_frame(&mut rng, spec.reinit_offset_m);
+            vio_from_room = random_frame(&mut rng, spec.reinit_offset_m);
             new_session_drift(&mut rng, &mut drift_direction, &mut yaw_rate_rad_per_m);
             previous = None;
         }
         was_kidnapped = kidnapped;
-        let body = p.world_T_body * imu_T_flu;
+        let body = p.world_from_body * imu_from_flu;
         if simulate_drift && let Some(last_room) = &previous {
             // The drift grows with the distance travelled: a small translation along a slowly
             // wandering direction, and a yaw turn about the vehicle's current position (so the
@@ -111,12 +109,12 @@ pub fn simulate(
             let turn = Translation3::from(here)
                 * UnitQuaternion::from_euler_angles(0.0, 0.0, yaw)
                 * Translation3::from(-here);
-            vio_T_room = vio_T_room * Translation3::from(shift) * turn;
+            vio_from_room = vio_from_room * Translation3::from(shift) * turn;
         }
-        let world_T_body = vio_T_room * body;
+        let world_from_body = vio_from_room * body;
         let velocity_world_mps = match out.last() {
             Some(prev) if prev.session == session && p.t_ns > prev.t_ns => {
-                (world_T_body.translation.vector - prev.world_T_body.translation.vector)
+                (world_from_body.translation.vector - prev.world_from_body.translation.vector)
                     / ((p.t_ns - prev.t_ns) as f64 * 1e-9)
             }
             _ => Vector3::zeros(),
@@ -126,7 +124,7 @@ pub fn simulate(
             t_ns: p.t_ns,
             session,
             tracked_features: if kidnapped { 0 } else { spec.tracked_features },
-            world_T_body,
+            world_from_body,
             velocity_world_mps,
             kidnapped,
         });
@@ -142,7 +140,8 @@ mod tests {
         (0..n)
             .map(|i| StampedPose {
                 t_ns: i as i64 * 50_000_000,
-                world_T_body: Isometry3::translation(i as f64 * step_m, 0.0, 1.0) * flu_t_imu(),
+                world_from_body: Isometry3::translation(i as f64 * step_m, 0.0, 1.0)
+                    * flu_from_imu(),
             })
             .collect()
     }
@@ -155,7 +154,12 @@ mod tests {
             ..VioSpec::default()
         };
         let vio = simulate(VioSource::Simulated { truth: &truth }, &spec, &[], 0);
-        let end = vio.last().expect("poses").world_T_body.translation.vector;
+        let end = vio
+            .last()
+            .expect("poses")
+            .world_from_body
+            .translation
+            .vector;
         let err = (end - Vector3::new(100.0, 0.0, 1.0)).norm();
         // 1 % of 100 m along a wandering direction: below 1 m, and not nothing.
         assert!(err > 0.2 && err <= 1.0 + 1e-9, "{err} m after 100 m");
@@ -180,8 +184,8 @@ mod tests {
         assert_eq!(at(5.0).session, 2);
         assert_eq!(at(5.0).tracked_features, 150);
         // The new session's frame differs from the room's by a random yaw and offset.
-        let jump = (at(5.0).world_T_body.translation.vector
-            - at(4.95).world_T_body.translation.vector)
+        let jump = (at(5.0).world_from_body.translation.vector
+            - at(4.95).world_from_body.translation.vector)
             .norm();
         assert!(
             jump > 0.1,

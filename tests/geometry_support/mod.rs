@@ -1,7 +1,7 @@
 //! Test fixtures shared by the geometry tests: the EuRoC stereo calibration as text (so tests of
 //! parsing and of bad input need no data files).
 
-use relocd::calibration::{CameraCalibration, StereoCalibration};
+use relocd::geometry::calibration::{CameraCalibration, StereoCalibration};
 
 /// EuRoC cam0/cam1 as shipped (V1_01), including OpenCV's `%YAML:1.0` first line.
 pub const EUROC_CAM0: &str = "%YAML:1.0

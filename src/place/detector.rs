@@ -427,7 +427,7 @@ impl LoopDetector {
 
     /// Heap bytes of the stored descriptors and keyframe records.
     pub fn memory_bytes(&self) -> usize {
-        self.index.memory_bytes() + self.keyframes.capacity() * std::mem::size_of::<KeyframeRef>()
+        self.index.memory_bytes() + self.keyframes.capacity() * size_of::<KeyframeRef>()
     }
 
     pub fn keyframe(&self, row: usize) -> Option<&KeyframeRef> {

@@ -14,8 +14,8 @@ use opencv::core::{CV_8UC1, Mat, Size};
 use opencv::imgproc;
 use opencv::prelude::*;
 
-use crate::onnx_runtime::{OnnxError, OnnxModel, project_dir, runtime};
 use crate::params::DescriptorParams;
+use crate::place::onnx_runtime::{OnnxError, OnnxModel, project_dir, runtime};
 
 /// Largest accepted deviation of a descriptor's L2 norm from 1.
 pub const UNIT_NORM_TOLERANCE: f32 = 1e-3;

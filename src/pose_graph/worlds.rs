@@ -1,7 +1,7 @@
 //! Worlds: the separate coordinate frames the VIO runs in between kidnaps.
 //!
-//! Each kidnap (tracked features collapsing for a while) or VIO re-initialisation (a new VIO
-//! session id) starts a new world `w_k`; keyframes after it belong to `w_k`. Loops between
+//! Each kidnap (tracked features collapsing for a while, see [`crate::daemon::kidnap`]) or VIO
+//! re-initialisation (a new VIO session id) starts a new world `w_k`; keyframes after it belong to `w_k`. Loops between
 //! keyframes of two worlds give their relative pose `T_{k,k'} = T_{k,i} · T_{ij} · T_{k',j}⁻¹`
 //! and join them in a disjoint set (union-find with path compression and union by rank). Worlds
 //! that never saw each other get their relative pose by chaining direct links along a
@@ -9,15 +9,10 @@
 //! lets a chain `w2 → w1 → w0` resolve although `w2` never met `w0`. The oldest world of a set is
 //! its reference: the output frame of every world in the set.
 
-// Frames are spelled as in the maths: `a_T_b` is the pose of frame b in frame a.
-#![allow(non_snake_case)]
-
 use std::collections::{HashMap, VecDeque};
 use std::fmt;
 
 use nalgebra::Isometry3;
-
-use crate::params::VioParams;
 
 /// Index of a world; worlds are numbered in creation order from 0, so a smaller id is older.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -42,114 +37,10 @@ pub enum NewWorldCause {
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum WorldsError {
-    #[error("VIO sample time went backwards: {t_ns} ns after {last_ns} ns")]
-    TimeBackwards { t_ns: i64, last_ns: i64 },
     #[error("unknown world {0}")]
     UnknownWorld(WorldId),
     #[error("world-to-world pose {a}→{b} is not finite")]
     NonFiniteLink { a: WorldId, b: WorldId },
-}
-
-/// Whether the VIO can currently be trusted, as the heartbeat reports it.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum TrackingState {
-    Tracking,
-    /// Features collapsed; no pose from now on can be tied to any earlier frame until the
-    /// features come back (in a new world).
-    Kidnapped,
-}
-
-/// What a VIO sample changed.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub enum KidnapSignal {
-    /// Start a new world for the keyframes that follow.
-    NewWorld { t_ns: i64, cause: NewWorldCause },
-    /// Tracked features are back above the threshold after a collapse.
-    Recovered { t_ns: i64 },
-}
-
-/// Watches the tracked-feature count and session id of the VIO samples.
-#[derive(Clone, Debug)]
-pub struct KidnapDetector {
-    min_features: u32,
-    hold_ns: i64,
-    session: Option<u64>,
-    low_since_ns: Option<i64>,
-    last_t_ns: Option<i64>,
-    state: TrackingState,
-}
-
-impl KidnapDetector {
-    /// Thresholds from `vio.kidnap_min_feat` (features) and `vio.kidnap_hold_s` (s).
-    pub fn new(params: &VioParams) -> Self {
-        Self {
-            min_features: params.kidnap_min_feat,
-            hold_ns: (params.kidnap_hold_s * 1e9).round() as i64,
-            session: None,
-            low_since_ns: None,
-            last_t_ns: None,
-            state: TrackingState::Tracking,
-        }
-    }
-
-    pub fn state(&self) -> TrackingState {
-        self.state
-    }
-
-    /// Feeds one VIO sample (time in ns, VIO session id, tracked-feature count).
-    pub fn update(
-        &mut self,
-        t_ns: i64,
-        session: u64,
-        features: u32,
-    ) -> Result<Option<KidnapSignal>, WorldsError> {
-        // A re-initialised VIO may restart its clock: time only has to increase within a session.
-        if let Some(last_ns) = self.last_t_ns
-            && t_ns < last_ns
-            && self.session == Some(session)
-        {
-            return Err(WorldsError::TimeBackwards { t_ns, last_ns });
-        }
-        self.last_t_ns = Some(t_ns);
-        let previous = self.session.replace(session);
-        if let Some(from) = previous
-            && from != session
-        {
-            // A re-initialised VIO runs in a fresh frame: a new world, tracking as its features
-            // say (a re-initialisation while still blind stays kidnapped until they recover,
-            // without starting yet another world).
-            self.low_since_ns = None;
-            self.state = if features >= self.min_features {
-                TrackingState::Tracking
-            } else {
-                TrackingState::Kidnapped
-            };
-            return Ok(Some(KidnapSignal::NewWorld {
-                t_ns,
-                cause: NewWorldCause::SessionChange { from, to: session },
-            }));
-        }
-        if features >= self.min_features {
-            self.low_since_ns = None;
-            if self.state == TrackingState::Kidnapped {
-                self.state = TrackingState::Tracking;
-                return Ok(Some(KidnapSignal::Recovered { t_ns }));
-            }
-            return Ok(None);
-        }
-        let since = *self.low_since_ns.get_or_insert(t_ns);
-        if self.state == TrackingState::Tracking && t_ns - since >= self.hold_ns {
-            self.state = TrackingState::Kidnapped;
-            return Ok(Some(KidnapSignal::NewWorld {
-                t_ns,
-                cause: NewWorldCause::FeatureCollapse {
-                    features,
-                    below_for_s: (t_ns - since) as f64 * 1e-9,
-                },
-            }));
-        }
-        Ok(None)
-    }
 }
 
 /// Disjoint sets over world ids: path compression and union by rank, and for every root the
@@ -228,7 +119,7 @@ impl UnionFind {
 #[derive(Clone, Debug)]
 pub struct WorldLink {
     /// `T_{a,b}`: the pose of world `b`'s frame in world `a`'s frame.
-    pub a_T_b: Isometry3<f64>,
+    pub a_from_b: Isometry3<f64>,
     /// The loop the link came from (query keyframe id, matched keyframe id).
     pub via_loop: (u64, u64),
 }
@@ -321,25 +212,25 @@ impl Worlds {
         &mut self,
         a: WorldId,
         b: WorldId,
-        a_T_b: Isometry3<f64>,
+        a_from_b: Isometry3<f64>,
         via_loop: (u64, u64),
     ) -> Result<Vec<Merge>, WorldsError> {
         self.check(a)?;
         self.check(b)?;
-        if !crate::trajectory::is_finite_pose(&a_T_b) {
+        if !crate::trajectory::is_finite_pose(&a_from_b) {
             return Err(WorldsError::NonFiniteLink { a, b });
         }
         if a == b {
             return Ok(Vec::new());
         }
         let (key, link) = if a.0 < b.0 {
-            ((a.0, b.0), a_T_b)
+            ((a.0, b.0), a_from_b)
         } else {
-            ((b.0, a.0), a_T_b.inverse())
+            ((b.0, a.0), a_from_b.inverse())
         };
         if let std::collections::hash_map::Entry::Vacant(e) = self.links.entry(key) {
             e.insert(WorldLink {
-                a_T_b: link,
+                a_from_b: link,
                 via_loop,
             });
             self.neighbours[key.0 as usize].push(key.1);
@@ -380,9 +271,9 @@ impl Worlds {
     /// The direct link between two worlds, as `T_{a,b}`, if a loop joined them.
     pub fn direct(&self, a: WorldId, b: WorldId) -> Option<Isometry3<f64>> {
         if a.0 < b.0 {
-            self.links.get(&(a.0, b.0)).map(|l| l.a_T_b)
+            self.links.get(&(a.0, b.0)).map(|l| l.a_from_b)
         } else {
-            self.links.get(&(b.0, a.0)).map(|l| l.a_T_b.inverse())
+            self.links.get(&(b.0, a.0)).map(|l| l.a_from_b.inverse())
         }
     }
 
@@ -396,18 +287,18 @@ impl Worlds {
         out.insert(root, (Isometry3::identity(), vec![root]));
         let mut queue = VecDeque::from([root]);
         while let Some(w) = queue.pop_front() {
-            let (root_T_w, path) = out[&w].clone();
+            let (root_from_w, path) = out[&w].clone();
             for &n in &self.neighbours[w.0 as usize] {
                 let n = WorldId(n);
                 if out.contains_key(&n) {
                     continue;
                 }
-                let Some(w_T_n) = self.direct(w, n) else {
+                let Some(w_from_n) = self.direct(w, n) else {
                     continue;
                 };
                 let mut p = path.clone();
                 p.push(n);
-                out.insert(n, (root_T_w * w_T_n, p));
+                out.insert(n, (root_from_w * w_from_n, p));
                 queue.push_back(n);
             }
         }
@@ -446,51 +337,5 @@ mod tests {
         assert_eq!(uf.oldest(3), Some(1));
         assert_eq!(uf.find(0), Some(0));
         assert_eq!(uf.find(9), None);
-    }
-
-    #[test]
-    fn detector_needs_the_hold_time_and_sees_session_changes() {
-        let params = VioParams {
-            kidnap_min_feat: 10,
-            kidnap_hold_s: 0.5,
-            ..VioParams::default()
-        };
-        let mut d = KidnapDetector::new(&params);
-        let ms = 1_000_000;
-        assert_eq!(d.update(0, 7, 100), Ok(None));
-        assert_eq!(d.update(100 * ms, 7, 3), Ok(None));
-        assert_eq!(d.update(400 * ms, 7, 3), Ok(None));
-        assert!(matches!(
-            d.update(600 * ms, 7, 2),
-            Ok(Some(KidnapSignal::NewWorld {
-                cause: NewWorldCause::FeatureCollapse { .. },
-                ..
-            }))
-        ));
-        assert_eq!(d.state(), TrackingState::Kidnapped);
-        assert_eq!(d.update(700 * ms, 7, 1), Ok(None));
-        assert!(matches!(
-            d.update(800 * ms, 7, 50),
-            Ok(Some(KidnapSignal::Recovered { .. }))
-        ));
-        assert!(matches!(
-            d.update(900 * ms, 8, 50),
-            Ok(Some(KidnapSignal::NewWorld {
-                cause: NewWorldCause::SessionChange { from: 7, to: 8 },
-                ..
-            }))
-        ));
-        assert!(d.update(850 * ms, 8, 50).is_err());
-        // Re-initialised while still blind: one new world, kidnapped until features return.
-        assert!(matches!(
-            d.update(1000 * ms, 9, 0),
-            Ok(Some(KidnapSignal::NewWorld { .. }))
-        ));
-        assert_eq!(d.state(), TrackingState::Kidnapped);
-        assert_eq!(d.update(2000 * ms, 9, 0), Ok(None));
-        assert!(matches!(
-            d.update(2100 * ms, 9, 40),
-            Ok(Some(KidnapSignal::Recovered { .. }))
-        ));
     }
 }

@@ -2,7 +2,7 @@
 //! stereo rectification derived from it.
 //!
 //! Frames: the body frame `B` is the vehicle's IMU frame (EuRoC and Kalibr both use it); a
-//! camera's sensor frame `S` is OpenCV's (x right, y down, z forward). `body_t_sensor` maps
+//! camera's sensor frame `S` is OpenCV's (x right, y down, z forward). `body_from_sensor` maps
 //! points from `S` into `B` (EuRoC's `T_BS`). The rectification is computed once per
 //! calibration (OpenCV `stereoRectify` + `initUndistortRectifyMap`), because remapping is then a
 //! table lookup per image.
@@ -54,7 +54,7 @@ pub struct CameraCalibration {
     /// Radial-tangential coefficients `[k1, k2, p1, p2]` (OpenCV order).
     pub distortion: [f64; 4],
     /// Body ← sensor (EuRoC `T_BS`; the inverse of Kalibr's `T_cam_imu`).
-    pub body_t_sensor: Isometry3<f64>,
+    pub body_from_sensor: Isometry3<f64>,
 }
 
 /// The two cameras of a stereo pair; `left` is the reference camera (EuRoC `cam0`).
@@ -87,7 +87,7 @@ pub struct RectifiedCamera {
     /// Distance between the two rectified optical centres.
     pub baseline_m: f64,
     /// Body ← rectified left camera.
-    pub body_t_cam: Isometry3<f64>,
+    pub body_from_cam: Isometry3<f64>,
 }
 
 impl std::fmt::Debug for StereoRectification {
@@ -263,7 +263,7 @@ fn camera_from_fields(
     f: &Fields<'_>,
     source: String,
     distortion_key: &str,
-    body_t_sensor: Isometry3<f64>,
+    body_from_sensor: Isometry3<f64>,
 ) -> Result<CameraCalibration, CalibrationError> {
     if let Some(model) = f.opt_text("camera_model")?
         && model != "pinhole"
@@ -309,7 +309,7 @@ fn camera_from_fields(
         height_px: res[1] as u32,
         intrinsics_px: [k[0], k[1], k[2], k[3]],
         distortion: [d[0], d[1], d[2], d[3]],
-        body_t_sensor,
+        body_from_sensor,
     })
 }
 
@@ -332,12 +332,12 @@ impl CameraCalibration {
             ));
         }
         let data = tbs.numbers("data", 16)?;
-        let body_t_sensor = isometry_from_rows(&data, &tbs, "data")?;
+        let body_from_sensor = isometry_from_rows(&data, &tbs, "data")?;
         camera_from_fields(
             &f,
             file.to_string(),
             "distortion_coefficients",
-            body_t_sensor,
+            body_from_sensor,
         )
     }
 }
@@ -359,8 +359,9 @@ impl StereoCalibration {
                 left.width_px, left.height_px, right.width_px, right.height_px
             )));
         }
-        let baseline =
-            (left.body_t_sensor.translation.vector - right.body_t_sensor.translation.vector).norm();
+        let baseline = (left.body_from_sensor.translation.vector
+            - right.body_from_sensor.translation.vector)
+            .norm();
         if baseline < 1e-3 {
             return Err(err(format!(
                 "baseline is {baseline} m; the cameras must be apart"
@@ -408,12 +409,12 @@ impl StereoCalibration {
         for name in ["cam0", "cam1"] {
             let f = top.fields(name)?;
             let m = f.numbers("T_cam_imu", 16)?;
-            let cam_t_imu = isometry_from_rows(&m, &f, "T_cam_imu")?;
+            let cam_from_imu = isometry_from_rows(&m, &f, "T_cam_imu")?;
             cams.push(camera_from_fields(
                 &f,
                 format!("{file} {name}"),
                 "distortion_coeffs",
-                cam_t_imu.inverse(),
+                cam_from_imu.inverse(),
             )?);
         }
         let right = cams.pop();
@@ -425,8 +426,8 @@ impl StereoCalibration {
     }
 
     /// Right sensor ← left sensor.
-    pub fn right_t_left(&self) -> Isometry3<f64> {
-        self.right.body_t_sensor.inverse() * self.left.body_t_sensor
+    pub fn right_from_left(&self) -> Isometry3<f64> {
+        self.right.body_from_sensor.inverse() * self.left.body_from_sensor
     }
 
     /// Computes the rectification (OpenCV `stereoRectify` with zero disparity at infinity and
@@ -446,7 +447,7 @@ impl StereoCalibration {
         let d2 = Mat::from_slice(&self.right.distortion)
             .map_err(cv("building distortion"))?
             .clone_pointee();
-        let rl = self.right_t_left();
+        let rl = self.right_from_left();
         let rm = rl.rotation.to_rotation_matrix();
         let r_rows: Vec<[f64; 3]> = (0..3)
             .map(|i| [rm[(i, 0)], rm[(i, 1)], rm[(i, 2)]])
@@ -506,7 +507,7 @@ impl StereoCalibration {
         // R1 maps left-sensor points into the rectified frame: rect = R1 * sensor.
         let sensor_r_rect =
             UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix(&r1m.transpose()));
-        let body_t_rect = self.left.body_t_sensor
+        let body_from_rect = self.left.body_from_sensor
             * Isometry3::from_parts(Translation3::identity(), sensor_r_rect);
         let maps = |kk: &Mat, d: &Mat, rr: &Mat, p: &Mat| -> Result<(Mat, Mat), CalibrationError> {
             let (mut m1, mut m2) = (Mat::default(), Mat::default());
@@ -540,7 +541,7 @@ impl StereoCalibration {
                 cx_px,
                 cy_px,
                 baseline_m,
-                body_t_cam: body_t_rect,
+                body_from_cam: body_from_rect,
             },
             left_map,
             right_map,

@@ -9,9 +9,10 @@ use std::time::{Duration, Instant};
 use mavlink::MavConnection;
 use mavlink::dialects::ardupilotmega::MavMessage;
 
+use crate::daemon::{self, DaemonConfig, PipelineError};
 use crate::ipc::{self, VioSample};
 use crate::params::Params;
-use crate::pipeline::{self, DaemonConfig};
+use crate::util::stats::percentile;
 
 /// Sample `i` sits at y = i · 1 mm: slow enough to pass the absurd-jump check at any bench rate,
 /// and exact enough in MAVLink's f32 to recover `i`.
@@ -23,6 +24,10 @@ pub enum BenchError {
     Setup(String),
     #[error("no pose came back: {0}")]
     NoData(String),
+    #[error("the daemon under test failed")]
+    Daemon(#[source] PipelineError),
+    #[error("the daemon under test panicked")]
+    DaemonPanicked(#[source] tokio::task::JoinError),
 }
 
 #[derive(Debug, serde::Serialize)]
@@ -33,11 +38,6 @@ pub struct IoLatency {
     pub latency_ms_p99: f64,
     pub latency_ms_max: f64,
     pub rate_hz: f64,
-}
-
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
-    sorted[i.min(sorted.len() - 1)]
 }
 
 /// Publishes `count` samples at `rate_hz` into a daemon started in this process and measures.
@@ -79,7 +79,7 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
         .build()
         .map_err(|e| setup(e.to_string()))?;
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let daemon = runtime.spawn(pipeline::run_daemon(
+    let daemon = runtime.spawn(daemon::run_daemon(
         DaemonConfig {
             params,
             params_file: None,
@@ -126,8 +126,12 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
     }
     std::thread::sleep(Duration::from_millis(300));
     let elapsed = start.elapsed().as_secs_f64();
-    let _ = stop_tx.send(true);
-    let _ = runtime.block_on(daemon);
+    // The daemon holds the receiver until it has stopped, so this send cannot fail before.
+    stop_tx.send_replace(true);
+    runtime
+        .block_on(daemon)
+        .map_err(BenchError::DaemonPanicked)?
+        .map_err(BenchError::Daemon)?;
 
     let published = published.lock().map_err(|e| setup(e.to_string()))?;
     let arrivals = arrivals.lock().map_err(|e| setup(e.to_string()))?;

@@ -1,5 +1,5 @@
-//! Evaluation of the loop-pair geometry against ground truth (`relocd eval relpose`) and the
-//! timing benchmark (`relocd bench relpose`).
+//! Evaluation of the loop-pair geometry against ground truth (`relocd eval relpose`); the
+//! same pairs feed the timing benchmark ([`crate::bench::relpose`]).
 //!
 //! Two layouts are read: Kimera-VIO's loop-closure fixture (`left_img_i.png`, `right_img_i.png`,
 //! `poses.csv` with `matchK`/`queryK` roles, `sensorLeft.yaml`, `sensorRight.yaml`), whose
@@ -12,15 +12,16 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
-use opencv::prelude::*;
+use nalgebra::Isometry3;
 
-use super::{
-    GeometryError, LoopVerdict, StageTimes, StereoFrontend, pose_difference, relative_pose_timed,
-};
-use crate::calibration::{CalibrationError, StereoCalibration};
 use crate::dataset::{DatasetError, GroundTruth};
+use crate::geometry::calibration::{CalibrationError, StereoCalibration};
+use crate::geometry::{
+    GeometryError, LoopVerdict, StereoFrontend, pose_difference, relative_pose_timed,
+};
 use crate::params::GeometryParams;
+use crate::util::image::{ImageError, Mono8, read_mono8};
+use crate::util::pose::pose_from_parts;
 
 /// EuRoC frame pairs closer than this (and [`POSITIVE_MAX_DEG`]) must be accepted.
 pub const POSITIVE_MAX_M: f64 = 1.0;
@@ -36,8 +37,8 @@ pub enum EvalError {
         file: String,
         source: std::io::Error,
     },
-    #[error("{file}: cannot decode as an image (missing, corrupt or not an image)")]
-    Image { file: String },
+    #[error(transparent)]
+    Image(#[from] ImageError),
     #[error("{file}:{line}: {message}")]
     Csv {
         file: String,
@@ -63,9 +64,9 @@ pub struct Frame {
     pub height: u32,
     pub timestamp_ns: Option<i64>,
     /// World ← body (ground truth).
-    pub world_t_body: Isometry3<f64>,
+    pub world_from_body: Isometry3<f64>,
     /// World ← IMU body from a second ground truth (see [`PairSet::add_imu_truth`]).
-    pub imu_world_t_body: Option<Isometry3<f64>>,
+    pub imu_world_from_body: Option<Isometry3<f64>>,
 }
 
 /// Frames, their calibration and which ordered pairs must be accepted or rejected.
@@ -84,9 +85,9 @@ pub struct PairResult {
     pub positive: bool,
     pub verdict: LoopVerdict,
     /// Ground truth body A ← body B.
-    pub truth_a_t_b: Isometry3<f64>,
+    pub truth_a_from_b: Isometry3<f64>,
     /// The same from the second (IMU-frame) ground truth, when given.
-    pub imu_truth_a_t_b: Option<Isometry3<f64>>,
+    pub imu_truth_a_from_b: Option<Isometry3<f64>>,
     /// Time of `relative_pose` alone (features are computed once per frame).
     pub match_ms: f64,
 }
@@ -94,20 +95,20 @@ pub struct PairResult {
 impl PairResult {
     /// (PnP translation m, PnP rotation deg, 3-D–3-D translation m, 3-D–3-D rotation deg).
     pub fn errors(&self) -> Option<[f64; 4]> {
-        errors_against(&self.verdict, &self.truth_a_t_b)
+        errors_against(&self.verdict, &self.truth_a_from_b)
     }
 
     /// [`Self::errors`] against the IMU-frame ground truth.
     pub fn imu_errors(&self) -> Option<[f64; 4]> {
-        errors_against(&self.verdict, self.imu_truth_a_t_b.as_ref()?)
+        errors_against(&self.verdict, self.imu_truth_a_from_b.as_ref()?)
     }
 }
 
 fn errors_against(verdict: &LoopVerdict, truth: &Isometry3<f64>) -> Option<[f64; 4]> {
     match verdict {
         LoopVerdict::Accepted { pnp, icp, .. } => {
-            let (pt, pr) = pose_difference(&pnp.a_t_b, truth);
-            let (it, ir) = pose_difference(&icp.a_t_b, truth);
+            let (pt, pr) = pose_difference(&pnp.a_from_b, truth);
+            let (it, ir) = pose_difference(&icp.a_from_b, truth);
             Some([pt, pr, it, ir])
         }
         LoopVerdict::Rejected { .. } => None,
@@ -199,32 +200,6 @@ fn read_text(path: &Path) -> Result<String, EvalError> {
     })
 }
 
-/// Reads a mono8 image (PNG etc.) into row-major bytes.
-pub fn read_mono8(path: &Path) -> Result<(Vec<u8>, u32, u32), EvalError> {
-    let bad = || EvalError::Image {
-        file: path.display().to_string(),
-    };
-    let m =
-        opencv::imgcodecs::imread(path, opencv::imgcodecs::IMREAD_GRAYSCALE).map_err(|_| bad())?;
-    if m.empty() || m.typ() != opencv::core::CV_8UC1 {
-        return Err(bad());
-    }
-    let m = if m.is_continuous() {
-        m
-    } else {
-        m.try_clone().map_err(|_| bad())?
-    };
-    let bytes = m.data_bytes().map_err(|_| bad())?.to_vec();
-    Ok((bytes, m.cols() as u32, m.rows() as u32))
-}
-
-fn pose_wxyz(q: [f64; 4], p: [f64; 3]) -> Isometry3<f64> {
-    Isometry3::from_parts(
-        Translation3::new(p[0], p[1], p[2]),
-        UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3])),
-    )
-}
-
 fn numbers(fields: &[&str], file: &Path, line: usize) -> Result<Vec<f64>, EvalError> {
     fields
         .iter()
@@ -281,8 +256,16 @@ fn load_lcd_fixture(dir: &Path) -> Result<PairSet, EvalError> {
         }
         let v = numbers(&f[3..], &csv, n + 1)?;
         let index = f[1].trim();
-        let (left, width, height) = read_mono8(&dir.join(format!("left_img_{index}.png")))?;
-        let (right, rw, rh) = read_mono8(&dir.join(format!("right_img_{index}.png")))?;
+        let Mono8 {
+            width,
+            height,
+            data: left,
+        } = read_mono8(&dir.join(format!("left_img_{index}.png")))?;
+        let Mono8 {
+            width: rw,
+            height: rh,
+            data: right,
+        } = read_mono8(&dir.join(format!("right_img_{index}.png")))?;
         if (rw, rh) != (width, height) {
             return Err(EvalError::Layout {
                 dir: dir.display().to_string(),
@@ -304,8 +287,8 @@ fn load_lcd_fixture(dir: &Path) -> Result<PairSet, EvalError> {
             width,
             height,
             timestamp_ns: Some(timestamp_ns),
-            world_t_body: pose_wxyz([v[0], v[1], v[2], v[3]], [v[4], v[5], v[6]]),
-            imu_world_t_body: None,
+            world_from_body: pose_from_parts([v[4], v[5], v[6]], [v[1], v[2], v[3], v[0]]),
+            imu_world_from_body: None,
         });
     }
     let (positives, negatives) = label_pairs(roles.len(), |i, j| {
@@ -353,7 +336,7 @@ fn load_euroc(mav0: &Path) -> Result<PairSet, EvalError> {
             continue;
         };
         let right_path = mav0.join("cam1/data").join(name);
-        let Some(world_t_body) = traj.at(t) else {
+        let Some(world_from_body) = traj.at(t) else {
             tracing::warn!(t, "frame outside the ground truth; skipped");
             continue;
         };
@@ -361,8 +344,12 @@ fn load_euroc(mav0: &Path) -> Result<PairSet, EvalError> {
             tracing::warn!(file = %right_path.display(), "no right image; frame skipped");
             continue;
         }
-        let (left, width, height) = read_mono8(&left_path)?;
-        let (right, _, _) = read_mono8(&right_path)?;
+        let Mono8 {
+            width,
+            height,
+            data: left,
+        } = read_mono8(&left_path)?;
+        let right = read_mono8(&right_path)?.data;
         frames.push(Frame {
             name: t.to_string(),
             left,
@@ -370,12 +357,12 @@ fn load_euroc(mav0: &Path) -> Result<PairSet, EvalError> {
             width,
             height,
             timestamp_ns: Some(t),
-            world_t_body,
-            imu_world_t_body: None,
+            world_from_body,
+            imu_world_from_body: None,
         });
     }
     let (positives, negatives) = label_pairs(frames.len(), |i, j| {
-        let rel = frames[i].world_t_body.inverse() * frames[j].world_t_body;
+        let rel = frames[i].world_from_body.inverse() * frames[j].world_from_body;
         let (dt, dr) = (
             rel.translation.vector.norm(),
             rel.rotation.angle().to_degrees(),
@@ -423,7 +410,7 @@ impl PairSet {
     /// reported against it (the loop-closure fixture's poses are Vicon marker poses).
     pub fn add_imu_truth(&mut self, traj: &GroundTruth) {
         for f in &mut self.frames {
-            f.imu_world_t_body = f.timestamp_ns.and_then(|t| traj.at(t));
+            f.imu_world_from_body = f.timestamp_ns.and_then(|t| traj.at(t));
         }
     }
 }
@@ -452,10 +439,10 @@ pub fn evaluate(set: &PairSet, params: &GeometryParams) -> Result<EvalReport, Ev
             b: set.frames[j].name.clone(),
             positive,
             verdict,
-            truth_a_t_b: set.frames[i].world_t_body.inverse() * set.frames[j].world_t_body,
-            imu_truth_a_t_b: match (
-                set.frames[i].imu_world_t_body,
-                set.frames[j].imu_world_t_body,
+            truth_a_from_b: set.frames[i].world_from_body.inverse() * set.frames[j].world_from_body,
+            imu_truth_a_from_b: match (
+                set.frames[i].imu_world_from_body,
+                set.frames[j].imu_world_from_body,
             ) {
                 (Some(a), Some(b)) => Some(a.inverse() * b),
                 _ => None,
@@ -466,83 +453,6 @@ pub fn evaluate(set: &PairSet, params: &GeometryParams) -> Result<EvalReport, Ev
     Ok(EvalReport {
         results,
         features_ms,
-    })
-}
-
-/// Mean times of `relocd bench relpose`.
-///
-/// A pair's cost in the daemon is one keyframe's features (the candidate's were computed and
-/// stored when it arrived) plus the check; `per_pair` is split that way. `raw_pair_ms` is the
-/// cost when neither keyframe has features yet.
-pub struct BenchReport {
-    /// Per stage: the features of one keyframe (mean of the two) and the pair check.
-    pub per_pair: StageTimes,
-    pub pairs: usize,
-    /// One keyframe's features (what each arriving keyframe costs once).
-    pub keyframe_ms: f64,
-    /// The pair check alone on stored features (what each loop candidate costs).
-    pub check_ms: f64,
-    /// Both keyframes' features from raw images plus the check.
-    pub raw_pair_ms: f64,
-    /// On-CPU time of `per_pair` (Linux `/proc/thread-self/schedstat`), which leaves out the
-    /// time the thread waited for a core on a loaded machine; `None` where unavailable.
-    pub cpu_ms_per_pair: Option<f64>,
-}
-
-/// Nanoseconds this thread has run on a CPU.
-fn thread_cpu_ns() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
-    text.split_whitespace().next()?.parse().ok()
-}
-
-/// Times every positive pair from raw images, `rounds` times over.
-pub fn bench(
-    set: &PairSet,
-    params: &GeometryParams,
-    rounds: u32,
-) -> Result<BenchReport, EvalError> {
-    let mut frontend = StereoFrontend::new(&set.calibration, params)?;
-    let (mut features, mut check) = (StageTimes::default(), StageTimes::default());
-    let (mut cpu_features_ns, mut cpu_check_ns) = (Some(0u64), Some(0u64));
-    let mut n = 0usize;
-    for _ in 0..rounds.max(1) {
-        for &(i, j) in &set.positives {
-            let (a, b) = (&set.frames[i], &set.frames[j]);
-            let c0 = thread_cpu_ns();
-            let (fa, ta) =
-                frontend.keyframe_features_timed(&a.left, &a.right, a.width, a.height)?;
-            let (fb, tb) =
-                frontend.keyframe_features_timed(&b.left, &b.right, b.width, b.height)?;
-            let c1 = thread_cpu_ns();
-            let (_, tp) = relative_pose_timed(&fa, &fb, params)?;
-            let c2 = thread_cpu_ns();
-            let lap = |acc: Option<u64>, from: Option<u64>, to: Option<u64>| {
-                Some(acc? + to?.saturating_sub(from?))
-            };
-            cpu_features_ns = lap(cpu_features_ns, c0, c1);
-            cpu_check_ns = lap(cpu_check_ns, c1, c2);
-            features.add(&ta);
-            features.add(&tb);
-            check.add(&tp);
-            n += 1;
-        }
-    }
-    let k = 1.0 / n.max(1) as f64;
-    let mut per_pair = features.scaled(0.5 * k);
-    let keyframe_ms = per_pair.total_ms();
-    let check_ms = check.total_ms() * k;
-    per_pair.add(&check.scaled(k));
-    let cpu_ms_per_pair = match (cpu_features_ns, cpu_check_ns) {
-        (Some(f), Some(c)) => Some((0.5 * f as f64 + c as f64) * 1e-6 * k),
-        _ => None,
-    };
-    Ok(BenchReport {
-        per_pair,
-        pairs: n,
-        keyframe_ms,
-        check_ms,
-        raw_pair_ms: 2.0 * keyframe_ms + check_ms,
-        cpu_ms_per_pair,
     })
 }
 

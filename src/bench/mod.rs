@@ -1,0 +1,15 @@
+//! The benchmarks `relocd bench` runs. Each prints its figures; none is part of the daemon.
+//!
+//! | file | benchmark |
+//! |---|---|
+//! | `io.rs` | VIO sample over iceoryx2 to its MAVLink pose on a UDP peer |
+//! | `memory.rs` | resident memory of the keyframe stores after a long flight |
+//! | `graph.rs` | pose-graph update time with many worlds and keyframes |
+//! | `place.rs` | descriptor networks per frame; descriptor index per query |
+//! | `relpose.rs` | loop-pair geometry per stage |
+
+pub mod graph;
+pub mod io;
+pub mod memory;
+pub mod place;
+pub mod relpose;

@@ -1,0 +1,352 @@
+//! The image side of the daemon, as Kuse & Shen's producer-consumer threads:
+//!
+//! 1. accepted keyframes wait in a bounded [`StageQueue`] ([`super::queue`]); when it is full the
+//!    oldest waiting keyframe is dropped and counted, so the VIO path that fills it never waits;
+//! 2. the `describe` thread computes the whole-image descriptor and the stereo ORB features of a
+//!    keyframe side by side, frees its images and asks the loop detector for a candidate;
+//! 3. the `verify` thread keeps every keyframe's features, checks candidates geometrically and
+//!    feeds keyframes and verified loops to the pose-graph thread ([`GraphSolver`]), whose
+//!    corrections the VIO path applies ([`super::verify`]).
+
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::mpsc::{SyncSender, sync_channel};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Instant;
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use opencv::core::{Mat, MatTraitConst};
+use tokio::sync::watch;
+
+use super::metrics::{LatencySummary, StageLatencies};
+use super::queue::{Completion, KeyframeJob, StageItem, StageQueue, settled};
+use super::verify::{Described, LoopRecord, MergeRecord, Verified, VerifyOutcome, verify_loop};
+use crate::fc_link::EventSender;
+use crate::geometry::calibration::{CalibrationError, StereoCalibration};
+use crate::geometry::{GeometryError, KeyframeFeatures, StereoFrontend};
+use crate::params::{CameraParams, Params};
+use crate::place::descriptor::Descriptor;
+use crate::place::detector::{KeyframeRef, LoopCandidate, LoopDetector};
+use crate::pose_graph::{CorrectedKeyframe, Corrections, GraphSolver, PoseGraphError};
+
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    #[error("camera.calibration {path}: {source}")]
+    Calibration {
+        path: String,
+        source: CalibrationError,
+    },
+    #[error("camera.calibration {path}: {source}")]
+    Geometry { path: String, source: GeometryError },
+    #[error("cannot start the {stage} thread: {source}")]
+    Thread {
+        stage: &'static str,
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Graph(#[from] PoseGraphError),
+    #[error(transparent)]
+    Place(#[from] crate::place::detector::PlaceError),
+}
+
+/// Figures of the image stages, in the shutdown summary.
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct StageStats {
+    pub keyframes_queued: u64,
+    pub keyframes_dropped: u64,
+    pub keyframes_failed: u64,
+    pub keyframes_in_graph: u64,
+    pub queue_max_depth: usize,
+    pub candidates: u64,
+    pub loops_accepted: u64,
+    pub loops_rejected: BTreeMap<String, u64>,
+    /// Verified loops the graph refused (duplicates, too close in one world).
+    pub loops_refused_by_graph: u64,
+    pub loops_switched_off: u64,
+    pub worlds: u32,
+    pub loops: Vec<LoopRecord>,
+    pub merges: Vec<MergeRecord>,
+    /// What the stored keyframes keep (features, descriptors, records), bytes per keyframe.
+    pub bytes_per_keyframe: f64,
+    pub latency: BTreeMap<String, LatencySummary>,
+}
+
+/// What the stages hand back when they stop.
+pub struct StageOutcome {
+    pub stats: StageStats,
+    /// Every graph keyframe after the last solve, in the reference frame of its set.
+    pub trajectory: Vec<CorrectedKeyframe>,
+}
+
+/// The running image stages.
+pub struct ImageStages {
+    queue: Arc<StageQueue>,
+    completions: Arc<Mutex<VecDeque<Completion>>>,
+    corrections: watch::Receiver<Arc<Corrections>>,
+    describe: JoinHandle<DescribeOutcome>,
+    verify: JoinHandle<VerifyOutcome>,
+}
+
+struct DescribeOutcome {
+    latency: StageLatencies,
+    failed: u64,
+    queued: u64,
+    descriptor_bytes: usize,
+}
+
+/// `T_vio_body←calibration_body` from `camera.body_*`.
+pub fn vio_body_from_calibration(c: &CameraParams) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(c.body_x_m, c.body_y_m, c.body_z_m),
+        UnitQuaternion::from_euler_angles(
+            c.body_roll_deg.to_radians(),
+            c.body_pitch_deg.to_radians(),
+            c.body_yaw_deg.to_radians(),
+        ),
+    )
+}
+
+/// Loads `camera.calibration`; `None` when it is empty (loop closure off).
+pub fn load_calibration(params: &Params) -> Result<Option<StereoCalibration>, StageError> {
+    let raw = params.camera.calibration.trim();
+    if raw.is_empty() {
+        return Ok(None);
+    }
+    let path = crate::place::descriptor::resolve_model_path(raw);
+    StereoCalibration::load(&path)
+        .map(Some)
+        .map_err(|source| StageError::Calibration {
+            path: path.display().to_string(),
+            source,
+        })
+}
+
+impl ImageStages {
+    /// Starts the stages; fails when the calibration cannot be rectified or a thread cannot
+    /// start.
+    pub fn start(
+        params: watch::Receiver<Params>,
+        descriptor: Descriptor,
+        calibration: &StereoCalibration,
+        events: EventSender,
+    ) -> Result<ImageStages, StageError> {
+        let p = params.borrow().clone();
+        let frontend = StereoFrontend::new(calibration, &p.geometry).map_err(|source| {
+            StageError::Geometry {
+                path: p.camera.calibration.clone(),
+                source,
+            }
+        })?;
+        let solver = GraphSolver::spawn(p.pose_graph.clone())?;
+        let corrections = solver.corrections();
+        let queue = Arc::new(StageQueue::new(p.camera.queue_keyframes as usize));
+        let completions = Arc::new(Mutex::new(VecDeque::new()));
+        // Two keyframes in hand between the stages: enough to overlap them, little memory.
+        let (to_verify, verify_rx) = sync_channel::<Verified>(2);
+        let describe = {
+            let queue = queue.clone();
+            let params = params.clone();
+            std::thread::Builder::new()
+                .name("describe".to_string())
+                .spawn(move || describe_loop(&queue, params, descriptor, frontend, to_verify))
+                .map_err(|source| StageError::Thread {
+                    stage: "describe",
+                    source,
+                })?
+        };
+        let verify = {
+            let completions = completions.clone();
+            std::thread::Builder::new()
+                .name("verify".to_string())
+                .spawn(move || verify_loop(verify_rx, params, solver, events, &completions))
+                .map_err(|source| StageError::Thread {
+                    stage: "verify",
+                    source,
+                })?
+        };
+        Ok(ImageStages {
+            queue,
+            completions,
+            corrections,
+            describe,
+            verify,
+        })
+    }
+
+    /// Queues an item for the stages without waiting; returns the `seq` of a keyframe dropped
+    /// to make room.
+    pub fn push(&self, item: StageItem) -> Option<u64> {
+        self.queue.push(item)
+    }
+
+    /// Keyframes waiting now.
+    pub fn depth(&self) -> usize {
+        self.queue.depth()
+    }
+
+    /// A receiver of the pose graph's newest corrections.
+    pub fn corrections(&self) -> watch::Receiver<Arc<Corrections>> {
+        self.corrections.clone()
+    }
+
+    /// Keyframes the graph has caught up with (`graph_inputs` inputs taken), oldest first.
+    pub fn settled(&self, graph_inputs: u64) -> Vec<Completion> {
+        settled(&self.completions, graph_inputs)
+    }
+
+    /// Lets the stages finish what is queued, stops them and collects their figures.
+    pub fn finish(self) -> StageOutcome {
+        self.queue.close();
+        let d = self.describe.join().ok();
+        let v = self.verify.join().ok();
+        let (dropped, max_depth) = self.queue.figures();
+        let Some(v) = v else {
+            tracing::error!("the verify stage panicked; its figures are lost");
+            return StageOutcome {
+                stats: StageStats::default(),
+                trajectory: Vec::new(),
+            };
+        };
+        let mut stats = v.stats;
+        let mut latency = v.latency;
+        stats.keyframes_dropped = dropped;
+        stats.queue_max_depth = max_depth;
+        let mut bytes = v.feature_bytes;
+        if let Some(d) = d {
+            latency.merge(&d.latency);
+            stats.keyframes_failed = d.failed;
+            stats.keyframes_queued = d.queued + dropped;
+            bytes += d.descriptor_bytes;
+        } else {
+            tracing::error!("the describe stage panicked; its figures are lost");
+        }
+        if stats.keyframes_in_graph > 0 {
+            stats.bytes_per_keyframe = bytes as f64 / stats.keyframes_in_graph as f64;
+        }
+        stats.latency = latency.summaries();
+        StageOutcome {
+            stats,
+            trajectory: v.trajectory,
+        }
+    }
+}
+
+fn describe_loop(
+    queue: &StageQueue,
+    mut params: watch::Receiver<Params>,
+    mut descriptor: Descriptor,
+    mut frontend: StereoFrontend,
+    out: SyncSender<Verified>,
+) -> DescribeOutcome {
+    let mut detector = LoopDetector::new(descriptor.dim(), &params.borrow().place_recognition);
+    let mut latency = StageLatencies::default();
+    let (mut failed, mut queued) = (0, 0);
+    while let Some(item) = queue.pop() {
+        let job = match item {
+            StageItem::NewWorld { t_ns, cause, .. } => {
+                if out.send(Verified::NewWorld { t_ns, cause }).is_err() {
+                    break;
+                }
+                continue;
+            }
+            StageItem::Keyframe(job) => job,
+        };
+        queued += 1;
+        latency.record("queue_wait", job.enqueued.elapsed());
+        if params.has_changed().unwrap_or(false) {
+            let p = params.borrow_and_update();
+            detector.set_params(&p.place_recognition);
+            if let Err(e) = frontend.set_params(&p.geometry) {
+                tracing::warn!(error = %e, "new geometry parameters not applied");
+            }
+        }
+        let (features, candidate) = match describe_one(
+            &job,
+            &mut descriptor,
+            &mut frontend,
+            &mut detector,
+            &mut latency,
+        ) {
+            Ok(x) => x,
+            Err(e) => {
+                failed += 1;
+                tracing::warn!(keyframe = job.seq, error = %e, "keyframe not processed");
+                (None, None)
+            }
+        };
+        let described = Described {
+            seq: job.seq,
+            t_ns: job.t_ns,
+            world: job.world,
+            vio_session: job.vio_session,
+            world_from_body: job.world_from_body,
+            enqueued: job.enqueued,
+            features,
+            candidate,
+        };
+        // The images go with the job here.
+        drop(job);
+        if out.send(Verified::Keyframe(Box::new(described))).is_err() {
+            break;
+        }
+    }
+    DescribeOutcome {
+        latency,
+        failed,
+        queued,
+        descriptor_bytes: detector.memory_bytes(),
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+enum DescribeError {
+    #[error("descriptor: {0}")]
+    Descriptor(#[from] crate::place::descriptor::DescriptorError),
+    #[error("features: {0}")]
+    Geometry(#[from] GeometryError),
+    #[error("loop detector: {0}")]
+    Place(#[from] crate::place::detector::PlaceError),
+    #[error("image as OpenCV matrix: {0}")]
+    OpenCv(#[from] opencv::Error),
+}
+
+type DescribeResult = (Option<KeyframeFeatures>, Option<LoopCandidate>);
+
+fn describe_one(
+    job: &KeyframeJob,
+    descriptor: &mut Descriptor,
+    frontend: &mut StereoFrontend,
+    detector: &mut LoopDetector,
+    latency: &mut StageLatencies,
+) -> Result<DescribeResult, DescribeError> {
+    let left = Mat::new_rows_cols_with_data(job.height as i32, job.width as i32, &job.left)?
+        .try_clone()?;
+    // The descriptor network and ORB/stereo are independent: run them on both cores.
+    let (d, f) = rayon::join(
+        || {
+            let t = Instant::now();
+            descriptor.describe(&left).map(|d| (d, t.elapsed()))
+        },
+        || {
+            let t = Instant::now();
+            frontend
+                .keyframe_features(&job.left, &job.right, job.width, job.height)
+                .map(|f| (f, t.elapsed()))
+        },
+    );
+    let (d, describe_time) = d?;
+    let (features, features_time) = f?;
+    latency.record("descriptor", describe_time);
+    latency.record("features", features_time);
+    let t = Instant::now();
+    let candidate = detector.add(
+        KeyframeRef {
+            id: job.seq,
+            world: job.world.0,
+            t_ns: job.t_ns,
+        },
+        &d,
+    )?;
+    latency.record("detect", t.elapsed());
+    Ok((Some(features), candidate))
+}

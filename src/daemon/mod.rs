@@ -1,0 +1,234 @@
+//! The daemon, wired in one place. The `vio-input` thread ([`vio_input`]) validates VIO samples,
+//! detects kidnaps ([`kidnap`]), corrects each pose ([`output`]) and hands it to the
+//! flight-controller link ([`crate::fc_link`]). Accepted keyframes go to the image stages
+//! ([`image_stages`], [`verify`]) through a queue that never blocks ([`queue`]), and their
+//! pose-graph corrections come back on a watch channel that is only read.
+//!
+//! | file | stage |
+//! |---|---|
+//! | `vio_input.rs` | the input thread: iceoryx2 ports, samples, keyframes, progress |
+//! | `kidnap.rs` | feature-collapse and session-change detection, the current world |
+//! | `output.rs` | kidnap output policy, correction of each pose, `reset_counter` |
+//! | `queue.rs` | the bounded keyframe queue in front of the image stages |
+//! | `image_stages.rs` | the `describe` thread: descriptor, features, loop candidates |
+//! | `verify.rs` | the `verify` thread: geometric check, keyframe store, pose-graph inputs |
+//! | `metrics.rs` | latency histograms for the status log and the summary |
+
+pub mod image_stages;
+pub mod kidnap;
+pub mod metrics;
+pub mod output;
+pub mod queue;
+pub mod verify;
+mod vio_input;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use tokio::sync::watch;
+
+use crate::fc_link::{self, LinkConfig, LinkInputs, LinkProgress, LinkState, LinkStats, PoseOut};
+use crate::geometry::calibration::StereoCalibration;
+use crate::ipc::IpcError;
+use crate::params::Params;
+use crate::place::descriptor::Descriptor;
+use crate::pose_graph::CorrectedKeyframe;
+use crate::util::process;
+use image_stages::{ImageStages, StageError, StageStats};
+use metrics::LatencySummary;
+use vio_input::InputEnds;
+
+/// Counters of the VIO path, printed in the shutdown summary.
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct InputStats {
+    pub vio_received: u64,
+    pub vio_accepted: u64,
+    pub keyframes_received: u64,
+    pub keyframes_accepted: u64,
+    /// Accepted keyframes not processed because the VIO had lost track (or they belonged to a
+    /// VIO session that had already ended).
+    pub keyframes_skipped: u64,
+    /// Keyframes fully handled (processed and fused, dropped, or skipped).
+    pub keyframes_handled: u64,
+    pub dropped: std::collections::BTreeMap<String, u64>,
+    pub vio_sessions: u64,
+    pub worlds_started: u64,
+    pub reset_counter: u8,
+    /// `reset_counter` steps by cause: a VIO re-initialisation, or a jump of our correction
+    /// (frame change or beyond the thresholds) without one.
+    pub reset_steps_vio: u64,
+    pub reset_steps_correction: u64,
+    pub kidnaps: u64,
+    /// Samples not sent because the VIO had lost track (`mavlink.kidnap_output: stop`).
+    pub poses_withheld: u64,
+    /// Enqueue to settled (graph updated), per keyframe.
+    pub keyframe_latency: LatencySummary,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    #[error(transparent)]
+    Stages(#[from] StageError),
+    #[error("cannot start the VIO input thread")]
+    Thread(#[source] std::io::Error),
+}
+
+/// Everything the daemon needs to start.
+pub struct DaemonConfig {
+    pub params: Params,
+    pub params_file: Option<PathBuf>,
+    /// The descriptor model and stereo calibration of the image stages; `None` runs the VIO
+    /// path alone (keyframes are validated and counted, no loops are closed).
+    pub image_stages: Option<(Descriptor, StereoCalibration)>,
+}
+
+/// CPU and memory of the whole process over the run.
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct ProcessStats {
+    pub wall_s: f64,
+    pub cpu_s: f64,
+    /// `cpu_s / wall_s`: cores kept busy on average.
+    pub cpu_cores: f64,
+    pub peak_rss_mb: f64,
+}
+
+/// `STATUSTEXT` events that may wait for the link; more are dropped and counted.
+const EVENT_QUEUE: usize = 64;
+
+/// Summary of a daemon run, printed on shutdown.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+pub struct RunSummary {
+    pub input: InputStats,
+    pub link: LinkStats,
+    /// `None` when the image stages were off.
+    pub stages: Option<StageStats>,
+    pub process: ProcessStats,
+}
+
+/// What a daemon run leaves behind.
+pub struct RunOutcome {
+    pub summary: RunSummary,
+    /// Every keyframe of the pose graph after its last update (empty without image stages).
+    pub trajectory: Vec<CorrectedKeyframe>,
+}
+
+/// Runs the daemon until `shutdown` becomes true.
+pub async fn run_daemon(
+    config: DaemonConfig,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<RunOutcome, PipelineError> {
+    let started = Instant::now();
+    let cpu_at_start = process::process_cpu_seconds().unwrap_or(0.0);
+    let params = config.params;
+    let (params_tx, params_rx) = watch::channel(params.clone());
+    let (pose_tx, pose_rx) = watch::channel::<Option<PoseOut>>(None);
+    let (state_tx, state_rx) = watch::channel(LinkState::Standby);
+    let (event_tx, event_rx) = fc_link::event_queue(EVENT_QUEUE);
+    let link_progress = Arc::new(LinkProgress::default());
+    let link_shutdown = shutdown.clone();
+
+    let stages = match config.image_stages {
+        Some((descriptor, calibration)) => Some(ImageStages::start(
+            params_rx.clone(),
+            descriptor,
+            &calibration,
+            event_tx.clone(),
+        )?),
+        None => {
+            tracing::warn!(
+                "camera.calibration is empty: keyframes are validated and counted, but no loops are closed"
+            );
+            None
+        }
+    };
+
+    // The input thread must have its services before we report started.
+    let stop = Arc::new(AtomicBool::new(false));
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let input = {
+        let ends = InputEnds {
+            params: params_rx.clone(),
+            pose_tx,
+            link_progress: link_progress.clone(),
+            state_tx,
+            event_tx,
+            stop: stop.clone(),
+        };
+        std::thread::Builder::new()
+            .name("vio-input".to_string())
+            .spawn(move || vio_input::input_thread(ends, stages, ready_tx))
+            .map_err(PipelineError::Thread)?
+    };
+    match ready_rx.recv() {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => return Err(e.into()),
+        Err(_) => {
+            return Err(PipelineError::Thread(std::io::Error::other(
+                "input thread ended during start-up",
+            )));
+        }
+    }
+    tracing::info!(
+        vio = %params.ipc.vio_service,
+        keyframes = %params.ipc.keyframe_service,
+        mavlink = %params.mavlink.connection,
+        "relocd running"
+    );
+
+    let link = tokio::spawn(fc_link::run(
+        LinkConfig {
+            connection: params.mavlink.connection.clone(),
+            system_id: params.mavlink.system_id,
+            component_id: params.mavlink.component_id,
+            params_file: config.params_file,
+        },
+        LinkInputs {
+            pose: pose_rx,
+            state: state_rx,
+            events: event_rx,
+            progress: link_progress,
+            params: params_tx,
+            shutdown: link_shutdown,
+        },
+    ));
+    let _ = shutdown.wait_for(|s| *s).await;
+    stop.store(true, Ordering::Relaxed);
+    // A stage that panicked loses only its counters; say so rather than report zeros silently.
+    let link_stats = link.await.unwrap_or_else(|e| {
+        tracing::error!(error = %e, "MAVLink link task failed; its counters are lost");
+        LinkStats::default()
+    });
+    let (input_stats, outcome) = tokio::task::spawn_blocking(move || input.join())
+        .await
+        .ok()
+        .and_then(Result::ok)
+        .unwrap_or_else(|| {
+            tracing::error!("VIO input thread failed; its counters are lost");
+            (InputStats::default(), None)
+        });
+    let wall_s = started.elapsed().as_secs_f64();
+    let cpu_s = process::process_cpu_seconds().unwrap_or(0.0) - cpu_at_start;
+    let process = ProcessStats {
+        wall_s,
+        cpu_s,
+        cpu_cores: if wall_s > 0.0 { cpu_s / wall_s } else { 0.0 },
+        peak_rss_mb: process::peak_rss_mb().unwrap_or(0.0),
+    };
+    let (stages, trajectory) = match outcome {
+        Some(o) => (Some(o.stats), o.trajectory),
+        None => (None, Vec::new()),
+    };
+    Ok(RunOutcome {
+        summary: RunSummary {
+            input: input_stats,
+            link: link_stats,
+            stages,
+            process,
+        },
+        trajectory,
+    })
+}

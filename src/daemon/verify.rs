@@ -1,0 +1,356 @@
+//! The `verify` thread: it keeps every keyframe's features, checks loop candidates
+//! geometrically and sends each keyframe's pose-graph inputs (the world starts before it, the
+//! keyframe, its verified loop) to the solver thread as one batch, so the solves do not depend
+//! on how the threads were scheduled.
+//!
+//! Frames: the VIO's body is FLU; the calibration's body (often the IMU) sits in it at
+//! `camera.body_*`, and loop poses are moved into the VIO body before they reach the graph.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::Mutex;
+use std::sync::mpsc::Receiver;
+use std::time::Instant;
+
+use mavlink::dialects::ardupilotmega::MavSeverity;
+use nalgebra::Isometry3;
+use tokio::sync::watch;
+
+use super::image_stages::{StageStats, vio_body_from_calibration};
+use super::metrics::StageLatencies;
+use super::queue::Completion;
+use crate::fc_link::EventSender;
+use crate::geometry::{KeyframeFeatures, LoopVerdict, relative_pose};
+use crate::params::Params;
+use crate::place::detector::LoopCandidate;
+use crate::pose_graph::worlds::{Merge, MergeLink, NewWorldCause, WorldId};
+use crate::pose_graph::{
+    CorrectedKeyframe, Event, GraphInput, GraphSolver, Keyframe, LoopMeasurement,
+};
+
+/// A keyframe after the `describe` stage: its images are gone, its features and loop candidate
+/// (if any) come with it.
+pub(super) struct Described {
+    pub(super) seq: u64,
+    pub(super) t_ns: i64,
+    pub(super) world: WorldId,
+    pub(super) vio_session: u64,
+    pub(super) world_from_body: Isometry3<f64>,
+    pub(super) enqueued: Instant,
+    /// `None` when the keyframe could not be processed (logged and counted).
+    pub(super) features: Option<KeyframeFeatures>,
+    pub(super) candidate: Option<LoopCandidate>,
+}
+
+/// What the `describe` stage hands on, in order.
+pub(super) enum Verified {
+    Keyframe(Box<Described>),
+    NewWorld { t_ns: i64, cause: NewWorldCause },
+}
+
+/// A verified loop, for the report.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct LoopRecord {
+    pub query_id: u64,
+    pub matched_id: u64,
+    pub query_t_ns: i64,
+    pub matched_t_ns: i64,
+    pub query_world: u32,
+    pub matched_world: u32,
+    pub score: f32,
+    pub pnp_inliers: u32,
+}
+
+/// A world that joined another set.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct MergeRecord {
+    pub world: u32,
+    pub previous_reference: u32,
+    pub reference: u32,
+    /// Time of the query keyframe of the merging loop (ns, VIO clock).
+    pub t_ns: i64,
+    pub query_id: u64,
+    pub matched_id: u64,
+    /// `direct` or `chained` (breadth-first through other worlds).
+    pub link: String,
+}
+
+/// One stored keyframe: its features for later checks, and where it came from for the records.
+struct StoredKeyframe {
+    features: KeyframeFeatures,
+    t_ns: i64,
+    world: WorldId,
+}
+
+/// The keyframes a long flight accumulates in the `verify` stage, by keyframe id.
+#[derive(Default)]
+pub struct KeyframeStore {
+    keyframes: HashMap<u64, StoredKeyframe>,
+    feature_bytes: usize,
+}
+
+impl KeyframeStore {
+    pub fn insert(&mut self, id: u64, features: KeyframeFeatures, t_ns: i64, world: WorldId) {
+        self.feature_bytes += features.stored_bytes();
+        self.keyframes.insert(
+            id,
+            StoredKeyframe {
+                features,
+                t_ns,
+                world,
+            },
+        );
+    }
+
+    /// What the stored features hold, in bytes.
+    pub fn stored_bytes(&self) -> usize {
+        self.feature_bytes
+    }
+
+    pub fn len(&self) -> usize {
+        self.keyframes.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.keyframes.is_empty()
+    }
+
+    fn get(&self, id: u64) -> Option<&StoredKeyframe> {
+        self.keyframes.get(&id)
+    }
+}
+
+/// What the `verify` stage hands back when it stops.
+pub(super) struct VerifyOutcome {
+    pub(super) stats: StageStats,
+    pub(super) latency: StageLatencies,
+    pub(super) trajectory: Vec<CorrectedKeyframe>,
+    pub(super) feature_bytes: usize,
+}
+
+/// The `verify` stage between keyframes.
+struct Verifier {
+    params: watch::Receiver<Params>,
+    solver: GraphSolver,
+    /// `T_vio_body←calibration_body`: loop poses come in the calibration's body.
+    vio_from_calibration: Isometry3<f64>,
+    store: KeyframeStore,
+    records: Records,
+    latency: StageLatencies,
+    /// Graph inputs sent so far.
+    sent: u64,
+    /// Inputs of the keyframe being handled (and the world starts before it).
+    batch: Vec<GraphInput>,
+}
+
+/// Runs the `verify` stage until the `describe` stage hangs up.
+pub(super) fn verify_loop(
+    rx: Receiver<Verified>,
+    params: watch::Receiver<Params>,
+    solver: GraphSolver,
+    events: EventSender,
+    completions: &Mutex<VecDeque<Completion>>,
+) -> VerifyOutcome {
+    let vio_from_calibration = vio_body_from_calibration(&params.borrow().camera);
+    let mut v = Verifier {
+        params,
+        solver,
+        vio_from_calibration,
+        store: KeyframeStore::default(),
+        records: Records {
+            stats: StageStats::default(),
+            events,
+        },
+        latency: StageLatencies::default(),
+        sent: 0,
+        batch: Vec::new(),
+    };
+    while let Ok(item) = rx.recv() {
+        match item {
+            Verified::NewWorld { t_ns, cause } => {
+                v.batch.push(GraphInput::NewWorld { t_ns, cause });
+            }
+            Verified::Keyframe(kf) => {
+                let done = v.keyframe(*kf);
+                completions
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .push_back(done);
+            }
+        }
+    }
+    v.finish()
+}
+
+impl Verifier {
+    /// Stores a keyframe, checks its candidate and sends its batch to the graph.
+    fn keyframe(&mut self, kf: Described) -> Completion {
+        if let Some(features) = kf.features {
+            self.batch.push(GraphInput::Keyframe(Keyframe {
+                id: kf.seq,
+                t_ns: kf.t_ns,
+                vio_session: kf.vio_session,
+                world_from_body: kf.world_from_body,
+            }));
+            self.records.stats.keyframes_in_graph += 1;
+            self.store.insert(kf.seq, features, kf.t_ns, kf.world);
+            if let Some(c) = kf.candidate {
+                self.check(&c);
+            }
+        }
+        if !self.batch.is_empty() {
+            let n = self.batch.len() as u64;
+            match self.solver.send_batch(std::mem::take(&mut self.batch)) {
+                Ok(()) => self.sent += n,
+                Err(e) => {
+                    tracing::error!(error = %e, "pose graph gone; keyframes are no longer fused")
+                }
+            }
+        }
+        self.records
+            .graph_events(self.solver.drain_events(), &self.store);
+        Completion {
+            seq: kf.seq,
+            graph_inputs: self.sent,
+            enqueued: kf.enqueued,
+        }
+    }
+
+    /// Checks a loop candidate geometrically; a verified loop joins the batch.
+    fn check(&mut self, c: &LoopCandidate) {
+        self.records.stats.candidates += 1;
+        let t = Instant::now();
+        let (Some(q), Some(m)) = (self.store.get(c.query.id), self.store.get(c.matched.id)) else {
+            self.latency.record("geometry", t.elapsed());
+            self.reject("features_missing");
+            return;
+        };
+        let verdict = relative_pose(&q.features, &m.features, &self.params.borrow().geometry);
+        let matched_world = m.world.0;
+        self.latency.record("geometry", t.elapsed());
+        match verdict {
+            Ok(LoopVerdict::Accepted { a_from_b, pnp, .. }) => {
+                self.records.stats.loops_accepted += 1;
+                let query_from_matched =
+                    self.vio_from_calibration * a_from_b * self.vio_from_calibration.inverse();
+                self.records.stats.loops.push(LoopRecord {
+                    query_id: c.query.id,
+                    matched_id: c.matched.id,
+                    query_t_ns: c.query.t_ns,
+                    matched_t_ns: c.matched.t_ns,
+                    query_world: c.query.world,
+                    matched_world,
+                    score: c.score,
+                    pnp_inliers: pnp.inliers as u32,
+                });
+                self.batch.push(GraphInput::Loop(LoopMeasurement {
+                    query: c.query.id,
+                    matched: c.matched.id,
+                    query_from_matched,
+                    inliers: pnp.inliers as u32,
+                }));
+            }
+            Ok(LoopVerdict::Rejected { reason, .. }) => self.reject(reason.code()),
+            Err(e) => {
+                tracing::warn!(error = %e, "geometric check failed");
+                self.reject("error");
+            }
+        }
+    }
+
+    fn reject(&mut self, reason: &str) {
+        *self
+            .records
+            .stats
+            .loops_rejected
+            .entry(reason.to_string())
+            .or_default() += 1;
+    }
+}
+
+/// The figures the `verify` stage keeps and the events it tells the pilot.
+struct Records {
+    stats: StageStats,
+    events: EventSender,
+}
+
+impl Records {
+    /// Records what the graph reported and tells the pilot about merges and switched-off loops.
+    fn graph_events(&mut self, list: Vec<Event>, store: &KeyframeStore) {
+        for e in list {
+            match e {
+                Event::WorldsMerged(m) => self.merged(&m, store),
+                Event::LoopSwitchedOff {
+                    query,
+                    matched,
+                    switch,
+                } => {
+                    self.stats.loops_switched_off += 1;
+                    self.events.send(
+                        MavSeverity::MAV_SEVERITY_WARNING,
+                        format!("relocd: loop {query}-{matched} switched off ({switch:.2})"),
+                    );
+                }
+                Event::InputRejected { reason } => {
+                    self.stats.loops_refused_by_graph += 1;
+                    tracing::debug!(%reason, "graph refused an input");
+                }
+                Event::WorldCreated { world, .. } => {
+                    self.stats.worlds = self.stats.worlds.max(world.0 + 1)
+                }
+                Event::KidnapDetected { .. } => {}
+            }
+        }
+    }
+
+    fn merged(&mut self, m: &Merge, store: &KeyframeStore) {
+        let t_ns = store.get(m.via_loop.0).map_or(0, |k| k.t_ns);
+        let link = match m.link {
+            MergeLink::Direct => "direct",
+            MergeLink::Indirect => "chained",
+        };
+        let text = format!(
+            "relocd: world {} joined world {} ({link})",
+            m.world.0, m.reference.0
+        );
+        tracing::info!(%text, query = m.via_loop.0, matched = m.via_loop.1, "merge");
+        self.events.send(MavSeverity::MAV_SEVERITY_NOTICE, text);
+        self.stats.merges.push(MergeRecord {
+            world: m.world.0,
+            previous_reference: m.previous_reference.0,
+            reference: m.reference.0,
+            t_ns,
+            query_id: m.via_loop.0,
+            matched_id: m.via_loop.1,
+            link: link.to_string(),
+        });
+    }
+}
+
+impl Verifier {
+    /// Applies everything sent, then hands back the figures and the final trajectory.
+    fn finish(self) -> VerifyOutcome {
+        let Verifier {
+            solver,
+            store,
+            mut records,
+            latency,
+            ..
+        } = self;
+        let trajectory = match solver.finish() {
+            Ok((graph, events)) => {
+                records.graph_events(events, &store);
+                graph.corrected_keyframes()
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "pose graph lost; no final trajectory");
+                Vec::new()
+            }
+        };
+        VerifyOutcome {
+            stats: records.stats,
+            latency,
+            trajectory,
+            feature_bytes: store.stored_bytes(),
+        }
+    }
+}

@@ -1,0 +1,425 @@
+//! The `vio-input` thread: it polls the iceoryx2 subscribers, validates each VIO sample and
+//! keyframe, runs kidnap detection, corrects and hands poses to the link, queues keyframes for
+//! the image stages and publishes the daemon's progress.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use mavlink::dialects::ardupilotmega::MavSeverity;
+use tokio::sync::watch;
+
+use super::InputStats;
+use super::image_stages::{ImageStages, StageOutcome};
+use super::kidnap::{KidnapDetector, KidnapSignal, TrackingState, WorldTracker};
+use super::metrics::LatencyHistogram;
+use super::output::{
+    OutputDecision, PoseCorrector, ResetTracker, corrected_pose, output_decision, world_from_body,
+};
+use super::queue::Completion;
+use super::queue::{KeyframeJob, StageItem};
+use crate::fc_link::{EventSender, LinkProgress, LinkState, PoseOut};
+use crate::ipc::{self, IpcError, KeyframeHeader, Progress, Validator, VioSample};
+use crate::params::Params;
+use crate::pose_graph::Corrections;
+use crate::pose_graph::worlds::{NewWorldCause, WorldId};
+use crate::util::pose::pose_from_parts;
+
+/// How long the input thread sleeps when no message is waiting. Bounded latency (well under the
+/// 2 ms goal) at a few percent of a core.
+const IDLE_POLL: Duration = Duration::from_micros(200);
+
+/// How often the input thread removes the resources of dead iceoryx2 nodes.
+const DEAD_NODE_CLEANUP: Duration = Duration::from_secs(2);
+
+/// How often the input thread logs the pipeline's figures.
+const STATUS_LOG_PERIOD: Duration = Duration::from_secs(10);
+
+/// The channels the input thread feeds.
+pub(super) struct InputEnds {
+    pub(super) params: watch::Receiver<Params>,
+    pub(super) pose_tx: watch::Sender<Option<PoseOut>>,
+    pub(super) link_progress: Arc<LinkProgress>,
+    pub(super) state_tx: watch::Sender<LinkState>,
+    pub(super) event_tx: EventSender,
+    pub(super) stop: Arc<AtomicBool>,
+}
+
+type Service = iceoryx2::service::ipc::Service;
+type Subscriber<P, H> = iceoryx2::port::subscriber::Subscriber<Service, P, H>;
+type Publisher<P> = iceoryx2::port::publisher::Publisher<Service, P, ()>;
+
+/// The input thread's iceoryx2 ports.
+struct Ports {
+    node: iceoryx2::node::Node<Service>,
+    vio: Subscriber<VioSample, ()>,
+    keyframes: Subscriber<[u8], KeyframeHeader>,
+    progress: Publisher<Progress>,
+}
+
+fn open_ports(params: &Params) -> Result<Ports, IpcError> {
+    let names = &params.ipc;
+    let port_err = |what: &'static str, service: &str| {
+        let service = service.to_string();
+        move |e: String| IpcError::Port {
+            what,
+            service: service.clone(),
+            message: e,
+        }
+    };
+    let node = ipc::node()?;
+    let vio = ipc::vio_service(&node, &names.vio_service)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| port_err("subscriber creation", &names.vio_service)(format!("{e:?}")))?;
+    let keyframes = ipc::keyframe_service(&node, &names.keyframe_service)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| port_err("subscriber creation", &names.keyframe_service)(format!("{e:?}")))?;
+    let progress_name = names.progress_service_name();
+    let progress = ipc::progress_service(&node, &progress_name)?
+        .publisher_builder()
+        .create()
+        .map_err(|e| port_err("publisher creation", &progress_name)(format!("{e:?}")))?;
+    Ok(Ports {
+        node,
+        vio,
+        keyframes,
+        progress,
+    })
+}
+
+/// State of the input thread between messages.
+struct InputState {
+    stats: InputStats,
+    validator: Validator,
+    resets: ResetTracker,
+    detector: KidnapDetector,
+    worlds: WorldTracker,
+    corrector: PoseCorrector,
+    session: Option<u32>,
+    /// `seq` of the last pose handed to the link, and the number of the last sample received.
+    last_put: u64,
+    keyframe_latency: LatencyHistogram,
+    /// The last value published (`None`: nothing yet, so the first loop announces the daemon).
+    progress: Option<Progress>,
+}
+
+pub(super) fn input_thread(
+    ends: InputEnds,
+    stages: Option<ImageStages>,
+    ready: std::sync::mpsc::Sender<Result<(), IpcError>>,
+) -> (InputStats, Option<StageOutcome>) {
+    let ports = match open_ports(&ends.params.borrow()) {
+        Ok(p) => {
+            let _ = ready.send(Ok(()));
+            p
+        }
+        Err(e) => {
+            let _ = ready.send(Err(e));
+            return (InputStats::default(), stages.map(ImageStages::finish));
+        }
+    };
+    // Without image stages every world keeps its own, uncorrected frame.
+    let (_identity_tx, identity_rx) = watch::channel(Arc::new(Corrections::default()));
+    let corrections = stages
+        .as_ref()
+        .map_or(identity_rx, ImageStages::corrections);
+    let mut st = {
+        let p = ends.params.borrow();
+        InputState {
+            stats: InputStats::default(),
+            validator: Validator::default(),
+            resets: ResetTracker::default(),
+            detector: KidnapDetector::new(&p.vio),
+            worlds: WorldTracker::default(),
+            corrector: PoseCorrector::new(&p.pose_graph),
+            session: None,
+            last_put: 0,
+            keyframe_latency: LatencyHistogram::default(),
+            progress: None,
+        }
+    };
+    let mut last_cleanup = Instant::now();
+    let mut last_status = Instant::now();
+    while !ends.stop.load(Ordering::Relaxed) {
+        if last_cleanup.elapsed() >= DEAD_NODE_CLEANUP {
+            // A publisher that crashed leaves its port behind; removing it lets its restarted
+            // self (or a C++ publisher that does no cleanup of its own) connect again.
+            last_cleanup = Instant::now();
+            let report = ports.node.try_cleanup_dead_nodes();
+            if report.cleanups > 0 {
+                tracing::info!(
+                    cleaned = report.cleanups,
+                    "iceoryx2: removed dead publisher nodes"
+                );
+            }
+        }
+        let mut idle = true;
+        loop {
+            let sample = match ports.vio.receive() {
+                Ok(Some(s)) => *s.payload(),
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!(error = ?e, "VIO receive failed");
+                    break;
+                }
+            };
+            idle = false;
+            on_vio_sample(&mut st, &ends, &stages, &corrections, sample);
+        }
+        loop {
+            match ports.keyframes.receive() {
+                Ok(Some(kf)) => {
+                    idle = false;
+                    on_keyframe(&mut st, &ends, &stages, kf.user_header(), kf.payload());
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!(error = ?e, "keyframe receive failed");
+                    break;
+                }
+            }
+        }
+        if let Some(stages) = &stages {
+            let inputs = corrections.borrow().inputs;
+            for c in stages.settled(inputs) {
+                settle(&mut st, &c);
+            }
+        }
+        publish_progress(&mut st, &ends, &ports.progress);
+        if last_status.elapsed() >= STATUS_LOG_PERIOD {
+            last_status = Instant::now();
+            let latency = st.keyframe_latency.summary();
+            tracing::info!(
+                vio_accepted = st.stats.vio_accepted,
+                keyframes_accepted = st.stats.keyframes_accepted,
+                keyframes_handled = st.stats.keyframes_handled,
+                queue_depth = stages.as_ref().map_or(0, ImageStages::depth),
+                keyframe_p50_ms = latency.p50_ms,
+                keyframe_p99_ms = latency.p99_ms,
+                "pipeline status"
+            );
+        }
+        if idle {
+            std::thread::sleep(IDLE_POLL);
+        }
+    }
+    let outcome = stages.map(ImageStages::finish);
+    let mut stats = st.stats;
+    stats.dropped = st
+        .validator
+        .dropped
+        .iter()
+        .map(|(k, v)| (k.to_string(), *v))
+        .collect();
+    stats.reset_counter = st.resets.counter;
+    stats.reset_steps_vio = st.resets.steps_vio;
+    stats.reset_steps_correction = st.resets.steps_correction;
+    stats.keyframe_latency = st.keyframe_latency.summary();
+    (stats, outcome)
+}
+
+fn settle(st: &mut InputState, c: &Completion) {
+    st.stats.keyframes_handled += 1;
+    st.keyframe_latency.record(c.enqueued.elapsed());
+}
+
+/// Publishes how far the daemon got, when that changed.
+fn publish_progress(st: &mut InputState, ends: &InputEnds, publisher: &Publisher<Progress>) {
+    // A sample is handled once the link took it or a later one (the watch keeps the newest).
+    let taken = ends.link_progress.taken.load(Ordering::Acquire);
+    let vio_handled = if taken >= st.last_put {
+        st.stats.vio_received
+    } else {
+        st.last_put - 1
+    };
+    let now = Progress {
+        vio_handled,
+        keyframes_handled: st.stats.keyframes_handled,
+        poses_sent: ends.link_progress.sent.load(Ordering::Acquire),
+    };
+    if st.progress == Some(now) {
+        return;
+    }
+    match publisher.send_copy(now) {
+        Ok(_) => st.progress = Some(now),
+        Err(e) => tracing::debug!(error = ?e, "progress not published"),
+    }
+}
+
+fn world_event(text: String, severity: MavSeverity, ends: &InputEnds) {
+    tracing::warn!(%text, "world change");
+    ends.event_tx.send(severity, text);
+}
+
+fn on_vio_sample(
+    st: &mut InputState,
+    ends: &InputEnds,
+    stages: &Option<ImageStages>,
+    corrections: &watch::Receiver<Arc<Corrections>>,
+    sample: VioSample,
+) {
+    let received = Instant::now();
+    st.stats.vio_received += 1;
+    let max_speed = ends.params.borrow().vio.max_speed_mps;
+    let Ok(sample) = st.validator.vio(&sample, max_speed) else {
+        return;
+    };
+    st.stats.vio_accepted += 1;
+    if st.session != Some(sample.session_id) {
+        st.session = Some(sample.session_id);
+        st.stats.vio_sessions += 1;
+    }
+    let t_ns = sample.timestamp_ns as i64;
+    let mut new_world = None;
+    if st.worlds.current.is_none() {
+        new_world = st
+            .worlds
+            .start(NewWorldCause::Start)
+            .map(|w| (w, NewWorldCause::Start));
+    }
+    match st
+        .detector
+        .update(t_ns, u64::from(sample.session_id), sample.tracked_features)
+    {
+        Ok(Some(KidnapSignal::NewWorld { cause, .. })) => {
+            let (severity, text) = match cause {
+                NewWorldCause::FeatureCollapse {
+                    features,
+                    below_for_s,
+                } => {
+                    st.stats.kidnaps += 1;
+                    (
+                        MavSeverity::MAV_SEVERITY_CRITICAL,
+                        format!(
+                            "relocd: kidnap detected ({features} features for {below_for_s:.1} s)"
+                        ),
+                    )
+                }
+                NewWorldCause::SessionChange { to, .. } => (
+                    MavSeverity::MAV_SEVERITY_WARNING,
+                    format!("relocd: VIO re-initialised (session {to})"),
+                ),
+                NewWorldCause::Start => (
+                    MavSeverity::MAV_SEVERITY_INFO,
+                    "relocd: first world".to_string(),
+                ),
+            };
+            world_event(text, severity, ends);
+            if let Some(w) = st.worlds.start(cause) {
+                new_world = Some((w, cause));
+            }
+        }
+        Ok(Some(KidnapSignal::Recovered { .. })) => {
+            ends.event_tx.send(
+                MavSeverity::MAV_SEVERITY_NOTICE,
+                "relocd: VIO tracking again".to_string(),
+            );
+        }
+        Ok(None) => {}
+        // The validator already dropped samples that go back in time.
+        Err(e) => tracing::debug!(error = %e, "kidnap detector"),
+    }
+    if let Some((world, cause)) = new_world {
+        st.stats.worlds_started += 1;
+        if let Some(stages) = stages {
+            stages.push(StageItem::NewWorld { world, t_ns, cause });
+        }
+    }
+    let tracking = st.detector.state();
+    let link_state = match tracking {
+        TrackingState::Tracking => LinkState::Active,
+        TrackingState::Kidnapped => LinkState::Critical,
+    };
+    ends.state_tx.send_if_modified(|s| {
+        let changed = *s != link_state;
+        *s = link_state;
+        changed
+    });
+    let policy = ends.params.borrow().mavlink.kidnap_output;
+    let decision = output_decision(tracking, policy);
+    if decision == OutputDecision::Withhold {
+        st.stats.poses_withheld += 1;
+        return;
+    }
+    let world = st.worlds.current.unwrap_or(WorldId(0));
+    let corrections = corrections.borrow().clone();
+    let vio_pose = world_from_body(&sample);
+    let corrected = st.corrector.correct(&corrections, world, &vio_pose);
+    let counter = st.resets.update(sample.session_id, corrected.reset);
+    let ref_from_world = corrected.ref_from_body * vio_pose.inverse();
+    let mut pose = corrected_pose(&sample, &ref_from_world, received, counter);
+    pose.seq = st.stats.vio_received;
+    if decision == OutputDecision::SendDegraded {
+        pose.quality_percent = 1;
+    }
+    st.last_put = pose.seq;
+    ends.pose_tx.send_replace(Some(pose));
+}
+
+fn on_keyframe(
+    st: &mut InputState,
+    ends: &InputEnds,
+    stages: &Option<ImageStages>,
+    header: &KeyframeHeader,
+    payload: &[u8],
+) {
+    st.stats.keyframes_received += 1;
+    if st.validator.keyframe(header, payload.len()).is_err() {
+        return;
+    }
+    st.stats.keyframes_accepted += 1;
+    let min_features = ends.params.borrow().vio.kidnap_min_feat;
+    let usable = st.detector.state() == TrackingState::Tracking
+        && header.tracked_features >= min_features
+        && st.session == Some(header.session_id);
+    let (Some(stages), true, Some(world)) = (stages, usable, st.worlds.current) else {
+        if !usable {
+            st.stats.keyframes_skipped += 1;
+        }
+        st.stats.keyframes_handled += 1;
+        return;
+    };
+    let (w, h, stride) = (
+        header.width as usize,
+        header.height as usize,
+        header.stride_bytes as usize,
+    );
+    let unpad = |image: &[u8]| -> Vec<u8> {
+        image
+            .chunks_exact(stride)
+            .flat_map(|row| &row[..w])
+            .copied()
+            .collect()
+    };
+    let (left, right) = payload.split_at(stride * h);
+    let job = KeyframeJob {
+        seq: st.stats.keyframes_accepted,
+        t_ns: header.timestamp_ns as i64,
+        world,
+        vio_session: u64::from(header.session_id),
+        world_from_body: pose_from_parts(
+            header.position_world_m,
+            normalised(header.orientation_world_body_xyzw),
+        ),
+        width: header.width,
+        height: header.height,
+        left: unpad(left),
+        right: unpad(right),
+        enqueued: Instant::now(),
+    };
+    st.worlds.has_keyframes = true;
+    if let Some(dropped) = stages.push(StageItem::Keyframe(job)) {
+        tracing::debug!(
+            keyframe = dropped,
+            "image stages behind: oldest keyframe dropped"
+        );
+        st.stats.keyframes_handled += 1;
+    }
+}
+
+fn normalised(q: [f64; 4]) -> [f64; 4] {
+    let n = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+    if n > 0.0 { q.map(|x| x / n) } else { q }
+}
