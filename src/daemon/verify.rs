@@ -257,6 +257,33 @@ impl Verifier {
         }
     }
 
+    /// Applies everything sent, then hands back the figures and the final trajectory.
+    fn finish(self) -> VerifyOutcome {
+        let Verifier {
+            solver,
+            store,
+            mut records,
+            latency,
+            ..
+        } = self;
+        let trajectory = match solver.finish() {
+            Ok((graph, events)) => {
+                records.graph_events(events, &store);
+                graph.corrected_keyframes()
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "pose graph lost; no final trajectory");
+                Vec::new()
+            }
+        };
+        VerifyOutcome {
+            stats: records.stats,
+            latency,
+            trajectory,
+            feature_bytes: store.stored_bytes(),
+        }
+    }
+
     fn reject(&mut self, reason: &str) {
         *self
             .records
@@ -323,34 +350,5 @@ impl Records {
             matched_id: m.via_loop.1,
             link: link.to_string(),
         });
-    }
-}
-
-impl Verifier {
-    /// Applies everything sent, then hands back the figures and the final trajectory.
-    fn finish(self) -> VerifyOutcome {
-        let Verifier {
-            solver,
-            store,
-            mut records,
-            latency,
-            ..
-        } = self;
-        let trajectory = match solver.finish() {
-            Ok((graph, events)) => {
-                records.graph_events(events, &store);
-                graph.corrected_keyframes()
-            }
-            Err(e) => {
-                tracing::error!(error = %e, "pose graph lost; no final trajectory");
-                Vec::new()
-            }
-        };
-        VerifyOutcome {
-            stats: records.stats,
-            latency,
-            trajectory,
-            feature_bytes: store.stored_bytes(),
-        }
     }
 }

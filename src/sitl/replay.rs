@@ -17,9 +17,11 @@ use nalgebra::Isometry3;
 use super::flight::flu_from_imu;
 use super::mission::Mission;
 use super::render::{self, RenderError};
+use super::tlog::TlogError;
 use super::vio_sim::{self, VioPose, VioSource};
 use crate::daemon::RunSummary;
 use crate::dataset::{AslReader, DatasetError};
+use crate::geometry::calibration::CalibrationError;
 use crate::ipc::{self, KeyframeHeader, PIXEL_FORMAT_MONO8, Progress, VioSample};
 use crate::params::Params;
 use crate::trajectory::{self, StampedPose, TrajectoryError};
@@ -36,6 +38,10 @@ pub enum SitlError {
     Trajectory(#[from] TrajectoryError),
     #[error(transparent)]
     Image(#[from] ImageError),
+    #[error(transparent)]
+    Calibration(#[from] CalibrationError),
+    #[error(transparent)]
+    Tlog(#[from] TlogError),
     #[error(transparent)]
     Plot(#[from] PlotError),
     #[error("{what} {path}: {source}")]

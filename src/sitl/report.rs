@@ -247,7 +247,7 @@ pub fn build_report(
         .reduce(f64::max);
 
     // The online output as the autopilot received it.
-    let records = read_tlog(&record.tlog).map_err(|e| err(e.to_string()))?;
+    let records = read_tlog(&record.tlog)?;
     let outputs = output_poses(&records);
     let matched = match_outputs(samples, &outputs, realtime);
     let online = merged_outputs(&matched, &stages, corrected.reference0);
@@ -434,8 +434,7 @@ fn kidnap_outcomes(
     t0: i64,
 ) -> Result<Vec<KidnapOutcome>, SitlError> {
     let secs = |t_ns: i64| (t_ns - t0) as f64 * 1e-9;
-    let cam0 = CameraCalibration::from_euroc_file(&AslReader::open(&seq.root)?.sensor_yaml(0))
-        .map_err(|e| err(e.to_string()))?;
+    let cam0 = CameraCalibration::from_euroc_file(&AslReader::open(&seq.root)?.sensor_yaml(0))?;
     let camera = |s: &PublishedSample| {
         s.truth_from_body * super::flight::flu_from_imu() * cam0.body_from_sensor
     };
@@ -762,13 +761,13 @@ fn plot_errors(
         plot::Series {
             label: "merged into the first world".to_string(),
             colour: plot::colour(1),
-            width_px: 1,
+            width_px: 2,
             lines: merged,
         },
         plot::Series {
             label: "not merged yet (own frame, clipped)".to_string(),
             colour: plot::colour(2),
-            width_px: 1,
+            width_px: 2,
             lines: unmerged,
         },
     ];
