@@ -6,9 +6,12 @@
 //! verified loops into corrections of the VIO pose sent to the flight controller.
 //!
 //! The daemon's stages ([`ipc`], [`place`], [`geometry`], [`pose_graph`], [`fc_link`]) are wired
-//! by [`daemon`]; the tooling around it ([`sitl`], [`eval`], [`bench`], [`dataset`]) imports the
+//! by [`daemon`]; the tooling around it ([`sitl`], [`eval`], [`mod@bench`], [`dataset`]) imports the
 //! daemon, never the other way round. `docs/architecture.md` tables the layers. Each module has
 //! its own typed error.
+
+// Library code reports fallible input as typed errors; tests may unwrap (clippy.toml).
+#![warn(clippy::unwrap_used, clippy::expect_used)]
 
 pub mod bench;
 pub mod daemon;

@@ -8,7 +8,7 @@ use std::path::Path;
 
 use serde_norway::Value as Yaml;
 
-/// Longest `param_id` the MAVLink parameter protocol carries (`PARAM_VALUE.param_id`, char[16]).
+/// Longest `param_id` the MAVLink parameter protocol carries (`PARAM_VALUE.param_id`, `char[16]`).
 pub const MAV_PARAM_ID_LEN: usize = 16;
 
 /// A parameter value in its loosely typed form, as YAML and the MAVLink parameter protocol see it.

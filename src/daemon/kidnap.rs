@@ -1,5 +1,5 @@
 //! Kidnap detection on the VIO path: a collapse of the tracked features held for
-//! `vio.kidnap_hold_s`, or a new VIO session id, starts a new world; [`WorldTracker`] decides
+//! `vio.kidnap_hold_s`, or a new VIO session id, starts a new world; the world tracker decides
 //! which world the samples and keyframes that follow belong to.
 
 use crate::params::VioParams;

@@ -1,4 +1,4 @@
-//! The daemon, wired in one place. The `vio-input` thread ([`vio_input`]) validates VIO samples,
+//! The daemon, wired in one place. The `vio-input` thread (`vio_input.rs`) validates VIO samples,
 //! detects kidnaps ([`kidnap`]), corrects each pose ([`output`]) and hands it to the
 //! flight-controller link ([`crate::fc_link`]). Accepted keyframes go to the image stages
 //! ([`image_stages`], [`verify`]) through a queue that never blocks ([`queue`]), and their

@@ -29,7 +29,7 @@ pub struct PoseOut {
     /// faster than real time is thinned exactly as the live stream would be.
     pub vio_t_ns: i64,
     /// Number of the VIO sample this came from (counted from 1 by the input stage); the link
-    /// stores the newest one it took in [`LinkInputs::taken`].
+    /// stores the newest one it took in [`LinkProgress::taken`].
     pub seq: u64,
     pub position_enu_m: Vector3<f64>,
     pub attitude_enu_flu: UnitQuaternion<f64>,

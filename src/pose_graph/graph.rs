@@ -110,7 +110,7 @@ impl PoseGraph {
     }
 
     /// Starts a new world for the keyframes that follow (a kidnap or a VIO re-initialisation).
-    /// Keyframes taken while [`crate::pose_graph::worlds::TrackingState::Kidnapped`] should not be added:
+    /// Keyframes taken while [`crate::daemon::kidnap::TrackingState::Kidnapped`] should not be added:
     /// the VIO pose is not trustworthy until its features recover.
     pub fn start_world(&mut self, t_ns: i64, cause: NewWorldCause) -> Vec<Event> {
         let mut events = Vec::new();

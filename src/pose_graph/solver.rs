@@ -15,7 +15,7 @@ use crate::params::PoseGraphParams;
 /// Inputs of the solver thread, applied in the order sent.
 #[derive(Clone, Debug)]
 pub enum GraphInput {
-    /// From [`crate::pose_graph::worlds::KidnapDetector`]: start a new world.
+    /// From [`crate::daemon::kidnap::KidnapDetector`]: start a new world.
     NewWorld {
         t_ns: i64,
         cause: NewWorldCause,

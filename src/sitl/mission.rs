@@ -149,7 +149,7 @@ impl Default for RenderSpec {
 #[derive(Clone, Debug, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct VioSpec {
-    /// A recorded VIO trajectory (TUM: t[s] x y z qx qy qz qw of the IMU body in the VIO's
+    /// A recorded VIO trajectory (TUM: `t[s] x y z qx qy qz qw` of the IMU body in the VIO's
     /// frame) to replay instead of simulating one; relative to the mission's folder.
     #[serde(default)]
     pub recorded: Option<PathBuf>,

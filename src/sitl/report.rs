@@ -745,7 +745,8 @@ fn plot_errors(
         .map(|e| e.1 * 1.2)
         .fold(0.05, f64::max);
     // Runs of merged and unmerged samples, each its own line.
-    let (mut merged, mut unmerged): (Vec<Vec<(f64, f64)>>, Vec<Vec<(f64, f64)>>) = (vec![], vec![]);
+    let mut merged: Vec<Vec<(f64, f64)>> = Vec::new();
+    let mut unmerged: Vec<Vec<(f64, f64)>> = Vec::new();
     let mut last: Option<bool> = None;
     for &(t, e, m) in &errors {
         let runs = if m { &mut merged } else { &mut unmerged };
