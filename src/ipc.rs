@@ -71,19 +71,23 @@ impl KeyframeHeader {
 pub enum IpcError {
     #[error("invalid iceoryx2 service name {name:?}: {message}")]
     ServiceName { name: String, message: String },
-    #[error("iceoryx2 {what} failed for service {service:?}: {message}")]
+    #[error("iceoryx2 {what} failed for service {service:?}: {source}")]
     Port {
         what: &'static str,
         service: String,
-        message: String,
+        source: Box<dyn std::error::Error + Send + Sync>,
     },
 }
 
-fn port_err<'a>(what: &'static str, service: &'a str) -> impl Fn(String) -> IpcError + 'a {
-    move |message| IpcError::Port {
+/// Wraps an iceoryx2 error from `what` on `service`, keeping it as the source.
+pub fn port_err<'a, E: std::error::Error + Send + Sync + 'static>(
+    what: &'static str,
+    service: &'a str,
+) -> impl Fn(E) -> IpcError + 'a {
+    move |e| IpcError::Port {
         what,
         service: service.to_string(),
-        message,
+        source: Box::new(e),
     }
 }
 
@@ -92,7 +96,7 @@ fn port_err<'a>(what: &'static str, service: &'a str) -> impl Fn(String) -> IpcE
 pub fn node() -> Result<Node<ipc::Service>, IpcError> {
     let node = NodeBuilder::new()
         .create::<ipc::Service>()
-        .map_err(|e| port_err("node creation", "-")(format!("{e:?}")))?;
+        .map_err(port_err("node creation", "-"))?;
     let report = node.try_cleanup_dead_nodes();
     if report.cleanups > 0 || report.failed_cleanups > 0 {
         tracing::info!(
@@ -125,7 +129,7 @@ pub fn vio_service(
         .history_size(1)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(|e| port_err("open_or_create", name)(format!("{e:?}")))
+        .map_err(port_err("open_or_create", name))
 }
 
 /// Samples a subscriber buffers: two seconds at the fastest VIO rate we accept (200 Hz), so a
@@ -150,7 +154,7 @@ pub fn keyframe_service(
         .subscriber_max_buffer_size(KEYFRAME_BUFFER)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(|e| port_err("open_or_create", name)(format!("{e:?}")))
+        .map_err(port_err("open_or_create", name))
 }
 
 /// Keyframes a subscriber buffers before the oldest is overwritten (safe overflow): the image
@@ -188,7 +192,7 @@ pub fn progress_service(
         .history_size(1)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(|e| port_err("open_or_create", name)(format!("{e:?}")))
+        .map_err(port_err("open_or_create", name))
 }
 
 /// Progress values a subscriber buffers; older ones are overwritten, which loses nothing since

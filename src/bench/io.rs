@@ -10,7 +10,7 @@ use mavlink::MavConnection;
 use mavlink::dialects::ardupilotmega::MavMessage;
 
 use crate::daemon::{self, DaemonConfig, PipelineError};
-use crate::ipc::{self, VioSample};
+use crate::ipc::{self, IpcError, VioSample};
 use crate::params::Params;
 use crate::util::stats::percentile;
 
@@ -20,8 +20,16 @@ const INDEX_STEP_M: f64 = 0.001;
 
 #[derive(Debug, thiserror::Error)]
 pub enum BenchError {
-    #[error("bench set-up failed: {0}")]
-    Setup(String),
+    #[error("bench set-up: {what}")]
+    Setup {
+        what: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    #[error("a bench thread panicked while holding the {0} record")]
+    Poisoned(&'static str),
     #[error("no pose came back: {0}")]
     NoData(String),
     #[error("the daemon under test failed")]
@@ -42,10 +50,11 @@ pub struct IoLatency {
 
 /// Publishes `count` samples at `rate_hz` into a daemon started in this process and measures.
 pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
-    let setup = |e: String| BenchError::Setup(e);
+    let setup =
+        |what: &'static str| move |source: std::io::Error| BenchError::Setup { what, source };
     let port = std::net::UdpSocket::bind("127.0.0.1:0")
         .and_then(|s| s.local_addr())
-        .map_err(|e| setup(e.to_string()))?
+        .map_err(setup("binding a UDP port on 127.0.0.1"))?
         .port();
     let service = format!("relocd/bench/io/{}", std::process::id());
     let mut params = Params::default();
@@ -55,7 +64,7 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
     params.mavlink.pose_rate_hz = 200.0;
 
     let peer = mavlink::connect::<MavMessage>(&format!("udpin:127.0.0.1:{port}"))
-        .map_err(|e| setup(format!("UDP peer: {e}")))?;
+        .map_err(setup("opening the UDP peer"))?;
     let published: Arc<Mutex<Vec<Option<Instant>>>> = Arc::new(Mutex::new(vec![None; count]));
     let arrivals: Arc<Mutex<Vec<(usize, Instant)>>> = Arc::new(Mutex::new(Vec::new()));
     {
@@ -77,7 +86,7 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
         .worker_threads(1)
         .enable_all()
         .build()
-        .map_err(|e| setup(e.to_string()))?;
+        .map_err(setup("starting the tokio runtime"))?;
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let daemon = runtime.spawn(daemon::run_daemon(
         DaemonConfig {
@@ -90,12 +99,12 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
     // Let the daemon open its services and link.
     std::thread::sleep(Duration::from_millis(500));
 
-    let node = ipc::node().map_err(|e| setup(e.to_string()))?;
-    let publisher = ipc::vio_service(&node, &format!("{service}/vio"))
-        .map_err(|e| setup(e.to_string()))?
+    let node = ipc::node()?;
+    let vio_service = format!("{service}/vio");
+    let publisher = ipc::vio_service(&node, &vio_service)?
         .publisher_builder()
         .create()
-        .map_err(|e| setup(format!("{e:?}")))?;
+        .map_err(ipc::port_err("publisher creation", &vio_service))?;
     let period = Duration::from_secs_f64(1.0 / rate_hz);
     let start = Instant::now();
     for i in 0..count {
@@ -110,14 +119,14 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
         };
         let loaned = publisher
             .loan_uninit()
-            .map_err(|e| setup(format!("{e:?}")))?;
+            .map_err(ipc::port_err("VIO loan", &vio_service))?;
         if let Ok(mut p) = published.lock() {
             p[i] = Some(Instant::now());
         }
         loaned
             .write_payload(sample)
             .send()
-            .map_err(|e| setup(format!("{e:?}")))?;
+            .map_err(ipc::port_err("VIO send", &vio_service))?;
         if (i + 1) % (count / 5).max(1) == 0 {
             tracing::info!(sent = i + 1, of = count, "bench io");
         }
@@ -133,8 +142,12 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
         .map_err(BenchError::DaemonPanicked)?
         .map_err(BenchError::Daemon)?;
 
-    let published = published.lock().map_err(|e| setup(e.to_string()))?;
-    let arrivals = arrivals.lock().map_err(|e| setup(e.to_string()))?;
+    let published = published
+        .lock()
+        .map_err(|_| BenchError::Poisoned("published"))?;
+    let arrivals = arrivals
+        .lock()
+        .map_err(|_| BenchError::Poisoned("arrivals"))?;
     let mut ms: Vec<f64> = arrivals
         .iter()
         .filter_map(|(i, at)| {

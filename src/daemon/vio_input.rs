@@ -59,28 +59,23 @@ struct Ports {
 
 fn open_ports(params: &Params) -> Result<Ports, IpcError> {
     let names = &params.ipc;
-    let port_err = |what: &'static str, service: &str| {
-        let service = service.to_string();
-        move |e: String| IpcError::Port {
-            what,
-            service: service.clone(),
-            message: e,
-        }
-    };
     let node = ipc::node()?;
     let vio = ipc::vio_service(&node, &names.vio_service)?
         .subscriber_builder()
         .create()
-        .map_err(|e| port_err("subscriber creation", &names.vio_service)(format!("{e:?}")))?;
+        .map_err(ipc::port_err("subscriber creation", &names.vio_service))?;
     let keyframes = ipc::keyframe_service(&node, &names.keyframe_service)?
         .subscriber_builder()
         .create()
-        .map_err(|e| port_err("subscriber creation", &names.keyframe_service)(format!("{e:?}")))?;
+        .map_err(ipc::port_err(
+            "subscriber creation",
+            &names.keyframe_service,
+        ))?;
     let progress_name = names.progress_service_name();
     let progress = ipc::progress_service(&node, &progress_name)?
         .publisher_builder()
         .create()
-        .map_err(|e| port_err("publisher creation", &progress_name)(format!("{e:?}")))?;
+        .map_err(ipc::port_err("publisher creation", &progress_name))?;
     Ok(Ports {
         node,
         vio,

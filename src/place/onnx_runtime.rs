@@ -6,7 +6,7 @@
 
 use std::fmt;
 use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 
 use ndarray::{ArrayD, ArrayViewD};
 use ort::session::Session;
@@ -50,14 +50,29 @@ pub enum OnnxError {
     NotFound(String),
     #[error("{source_name} names {path}, which does not exist")]
     Missing { source_name: String, path: PathBuf },
-    #[error("cannot start ONNX Runtime from {path}: {message}")]
-    Load { path: PathBuf, message: String },
-    #[error("cannot load model {path}: {message}")]
-    Model { path: PathBuf, message: String },
+    #[error("cannot open the ONNX Runtime library {path}: {source}")]
+    Library {
+        path: PathBuf,
+        source: Arc<ort::LoadDynamicError>,
+    },
+    #[error("cannot start ONNX Runtime from {path}: {source}")]
+    Load {
+        path: PathBuf,
+        source: Arc<ort::Error>,
+    },
+    #[error("cannot load model {path}: {}", source.as_ref().map_or("no such file".to_string(), |e| e.to_string()))]
+    Model {
+        path: PathBuf,
+        /// `None`: the file does not exist.
+        source: Option<Arc<ort::Error>>,
+    },
     #[error("model {path}: {message}")]
     Contract { path: PathBuf, message: String },
-    #[error("inference failed on model {path}: {message}")]
-    Run { path: PathBuf, message: String },
+    #[error("inference failed on model {path}: {source}")]
+    Run {
+        path: PathBuf,
+        source: Arc<ort::Error>,
+    },
 }
 
 /// The project directory: where `Cargo.toml`, `.venv` and `build/` live in a checkout.
@@ -140,15 +155,18 @@ pub fn runtime(params_path: &str) -> Result<&'static Runtime, OnnxError> {
     RUNTIME
         .get_or_init(|| {
             let located = locate(params_path)?;
-            let load_err = |message: String| OnnxError::Load {
+            let load_err = |e: ort::Error| OnnxError::Load {
                 path: located.path.clone(),
-                message,
+                source: Arc::new(e),
             };
             let env = ort::init_from(&located.path)
-                .map_err(|e| load_err(e.to_string()))?
+                .map_err(|e| OnnxError::Library {
+                    path: located.path.clone(),
+                    source: Arc::new(e),
+                })?
                 .with_name("relocd")
                 .build()
-                .map_err(|e| load_err(e.to_string()))?;
+                .map_err(load_err)?;
             tracing::info!(
                 path = %located.path.display(),
                 source = %located.source,
@@ -176,19 +194,19 @@ pub struct OnnxModel {
 impl OnnxModel {
     /// Loads a model on `threads` intra-op threads.
     pub fn load(rt: &Runtime, path: &Path, threads: usize) -> Result<OnnxModel, OnnxError> {
-        let model_err = |message: String| OnnxError::Model {
+        let model_err = |source: Option<ort::Error>| OnnxError::Model {
             path: path.to_path_buf(),
-            message,
+            source: source.map(Arc::new),
         };
         if !path.is_file() {
-            return Err(model_err("no such file".to_string()));
+            return Err(model_err(None));
         }
         let session = Session::builder(&rt.env)
-            .map_err(|e| model_err(e.to_string()))?
+            .map_err(|e| model_err(Some(e)))?
             .with_intra_threads(threads)
-            .map_err(|e| model_err(e.to_string()))?
+            .map_err(|e| model_err(Some(e.into())))?
             .commit_from_file(path)
-            .map_err(|e| model_err(e.to_string()))?;
+            .map_err(|e| model_err(Some(e)))?;
         let contract = |message: String| OnnxError::Contract {
             path: path.to_path_buf(),
             message,
@@ -241,18 +259,17 @@ impl OnnxModel {
 
     /// Runs the model on one input array and returns its output.
     pub fn run(&mut self, input: ArrayViewD<'_, f32>) -> Result<ArrayD<f32>, OnnxError> {
-        let run_err = |message: String| OnnxError::Run {
-            path: self.path.clone(),
-            message,
+        let path = &self.path;
+        let run_err = |e: ort::Error| OnnxError::Run {
+            path: path.clone(),
+            source: Arc::new(e),
         };
-        let tensor = TensorRef::from_array_view(input).map_err(|e| run_err(e.to_string()))?;
+        let tensor = TensorRef::from_array_view(input).map_err(run_err)?;
         let outputs = self
             .session
             .run(ort::inputs![self.input_name.as_str() => tensor])
-            .map_err(|e| run_err(e.to_string()))?;
-        let out = outputs[0]
-            .try_extract_array::<f32>()
-            .map_err(|e| run_err(e.to_string()))?;
+            .map_err(run_err)?;
+        let out = outputs[0].try_extract_array::<f32>().map_err(run_err)?;
         Ok(out.to_owned())
     }
 }

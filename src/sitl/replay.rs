@@ -22,7 +22,7 @@ use super::vio_sim::{self, VioPose, VioSource};
 use crate::daemon::RunSummary;
 use crate::dataset::{AslReader, DatasetError};
 use crate::geometry::calibration::CalibrationError;
-use crate::ipc::{self, KeyframeHeader, PIXEL_FORMAT_MONO8, Progress, VioSample};
+use crate::ipc::{self, IpcError, KeyframeHeader, PIXEL_FORMAT_MONO8, Progress, VioSample};
 use crate::params::Params;
 use crate::trajectory::{self, StampedPose, TrajectoryError};
 use crate::util::image::{ImageError, read_mono8};
@@ -56,8 +56,8 @@ pub enum SitlError {
     Setup(String),
     #[error("no free UDP port on 127.0.0.1")]
     NoUdpPort(#[source] std::io::Error),
-    #[error("iceoryx2: {0}")]
-    Ipc(String),
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
     #[error("the daemon {0}; see daemon.log in the output folder")]
     Daemon(String),
 }
@@ -501,10 +501,9 @@ fn start_daemon(
 struct ReplayPorts {
     vio: iceoryx2::port::publisher::Publisher<Service, VioSample, ()>,
     keyframes: KeyframePublisher,
-}
-
-fn ipc_err(what: &'static str) -> impl Fn(String) -> SitlError {
-    move |e| SitlError::Ipc(format!("{what}: {e}"))
+    /// Service names, for errors.
+    vio_service: String,
+    keyframe_service: String,
 }
 
 /// Opens the publishers (keyframes of `w`×`h` stereo images) and the progress subscriber.
@@ -519,24 +518,36 @@ fn open_ports(
     ),
     SitlError,
 > {
-    let node = ipc::node().map_err(|e| ipc_err("node")(e.to_string()))?;
-    let vio = ipc::vio_service(&node, &params.ipc.vio_service)
-        .map_err(|e| ipc_err("VIO service")(e.to_string()))?
+    let node = ipc::node()?;
+    let vio = ipc::vio_service(&node, &params.ipc.vio_service)?
         .publisher_builder()
         .create()
-        .map_err(|e| ipc_err("VIO publisher")(format!("{e:?}")))?;
-    let keyframes = ipc::keyframe_service(&node, &params.ipc.keyframe_service)
-        .map_err(|e| ipc_err("keyframe service")(e.to_string()))?
+        .map_err(ipc::port_err(
+            "VIO publisher creation",
+            &params.ipc.vio_service,
+        ))?;
+    let keyframes = ipc::keyframe_service(&node, &params.ipc.keyframe_service)?
         .publisher_builder()
         .initial_max_slice_len(2 * w * h)
         .create()
-        .map_err(|e| ipc_err("keyframe publisher")(format!("{e:?}")))?;
-    let progress = ipc::progress_service(&node, &params.ipc.progress_service)
-        .map_err(|e| ipc_err("progress service")(e.to_string()))?
+        .map_err(ipc::port_err(
+            "keyframe publisher creation",
+            &params.ipc.keyframe_service,
+        ))?;
+    let progress = ipc::progress_service(&node, &params.ipc.progress_service)?
         .subscriber_builder()
         .create()
-        .map_err(|e| ipc_err("progress subscriber")(format!("{e:?}")))?;
-    Ok((ReplayPorts { vio, keyframes }, progress))
+        .map_err(ipc::port_err(
+            "progress subscriber creation",
+            &params.ipc.progress_service,
+        ))?;
+    let ports = ReplayPorts {
+        vio,
+        keyframes,
+        vio_service: params.ipc.vio_service.clone(),
+        keyframe_service: params.ipc.keyframe_service.clone(),
+    };
+    Ok((ports, progress))
 }
 
 /// Runs the replay: stand-in, daemon, publishing, shutdown. `print` gets progress lines.
@@ -635,10 +646,10 @@ fn publish_flight(
         ports
             .vio
             .loan_uninit()
-            .map_err(|e| ipc_err("VIO loan")(format!("{e:?}")))?
+            .map_err(ipc::port_err("VIO loan", &ports.vio_service))?
             .write_payload(vio_sample(v))
             .send()
-            .map_err(|e| ipc_err("VIO send")(format!("{e:?}")))?;
+            .map_err(ipc::port_err("VIO send", &ports.vio_service))?;
         sent_vio += 1;
         let keyframe = i % every == 0;
         samples.push(PublishedSample {
@@ -662,7 +673,7 @@ fn publish_flight(
             let images = decoded
                 .recv()
                 .map_err(|_| SitlError::Setup("the image decoder stopped".to_string()))??;
-            publish_keyframe(&ports.keyframes, images, v, w, h)?;
+            publish_keyframe(ports, images, v, w, h)?;
             sent_kf += 1;
             if !options.realtime {
                 daemon.wait_for(
@@ -758,7 +769,7 @@ fn stereo_images(
 }
 
 fn publish_keyframe(
-    publisher: &KeyframePublisher,
+    ports: &ReplayPorts,
     (left, right): StereoImages,
     v: &VioPose,
     w: usize,
@@ -766,9 +777,10 @@ fn publish_keyframe(
 ) -> Result<(), SitlError> {
     let p = v.world_from_body.translation.vector;
     let q = v.world_from_body.rotation.coords;
-    let mut sample = publisher
+    let mut sample = ports
+        .keyframes
         .loan_slice_uninit(2 * w * h)
-        .map_err(|e| SitlError::Ipc(format!("keyframe loan: {e:?}")))?;
+        .map_err(ipc::port_err("keyframe loan", &ports.keyframe_service))?;
     *sample.user_header_mut() = KeyframeHeader {
         timestamp_ns: v.t_ns as u64,
         session_id: v.session,
@@ -783,6 +795,6 @@ fn publish_keyframe(
     sample
         .write_from_fn(|i| if i < w * h { left[i] } else { right[i - w * h] })
         .send()
-        .map_err(|e| SitlError::Ipc(format!("keyframe send: {e:?}")))?;
+        .map_err(ipc::port_err("keyframe send", &ports.keyframe_service))?;
     Ok(())
 }
