@@ -144,6 +144,18 @@ fn sample(i: u64, session: u32, position: [f64; 3]) -> VioSample {
 }
 
 /// Publishes samples at `rate_hz` from this process, as a VIO node would.
+/// 6 s of tracking samples at 50 Hz at one place, published from a thread of its own.
+fn feed_steady(service: &str) -> std::thread::JoinHandle<()> {
+    let service = service.to_string();
+    std::thread::spawn(move || {
+        publish(
+            &service,
+            (0..300).map(|i| sample(i, 1, [1.0, 2.0, 3.0])),
+            50.0,
+        )
+    })
+}
+
 fn publish(service: &str, samples: impl IntoIterator<Item = VioSample>, rate_hz: f64) {
     let node = ipc::node().expect("node");
     let publisher = ipc::vio_service(&node, &format!("{service}/vio"))
@@ -379,14 +391,7 @@ fn tcp_odometry_with_quality_and_estimator_type_and_reconnect() {
     let daemon = Daemon::start(&params);
     std::thread::sleep(Duration::from_millis(500));
     let first = Standin::start(&format!("tcpin:127.0.0.1:{port}"), 3.0, "[]");
-    let service2 = service.clone();
-    let feeder = std::thread::spawn(move || {
-        publish(
-            &service2,
-            (0..300).map(|i| sample(i, 1, [1.0, 2.0, 3.0])),
-            50.0,
-        )
-    });
+    let feeder = feed_steady(&service);
     let first_msgs = first.messages();
     // The autopilot goes away and comes back on the same port.
     let second = Standin::start(&format!("tcpin:127.0.0.1:{port}"), 2.5, "[]");
@@ -455,15 +460,8 @@ fn serial_pty_pair_carries_poses_and_survives_the_device_vanishing() {
     );
     let standin = Standin::start(&format!("serial:{}:115200", b.display()), 3.0, "[]");
     let daemon = Daemon::start(&params);
-    let feeder_service = service.clone();
     // 6 s of samples across the unplug and re-plug below.
-    let feeder = std::thread::spawn(move || {
-        publish(
-            &feeder_service,
-            (0..300).map(|i| sample(i, 1, [1.0, 2.0, 3.0])),
-            50.0,
-        )
-    });
+    let feeder = feed_steady(&service);
     let first = standin.messages();
     // The serial device vanishes (USB adapter unplugged) and comes back a second later.
     let _ = socat.kill();
@@ -654,6 +652,12 @@ fn kidnap_is_reported_and_no_pose_is_sent_while_kidnapped() {
     assert!(
         texts.iter().any(|t| t.contains("re-initialised")),
         "{texts:?}"
+    );
+    // Every event was queued for the link; the summary counts any that were not.
+    assert_eq!(summary["link"]["events_dropped"], 0, "{summary}");
+    assert!(
+        summary["link"]["statustexts_sent"].as_u64().unwrap_or(0) >= 2,
+        "{summary}"
     );
     let hb: Vec<_> = of_type(&msgs, "HEARTBEAT")
         .into_iter()

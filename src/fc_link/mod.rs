@@ -566,3 +566,32 @@ impl Link<'_> {
         .await;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn events_that_find_the_queue_full_are_dropped_and_counted() {
+        let (tx, mut queue) = event_queue(2);
+        for i in 0..5 {
+            tx.send(apm::MavSeverity::MAV_SEVERITY_INFO, format!("event {i}"));
+        }
+        assert_eq!(queue.dropped.load(Ordering::Relaxed), 3);
+        // The first two were kept, in order.
+        let kept: Vec<String> = std::iter::from_fn(|| queue.rx.try_recv().ok())
+            .map(|e| e.text)
+            .collect();
+        assert_eq!(kept, ["event 0", "event 1"]);
+        drop(queue);
+        tx.send(
+            apm::MavSeverity::MAV_SEVERITY_INFO,
+            "after close".to_string(),
+        );
+        assert_eq!(
+            tx.dropped.load(Ordering::Relaxed),
+            4,
+            "a closed queue drops too"
+        );
+    }
+}

@@ -50,7 +50,7 @@ pub enum OnnxError {
     NotFound(String),
     #[error("{source_name} names {path}, which does not exist")]
     Missing { source_name: String, path: PathBuf },
-    #[error("cannot open the ONNX Runtime library {path}: {source}")]
+    #[error("cannot start ONNX Runtime from {path}: the library does not open: {source}")]
     Library {
         path: PathBuf,
         source: Arc<ort::LoadDynamicError>,
