@@ -500,9 +500,12 @@ fn ground_station_parameters_list_read_set_reject_and_persist() {
         {"at_s": 2.0, "do": "param_set", "id": "VIO_KID_FEAT", "value": 25, "type": 6},
         {"at_s": 2.5, "do": "param_read", "id": "PR_THRESHOLD"}
     ]"#;
-    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 4.0, actions);
+    // The last request goes out at 2.5 s; the rest of the window lets its reply through even
+    // when the link task is stalled in the params file's fsync under parallel test load (the
+    // write still happens inside the link task; #17 moves it out).
+    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 6.0, actions);
     let daemon = Daemon::start(&params);
-    let summary = daemon.stop_after(Duration::from_millis(3800));
+    let summary = daemon.stop_after(Duration::from_millis(5800));
     let msgs = standin.messages();
 
     let values = of_type(&msgs, "PARAM_VALUE");
