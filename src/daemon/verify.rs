@@ -106,14 +106,6 @@ impl KeyframeStore {
         self.feature_bytes
     }
 
-    pub fn len(&self) -> usize {
-        self.keyframes.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.keyframes.is_empty()
-    }
-
     fn get(&self, id: u64) -> Option<&StoredKeyframe> {
         self.keyframes.get(&id)
     }

@@ -501,6 +501,8 @@ fn start_daemon(
 struct ReplayPorts {
     vio: iceoryx2::port::publisher::Publisher<Service, VioSample, ()>,
     keyframes: KeyframePublisher,
+    /// Width and height of the keyframes' images (px), which size the keyframe samples.
+    image_size: (usize, usize),
     /// Service names, for errors.
     vio_service: String,
     keyframe_service: String,
@@ -544,6 +546,7 @@ fn open_ports(
     let ports = ReplayPorts {
         vio,
         keyframes,
+        image_size: (w, h),
         vio_service: params.ipc.vio_service.clone(),
         keyframe_service: params.ipc.keyframe_service.clone(),
     };
@@ -617,7 +620,7 @@ fn publish_flight(
     daemon: &mut DaemonWatch,
     print: &mut dyn FnMut(&str),
 ) -> Result<(Vec<PublishedSample>, u64), SitlError> {
-    let (w, h) = image_size(&seq.frames[0].left)?;
+    let (w, h) = ports.image_size;
     let t_first = seq.frames[0].t_ns;
     let flight_s = (seq.frames[seq.frames.len() - 1].t_ns - t_first) as f64 * 1e-9;
     let every = mission.replay.keyframe_every as usize;

@@ -647,22 +647,16 @@ fn plot_trajectory(
         .collect();
     let mut ordered: Vec<&KeyframeRow> = rows.iter().collect();
     ordered.sort_by_key(|r| r.t_ns);
-    let mut worlds: Vec<plot::Series> = Vec::new();
+    let mut by_world: BTreeMap<u32, Vec<(f64, f64)>> = BTreeMap::new();
     for r in ordered {
-        let p = est[&r.t_ns].1;
-        match worlds
-            .iter_mut()
-            .find(|s| s.label == format!("keyframes, world {}", r.world))
-        {
-            Some(s) => s.lines[0].push(p),
-            None => worlds.push(plot::Series {
-                label: format!("keyframes, world {}", r.world),
-                colour: plot::colour(r.world as usize),
-                width_px: 2,
-                lines: vec![vec![p]],
-            }),
-        }
+        by_world.entry(r.world).or_default().push(est[&r.t_ns].1);
     }
+    let worlds = by_world.into_iter().map(|(world, line)| plot::Series {
+        label: format!("keyframes, world {world}"),
+        colour: plot::colour(world as usize),
+        width_px: 2,
+        lines: vec![line],
+    });
     let loop_lines: Vec<Vec<(f64, f64)>> = loops
         .iter()
         .filter_map(
