@@ -502,6 +502,12 @@ define_params! {
         consistency_window: u32 = 6,
             kind: Kind::Int { min: 0, max: 1000 }, unit: "keyframes", mav: Some("PR_CONSIST_WIN"), live: true,
             doc: "how close (in keyframe index) the agreeing queries' matches must be to the first";
+        reloc_candidates: u32 = 2,
+            kind: Kind::Int { min: 0, max: 20 }, unit: "keyframes", mav: Some("PR_RELOC_N"), live: true,
+            doc: "while the current world is alone (kidnapped, not yet joined to another), the best this many keyframes of other worlds go to the geometric check at every keyframe, with no consistency rule; 0: only the loop-closure rule";
+        reloc_min_score: f64 = 0.5,
+            kind: Kind::Real { min: 0.0, max: 1.0 }, unit: "cosine similarity", mav: Some("PR_RELOC_MIN"), live: true,
+            doc: "score a relocalisation candidate needs at least (a floor under the ranking, not the gate: the geometric check and pose_graph.merge_min_loops are)";
         index_mode: IndexMode = IndexMode::Exact,
             kind: Kind::Choice(IndexMode::WORDS), unit: "", mav: None, live: false,
             doc: "descriptor storage and search: exact f32, compact int8, or approximate (sign codes + f32 re-rank)";
@@ -604,6 +610,15 @@ define_params! {
         node_merge_kf: u32 = 5,
             kind: Kind::Int { min: 0, max: 10000 }, unit: "keyframes", mav: Some("PG_NODE_MERGE"), live: false,
             doc: "a loop keyframe this close after a graph node is attached to that node (fewer nodes, faster updates); keep it below min_loop_gap";
+        merge_min_loops: u32 = 2,
+            kind: Kind::Int { min: 1, max: 10 }, unit: "loops", mav: Some("PG_MERGE_LOOPS"), live: false,
+            doc: "verified loops, each from another query keyframe, that must agree on the world-to-world transform before two worlds are joined (a join is permanent); 1: the first loop joins";
+        merge_agree_m: f64 = 0.3,
+            kind: Kind::Real { min: 0.0, max: 100.0 }, unit: "m", mav: Some("PG_MERGE_M"), live: false,
+            doc: "largest distance between where two loops' world-to-world transforms put the newer loop's matched keyframe, for them to agree";
+        merge_agree_deg: f64 = 3.0,
+            kind: Kind::Real { min: 0.0, max: 180.0 }, unit: "deg", mav: Some("PG_MERGE_DEG"), live: false,
+            doc: "largest rotation between two loops' world-to-world transforms, for them to agree";
         min_loop_gap: u32 = 20,
             kind: Kind::Int { min: 1, max: 1000000 }, unit: "keyframes", mav: Some("PG_MIN_GAP"), live: false,
             doc: "a loop inside one world must span at least this many keyframes (shorter ones repeat the odometry)";

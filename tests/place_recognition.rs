@@ -2,7 +2,9 @@
 
 use relocd::bench::place::SyntheticDescriptors;
 use relocd::params::{IndexMode, PlaceRecognitionParams};
-use relocd::place::detector::{DescriptorIndex, KeyframeRef, LoopDetector, PlaceError};
+use relocd::place::detector::{
+    CandidateRule, DescriptorIndex, KeyframeRef, LoopDetector, PlaceError,
+};
 
 const DIM: usize = 64;
 
@@ -42,7 +44,7 @@ fn three_consecutive_agreeing_queries_make_a_candidate() {
     let mut det = LoopDetector::new(DIM, &params(5));
     // Keyframes 0..20: a traversal, each along its own basis vector.
     for i in 0..20 {
-        assert_eq!(det.add(kf(i, 0), &basis(i as usize)), Ok(None));
+        assert_eq!(det.add(kf(i, 0), &basis(i as usize)), Ok(vec![]));
     }
     // Scripted queries: (matched keyframe, score) -> whether a candidate must come out.
     let script: &[(usize, f32, bool)] = &[
@@ -63,11 +65,12 @@ fn three_consecutive_agreeing_queries_make_a_candidate() {
             .add(kf(id, 0), &scripted(target, own, score))
             .expect("add");
         assert_eq!(
-            got.is_some(),
-            want,
+            got.len(),
+            usize::from(want),
             "query {n} (match {target}, score {score})"
         );
-        if let Some(c) = got {
+        if let Some(c) = got.first() {
+            assert_eq!(c.rule, CandidateRule::LoopClosure);
             assert_eq!(c.query.id, id);
             assert_eq!(c.matched.id, target as u64);
             assert!((c.score - score).abs() < 1e-6);
@@ -77,7 +80,10 @@ fn three_consecutive_agreeing_queries_make_a_candidate() {
 
 #[test]
 fn recent_keyframes_are_excluded_only_within_the_same_world() {
-    let mut det = LoopDetector::new(DIM, &params(10));
+    // The loop-closure rule alone (relocalisation off): it searches other worlds too.
+    let mut closure_only = params(10);
+    closure_only.reloc_candidates = 0;
+    let mut det = LoopDetector::new(DIM, &closure_only);
     for i in 0..5 {
         det.add(kf(i, 0), &basis(i as usize)).expect("add");
     }
@@ -99,16 +105,52 @@ fn recent_keyframes_are_excluded_only_within_the_same_world() {
         .expect("search")
         .expect("a match");
     assert_eq!(hit.row, 1);
-    // A kidnap: three queries in world 1 revisiting world 0's keyframes 9..11 give a candidate
-    // at once, though those are the latest keyframes.
-    let mut got = None;
+    // A kidnap: three queries in world 1 revisiting world 0's keyframes 9..11 give a
+    // loop-closure candidate at once, though those are the latest.
+    let mut got = Vec::new();
     for (n, target) in [9usize, 10, 11].into_iter().enumerate() {
         got = det
             .add(kf(12 + n as u64, 1), &scripted(target, 50 + n, 0.9))
             .expect("add");
     }
-    let c = got.expect("candidate across worlds");
+    let c = got.first().expect("candidate across worlds");
     assert_eq!((c.query.world, c.matched.world, c.matched.id), (1, 0, 11));
+    assert_eq!(c.rule, CandidateRule::LoopClosure);
+}
+
+#[test]
+fn an_unjoined_world_sends_its_top_matches_in_other_worlds_at_once() {
+    let mut p = params(150);
+    p.reloc_candidates = 2;
+    p.reloc_min_score = 0.5;
+    let mut det = LoopDetector::new(DIM, &p);
+    for i in 0..10 {
+        det.add(kf(i, 0), &basis(i as usize)).expect("add");
+    }
+    // World 1 after a kidnap: the first query, 0.6 to keyframe 3 and 0.55 to keyframe 4 (far
+    // below the 0.8 threshold, no agreement yet), sends both to the geometric check.
+    let mut q = vec![0f32; DIM];
+    (q[3], q[4], q[40]) = (0.6, 0.55, (1.0f32 - 0.36 - 0.3025).sqrt());
+    let got = det.add(kf(10, 1), &q).expect("add");
+    let matched: Vec<u64> = got.iter().map(|c| c.matched.id).collect();
+    assert_eq!(matched, vec![3, 4]);
+    assert!(got.iter().all(|c| c.rule == CandidateRule::Relocalisation));
+    // Below the floor nothing goes.
+    assert!(det.add(kf(11, 1), &scripted(5, 41, 0.45)).expect("add").is_empty());
+    // Its own keyframes are not relocalisation candidates: the same descriptor again scores 1.0
+    // with keyframe 11 (world 1) and only 0.45 with keyframe 5 (world 0).
+    assert!(det.add(kf(12, 1), &scripted(5, 41, 0.45)).expect("add").is_empty());
+    // Once the graph has joined world 1 to world 0, only the loop-closure rule is left: one
+    // 0.6 query gives nothing.
+    det.set_world_references([0, 0]);
+    assert!(!det.is_alone(1));
+    assert!(det.add(kf(13, 1), &scripted(6, 43, 0.6)).expect("add").is_empty());
+    // A third world is alone again, and world 0 and 1 are both "other" to it.
+    det.set_world_references([0, 0, 2]);
+    assert!(det.is_alone(2));
+    let got = det.add(kf(14, 2), &scripted(41, 44, 0.7)).expect("add");
+    assert_eq!(got.len(), 2);
+    assert!(got.iter().all(|c| c.matched.world == 1 && c.score > 0.6));
 }
 
 #[test]

@@ -391,8 +391,11 @@ fn bfs_chaining_is_exact_without_drift() {
 
 fn false_loop_scenario(dof: GraphDof) -> Option<()> {
     let all = load_truth()?;
+    // Every loop enters the graph at once (no second opinion before a join), so the switches
+    // alone must cope with the false ones.
     let params = PoseGraphParams {
         dof,
+        merge_min_loops: 1,
         ..PoseGraphParams::default()
     };
     let config = |false_ratio| Config {

@@ -187,16 +187,34 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
     let vio_now = w1_from_gt * circle(139);
     let p = corrector.correct(&before, WorldId(1), &vio_now);
     assert_eq!(p.reference, WorldId(1));
-    // Keyframe 130 (world 1) revisits keyframe 58 (world 0): the worlds merge.
-    solver
-        .send(GraphInput::Loop(LoopMeasurement {
-            query: 130,
-            matched: 58,
-            query_from_matched: circle(130).inverse() * circle(58),
+    // Keyframe 130 (world 1) revisits keyframe 58 (world 0): one loop is not enough to join
+    // the worlds (pose_graph.merge_min_loops = 2); it is held.
+    let between = |query: u64, matched: u64, error: Isometry3<f64>| {
+        GraphInput::Loop(LoopMeasurement {
+            query,
+            matched,
+            query_from_matched: circle(query as usize).inverse()
+                * error
+                * circle(matched as usize),
             inliers: 90,
-        }))
+        })
+    };
+    solver
+        .send(between(130, 58, Isometry3::identity()))
         .expect("send");
-    let after = wait_for(&solver, 2);
+    // A second loop from another query keyframe that disagrees by 1 m does not join them
+    // either; a third that agrees does, and the two agreeing loops enter the graph.
+    solver
+        .send(between(
+            131,
+            59,
+            Isometry3::translation(1.0, 0.0, 0.0),
+        ))
+        .expect("send");
+    solver
+        .send(between(132, 58, Isometry3::identity()))
+        .expect("send");
+    let after = wait_for(&solver, 3);
     let c = after.get(WorldId(1)).expect("w1");
     assert_eq!(c.reference, WorldId(0));
     let err = c.ref_from_world * w1_from_gt;
@@ -212,9 +230,19 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
     assert!(events.contains(&Event::KidnapDetected {
         t_ns: 6_000_000_000
     }));
+    let held: Vec<(u64, u32)> = events
+        .iter()
+        .filter_map(|e| match e {
+            Event::LoopHeld {
+                query, agreeing, ..
+            } => Some((*query, *agreeing)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(held, vec![(130, 0), (131, 0)]);
     assert!(events.iter().any(|e| matches!(e,
         Event::WorldsMerged(m) if m.world == WorldId(1) && m.link == MergeLink::Direct
-            && m.via_loop == (130, 58))));
+            && m.via_loop == (132, 58))));
 }
 
 #[test]

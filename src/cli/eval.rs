@@ -7,8 +7,11 @@ use anyhow::Context;
 use clap::Subcommand;
 use relocd::eval::place as place_eval;
 use relocd::place::descriptor::Descriptor;
+use relocd::place::onnx_runtime::project_dir;
+use relocd::sitl::replay::ReplayOptions;
+use relocd::sitl::viewpoint;
 
-use super::{in_project, load_params};
+use super::{in_project, load_params, machine};
 
 #[derive(Subcommand)]
 pub enum EvalAction {
@@ -54,6 +57,37 @@ pub enum EvalAction {
         #[arg(long)]
         json: bool,
     },
+    /// Kidnap recovery against the heading change of the revisit: rendered rooms, each flown
+    /// with a first pass, a kidnap and a revisit at every angle, plus revisits of rooms never
+    /// seen, all through the real daemon (`relocd sitl`).
+    Viewpoint {
+        /// Folder for the per-scenario replays, the plot and `viewpoint.json`.
+        #[arg(long, default_value = "build/eval/viewpoint")]
+        out: PathBuf,
+        /// Rooms with a first pass; each is revisited at every angle.
+        #[arg(long, default_value_t = 6)]
+        rooms: u32,
+        /// Revisits of rooms the first pass never saw.
+        #[arg(long, default_value_t = 20)]
+        negatives: u32,
+        /// Heading changes of the revisit from the first pass, degrees.
+        #[arg(long, value_delimiter = ',', default_value = "0,15,30,45,60")]
+        angles: Vec<f64>,
+        /// Seeds the rooms (the policy was tuned on seed 1; the default reports on others).
+        #[arg(long, default_value_t = 2)]
+        seed: u64,
+        /// Daemon parameters for every scenario (defaults otherwise).
+        #[arg(long)]
+        params: Option<PathBuf>,
+        /// Where rendered parts are cached.
+        #[arg(long, default_value = "build/sitl/cache")]
+        cache: PathBuf,
+        /// Folder of texture photographs (default: build/textures from ./setup.sh).
+        #[arg(long)]
+        textures: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Loop-detection precision/recall (configured threshold, consistency rule) and PR-AUC on an
     /// EuRoC sequence with ground truth (mav0/cam0, mav0/state_groundtruth_estimate0).
     Loops {
@@ -81,6 +115,25 @@ const VPR_FLIGHT_EXCLUDE_RECENT: u32 = 30;
 
 pub fn command(action: EvalAction) -> anyhow::Result<ExitCode> {
     match action {
+        EvalAction::Viewpoint {
+            out,
+            rooms,
+            negatives,
+            angles,
+            seed,
+            params,
+            cache,
+            textures,
+            json,
+        } => {
+            let spec = viewpoint::SweepSpec {
+                rooms,
+                negatives,
+                angles_deg: angles,
+                seed,
+            };
+            return sweep(&spec, &out, &params, &cache, textures, json);
+        }
         EvalAction::VprFlight {
             dataset,
             params,
@@ -168,6 +221,70 @@ pub fn command(action: EvalAction) -> anyhow::Result<ExitCode> {
             };
             return loops(&sequence, &params, &plot, same, json);
         }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The viewpoint sweep: its table, plot and JSON.
+fn sweep(
+    spec: &viewpoint::SweepSpec,
+    out: &std::path::Path,
+    params_file: &Option<PathBuf>,
+    cache: &std::path::Path,
+    textures: Option<PathBuf>,
+    json: bool,
+) -> anyhow::Result<ExitCode> {
+    let p = load_params(params_file)?;
+    let overrides = match params_file {
+        Some(f) => {
+            let text = std::fs::read_to_string(f)
+                .with_context(|| format!("reading {}", f.display()))?;
+            Some(
+                serde_norway::from_str::<serde_norway::Value>(&text)
+                    .with_context(|| format!("parsing {}", f.display()))?,
+            )
+        }
+        None => None,
+    };
+    let mut d = Descriptor::load(&p.descriptor).context("loading the descriptor model")?;
+    let out = in_project(out);
+    let options = viewpoint::SweepOptions {
+        out: out.clone(),
+        cache: in_project(cache),
+        textures: textures.unwrap_or_else(relocd::sitl::render::default_texture_dir),
+        replay: ReplayOptions {
+            out: out.clone(),
+            realtime: false,
+            daemon_bin: std::env::current_exe().context("finding the relocd binary")?,
+            python: project_dir().join(".venv/bin/python"),
+            standin: project_dir().join("sitl/fc_standin.py"),
+        },
+        params: overrides,
+    };
+    let started = std::time::Instant::now();
+    let r = viewpoint::run_sweep(spec, &options, &mut d, &mut |l| println!("{l}"))
+        .context("running the viewpoint sweep")?;
+    for line in viewpoint::table_lines(&r) {
+        println!("{line}");
+    }
+    let plot = out.join("viewpoint.png");
+    let title = format!(
+        "viewpoint sweep: {} rooms, {} negatives (seed {})",
+        spec.rooms, spec.negatives, spec.seed
+    );
+    viewpoint::plot_sweep(&r, &title, &plot).context("writing the sweep plot")?;
+    let text = serde_json::to_string(&r)?;
+    std::fs::write(out.join("viewpoint.json"), &text)
+        .with_context(|| format!("writing {}", out.join("viewpoint.json").display()))?;
+    println!(
+        "{} scenarios in {:.0} s on {}; plot {}",
+        r.scenarios.len(),
+        started.elapsed().as_secs_f64(),
+        machine(),
+        plot.display()
+    );
+    if json {
+        println!("{text}");
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -62,6 +62,9 @@ pub struct StageStats {
     pub loops_rejected: BTreeMap<String, u64>,
     /// Verified loops the graph refused (duplicates, too close in one world).
     pub loops_refused_by_graph: u64,
+    /// Verified loops between unjoined worlds that waited for another to agree
+    /// (`pose_graph.merge_min_loops`).
+    pub loops_held: u64,
     pub loops_switched_off: u64,
     pub worlds: u32,
     pub loops: Vec<LoopRecord>,
@@ -146,9 +149,12 @@ impl ImageStages {
         let describe = {
             let queue = queue.clone();
             let params = params.clone();
+            let worlds = corrections.clone();
             std::thread::Builder::new()
                 .name("describe".to_string())
-                .spawn(move || describe_loop(&queue, params, descriptor, frontend, to_verify))
+                .spawn(move || {
+                    describe_loop(&queue, params, worlds, descriptor, frontend, to_verify)
+                })
                 .map_err(|source| StageError::Thread {
                     stage: "describe",
                     source,
@@ -231,9 +237,11 @@ impl ImageStages {
     }
 }
 
+/// The `describe` stage; `worlds` tells it which worlds the pose graph has joined.
 fn describe_loop(
     queue: &StageQueue,
     mut params: watch::Receiver<Params>,
+    mut worlds: watch::Receiver<Arc<Corrections>>,
     mut descriptor: Descriptor,
     mut frontend: StereoFrontend,
     out: SyncSender<Verified>,
@@ -260,7 +268,11 @@ fn describe_loop(
                 tracing::warn!(error = %e, "new geometry parameters not applied");
             }
         }
-        let (features, candidate) = match describe_one(
+        if worlds.has_changed().unwrap_or(false) {
+            let c = worlds.borrow_and_update();
+            detector.set_world_references(c.worlds.iter().map(|w| w.reference.0));
+        }
+        let (features, candidates) = match describe_one(
             &job,
             &mut descriptor,
             &mut frontend,
@@ -271,7 +283,7 @@ fn describe_loop(
             Err(e) => {
                 failed += 1;
                 tracing::warn!(keyframe = job.seq, error = %e, "keyframe not processed");
-                (None, None)
+                (None, Vec::new())
             }
         };
         let described = Described {
@@ -282,7 +294,7 @@ fn describe_loop(
             world_from_body: job.world_from_body,
             enqueued: job.enqueued,
             features,
-            candidate,
+            candidates,
         };
         // The images go with the job here.
         drop(job);
@@ -310,7 +322,7 @@ enum DescribeError {
     OpenCv(#[from] opencv::Error),
 }
 
-type DescribeResult = (Option<KeyframeFeatures>, Option<LoopCandidate>);
+type DescribeResult = (Option<KeyframeFeatures>, Vec<LoopCandidate>);
 
 fn describe_one(
     job: &KeyframeJob,
@@ -339,7 +351,7 @@ fn describe_one(
     latency.record("descriptor", describe_time);
     latency.record("features", features_time);
     let t = Instant::now();
-    let candidate = detector.add(
+    let candidates = detector.add(
         KeyframeRef {
             id: job.seq,
             world: job.world.0,
@@ -348,5 +360,5 @@ fn describe_one(
         &d,
     )?;
     latency.record("detect", t.elapsed());
-    Ok((Some(features), candidate))
+    Ok((Some(features), candidates))
 }

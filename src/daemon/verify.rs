@@ -38,7 +38,7 @@ pub(super) struct Described {
     pub(super) enqueued: Instant,
     /// `None` when the keyframe could not be processed (logged and counted).
     pub(super) features: Option<KeyframeFeatures>,
-    pub(super) candidate: Option<LoopCandidate>,
+    pub(super) candidates: Vec<LoopCandidate>,
 }
 
 /// What the `describe` stage hands on, in order.
@@ -58,6 +58,10 @@ pub struct LoopRecord {
     pub matched_world: u32,
     pub score: f32,
     pub pnp_inliers: u32,
+    /// The measured pose of the matched keyframe's FLU body in the query keyframe's FLU body:
+    /// position (m) and orientation quaternion (x, y, z, w).
+    pub query_from_matched_m: [f64; 3],
+    pub query_from_matched_xyzw: [f64; 4],
 }
 
 /// A world that joined another set.
@@ -185,8 +189,8 @@ impl Verifier {
             }));
             self.records.stats.keyframes_in_graph += 1;
             self.store.insert(kf.seq, features, kf.t_ns, kf.world);
-            if let Some(c) = kf.candidate {
-                self.check(&c);
+            for c in &kf.candidates {
+                self.check(c);
             }
         }
         if !self.batch.is_empty() {
@@ -233,6 +237,8 @@ impl Verifier {
                     matched_world,
                     score: c.score,
                     pnp_inliers: pnp.inliers as u32,
+                    query_from_matched_m: query_from_matched.translation.vector.into(),
+                    query_from_matched_xyzw: query_from_matched.rotation.coords.into(),
                 });
                 self.batch.push(GraphInput::Loop(LoopMeasurement {
                     query: c.query.id,
@@ -308,6 +314,14 @@ impl Records {
                         MavSeverity::MAV_SEVERITY_WARNING,
                         format!("relocd: loop {query}-{matched} switched off ({switch:.2})"),
                     );
+                }
+                Event::LoopHeld {
+                    query,
+                    matched,
+                    agreeing,
+                } => {
+                    self.stats.loops_held += 1;
+                    tracing::debug!(query, matched, agreeing, "loop held until another agrees");
                 }
                 Event::InputRejected { reason } => {
                     self.stats.loops_refused_by_graph += 1;

@@ -238,14 +238,13 @@ pub fn eval_vpr_flight(
             world: 0,
             t_ns: i as i64 * 100_000_000,
         };
-        let Some(c) = detector.add(kf, &describe_file(d, f)?)? else {
-            continue;
-        };
-        candidates += 1;
-        let (q, m) = (c.query.id as usize, c.matched.id as usize);
-        if q >= n_ref && m < n_ref && gt[q - n_ref].contains(&m) {
-            correct += 1;
-            found.insert(q);
+        for c in detector.add(kf, &describe_file(d, f)?)? {
+            candidates += 1;
+            let (q, m) = (c.query.id as usize, c.matched.id as usize);
+            if q >= n_ref && m < n_ref && gt[q - n_ref].contains(&m) {
+                correct += 1;
+                found.insert(q);
+            }
         }
     }
     let revisits = gt.iter().filter(|g| !g.is_empty()).count();
@@ -449,7 +448,7 @@ pub fn eval_loops(
         if let Some(hit) = detector.best_match(&keyframe, &descriptor)? {
             best.push((hit.score, same.holds(view, &frames[hit.row].1)));
         }
-        if let Some(c) = detector.add(keyframe, &descriptor)? {
+        for c in detector.add(keyframe, &descriptor)? {
             let matched = &frames[c.matched.id as usize].1;
             let correct = same.holds(view, matched);
             candidates += 1;

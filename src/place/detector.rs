@@ -1,10 +1,19 @@
 //! Store-and-compare place recognition (Kuse & Shen): every keyframe's descriptor is kept in an
-//! index in arrival order; each new keyframe is compared with all stored ones except the latest
-//! `T` of its own world, and a loop candidate is passed on only when consecutive queries agree.
+//! index in arrival order, and each new keyframe is compared with the stored ones. Two rules
+//! turn scores into loop candidates for the geometric check:
 //!
-//! The exclusion window skips what the VIO has just seen; keyframes of other worlds (before a
-//! kidnap or VIO reset) are always searchable, however recent, so a short kidnap is recoverable at
-//! once.
+//! - **Loop closure** (the paper's rule): the best match among all stored keyframes except the
+//!   latest `T` of the query's own world must reach an absolute cosine threshold in
+//!   `consistent_queries` consecutive queries whose matches lie close together. Keyframes of
+//!   other worlds are searchable however recent, so a short kidnap is recoverable at once.
+//! - **Relocalisation**, while the query's world is still alone (no loop has joined it to
+//!   another world since its kidnap): the best `reloc_candidates` keyframes of the other worlds
+//!   above the low floor `reloc_min_score` all go to the geometric check, every keyframe, with
+//!   no consistency rule. Under a large viewpoint change the true match is still near the top
+//!   of the ranking, but its cosine falls to where wrong places score too (see
+//!   `relocd eval viewpoint`), so no absolute score can be the gate there: the strict geometric
+//!   check is, and the pose graph joins two worlds only when independent verified loops agree
+//!   on their transform (`pose_graph.merge_min_loops`).
 
 use crate::params::{IndexMode, PlaceRecognitionParams};
 
@@ -379,6 +388,15 @@ pub struct KeyframeRef {
     pub t_ns: i64,
 }
 
+/// Which rule proposed a loop candidate.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CandidateRule {
+    /// Absolute threshold and consecutive agreeing queries (the paper's).
+    LoopClosure,
+    /// A top-ranked keyframe of another world while the query's world is alone.
+    Relocalisation,
+}
+
 /// A loop hypothesis for the geometry stage.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LoopCandidate {
@@ -386,6 +404,7 @@ pub struct LoopCandidate {
     pub matched: KeyframeRef,
     /// Descriptor cosine similarity.
     pub score: f32,
+    pub rule: CandidateRule,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -400,6 +419,9 @@ pub struct LoopDetector {
     keyframes: Vec<KeyframeRef>,
     params: PlaceRecognitionParams,
     run: Option<AgreementRun>,
+    /// The reference world of every world's set, by world id, as the pose graph last reported
+    /// it; a world not listed is alone.
+    references: Vec<u32>,
 }
 
 impl LoopDetector {
@@ -409,12 +431,36 @@ impl LoopDetector {
             keyframes: Vec::new(),
             params: params.clone(),
             run: None,
+            references: Vec::new(),
         }
     }
 
-    /// Applies changed live parameters (threshold, window, agreement); the index mode stays.
+    /// Applies changed live parameters (threshold, window, agreement, relocalisation); the
+    /// index mode stays.
     pub fn set_params(&mut self, params: &PlaceRecognitionParams) {
         self.params = params.clone();
+    }
+
+    /// Tells the detector which worlds the pose graph has joined: `references[w]` is the
+    /// reference world of world `w`'s set.
+    pub fn set_world_references(&mut self, references: impl IntoIterator<Item = u32>) {
+        self.references.clear();
+        self.references.extend(references);
+    }
+
+    fn reference(&self, world: u32) -> u32 {
+        self.references.get(world as usize).copied().unwrap_or(world)
+    }
+
+    /// Whether `world` is alone in its set: no loop has joined it to another world.
+    pub fn is_alone(&self, world: u32) -> bool {
+        let r = self.reference(world);
+        r == world
+            && !self
+                .references
+                .iter()
+                .enumerate()
+                .any(|(w, &other)| other == r && w as u32 != world)
     }
 
     pub fn len(&self) -> usize {
@@ -427,37 +473,54 @@ impl LoopDetector {
 
     /// Heap bytes of the stored descriptors and keyframe records.
     pub fn memory_bytes(&self) -> usize {
-        self.index.memory_bytes() + self.keyframes.capacity() * size_of::<KeyframeRef>()
+        self.index.memory_bytes()
+            + self.keyframes.capacity() * size_of::<KeyframeRef>()
+            + self.references.capacity() * size_of::<u32>()
     }
 
     pub fn keyframe(&self, row: usize) -> Option<&KeyframeRef> {
         self.keyframes.get(row)
     }
 
-    /// The best searchable stored keyframe for a new keyframe, without storing it: keyframes of
-    /// other worlds, and those of the same world older than the latest `exclude_recent`.
+    /// Whether stored row `row` is searchable by the loop-closure rule for a query in `world`:
+    /// keyframes of the same world older than the latest `exclude_recent`, and those of other
+    /// worlds unless the query's world is alone and the relocalisation rule covers them.
+    fn closure_searchable(&self, row: usize, world: u32, alone: bool) -> bool {
+        let recent = self.params.exclude_recent as usize;
+        if self.keyframes[row].world == world {
+            self.keyframes.len() - row > recent
+        } else {
+            !alone || self.params.reloc_candidates == 0
+        }
+    }
+
+    /// The best stored keyframe for a new keyframe under the loop-closure rule's search,
+    /// without storing it.
     pub fn best_match(
         &self,
         keyframe: &KeyframeRef,
         descriptor: &[f32],
     ) -> Result<Option<Hit>, PlaceError> {
-        let q = self.keyframes.len();
-        let recent = self.params.exclude_recent as usize;
+        let alone = self.is_alone(keyframe.world);
         let hits = self.index.search(descriptor, 1, |row| {
-            self.keyframes[row].world != keyframe.world || q - row > recent
+            self.closure_searchable(row, keyframe.world, alone)
         })?;
         Ok(hits.first().copied())
     }
 
-    /// Compares a new keyframe with the stored ones, stores it, and returns a loop candidate when
-    /// the best score is at least `threshold` and this is the `consistent_queries`-th consecutive
-    /// such query whose match lies within `consistency_window` keyframes of the first one's.
-    /// While the agreement lasts, every further agreeing query gives a candidate too.
+    /// Compares a new keyframe with the stored ones, stores it, and returns its loop candidates:
+    ///
+    /// - loop closure: when the best score is at least `threshold` and this is the
+    ///   `consistent_queries`-th consecutive such query whose match lies within
+    ///   `consistency_window` keyframes of the first one's (while the agreement lasts, every
+    ///   further agreeing query gives a candidate too);
+    /// - relocalisation, while the query's world is alone: the best `reloc_candidates` keyframes
+    ///   of other worlds that score at least `reloc_min_score`.
     pub fn add(
         &mut self,
         keyframe: KeyframeRef,
         descriptor: &[f32],
-    ) -> Result<Option<LoopCandidate>, PlaceError> {
+    ) -> Result<Vec<LoopCandidate>, PlaceError> {
         if let Some(prev) = self.keyframes.last()
             && keyframe.t_ns <= prev.t_ns
         {
@@ -467,12 +530,48 @@ impl LoopDetector {
                 previous_ns: prev.t_ns,
             });
         }
+        let alone = self.is_alone(keyframe.world);
         let best = self.best_match(&keyframe, descriptor)?;
+        let reloc = if alone && self.params.reloc_candidates > 0 {
+            let world = self.reference(keyframe.world);
+            self.index
+                .search(descriptor, self.params.reloc_candidates as usize, |row| {
+                    self.reference(self.keyframes[row].world) != world
+                })?
+        } else {
+            Vec::new()
+        };
         self.index.push(descriptor)?;
         self.keyframes.push(keyframe);
+        let mut out = Vec::new();
+        if let Some(hit) = self.closure(best) {
+            out.push(self.candidate(keyframe, hit, CandidateRule::LoopClosure));
+        }
+        let floor = self.params.reloc_min_score;
+        for hit in reloc.into_iter().filter(|h| f64::from(h.score) >= floor) {
+            out.push(self.candidate(keyframe, hit, CandidateRule::Relocalisation));
+        }
+        for c in &out {
+            tracing::debug!(candidate = ?c, "loop candidate");
+        }
+        Ok(out)
+    }
+
+    fn candidate(&self, query: KeyframeRef, hit: Hit, rule: CandidateRule) -> LoopCandidate {
+        LoopCandidate {
+            query,
+            matched: self.keyframes[hit.row],
+            score: hit.score,
+            rule,
+        }
+    }
+
+    /// The loop-closure rule's agreement run after this query's best hit; the hit when it makes
+    /// a candidate.
+    fn closure(&mut self, best: Option<Hit>) -> Option<Hit> {
         let Some(hit) = best.filter(|h| f64::from(h.score) >= self.params.threshold) else {
             self.run = None;
-            return Ok(None);
+            return None;
         };
         let window = self.params.consistency_window as usize;
         let run = match self.run {
@@ -486,15 +585,6 @@ impl LoopDetector {
             },
         };
         self.run = Some(run);
-        if run.queries < self.params.consistent_queries {
-            return Ok(None);
-        }
-        let candidate = LoopCandidate {
-            query: keyframe,
-            matched: self.keyframes[hit.row],
-            score: hit.score,
-        };
-        tracing::debug!(?candidate, "loop candidate");
-        Ok(Some(candidate))
+        (run.queries >= self.params.consistent_queries).then_some(hit)
     }
 }

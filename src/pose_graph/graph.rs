@@ -11,7 +11,7 @@ use factrs::{
     residuals::PriorResidual,
     variables::{VectorVar1, VectorVar4},
 };
-use nalgebra::{Isometry3, Translation3};
+use nalgebra::{Isometry3, Point3, Translation3};
 
 use super::factors::*;
 use super::worlds::{NewWorldCause, WorldId, WorldPoses, Worlds};
@@ -31,6 +31,20 @@ struct KeyframeRecord {
     path_m: f64,
     world_from_body: Isometry3<f64>,
 }
+
+/// A verified loop between two worlds not yet joined, waiting for a second opinion.
+#[derive(Clone, Debug)]
+struct HeldLoop {
+    query: usize,
+    matched: usize,
+    /// `T_wq←wm` of the loop: the matched keyframe's world in the query keyframe's world.
+    wq_from_wm: Isometry3<f64>,
+    query_from_matched: Isometry3<f64>,
+}
+
+/// Held loops kept at most; the oldest goes first (a world that never merges must not grow
+/// the list without bound).
+const MAX_HELD_LOOPS: usize = 64;
 
 #[derive(Clone, Debug)]
 struct LoopRecord {
@@ -52,6 +66,8 @@ pub struct PoseGraph {
     world_keyframes: Vec<Vec<usize>>,
     loops: Vec<LoopRecord>,
     loop_pairs: HashSet<(usize, usize)>,
+    /// Loops between worlds of different sets, held until `merge_min_loops` of them agree.
+    held: Vec<HeldLoop>,
     /// Optimised `ref_from_body` of the last solve's nodes, by keyframe index.
     solved: HashMap<usize, Isometry3<f64>>,
     /// Nodes of the last solve per world, as (seq, keyframe index), sorted.
@@ -80,6 +96,7 @@ impl PoseGraph {
             world_keyframes: Vec::new(),
             loops: Vec::new(),
             loop_pairs: HashSet::new(),
+            held: Vec::new(),
             solved: HashMap::new(),
             solved_nodes: Vec::new(),
             solved_reference: Vec::new(),
@@ -231,28 +248,134 @@ impl PoseGraph {
         if self.loop_pairs.contains(&pair) {
             return Err(PoseGraphError::DuplicateLoop { query, matched });
         }
+        let (qw, mw) = (q.world, m.world);
+        let wq_from_wm = q.world_from_body * l.query_from_matched * m.world_from_body.inverse();
+        self.loop_pairs.insert(pair);
         let mut events = Vec::new();
-        if q.world != m.world {
-            let a_from_b = q.world_from_body * l.query_from_matched * m.world_from_body.inverse();
-            for merge in self
-                .worlds
-                .link(q.world, m.world, a_from_b, (query, matched))?
-            {
+        if qw != mw && !self.worlds.same_set(qw, mw)? {
+            let held = HeldLoop {
+                query: qi,
+                matched: mi,
+                wq_from_wm,
+                query_from_matched: l.query_from_matched,
+            };
+            let agreeing = self.agreeing_held(&held)?;
+            if agreeing.len() + 1 < self.params.merge_min_loops as usize {
+                tracing::info!(query, matched, agreeing = agreeing.len(),
+                    "loop between unjoined worlds held until another agrees");
+                events.push(Event::LoopHeld {
+                    query,
+                    matched,
+                    agreeing: agreeing.len() as u32,
+                });
+                if self.held.len() == MAX_HELD_LOOPS {
+                    self.held.remove(0);
+                }
+                self.held.push(held);
+                return Ok(events);
+            }
+            for merge in self.worlds.link(qw, mw, wq_from_wm, (query, matched))? {
                 tracing::info!(world = %merge.world, reference = %merge.reference,
                     link = ?merge.link, query, matched, "worlds merged");
                 events.push(Event::WorldsMerged(merge));
             }
+            self.release_held(&agreeing)?;
+        } else if qw != mw {
+            self.worlds.link(qw, mw, wq_from_wm, (query, matched))?;
         }
-        self.loop_pairs.insert(pair);
+        self.push_loop(qi, mi, l.query_from_matched);
+        Ok(events)
+    }
+
+    fn push_loop(&mut self, query: usize, matched: usize, query_from_matched: Isometry3<f64>) {
         self.loops.push(LoopRecord {
-            query: qi,
-            matched: mi,
-            query_from_matched: l.query_from_matched,
+            query,
+            matched,
+            query_from_matched,
             switch: 1.0,
             off: false,
         });
         self.dirty = true;
-        Ok(events)
+    }
+
+    /// `T_refq←refm` of a loop between worlds: its world-to-world transform between the
+    /// reference worlds of the two sets (breadth-first poses), oriented from the set of
+    /// `towards_set` (a world) to the other set.
+    fn set_transform(
+        &mut self,
+        h: &HeldLoop,
+        towards_set: WorldId,
+    ) -> Result<Isometry3<f64>, PoseGraphError> {
+        let (qw, mw) = (self.keyframes[h.query].world, self.keyframes[h.matched].world);
+        let (_, ref_from_q) = self.world_pose_bfs(qw)?;
+        let (_, ref_from_m) = self.world_pose_bfs(mw)?;
+        let t = ref_from_q * h.wq_from_wm * ref_from_m.inverse();
+        Ok(if self.worlds.same_set(qw, towards_set)? {
+            t
+        } else {
+            t.inverse()
+        })
+    }
+
+    /// The held loops that join the same two sets as `new`, come from other query keyframes
+    /// (other images of the new world: a revisit often finds one old keyframe again and again),
+    /// and agree with its transform within `merge_agree_m` / `merge_agree_deg` at the new loop's
+    /// matched keyframe; at most one per query keyframe.
+    fn agreeing_held(&mut self, new: &HeldLoop) -> Result<Vec<usize>, PoseGraphError> {
+        let (qw, mw) = (self.keyframes[new.query].world, self.keyframes[new.matched].world);
+        let t_new = self.set_transform(new, qw)?;
+        let (_, ref_from_m) = self.world_pose_bfs(mw)?;
+        let at = Point3::from(
+            (ref_from_m * self.keyframes[new.matched].world_from_body)
+                .translation
+                .vector,
+        );
+        let (max_m, max_rad) = (
+            self.params.merge_agree_m,
+            self.params.merge_agree_deg.to_radians(),
+        );
+        let mut used_q = HashSet::from([new.query]);
+        let mut out = Vec::new();
+        for i in 0..self.held.len() {
+            let h = self.held[i].clone();
+            let (hq, hm) = (self.keyframes[h.query].world, self.keyframes[h.matched].world);
+            let joins_same = (self.worlds.same_set(hq, qw)? && self.worlds.same_set(hm, mw)?)
+                || (self.worlds.same_set(hq, mw)? && self.worlds.same_set(hm, qw)?);
+            if !joins_same || used_q.contains(&h.query) {
+                continue;
+            }
+            let t_held = self.set_transform(&h, qw)?;
+            let apart_m = (t_new * at - t_held * at).norm();
+            let apart_rad = t_new.rotation.angle_to(&t_held.rotation);
+            if apart_m <= max_m && apart_rad <= max_rad {
+                used_q.insert(h.query);
+                out.push(i);
+            }
+        }
+        Ok(out)
+    }
+
+    /// After a join: the held loops that agreed become loops of the graph; the others held
+    /// between sets now joined are dropped (they contradict the join).
+    fn release_held(&mut self, agreeing: &[usize]) -> Result<(), PoseGraphError> {
+        let held = std::mem::take(&mut self.held);
+        for (i, h) in held.into_iter().enumerate() {
+            let (hq, hm) = (self.keyframes[h.query].world, self.keyframes[h.matched].world);
+            if agreeing.contains(&i) {
+                let via = (self.keyframes[h.query].id, self.keyframes[h.matched].id);
+                self.worlds.link(hq, hm, h.wq_from_wm, via)?;
+                self.push_loop(h.query, h.matched, h.query_from_matched);
+            } else if self.worlds.same_set(hq, hm)? {
+                tracing::info!(
+                    query = self.keyframes[h.query].id,
+                    matched = self.keyframes[h.matched].id,
+                    "held loop dropped: it disagrees with the join"
+                );
+            } else {
+                self.held.push(h);
+            }
+        }
+        Ok(())
     }
 
     /// `T_ref←world` of world `w` from the breadth-first chaining of direct world links alone

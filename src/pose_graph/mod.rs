@@ -131,6 +131,13 @@ pub enum Event {
     },
     /// A world joined another set; `link` says whether its pose came direct or by BFS chaining.
     WorldsMerged(Merge),
+    /// A verified loop between worlds not yet joined, held until another agrees with it
+    /// (`pose_graph.merge_min_loops`); `agreeing` held loops already did.
+    LoopHeld {
+        query: KeyframeId,
+        matched: KeyframeId,
+        agreeing: u32,
+    },
     /// The optimised switch of this loop fell below `pose_graph.switch_off_below`.
     LoopSwitchedOff {
         query: KeyframeId,

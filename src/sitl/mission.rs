@@ -75,6 +75,11 @@ pub struct SceneSpec {
     /// Floor-to-ceiling pillars.
     #[serde(default = "default_pillars")]
     pub pillars: u32,
+    /// Points (ENU, metres) that obstacles keep clear of besides the mission's own flight:
+    /// missions that render parts of one flight give the whole path here, so that every part
+    /// sees the same room.
+    #[serde(default)]
+    pub keep_clear_m: Vec<[f64; 3]>,
 }
 
 fn default_boxes() -> u32 {
@@ -306,6 +311,16 @@ impl Mission {
             return Err(bad(
                 "scene.room_size_m",
                 "each side must be within [1, 100] m".to_string(),
+            ));
+        }
+        if let Some(i) = scene
+            .keep_clear_m
+            .iter()
+            .position(|p| p.iter().any(|c| !c.is_finite()))
+        {
+            return Err(bad(
+                &format!("scene.keep_clear_m[{i}]"),
+                "coordinates must be finite numbers".to_string(),
             ));
         }
         if let TrajectorySpec::Waypoints(w) = trajectory {

@@ -8,3 +8,4 @@ pub mod replay;
 pub mod report;
 pub mod tlog;
 pub mod vio_sim;
+pub mod viewpoint;

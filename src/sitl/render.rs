@@ -330,7 +330,8 @@ pub struct Scene {
 
 impl Scene {
     /// Builds the room of a mission from its seed; obstacles keep at least 0.6 m from every
-    /// point in `keep_clear` (the flight path), so the camera never flies into one.
+    /// point in `keep_clear` (the flight path) and in the scene's `keep_clear_m`, so the camera
+    /// never flies into one.
     pub fn build(
         mission: &Mission,
         texture_dir: &Path,
@@ -352,6 +353,11 @@ impl Scene {
             return Err(RenderError::NotRendered(mission.name.clone()));
         };
         let size = Vector3::from(spec.room_size_m);
+        let keep_clear: Vec<Vector3<f64>> = keep_clear
+            .iter()
+            .copied()
+            .chain(spec.keep_clear_m.iter().map(|p| Vector3::from(*p)))
+            .collect();
         let mut rng = SimRng::new(mix(spec.seed));
         let plain = |texture, span_m: f64| Material {
             texture,
@@ -516,17 +522,17 @@ impl Scene {
         albedo
     }
 
-    /// Traces one ray from `o` along `d` (any length); returns radiance in [0, ~1.3] before
-    /// exposure. Only the obstacles whose screen rectangle contains pixel (`px`, `py`) are
-    /// tested.
-    fn trace(
+    /// Where a ray from `o` along `d` (any length) first meets the room: the ray parameter `t`
+    /// (the point is `o + t·d`), the axis of the surface's normal and the obstacle hit, if any.
+    /// Only the obstacles whose screen rectangle contains pixel (`px`, `py`) are tested.
+    #[inline(always)]
+    fn intersect(
         &self,
         o: &Point3<f64>,
         d: &Vector3<f64>,
-        pixel_angle: f64,
         screen: &[ScreenRect],
         (px, py): (f64, f64),
-    ) -> f32 {
+    ) -> Option<RayHit> {
         // Room interior: the nearest wall the ray leaves through.
         let inv = Vector3::new(1.0 / d.x, 1.0 / d.y, 1.0 / d.z);
         let mut best_t = f64::INFINITY;
@@ -544,7 +550,7 @@ impl Scene {
                 best_axis = i;
             }
         }
-        let mut hit_obstacle = None;
+        let mut obstacle = None;
         for rect in screen {
             if px < rect.x0 || px > rect.x1 || py < rect.y0 || py > rect.y1 {
                 continue;
@@ -560,14 +566,36 @@ impl Scene {
                 if pj >= f.lo.0 && pj <= f.hi.0 && pk >= f.lo.1 && pk <= f.hi.1 {
                     best_t = t;
                     best_axis = f.axis;
-                    hit_obstacle = Some(rect.obstacle);
+                    obstacle = Some(rect.obstacle);
                     break;
                 }
             }
         }
-        if !best_t.is_finite() {
+        best_t.is_finite().then_some(RayHit {
+            t: best_t,
+            axis: best_axis,
+            obstacle,
+        })
+    }
+
+    /// Traces one ray from `o` along `d` (any length); returns radiance in [0, ~1.3] before
+    /// exposure.
+    fn trace(
+        &self,
+        o: &Point3<f64>,
+        d: &Vector3<f64>,
+        pixel_angle: f64,
+        screen: &[ScreenRect],
+        pixel: (f64, f64),
+    ) -> f32 {
+        let Some(RayHit {
+            t: best_t,
+            axis: best_axis,
+            obstacle: hit_obstacle,
+        }) = self.intersect(o, d, screen, pixel)
+        else {
             return 0.0;
-        }
+        };
         let p = o + d * best_t;
         let mut n = Vector3::zeros();
         n[best_axis] = -d[best_axis].signum();
@@ -717,6 +745,71 @@ impl Scene {
         }
         out
     }
+
+    /// The scene points camera `cam` sees from a rig at `body_pose`, one per cell of a grid of
+    /// `step_px` pixels: what [`Scene::visible_share`] checks another view against.
+    pub fn view_points(
+        &self,
+        cam: &CameraInfo,
+        body_pose: &Isometry3<f64>,
+        step_px: u32,
+    ) -> Vec<Point3<f64>> {
+        let world_from_cam = body_pose * cam.t_bs;
+        let [fu, fv, cu, cv] = cam.intrinsics;
+        let o = Point3::from(world_from_cam.translation.vector);
+        let screen = self.screen_rects(&world_from_cam, cam);
+        let step = step_px.max(1) as usize;
+        let mut out = Vec::new();
+        for y in (step / 2..cam.height as usize).step_by(step) {
+            for x in (step / 2..cam.width as usize).step_by(step) {
+                let (xf, yf) = (x as f64, y as f64);
+                let d = world_from_cam.rotation * Vector3::new((xf - cu) / fu, (yf - cv) / fv, 1.0);
+                if let Some(hit) = self.intersect(&o, &d, &screen, (xf, yf)) {
+                    out.push(o + d * hit.t);
+                }
+            }
+        }
+        out
+    }
+
+    /// The share of `points` (scene points, see [`Scene::view_points`]) that camera `cam` sees
+    /// from a rig at `body_pose`: in front of it, inside its image, and with nothing nearer on
+    /// the ray. This is the view overlap that decides whether two keyframes show one place,
+    /// whatever the angle between them.
+    pub fn visible_share(
+        &self,
+        cam: &CameraInfo,
+        body_pose: &Isometry3<f64>,
+        points: &[Point3<f64>],
+    ) -> f64 {
+        if points.is_empty() {
+            return 0.0;
+        }
+        let world_from_cam = body_pose * cam.t_bs;
+        let cam_from_world = world_from_cam.inverse();
+        let [fu, fv, cu, cv] = cam.intrinsics;
+        let o = Point3::from(world_from_cam.translation.vector);
+        let screen = self.screen_rects(&world_from_cam, cam);
+        let (w, h) = (f64::from(cam.width), f64::from(cam.height));
+        let seen = points
+            .iter()
+            .filter(|p| {
+                let c = cam_from_world * **p;
+                if c.z <= 0.05 {
+                    return false;
+                }
+                let (u, v) = (fu * c.x / c.z + cu, fv * c.y / c.z + cv);
+                if !(u >= 0.0 && u < w && v >= 0.0 && v < h) {
+                    return false;
+                }
+                // Along `d = p - o` the point sits at t = 1; a hit clearly before it hides it.
+                let d = **p - o;
+                self.intersect(&o, &d, &screen, (u, v))
+                    .is_some_and(|hit| hit.t > 1.0 - VISIBILITY_TOLERANCE)
+            })
+            .count();
+        seen as f64 / points.len() as f64
+    }
 }
 
 /// Where an obstacle can appear in an image, and its faces towards the camera.
@@ -740,6 +833,18 @@ struct Face {
     k: usize,
     lo: (f64, f64),
     hi: (f64, f64),
+}
+
+/// Share of a ray's length by which a hit may fall short of a scene point and still count as
+/// the point itself (the point lies on the surface the ray meets).
+const VISIBILITY_TOLERANCE: f64 = 0.01;
+
+/// Where a ray meets the scene (see [`Scene::intersect`]).
+#[derive(Clone, Copy, Debug)]
+struct RayHit {
+    t: f64,
+    axis: usize,
+    obstacle: Option<usize>,
 }
 
 /// Sensor effects of the rendering.
