@@ -86,6 +86,12 @@ place_recognition:
   # how close (in keyframe index) the agreeing queries' matches must be to the first
   # unit: keyframes; range: [0, 1000]; default: 6; [PR_CONSIST_WIN]; (live)
   consistency_window: 6
+  # while the current world is alone (kidnapped, not yet joined to another), the best this many keyframes of other worlds go to the geometric check at every keyframe, with no consistency rule; 0: only the loop-closure rule
+  # unit: keyframes; range: [0, 20]; default: 2; [PR_RELOC_N]; (live)
+  reloc_candidates: 2
+  # score a relocalisation candidate needs at least (a floor under the ranking, not the gate: the geometric check and pose_graph.merge_min_loops are)
+  # unit: cosine similarity; range: [0, 1]; default: 0.5; [PR_RELOC_MIN]; (live)
+  reloc_min_score: 0.5
   # descriptor storage and search: exact f32, compact int8, or approximate (sign codes + f32 re-rank)
   # range: exact | compact | approximate; default: "exact"
   index_mode: "exact"
@@ -188,6 +194,15 @@ pose_graph:
   # a loop keyframe this close after a graph node is attached to that node (fewer nodes, faster updates); keep it below min_loop_gap
   # unit: keyframes; range: [0, 10000]; default: 5; [PG_NODE_MERGE]
   node_merge_kf: 5
+  # verified loops, each from another query keyframe, that must agree on the world-to-world transform before two worlds are joined (a join is permanent; with 2, one picture that also hangs in another room joined that room in the viewpoint sweep); 1: the first loop joins
+  # unit: loops; range: [1, 10]; default: 3; [PG_MERGE_LOOPS]
+  merge_min_loops: 3
+  # largest distance between where two loops' world-to-world transforms put the newer loop's matched keyframe, for them to agree
+  # unit: m; range: [0, 100]; default: 0.3; [PG_MERGE_M]
+  merge_agree_m: 0.3
+  # largest rotation between two loops' world-to-world transforms, for them to agree
+  # unit: deg; range: [0, 180]; default: 3.0; [PG_MERGE_DEG]
+  merge_agree_deg: 3.0
   # a loop inside one world must span at least this many keyframes (shorter ones repeat the odometry)
   # unit: keyframes; range: [1, 1000000]; default: 20; [PG_MIN_GAP]
   min_loop_gap: 20

@@ -610,9 +610,9 @@ define_params! {
         node_merge_kf: u32 = 5,
             kind: Kind::Int { min: 0, max: 10000 }, unit: "keyframes", mav: Some("PG_NODE_MERGE"), live: false,
             doc: "a loop keyframe this close after a graph node is attached to that node (fewer nodes, faster updates); keep it below min_loop_gap";
-        merge_min_loops: u32 = 2,
+        merge_min_loops: u32 = 3,
             kind: Kind::Int { min: 1, max: 10 }, unit: "loops", mav: Some("PG_MERGE_LOOPS"), live: false,
-            doc: "verified loops, each from another query keyframe, that must agree on the world-to-world transform before two worlds are joined (a join is permanent); 1: the first loop joins";
+            doc: "verified loops, each from another query keyframe, that must agree on the world-to-world transform before two worlds are joined (a join is permanent; with 2, one picture that also hangs in another room joined that room in the viewpoint sweep); 1: the first loop joins";
         merge_agree_m: f64 = 0.3,
             kind: Kind::Real { min: 0.0, max: 100.0 }, unit: "m", mav: Some("PG_MERGE_M"), live: false,
             doc: "largest distance between where two loops' world-to-world transforms put the newer loop's matched keyframe, for them to agree";

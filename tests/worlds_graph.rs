@@ -188,7 +188,7 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
     let p = corrector.correct(&before, WorldId(1), &vio_now);
     assert_eq!(p.reference, WorldId(1));
     // Keyframe 130 (world 1) revisits keyframe 58 (world 0): one loop is not enough to join
-    // the worlds (pose_graph.merge_min_loops = 2); it is held.
+    // the worlds (pose_graph.merge_min_loops = 3); it is held.
     let between = |query: u64, matched: u64, error: Isometry3<f64>| {
         GraphInput::Loop(LoopMeasurement {
             query,
@@ -202,8 +202,9 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
     solver
         .send(between(130, 58, Isometry3::identity()))
         .expect("send");
-    // A second loop from another query keyframe that disagrees by 1 m does not join them
-    // either; a third that agrees does, and the two agreeing loops enter the graph.
+    // A second loop from another query keyframe that disagrees by 1 m does not count; a third
+    // that agrees is held too, and a fourth that agrees (from the same matched keyframe, another
+    // query) joins the worlds: the three agreeing loops enter the graph.
     solver
         .send(between(
             131,
@@ -214,7 +215,10 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
     solver
         .send(between(132, 58, Isometry3::identity()))
         .expect("send");
-    let after = wait_for(&solver, 3);
+    solver
+        .send(between(133, 58, Isometry3::identity()))
+        .expect("send");
+    let after = wait_for(&solver, 4);
     let c = after.get(WorldId(1)).expect("w1");
     assert_eq!(c.reference, WorldId(0));
     let err = c.ref_from_world * w1_from_gt;
@@ -239,10 +243,10 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
             _ => None,
         })
         .collect();
-    assert_eq!(held, vec![(130, 0), (131, 0)]);
+    assert_eq!(held, vec![(130, 0), (131, 0), (132, 1)]);
     assert!(events.iter().any(|e| matches!(e,
         Event::WorldsMerged(m) if m.world == WorldId(1) && m.link == MergeLink::Direct
-            && m.via_loop == (132, 58))));
+            && m.via_loop == (133, 58))));
 }
 
 #[test]

@@ -60,6 +60,16 @@ pub enum SitlError {
     Ipc(#[from] IpcError),
     #[error("the daemon {0}; see daemon.log in the output folder")]
     Daemon(String),
+    #[error("describing {path}: {source}")]
+    Describe {
+        path: PathBuf,
+        source: crate::place::descriptor::DescriptorError,
+    },
+    #[error("reading {path}: {source}")]
+    OpenCv {
+        path: PathBuf,
+        source: opencv::Error,
+    },
 }
 
 fn io<'a>(what: &'static str, path: &'a Path) -> impl Fn(std::io::Error) -> SitlError + 'a {

@@ -247,8 +247,9 @@ pub struct ScenarioResult {
     /// share of its own points seen and as the share of the other's points it sees.
     pub overlap_profile: Vec<(f64, f64, f64)>,
     /// Per inter-world loop: query time (s), descriptor score, error against ground truth (m,
-    /// deg; none for a negative) and the query's overlap with the matched keyframe.
-    pub loops: Vec<(f64, f32, Option<(f64, f64)>, f64)>,
+    /// deg; none for a negative), the query's overlap with the matched keyframe, and the PnP
+    /// inliers.
+    pub loops: Vec<(f64, f32, Option<(f64, f64)>, f64, u32)>,
     /// Inter-world loops of a negative, or off by more than the false-merge bounds.
     pub false_loops: u64,
     /// Retrieval among the first pass's keyframes, by descriptor cosine.
@@ -413,7 +414,7 @@ fn join_parts(first: &Sequence, second: &Sequence, root: &Path) -> Result<Kidnap
     })
 }
 
-/// A rendered part, with its descriptors and (for overlap) its keyframes' scene points.
+/// A rendered part of a flight and its keyframes' descriptors.
 struct Part {
     seq: Sequence,
     descriptors: Vec<Vec<f32>>,
@@ -423,12 +424,17 @@ fn describe_part(seq: Sequence, descriptor: &mut Descriptor) -> Result<Part, Sit
     let mut descriptors = Vec::with_capacity(seq.frames.len());
     for f in &seq.frames {
         let img = opencv::imgcodecs::imread(f.left.as_os_str(), opencv::imgcodecs::IMREAD_GRAYSCALE)
-            .map_err(|e| setup(format!("reading {}: {e}", f.left.display())))?;
-        descriptors.push(
-            descriptor
-                .describe(&img)
-                .map_err(|e| setup(format!("describing {}: {e}", f.left.display())))?,
-        );
+            .map_err(|source| SitlError::OpenCv {
+                path: f.left.clone(),
+                source,
+            })?;
+        let d = descriptor
+            .describe(&img)
+            .map_err(|source| SitlError::Describe {
+                path: f.left.clone(),
+                source,
+            })?;
+        descriptors.push(d);
     }
     Ok(Part { seq, descriptors })
 }
@@ -502,8 +508,8 @@ fn loop_error(
     Some((error.translation.vector.norm(), error.rotation.angle().to_degrees()))
 }
 
-/// Runs one scenario through the daemon and measures it.
-#[allow(clippy::too_many_arguments)]
+/// Runs one scenario through the daemon and measures it (`scene`: the room of both parts, for
+/// the overlap; none for a negative).
 fn run_scenario(
     s: &Scenario,
     first: &Part,
@@ -511,7 +517,6 @@ fn run_scenario(
     scene: Option<&Scene>,
     position_offset_m: f64,
     options: &SweepOptions,
-    print: &mut dyn FnMut(&str),
 ) -> Result<ScenarioResult, SitlError> {
     let dir = options.out.join("scenarios").join(&s.name);
     let kidnap = join_parts(&first.seq, &second.seq, &dir.join("sequence"))?;
@@ -536,7 +541,8 @@ fn run_scenario(
         out: dir.clone(),
         ..options.replay.clone()
     };
-    let record = replay::run_replay(&mission, &seq, &vio, &replay_options, print)?;
+    // The sweep prints a line per scenario; the replay's own lines would drown them.
+    let record = replay::run_replay(&mission, &seq, &vio, &replay_options, &mut |_| {})?;
     let sitl_report = report::build_report(&mission, &seq, &record, false, &dir)?;
     let report_file = dir.join("report.json");
     let text = serde_json::to_string_pretty(&sitl_report)
@@ -660,7 +666,13 @@ fn run_scenario(
             .get(&l.query_t_ns)
             .zip(first_index.get(&l.matched_t_ns))
             .map_or(0.0, |(r, m)| overlap[*r][*m]);
-        result.loops.push((secs(l.query_t_ns), l.score, error, seen));
+        result.loops.push((
+            secs(l.query_t_ns),
+            l.score,
+            error,
+            seen,
+            l.pnp_inliers,
+        ));
     }
     // World 1 is the revisit's (the VIO's second session).
     if let Some(m) = stages.merges.iter().find(|m| m.world == 1 && m.reference == 0) {
@@ -724,7 +736,7 @@ pub fn run_sweep(
         let shift = Room::revisit_shift_m(s.angle_deg);
         let offset = shift.hypot(REVISIT_EXTRA_STANDOFF_M);
         let scene = s.negative_room.is_none().then_some(scene);
-        let r = run_scenario(s, first, &second, scene, offset, options, &mut |_| {})?;
+        let r = run_scenario(s, first, &second, scene, offset, options)?;
         print(&format!(
             "viewpoint {}/{}: {} ({}): first revisit {}, merged {}, R@1 {}/{}, {} inter-world loops ({} false){}",
             i + 1,

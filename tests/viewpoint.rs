@@ -1,0 +1,98 @@
+//! The viewpoint sweep's fast subset: one rendered room flown at 0° and 30° after a kidnap, and
+//! two revisits of rooms never seen, each through a real `relocd run` (iceoryx2 in, MAVLink to
+//! the pymavlink stand-in). The 30° revisit merges under the relocalisation rule and does not
+//! under the paper's rule alone. Needs ./setup.sh (textures, model, .venv). The full sweep and
+//! its figures: docs/viewpoint.md.
+
+use std::path::Path;
+use std::process::Command;
+
+use serde_json::Value;
+
+fn sweep(out: &Path, args: &[&str]) -> Value {
+    let output = Command::new(env!("CARGO_BIN_EXE_relocd"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["eval", "viewpoint", "--seed", "1", "--json", "--out"])
+        .arg(out)
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run relocd eval viewpoint");
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "relocd eval viewpoint failed: {}\n{stdout}\n{}",
+        output.status,
+        String::from_utf8_lossy(&output.stderr)
+    );
+    eprintln!("{stdout}");
+    serde_json::from_str(stdout.lines().last().expect("a JSON line")).expect("JSON report")
+}
+
+fn angle<'a>(r: &'a Value, deg: f64) -> &'a Value {
+    r["angles"]
+        .as_array()
+        .expect("angles")
+        .iter()
+        .find(|a| a["angle_deg"].as_f64() == Some(deg))
+        .unwrap_or_else(|| panic!("angle {deg} in {r}"))
+}
+
+#[test]
+fn a_turned_revisit_merges_and_an_unseen_room_does_not() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("sweep");
+    let r = sweep(
+        &out,
+        &["--rooms", "1", "--negatives", "2", "--angles", "0,30"],
+    );
+    for deg in [0.0, 30.0] {
+        let a = angle(&r, deg);
+        assert_eq!(a["scenarios"], 1, "{a}");
+        assert_eq!(a["merged"], 1, "the {deg}° revisit merged: {a}");
+        assert_eq!(a["false_merges"], 0, "{a}");
+        assert!(
+            a["recall_at_5"].as_f64().is_some_and(|x| x > 0.5),
+            "the revisit's keyframes find the first pass: {a}"
+        );
+    }
+    let n = &r["negatives"];
+    assert_eq!(n["scenarios"], 2, "{n}");
+    assert_eq!(n["false_merges"], 0, "an unseen room joined the map: {n}");
+    let scenarios = r["scenarios"].as_array().expect("scenarios");
+    assert_eq!(scenarios.len(), 4);
+    for s in scenarios {
+        // The overlap sees the first pass's place in every positive's revisit, never in a
+        // negative's.
+        let negative = s["negative"].as_bool().expect("negative");
+        assert_eq!(s["first_revisit_s"].is_null(), negative, "{s}");
+        assert_eq!(s["merged_s"].is_null(), negative, "{s}");
+        if !negative {
+            assert!(
+                s["merge_error_m"].as_f64().is_some_and(|e| e <= 0.3),
+                "merge within 0.3 m of the truth: {s}"
+            );
+        }
+    }
+    assert!(r["cost"]["verifications_per_keyframe"].as_f64().is_some_and(|v| v > 0.0));
+    assert!(out.join("viewpoint.png").is_file());
+    assert!(out.join("viewpoint.json").is_file());
+    assert!(out.join("scenarios/room0-30deg/report.json").is_file());
+
+    // The paper's rule alone (an absolute threshold with three agreeing queries, a join on the
+    // first loop) does not recover the 30° kidnap: that is what the relocalisation rule adds.
+    let before = sweep(
+        &dir.path().join("paper"),
+        &[
+            "--rooms",
+            "1",
+            "--negatives",
+            "0",
+            "--angles",
+            "30",
+            "--params",
+            "params/paper_policy.yaml",
+        ],
+    );
+    assert_eq!(angle(&before, 30.0)["merged"], 0, "{before}");
+}
