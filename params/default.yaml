@@ -134,6 +134,9 @@ geometry:
   # PnP RANSAC inliers below which a candidate is rejected (paper: 200; this default suits about 1000 stored features)
   # unit: correspondences; range: [6, 10000]; default: 60; [GEO_MIN_INLIERS]; (live)
   min_pnp_inliers: 60
+  # under the PnP pose, the share of the query's 3-D features inside the matched image that must land within 6 px of a like ORB feature there: a pose that explains one picture (hanging in another room too) and not the view around it is rejected
+  # unit: share of features; range: [0, 1]; default: 0.33; [GEO_VIEW_AGREE]; (live)
+  min_view_agreement: 0.33
   # 3-D-3-D inlier threshold: distance of the two stereo measurements (u, v, disparity) in keyframe B
   # unit: px; range: [0.1, 50]; default: 3.0; [GEO_ICP_PX]; (live)
   icp_error_px: 3.0
@@ -194,9 +197,9 @@ pose_graph:
   # a loop keyframe this close after a graph node is attached to that node (fewer nodes, faster updates); keep it below min_loop_gap
   # unit: keyframes; range: [0, 10000]; default: 5; [PG_NODE_MERGE]
   node_merge_kf: 5
-  # verified loops, each from another query keyframe, that must agree on the world-to-world transform before two worlds are joined (a join is permanent; with 2, one picture that also hangs in another room joined that room in the viewpoint sweep); 1: the first loop joins
-  # unit: loops; range: [1, 10]; default: 3; [PG_MERGE_LOOPS]
-  merge_min_loops: 3
+  # verified loops, each from another query keyframe, that must agree on the world-to-world transform before two worlds are joined (a join is permanent); 1: the first loop joins
+  # unit: loops; range: [1, 10]; default: 2; [PG_MERGE_LOOPS]
+  merge_min_loops: 2
   # largest distance between where two loops' world-to-world transforms put the newer loop's matched keyframe, for them to agree
   # unit: m; range: [0, 100]; default: 0.3; [PG_MERGE_M]
   merge_agree_m: 0.3

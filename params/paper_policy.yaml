@@ -7,3 +7,6 @@ place_recognition:
   reloc_candidates: 0
 pose_graph:
   merge_min_loops: 1
+
+geometry:
+  min_view_agreement: 0.0

@@ -550,6 +550,9 @@ define_params! {
         min_pnp_inliers: u32 = 60,
             kind: Kind::Int { min: 6, max: 10000 }, unit: "correspondences", mav: Some("GEO_MIN_INLIERS"), live: true,
             doc: "PnP RANSAC inliers below which a candidate is rejected (paper: 200; this default suits about 1000 stored features)";
+        min_view_agreement: f64 = 0.33,
+            kind: Kind::Real { min: 0.0, max: 1.0 }, unit: "share of features", mav: Some("GEO_VIEW_AGREE"), live: true,
+            doc: "under the PnP pose, the share of the query's 3-D features inside the matched image that must land within 6 px of a like ORB feature there: a pose that explains one picture (hanging in another room too) and not the view around it is rejected";
         icp_error_px: f64 = 3.0,
             kind: Kind::Real { min: 0.1, max: 50.0 }, unit: "px", mav: Some("GEO_ICP_PX"), live: true,
             doc: "3-D-3-D inlier threshold: distance of the two stereo measurements (u, v, disparity) in keyframe B";
@@ -610,9 +613,9 @@ define_params! {
         node_merge_kf: u32 = 5,
             kind: Kind::Int { min: 0, max: 10000 }, unit: "keyframes", mav: Some("PG_NODE_MERGE"), live: false,
             doc: "a loop keyframe this close after a graph node is attached to that node (fewer nodes, faster updates); keep it below min_loop_gap";
-        merge_min_loops: u32 = 3,
+        merge_min_loops: u32 = 2,
             kind: Kind::Int { min: 1, max: 10 }, unit: "loops", mav: Some("PG_MERGE_LOOPS"), live: false,
-            doc: "verified loops, each from another query keyframe, that must agree on the world-to-world transform before two worlds are joined (a join is permanent; with 2, one picture that also hangs in another room joined that room in the viewpoint sweep); 1: the first loop joins";
+            doc: "verified loops, each from another query keyframe, that must agree on the world-to-world transform before two worlds are joined (a join is permanent); 1: the first loop joins";
         merge_agree_m: f64 = 0.3,
             kind: Kind::Real { min: 0.0, max: 100.0 }, unit: "m", mav: Some("PG_MERGE_M"), live: false,
             doc: "largest distance between where two loops' world-to-world transforms put the newer loop's matched keyframe, for them to agree";

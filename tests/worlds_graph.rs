@@ -188,7 +188,7 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
     let p = corrector.correct(&before, WorldId(1), &vio_now);
     assert_eq!(p.reference, WorldId(1));
     // Keyframe 130 (world 1) revisits keyframe 58 (world 0): one loop is not enough to join
-    // the worlds (pose_graph.merge_min_loops = 3); it is held.
+    // the worlds (pose_graph.merge_min_loops = 2); it is held.
     let between = |query: u64, matched: u64, error: Isometry3<f64>| {
         GraphInput::Loop(LoopMeasurement {
             query,
@@ -202,9 +202,9 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
     solver
         .send(between(130, 58, Isometry3::identity()))
         .expect("send");
-    // A second loop from another query keyframe that disagrees by 1 m does not count; a third
-    // that agrees is held too, and a fourth that agrees (from the same matched keyframe, another
-    // query) joins the worlds: the three agreeing loops enter the graph.
+    // A second loop from another query keyframe that disagrees by 1 m does not join them; a
+    // third that agrees (from the same matched keyframe, another query) does, the two agreeing
+    // loops enter the graph and the disagreeing one is dropped; a fourth is an ordinary loop.
     solver
         .send(between(
             131,
@@ -243,10 +243,10 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
             _ => None,
         })
         .collect();
-    assert_eq!(held, vec![(130, 0), (131, 0), (132, 1)]);
+    assert_eq!(held, vec![(130, 0), (131, 0)]);
     assert!(events.iter().any(|e| matches!(e,
         Event::WorldsMerged(m) if m.world == WorldId(1) && m.link == MergeLink::Direct
-            && m.via_loop == (133, 58))));
+            && m.via_loop == (132, 58))));
 }
 
 #[test]

@@ -58,6 +58,9 @@ pub struct LoopRecord {
     pub matched_world: u32,
     pub score: f32,
     pub pnp_inliers: u32,
+    /// Share of the query's features that the loop's pose puts on a like feature of the
+    /// matched keyframe (see `geometry.min_view_agreement`).
+    pub view_agreement: f64,
     /// The measured pose of the matched keyframe's FLU body in the query keyframe's FLU body:
     /// position (m) and orientation quaternion (x, y, z, w).
     pub query_from_matched_m: [f64; 3],
@@ -224,7 +227,12 @@ impl Verifier {
         let matched_world = m.world.0;
         self.latency.record("geometry", t.elapsed());
         match verdict {
-            Ok(LoopVerdict::Accepted { a_from_b, pnp, .. }) => {
+            Ok(LoopVerdict::Accepted {
+                a_from_b,
+                pnp,
+                counts,
+                ..
+            }) => {
                 self.records.stats.loops_accepted += 1;
                 let query_from_matched =
                     self.vio_from_calibration * a_from_b * self.vio_from_calibration.inverse();
@@ -237,6 +245,8 @@ impl Verifier {
                     matched_world,
                     score: c.score,
                     pnp_inliers: pnp.inliers as u32,
+                    view_agreement: counts.view_confirmed as f64
+                        / counts.view_predicted.max(1) as f64,
                     query_from_matched_m: query_from_matched.translation.vector.into(),
                     query_from_matched_xyzw: query_from_matched.rotation.coords.into(),
                 });

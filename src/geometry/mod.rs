@@ -76,6 +76,10 @@ pub enum RejectReason {
     /// PnP RANSAC found no pose.
     PnpFailed,
     TooFewPnpInliers,
+    /// Under the PnP pose, too few of A's features land on a like feature of B
+    /// (`min_view_agreement`): the pose explains one object (a picture that also hangs
+    /// elsewhere), not the view around it.
+    ViewDisagrees { agreement: f64 },
     /// The 3-D–3-D fit found no pose or too few inliers.
     TooFewIcpInliers,
     /// PnP and the 3-D–3-D fit disagree beyond `max_disagree_m` / `max_disagree_deg`.
@@ -94,10 +98,64 @@ impl RejectReason {
             RejectReason::TooFewPoints3d => "too_few_points_3d",
             RejectReason::PnpFailed => "pnp_failed",
             RejectReason::TooFewPnpInliers => "too_few_pnp_inliers",
+            RejectReason::ViewDisagrees { .. } => "view_disagrees",
             RejectReason::TooFewIcpInliers => "too_few_icp_inliers",
             RejectReason::SolversDisagree { .. } => "solvers_disagree",
         }
     }
+}
+
+/// How far (px) from where the PnP pose puts a feature of A a like feature of B may lie.
+pub const VIEW_AGREEMENT_RADIUS_PX: f32 = 6.0;
+/// Largest ORB distance (bits) of two features that count as alike there.
+const VIEW_AGREEMENT_HAMMING: u32 = 64;
+
+/// Moves every feature of A that has a 3-D point into B's image with `cam_b_from_cam_a`:
+/// (how many land inside it, how many of those land on a like feature of B). A true revisit
+/// repeats the whole shared view; a pose fitted to one object repeated elsewhere explains that
+/// object and little around it.
+fn view_agreement(
+    a: &KeyframeFeatures,
+    b: &KeyframeFeatures,
+    cam_b_from_cam_a: &Isometry3<f64>,
+) -> (usize, usize) {
+    let cam = b.camera();
+    let cell = VIEW_AGREEMENT_RADIUS_PX;
+    let cols = (cam.width_px as f32 / cell).ceil() as usize + 1;
+    let rows = (cam.height_px as f32 / cell).ceil() as usize + 1;
+    let mut grid: Vec<Vec<usize>> = vec![Vec::new(); cols * rows];
+    for (j, k) in b.keypoints_px().iter().enumerate() {
+        let (c, r) = ((k[0] / cell) as usize, (k[1] / cell) as usize);
+        if c < cols && r < rows {
+            grid[r * cols + c].push(j);
+        }
+    }
+    let (mut predicted, mut confirmed) = (0, 0);
+    for i in 0..a.len() {
+        let Some(p) = a.point_cam_m(i) else { continue };
+        let q = cam_b_from_cam_a * nalgebra::Point3::from(p);
+        if q.z <= 0.05 {
+            continue;
+        }
+        let u = (cam.f_px * q.x / q.z + cam.cx_px) as f32;
+        let v = (cam.f_px * q.y / q.z + cam.cy_px) as f32;
+        if !(u >= 0.0 && v >= 0.0 && u < cam.width_px as f32 && v < cam.height_px as f32) {
+            continue;
+        }
+        predicted += 1;
+        let (c, r) = ((u / cell) as usize, (v / cell) as usize);
+        let near = (r.saturating_sub(1)..=(r + 1).min(rows - 1))
+            .flat_map(|r| (c.saturating_sub(1)..=(c + 1).min(cols - 1)).map(move |c| r * cols + c))
+            .flat_map(|g| grid[g].iter().copied());
+        let found = near.into_iter().any(|j| {
+            let k = b.keypoints_px()[j];
+            (k[0] - u).hypot(k[1] - v) <= cell
+                && hamming::hamming(&a.descriptors()[i], &b.descriptors()[j])
+                    <= VIEW_AGREEMENT_HAMMING
+        });
+        confirmed += usize::from(found);
+    }
+    (predicted, confirmed)
 }
 
 /// How many correspondences survived each step.
@@ -111,6 +169,11 @@ pub struct MatchCounts {
     /// GMS matches with a 3-D point in A (PnP input).
     pub pnp_input: usize,
     pub pnp_inliers: usize,
+    /// Features of A with a 3-D point that the PnP pose puts inside B's image, and those of
+    /// them that land within [`VIEW_AGREEMENT_RADIUS_PX`] of a B feature with a like
+    /// descriptor.
+    pub view_predicted: usize,
+    pub view_confirmed: usize,
     /// GMS matches with 3-D points in both (3-D–3-D input).
     pub icp_input: usize,
     pub icp_inliers: usize,
@@ -317,6 +380,12 @@ pub fn relative_pose_timed(
     counts.pnp_inliers = pnp.inliers.len();
     if pnp.inliers.len() < min_inliers {
         return reject(RejectReason::TooFewPnpInliers, counts, times);
+    }
+    (counts.view_predicted, counts.view_confirmed) =
+        view_agreement(a, b, &pnp.cam_b_from_cam_a);
+    let agreement = counts.view_confirmed as f64 / counts.view_predicted.max(1) as f64;
+    if agreement < params.min_view_agreement {
+        return reject(RejectReason::ViewDisagrees { agreement }, counts, times);
     }
 
     let t = Instant::now();

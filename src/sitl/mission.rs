@@ -265,7 +265,7 @@ impl Mission {
                 path: e.path().to_string(),
                 message: e.inner().to_string(),
             })?;
-        mission.check(file)?;
+        mission.validate(file)?;
         Ok(mission)
     }
 
@@ -282,7 +282,9 @@ impl Mission {
         self.scene.as_ref().zip(self.trajectory.as_ref())
     }
 
-    fn check(&self, file: &Path) -> Result<(), MissionError> {
+    /// Checks a mission built in code as [`Mission::parse`] checks a file's; `file` names it
+    /// in errors.
+    pub fn validate(&self, file: &Path) -> Result<(), MissionError> {
         let bad = |path: &str, message: String| MissionError::Invalid {
             file: file.to_path_buf(),
             path: path.to_string(),

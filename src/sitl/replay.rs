@@ -44,6 +44,8 @@ pub enum SitlError {
     Tlog(#[from] TlogError),
     #[error(transparent)]
     Plot(#[from] PlotError),
+    #[error(transparent)]
+    Mission(#[from] super::mission::MissionError),
     #[error("{what} {path}: {source}")]
     Io {
         what: &'static str,

@@ -190,9 +190,14 @@ impl Room {
         )
     }
 
-    /// A rendered part of a flight as its own mission.
-    fn part(&self, name: String, waypoints: Vec<Waypoint>, render_seed: u64) -> Mission {
-        Mission {
+    /// A rendered part of a flight as its own mission, checked as a mission file would be.
+    fn part(
+        &self,
+        name: String,
+        waypoints: Vec<Waypoint>,
+        render_seed: u64,
+    ) -> Result<Mission, SitlError> {
+        let mission = Mission {
             name,
             camera_rate_hz: RATE_HZ,
             dataset: None,
@@ -206,7 +211,9 @@ impl Room {
             replay: ReplaySpec { keyframe_every: 1 },
             params: None,
             kidnaps: Vec::new(),
-        }
+        };
+        mission.validate(Path::new(&mission.name))?;
+        Ok(mission)
     }
 }
 
@@ -247,9 +254,9 @@ pub struct ScenarioResult {
     /// share of its own points seen and as the share of the other's points it sees.
     pub overlap_profile: Vec<(f64, f64, f64)>,
     /// Per inter-world loop: query time (s), descriptor score, error against ground truth (m,
-    /// deg; none for a negative), the query's overlap with the matched keyframe, and the PnP
-    /// inliers.
-    pub loops: Vec<(f64, f32, Option<(f64, f64)>, f64, u32)>,
+    /// deg; none for a negative), the query's overlap with the matched keyframe, the PnP
+    /// inliers and the view agreement.
+    pub loops: Vec<(f64, f32, Option<(f64, f64)>, f64, u32, f64)>,
     /// Inter-world loops of a negative, or off by more than the false-merge bounds.
     pub false_loops: u64,
     /// Retrieval among the first pass's keyframes, by descriptor cosine.
@@ -672,6 +679,7 @@ fn run_scenario(
             error,
             seen,
             l.pnp_inliers,
+            l.view_agreement,
         ));
     }
     // World 1 is the revisit's (the VIO's second session).
@@ -713,7 +721,11 @@ pub fn run_sweep(
     for (i, s) in list.iter().enumerate() {
         let room = &rooms[s.first_room];
         if !firsts.contains_key(&s.first_room) {
-            let part = room.part(format!("vp{}-r{}-first", spec.seed, s.first_room), room.first_pass(), 1);
+            let part = room.part(
+                format!("vp{}-r{}-first", spec.seed, s.first_room),
+                room.first_pass(),
+                1,
+            )?;
             let path: Vec<nalgebra::Vector3<f64>> = super::flight::body_poses(&part)?
                 .iter()
                 .map(|p| p.world_from_body.translation.vector)
@@ -730,7 +742,7 @@ pub fn run_sweep(
             format!("vp{}-{label}-{:.0}deg", spec.seed, s.angle_deg),
             revisit_room.revisit(s.angle_deg),
             2,
-        );
+        )?;
         let second = render_part(&part, options, descriptor)?;
         let (first, scene) = &firsts[&s.first_room];
         let shift = Room::revisit_shift_m(s.angle_deg);
@@ -914,4 +926,43 @@ pub fn plot_sweep(r: &SweepReport, title: &str, path: &Path) -> Result<(), plot:
         size_px: (640, 460),
     };
     plot::draw(path, &chart, &[], &series)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn revisits_keep_within_the_offset_and_the_room() {
+        for index in 0..20 {
+            let room = Room::new(7, index);
+            room.part("first".into(), room.first_pass(), 1)
+                .expect("the first pass is a valid mission");
+            for angle in [0.0, 15.0, 30.0, 45.0, 60.0, 80.0] {
+                let shift = Room::revisit_shift_m(angle);
+                assert!(shift.hypot(REVISIT_EXTRA_STANDOFF_M) <= MAX_POSITION_OFFSET_M + 1e-9);
+                let revisit = room.revisit(angle);
+                room.part("revisit".into(), revisit.clone(), 2)
+                    .expect("the revisit stays inside the room");
+                // The heading is turned by the angle (the wobble aside), towards the shift.
+                assert!((revisit[0].yaw_deg - (-90.0 + room.turn * angle)).abs() < 1e-9);
+            }
+        }
+    }
+
+    #[test]
+    fn scenarios_cover_every_angle_in_every_room_then_the_negatives() {
+        let spec = SweepSpec {
+            rooms: 3,
+            negatives: 4,
+            angles_deg: vec![0.0, 30.0],
+            seed: 1,
+        };
+        let list = scenarios(&spec);
+        assert_eq!(list.len(), 3 * 2 + 4);
+        assert!(list[..6].iter().all(|s| s.negative_room.is_none()));
+        assert!(list[6..].iter().all(|s| s.negative_room.is_some()));
+        let names: std::collections::HashSet<&str> = list.iter().map(|s| s.name.as_str()).collect();
+        assert_eq!(names.len(), list.len(), "scenario names are unique");
+    }
 }
