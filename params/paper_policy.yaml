@@ -1,12 +1,11 @@
-# The paper's candidate rule alone: an absolute cosine threshold with three agreeing queries,
-# and a world joins another on the first verified loop. This is how relocd recovered kidnaps
-# before the relocalisation rule; `relocd eval viewpoint --params params/paper_policy.yaml`
-# gives the "before" column of docs/viewpoint.md. Every other parameter keeps its default
-# (params/default.yaml).
+# What relocd did before the relocalisation rule (issue 15): the paper's candidate rule alone
+# (an absolute cosine threshold with three agreeing queries), a world joins another on the first
+# verified loop, and the geometric check without the view agreement. With
+# `relocd eval viewpoint --params params/paper_policy.yaml` it gives the "before" column of
+# docs/viewpoint.md. Every other parameter keeps its default (params/default.yaml).
 place_recognition:
   reloc_candidates: 0
-pose_graph:
-  merge_min_loops: 1
-
 geometry:
   min_view_agreement: 0.0
+pose_graph:
+  merge_min_loops: 1
