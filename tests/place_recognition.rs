@@ -136,15 +136,27 @@ fn an_unjoined_world_sends_its_top_matches_in_other_worlds_at_once() {
     assert_eq!(matched, vec![3, 4]);
     assert!(got.iter().all(|c| c.rule == CandidateRule::Relocalisation));
     // Below the floor nothing goes.
-    assert!(det.add(kf(11, 1), &scripted(5, 41, 0.45)).expect("add").is_empty());
+    assert!(
+        det.add(kf(11, 1), &scripted(5, 41, 0.45))
+            .expect("add")
+            .is_empty()
+    );
     // Its own keyframes are not relocalisation candidates: the same descriptor again scores 1.0
     // with keyframe 11 (world 1) and only 0.45 with keyframe 5 (world 0).
-    assert!(det.add(kf(12, 1), &scripted(5, 41, 0.45)).expect("add").is_empty());
+    assert!(
+        det.add(kf(12, 1), &scripted(5, 41, 0.45))
+            .expect("add")
+            .is_empty()
+    );
     // Once the graph has joined world 1 to world 0, only the loop-closure rule is left: one
     // 0.6 query gives nothing.
     det.set_world_references([0, 0]);
     assert!(!det.is_alone(1));
-    assert!(det.add(kf(13, 1), &scripted(6, 43, 0.6)).expect("add").is_empty());
+    assert!(
+        det.add(kf(13, 1), &scripted(6, 43, 0.6))
+            .expect("add")
+            .is_empty()
+    );
     // A third world is alone again, and world 0 and 1 are both "other" to it.
     det.set_world_references([0, 0, 2]);
     assert!(det.is_alone(2));

@@ -74,7 +74,11 @@ fn a_turned_revisit_merges_and_an_unseen_room_does_not() {
             );
         }
     }
-    assert!(r["cost"]["verifications_per_keyframe"].as_f64().is_some_and(|v| v > 0.0));
+    assert!(
+        r["cost"]["verifications_per_keyframe"]
+            .as_f64()
+            .is_some_and(|v| v > 0.0)
+    );
     assert!(out.join("viewpoint.png").is_file());
     assert!(out.join("viewpoint.json").is_file());
     assert!(out.join("scenarios/room0-30deg/report.json").is_file());

@@ -193,9 +193,7 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
         GraphInput::Loop(LoopMeasurement {
             query,
             matched,
-            query_from_matched: circle(query as usize).inverse()
-                * error
-                * circle(matched as usize),
+            query_from_matched: circle(query as usize).inverse() * error * circle(matched as usize),
             inliers: 90,
         })
     };
@@ -206,11 +204,7 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
     // third that agrees (from the same matched keyframe, another query) does, the two agreeing
     // loops enter the graph and the disagreeing one is dropped; a fourth is an ordinary loop.
     solver
-        .send(between(
-            131,
-            59,
-            Isometry3::translation(1.0, 0.0, 0.0),
-        ))
+        .send(between(131, 59, Isometry3::translation(1.0, 0.0, 0.0)))
         .expect("send");
     solver
         .send(between(132, 58, Isometry3::identity()))

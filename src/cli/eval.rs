@@ -237,8 +237,8 @@ fn sweep(
     let p = load_params(params_file)?;
     let overrides = match params_file {
         Some(f) => {
-            let text = std::fs::read_to_string(f)
-                .with_context(|| format!("reading {}", f.display()))?;
+            let text =
+                std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
             Some(
                 serde_norway::from_str::<serde_norway::Value>(&text)
                     .with_context(|| format!("parsing {}", f.display()))?,

@@ -79,7 +79,9 @@ pub enum RejectReason {
     /// Under the PnP pose, too few of A's features land on a like feature of B
     /// (`min_view_agreement`): the pose explains one object (a picture that also hangs
     /// elsewhere), not the view around it.
-    ViewDisagrees { agreement: f64 },
+    ViewDisagrees {
+        agreement: f64,
+    },
     /// The 3-D–3-D fit found no pose or too few inliers.
     TooFewIcpInliers,
     /// PnP and the 3-D–3-D fit disagree beyond `max_disagree_m` / `max_disagree_deg`.
@@ -381,8 +383,7 @@ pub fn relative_pose_timed(
     if pnp.inliers.len() < min_inliers {
         return reject(RejectReason::TooFewPnpInliers, counts, times);
     }
-    (counts.view_predicted, counts.view_confirmed) =
-        view_agreement(a, b, &pnp.cam_b_from_cam_a);
+    (counts.view_predicted, counts.view_confirmed) = view_agreement(a, b, &pnp.cam_b_from_cam_a);
     let agreement = counts.view_confirmed as f64 / counts.view_predicted.max(1) as f64;
     if agreement < params.min_view_agreement {
         return reject(RejectReason::ViewDisagrees { agreement }, counts, times);

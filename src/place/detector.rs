@@ -449,7 +449,10 @@ impl LoopDetector {
     }
 
     fn reference(&self, world: u32) -> u32 {
-        self.references.get(world as usize).copied().unwrap_or(world)
+        self.references
+            .get(world as usize)
+            .copied()
+            .unwrap_or(world)
     }
 
     /// Whether `world` is alone in its set: no loop has joined it to another world.

@@ -261,8 +261,12 @@ impl PoseGraph {
             };
             let agreeing = self.agreeing_held(&held)?;
             if agreeing.len() + 1 < self.params.merge_min_loops as usize {
-                tracing::info!(query, matched, agreeing = agreeing.len(),
-                    "loop between unjoined worlds held until another agrees");
+                tracing::info!(
+                    query,
+                    matched,
+                    agreeing = agreeing.len(),
+                    "loop between unjoined worlds held until another agrees"
+                );
                 events.push(Event::LoopHeld {
                     query,
                     matched,
@@ -306,7 +310,10 @@ impl PoseGraph {
         h: &HeldLoop,
         towards_set: WorldId,
     ) -> Result<Isometry3<f64>, PoseGraphError> {
-        let (qw, mw) = (self.keyframes[h.query].world, self.keyframes[h.matched].world);
+        let (qw, mw) = (
+            self.keyframes[h.query].world,
+            self.keyframes[h.matched].world,
+        );
         let (_, ref_from_q) = self.world_pose_bfs(qw)?;
         let (_, ref_from_m) = self.world_pose_bfs(mw)?;
         let t = ref_from_q * h.wq_from_wm * ref_from_m.inverse();
@@ -322,7 +329,10 @@ impl PoseGraph {
     /// and agree with its transform within `merge_agree_m` / `merge_agree_deg` at the new loop's
     /// matched keyframe; at most one per query keyframe.
     fn agreeing_held(&mut self, new: &HeldLoop) -> Result<Vec<usize>, PoseGraphError> {
-        let (qw, mw) = (self.keyframes[new.query].world, self.keyframes[new.matched].world);
+        let (qw, mw) = (
+            self.keyframes[new.query].world,
+            self.keyframes[new.matched].world,
+        );
         let t_new = self.set_transform(new, qw)?;
         let (_, ref_from_m) = self.world_pose_bfs(mw)?;
         let at = Point3::from(
@@ -338,7 +348,10 @@ impl PoseGraph {
         let mut out = Vec::new();
         for i in 0..self.held.len() {
             let h = self.held[i].clone();
-            let (hq, hm) = (self.keyframes[h.query].world, self.keyframes[h.matched].world);
+            let (hq, hm) = (
+                self.keyframes[h.query].world,
+                self.keyframes[h.matched].world,
+            );
             let joins_same = (self.worlds.same_set(hq, qw)? && self.worlds.same_set(hm, mw)?)
                 || (self.worlds.same_set(hq, mw)? && self.worlds.same_set(hm, qw)?);
             if !joins_same || used_q.contains(&h.query) {
@@ -360,7 +373,10 @@ impl PoseGraph {
     fn release_held(&mut self, agreeing: &[usize]) -> Result<(), PoseGraphError> {
         let held = std::mem::take(&mut self.held);
         for (i, h) in held.into_iter().enumerate() {
-            let (hq, hm) = (self.keyframes[h.query].world, self.keyframes[h.matched].world);
+            let (hq, hm) = (
+                self.keyframes[h.query].world,
+                self.keyframes[h.matched].world,
+            );
             if agreeing.contains(&i) {
                 let via = (self.keyframes[h.query].id, self.keyframes[h.matched].id);
                 self.worlds.link(hq, hm, h.wq_from_wm, via)?;

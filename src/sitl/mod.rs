@@ -7,5 +7,5 @@ pub mod render;
 pub mod replay;
 pub mod report;
 pub mod tlog;
-pub mod vio_sim;
 pub mod viewpoint;
+pub mod vio_sim;

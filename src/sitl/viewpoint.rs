@@ -30,8 +30,8 @@ use super::mission::{
 use super::render::{Scene, euroc_cameras};
 use super::replay::{self, Frame, ReplayOptions, Sequence, SitlError};
 use super::report;
-use crate::dataset::{AslWriter, CameraInfo};
 use crate::daemon::image_stages::StageStats;
+use crate::dataset::{AslWriter, CameraInfo};
 use crate::place::descriptor::Descriptor;
 use crate::trajectory::StampedPose;
 use crate::util::plot;
@@ -148,8 +148,20 @@ impl Room {
 
     /// A pass along the wall from `x_from` to `x_to` at `standoff_m`, heading `yaw_deg` with a
     /// few degrees of wobble, over `duration_s`.
-    fn pass(&self, x_from: f64, x_to: f64, standoff_m: f64, yaw_deg: f64, duration_s: f64) -> Vec<Waypoint> {
-        let wobble = [(0.0, 0.0, 0.0), (0.05, 0.05, 4.0), (-0.05, -0.05, -4.0), (0.0, 0.0, 0.0)];
+    fn pass(
+        &self,
+        x_from: f64,
+        x_to: f64,
+        standoff_m: f64,
+        yaw_deg: f64,
+        duration_s: f64,
+    ) -> Vec<Waypoint> {
+        let wobble = [
+            (0.0, 0.0, 0.0),
+            (0.05, 0.05, 4.0),
+            (-0.05, -0.05, -4.0),
+            (0.0, 0.0, 0.0),
+        ];
         wobble
             .iter()
             .enumerate()
@@ -166,7 +178,13 @@ impl Room {
 
     fn first_pass(&self) -> Vec<Waypoint> {
         let x = self.start_x_m;
-        self.pass(x, x + FIRST_PASS_LENGTH_M, FIRST_PASS_STANDOFF_M, -90.0, FIRST_PASS_S)
+        self.pass(
+            x,
+            x + FIRST_PASS_LENGTH_M,
+            FIRST_PASS_STANDOFF_M,
+            -90.0,
+            FIRST_PASS_S,
+        )
     }
 
     /// The along-wall shift of the revisit at `angle_deg`: towards where the turned camera
@@ -430,11 +448,12 @@ struct Part {
 fn describe_part(seq: Sequence, descriptor: &mut Descriptor) -> Result<Part, SitlError> {
     let mut descriptors = Vec::with_capacity(seq.frames.len());
     for f in &seq.frames {
-        let img = opencv::imgcodecs::imread(f.left.as_os_str(), opencv::imgcodecs::IMREAD_GRAYSCALE)
-            .map_err(|source| SitlError::OpenCv {
-                path: f.left.clone(),
-                source,
-            })?;
+        let img =
+            opencv::imgcodecs::imread(f.left.as_os_str(), opencv::imgcodecs::IMREAD_GRAYSCALE)
+                .map_err(|source| SitlError::OpenCv {
+                    path: f.left.clone(),
+                    source,
+                })?;
         let d = descriptor
             .describe(&img)
             .map_err(|source| SitlError::Describe {
@@ -512,7 +531,10 @@ fn loop_error(
         UnitQuaternion::from_quaternion(Quaternion::new(qw, qx, qy, qz)),
     );
     let error = measured.inverse() * (q.inverse() * m);
-    Some((error.translation.vector.norm(), error.rotation.angle().to_degrees()))
+    Some((
+        error.translation.vector.norm(),
+        error.rotation.angle().to_degrees(),
+    ))
 }
 
 /// Runs one scenario through the daemon and measures it (`scene`: the room of both parts, for
@@ -655,7 +677,8 @@ fn run_scenario(
             result.best_true_similarity.push(t);
         }
     }
-    let off = |e: Option<(f64, f64)>| e.is_none_or(|(m, d)| m > FALSE_MERGE_M || d > FALSE_MERGE_DEG);
+    let off =
+        |e: Option<(f64, f64)>| e.is_none_or(|(m, d)| m > FALSE_MERGE_M || d > FALSE_MERGE_DEG);
     let first_index: HashMap<i64, usize> = seq.frames[..first.seq.frames.len()]
         .iter()
         .enumerate()
@@ -663,7 +686,11 @@ fn run_scenario(
         .collect();
     let revisit_index: HashMap<i64, usize> =
         revisit_t.iter().enumerate().map(|(i, t)| (*t, i)).collect();
-    for l in stages.loops.iter().filter(|l| l.query_world != l.matched_world) {
+    for l in stages
+        .loops
+        .iter()
+        .filter(|l| l.query_world != l.matched_world)
+    {
         result.inter_world_loops += 1;
         let error = (!result.negative).then(|| loop_error(l, &truth)).flatten();
         if result.negative || off(error) {
@@ -683,7 +710,11 @@ fn run_scenario(
         ));
     }
     // World 1 is the revisit's (the VIO's second session).
-    if let Some(m) = stages.merges.iter().find(|m| m.world == 1 && m.reference == 0) {
+    if let Some(m) = stages
+        .merges
+        .iter()
+        .find(|m| m.world == 1 && m.reference == 0)
+    {
         result.merged_s = Some(secs(m.t_ns));
         result.merge_delay_s = result.first_revisit_s.map(|r| secs(m.t_ns) - r);
         let error = stages
@@ -706,7 +737,9 @@ pub fn run_sweep(
     print: &mut dyn FnMut(&str),
 ) -> Result<SweepReport, SitlError> {
     if spec.angles_deg.is_empty() || spec.rooms == 0 {
-        return Err(setup("the sweep needs at least one room and one angle".to_string()));
+        return Err(setup(
+            "the sweep needs at least one room and one angle".to_string(),
+        ));
     }
     if let Some(a) = spec.angles_deg.iter().find(|a| !(0.0..=80.0).contains(*a)) {
         return Err(setup(format!("angle {a} deg is outside [0, 80]")));
@@ -755,7 +788,8 @@ pub fn run_sweep(
             list.len(),
             s.name,
             if r.negative { "negative" } else { "positive" },
-            r.first_revisit_s.map_or("-".to_string(), |t| format!("{t:.2} s")),
+            r.first_revisit_s
+                .map_or("-".to_string(), |t| format!("{t:.2} s")),
             r.merge_delay_s
                 .map(|d| format!("{d:+.2} s after it"))
                 .or(r.merged_s.map(|t| format!("at {t:.2} s")))
@@ -785,7 +819,11 @@ fn summarise(spec: &SweepSpec, scenarios: Vec<ScenarioResult>) -> SweepReport {
             let queries: usize = of.iter().map(|r| r.revisit_queries).sum();
             let recall = |hits: usize| (queries > 0).then(|| hits as f64 / queries as f64);
             let all = |f: &dyn Fn(&ScenarioResult) -> &Vec<f64>| {
-                mean(&of.iter().flat_map(|r| f(r).iter().copied()).collect::<Vec<_>>())
+                mean(
+                    &of.iter()
+                        .flat_map(|r| f(r).iter().copied())
+                        .collect::<Vec<_>>(),
+                )
             };
             AngleRow {
                 angle_deg,
