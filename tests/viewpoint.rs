@@ -29,7 +29,7 @@ fn sweep(out: &Path, args: &[&str]) -> Value {
     serde_json::from_str(stdout.lines().last().expect("a JSON line")).expect("JSON report")
 }
 
-fn angle<'a>(r: &'a Value, deg: f64) -> &'a Value {
+fn angle(r: &Value, deg: f64) -> &Value {
     r["angles"]
         .as_array()
         .expect("angles")

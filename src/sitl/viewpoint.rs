@@ -246,6 +246,19 @@ struct Scenario {
     seed: u64,
 }
 
+/// One verified inter-world loop of a scenario.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct LoopOutcome {
+    pub query_s: f64,
+    pub score: f32,
+    /// Relative-pose error against ground truth (m, deg); none for a negative.
+    pub error: Option<(f64, f64)>,
+    /// The query's overlap with the matched keyframe.
+    pub overlap: f64,
+    pub pnp_inliers: u32,
+    pub view_agreement: f64,
+}
+
 /// What one scenario gave.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct ScenarioResult {
@@ -271,10 +284,7 @@ pub struct ScenarioResult {
     /// Per revisit keyframe: time (s), and its best overlap with a first-pass keyframe as the
     /// share of its own points seen and as the share of the other's points it sees.
     pub overlap_profile: Vec<(f64, f64, f64)>,
-    /// Per inter-world loop: query time (s), descriptor score, error against ground truth (m,
-    /// deg; none for a negative), the query's overlap with the matched keyframe, the PnP
-    /// inliers and the view agreement.
-    pub loops: Vec<(f64, f32, Option<(f64, f64)>, f64, u32, f64)>,
+    pub loops: Vec<LoopOutcome>,
     /// Inter-world loops of a negative, or off by more than the false-merge bounds.
     pub false_loops: u64,
     /// Retrieval among the first pass's keyframes, by descriptor cosine.
@@ -700,14 +710,14 @@ fn run_scenario(
             .get(&l.query_t_ns)
             .zip(first_index.get(&l.matched_t_ns))
             .map_or(0.0, |(r, m)| overlap[*r][*m]);
-        result.loops.push((
-            secs(l.query_t_ns),
-            l.score,
+        result.loops.push(LoopOutcome {
+            query_s: secs(l.query_t_ns),
+            score: l.score,
             error,
-            seen,
-            l.pnp_inliers,
-            l.view_agreement,
-        ));
+            overlap: seen,
+            pnp_inliers: l.pnp_inliers,
+            view_agreement: l.view_agreement,
+        });
     }
     // World 1 is the revisit's (the VIO's second session).
     if let Some(m) = stages
@@ -753,7 +763,7 @@ pub fn run_sweep(
     let mut results = Vec::with_capacity(list.len());
     for (i, s) in list.iter().enumerate() {
         let room = &rooms[s.first_room];
-        if !firsts.contains_key(&s.first_room) {
+        if let std::collections::hash_map::Entry::Vacant(slot) = firsts.entry(s.first_room) {
             let part = room.part(
                 format!("vp{}-r{}-first", spec.seed, s.first_room),
                 room.first_pass(),
@@ -764,8 +774,7 @@ pub fn run_sweep(
                 .map(|p| p.world_from_body.translation.vector)
                 .collect();
             let scene = Scene::build(&part, &options.textures, &path)?;
-            let first = render_part(&part, options, descriptor)?;
-            firsts.insert(s.first_room, (first, scene));
+            slot.insert((render_part(&part, options, descriptor)?, scene));
         }
         let (revisit_room, label) = match s.negative_room {
             None => (room, format!("r{}", s.first_room)),
