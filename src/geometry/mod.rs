@@ -458,3 +458,56 @@ fn back_project(cam: &RectifiedCamera, px: [f32; 2], depth_m: f32) -> Vector3<f6
         z,
     )
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::util::rng::SimRng;
+
+    fn camera() -> RectifiedCamera {
+        RectifiedCamera {
+            width_px: 752,
+            height_px: 480,
+            f_px: 450.0,
+            cx_px: 376.0,
+            cy_px: 240.0,
+            baseline_m: 0.11,
+            body_from_cam: Isometry3::identity(),
+        }
+    }
+
+    /// 400 features on a grid, 2 m away, with random descriptors.
+    fn features(rng: &mut SimRng) -> (Vec<[f32; 2]>, Vec<[u8; 32]>) {
+        let px = (0..400)
+            .map(|i| [20.0 + (i % 25) as f32 * 28.0, 20.0 + (i / 25) as f32 * 28.0])
+            .collect();
+        let desc = (0..400)
+            .map(|_| std::array::from_fn(|_| rng.below(256) as u8))
+            .collect();
+        (px, desc)
+    }
+
+    #[test]
+    fn view_agreement_counts_features_that_land_on_like_ones() {
+        let mut rng = SimRng::new(3);
+        let (px, desc) = features(&mut rng);
+        let a = KeyframeFeatures::from_parts(camera(), px.clone(), desc.clone(), vec![2.0; 400])
+            .expect("features");
+        // The same view: every feature lands on itself.
+        let same = KeyframeFeatures::from_parts(camera(), px.clone(), desc.clone(), vec![2.0; 400])
+            .expect("features");
+        assert_eq!(
+            view_agreement(&a, &same, &Isometry3::identity()),
+            (400, 400)
+        );
+        // One object repeated (the first 100 features alike), the view around it not.
+        let (_, other) = features(&mut rng);
+        let mixed: Vec<[u8; 32]> = desc[..100].iter().chain(&other[100..]).copied().collect();
+        let b =
+            KeyframeFeatures::from_parts(camera(), px, mixed, vec![2.0; 400]).expect("features");
+        assert_eq!(view_agreement(&a, &b, &Isometry3::identity()), (400, 100));
+        // A pose 10 px off (2 cm at 2 m, f = 450 px) finds nothing within 6 px.
+        let shifted = Isometry3::translation(0.045, 0.0, 0.0);
+        assert_eq!(view_agreement(&a, &same, &shifted).1, 0);
+    }
+}
