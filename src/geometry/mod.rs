@@ -135,12 +135,11 @@ fn view_agreement(
     let (mut predicted, mut confirmed) = (0, 0);
     for i in 0..a.len() {
         let Some(p) = a.point_cam_m(i) else { continue };
-        let q = cam_b_from_cam_a * nalgebra::Point3::from(p);
-        if q.z <= 0.05 {
+        let q = (cam_b_from_cam_a * nalgebra::Point3::from(p)).coords;
+        let Some([u, v]) = pose::project(cam, &q).filter(|_| q.z > 0.05) else {
             continue;
-        }
-        let u = (cam.f_px * q.x / q.z + cam.cx_px) as f32;
-        let v = (cam.f_px * q.y / q.z + cam.cy_px) as f32;
+        };
+        let (u, v) = (u as f32, v as f32);
         if !(u >= 0.0 && v >= 0.0 && u < cam.width_px as f32 && v < cam.height_px as f32) {
             continue;
         }
@@ -463,18 +462,7 @@ fn back_project(cam: &RectifiedCamera, px: [f32; 2], depth_m: f32) -> Vector3<f6
 mod tests {
     use super::*;
     use crate::util::rng::SimRng;
-
-    fn camera() -> RectifiedCamera {
-        RectifiedCamera {
-            width_px: 752,
-            height_px: 480,
-            f_px: 450.0,
-            cx_px: 376.0,
-            cy_px: 240.0,
-            baseline_m: 0.11,
-            body_from_cam: Isometry3::identity(),
-        }
-    }
+    use pose::tests::camera;
 
     /// 400 features on a grid, 2 m away, with random descriptors.
     fn features(rng: &mut SimRng) -> (Vec<[f32; 2]>, Vec<[u8; 32]>) {

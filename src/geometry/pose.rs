@@ -18,7 +18,8 @@ pub struct Solved {
     pub inliers: Vec<usize>,
 }
 
-fn project(cam: &RectifiedCamera, p: &Vector3<f64>) -> Option<[f64; 2]> {
+/// Pixel of a point in `cam`'s frame; `None` behind the camera.
+pub(super) fn project(cam: &RectifiedCamera, p: &Vector3<f64>) -> Option<[f64; 2]> {
     (p.z > 1e-6).then(|| {
         [
             cam.f_px * p.x / p.z + cam.cx_px,
@@ -581,10 +582,11 @@ pub fn rigid_ransac(
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
 
-    fn camera() -> RectifiedCamera {
+    /// An EuRoC-sized rectified camera for the geometry tests.
+    pub(in crate::geometry) fn camera() -> RectifiedCamera {
         RectifiedCamera {
             width_px: 752,
             height_px: 480,
