@@ -90,8 +90,8 @@ place_recognition:
   # unit: keyframes; range: [0, 20]; default: 2; [PR_RELOC_N]; (live)
   reloc_candidates: 2
   # score a relocalisation candidate needs at least (a floor under the ranking, not the gate: the geometric check and pose_graph.merge_min_loops are)
-  # unit: cosine similarity; range: [0, 1]; default: 0.5; [PR_RELOC_MIN]; (live)
-  reloc_min_score: 0.5
+  # unit: cosine similarity; range: [0, 1]; default: 0.35; [PR_RELOC_MIN]; (live)
+  reloc_min_score: 0.35
   # descriptor storage and search: exact f32, compact int8, or approximate (sign codes + f32 re-rank)
   # range: exact | compact | approximate; default: "exact"
   index_mode: "exact"
@@ -131,9 +131,12 @@ geometry:
   # PnP RANSAC samples at most (fewer once a clean sample is 99.9 % certain)
   # unit: iterations; range: [10, 10000]; default: 200; [GEO_PNP_ITER]; (live)
   pnp_iterations: 200
-  # PnP RANSAC inliers below which a candidate is rejected (paper: 200; this default suits about 1000 stored features)
-  # unit: correspondences; range: [6, 10000]; default: 60; [GEO_MIN_INLIERS]; (live)
-  min_pnp_inliers: 60
+  # PnP RANSAC inliers below which a candidate is rejected (paper: 200; this default suits about 1000 stored features, with the view agreement, the ICP check and pose_graph.merge_min_loops behind it)
+  # unit: correspondences; range: [6, 10000]; default: 40; [GEO_MIN_INLIERS]; (live)
+  min_pnp_inliers: 40
+  # a first PnP pose with at least this many inliers but fewer than min_pnp_inliers seeds a guided search (the like ORB feature within 10 px of where the pose puts each 3-D feature) and PnP again on what it finds; the candidate still needs min_pnp_inliers, the view agreement and the ICP check. 0, or a value at or above min_pnp_inliers: no guided search
+  # unit: correspondences; range: [0, 10000]; default: 15; [GEO_GUIDE_MIN]; (live)
+  guided_min_inliers: 15
   # under the PnP pose, the share of the query's 3-D features inside the matched image that must land within 6 px of a like ORB feature there: a pose that explains one picture (hanging in another room too) and not the view around it is rejected
   # unit: share of features; range: [0, 1]; default: 0.33; [GEO_VIEW_AGREE]; (live)
   min_view_agreement: 0.33

@@ -505,7 +505,7 @@ define_params! {
         reloc_candidates: u32 = 2,
             kind: Kind::Int { min: 0, max: 20 }, unit: "keyframes", mav: Some("PR_RELOC_N"), live: true,
             doc: "while the current world is alone (kidnapped, not yet joined to another), the best this many keyframes of other worlds go to the geometric check at every keyframe, with no consistency rule; 0: only the loop-closure rule";
-        reloc_min_score: f64 = 0.5,
+        reloc_min_score: f64 = 0.35,
             kind: Kind::Real { min: 0.0, max: 1.0 }, unit: "cosine similarity", mav: Some("PR_RELOC_MIN"), live: true,
             doc: "score a relocalisation candidate needs at least (a floor under the ranking, not the gate: the geometric check and pose_graph.merge_min_loops are)";
         index_mode: IndexMode = IndexMode::Exact,
@@ -547,9 +547,12 @@ define_params! {
         pnp_iterations: u32 = 200,
             kind: Kind::Int { min: 10, max: 10000 }, unit: "iterations", mav: Some("GEO_PNP_ITER"), live: true,
             doc: "PnP RANSAC samples at most (fewer once a clean sample is 99.9 % certain)";
-        min_pnp_inliers: u32 = 60,
+        min_pnp_inliers: u32 = 40,
             kind: Kind::Int { min: 6, max: 10000 }, unit: "correspondences", mav: Some("GEO_MIN_INLIERS"), live: true,
-            doc: "PnP RANSAC inliers below which a candidate is rejected (paper: 200; this default suits about 1000 stored features)";
+            doc: "PnP RANSAC inliers below which a candidate is rejected (paper: 200; this default suits about 1000 stored features, with the view agreement, the ICP check and pose_graph.merge_min_loops behind it)";
+        guided_min_inliers: u32 = 15,
+            kind: Kind::Int { min: 0, max: 10000 }, unit: "correspondences", mav: Some("GEO_GUIDE_MIN"), live: true,
+            doc: "a first PnP pose with at least this many inliers but fewer than min_pnp_inliers seeds a guided search (the like ORB feature within 10 px of where the pose puts each 3-D feature) and PnP again on what it finds; the candidate still needs min_pnp_inliers, the view agreement and the ICP check. 0, or a value at or above min_pnp_inliers: no guided search";
         min_view_agreement: f64 = 0.33,
             kind: Kind::Real { min: 0.0, max: 1.0 }, unit: "share of features", mav: Some("GEO_VIEW_AGREE"), live: true,
             doc: "under the PnP pose, the share of the query's 3-D features inside the matched image that must land within 6 px of a like ORB feature there: a pose that explains one picture (hanging in another room too) and not the view around it is rejected";

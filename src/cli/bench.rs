@@ -264,7 +264,7 @@ fn relpose(
     use relocd::eval::relpose;
     let params = load_params(params)?;
     let dir = dir.unwrap_or_else(relpose::default_pairs_dir);
-    opencv::core::set_num_threads(1).context("making OpenCV single-threaded")?;
+    relocd::geometry::single_threaded_opencv()?;
     let set = relpose::load_pairs(&dir)
         .with_context(|| format!("loading pairs from {}", dir.display()))?;
     let report = relocd::bench::relpose::bench_relpose(&set, &params.geometry, rounds)

@@ -38,6 +38,8 @@ pub enum StageError {
     },
     #[error("camera.calibration {path}: {source}")]
     Geometry { path: String, source: GeometryError },
+    #[error("image stages: {0}")]
+    OpenCv(GeometryError),
     #[error("cannot start the {stage} thread: {source}")]
     Thread {
         stage: &'static str,
@@ -134,6 +136,7 @@ impl ImageStages {
         events: EventSender,
     ) -> Result<ImageStages, StageError> {
         let p = params.borrow().clone();
+        crate::geometry::single_threaded_opencv().map_err(StageError::OpenCv)?;
         let frontend = StereoFrontend::new(calibration, &p.geometry).map_err(|source| {
             StageError::Geometry {
                 path: p.camera.calibration.clone(),

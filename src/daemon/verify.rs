@@ -257,7 +257,17 @@ impl Verifier {
                     inliers: pnp.inliers as u32,
                 }));
             }
-            Ok(LoopVerdict::Rejected { reason, .. }) => self.reject(reason.code()),
+            Ok(LoopVerdict::Rejected { reason, counts }) => {
+                tracing::debug!(
+                    query = c.query.id,
+                    matched = c.matched.id,
+                    score = c.score,
+                    reason = reason.code(),
+                    ?counts,
+                    "loop candidate rejected"
+                );
+                self.reject(reason.code());
+            }
             Err(e) => {
                 tracing::warn!(error = %e, "geometric check failed");
                 self.reject("error");

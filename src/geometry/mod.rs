@@ -7,8 +7,9 @@
 //! - [`StereoFrontend::keyframe_features`] (on arrival): rectification, ORB on both images, stereo
 //!   depth of the left features, stored compactly as [`KeyframeFeatures`];
 //! - [`relative_pose`] (per loop candidate): brute-force Hamming matching, GMS filtering, PnP
-//!   RANSAC from A's 3-D points to B's pixels, a 3-D–3-D fit as an independent check, and the
-//!   body pose `a_from_b` when both agree.
+//!   RANSAC from A's 3-D points to B's pixels (when too few of them hold, a guided search
+//!   around that first pose and PnP again), the view agreement, a 3-D–3-D fit as an
+//!   independent check, and the body pose `a_from_b` when both agree.
 //!
 //! Frames: `body` is the vehicle's IMU frame of the calibration; `cam` is the rectified left
 //! camera (x right, y down, z forward). `a_from_b` maps points of body B into body A.
@@ -62,6 +63,15 @@ pub(crate) fn cv_err(stage: &'static str) -> impl Fn(opencv::Error) -> GeometryE
     move |source| GeometryError::OpenCv { stage, source }
 }
 
+/// Makes OpenCV run each call on the calling thread (process-wide). The daemon spreads its work
+/// over its own stage threads; Debian's OpenCV hands `remap`, `resize` and ORB to a TBB pool
+/// whose workers spin while they wait, taking the core the other stage needs. Measured on the
+/// default mission at 10 keyframes/s on 2 Xeon cores, three runs each: 1.13–1.15 cores with the
+/// pool, 0.98–1.10 without.
+pub fn single_threaded_opencv() -> Result<(), GeometryError> {
+    opencv::core::set_num_threads(1).map_err(cv_err("making OpenCV single-threaded"))
+}
+
 pub use crate::geometry::calibration::RectifiedCamera;
 
 /// Why a candidate was rejected. Rejections are normal outcomes, not errors.
@@ -109,8 +119,79 @@ impl RejectReason {
 
 /// How far (px) from where the PnP pose puts a feature of A a like feature of B may lie.
 pub const VIEW_AGREEMENT_RADIUS_PX: f32 = 6.0;
-/// Largest ORB distance (bits) of two features that count as alike there.
-const VIEW_AGREEMENT_HAMMING: u32 = 64;
+/// Largest ORB distance (bits) of two features that count as alike in the view agreement.
+const LIKE_FEATURE_HAMMING: u32 = 64;
+/// Largest ORB distance (bits) the guided search accepts: where the pose already says where a
+/// feature must be, a looser descriptor test suffices (ORB-SLAM's projection search: 100).
+const GUIDED_HAMMING: u32 = 100;
+/// Search radius (px) of the guided search around where a seed pose puts a feature: the seed
+/// rests on few inliers, so it is looser than the view agreement's. ORB-SLAM's relocalisation
+/// searches 10 px around its first pose too (Mur-Artal et al., T-RO 2015).
+const GUIDED_RADIUS_PX: f32 = 10.0;
+
+/// B's keypoints bucketed on a square grid, to find those near a pixel.
+struct KeypointGrid<'a> {
+    keypoints_px: &'a [[f32; 2]],
+    cell_px: f32,
+    cols: usize,
+    rows: usize,
+    cells: Vec<Vec<usize>>,
+}
+
+impl<'a> KeypointGrid<'a> {
+    fn new(b: &'a KeyframeFeatures, cell_px: f32) -> Self {
+        let cam = b.camera();
+        let cols = (cam.width_px as f32 / cell_px).ceil() as usize + 1;
+        let rows = (cam.height_px as f32 / cell_px).ceil() as usize + 1;
+        let mut cells: Vec<Vec<usize>> = vec![Vec::new(); cols * rows];
+        for (j, k) in b.keypoints_px().iter().enumerate() {
+            let (c, r) = ((k[0] / cell_px) as usize, (k[1] / cell_px) as usize);
+            if c < cols && r < rows {
+                cells[r * cols + c].push(j);
+            }
+        }
+        KeypointGrid {
+            keypoints_px: b.keypoints_px(),
+            cell_px,
+            cols,
+            rows,
+            cells,
+        }
+    }
+
+    /// B's features within one cell size of `px`.
+    fn near(&self, px: [f32; 2]) -> impl Iterator<Item = usize> + '_ {
+        let (c, r) = (
+            (px[0] / self.cell_px) as usize,
+            (px[1] / self.cell_px) as usize,
+        );
+        let cols = self.cols;
+        (r.saturating_sub(1)..=(r + 1).min(self.rows - 1))
+            .flat_map(move |r| {
+                (c.saturating_sub(1)..=(c + 1).min(cols - 1)).map(move |c| r * cols + c)
+            })
+            .flat_map(|g| self.cells[g].iter().copied())
+            .filter(move |&j| {
+                let k = self.keypoints_px[j];
+                (k[0] - px[0]).hypot(k[1] - px[1]) <= self.cell_px
+            })
+    }
+}
+
+/// Where `cam_b_from_cam_a` puts feature `i` of A in B's image, when it has a 3-D point that
+/// lands in front of B and inside its image.
+fn predicted_px(
+    a: &KeyframeFeatures,
+    i: usize,
+    cam_b: &RectifiedCamera,
+    cam_b_from_cam_a: &Isometry3<f64>,
+) -> Option<[f32; 2]> {
+    let q = (cam_b_from_cam_a * nalgebra::Point3::from(a.point_cam_m(i)?)).coords;
+    let [u, v] = pose::project(cam_b, &q).filter(|_| q.z > 0.05)?;
+    let (u, v) = (u as f32, v as f32);
+    (u >= 0.0 && v >= 0.0 && u < cam_b.width_px as f32 && v < cam_b.height_px as f32)
+        .then_some([u, v])
+}
 
 /// Moves every feature of A that has a 3-D point into B's image with `cam_b_from_cam_a`:
 /// (how many land inside it, how many of those land on a like feature of B). A true revisit
@@ -121,42 +202,58 @@ fn view_agreement(
     b: &KeyframeFeatures,
     cam_b_from_cam_a: &Isometry3<f64>,
 ) -> (usize, usize) {
-    let cam = b.camera();
-    let cell = VIEW_AGREEMENT_RADIUS_PX;
-    let cols = (cam.width_px as f32 / cell).ceil() as usize + 1;
-    let rows = (cam.height_px as f32 / cell).ceil() as usize + 1;
-    let mut grid: Vec<Vec<usize>> = vec![Vec::new(); cols * rows];
-    for (j, k) in b.keypoints_px().iter().enumerate() {
-        let (c, r) = ((k[0] / cell) as usize, (k[1] / cell) as usize);
-        if c < cols && r < rows {
-            grid[r * cols + c].push(j);
-        }
-    }
+    let grid = KeypointGrid::new(b, VIEW_AGREEMENT_RADIUS_PX);
     let (mut predicted, mut confirmed) = (0, 0);
     for i in 0..a.len() {
-        let Some(p) = a.point_cam_m(i) else { continue };
-        let q = (cam_b_from_cam_a * nalgebra::Point3::from(p)).coords;
-        let Some([u, v]) = pose::project(cam, &q).filter(|_| q.z > 0.05) else {
+        let Some(px) = predicted_px(a, i, b.camera(), cam_b_from_cam_a) else {
             continue;
         };
-        let (u, v) = (u as f32, v as f32);
-        if !(u >= 0.0 && v >= 0.0 && u < cam.width_px as f32 && v < cam.height_px as f32) {
-            continue;
-        }
         predicted += 1;
-        let (c, r) = ((u / cell) as usize, (v / cell) as usize);
-        let near = (r.saturating_sub(1)..=(r + 1).min(rows - 1))
-            .flat_map(|r| (c.saturating_sub(1)..=(c + 1).min(cols - 1)).map(move |c| r * cols + c))
-            .flat_map(|g| grid[g].iter().copied());
-        let found = near.into_iter().any(|j| {
-            let k = b.keypoints_px()[j];
-            (k[0] - u).hypot(k[1] - v) <= cell
-                && hamming::hamming(&a.descriptors()[i], &b.descriptors()[j])
-                    <= VIEW_AGREEMENT_HAMMING
+        let found = grid.near(px).any(|j| {
+            hamming::hamming(&a.descriptors()[i], &b.descriptors()[j]) <= LIKE_FEATURE_HAMMING
         });
         confirmed += usize::from(found);
     }
     (predicted, confirmed)
+}
+
+/// Correspondences found around a seed pose: each feature of A with a 3-D point is paired with
+/// the most alike feature of B within [`GUIDED_RADIUS_PX`] of where the pose puts it, and each
+/// feature of B keeps only its most alike partner. Under a large viewpoint change the
+/// brute-force nearest neighbour of most features is wrong, so GMS keeps few matches; those few
+/// fix the pose well enough to look for the rest where they must be.
+fn guided_matches(
+    a: &KeyframeFeatures,
+    b: &KeyframeFeatures,
+    cam_b_from_cam_a: &Isometry3<f64>,
+) -> Vec<(usize, usize)> {
+    let grid = KeypointGrid::new(b, GUIDED_RADIUS_PX);
+    let mut partner: Vec<Option<(usize, u32)>> = vec![None; b.len()];
+    for i in 0..a.len() {
+        let Some(px) = predicted_px(a, i, b.camera(), cam_b_from_cam_a) else {
+            continue;
+        };
+        let best = grid
+            .near(px)
+            .map(|j| {
+                (
+                    j,
+                    hamming::hamming(&a.descriptors()[i], &b.descriptors()[j]),
+                )
+            })
+            .filter(|&(_, d)| d <= GUIDED_HAMMING)
+            .min_by_key(|&(_, d)| d);
+        if let Some((j, d)) = best
+            && partner[j].is_none_or(|(_, held)| d < held)
+        {
+            partner[j] = Some((i, d));
+        }
+    }
+    partner
+        .iter()
+        .enumerate()
+        .filter_map(|(j, p)| p.map(|(i, _)| (i, j)))
+        .collect()
 }
 
 /// How many correspondences survived each step.
@@ -169,13 +266,17 @@ pub struct MatchCounts {
     pub gms_inliers: usize,
     /// GMS matches with a 3-D point in A (PnP input).
     pub pnp_input: usize,
+    /// Inliers of the pose that was kept (after the guided search, when it ran).
     pub pnp_inliers: usize,
+    /// Correspondences the guided search found around a seed pose short of
+    /// `geometry.min_pnp_inliers` (0 when it did not run).
+    pub guided_matches: usize,
     /// Features of A with a 3-D point that the PnP pose puts inside B's image, and those of
     /// them that land within [`VIEW_AGREEMENT_RADIUS_PX`] of a B feature with a like
     /// descriptor.
     pub view_predicted: usize,
     pub view_confirmed: usize,
-    /// GMS matches with 3-D points in both (3-D–3-D input).
+    /// Matches kept (GMS's, or the guided search's) with 3-D points in both (3-D–3-D input).
     pub icp_input: usize,
     pub icp_inliers: usize,
 }
@@ -341,7 +442,7 @@ pub fn relative_pose_timed(
         (b.camera().width_px, b.camera().height_px),
         &cfg,
     );
-    let good: Vec<(usize, usize)> = nearest
+    let mut good: Vec<(usize, usize)> = nearest
         .iter()
         .zip(&keep)
         .filter(|(_, k)| **k)
@@ -349,37 +450,58 @@ pub fn relative_pose_timed(
         .collect();
     counts.gms_inliers = good.len();
     times.gms_ms = ms_since(t);
-    if good.len() < min_inliers {
+    // A first pose short of min_pnp_inliers may still seed the guided search.
+    let seed_min = match params.guided_min_inliers as usize {
+        0 => min_inliers,
+        g => g.min(min_inliers),
+    };
+    if good.len() < seed_min {
         return reject(RejectReason::TooFewMatches, counts, times);
     }
 
     let t = Instant::now();
-    let (mut pts_a, mut px_b) = (Vec::new(), Vec::new());
-    for &(ia, ib) in &good {
-        if let Some(p) = a.point_cam_m(ia) {
-            pts_a.push(p);
-            let k = b.keypoints_px()[ib];
-            px_b.push([f64::from(k[0]), f64::from(k[1])]);
+    let pnp_on = |pairs: &[(usize, usize)]| {
+        let (mut pts_a, mut px_b) = (Vec::new(), Vec::new());
+        for &(ia, ib) in pairs {
+            if let Some(p) = a.point_cam_m(ia) {
+                pts_a.push(p);
+                let k = b.keypoints_px()[ib];
+                px_b.push([f64::from(k[0]), f64::from(k[1])]);
+            }
         }
-    }
-    counts.pnp_input = pts_a.len();
-    if pts_a.len() < min_inliers {
+        let solved = pose::pnp_ransac(
+            &pts_a,
+            &px_b,
+            b.camera(),
+            params.pnp_reprojection_px,
+            params.pnp_iterations,
+        );
+        (pts_a.len(), solved)
+    };
+    let (pnp_input, pnp) = pnp_on(&good);
+    counts.pnp_input = pnp_input;
+    if pnp_input < seed_min {
         times.pnp_ms = ms_since(t);
         return reject(RejectReason::TooFewPoints3d, counts, times);
     }
-    let pnp = pose::pnp_ransac(
-        &pts_a,
-        &px_b,
-        b.camera(),
-        params.pnp_reprojection_px,
-        params.pnp_iterations,
-    );
-    times.pnp_ms = ms_since(t);
-    let Some(pnp) = pnp else {
+    let Some(mut pnp) = pnp else {
+        times.pnp_ms = ms_since(t);
         return reject(RejectReason::PnpFailed, counts, times);
     };
     counts.pnp_inliers = pnp.inliers.len();
-    if pnp.inliers.len() < min_inliers {
+    if counts.pnp_inliers < min_inliers && counts.pnp_inliers >= seed_min {
+        let guided = guided_matches(a, b, &pnp.cam_b_from_cam_a);
+        counts.guided_matches = guided.len();
+        if let (_, Some(again)) = pnp_on(&guided)
+            && again.inliers.len() > counts.pnp_inliers
+        {
+            counts.pnp_inliers = again.inliers.len();
+            pnp = again;
+            good = guided;
+        }
+    }
+    times.pnp_ms = ms_since(t);
+    if counts.pnp_inliers < min_inliers {
         return reject(RejectReason::TooFewPnpInliers, counts, times);
     }
     (counts.view_predicted, counts.view_confirmed) = view_agreement(a, b, &pnp.cam_b_from_cam_a);
@@ -497,5 +619,29 @@ mod tests {
         // A pose 10 px off (2 cm at 2 m, f = 450 px) finds nothing within 6 px.
         let shifted = Isometry3::translation(0.045, 0.0, 0.0);
         assert_eq!(view_agreement(&a, &same, &shifted).1, 0);
+    }
+
+    #[test]
+    fn guided_search_pairs_each_feature_with_the_like_one_near_its_prediction() {
+        let mut rng = SimRng::new(4);
+        let (px, desc) = features(&mut rng);
+        let a = KeyframeFeatures::from_parts(camera(), px.clone(), desc.clone(), vec![2.0; 400])
+            .expect("features");
+        // B holds A's features in reverse order, each 3 px right of where the seed pose puts it.
+        let moved = |dx: f32| -> KeyframeFeatures {
+            let b_px = px.iter().rev().map(|p| [p[0] + dx, p[1]]).collect();
+            let b_desc = desc.iter().rev().copied().collect();
+            KeyframeFeatures::from_parts(camera(), b_px, b_desc, vec![2.0; 400]).expect("features")
+        };
+        let pairs = guided_matches(&a, &moved(3.0), &Isometry3::identity());
+        assert_eq!(pairs.len(), 400);
+        assert!(pairs.iter().all(|&(i, j)| j == 399 - i), "{pairs:?}");
+        // 12 px away is outside the search radius (the grid's neighbours are 16 px away then).
+        assert!(guided_matches(&a, &moved(12.0), &Isometry3::identity()).is_empty());
+        // Unlike descriptors at the right places are no match.
+        let (_, other) = features(&mut rng);
+        let b =
+            KeyframeFeatures::from_parts(camera(), px, other, vec![2.0; 400]).expect("features");
+        assert!(guided_matches(&a, &b, &Isometry3::identity()).is_empty());
     }
 }

@@ -16,7 +16,9 @@
 //! "Same place" is view overlap from the renderer's geometry: the share of one keyframe's scene
 //! points (a pixel grid, ray-cast) that the other sees unoccluded ([`Scene::visible_share`]),
 //! the larger of the two ways round. Unlike a distance and angle rule it sees a 45° revisit of one
-//! wall as the same place and a 0° look at another wall as a different one.
+//! wall as the same place and a 0° look at another wall as a different one. The merge delay is
+//! also given after the stricter "known view": the first revisit keyframe half of whose own view
+//! the first pass saw (an oblique view from further out can hold a whole old view in a corner).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -273,9 +275,15 @@ pub struct ScenarioResult {
     pub max_overlap: f64,
     /// Flight time of the first revisit keyframe that shows the first pass's place.
     pub first_revisit_s: Option<f64>,
+    /// Flight time of the first revisit keyframe at least [`SAME_PLACE_OVERLAP`] of whose own
+    /// view some first-pass keyframe saw: the stricter reading, where the camera shows mostly
+    /// known scenery, not an old view held as a small part of a wider, oblique one.
+    pub first_known_view_s: Option<f64>,
     /// Flight time of the keyframe whose loop joined the revisit's world to the first.
     pub merged_s: Option<f64>,
     pub merge_delay_s: Option<f64>,
+    /// `merged_s` after `first_known_view_s`.
+    pub known_view_delay_s: Option<f64>,
     /// Relative-pose error of the merging loop against ground truth (m, deg).
     pub merge_error_m: Option<f64>,
     pub merge_error_deg: Option<f64>,
@@ -311,6 +319,8 @@ pub struct AngleRow {
     pub merge_rate: f64,
     pub delay_median_s: Option<f64>,
     pub delay_max_s: Option<f64>,
+    /// Largest merge delay after the first known view (see `ScenarioResult`).
+    pub known_view_delay_max_s: Option<f64>,
     pub recall_at_1: Option<f64>,
     pub recall_at_5: Option<f64>,
     pub true_similarity: Option<f64>,
@@ -630,8 +640,13 @@ fn run_scenario(
         revisit_queries: 0,
         max_overlap: 0.0,
         first_revisit_s: None,
+        first_known_view_s: profile
+            .iter()
+            .find(|p| p.1 >= SAME_PLACE_OVERLAP)
+            .map(|p| p.0),
         merged_s: None,
         merge_delay_s: None,
+        known_view_delay_s: None,
         merge_error_m: None,
         merge_error_deg: None,
         false_merge: false,
@@ -727,6 +742,7 @@ fn run_scenario(
     {
         result.merged_s = Some(secs(m.t_ns));
         result.merge_delay_s = result.first_revisit_s.map(|r| secs(m.t_ns) - r);
+        result.known_view_delay_s = result.first_known_view_s.map(|r| secs(m.t_ns) - r);
         let error = stages
             .loops
             .iter()
@@ -841,6 +857,10 @@ fn summarise(spec: &SweepSpec, scenarios: Vec<ScenarioResult>) -> SweepReport {
                 merge_rate: merged as f64 / of.len().max(1) as f64,
                 delay_median_s: (!delays.is_empty()).then(|| percentile_of(&mut delays, 0.5)),
                 delay_max_s: delays.iter().copied().reduce(f64::max),
+                known_view_delay_max_s: of
+                    .iter()
+                    .filter_map(|r| r.known_view_delay_s)
+                    .reduce(f64::max),
                 recall_at_1: recall(of.iter().map(|r| r.hits_at_1).sum()),
                 recall_at_5: recall(of.iter().map(|r| r.hits_at_5).sum()),
                 true_similarity: all(&|r| &r.best_true_similarity),
@@ -898,17 +918,18 @@ fn summarise(spec: &SweepSpec, scenarios: Vec<ScenarioResult>) -> SweepReport {
 pub fn table_lines(r: &SweepReport) -> Vec<String> {
     let f = |x: Option<f64>, d: usize| x.map_or("-".to_string(), |v| format!("{v:.d$}"));
     let mut lines = vec![
-        "angle  scenarios  merged  rate   delay median/max s  R@1    R@5    sim true/wrong  false merges (loops)".to_string(),
+        "angle  scenarios  merged  rate   delay median/max s  (known view max)  R@1    R@5    sim true/wrong  false merges (loops)".to_string(),
     ];
     for a in &r.angles {
         lines.push(format!(
-            "{:>4.0}°  {:>9}  {:>6}  {:>4.2}   {:>6}/{:<6}         {:>5}  {:>5}  {:>5}/{:<5}     {} ({})",
+            "{:>4.0}°  {:>9}  {:>6}  {:>4.2}   {:>6}/{:<6}          ({:>6})         {:>5}  {:>5}  {:>5}/{:<5}     {} ({})",
             a.angle_deg,
             a.scenarios,
             a.merged,
             a.merge_rate,
             f(a.delay_median_s, 2),
             f(a.delay_max_s, 2),
+            f(a.known_view_delay_max_s, 2),
             f(a.recall_at_1, 2),
             f(a.recall_at_5, 2),
             f(a.true_similarity, 3),
