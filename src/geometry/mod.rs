@@ -597,15 +597,19 @@ mod tests {
         (px, desc)
     }
 
+    /// Stored features at `px` with `desc`, every one 2 m deep.
+    fn at_2m(px: Vec<[f32; 2]>, desc: Vec<[u8; 32]>) -> KeyframeFeatures {
+        let n = px.len();
+        KeyframeFeatures::from_parts(camera(), px, desc, vec![2.0; n]).expect("features")
+    }
+
     #[test]
     fn view_agreement_counts_features_that_land_on_like_ones() {
         let mut rng = SimRng::new(3);
         let (px, desc) = features(&mut rng);
-        let a = KeyframeFeatures::from_parts(camera(), px.clone(), desc.clone(), vec![2.0; 400])
-            .expect("features");
+        let a = at_2m(px.clone(), desc.clone());
         // The same view: every feature lands on itself.
-        let same = KeyframeFeatures::from_parts(camera(), px.clone(), desc.clone(), vec![2.0; 400])
-            .expect("features");
+        let same = at_2m(px.clone(), desc.clone());
         assert_eq!(
             view_agreement(&a, &same, &Isometry3::identity()),
             (400, 400)
@@ -613,8 +617,7 @@ mod tests {
         // One object repeated (the first 100 features alike), the view around it not.
         let (_, other) = features(&mut rng);
         let mixed: Vec<[u8; 32]> = desc[..100].iter().chain(&other[100..]).copied().collect();
-        let b =
-            KeyframeFeatures::from_parts(camera(), px, mixed, vec![2.0; 400]).expect("features");
+        let b = at_2m(px, mixed);
         assert_eq!(view_agreement(&a, &b, &Isometry3::identity()), (400, 100));
         // A pose 10 px off (2 cm at 2 m, f = 450 px) finds nothing within 6 px.
         let shifted = Isometry3::translation(0.045, 0.0, 0.0);
@@ -625,13 +628,12 @@ mod tests {
     fn guided_search_pairs_each_feature_with_the_like_one_near_its_prediction() {
         let mut rng = SimRng::new(4);
         let (px, desc) = features(&mut rng);
-        let a = KeyframeFeatures::from_parts(camera(), px.clone(), desc.clone(), vec![2.0; 400])
-            .expect("features");
+        let a = at_2m(px.clone(), desc.clone());
         // B holds A's features in reverse order, each 3 px right of where the seed pose puts it.
         let moved = |dx: f32| -> KeyframeFeatures {
             let b_px = px.iter().rev().map(|p| [p[0] + dx, p[1]]).collect();
             let b_desc = desc.iter().rev().copied().collect();
-            KeyframeFeatures::from_parts(camera(), b_px, b_desc, vec![2.0; 400]).expect("features")
+            at_2m(b_px, b_desc)
         };
         let pairs = guided_matches(&a, &moved(3.0), &Isometry3::identity());
         assert_eq!(pairs.len(), 400);
@@ -640,8 +642,7 @@ mod tests {
         assert!(guided_matches(&a, &moved(12.0), &Isometry3::identity()).is_empty());
         // Unlike descriptors at the right places are no match.
         let (_, other) = features(&mut rng);
-        let b =
-            KeyframeFeatures::from_parts(camera(), px, other, vec![2.0; 400]).expect("features");
+        let b = at_2m(px, other);
         assert!(guided_matches(&a, &b, &Isometry3::identity()).is_empty());
     }
 }
