@@ -203,6 +203,9 @@ pose_graph:
   # verified loops, each from another query keyframe, that must agree on the world-to-world transform before two worlds are joined (a join is permanent); 1: the first loop joins
   # unit: loops; range: [1, 10]; default: 2; [PG_MERGE_LOOPS]
   merge_min_loops: 2
+  # how far the inlier 3-D points of the agreeing loops of a join must reach together (standard deviation along their main axis): loops that all rest on one small object, such as a poster that also hangs elsewhere, are not independent evidence; 0: no such test
+  # unit: m; range: [0, 100]; default: 0.2; [PG_MERGE_SPREAD]
+  merge_min_support_m: 0.2
   # largest distance between where two loops' world-to-world transforms put the newer loop's matched keyframe, for them to agree
   # unit: m; range: [0, 100]; default: 0.3; [PG_MERGE_M]
   merge_agree_m: 0.3

@@ -619,6 +619,9 @@ define_params! {
         merge_min_loops: u32 = 2,
             kind: Kind::Int { min: 1, max: 10 }, unit: "loops", mav: Some("PG_MERGE_LOOPS"), live: false,
             doc: "verified loops, each from another query keyframe, that must agree on the world-to-world transform before two worlds are joined (a join is permanent); 1: the first loop joins";
+        merge_min_support_m: f64 = 0.2,
+            kind: Kind::Real { min: 0.0, max: 100.0 }, unit: "m", mav: Some("PG_MERGE_SPREAD"), live: false,
+            doc: "how far the inlier 3-D points of the agreeing loops of a join must reach together (standard deviation along their main axis): loops that all rest on one small object, such as a poster that also hangs elsewhere, are not independent evidence; 0: no such test";
         merge_agree_m: f64 = 0.3,
             kind: Kind::Real { min: 0.0, max: 100.0 }, unit: "m", mav: Some("PG_MERGE_M"), live: false,
             doc: "largest distance between where two loops' world-to-world transforms put the newer loop's matched keyframe, for them to agree";

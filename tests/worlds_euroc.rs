@@ -7,6 +7,7 @@
 mod common;
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use relocd::bench::graph::wall_support;
 use relocd::daemon::kidnap::{KidnapDetector, KidnapSignal};
 use relocd::params::{GraphDof, PoseGraphParams, VioParams};
 use relocd::pose_graph::worlds::{MergeLink, WorldId};
@@ -227,6 +228,7 @@ fn run(sc: &Scenario, params: PoseGraphParams) -> (PoseGraph, Vec<Event>) {
                 matched: 1000 + m as u64,
                 query_from_matched: z,
                 inliers: 100,
+                support: wall_support(),
             };
             events.extend(graph.add_loop(&l).expect("valid loop"));
             added = true;

@@ -5,6 +5,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use relocd::bench::graph::wall_support;
 use relocd::daemon::kidnap::TrackingState;
 use relocd::daemon::output::{OutputDecision, PoseCorrector, output_decision};
 use relocd::params::{KidnapOutput, PoseGraphParams};
@@ -13,6 +14,7 @@ use relocd::pose_graph::{
     Corrections, Event, GraphInput, GraphSolver, Keyframe, LoopMeasurement, PoseGraph,
     PoseGraphError, WorldCorrection,
 };
+use relocd::util::stats::PointSpread;
 
 /// Ground truth on a circle of radius 3 m, one keyframe every 5 degrees, facing along the path.
 fn circle(i: usize) -> Isometry3<f64> {
@@ -50,6 +52,7 @@ fn degenerate_input_is_rejected_with_a_reason() {
         matched,
         query_from_matched,
         inliers: 80,
+        support: wall_support(),
     };
     let self_loop = g.add_loop(&lp(50, 50, identity));
     assert!(
@@ -181,6 +184,7 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
             matched: 67,
             query_from_matched: circle(139).inverse() * circle(67),
             inliers: 90,
+            support: wall_support(),
         }))
         .expect("send");
     let before = wait_for(&solver, 1);
@@ -195,6 +199,7 @@ fn solver_thread_merges_a_kidnapped_world_and_flags_the_reset() {
             matched,
             query_from_matched: circle(query as usize).inverse() * error * circle(matched as usize),
             inliers: 90,
+            support: wall_support(),
         })
     };
     solver
@@ -321,4 +326,73 @@ fn kidnap_policy_withholds_or_degrades_poses_while_kidnapped() {
             "{state:?} with {policy:?}"
         );
     }
+}
+
+/// Loops that agree on the world-to-world transform but all rest on one small object (a
+/// 0.3 m poster, seen from consecutive keyframes) are not independent evidence: however many
+/// there are, the worlds stay apart (`pose_graph.merge_min_support_m`). One more loop, on a
+/// part of the place 1.5 m from the poster, joins them.
+#[test]
+fn agreeing_loops_on_one_small_object_do_not_join_worlds() {
+    let mut g = graph_with_one_world(60);
+    g.start_world(
+        6_000_000_000,
+        NewWorldCause::FeatureCollapse {
+            features: 0,
+            below_for_s: 0.5,
+        },
+    );
+    let w1_from_gt = Isometry3::new(Vector3::new(5.0, -2.0, 0.0), Vector3::new(0.0, 0.0, 1.2));
+    for i in 60..140 {
+        g.add_keyframe(keyframe(i, 2, w1_from_gt * circle(i as usize)))
+            .expect("valid keyframe");
+    }
+    // A patch of the scene at `at_gt` (ground-truth frame), as the query keyframe sees it.
+    let patch = |query: usize, at_gt: Vector3<f64>| {
+        let at_body = circle(query).inverse() * nalgebra::Point3::from(at_gt);
+        PointSpread::uniform_box(80, at_body.coords, Vector3::new(0.3, 0.3, 0.3))
+    };
+    let poster = Vector3::new(3.5, 0.5, 1.2);
+    let elsewhere = poster + Vector3::new(0.0, 1.5, 0.0);
+    let lp = |query: usize, matched: usize, support| LoopMeasurement {
+        query: query as u64,
+        matched: matched as u64,
+        query_from_matched: circle(query).inverse() * circle(matched),
+        inliers: 90,
+        support,
+    };
+    let mut events = Vec::new();
+    for (q, m) in [(130, 58), (131, 59), (132, 57)] {
+        events.extend(g.add_loop(&lp(q, m, patch(q, poster))).expect("valid loop"));
+    }
+    let held: Vec<(u64, u32, f64)> = events
+        .iter()
+        .filter_map(|e| match e {
+            Event::LoopHeld {
+                query,
+                agreeing,
+                support_m,
+                ..
+            } => Some((*query, *agreeing, *support_m)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        held.iter().map(|h| (h.0, h.1)).collect::<Vec<_>>(),
+        vec![(130, 0), (131, 1), (132, 2)],
+        "{held:?}"
+    );
+    // The three loops see the same 0.3 m patch: std 0.3 / sqrt(12) together too.
+    for h in &held {
+        assert!((h.2 - 0.3 / 12f64.sqrt()).abs() < 1e-6, "{held:?}");
+    }
+    assert!(!events.iter().any(|e| matches!(e, Event::WorldsMerged(_))));
+    let joined = g
+        .add_loop(&lp(133, 56, patch(133, elsewhere)))
+        .expect("valid loop");
+    assert!(
+        joined.iter().any(|e| matches!(e,
+            Event::WorldsMerged(m) if m.world == WorldId(1) && m.via_loop == (133, 56))),
+        "{joined:?}"
+    );
 }

@@ -9,7 +9,7 @@ use crate::pose_graph::worlds::{NewWorldCause, WorldId};
 use crate::pose_graph::{Keyframe, LoopMeasurement, PoseGraph, PoseGraphError, SolveReport};
 use crate::util::pose::yaw_rotation;
 use crate::util::rng::SimRng;
-use crate::util::stats::percentile;
+use crate::util::stats::{PointSpread, percentile};
 
 /// Settings of `relocd bench graph`.
 #[derive(Clone, Debug)]
@@ -121,6 +121,7 @@ pub fn bench_graph(
             matched: m as u64,
             query_from_matched: noise * truth[q].inverse() * truth[m],
             inliers: 100,
+            support: wall_support(),
         };
         // Random pairs may repeat or fall too close; those are skipped like any rejected loop.
         graph.add_loop(&l).is_ok()
@@ -184,4 +185,14 @@ pub fn bench_graph(
         iterations_median: iterations.get(iterations.len() / 2).copied().unwrap_or(0),
         worlds_in_reference_set: in_reference,
     })
+}
+
+/// A synthetic loop's inliers: a wall 2 m ahead of the query (FLU), 2 m wide and 1 m high
+/// (the graph tests' loops use it too).
+pub fn wall_support() -> PointSpread {
+    PointSpread::uniform_box(
+        100,
+        Vector3::new(2.0, 0.0, 0.0),
+        Vector3::new(0.0, 2.0, 1.0),
+    )
 }

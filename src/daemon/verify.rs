@@ -61,6 +61,8 @@ pub struct LoopRecord {
     /// Share of the query's features that the loop's pose puts on a like feature of the
     /// matched keyframe (see `geometry.min_view_agreement`).
     pub view_agreement: f64,
+    /// How far its inliers' 3-D points reach: standard deviation along their main axis (m).
+    pub support_m: f64,
     /// The measured pose of the matched keyframe's FLU body in the query keyframe's FLU body:
     /// position (m) and orientation quaternion (x, y, z, w).
     pub query_from_matched_m: [f64; 3],
@@ -231,6 +233,7 @@ impl Verifier {
                 a_from_b,
                 pnp,
                 counts,
+                support,
                 ..
             }) => {
                 self.records.stats.loops_accepted += 1;
@@ -247,6 +250,7 @@ impl Verifier {
                     pnp_inliers: pnp.inliers as u32,
                     view_agreement: counts.view_confirmed as f64
                         / counts.view_predicted.max(1) as f64,
+                    support_m: support.main_axis_std(),
                     query_from_matched_m: query_from_matched.translation.vector.into(),
                     query_from_matched_xyzw: query_from_matched.rotation.coords.into(),
                 });
@@ -255,6 +259,7 @@ impl Verifier {
                     matched: c.matched.id,
                     query_from_matched,
                     inliers: pnp.inliers as u32,
+                    support: support.transformed(&self.vio_from_calibration),
                 }));
             }
             Ok(LoopVerdict::Rejected { reason, counts }) => {
@@ -339,9 +344,16 @@ impl Records {
                     query,
                     matched,
                     agreeing,
+                    support_m,
                 } => {
                     self.stats.loops_held += 1;
-                    tracing::debug!(query, matched, agreeing, "loop held until another agrees");
+                    tracing::debug!(
+                        query,
+                        matched,
+                        agreeing,
+                        support_m,
+                        "loop held until enough others agree"
+                    );
                 }
                 Event::InputRejected { reason } => {
                     self.stats.loops_refused_by_graph += 1;

@@ -28,6 +28,7 @@ use std::time::Instant;
 use nalgebra::{Isometry3, Vector3};
 
 use crate::params::GeometryParams;
+use crate::util::stats::PointSpread;
 
 #[derive(Debug, thiserror::Error)]
 pub enum GeometryError {
@@ -289,7 +290,12 @@ pub struct PoseSolution {
     pub inliers: usize,
 }
 
+/// What the geometric check says of one candidate.
 #[derive(Clone, Debug, PartialEq)]
+#[allow(
+    clippy::large_enum_variant,
+    reason = "a few verdicts per keyframe, each read once: boxing would buy nothing"
+)]
 pub enum LoopVerdict {
     Accepted {
         /// Body A ← body B: the PnP solution (it uses only A's depths, so it is the less noisy one).
@@ -300,6 +306,9 @@ pub enum LoopVerdict {
         disagreement_m: f64,
         disagreement_deg: f64,
         counts: MatchCounts,
+        /// Where the PnP inliers lie: their 3-D points in A's body frame (m). A loop that rests
+        /// on one small object (a poster that also hangs elsewhere) reaches little of the scene.
+        support: PointSpread,
     },
     Rejected {
         reason: RejectReason,
@@ -460,6 +469,7 @@ pub fn relative_pose_timed(
     }
 
     let t = Instant::now();
+    // PnP on the pairs whose A feature has a 3-D point; those points go back with the solution.
     let pnp_on = |pairs: &[(usize, usize)]| {
         let (mut pts_a, mut px_b) = (Vec::new(), Vec::new());
         for &(ia, ib) in pairs {
@@ -476,9 +486,10 @@ pub fn relative_pose_timed(
             params.pnp_reprojection_px,
             params.pnp_iterations,
         );
-        (pts_a.len(), solved)
+        (pts_a, solved)
     };
-    let (pnp_input, pnp) = pnp_on(&good);
+    let (mut pnp_points, pnp) = pnp_on(&good);
+    let pnp_input = pnp_points.len();
     counts.pnp_input = pnp_input;
     if pnp_input < seed_min {
         times.pnp_ms = ms_since(t);
@@ -492,12 +503,13 @@ pub fn relative_pose_timed(
     if counts.pnp_inliers < min_inliers && counts.pnp_inliers >= seed_min {
         let guided = guided_matches(a, b, &pnp.cam_b_from_cam_a);
         counts.guided_matches = guided.len();
-        if let (_, Some(again)) = pnp_on(&guided)
+        if let (points, Some(again)) = pnp_on(&guided)
             && again.inliers.len() > counts.pnp_inliers
         {
             counts.pnp_inliers = again.inliers.len();
             pnp = again;
             good = guided;
+            pnp_points = points;
         }
     }
     times.pnp_ms = ms_since(t);
@@ -550,7 +562,18 @@ pub fn relative_pose_timed(
             times,
         );
     }
-    tracing::debug!(?counts, dt, dr, "loop pair accepted");
+    let body_from_cam_a = a.camera().body_from_cam;
+    let support = PointSpread::of(pnp.inliers.iter().filter_map(|&i| {
+        let p = pnp_points.get(i)?;
+        Some((body_from_cam_a * nalgebra::Point3::from(*p)).coords)
+    }));
+    tracing::debug!(
+        ?counts,
+        dt,
+        dr,
+        support_m = support.main_axis_std(),
+        "loop pair accepted"
+    );
     Ok((
         LoopVerdict::Accepted {
             a_from_b: pnp_pose,
@@ -565,6 +588,7 @@ pub fn relative_pose_timed(
             disagreement_m: dt,
             disagreement_deg: dr,
             counts,
+            support,
         },
         times,
     ))

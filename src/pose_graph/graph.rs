@@ -19,6 +19,7 @@ use super::*;
 use crate::params::{GraphDof, PoseGraphParams};
 use crate::trajectory::is_finite_pose;
 use crate::util::pose::yaw_rotation;
+use crate::util::stats::PointSpread;
 
 #[derive(Clone, Debug)]
 struct KeyframeRecord {
@@ -40,6 +41,8 @@ struct HeldLoop {
     /// `T_wq←wm` of the loop: the matched keyframe's world in the query keyframe's world.
     wq_from_wm: Isometry3<f64>,
     query_from_matched: Isometry3<f64>,
+    /// The loop's inlier points in the query keyframe's world (m).
+    support_wq: PointSpread,
 }
 
 /// Held loops kept at most; the oldest goes first (a world that never merges must not grow
@@ -258,19 +261,25 @@ impl PoseGraph {
                 matched: mi,
                 wq_from_wm,
                 query_from_matched: l.query_from_matched,
+                support_wq: l.support.transformed(&q.world_from_body),
             };
             let agreeing = self.agreeing_held(&held)?;
-            if agreeing.len() + 1 < self.params.merge_min_loops as usize {
+            let support_m = self.joint_support(&held, &agreeing)?.main_axis_std();
+            if agreeing.len() + 1 < self.params.merge_min_loops as usize
+                || support_m < self.params.merge_min_support_m
+            {
                 tracing::info!(
                     query,
                     matched,
                     agreeing = agreeing.len(),
-                    "loop between unjoined worlds held until another agrees"
+                    support_m,
+                    "loop between unjoined worlds held until enough others agree"
                 );
                 events.push(Event::LoopHeld {
                     query,
                     matched,
                     agreeing: agreeing.len() as u32,
+                    support_m,
                 });
                 if self.held.len() == MAX_HELD_LOOPS {
                     self.held.remove(0);
@@ -366,6 +375,32 @@ impl PoseGraph {
             }
         }
         Ok(out)
+    }
+
+    /// The inlier points of `new` and of the held loops `agreeing` with it, together, in the
+    /// reference frame of `new`'s query set. Loops that agree because they rest on the same
+    /// small object (consecutive views of one poster) reach no further together than one of
+    /// them; loops from different parts of the place do.
+    fn joint_support(
+        &mut self,
+        new: &HeldLoop,
+        agreeing: &[usize],
+    ) -> Result<PointSpread, PoseGraphError> {
+        let qw = self.keyframes[new.query].world;
+        let (_, ref_from_qw) = self.world_pose_bfs(qw)?;
+        let mut joint = new.support_wq.transformed(&ref_from_qw);
+        for &i in agreeing {
+            let h = self.held[i].clone();
+            let hw = self.keyframes[h.query].world;
+            let (_, ref_from_hw) = self.world_pose_bfs(hw)?;
+            let mut to_ref = ref_from_hw;
+            if !self.worlds.same_set(hw, qw)? {
+                // Its query lies in the other set: through its own world-to-world transform.
+                to_ref = self.set_transform(&h, qw)? * to_ref;
+            }
+            joint = joint.joined(&h.support_wq.transformed(&to_ref));
+        }
+        Ok(joint)
     }
 
     /// After a join: the held loops that agreed become loops of the graph; the others held

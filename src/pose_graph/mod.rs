@@ -32,6 +32,8 @@ pub mod worlds;
 
 use nalgebra::Isometry3;
 
+use crate::util::stats::PointSpread;
+
 pub use graph::PoseGraph;
 pub use solver::{GraphInput, GraphSolver};
 
@@ -63,6 +65,9 @@ pub struct LoopMeasurement {
     pub query_from_matched: Isometry3<f64>,
     /// Geometric-check inliers (informational; the graph weights loops by `loop_sigma_*`).
     pub inliers: u32,
+    /// Where the check's inliers lie: their 3-D points in the query keyframe's body frame (m).
+    /// A join needs the agreeing loops together to reach `merge_min_support_m`.
+    pub support: PointSpread,
 }
 
 /// Why the graph refused an input or could not be solved.
@@ -132,11 +137,13 @@ pub enum Event {
     /// A world joined another set; `link` says whether its pose came direct or by BFS chaining.
     WorldsMerged(Merge),
     /// A verified loop between worlds not yet joined, held until another agrees with it
-    /// (`pose_graph.merge_min_loops`); `agreeing` held loops already did.
+    /// (`pose_graph.merge_min_loops`) and they reach `merge_min_support_m` together; `agreeing`
+    /// held loops already agree with it, and with them its support reaches `support_m`.
     LoopHeld {
         query: KeyframeId,
         matched: KeyframeId,
         agreeing: u32,
+        support_m: f64,
     },
     /// The optimised switch of this loop fell below `pose_graph.switch_off_below`.
     LoopSwitchedOff {

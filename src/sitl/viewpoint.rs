@@ -259,6 +259,8 @@ pub struct LoopOutcome {
     pub overlap: f64,
     pub pnp_inliers: u32,
     pub view_agreement: f64,
+    /// How far its inliers reach (m, see `LoopRecord::support_m`).
+    pub support_m: f64,
 }
 
 /// What one scenario gave.
@@ -732,6 +734,7 @@ fn run_scenario(
             overlap: seen,
             pnp_inliers: l.pnp_inliers,
             view_agreement: l.view_agreement,
+            support_m: l.support_m,
         });
     }
     // World 1 is the revisit's (the VIO's second session).
