@@ -23,10 +23,10 @@ use super::queue::{Completion, KeyframeJob, StageItem, StageQueue, settled};
 use super::verify::{Described, LoopRecord, MergeRecord, Verified, VerifyOutcome, verify_loop};
 use crate::fc_link::EventSender;
 use crate::geometry::calibration::{CalibrationError, StereoCalibration};
-use crate::geometry::{GeometryError, KeyframeFeatures, StereoFrontend};
+use crate::geometry::{GeometryError, KeyframeFeatures, StereoFrontend, TurnedView};
 use crate::params::{CameraParams, Params};
 use crate::place::descriptor::Descriptor;
-use crate::place::detector::{KeyframeRef, LoopCandidate, LoopDetector};
+use crate::place::detector::{CandidateRule, KeyframeRef, LoopCandidate, LoopDetector};
 use crate::pose_graph::{CorrectedKeyframe, Corrections, GraphSolver, PoseGraphError};
 
 #[derive(Debug, thiserror::Error)]
@@ -275,18 +275,28 @@ fn describe_loop(
             let c = worlds.borrow_and_update();
             detector.set_world_references(c.worlds.iter().map(|w| w.reference.0));
         }
-        let (features, candidates) = match describe_one(
+        let turn_yaw_deg = params.borrow().geometry.turn_yaw_deg;
+        let DescribeResult {
+            features,
+            candidates,
+            turned,
+        } = match describe_one(
             &job,
             &mut descriptor,
             &mut frontend,
             &mut detector,
             &mut latency,
+            turn_yaw_deg,
         ) {
             Ok(x) => x,
             Err(e) => {
                 failed += 1;
                 tracing::warn!(keyframe = job.seq, error = %e, "keyframe not processed");
-                (None, Vec::new())
+                DescribeResult {
+                    features: None,
+                    candidates: Vec::new(),
+                    turned: Vec::new(),
+                }
             }
         };
         let described = Described {
@@ -298,6 +308,7 @@ fn describe_loop(
             enqueued: job.enqueued,
             features,
             candidates,
+            turned,
         };
         // The images go with the job here.
         drop(job);
@@ -325,7 +336,11 @@ enum DescribeError {
     OpenCv(#[from] opencv::Error),
 }
 
-type DescribeResult = (Option<KeyframeFeatures>, Vec<LoopCandidate>);
+struct DescribeResult {
+    features: Option<KeyframeFeatures>,
+    candidates: Vec<LoopCandidate>,
+    turned: Vec<TurnedView>,
+}
 
 fn describe_one(
     job: &KeyframeJob,
@@ -333,6 +348,7 @@ fn describe_one(
     frontend: &mut StereoFrontend,
     detector: &mut LoopDetector,
     latency: &mut StageLatencies,
+    turn_yaw_deg: f64,
 ) -> Result<DescribeResult, DescribeError> {
     let left = Mat::new_rows_cols_with_data(job.height as i32, job.width as i32, &job.left)?
         .try_clone()?;
@@ -363,5 +379,26 @@ fn describe_one(
         &d,
     )?;
     latency.record("detect", t.elapsed());
-    Ok((Some(features), candidates))
+    // A kidnapped world's queries may see the old place from a large heading change.
+    let mut turned = Vec::new();
+    if turn_yaw_deg > 0.0
+        && candidates
+            .iter()
+            .any(|c| c.rule == CandidateRule::Relocalisation)
+    {
+        let t = Instant::now();
+        turned = frontend.turned_views(
+            &job.left,
+            &job.right,
+            job.width,
+            job.height,
+            &[turn_yaw_deg, -turn_yaw_deg],
+        )?;
+        latency.record("turned_views", t.elapsed());
+    }
+    Ok(DescribeResult {
+        features: Some(features),
+        candidates,
+        turned,
+    })
 }

@@ -19,7 +19,7 @@ use super::image_stages::{StageStats, vio_body_from_calibration};
 use super::metrics::StageLatencies;
 use super::queue::Completion;
 use crate::fc_link::EventSender;
-use crate::geometry::{KeyframeFeatures, LoopVerdict, relative_pose};
+use crate::geometry::{KeyframeFeatures, LoopVerdict, TurnedView, relative_pose_turned};
 use crate::params::Params;
 use crate::place::detector::LoopCandidate;
 use crate::pose_graph::worlds::{Merge, MergeLink, NewWorldCause, WorldId};
@@ -39,6 +39,8 @@ pub(super) struct Described {
     /// `None` when the keyframe could not be processed (logged and counted).
     pub(super) features: Option<KeyframeFeatures>,
     pub(super) candidates: Vec<LoopCandidate>,
+    /// Turned views of this keyframe's left image, for its relocalisation candidates.
+    pub(super) turned: Vec<TurnedView>,
 }
 
 /// What the `describe` stage hands on, in order.
@@ -63,6 +65,8 @@ pub struct LoopRecord {
     pub view_agreement: f64,
     /// How far its inliers' 3-D points reach: standard deviation along their main axis (m).
     pub support_m: f64,
+    /// Yaw (deg) of the query's turned view the loop was verified on; 0: the plain check.
+    pub turned_yaw_deg: i32,
     /// The measured pose of the matched keyframe's FLU body in the query keyframe's FLU body:
     /// position (m) and orientation quaternion (x, y, z, w).
     pub query_from_matched_m: [f64; 3],
@@ -195,7 +199,12 @@ impl Verifier {
             self.records.stats.keyframes_in_graph += 1;
             self.store.insert(kf.seq, features, kf.t_ns, kf.world);
             for c in &kf.candidates {
-                self.check(c);
+                let turned = if c.query.id == kf.seq {
+                    kf.turned.as_slice()
+                } else {
+                    &[]
+                };
+                self.check(c, turned);
             }
         }
         if !self.batch.is_empty() {
@@ -217,7 +226,7 @@ impl Verifier {
     }
 
     /// Checks a loop candidate geometrically; a verified loop joins the batch.
-    fn check(&mut self, c: &LoopCandidate) {
+    fn check(&mut self, c: &LoopCandidate, query_turned: &[TurnedView]) {
         self.records.stats.candidates += 1;
         let t = Instant::now();
         let (Some(q), Some(m)) = (self.store.get(c.query.id), self.store.get(c.matched.id)) else {
@@ -225,7 +234,12 @@ impl Verifier {
             self.reject("features_missing");
             return;
         };
-        let verdict = relative_pose(&q.features, &m.features, &self.params.borrow().geometry);
+        let verdict = relative_pose_turned(
+            &q.features,
+            query_turned,
+            &m.features,
+            &self.params.borrow().geometry,
+        );
         let matched_world = m.world.0;
         self.latency.record("geometry", t.elapsed());
         match verdict {
@@ -251,6 +265,7 @@ impl Verifier {
                     view_agreement: counts.view_confirmed as f64
                         / counts.view_predicted.max(1) as f64,
                     support_m: support.main_axis_std(),
+                    turned_yaw_deg: counts.turned_yaw_deg,
                     query_from_matched_m: query_from_matched.translation.vector.into(),
                     query_from_matched_xyzw: query_from_matched.rotation.coords.into(),
                 });

@@ -90,6 +90,20 @@ pub struct RectifiedCamera {
     pub body_from_cam: Isometry3<f64>,
 }
 
+fn remap(src: &impl opencv::core::ToInputArray, map: &(Mat, Mat)) -> Result<Mat, opencv::Error> {
+    let mut dst = Mat::default();
+    opencv::imgproc::remap(
+        src,
+        &mut dst,
+        &map.0,
+        &map.1,
+        opencv::imgproc::INTER_LINEAR,
+        opencv::core::BORDER_CONSTANT,
+        opencv::core::Scalar::all(0.0),
+    )?;
+    Ok(dst)
+}
+
 impl std::fmt::Debug for StereoRectification {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("StereoRectification")
@@ -556,21 +570,14 @@ impl StereoRectification {
         left: &impl opencv::core::ToInputArray,
         right: &impl opencv::core::ToInputArray,
     ) -> Result<(Mat, Mat), opencv::Error> {
-        let (mut l, mut r) = (Mat::default(), Mat::default());
-        for (src, dst, map) in [
-            (left.input_array()?, &mut l, &self.left_map),
-            (right.input_array()?, &mut r, &self.right_map),
-        ] {
-            opencv::imgproc::remap(
-                &src,
-                dst,
-                &map.0,
-                &map.1,
-                opencv::imgproc::INTER_LINEAR,
-                opencv::core::BORDER_CONSTANT,
-                opencv::core::Scalar::all(0.0),
-            )?;
-        }
-        Ok((l, r))
+        Ok((self.rectify_left(left)?, remap(right, &self.right_map)?))
+    }
+
+    /// The left image alone, rectified.
+    pub fn rectify_left(
+        &self,
+        left: &impl opencv::core::ToInputArray,
+    ) -> Result<Mat, opencv::Error> {
+        remap(left, &self.left_map)
     }
 }

@@ -200,33 +200,12 @@ impl StereoFrontend {
         height: u32,
     ) -> Result<(KeyframeFeatures, StageTimes), GeometryError> {
         let cam = &self.camera;
-        if (width, height) != (cam.width_px, cam.height_px) {
-            return Err(GeometryError::ImageSize {
-                width,
-                height,
-                calib_width: cam.width_px,
-                calib_height: cam.height_px,
-            });
-        }
-        let expected = width as usize * height as usize;
-        for (which, img) in [("left", left), ("right", right)] {
-            if img.len() != expected {
-                return Err(GeometryError::ImageBytes {
-                    which,
-                    found: img.len(),
-                    expected,
-                    width,
-                    height,
-                });
-            }
-        }
         let mut times = StageTimes::default();
         let t = Instant::now();
-        let wrap = |img| {
-            Mat::new_rows_cols_with_data::<u8>(height as i32, width as i32, img)
-                .map_err(cv_err("wrapping the image"))
-        };
-        let (l_raw, r_raw) = (wrap(left)?, wrap(right)?);
+        let (l_raw, r_raw) = (
+            self.wrap("left", left, width, height)?,
+            self.wrap("right", right, width, height)?,
+        );
         let (l_rect, r_rect) = self
             .rectification
             .rectify(&l_raw, &r_raw)
@@ -243,13 +222,7 @@ impl StereoFrontend {
         times.orb_ms = ms_since(t);
 
         let t = Instant::now();
-        let cfg = StereoConfig {
-            max_row_diff_px: self.params.stereo_row_px as f32,
-            max_hamming: self.params.stereo_max_hamming,
-            min_disparity_px: self.params.min_disparity_px as f32,
-            max_disparity_px: self.params.max_disparity_px as f32,
-            pyramid_scale: ORB_SCALE,
-        };
+        let cfg = self.stereo_config();
         let disparities = stereo::disparities(
             gray_view(&l_rect)?,
             gray_view(&r_rect)?,
@@ -270,6 +243,202 @@ impl StereoFrontend {
         let features = KeyframeFeatures::from_parts(cam.clone(), keypoints_px, l_desc, depth_m)?;
         Ok((features, times))
     }
+}
+
+impl StereoFrontend {
+    fn stereo_config(&self) -> StereoConfig {
+        StereoConfig {
+            max_row_diff_px: self.params.stereo_row_px as f32,
+            max_hamming: self.params.stereo_max_hamming,
+            min_disparity_px: self.params.min_disparity_px as f32,
+            max_disparity_px: self.params.max_disparity_px as f32,
+            pyramid_scale: ORB_SCALE,
+        }
+    }
+
+    /// A raw mono8 image as an OpenCV matrix, once its size is checked against the calibration.
+    fn wrap<'i>(
+        &self,
+        which: &'static str,
+        img: &'i [u8],
+        width: u32,
+        height: u32,
+    ) -> Result<opencv::boxed_ref::BoxedRef<'i, Mat>, GeometryError> {
+        let cam = &self.camera;
+        if (width, height) != (cam.width_px, cam.height_px) {
+            return Err(GeometryError::ImageSize {
+                width,
+                height,
+                calib_width: cam.width_px,
+                calib_height: cam.height_px,
+            });
+        }
+        let expected = width as usize * height as usize;
+        if img.len() != expected {
+            return Err(GeometryError::ImageBytes {
+                which,
+                found: img.len(),
+                expected,
+                width,
+                height,
+            });
+        }
+        Mat::new_rows_cols_with_data::<u8>(height as i32, width as i32, img)
+            .map_err(cv_err("wrapping the image"))
+    }
+
+    /// ORB on the raw left image turned by each of `yaws_deg`, with stereo depth from the raw
+    /// pair (see [`TurnedView`]).
+    pub fn turned_views(
+        &mut self,
+        left: &[u8],
+        right: &[u8],
+        width: u32,
+        height: u32,
+        yaws_deg: &[f64],
+    ) -> Result<Vec<TurnedView>, GeometryError> {
+        let (rect, r_rect) = self
+            .rectification
+            .rectify(
+                &self.wrap("left", left, width, height)?,
+                &self.wrap("right", right, width, height)?,
+            )
+            .map_err(cv_err("rectifying"))?;
+        let cfg = self.stereo_config();
+        let fb = (self.camera.f_px * self.camera.baseline_m) as f32;
+        let cam = self.camera.clone();
+        let size = opencv::core::Size::new(cam.width_px as i32, cam.height_px as i32);
+        let cap = self.params.orb_features as usize;
+        let mut views = Vec::with_capacity(yaws_deg.len());
+        for &yaw_deg in yaws_deg {
+            let h = turn_homography(&cam, yaw_deg);
+            let rows: Vec<[f64; 3]> = (0..3).map(|r| [h[(r, 0)], h[(r, 1)], h[(r, 2)]]).collect();
+            let h_mat = Mat::from_slice_2d(&rows).map_err(cv_err("the turn homography"))?;
+            let mut turned = Mat::default();
+            opencv::imgproc::warp_perspective(
+                &rect,
+                &mut turned,
+                &h_mat,
+                size,
+                opencv::imgproc::INTER_LINEAR,
+                opencv::core::BORDER_CONSTANT,
+                opencv::core::Scalar::all(0.0),
+            )
+            .map_err(cv_err("turning the image"))?;
+            let (kps, descriptors) = detect(&mut self.orb, &turned, cap, Placement::CornerPoint)?;
+            let Some(rect_from_turned) = h.try_inverse() else {
+                continue;
+            };
+            let mut view = TurnedView {
+                yaw_deg,
+                turned_from_rect: h,
+                rect_from_turned,
+                size_px: [cam.width_px as f32, cam.height_px as f32],
+                turned_px: Vec::with_capacity(kps.len()),
+                keypoints_px: Vec::with_capacity(kps.len()),
+                descriptors: Vec::with_capacity(kps.len()),
+                depth_m: Vec::new(),
+            };
+            for (k, d) in kps.iter().zip(descriptors) {
+                let turned = [k.x_px, k.y_px];
+                if let Some(p) = map_px(&rect_from_turned, turned)
+                    && view.covers_turned(turned)
+                {
+                    view.turned_px.push(turned);
+                    view.keypoints_px.push(p);
+                    view.descriptors.push(d);
+                }
+            }
+            // The turned descriptors do not describe the right image: depth by patch search.
+            view.depth_m = stereo::disparities_by_search(
+                gray_view(&rect)?,
+                gray_view(&r_rect)?,
+                &view.keypoints_px,
+                &cfg,
+            )
+            .iter()
+            .map(|d| d.map_or(f32::NAN, |d| fb / d))
+            .collect();
+            views.push(view);
+        }
+        Ok(views)
+    }
+}
+
+/// Half the side of ORB's descriptor patch (31 px).
+const ORB_PATCH_RADIUS_PX: f32 = 16.0;
+
+/// ORB features of the rectified left image as the same camera, turned about its own vertical
+/// (y, image-down) axis by `yaw_deg`, would see them: the image warped by the rotation
+/// homography K·Rᵀ·K⁻¹, exact for any scene since the centre does not move. A revisit at a
+/// large heading change sees the old place foreshortened, and ORB, which is not affine
+/// invariant, matches it poorly; turned towards it, the place looks nearly as it did. Only the
+/// current query keyframe has these (they are never stored).
+#[derive(Clone, Debug, PartialEq)]
+pub struct TurnedView {
+    /// Positive: turned towards the image's right.
+    pub yaw_deg: f64,
+    /// [`turn_homography`] and its inverse.
+    turned_from_rect: nalgebra::Matrix3<f64>,
+    rect_from_turned: nalgebra::Matrix3<f64>,
+    size_px: [f32; 2],
+    /// Keypoints in the turned image (px): where matching against an old view is smooth (GMS).
+    pub turned_px: Vec<[f32; 2]>,
+    /// The same keypoints in the rectified left image (px): where they are for PnP.
+    pub keypoints_px: Vec<[f32; 2]>,
+    pub descriptors: Vec<[u8; 32]>,
+    /// Stereo depth of each (m, along the rectified optical axis); NaN where none.
+    pub depth_m: Vec<f32>,
+}
+
+impl TurnedView {
+    /// Whether the turned view could hold a feature at `px` of the rectified image: the point
+    /// lies in the turned image and the whole ORB patch around it there came from inside the
+    /// rectified image (the black beyond its turned border holds no features, and makes
+    /// corners of its own, which are dropped).
+    pub fn covers(&self, px: [f32; 2]) -> bool {
+        map_px(&self.turned_from_rect, px).is_some_and(|q| self.covers_turned(q))
+    }
+
+    fn covers_turned(&self, q: [f32; 2]) -> bool {
+        let [w, h] = self.size_px;
+        let r = ORB_PATCH_RADIUS_PX;
+        let inside = |p: [f32; 2]| p[0] >= 0.0 && p[1] >= 0.0 && p[0] < w && p[1] < h;
+        inside(q)
+            && [(-r, -r), (r, -r), (-r, r), (r, r)]
+                .iter()
+                .all(|&(dx, dy)| {
+                    map_px(&self.rect_from_turned, [q[0] + dx, q[1] + dy]).is_some_and(inside)
+                })
+    }
+}
+
+/// Rectified left pixel → pixel of the camera turned by `yaw_deg` about its y axis.
+pub fn turn_homography(cam: &RectifiedCamera, yaw_deg: f64) -> nalgebra::Matrix3<f64> {
+    let k = nalgebra::Matrix3::new(
+        cam.f_px, 0.0, cam.cx_px, 0.0, cam.f_px, cam.cy_px, 0.0, 0.0, 1.0,
+    );
+    let k_inv = nalgebra::Matrix3::new(
+        1.0 / cam.f_px,
+        0.0,
+        -cam.cx_px / cam.f_px,
+        0.0,
+        1.0 / cam.f_px,
+        -cam.cy_px / cam.f_px,
+        0.0,
+        0.0,
+        1.0,
+    );
+    // The turned camera's frame is the original's rotated by `turned_from_cam⁻¹`.
+    let cam_from_turned =
+        nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), yaw_deg.to_radians());
+    k * cam_from_turned.matrix().transpose() * k_inv
+}
+
+/// A pixel through a homography; `None` where it maps to infinity.
+fn map_px(h: &nalgebra::Matrix3<f64>, p: [f32; 2]) -> Option<[f32; 2]> {
+    let q = h * Vector3::new(f64::from(p[0]), f64::from(p[1]), 1.0);
+    (q.z.abs() > 1e-9).then(|| [(q.x / q.z) as f32, (q.y / q.z) as f32])
 }
 
 fn gray_view(m: &Mat) -> Result<GrayView<'_>, GeometryError> {
@@ -602,6 +771,40 @@ mod tests {
             }
         }
         (img, side, [junction[0] as f32, junction[1] as f32])
+    }
+
+    #[test]
+    fn turn_homography_is_the_view_of_the_turned_camera() {
+        let cam = crate::geometry::pose::tests::camera();
+        let project = |p: Vector3<f64>| {
+            [
+                (cam.f_px * p.x / p.z + cam.cx_px) as f32,
+                (cam.f_px * p.y / p.z + cam.cy_px) as f32,
+            ]
+        };
+        for yaw_deg in [-45.0, 30.0] {
+            let h = turn_homography(&cam, yaw_deg);
+            // The turned camera's frame: the original's rotated about its y axis.
+            let cam_from_turned =
+                nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), f64::to_radians(yaw_deg));
+            for x in [Vector3::new(0.4, -0.3, 3.0), Vector3::new(-1.0, 0.5, 2.0)] {
+                let seen = project(cam_from_turned.inverse() * x);
+                let mapped = map_px(&h, project(x)).unwrap_or([f32::NAN; 2]);
+                assert!(
+                    (seen[0] - mapped[0]).hypot(seen[1] - mapped[1]) < 1e-3,
+                    "{yaw_deg}°: {mapped:?}, the turned camera sees {seen:?}"
+                );
+            }
+        }
+        // Turned to the right, what was straight ahead appears left of centre.
+        let ahead = map_px(
+            &turn_homography(&cam, 30.0),
+            [cam.cx_px as f32, cam.cy_px as f32],
+        );
+        assert!(
+            ahead.is_some_and(|p| p[0] < cam.cx_px as f32 - 100.0),
+            "{ahead:?}"
+        );
     }
 
     #[test]

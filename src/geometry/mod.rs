@@ -21,7 +21,7 @@ pub mod hamming;
 mod pose;
 mod stereo;
 
-pub use frontend::{KeyframeFeatures, StereoFrontend};
+pub use frontend::{KeyframeFeatures, StereoFrontend, TurnedView, turn_homography};
 
 use std::time::Instant;
 
@@ -198,15 +198,19 @@ fn predicted_px(
 /// (how many land inside it, how many of those land on a like feature of B). A true revisit
 /// repeats the whole shared view; a pose fitted to one object repeated elsewhere explains that
 /// object and little around it.
+/// `b_covers` says which parts of B's image could hold features at all (all of it, but for
+/// a turned view).
 fn view_agreement(
     a: &KeyframeFeatures,
     b: &KeyframeFeatures,
+    b_covers: &dyn Fn([f32; 2]) -> bool,
     cam_b_from_cam_a: &Isometry3<f64>,
 ) -> (usize, usize) {
     let grid = KeypointGrid::new(b, VIEW_AGREEMENT_RADIUS_PX);
     let (mut predicted, mut confirmed) = (0, 0);
     for i in 0..a.len() {
-        let Some(px) = predicted_px(a, i, b.camera(), cam_b_from_cam_a) else {
+        let Some(px) = predicted_px(a, i, b.camera(), cam_b_from_cam_a).filter(|&p| b_covers(p))
+        else {
             continue;
         };
         predicted += 1;
@@ -269,6 +273,9 @@ pub struct MatchCounts {
     pub pnp_input: usize,
     /// Inliers of the pose that was kept (after the guided search, when it ran).
     pub pnp_inliers: usize,
+    /// Yaw (deg, rounded) of the turned view of A that the loop was verified on, from B to A
+    /// (see [`relative_pose_turned`]); 0: the plain check.
+    pub turned_yaw_deg: i32,
     /// Correspondences the guided search found around a seed pose short of
     /// `geometry.min_pnp_inliers` (0 when it did not run).
     pub guided_matches: usize,
@@ -405,10 +412,110 @@ pub fn relative_pose(
     relative_pose_timed(a, b, params).map(|(v, _)| v)
 }
 
+/// [`relative_pose`] for a query `a` that also brings turned views of itself ([`TurnedView`]:
+/// the relocalisation rule's queries). When the plain check finds too few inliers, each turned
+/// view gets the same check the other way round: B's 3-D features against the turned view's
+/// features, placed in A's image with their own stereo depth. The thresholds are the same; the
+/// verdict is turned back into A ← B.
+pub fn relative_pose_turned(
+    a: &KeyframeFeatures,
+    a_turned: &[TurnedView],
+    b: &KeyframeFeatures,
+    params: &GeometryParams,
+) -> Result<LoopVerdict, GeometryError> {
+    let plain = relative_pose(a, b, params)?;
+    let short = matches!(
+        &plain,
+        LoopVerdict::Rejected {
+            reason: RejectReason::TooFewMatches
+                | RejectReason::TooFewPoints3d
+                | RejectReason::PnpFailed
+                | RejectReason::TooFewPnpInliers,
+            ..
+        }
+    );
+    if !short {
+        return Ok(plain);
+    }
+    for view in a_turned {
+        let turned = turned_features(a, view)?;
+        let (reverse, _) = check_pair(b, &turned, &|px| view.covers(px), params)?;
+        if let LoopVerdict::Rejected { reason, counts } = &reverse {
+            tracing::debug!(
+                yaw_deg = view.yaw_deg,
+                reason = reason.code(),
+                ?counts,
+                "turned view rejected"
+            );
+        }
+        if let LoopVerdict::Accepted {
+            a_from_b,
+            pnp,
+            icp,
+            disagreement_m,
+            disagreement_deg,
+            mut counts,
+            support,
+        } = reverse
+        {
+            // That verdict is B's body ← A's; its support lies in B's body frame.
+            let b_from_a = a_from_b;
+            let a_from_b = b_from_a.inverse();
+            counts.turned_yaw_deg = view.yaw_deg.round() as i32;
+            tracing::debug!(
+                yaw_deg = view.yaw_deg,
+                ?counts,
+                "loop verified on a turned view"
+            );
+            return Ok(LoopVerdict::Accepted {
+                a_from_b,
+                pnp: PoseSolution {
+                    a_from_b: pnp.a_from_b.inverse(),
+                    inliers: pnp.inliers,
+                },
+                icp: PoseSolution {
+                    a_from_b: icp.a_from_b.inverse(),
+                    inliers: icp.inliers,
+                },
+                disagreement_m,
+                disagreement_deg,
+                counts,
+                support: support.transformed(&a_from_b),
+            });
+        }
+    }
+    Ok(plain)
+}
+
+/// A turned view as features of A's image: its keypoints placed in A's rectified image, its
+/// descriptors and depths.
+fn turned_features(
+    a: &KeyframeFeatures,
+    view: &TurnedView,
+) -> Result<KeyframeFeatures, GeometryError> {
+    KeyframeFeatures::from_parts(
+        a.camera().clone(),
+        view.keypoints_px.clone(),
+        view.descriptors.clone(),
+        view.depth_m.clone(),
+    )
+}
+
 /// [`relative_pose`] with the time of each stage.
 pub fn relative_pose_timed(
     a: &KeyframeFeatures,
     b: &KeyframeFeatures,
+    params: &GeometryParams,
+) -> Result<(LoopVerdict, StageTimes), GeometryError> {
+    check_pair(a, b, &|_| true, params)
+}
+
+/// The check of A against B, where `b_covers` says which parts of B's image could hold
+/// features (all of it, but for a turned view).
+fn check_pair(
+    a: &KeyframeFeatures,
+    b: &KeyframeFeatures,
+    b_covers: &dyn Fn([f32; 2]) -> bool,
     params: &GeometryParams,
 ) -> Result<(LoopVerdict, StageTimes), GeometryError> {
     let mut times = StageTimes::default();
@@ -516,7 +623,8 @@ pub fn relative_pose_timed(
     if counts.pnp_inliers < min_inliers {
         return reject(RejectReason::TooFewPnpInliers, counts, times);
     }
-    (counts.view_predicted, counts.view_confirmed) = view_agreement(a, b, &pnp.cam_b_from_cam_a);
+    (counts.view_predicted, counts.view_confirmed) =
+        view_agreement(a, b, b_covers, &pnp.cam_b_from_cam_a);
     let agreement = counts.view_confirmed as f64 / counts.view_predicted.max(1) as f64;
     if agreement < params.min_view_agreement {
         return reject(RejectReason::ViewDisagrees { agreement }, counts, times);
@@ -635,17 +743,20 @@ mod tests {
         // The same view: every feature lands on itself.
         let same = at_2m(px.clone(), desc.clone());
         assert_eq!(
-            view_agreement(&a, &same, &Isometry3::identity()),
+            view_agreement(&a, &same, &|_| true, &Isometry3::identity()),
             (400, 400)
         );
         // One object repeated (the first 100 features alike), the view around it not.
         let (_, other) = features(&mut rng);
         let mixed: Vec<[u8; 32]> = desc[..100].iter().chain(&other[100..]).copied().collect();
         let b = at_2m(px, mixed);
-        assert_eq!(view_agreement(&a, &b, &Isometry3::identity()), (400, 100));
+        assert_eq!(
+            view_agreement(&a, &b, &|_| true, &Isometry3::identity()),
+            (400, 100)
+        );
         // A pose 10 px off (2 cm at 2 m, f = 450 px) finds nothing within 6 px.
         let shifted = Isometry3::translation(0.045, 0.0, 0.0);
-        assert_eq!(view_agreement(&a, &same, &shifted).1, 0);
+        assert_eq!(view_agreement(&a, &same, &|_| true, &shifted).1, 0);
     }
 
     #[test]

@@ -197,50 +197,102 @@ pub fn disparities(
         }
         let Some((j, _)) = best else { continue };
         // Patch search around the descriptor match, at pyramid level 0.
-        let (xl, yl) = (kp.x_px.round() as i32, y as i32);
         let xr0 = right_kps[j].x_px.round() as i32;
-        let costs: Vec<Option<u32>> = (-SEARCH_HALF..=SEARCH_HALF)
-            .map(|o| patch_cost(left, right, xl, xr0 + o, yl))
-            .collect();
-        let Some((k, c0)) = costs
-            .iter()
-            .enumerate()
-            .filter_map(|(k, c)| c.map(|c| (k, c)))
-            .min_by_key(|(_, c)| *c)
-        else {
-            continue;
-        };
-        // A minimum at the search border is not a minimum.
-        if k == 0 || k + 1 == costs.len() {
-            continue;
-        }
-        let (Some(cm), Some(cp)) = (costs[k - 1], costs[k + 1]) else {
-            continue;
-        };
-        let (cm, c0f, cp) = (cm as f32, c0 as f32, cp as f32);
-        let denom = 2.0 * (cm + cp - 2.0 * c0f);
-        let delta = if denom > 0.0 { (cm - cp) / denom } else { 0.0 };
-        if delta.abs() > 1.0 {
-            continue;
-        }
-        let Some(xr) = align_along_row(
+        found[i] = match_along_row(
             left,
             right,
-            xl,
-            yl,
-            (xr0 + k as i32 - SEARCH_HALF) as f32 + delta,
-        ) else {
-            continue;
-        };
-        let disparity = xl as f32 - xr;
-        if disparity >= cfg.min_disparity_px && disparity <= cfg.max_disparity_px {
-            found[i] = Some((disparity, c0));
-        }
+            [kp.x_px.round() as i32, y as i32],
+            xr0 - SEARCH_HALF..=xr0 + SEARCH_HALF,
+            cfg,
+        );
     }
-    // Outliers: patch costs far above the median of the accepted ones.
+    drop_outliers(found)
+}
+
+/// Disparity (px) of each left pixel found by a patch search over the whole disparity range
+/// alone, with no descriptor to pick the start: for points whose left descriptor does not
+/// describe the right image (those of a turned view). The best patch must beat every other
+/// one more than [`SEARCH_HALF`] px away by [`UNIQUE_RATIO`], or a repeated texture could
+/// give any of its repeats.
+pub fn disparities_by_search(
+    left: GrayView<'_>,
+    right: GrayView<'_>,
+    pixels: &[[f32; 2]],
+    cfg: &StereoConfig,
+) -> Vec<Option<f32>> {
+    let found = pixels
+        .iter()
+        .map(|p| {
+            let (xl, y) = (p[0].round() as i32, p[1].round() as i32);
+            let lo = xl - cfg.max_disparity_px.floor() as i32;
+            let hi = xl - cfg.min_disparity_px.ceil() as i32;
+            let costs: Vec<(i32, u32)> = (lo..=hi)
+                .filter_map(|xr| patch_cost(left, right, xl, xr, y).map(|c| (xr, c)))
+                .collect();
+            let &(best_xr, best) = costs.iter().min_by_key(|(_, c)| *c)?;
+            let rival = costs
+                .iter()
+                .filter(|(xr, _)| (xr - best_xr).abs() > SEARCH_HALF)
+                .map(|(_, c)| *c)
+                .min();
+            if rival.is_some_and(|r| (r as f32) <= UNIQUE_RATIO * best as f32) {
+                return None;
+            }
+            match_along_row(
+                left,
+                right,
+                [xl, y],
+                best_xr - SEARCH_HALF..=best_xr + SEARCH_HALF,
+                cfg,
+            )
+        })
+        .collect();
+    drop_outliers(found)
+}
+
+/// How much better than any other the best patch of [`disparities_by_search`] must be.
+const UNIQUE_RATIO: f32 = 1.3;
+
+/// The disparity of the left patch at `left_px` against right columns `xr`: the least patch
+/// cost, refined to sub-pixel (parabola, then [`align_along_row`]), with its cost. `None` when
+/// the minimum lies on the range's border or the refinement fails.
+fn match_along_row(
+    left: GrayView<'_>,
+    right: GrayView<'_>,
+    left_px: [i32; 2],
+    xr: std::ops::RangeInclusive<i32>,
+    cfg: &StereoConfig,
+) -> Option<(f32, u32)> {
+    let [xl, yl] = left_px;
+    let x0 = *xr.start();
+    let costs: Vec<Option<u32>> = xr.map(|x| patch_cost(left, right, xl, x, yl)).collect();
+    let (k, c0) = costs
+        .iter()
+        .enumerate()
+        .filter_map(|(k, c)| c.map(|c| (k, c)))
+        .min_by_key(|(_, c)| *c)?;
+    // A minimum at the search border is not a minimum.
+    if k == 0 || k + 1 == costs.len() {
+        return None;
+    }
+    let (cm, cp) = (costs[k - 1]?, costs[k + 1]?);
+    let (cm, c0f, cp) = (cm as f32, c0 as f32, cp as f32);
+    let denom = 2.0 * (cm + cp - 2.0 * c0f);
+    let delta = if denom > 0.0 { (cm - cp) / denom } else { 0.0 };
+    if delta.abs() > 1.0 {
+        return None;
+    }
+    let xr = align_along_row(left, right, xl, yl, (x0 + k as i32) as f32 + delta)?;
+    let disparity = xl as f32 - xr;
+    (disparity >= cfg.min_disparity_px && disparity <= cfg.max_disparity_px)
+        .then_some((disparity, c0))
+}
+
+/// Drops matches whose patch cost lies far above the median of all of them.
+fn drop_outliers(found: Vec<Option<(f32, u32)>>) -> Vec<Option<f32>> {
     let mut costs: Vec<u32> = found.iter().flatten().map(|(_, c)| *c).collect();
     if costs.is_empty() {
-        return vec![None; left_kps.len()];
+        return vec![None; found.len()];
     }
     let mid = costs.len() / 2;
     let median = *costs.select_nth_unstable(mid).1 as f32;
@@ -249,4 +301,62 @@ pub fn disparities(
         .into_iter()
         .map(|f| f.and_then(|(d, c)| ((c as f32) <= limit).then_some(d)))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::util::rng::SimRng;
+
+    const W: usize = 200;
+    const H: usize = 60;
+
+    fn noise(seed: u64, n: usize) -> Vec<u8> {
+        let mut rng = SimRng::new(seed);
+        (0..n).map(|_| (rng.uniform() * 255.0) as u8).collect()
+    }
+
+    fn view(d: &[u8]) -> GrayView<'_> {
+        GrayView {
+            data: d,
+            width: W,
+            height: H,
+        }
+    }
+
+    #[test]
+    fn patch_search_finds_the_disparity_and_refuses_a_repeated_texture() {
+        let cfg = StereoConfig {
+            max_row_diff_px: 1.0,
+            max_hamming: 50,
+            min_disparity_px: 2.0,
+            max_disparity_px: 60.0,
+            pyramid_scale: 1.2,
+        };
+        // A fronto-parallel wall: the right image is the left one shifted by 17 px.
+        let left = noise(5, W * H);
+        let right: Vec<u8> = (0..W * H)
+            .map(|i| if i % W + 17 < W { left[i + 17] } else { 0 })
+            .collect();
+        let found = disparities_by_search(
+            view(&left),
+            view(&right),
+            &[[120.0, 30.0], [90.0, 20.0]],
+            &cfg,
+        );
+        assert!(
+            found
+                .iter()
+                .all(|d| d.is_some_and(|d| (d - 17.0).abs() < 0.05)),
+            "{found:?}"
+        );
+        // A texture repeating every 12 px along the row matches in several places: no depth.
+        let tile = noise(9, 12 * H);
+        let stripes: Vec<u8> = (0..W * H)
+            .map(|i| tile[(i / W) * 12 + i % W % 12])
+            .collect();
+        let repeated =
+            disparities_by_search(view(&stripes), view(&stripes), &[[120.0, 30.0]], &cfg);
+        assert_eq!(repeated, vec![None]);
+    }
 }

@@ -261,6 +261,8 @@ pub struct LoopOutcome {
     pub view_agreement: f64,
     /// How far its inliers reach (m, see `LoopRecord::support_m`).
     pub support_m: f64,
+    /// Yaw (deg) of the turned view it was verified on (0: the plain check).
+    pub turned_yaw_deg: i32,
 }
 
 /// What one scenario gave.
@@ -735,6 +737,7 @@ fn run_scenario(
             pnp_inliers: l.pnp_inliers,
             view_agreement: l.view_agreement,
             support_m: l.support_m,
+            turned_yaw_deg: l.turned_yaw_deg,
         });
     }
     // World 1 is the revisit's (the VIO's second session).
