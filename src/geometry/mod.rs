@@ -9,7 +9,10 @@
 //! - [`relative_pose`] (per loop candidate): brute-force Hamming matching, GMS filtering, PnP
 //!   RANSAC from A's 3-D points to B's pixels (when too few of them hold, a guided search
 //!   around that first pose and PnP again), the view agreement, a 3-D–3-D fit as an
-//!   independent check, and the body pose `a_from_b` when both agree.
+//!   independent check, and the body pose `a_from_b` when both agree;
+//! - [`relative_pose_turned`] for a relocalising query that also brings [`TurnedView`]s
+//!   ([`StereoFrontend::turned_views`]: its left image as the camera turned ±45° would see it):
+//!   when the plain check finds too few inliers, the same check runs from B to each turned view.
 //!
 //! Frames: `body` is the vehicle's IMU frame of the calibration; `cam` is the rectified left
 //! camera (x right, y down, z forward). `a_from_b` maps points of body B into body A.
@@ -413,7 +416,8 @@ pub fn relative_pose(
 }
 
 /// [`relative_pose`] for a query `a` that also brings turned views of itself ([`TurnedView`]:
-/// the relocalisation rule's queries). When the plain check finds too few inliers, each turned
+/// the relocalisation rule's queries). When the plain check finds too few inliers, or too few
+/// like features where its pose puts them (both what foreshortening does to ORB), each turned
 /// view gets the same check the other way round: B's 3-D features against the turned view's
 /// features, placed in A's image with their own stereo depth. The thresholds are the same; the
 /// verdict is turned back into A ← B.
@@ -430,7 +434,9 @@ pub fn relative_pose_turned(
             reason: RejectReason::TooFewMatches
                 | RejectReason::TooFewPoints3d
                 | RejectReason::PnpFailed
-                | RejectReason::TooFewPnpInliers,
+                | RejectReason::TooFewPnpInliers
+                | RejectReason::ViewDisagrees { .. }
+                | RejectReason::TooFewIcpInliers,
             ..
         }
     );

@@ -15,6 +15,11 @@
 //! interpolating the corrections of the neighbouring nodes. Each update is warm-started from the
 //! previous solution and runs a few Levenberg–Marquardt iterations ([`factrs`]).
 //!
+//! A loop between worlds not yet joined is held until `merge_min_loops` loops from other query
+//! keyframes agree on the world-to-world transform and their inlier points, together, reach
+//! `merge_min_support_m` of the scene: a join is permanent, and loops that all rest on one
+//! poster are not independent evidence.
+//!
 //! [`GraphSolver`] runs this in its own thread and publishes the newest per-world corrections on
 //! a `tokio::sync::watch` channel, which the output stage reads without waiting on the solver.
 //!
