@@ -100,3 +100,28 @@ fn a_turned_revisit_merges_and_an_unseen_room_does_not() {
     );
     assert_eq!(angle(&before, 30.0)["merged"], 0, "{before}");
 }
+
+/// The same room revisited with the heading turned 45°: the turned views
+/// (`geometry.turn_yaw_deg`) verify its first revisit keyframes, which the plain check rejects
+/// as foreshortened (measured: 0.25 s after the first revisit with them, 1.75 s without).
+#[test]
+fn turned_views_verify_an_oblique_revisit_early() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let args = ["--rooms", "1", "--negatives", "0", "--angles", "45"];
+    let delay = |r: &Value| {
+        let s = &r["scenarios"][0];
+        assert_eq!(s["false_merge"], false, "{s}");
+        s["merge_delay_s"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("the 45° revisit merged: {s}"))
+    };
+    let with = delay(&sweep(&dir.path().join("turned"), &args));
+    let no_turns = dir.path().join("no_turns.yaml");
+    std::fs::write(&no_turns, "geometry:\n  turn_yaw_deg: 0.0\n").expect("write params");
+    let without = delay(&sweep(
+        &dir.path().join("plain"),
+        &[&args[..], &["--params", no_turns.to_str().expect("utf-8 path")]].concat(),
+    ));
+    assert!(with <= 0.5, "with turned views: {with} s after the first revisit");
+    assert!(without > with + 1.0, "without: {without} s, with: {with} s");
+}
