@@ -120,8 +120,15 @@ fn turned_views_verify_an_oblique_revisit_early() {
     std::fs::write(&no_turns, "geometry:\n  turn_yaw_deg: 0.0\n").expect("write params");
     let without = delay(&sweep(
         &dir.path().join("plain"),
-        &[&args[..], &["--params", no_turns.to_str().expect("utf-8 path")]].concat(),
+        &[
+            &args[..],
+            &["--params", no_turns.to_str().expect("utf-8 path")],
+        ]
+        .concat(),
     ));
-    assert!(with <= 0.5, "with turned views: {with} s after the first revisit");
+    assert!(
+        with <= 0.5,
+        "with turned views: {with} s after the first revisit"
+    );
     assert!(without > with + 1.0, "without: {without} s, with: {with} s");
 }
