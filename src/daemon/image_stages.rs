@@ -387,13 +387,17 @@ fn describe_one(
             .any(|c| c.rule == CandidateRule::Relocalisation)
     {
         let t = Instant::now();
-        turned = frontend.turned_views(
+        // Optional: without them the candidates still get the plain check.
+        match frontend.turned_views(
             &job.left,
             &job.right,
             job.width,
             job.height,
             &[turn_yaw_deg, -turn_yaw_deg],
-        )?;
+        ) {
+            Ok(views) => turned = views,
+            Err(e) => tracing::warn!(keyframe = job.seq, error = %e, "no turned views"),
+        }
         latency.record("turned_views", t.elapsed());
     }
     Ok(DescribeResult {

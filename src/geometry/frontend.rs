@@ -414,7 +414,7 @@ impl TurnedView {
 }
 
 /// Rectified left pixel → pixel of the camera turned by `yaw_deg` about its y axis.
-pub fn turn_homography(cam: &RectifiedCamera, yaw_deg: f64) -> nalgebra::Matrix3<f64> {
+fn turn_homography(cam: &RectifiedCamera, yaw_deg: f64) -> nalgebra::Matrix3<f64> {
     let k = nalgebra::Matrix3::new(
         cam.f_px, 0.0, cam.cx_px, 0.0, cam.f_px, cam.cy_px, 0.0, 0.0, 1.0,
     );

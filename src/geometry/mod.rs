@@ -12,7 +12,8 @@
 //!   independent check, and the body pose `a_from_b` when both agree;
 //! - [`relative_pose_turned`] for a relocalising query that also brings [`TurnedView`]s
 //!   ([`StereoFrontend::turned_views`]: its left image as the camera turned ±45° would see it):
-//!   when the plain check finds too few inliers, the same check runs from B to each turned view.
+//!   when the plain check falls short of inliers or like features, the same check runs from B
+//!   to each turned view.
 //!
 //! Frames: `body` is the vehicle's IMU frame of the calibration; `cam` is the rectified left
 //! camera (x right, y down, z forward). `a_from_b` maps points of body B into body A.
@@ -24,7 +25,7 @@ pub mod hamming;
 mod pose;
 mod stereo;
 
-pub use frontend::{KeyframeFeatures, StereoFrontend, TurnedView, turn_homography};
+pub use frontend::{KeyframeFeatures, StereoFrontend, TurnedView};
 
 use std::time::Instant;
 
