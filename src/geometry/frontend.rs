@@ -325,40 +325,41 @@ impl StereoFrontend {
                 opencv::core::Scalar::all(0.0),
             )
             .map_err(cv_err("turning the image"))?;
-            let (kps, descriptors) = detect(&mut self.orb, &turned, cap, Placement::CornerPoint)?;
             let Some(rect_from_turned) = h.try_inverse() else {
                 continue;
             };
-            let mut view = TurnedView {
-                yaw_deg,
-                turned_from_rect: h,
-                rect_from_turned,
-                size_px: [cam.width_px as f32, cam.height_px as f32],
-                turned_px: Vec::with_capacity(kps.len()),
-                keypoints_px: Vec::with_capacity(kps.len()),
-                descriptors: Vec::with_capacity(kps.len()),
-                depth_m: Vec::new(),
-            };
+            let (kps, descriptors) = detect(&mut self.orb, &turned, cap, Placement::CornerPoint)?;
+            let (mut view, mut keypoints_px, mut kept) = (
+                TurnedView {
+                    yaw_deg,
+                    turned_from_rect: h,
+                    rect_from_turned,
+                    size_px: [cam.width_px as f32, cam.height_px as f32],
+                    features: KeyframeFeatures::from_parts(cam.clone(), vec![], vec![], vec![])?,
+                },
+                Vec::with_capacity(kps.len()),
+                Vec::with_capacity(kps.len()),
+            );
             for (k, d) in kps.iter().zip(descriptors) {
                 let turned = [k.x_px, k.y_px];
                 if let Some(p) = map_px(&rect_from_turned, turned)
                     && view.covers_turned(turned)
                 {
-                    view.turned_px.push(turned);
-                    view.keypoints_px.push(p);
-                    view.descriptors.push(d);
+                    keypoints_px.push(p);
+                    kept.push(d);
                 }
             }
             // The turned descriptors do not describe the right image: depth by patch search.
-            view.depth_m = stereo::disparities_by_search(
+            let depth_m = stereo::disparities_by_search(
                 gray_view(&rect)?,
                 gray_view(&r_rect)?,
-                &view.keypoints_px,
+                &keypoints_px,
                 &cfg,
             )
             .iter()
             .map(|d| d.map_or(f32::NAN, |d| fb / d))
             .collect();
+            view.features = KeyframeFeatures::from_parts(cam.clone(), keypoints_px, kept, depth_m)?;
             views.push(view);
         }
         Ok(views)
@@ -382,13 +383,9 @@ pub struct TurnedView {
     turned_from_rect: nalgebra::Matrix3<f64>,
     rect_from_turned: nalgebra::Matrix3<f64>,
     size_px: [f32; 2],
-    /// Keypoints in the turned image (px): where matching against an old view is smooth (GMS).
-    pub turned_px: Vec<[f32; 2]>,
-    /// The same keypoints in the rectified left image (px): where they are for PnP.
-    pub keypoints_px: Vec<[f32; 2]>,
-    pub descriptors: Vec<[u8; 32]>,
-    /// Stereo depth of each (m, along the rectified optical axis); NaN where none.
-    pub depth_m: Vec<f32>,
+    /// Its features placed in the rectified left image, with the turned descriptors and their
+    /// own stereo depth: what the check of a candidate against it reads.
+    pub features: KeyframeFeatures,
 }
 
 impl TurnedView {

@@ -445,8 +445,7 @@ pub fn relative_pose_turned(
         return Ok(plain);
     }
     for view in a_turned {
-        let turned = turned_features(a, view)?;
-        let (reverse, _) = check_pair(b, &turned, &|px| view.covers(px), params)?;
+        let (reverse, _) = check_pair(b, &view.features, &|px| view.covers(px), params)?;
         if let LoopVerdict::Rejected { reason, counts } = &reverse {
             tracing::debug!(
                 yaw_deg = view.yaw_deg,
@@ -492,20 +491,6 @@ pub fn relative_pose_turned(
         }
     }
     Ok(plain)
-}
-
-/// A turned view as features of A's image: its keypoints placed in A's rectified image, its
-/// descriptors and depths.
-fn turned_features(
-    a: &KeyframeFeatures,
-    view: &TurnedView,
-) -> Result<KeyframeFeatures, GeometryError> {
-    KeyframeFeatures::from_parts(
-        a.camera().clone(),
-        view.keypoints_px.clone(),
-        view.descriptors.clone(),
-        view.depth_m.clone(),
-    )
 }
 
 /// [`relative_pose`] with the time of each stage.
