@@ -128,6 +128,9 @@ geometry:
   # PnP RANSAC inlier threshold on the reprojection error in keyframe B
   # unit: px; range: [0.1, 20]; default: 2.0; [GEO_PNP_PX]; (live)
   pnp_reprojection_px: 2.0
+  # standard deviation assumed for the stereo disparity of a keyframe's features: PnP discounts the part of each reprojection error that the 3-D point's depth uncertainty (z² σ / (f b) along its ray) explains, for the inlier test and the fit alike, so that a revisit from another angle, which sees those depth errors sideways, keeps its true matches; 0: plain pixel error
+  # unit: px; range: [0, 5]; default: 0.5; [GEO_PNP_DISP]; (live)
+  pnp_disparity_sigma_px: 0.5
   # PnP RANSAC samples at most (fewer once a clean sample is 99.9 % certain)
   # unit: iterations; range: [10, 10000]; default: 200; [GEO_PNP_ITER]; (live)
   pnp_iterations: 200
@@ -207,8 +210,8 @@ pose_graph:
   # unit: loops; range: [1, 10]; default: 2; [PG_MERGE_LOOPS]
   merge_min_loops: 2
   # how far the inlier 3-D points of the agreeing loops of a join must reach together (standard deviation along their main axis): loops that all rest on one small object, such as a poster that also hangs elsewhere, are not independent evidence; 0: no such test
-  # unit: m; range: [0, 100]; default: 0.2; [PG_MERGE_SPREAD]
-  merge_min_support_m: 0.2
+  # unit: m; range: [0, 100]; default: 0.3; [PG_MERGE_SPREAD]
+  merge_min_support_m: 0.3
   # largest distance between where two loops' world-to-world transforms put the newer loop's matched keyframe, for them to agree
   # unit: m; range: [0, 100]; default: 0.3; [PG_MERGE_M]
   merge_agree_m: 0.3

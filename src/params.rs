@@ -544,6 +544,9 @@ define_params! {
         pnp_reprojection_px: f64 = 2.0,
             kind: Kind::Real { min: 0.1, max: 20.0 }, unit: "px", mav: Some("GEO_PNP_PX"), live: true,
             doc: "PnP RANSAC inlier threshold on the reprojection error in keyframe B";
+        pnp_disparity_sigma_px: f64 = 0.5,
+            kind: Kind::Real { min: 0.0, max: 5.0 }, unit: "px", mav: Some("GEO_PNP_DISP"), live: true,
+            doc: "standard deviation assumed for the stereo disparity of a keyframe's features: PnP discounts the part of each reprojection error that the 3-D point's depth uncertainty (z² σ / (f b) along its ray) explains, for the inlier test and the fit alike, so that a revisit from another angle, which sees those depth errors sideways, keeps its true matches; 0: plain pixel error";
         pnp_iterations: u32 = 200,
             kind: Kind::Int { min: 10, max: 10000 }, unit: "iterations", mav: Some("GEO_PNP_ITER"), live: true,
             doc: "PnP RANSAC samples at most (fewer once a clean sample is 99.9 % certain)";
@@ -622,7 +625,7 @@ define_params! {
         merge_min_loops: u32 = 2,
             kind: Kind::Int { min: 1, max: 10 }, unit: "loops", mav: Some("PG_MERGE_LOOPS"), live: false,
             doc: "verified loops, each from another query keyframe, that must agree on the world-to-world transform before two worlds are joined (a join is permanent); 1: the first loop joins";
-        merge_min_support_m: f64 = 0.2,
+        merge_min_support_m: f64 = 0.3,
             kind: Kind::Real { min: 0.0, max: 100.0 }, unit: "m", mav: Some("PG_MERGE_SPREAD"), live: false,
             doc: "how far the inlier 3-D points of the agreeing loops of a join must reach together (standard deviation along their main axis): loops that all rest on one small object, such as a poster that also hangs elsewhere, are not independent evidence; 0: no such test";
         merge_agree_m: f64 = 0.3,

@@ -7,7 +7,8 @@
 //! - [`StereoFrontend::keyframe_features`] (on arrival): rectification, ORB on both images, stereo
 //!   depth of the left features, stored compactly as [`KeyframeFeatures`];
 //! - [`relative_pose`] (per loop candidate): brute-force Hamming matching, GMS filtering, PnP
-//!   RANSAC from A's 3-D points to B's pixels (when too few of them hold, a guided search
+//!   RANSAC from A's 3-D points to B's pixels, with each error measured against the point's
+//!   stereo depth uncertainty as seen from B (when too few of them hold, a guided search
 //!   around that first pose and PnP again), the view agreement, a 3-D–3-D fit as an
 //!   independent check, and the body pose `a_from_b` when both agree;
 //! - [`relative_pose_turned`] for a relocalising query that also brings [`TurnedView`]s
@@ -569,18 +570,23 @@ fn check_pair(
 
     let t = Instant::now();
     // PnP on the pairs whose A feature has a 3-D point; those points go back with the solution.
+    let depth_sigma = |z: f64| depth_sigma_m(a.camera(), z, params.pnp_disparity_sigma_px);
     let pnp_on = |pairs: &[(usize, usize)]| {
-        let (mut pts_a, mut px_b) = (Vec::new(), Vec::new());
+        let (mut pts_a, mut sigma_a, mut px_b) = (Vec::new(), Vec::new(), Vec::new());
         for &(ia, ib) in pairs {
             if let Some(p) = a.point_cam_m(ia) {
                 pts_a.push(p);
+                sigma_a.push(depth_sigma(p.z));
                 let k = b.keypoints_px()[ib];
                 px_b.push([f64::from(k[0]), f64::from(k[1])]);
             }
         }
         let solved = pose::pnp_ransac(
-            &pts_a,
-            &px_b,
+            &pose::PnpPoints {
+                at_m: &pts_a,
+                depth_sigma_m: &sigma_a,
+                pixels_b: &px_b,
+            },
             b.camera(),
             params.pnp_reprojection_px,
             params.pnp_iterations,
@@ -692,6 +698,12 @@ fn check_pair(
         },
         times,
     ))
+}
+
+/// Standard deviation (m) of a stereo depth `z_m` from a disparity `f·b/z` measured with
+/// `disparity_sigma_px`: z²·σ/(f·b), along the camera's ray.
+fn depth_sigma_m(cam: &RectifiedCamera, z_m: f64, disparity_sigma_px: f64) -> f64 {
+    z_m * z_m * disparity_sigma_px / (cam.f_px * cam.baseline_m)
 }
 
 /// Back-projects a rectified pixel with depth into the camera frame.

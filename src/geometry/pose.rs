@@ -4,7 +4,7 @@
 //! into B's) in rectified camera frames.
 
 use nalgebra::{
-    Isometry3, Matrix2x3, Matrix3, Matrix3x6, Matrix6, Point3, Rotation3, Translation3,
+    Isometry3, Matrix2, Matrix2x3, Matrix3, Matrix3x6, Matrix6, Point3, Rotation3, Translation3,
     UnitQuaternion, Vector2, Vector3, Vector6,
 };
 
@@ -18,6 +18,17 @@ pub struct Solved {
     pub inliers: Vec<usize>,
 }
 
+/// PnP's correspondences: A's stereo points and the pixels of B that match them.
+#[derive(Clone, Copy, Debug)]
+pub struct PnpPoints<'a> {
+    /// Points in A's camera frame (m).
+    pub at_m: &'a [Vector3<f64>],
+    /// Standard deviation of each point's depth along A's ray (m); 0 where it is taken as exact.
+    pub depth_sigma_m: &'a [f64],
+    /// The matching pixels of B.
+    pub pixels_b: &'a [[f64; 2]],
+}
+
 /// Pixel of a point in `cam`'s frame; `None` behind the camera.
 pub(super) fn project(cam: &RectifiedCamera, p: &Vector3<f64>) -> Option<[f64; 2]> {
     (p.z > 1e-6).then(|| {
@@ -28,15 +39,70 @@ pub(super) fn project(cam: &RectifiedCamera, p: &Vector3<f64>) -> Option<[f64; 2
     })
 }
 
-/// Reprojection error (px) of a point of A in B's image under `b_from_a`.
+/// Where a point of A lands in B's image under `b_from_a` (px, as [`project`]), and how far that
+/// pixel moves per `depth_sigma_m` of error in the point's depth along A's ray (px): a stereo
+/// point is exact across A's ray and uncertain along it, and a view from another angle sees
+/// that uncertainty sideways. `None` behind the camera.
+fn project_with_depth_slope(
+    cam_b: &RectifiedCamera,
+    b_from_a: &Isometry3<f64>,
+    point_a: &Vector3<f64>,
+    depth_sigma_m: f64,
+) -> Option<(Vector2<f64>, Vector2<f64>)> {
+    let q = (b_from_a * Point3::from(*point_a)).coords;
+    let uv = project(cam_b, &q)?;
+    if depth_sigma_m <= 0.0 || point_a.z <= 1e-6 {
+        return Some((Vector2::new(uv[0], uv[1]), Vector2::zeros()));
+    }
+    let along_ray = b_from_a.rotation * (point_a / point_a.z);
+    let slope = pixel_jacobian(cam_b.f_px, &q) * along_ray * depth_sigma_m;
+    Some((Vector2::new(uv[0], uv[1]), slope))
+}
+
+/// d(pixel)/d(point) of the pinhole projection at `q` (camera frame, z > 0).
+fn pixel_jacobian(f: f64, q: &Vector3<f64>) -> Matrix2x3<f64> {
+    let iz = 1.0 / q.z;
+    Matrix2x3::new(
+        f * iz,
+        0.0,
+        -f * q.x * iz * iz,
+        0.0,
+        f * iz,
+        -f * q.y * iz * iz,
+    )
+}
+
+/// The norm (px) of a reprojection error `e` under the covariance I + s·sᵀ (px²): a keypoint
+/// noise of 1 px plus the depth uncertainty's slope `s` (Sherman–Morrison for the inverse).
+/// With `s` = 0 it is the plain pixel distance.
+fn discounted_norm(e: &Vector2<f64>, s: &Vector2<f64>) -> f64 {
+    let along = s.dot(e);
+    (e.norm_squared() - along * along / (1.0 + s.norm_squared()))
+        .max(0.0)
+        .sqrt()
+}
+
+/// `(I + s·sᵀ)^(-1/2)`, which whitens an error of covariance I + s·sᵀ.
+fn whitening(s: &Vector2<f64>) -> Matrix2<f64> {
+    let s2 = s.norm_squared();
+    if s2 <= 0.0 {
+        return Matrix2::identity();
+    }
+    let u = s / s2.sqrt();
+    Matrix2::identity() + (1.0 / (1.0 + s2).sqrt() - 1.0) * u * u.transpose()
+}
+
+/// Reprojection error (px) of a point of A in B's image under `b_from_a`, with the part that the
+/// point's depth uncertainty explains discounted ([`discounted_norm`]).
 fn pixel_error(
     cam_b: &RectifiedCamera,
     b_from_a: &Isometry3<f64>,
     point_a: &Vector3<f64>,
+    depth_sigma_m: f64,
     pixel_b: [f64; 2],
 ) -> f64 {
-    match project(cam_b, &(b_from_a * Point3::from(*point_a)).coords) {
-        Some(uv) => (uv[0] - pixel_b[0]).hypot(uv[1] - pixel_b[1]),
+    match project_with_depth_slope(cam_b, b_from_a, point_a, depth_sigma_m) {
+        Some((uv, slope)) => discounted_norm(&(uv - Vector2::new(pixel_b[0], pixel_b[1])), &slope),
         None => f64::INFINITY,
     }
 }
@@ -87,48 +153,38 @@ enum Kernel {
     Cauchy(f64),
 }
 
-/// Gauss–Newton (iteratively reweighted) on the reprojection errors (px) of `points_a_m` in B's
-/// image, over the correspondences `idx`, from `start`. The pose is perturbed on the left,
-/// `exp(δ)·T`, with the analytic Jacobian of the pinhole projection.
+/// Gauss–Newton (iteratively reweighted) on the reprojection errors (px) of `points.at_m` in B's
+/// image, whitened by each point's depth uncertainty, over the correspondences `idx`, from
+/// `start`. The pose is perturbed on the left, `exp(δ)·T`, with the analytic Jacobian of the
+/// pinhole projection (the whitening is held for each step).
 fn refine_reprojection(
-    points_a_m: &[Vector3<f64>],
-    pixels_b: &[[f64; 2]],
+    points: &PnpPoints<'_>,
     cam_b: &RectifiedCamera,
     idx: &[usize],
     start: Isometry3<f64>,
     kernel: Kernel,
 ) -> Isometry3<f64> {
-    let f = cam_b.f_px;
     let mut pose = start;
     for _ in 0..REFINE_ITERATIONS {
         let mut h = Matrix6::<f64>::zeros();
         let mut g = Vector6::<f64>::zeros();
         for &i in idx {
-            let q = pose * Point3::from(points_a_m[i]);
-            if q.z <= 1e-6 {
+            let Some((uv, slope)) =
+                project_with_depth_slope(cam_b, &pose, &points.at_m[i], points.depth_sigma_m[i])
+            else {
                 continue;
-            }
-            let iz = 1.0 / q.z;
-            let r = Vector2::new(
-                f * q.x * iz + cam_b.cx_px - pixels_b[i][0],
-                f * q.y * iz + cam_b.cy_px - pixels_b[i][1],
-            );
-            let d_pixel_d_q = Matrix2x3::new(
-                f * iz,
-                0.0,
-                -f * q.x * iz * iz,
-                0.0,
-                f * iz,
-                -f * q.y * iz * iz,
-            );
+            };
+            let q = (pose * Point3::from(points.at_m[i])).coords;
+            let whiten = whitening(&slope);
+            let r = whiten * (uv - Vector2::new(points.pixels_b[i][0], points.pixels_b[i][1]));
             let mut d_q_d_delta = Matrix3x6::<f64>::zeros();
             d_q_d_delta
                 .fixed_view_mut::<3, 3>(0, 0)
                 .copy_from(&Matrix3::identity());
             d_q_d_delta
                 .fixed_view_mut::<3, 3>(0, 3)
-                .copy_from(&(-q.coords.cross_matrix()));
-            let j = d_pixel_d_q * d_q_d_delta;
+                .copy_from(&(-q.cross_matrix()));
+            let j = whiten * pixel_jacobian(cam_b.f_px, &q) * d_q_d_delta;
             let w = match kernel {
                 Kernel::LeastSquares => 1.0,
                 Kernel::Cauchy(c) => 1.0 / (1.0 + r.norm_squared() / (c * c)),
@@ -264,20 +320,25 @@ fn p3p_grunert(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) -> Vec<
 /// The pose of one sample: Grunert's solutions for its first three points, the one that puts
 /// the fourth nearest its pixel. `None` where the sample is degenerate.
 fn minimal_pnp(
-    points_a_m: &[Vector3<f64>],
+    points: &PnpPoints<'_>,
     bearings_b: &[Vector3<f64>],
-    pixels_b: &[[f64; 2]],
     cam_b: &RectifiedCamera,
     sample: &[usize; PNP_SAMPLE],
 ) -> Option<Isometry3<f64>> {
     let [i, j, k, check] = *sample;
     p3p_grunert(
         &[bearings_b[i], bearings_b[j], bearings_b[k]],
-        &[points_a_m[i], points_a_m[j], points_a_m[k]],
+        &[points.at_m[i], points.at_m[j], points.at_m[k]],
     )
     .into_iter()
     .map(|pose| {
-        let e = pixel_error(cam_b, &pose, &points_a_m[check], pixels_b[check]);
+        let e = pixel_error(
+            cam_b,
+            &pose,
+            &points.at_m[check],
+            points.depth_sigma_m[check],
+            points.pixels_b[check],
+        );
         (pose, e)
     })
     .filter(|(_, e)| e.is_finite())
@@ -286,20 +347,21 @@ fn minimal_pnp(
 }
 
 /// PnP RANSAC (at most `iterations` three-point samples), then a least-squares fit on its inliers and
-/// robust (Cauchy) refits, recounting the inliers under each refined pose. `None` when RANSAC finds no
-/// model or the pose leaves fewer than four inliers.
+/// robust (Cauchy) refits, recounting the inliers under each refined pose. Errors, for the inlier
+/// test and the fits alike, discount what each point's depth uncertainty explains. `None` when
+/// RANSAC finds no model, the pose leaves fewer than four inliers, or the inputs differ in length.
 pub fn pnp_ransac(
-    points_a_m: &[Vector3<f64>],
-    pixels_b: &[[f64; 2]],
+    points: &PnpPoints<'_>,
     cam_b: &RectifiedCamera,
     reprojection_px: f64,
     iterations: u32,
 ) -> Option<Solved> {
-    let n = points_a_m.len();
-    if n < 6 {
+    let n = points.at_m.len();
+    if n < 6 || points.pixels_b.len() != n || points.depth_sigma_m.len() != n {
         return None;
     }
-    let bearings_b: Vec<Vector3<f64>> = pixels_b
+    let bearings_b: Vec<Vector3<f64>> = points
+        .pixels_b
         .iter()
         .map(|p| {
             Vector3::new(
@@ -310,8 +372,15 @@ pub fn pnp_ransac(
             .normalize()
         })
         .collect();
-    let error_of =
-        |pose: &Isometry3<f64>, i: usize| pixel_error(cam_b, pose, &points_a_m[i], pixels_b[i]);
+    let error_of = |pose: &Isometry3<f64>, i: usize| {
+        pixel_error(
+            cam_b,
+            pose,
+            &points.at_m[i],
+            points.depth_sigma_m[i],
+            points.pixels_b[i],
+        )
+    };
     // The inliers of a pose and their errors (px).
     let inliers_of = |pose: &Isometry3<f64>| -> (Vec<usize>, Vec<f64>) {
         (0..n)
@@ -334,7 +403,7 @@ pub fn pnp_ransac(
         if (1..PNP_SAMPLE).any(|j| sample[..j].contains(&sample[j])) {
             continue;
         }
-        let Some(pose) = minimal_pnp(points_a_m, &bearings_b, pixels_b, cam_b, &sample) else {
+        let Some(pose) = minimal_pnp(points, &bearings_b, cam_b, &sample) else {
             continue;
         };
         let count = (0..n)
@@ -352,28 +421,14 @@ pub fn pnp_ransac(
     }
     // The minimal-sample pose can be rough: a least-squares fit first, so that the Cauchy
     // refits start inside their basin.
-    let mut pose = refine_reprojection(
-        points_a_m,
-        pixels_b,
-        cam_b,
-        &inliers,
-        start,
-        Kernel::LeastSquares,
-    );
+    let mut pose = refine_reprojection(points, cam_b, &inliers, start, Kernel::LeastSquares);
     for _ in 0..REFINE_ROUNDS {
         let (inliers, mut errors) = inliers_of(&pose);
         if inliers.len() < 4 {
             return None;
         }
         let scale = cauchy_scale(&mut errors, MEDIAN_PER_SIGMA);
-        pose = refine_reprojection(
-            points_a_m,
-            pixels_b,
-            cam_b,
-            &inliers,
-            pose,
-            Kernel::Cauchy(scale),
-        );
+        pose = refine_reprojection(points, cam_b, &inliers, pose, Kernel::Cauchy(scale));
     }
     let (inliers, _) = inliers_of(&pose);
     if inliers.len() < 4 {
@@ -657,7 +712,13 @@ pub(super) mod tests {
             Vector3::new(0.01, -0.01, 0.0),
         ) * truth;
         for kernel in [Kernel::LeastSquares, Kernel::Cauchy(0.5)] {
-            let got = refine_reprojection(&points, &pixels, &camera(), &idx, start, kernel);
+            let exact = vec![0.0; points.len()];
+            let input = PnpPoints {
+                at_m: &points,
+                depth_sigma_m: &exact,
+                pixels_b: &pixels,
+            };
+            let got = refine_reprojection(&input, &camera(), &idx, start, kernel);
             let d = got.inverse() * truth;
             assert!(
                 d.translation.vector.norm() < 1e-9 && d.rotation.angle() < 1e-9,
@@ -675,12 +736,72 @@ pub(super) mod tests {
             p[0] += 1.8;
         }
         let idx: Vec<usize> = (0..points.len()).collect();
+        let exact = vec![0.0; points.len()];
+        let input = PnpPoints {
+            at_m: &points,
+            depth_sigma_m: &exact,
+            pixels_b: &pixels,
+        };
         let error = |kernel| {
-            let got = refine_reprojection(&points, &pixels, &camera(), &idx, truth, kernel);
+            let got = refine_reprojection(&input, &camera(), &idx, truth, kernel);
             (got.inverse() * truth).translation.vector.norm()
         };
         let (ls, robust) = (error(Kernel::LeastSquares), error(Kernel::Cauchy(0.5)));
         assert!(robust < ls / 5.0, "least squares {ls} m, Cauchy {robust} m");
+    }
+
+    /// B turned 45° from A: A's stereo depths, off by their usual noise along A's rays, land
+    /// several pixels sideways in B. Taken as exact, most true matches fail the 2 px gate and
+    /// the few left pull the pose; with the depth uncertainty discounted they stay, and the pose
+    /// is closer.
+    #[test]
+    fn depth_uncertainty_keeps_oblique_matches_and_improves_the_pose() {
+        let cam = camera();
+        let disparity_sigma_px = 0.5;
+        let truth = Isometry3::new(
+            Vector3::new(1.2, 0.0, 0.4),
+            Vector3::new(0.0, -45f64.to_radians(), 0.0),
+        );
+        let mut rng = SimRng::new(5);
+        let (mut at_m, mut sigma_m, mut pixels) = (Vec::new(), Vec::new(), Vec::new());
+        for i in 0..300 {
+            let exact = Vector3::new(
+                (i % 20) as f64 * 0.1 - 1.0,
+                (i / 20) as f64 * 0.1 - 0.75,
+                2.5 + (i % 7) as f64 * 0.1,
+            );
+            let Some(uv) = project(&cam, &(truth * Point3::from(exact)).coords) else {
+                continue;
+            };
+            let sigma = exact.z * exact.z * disparity_sigma_px / (cam.f_px * cam.baseline_m);
+            let depth = exact.z + sigma * rng.normal();
+            at_m.push(exact * (depth / exact.z));
+            sigma_m.push(sigma);
+            pixels.push([uv[0] + 0.3 * rng.normal(), uv[1] + 0.3 * rng.normal()]);
+        }
+        let exact = vec![0.0; at_m.len()];
+        let solve = |depth_sigma_m: &[f64]| {
+            let input = PnpPoints {
+                at_m: &at_m,
+                depth_sigma_m,
+                pixels_b: &pixels,
+            };
+            let solved = pnp_ransac(&input, &cam, 2.0, 200).expect("a pose");
+            let d = solved.cam_b_from_cam_a.inverse() * truth;
+            (solved.inliers.len(), d.rotation.angle().to_degrees())
+        };
+        let (plain_inliers, plain_deg) = solve(&exact);
+        let (aware_inliers, aware_deg) = solve(&sigma_m);
+        assert!(
+            aware_inliers as f64 >= 0.9 * at_m.len() as f64
+                && aware_inliers > plain_inliers * 3 / 2,
+            "{aware_inliers} inliers with the depth discount, {plain_inliers} without, of {}",
+            at_m.len()
+        );
+        assert!(
+            aware_deg < plain_deg,
+            "rotation error {aware_deg}° with the discount, {plain_deg}° without"
+        );
     }
 
     #[test]

@@ -35,7 +35,7 @@ use super::report;
 use crate::daemon::image_stages::StageStats;
 use crate::dataset::{AslWriter, CameraInfo};
 use crate::place::descriptor::Descriptor;
-use crate::trajectory::StampedPose;
+use crate::trajectory::{self, KeyframeRow, StampedPose};
 use crate::util::plot;
 use crate::util::rng::SimRng;
 use crate::util::stats::percentile_of;
@@ -291,6 +291,13 @@ pub struct ScenarioResult {
     /// Relative-pose error of the merging loop against ground truth (m, deg).
     pub merge_error_m: Option<f64>,
     pub merge_error_deg: Option<f64>,
+    /// Error of the map's world-to-world transform at the merging loop's two keyframes, from
+    /// the graph's final keyframe poses (every loop since included), against ground truth
+    /// (m, deg): what the output went on with.
+    pub graph_error_m: Option<f64>,
+    pub graph_error_deg: Option<f64>,
+    /// A negative that merged, or a merge whose loop or whose map transform is off by more
+    /// than the false-merge bounds.
     pub false_merge: bool,
     pub inter_world_loops: u64,
     /// Per revisit keyframe: time (s), and its best overlap with a first-pass keyframe as the
@@ -561,6 +568,28 @@ fn loop_error(
     ))
 }
 
+/// The error (m, deg) of the map's world-to-world transform at a loop's two keyframes: their
+/// relative pose in the graph's final trajectory `rows` against the true one. `None` when
+/// either is missing or they ended in different sets.
+fn graph_error(
+    rows: &[KeyframeRow],
+    query_id: u64,
+    matched_id: u64,
+    truth: &HashMap<i64, Isometry3<f64>>,
+) -> Option<(f64, f64)> {
+    let find = |id: u64| rows.iter().find(|r| r.id == id);
+    let (q, m) = (find(query_id)?, find(matched_id)?);
+    if q.reference != m.reference {
+        return None;
+    }
+    let (tq, tm) = (truth.get(&q.t_ns)?, truth.get(&m.t_ns)?);
+    let error = (q.ref_from_body.inverse() * m.ref_from_body).inverse() * (tq.inverse() * tm);
+    Some((
+        error.translation.vector.norm(),
+        error.rotation.angle().to_degrees(),
+    ))
+}
+
 /// Runs one scenario through the daemon and measures it (`scene`: the room of both parts, for
 /// the overlap; none for a negative).
 fn run_scenario(
@@ -653,6 +682,8 @@ fn run_scenario(
         known_view_delay_s: None,
         merge_error_m: None,
         merge_error_deg: None,
+        graph_error_m: None,
+        graph_error_deg: None,
         false_merge: false,
         inter_world_loops: 0,
         overlap_profile: profile,
@@ -756,7 +787,11 @@ fn run_scenario(
             .and_then(|l| loop_error(l, &truth));
         result.merge_error_m = error.map(|e| e.0);
         result.merge_error_deg = error.map(|e| e.1);
-        result.false_merge = result.negative || off(error);
+        let rows = trajectory::read_keyframes_csv(&record.trajectory_csv)?;
+        let mapped = graph_error(&rows, m.query_id, m.matched_id, &truth);
+        result.graph_error_m = mapped.map(|e| e.0);
+        result.graph_error_deg = mapped.map(|e| e.1);
+        result.false_merge = result.negative || off(error) || off(mapped);
     }
     Ok(result)
 }
