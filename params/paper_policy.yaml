@@ -11,6 +11,7 @@ geometry:
   guided_min_inliers: 0
   min_view_agreement: 0.0
   turn_yaw_deg: 0.0
+  turn_yaw_inner_deg: 0.0
   pnp_disparity_sigma_px: 0.0
 pose_graph:
   merge_min_loops: 1

@@ -558,7 +558,10 @@ define_params! {
             doc: "a first PnP pose with at least this many inliers but fewer than min_pnp_inliers seeds a guided search (the like ORB feature within 10 px of where the pose puts each 3-D feature) and PnP again on what it finds; the candidate still needs min_pnp_inliers, the view agreement and the ICP check. 0, or a value at or above min_pnp_inliers: no guided search";
         turn_yaw_deg: f64 = 45.0,
             kind: Kind::Real { min: 0.0, max: 80.0 }, unit: "deg", mav: Some("GEO_TURN_DEG"), live: true,
-            doc: "for the relocalisation rule's queries, ORB also runs on the query's left image turned left and right by this yaw (a rotation homography; depth by a stereo patch search), and a candidate the plain check finds too few inliers for is checked again, as strictly, from the old keyframe's 3-D features to each turned view: a revisit at a large heading change sees the old place foreshortened, which ORB matches poorly. Costs two ORB runs per relocalising keyframe; 0: off";
+            doc: "for the relocalisation rule's queries, ORB also runs on the query's left image turned left and right by this yaw (a rotation homography; depth by a stereo patch search), and a candidate the plain check finds too few inliers for is checked again, as strictly, from the old keyframe's 3-D features to each turned view: a revisit at a large heading change sees the old place foreshortened, which ORB matches poorly. Costs two ORB runs per relocalising keyframe; 0: off (turn_yaw_inner_deg has its own pair)";
+        turn_yaw_inner_deg: f64 = 25.0,
+            kind: Kind::Real { min: 0.0, max: 80.0 }, unit: "deg", mav: Some("GEO_TURN2_DEG"), live: true,
+            doc: "a second pair of turned views, left and right by this yaw, checked after those of turn_yaw_deg: a revisit turned by less than turn_yaw_deg is foreshortened the other way in those. Two more ORB runs per relocalising keyframe; 0: off";
         min_view_agreement: f64 = 0.33,
             kind: Kind::Real { min: 0.0, max: 1.0 }, unit: "share of features", mav: Some("GEO_VIEW_AGREE"), live: true,
             doc: "under the PnP pose, the share of the query's 3-D features inside the matched image that must land within 6 px of a like ORB feature there: a pose that explains one picture (hanging in another room too) and not the view around it is rejected";

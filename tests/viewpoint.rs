@@ -102,11 +102,16 @@ fn a_turned_revisit_merges_and_an_unseen_room_does_not() {
 }
 
 /// The same room revisited with the heading turned 45°: the turned views
-/// (`geometry.turn_yaw_deg`) verify its first revisit keyframes, which the plain check rejects
-/// as foreshortened (measured: 0.25 s after the first revisit with them, 1.75 s without).
+/// (`geometry.turn_yaw_deg`, `turn_yaw_inner_deg`) verify its first revisit keyframes, which
+/// the plain check rejects as foreshortened (measured: 0.25 s after the first revisit with them,
+/// 1.75 s without). Both runs hold the join bound at 0.2 m, so that the first two agreeing
+/// loops join and the delay is the checks' alone (at the default 0.3 m this room waits for
+/// loops that reach further: 1.25 s).
 #[test]
 fn turned_views_verify_an_oblique_revisit_early() {
     let dir = tempfile::tempdir().expect("tempdir");
+    let with_turns = dir.path().join("turns.yaml");
+    std::fs::write(&with_turns, "pose_graph:\n  merge_min_support_m: 0.2\n").expect("write params");
     let args = ["--rooms", "1", "--negatives", "0", "--angles", "45"];
     let delay = |r: &Value| {
         let s = &r["scenarios"][0];
@@ -115,9 +120,20 @@ fn turned_views_verify_an_oblique_revisit_early() {
             .as_f64()
             .unwrap_or_else(|| panic!("the 45° revisit merged: {s}"))
     };
-    let with = delay(&sweep(&dir.path().join("turned"), &args));
+    let with = delay(&sweep(
+        &dir.path().join("turned"),
+        &[
+            &args[..],
+            &["--params", with_turns.to_str().expect("utf-8 path")],
+        ]
+        .concat(),
+    ));
     let no_turns = dir.path().join("no_turns.yaml");
-    std::fs::write(&no_turns, "geometry:\n  turn_yaw_deg: 0.0\n").expect("write params");
+    std::fs::write(
+        &no_turns,
+        "pose_graph:\n  merge_min_support_m: 0.2\ngeometry:\n  turn_yaw_deg: 0.0\n  turn_yaw_inner_deg: 0.0\n",
+    )
+    .expect("write params");
     let without = delay(&sweep(
         &dir.path().join("plain"),
         &[

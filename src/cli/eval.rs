@@ -73,8 +73,8 @@ pub enum EvalAction {
         /// Heading changes of the revisit from the first pass, degrees.
         #[arg(long, value_delimiter = ',', default_value = "0,15,30,45,60")]
         angles: Vec<f64>,
-        /// Seeds the rooms (seeds 1 to 8 were used while building and tuning the policy, see
-        /// docs/viewpoint.md; seed 9 was held out for its figures).
+        /// Seeds the rooms (seeds 1 to 10 were used while building and tuning the policy, see
+        /// docs/viewpoint.md; seed 11 was held out for its figures).
         #[arg(long, default_value_t = 2)]
         seed: u64,
         /// Daemon parameters for every scenario (defaults otherwise).

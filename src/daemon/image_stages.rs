@@ -275,7 +275,15 @@ fn describe_loop(
             let c = worlds.borrow_and_update();
             detector.set_world_references(c.worlds.iter().map(|w| w.reference.0));
         }
-        let turn_yaw_deg = params.borrow().geometry.turn_yaw_deg;
+        let turn_yaws_deg = {
+            let g = &params.borrow().geometry;
+            [
+                g.turn_yaw_deg,
+                -g.turn_yaw_deg,
+                g.turn_yaw_inner_deg,
+                -g.turn_yaw_inner_deg,
+            ]
+        };
         let DescribeResult {
             features,
             candidates,
@@ -286,7 +294,7 @@ fn describe_loop(
             &mut frontend,
             &mut detector,
             &mut latency,
-            turn_yaw_deg,
+            &turn_yaws_deg,
         ) {
             Ok(x) => x,
             Err(e) => {
@@ -348,7 +356,7 @@ fn describe_one(
     frontend: &mut StereoFrontend,
     detector: &mut LoopDetector,
     latency: &mut StageLatencies,
-    turn_yaw_deg: f64,
+    turn_yaws_deg: &[f64],
 ) -> Result<DescribeResult, DescribeError> {
     let left = Mat::new_rows_cols_with_data(job.height as i32, job.width as i32, &job.left)?
         .try_clone()?;
@@ -381,20 +389,19 @@ fn describe_one(
     latency.record("detect", t.elapsed());
     // A kidnapped world's queries may see the old place from a large heading change.
     let mut turned = Vec::new();
-    if turn_yaw_deg > 0.0
+    let yaws: Vec<f64> = turn_yaws_deg
+        .iter()
+        .copied()
+        .filter(|y| *y != 0.0)
+        .collect();
+    if !yaws.is_empty()
         && candidates
             .iter()
             .any(|c| c.rule == CandidateRule::Relocalisation)
     {
         let t = Instant::now();
         // Optional: without them the candidates still get the plain check.
-        match frontend.turned_views(
-            &job.left,
-            &job.right,
-            job.width,
-            job.height,
-            &[turn_yaw_deg, -turn_yaw_deg],
-        ) {
+        match frontend.turned_views(&job.left, &job.right, job.width, job.height, &yaws) {
             Ok(views) => turned = views,
             Err(e) => tracing::warn!(keyframe = job.seq, error = %e, "no turned views"),
         }

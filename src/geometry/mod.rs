@@ -12,9 +12,9 @@
 //!   around that first pose and PnP again), the view agreement, a 3-D–3-D fit as an
 //!   independent check, and the body pose `a_from_b` when both agree;
 //! - [`relative_pose_turned`] for a relocalising query that also brings [`TurnedView`]s
-//!   ([`StereoFrontend::turned_views`]: its left image as the camera turned ±45° would see it):
-//!   when the plain check falls short of inliers or like features, the same check runs from B
-//!   to each turned view.
+//!   ([`StereoFrontend::turned_views`]: its left image as the camera turned ±45° and ±25° would
+//!   see it): when the plain check falls short of inliers or like features, the same check
+//!   runs from B to each turned view.
 //!
 //! Frames: `body` is the vehicle's IMU frame of the calibration; `cam` is the rectified left
 //! camera (x right, y down, z forward). `a_from_b` maps points of body B into body A.
