@@ -275,14 +275,14 @@ fn describe_loop(
             let c = worlds.borrow_and_update();
             detector.set_world_references(c.worlds.iter().map(|w| w.reference.0));
         }
-        let turn_yaws_deg = {
+        // Each turn set (0: off) gives a left and a right view.
+        let turn_yaws_deg: Vec<f64> = {
             let g = &params.borrow().geometry;
-            [
-                g.turn_yaw_deg,
-                -g.turn_yaw_deg,
-                g.turn_yaw_inner_deg,
-                -g.turn_yaw_inner_deg,
-            ]
+            [g.turn_yaw_deg, g.turn_yaw_inner_deg]
+                .into_iter()
+                .filter(|y| *y > 0.0)
+                .flat_map(|y| [y, -y])
+                .collect()
         };
         let DescribeResult {
             features,
@@ -389,19 +389,14 @@ fn describe_one(
     latency.record("detect", t.elapsed());
     // A kidnapped world's queries may see the old place from a large heading change.
     let mut turned = Vec::new();
-    let yaws: Vec<f64> = turn_yaws_deg
-        .iter()
-        .copied()
-        .filter(|y| *y != 0.0)
-        .collect();
-    if !yaws.is_empty()
+    if !turn_yaws_deg.is_empty()
         && candidates
             .iter()
             .any(|c| c.rule == CandidateRule::Relocalisation)
     {
         let t = Instant::now();
         // Optional: without them the candidates still get the plain check.
-        match frontend.turned_views(&job.left, &job.right, job.width, job.height, &yaws) {
+        match frontend.turned_views(&job.left, &job.right, job.width, job.height, turn_yaws_deg) {
             Ok(views) => turned = views,
             Err(e) => tracing::warn!(keyframe = job.seq, error = %e, "no turned views"),
         }

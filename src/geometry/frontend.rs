@@ -329,21 +329,13 @@ impl StereoFrontend {
                 continue;
             };
             let (kps, descriptors) = detect(&mut self.orb, &turned, cap, Placement::CornerPoint)?;
-            let (mut view, mut keypoints_px, mut kept) = (
-                TurnedView {
-                    yaw_deg,
-                    turned_from_rect: h,
-                    rect_from_turned,
-                    size_px: [cam.width_px as f32, cam.height_px as f32],
-                    features: KeyframeFeatures::from_parts(cam.clone(), vec![], vec![], vec![])?,
-                },
-                Vec::with_capacity(kps.len()),
-                Vec::with_capacity(kps.len()),
-            );
+            let size_px = [cam.width_px as f32, cam.height_px as f32];
+            let (mut keypoints_px, mut kept) =
+                (Vec::with_capacity(kps.len()), Vec::with_capacity(kps.len()));
             for (k, d) in kps.iter().zip(descriptors) {
                 let turned = [k.x_px, k.y_px];
                 if let Some(p) = map_px(&rect_from_turned, turned)
-                    && view.covers_turned(turned)
+                    && covers_turned(&rect_from_turned, size_px, turned)
                 {
                     keypoints_px.push(p);
                     kept.push(d);
@@ -359,8 +351,13 @@ impl StereoFrontend {
             .iter()
             .map(|d| d.map_or(f32::NAN, |d| fb / d))
             .collect();
-            view.features = KeyframeFeatures::from_parts(cam.clone(), keypoints_px, kept, depth_m)?;
-            views.push(view);
+            views.push(TurnedView {
+                yaw_deg,
+                turned_from_rect: h,
+                rect_from_turned,
+                size_px,
+                features: KeyframeFeatures::from_parts(cam.clone(), keypoints_px, kept, depth_m)?,
+            });
         }
         Ok(views)
     }
@@ -394,20 +391,25 @@ impl TurnedView {
     /// rectified image (the black beyond its turned border holds no features, and makes
     /// corners of its own, which are dropped).
     pub fn covers(&self, px: [f32; 2]) -> bool {
-        map_px(&self.turned_from_rect, px).is_some_and(|q| self.covers_turned(q))
+        map_px(&self.turned_from_rect, px)
+            .is_some_and(|q| covers_turned(&self.rect_from_turned, self.size_px, q))
     }
+}
 
-    fn covers_turned(&self, q: [f32; 2]) -> bool {
-        let [w, h] = self.size_px;
-        let r = ORB_PATCH_RADIUS_PX;
-        let inside = |p: [f32; 2]| p[0] >= 0.0 && p[1] >= 0.0 && p[0] < w && p[1] < h;
-        inside(q)
-            && [(-r, -r), (r, -r), (-r, r), (r, r)]
-                .iter()
-                .all(|&(dx, dy)| {
-                    map_px(&self.rect_from_turned, [q[0] + dx, q[1] + dy]).is_some_and(inside)
-                })
-    }
+/// Whether pixel `q` of a turned image of `size_px` could hold a feature: it lies in the image
+/// and the ORB patch around it maps back (`rect_from_turned`) inside the rectified image.
+fn covers_turned(
+    rect_from_turned: &nalgebra::Matrix3<f64>,
+    size_px: [f32; 2],
+    q: [f32; 2],
+) -> bool {
+    let [w, h] = size_px;
+    let r = ORB_PATCH_RADIUS_PX;
+    let inside = |p: [f32; 2]| p[0] >= 0.0 && p[1] >= 0.0 && p[0] < w && p[1] < h;
+    inside(q)
+        && [(-r, -r), (r, -r), (-r, r), (r, r)]
+            .iter()
+            .all(|&(dx, dy)| map_px(rect_from_turned, [q[0] + dx, q[1] + dy]).is_some_and(inside))
 }
 
 /// Rectified left pixel → pixel of the camera turned by `yaw_deg` about its y axis.

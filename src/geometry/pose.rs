@@ -39,24 +39,38 @@ pub(super) fn project(cam: &RectifiedCamera, p: &Vector3<f64>) -> Option<[f64; 2
     })
 }
 
-/// Where a point of A lands in B's image under `b_from_a` (px, as [`project`]), and how far that
-/// pixel moves per `depth_sigma_m` of error in the point's depth along A's ray (px): a stereo
-/// point is exact across A's ray and uncertain along it, and a view from another angle sees
-/// that uncertainty sideways. `None` behind the camera.
+/// A point of A seen from B under `b_from_a`.
+struct Projected {
+    /// The point in B's camera frame (m).
+    in_b: Vector3<f64>,
+    /// Its pixel in B (px, as [`project`]).
+    uv: Vector2<f64>,
+    /// How far that pixel moves per `depth_sigma_m` of error in the point's depth along A's ray
+    /// (px): a stereo point is exact across A's ray and uncertain along it, and a view from
+    /// another angle sees that uncertainty sideways.
+    slope: Vector2<f64>,
+}
+
+/// [`Projected`]; `None` behind B's camera.
 fn project_with_depth_slope(
     cam_b: &RectifiedCamera,
     b_from_a: &Isometry3<f64>,
     point_a: &Vector3<f64>,
     depth_sigma_m: f64,
-) -> Option<(Vector2<f64>, Vector2<f64>)> {
-    let q = (b_from_a * Point3::from(*point_a)).coords;
-    let uv = project(cam_b, &q)?;
-    if depth_sigma_m <= 0.0 || point_a.z <= 1e-6 {
-        return Some((Vector2::new(uv[0], uv[1]), Vector2::zeros()));
-    }
-    let along_ray = b_from_a.rotation * (point_a / point_a.z);
-    let slope = pixel_jacobian(cam_b.f_px, &q) * along_ray * depth_sigma_m;
-    Some((Vector2::new(uv[0], uv[1]), slope))
+) -> Option<Projected> {
+    let in_b = (b_from_a * Point3::from(*point_a)).coords;
+    let [u, v] = project(cam_b, &in_b)?;
+    let slope = if depth_sigma_m <= 0.0 || point_a.z <= 1e-6 {
+        Vector2::zeros()
+    } else {
+        let along_ray = b_from_a.rotation * (point_a / point_a.z);
+        pixel_jacobian(cam_b.f_px, &in_b) * along_ray * depth_sigma_m
+    };
+    Some(Projected {
+        in_b,
+        uv: Vector2::new(u, v),
+        slope,
+    })
 }
 
 /// d(pixel)/d(point) of the pinhole projection at `q` (camera frame, z > 0).
@@ -102,7 +116,7 @@ fn pixel_error(
     pixel_b: [f64; 2],
 ) -> f64 {
     match project_with_depth_slope(cam_b, b_from_a, point_a, depth_sigma_m) {
-        Some((uv, slope)) => discounted_norm(&(uv - Vector2::new(pixel_b[0], pixel_b[1])), &slope),
+        Some(p) => discounted_norm(&(p.uv - Vector2::new(pixel_b[0], pixel_b[1])), &p.slope),
         None => f64::INFINITY,
     }
 }
@@ -169,12 +183,11 @@ fn refine_reprojection(
         let mut h = Matrix6::<f64>::zeros();
         let mut g = Vector6::<f64>::zeros();
         for &i in idx {
-            let Some((uv, slope)) =
+            let Some(Projected { in_b: q, uv, slope }) =
                 project_with_depth_slope(cam_b, &pose, &points.at_m[i], points.depth_sigma_m[i])
             else {
                 continue;
             };
-            let q = (pose * Point3::from(points.at_m[i])).coords;
             let whiten = whitening(&slope);
             let r = whiten * (uv - Vector2::new(points.pixels_b[i][0], points.pixels_b[i][1]));
             let mut d_q_d_delta = Matrix3x6::<f64>::zeros();

@@ -561,11 +561,21 @@ fn loop_error(
         Translation3::new(x, y, z),
         UnitQuaternion::from_quaternion(Quaternion::new(qw, qx, qy, qz)),
     );
-    let error = measured.inverse() * (q.inverse() * m);
-    Some((
+    Some(relative_pose_error(&measured, q, m))
+}
+
+/// How far (m, deg) an estimate of `query_from_matched` is from the truth, given the true poses
+/// of the two keyframes.
+fn relative_pose_error(
+    query_from_matched: &Isometry3<f64>,
+    true_query: &Isometry3<f64>,
+    true_matched: &Isometry3<f64>,
+) -> (f64, f64) {
+    let error = query_from_matched.inverse() * (true_query.inverse() * true_matched);
+    (
         error.translation.vector.norm(),
         error.rotation.angle().to_degrees(),
-    ))
+    )
 }
 
 /// The error (m, deg) of the map's world-to-world transform at a loop's two keyframes: their
@@ -583,11 +593,8 @@ fn graph_error(
         return None;
     }
     let (tq, tm) = (truth.get(&q.t_ns)?, truth.get(&m.t_ns)?);
-    let error = (q.ref_from_body.inverse() * m.ref_from_body).inverse() * (tq.inverse() * tm);
-    Some((
-        error.translation.vector.norm(),
-        error.rotation.angle().to_degrees(),
-    ))
+    let mapped = q.ref_from_body.inverse() * m.ref_from_body;
+    Some(relative_pose_error(&mapped, tq, tm))
 }
 
 /// Runs one scenario through the daemon and measures it (`scene`: the room of both parts, for
@@ -1040,6 +1047,46 @@ pub fn plot_sweep(r: &SweepReport, title: &str, path: &Path) -> Result<(), plot:
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Vector3;
+
+    /// The map error compares the two keyframes' relative pose in the final trajectory with the
+    /// true one, whatever frame each is in; a set apart, or a keyframe missing, gives none.
+    #[test]
+    fn graph_error_measures_the_relative_pose_of_the_merging_pair() {
+        let row = |id, t_ns, reference, ref_from_body| KeyframeRow {
+            t_ns,
+            id,
+            world: 0,
+            reference,
+            ref_from_body,
+        };
+        let true_q = Isometry3::new(Vector3::new(1.0, 2.0, 0.5), Vector3::new(0.0, 0.0, 0.3));
+        let true_m = Isometry3::new(Vector3::new(3.0, 1.0, 0.5), Vector3::new(0.0, 0.0, -0.4));
+        let truth = HashMap::from([(10, true_q), (20, true_m)]);
+        // The map in another frame, with the query turned 2° about z too far.
+        let map_from_truth =
+            Isometry3::new(Vector3::new(-5.0, 0.5, 0.0), Vector3::new(0.0, 0.0, 1.0));
+        let turned = Isometry3::rotation(Vector3::new(0.0, 0.0, 2f64.to_radians()));
+        let rows = vec![
+            row(1, 10, 0, map_from_truth * true_q * turned),
+            row(2, 20, 0, map_from_truth * true_m),
+        ];
+        let (m, deg) = graph_error(&rows, 1, 2, &truth).expect("both keyframes in one set");
+        assert!((deg - 2.0).abs() < 1e-9, "{deg}°");
+        assert!(
+            m > 0.01,
+            "a turn at the query moves the matched keyframe: {m} m"
+        );
+        let exact = vec![
+            row(1, 10, 0, map_from_truth * true_q),
+            row(2, 20, 0, map_from_truth * true_m),
+        ];
+        let (m, deg) = graph_error(&exact, 1, 2, &truth).expect("both keyframes in one set");
+        assert!(m < 1e-9 && deg < 1e-6, "{m} m, {deg}°");
+        let apart = vec![row(1, 10, 0, true_q), row(2, 20, 1, true_m)];
+        assert_eq!(graph_error(&apart, 1, 2, &truth), None);
+        assert_eq!(graph_error(&exact, 1, 3, &truth), None);
+    }
 
     #[test]
     fn revisits_keep_within_the_offset_and_the_room() {
