@@ -9,11 +9,15 @@ use std::process::Command;
 
 use serde_json::Value;
 
+/// Runs the sweep with its own render cache under `out`: the tests run in parallel, and the
+/// shared cache is written without a lock (one test read a PNG another was still writing).
 fn sweep(out: &Path, args: &[&str]) -> Value {
     let output = Command::new(env!("CARGO_BIN_EXE_relocd"))
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .args(["eval", "viewpoint", "--seed", "1", "--json", "--out"])
         .arg(out)
+        .arg("--cache")
+        .arg(out.join("cache"))
         .args(args)
         .env("RUST_LOG", "warn")
         .output()
