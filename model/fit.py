@@ -35,9 +35,10 @@ def list_images(folder):
     return [os.path.join(folder, f) for f in files]
 
 
-def backbone_features(paths):
+def backbone_features(paths, cut=rm.CUT):
+    """Backbone features.<cut> of every image at FIT_SIZES, as rows [samples, channels]."""
     sd = rm.load_backbone_weights()
-    model = rm.build_graph("backbone", sd, None)
+    model = rm.netvlad_graph(sd, cut, None, None, None, "relocd_backbone")
     opts = ort.SessionOptions()
     sess = ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
     rows = []
@@ -75,18 +76,28 @@ def alpha_for(x_unit, centroids):
     return float(-np.log(0.01) / np.mean(dots[:, 0] - dots[:, 1]))
 
 
-def fit(paths, rng_seed=SEED):
-    f = backbone_features(paths)
+def pca_squash(f, dim):
+    """The squash to `dim` channels: the top principal axes of f (sign fixed so each row's
+    largest entry is positive) and the bias that centres f; with the variance share kept."""
     mean = f.mean(0)
     evals, evecs = np.linalg.eigh(np.cov((f - mean).T))
-    comps = evecs[:, np.argsort(evals)[::-1][: rm.SQUASH_DIM]].T  # [32, 96]
+    comps = evecs[:, np.argsort(evals)[::-1][:dim]].T
     comps *= np.sign(comps[np.arange(len(comps)), np.abs(comps).argmax(1)])[:, None]
-    squash_bias = -comps @ mean
+    return comps, -comps @ mean, float(np.sort(evals)[::-1][:dim].sum() / evals.sum())
+
+
+def fit_clusters(x_unit, rng):
+    """NetVLAD centres (k-means, K=16) of unit feature rows and their alpha."""
+    c = kmeans(x_unit, rm.NUM_CLUSTERS, rng)
+    return c, alpha_for(x_unit, c)
+
+
+def fit(paths, rng_seed=SEED):
+    f = backbone_features(paths)
+    comps, squash_bias, explained = pca_squash(f, rm.SQUASH_DIM)
     rng = np.random.default_rng(rng_seed)
-    s_unit = normalise(f @ comps.T + squash_bias)
-    c512 = kmeans(s_unit, rm.NUM_CLUSTERS, rng)
-    f_unit = normalise(f)
-    c1536 = kmeans(f_unit, rm.NUM_CLUSTERS, rng)
+    c512, alpha_512 = fit_clusters(normalise(f @ comps.T + squash_bias), rng)
+    c1536, alpha_1536 = fit_clusters(normalise(f), rng)
     arrays = {
         "squash_weight": comps,
         "squash_bias": squash_bias,
@@ -94,10 +105,10 @@ def fit(paths, rng_seed=SEED):
         "centroids_1536": c1536,
     }
     meta = {
-        "alpha_512": alpha_for(s_unit, c512),
-        "alpha_1536": alpha_for(f_unit, c1536),
+        "alpha_512": alpha_512,
+        "alpha_1536": alpha_1536,
         "samples": int(len(f)),
-        "explained_variance_32": float(np.sort(evals)[::-1][: rm.SQUASH_DIM].sum() / evals.sum()),
+        "explained_variance_32": explained,
     }
     return {k: v.astype(np.float32) for k, v in arrays.items()}, meta
 

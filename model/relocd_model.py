@@ -32,8 +32,11 @@ IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 NUM_CLUSTERS = 16
 SQUASH_DIM = 32
 BACKBONE_DIM = 96
-# (expansion t, output channels c, repeats n, first stride s) of MobileNetV2 up to features.13.
-MOBILENET_V2_SETTINGS = [(1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2), (6, 96, 3, 1)]
+# The cut the networks read: the output of MobileNetV2 features.13 (stride 16, 96 channels).
+CUT = 13
+# (expansion t, output channels c, repeats n, first stride s) of MobileNetV2's inverted
+# residual blocks features.1..17 (Sandler et al. 2018, table 2).
+MOBILENET_V2_SETTINGS = [(1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2), (6, 96, 3, 1), (6, 160, 3, 2), (6, 320, 1, 1)]
 # VGG16 configuration "D" up to conv5_3 (numbers: conv output channels, "M": 2x2 max pool);
 # the last pool is left out so the stride is 16 like the MobileNetV2 cut.
 VGG16_CONV = [64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M", 512, 512, 512]
@@ -72,21 +75,31 @@ def load_backbone_weights(path=None):
 # --- MobileNetV2 structure ---------------------------------------------------------------------
 
 
-def mobilenet_blocks():
-    """Yields (feature index, input channels, output channels, stride, expansion) up to features.13."""
+def mobilenet_blocks(cut=CUT):
+    """Yields (feature index, input channels, output channels, stride, expansion) up to
+    features.<cut> (1..17)."""
+    if not 1 <= cut <= 17:
+        raise ValueError(f"MobileNetV2 cut {cut}: must be a block index 1..17")
     index, inp = 1, 32
     for t, c, n, s in MOBILENET_V2_SETTINGS:
         for i in range(n):
+            if index > cut:
+                return
             yield index, inp, c, s if i == 0 else 1, t
             index, inp = index + 1, c
+
+
+def cut_channels(cut):
+    """Channels of features.<cut>'s output."""
+    return list(mobilenet_blocks(cut))[-1][2]
 
 
 def _bn(sd, prefix):
     return tuple(sd[f"{prefix}.{k}"] for k in ("weight", "bias", "running_mean", "running_var"))
 
 
-def mobilenet_layers(sd):
-    """The backbone as a list of steps for the graph builder, batch norm folded:
+def mobilenet_layers(sd, cut=CUT):
+    """The backbone to features.<cut> as a list of steps for the graph builder, batch norm folded:
     ("conv", weight, bias, stride, groups, relu6) | ("save",) | ("add_saved",)."""
 
     def folded(conv_key, bn_prefix):
@@ -96,7 +109,7 @@ def mobilenet_layers(sd):
         return (w * scale[:, None, None, None]).astype(np.float32), (beta - mean * scale).astype(np.float32)
 
     steps = [("conv", *folded("features.0.0.weight", "features.0.1"), 2, 1, True)]
-    for index, inp, oup, stride, t in mobilenet_blocks():
+    for index, inp, oup, stride, t in mobilenet_blocks(cut):
         p = f"features.{index}.conv"
         residual = stride == 1 and inp == oup
         if residual:
@@ -265,42 +278,61 @@ def _add_netvlad(g, x, centroids, assign):
     return g.l2_normalise(v, 1), k * d
 
 
-def build_graph(kind, sd, head):
-    """Returns the onnx.ModelProto of one network (see MODEL_FILES for the kinds)."""
-    g = _Graph()
-    mean = IMAGENET_MEAN.reshape(1, 3, 1, 1)
-    x = g.op("Sub", ["image", g.const(mean, "imagenet_mean")])
-    x = g.op("Mul", [x, g.const((1.0 / IMAGENET_STD).reshape(1, 3, 1, 1).astype(np.float32), "inv_std")])
-    if kind == "vgg16_netvlad_512":
-        steps, channels = vgg16_layers()
-        x = _add_layers(g, x, steps)
-        rng = np.random.default_rng(32)
-        w = rng.normal(0, np.sqrt(1.0 / channels), (SQUASH_DIM, channels, 1, 1)).astype(np.float32)
-        x = g.op("Conv", [x, g.const(w, "squash_w")], kernel_shape=[1, 1])
-        out, dim = _add_netvlad(g, x, head["centroids_512"], head["assign_512"])
-    else:
-        x = _add_layers(g, x, mobilenet_layers(sd))
-        if kind == "backbone":
-            out, dim = x, None
-        elif kind == "netvlad_1536":
-            out, dim = _add_netvlad(g, x, head["centroids_1536"], head["assign_1536"])
-        elif kind == "netvlad_512":
-            w = head["squash_weight"][:, :, None, None]
-            x = g.op("Conv", [x, g.const(w, "squash_w"), g.const(head["squash_bias"], "squash_b")], kernel_shape=[1, 1])
-            out, dim = _add_netvlad(g, x, head["centroids_512"], head["assign_512"])
-        else:
-            raise ValueError(f"unknown network kind {kind!r}")
+def _input(g):
+    """The graph's image input, ImageNet-normalised."""
+    x = g.op("Sub", ["image", g.const(IMAGENET_MEAN.reshape(1, 3, 1, 1), "imagenet_mean")])
+    return g.op("Mul", [x, g.const((1.0 / IMAGENET_STD).reshape(1, 3, 1, 1).astype(np.float32), "inv_std")])
+
+
+def _finish(g, out, dim, name, channels=BACKBONE_DIM):
+    """The ModelProto with output `descriptor` [1, dim], or `features` when dim is None."""
     g.nodes.append(helper.make_node("Identity", [out], ["features" if dim is None else "descriptor"]))
     inp = helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, "height", "width"])
     if dim is None:
-        outp = helper.make_tensor_value_info("features", TensorProto.FLOAT, [1, BACKBONE_DIM, "fh", "fw"])
+        outp = helper.make_tensor_value_info("features", TensorProto.FLOAT, [1, channels, "fh", "fw"])
     else:
         outp = helper.make_tensor_value_info("descriptor", TensorProto.FLOAT, [1, dim])
-    graph = helper.make_graph(g.nodes, f"relocd_{kind}", [inp], [outp], g.inits)
+    graph = helper.make_graph(g.nodes, name, [inp], [outp], g.inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="relocd model build")
     model.ir_version = 8
     onnx.checker.check_model(model)
     return model
+
+
+def netvlad_graph(sd, cut, squash, centroids, assign, name):
+    """MobileNetV2 to features.<cut>, an optional 1x1 squash (weight [D, C], bias [D]) and
+    NetVLAD: the descriptor networks, and the variants of the cut study (model/compare_cuts.py).
+    With centroids None the graph ends at the backbone's features."""
+    g = _Graph()
+    x = _add_layers(g, _input(g), mobilenet_layers(sd, cut))
+    if centroids is None:
+        return _finish(g, x, None, name, cut_channels(cut))
+    if squash is not None:
+        w, b = squash
+        x = g.op("Conv", [x, g.const(w[:, :, None, None].astype(np.float32), "squash_w"), g.const(b.astype(np.float32), "squash_b")], kernel_shape=[1, 1])
+    out, dim = _add_netvlad(g, x, centroids, assign)
+    return _finish(g, out, dim, name)
+
+
+def build_graph(kind, sd, head):
+    """Returns the onnx.ModelProto of one network (see MODEL_FILES for the kinds)."""
+    name = f"relocd_{kind}"
+    if kind == "backbone":
+        return netvlad_graph(sd, CUT, None, None, None, name)
+    if kind == "netvlad_1536":
+        return netvlad_graph(sd, CUT, None, head["centroids_1536"], head["assign_1536"], name)
+    if kind == "netvlad_512":
+        return netvlad_graph(sd, CUT, (head["squash_weight"], head["squash_bias"]), head["centroids_512"], head["assign_512"], name)
+    if kind != "vgg16_netvlad_512":
+        raise ValueError(f"unknown network kind {kind!r}")
+    g = _Graph()
+    steps, channels = vgg16_layers()
+    x = _add_layers(g, _input(g), steps)
+    rng = np.random.default_rng(32)
+    w = rng.normal(0, np.sqrt(1.0 / channels), (SQUASH_DIM, channels, 1, 1)).astype(np.float32)
+    x = g.op("Conv", [x, g.const(w, "squash_w")], kernel_shape=[1, 1])
+    out, dim = _add_netvlad(g, x, head["centroids_512"], head["assign_512"])
+    return _finish(g, out, dim, name)
 
 
 # --- numpy reference ---------------------------------------------------------------------------

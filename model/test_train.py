@@ -1,6 +1,7 @@
 """Checks of the head training (run by `cargo test --test model_train`).
 
     .venv/bin/python model/test_train.py --gradients
+    .venv/bin/python model/test_train.py --relations
     .venv/bin/python model/test_train.py --export RUN_DIR/LOSS --image PNG
 
 --gradients: both losses equal an explicit double loop over (P_i, N_j) written from the issue's
@@ -8,6 +9,7 @@ formulas, and autograd's gradient of the batch loss w.r.t. every head array matc
 finite differences (float64, step 1e-6) within a relative error of 1e-5 (|fd - ad| /
 max(|fd| + |ad|, 1e-3)) on 40 coordinates
 and along a random direction, at a point where hinges are active (non-zero gradient).
+--relations: view overlap and the positive/negative rule on hand-placed cameras.
 --export: the ONNX relocd_netvlad_512 built from a trained head agrees with the training
 network (backbone ONNX, then train_head.describe with the exported arrays) on a real image,
 each component within 1e-5 (float32 graph vs float64 numpy).
@@ -117,9 +119,49 @@ def check_export(loss_dir, image, backbone):
     return int(not ok)
 
 
+def _yaw_camera(yaw_deg):
+    """Camera-to-world rotation of a level camera looking along ENU heading yaw (x right,
+    y down, z forward)."""
+    y = np.radians(yaw_deg)
+    forward = np.array([np.cos(y), np.sin(y), 0.0])
+    right = np.array([np.sin(y), -np.cos(y), 0.0])
+    return np.stack([right, np.array([0.0, 0.0, -1.0]), forward], 1)
+
+
+def check_relations():
+    """View overlap and the tuple rule on hand-placed cameras in an 8 x 6 x 3 m room: a camera
+    facing the south wall, the same wall seen 40 degrees turned from 1 m further along (a
+    positive at large viewpoint change), the same wall from the same spot (not a positive: too
+    close in time), and the north wall (a negative)."""
+    k, res, size = np.array([458.0, 457.0, 376.0, 240.0]), np.array([752.0, 480.0]), np.array([8.0, 6.0, 3.0])
+    centres = np.array([[4.0, 1.5, 1.2], [3.0, 1.9, 1.2], [4.0, 1.5, 1.2], [4.0, 4.5, 1.2]])
+    rotations = np.stack([_yaw_camera(a) for a in (-90.0, -50.0, -90.0, 90.0)])
+    times = np.array([0.0, 10.0, 0.5, 20.0])
+    points = td.wall_points(centres, rotations, k, res, size)
+    failures = 0
+    on_walls = np.all((points >= -1e-9) & (points <= size + 1e-9)) and np.allclose(points[0, :, 1], 0.0)
+    ov = td.view_overlap(points, centres, rotations, k, res)
+    rule = {"positive_min_overlap": 0.25, "positive_max_distance_m": 1.5, "positive_max_angle_deg": 60.0,
+            "positive_min_gap_s": 2.0, "negative_max_overlap": 0.0}
+    pos, neg = td.place_relations(times, centres, rotations, ov, rule)
+    checks = [
+        ("wall points lie on the room's walls", on_walls),
+        ("a view overlaps itself fully", np.allclose(np.diag(ov), 1.0)),
+        (f"the 40-degree turned view shares >= 0.25 both ways ({ov[0, 1]:.2f}, {ov[1, 0]:.2f})", min(ov[0, 1], ov[1, 0]) >= 0.25),
+        ("it is a positive", pos[0, 1] and pos[1, 0]),
+        ("the same view 0.5 s later is not (time gap)", not pos[0, 2]),
+        ("the opposite wall shares nothing and is a negative", ov[0, 3] == 0 and neg[0, 3] and not neg[0, 1]),
+    ]
+    for text, ok in checks:
+        print(f"relations: {text} {'ok' if ok else 'FAIL'}")
+        failures += int(not ok)
+    return failures
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--gradients", action="store_true")
+    ap.add_argument("--relations", action="store_true", help="check view overlap and the tuple rule")
     ap.add_argument("--export", help="a trained loss folder (<output dir>/<loss>)")
     ap.add_argument("--image", help="image for --export")
     ap.add_argument("--backbone", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "build", "models", rm.MODEL_FILES["backbone"]))
@@ -127,6 +169,8 @@ def main():
     failures = 0
     if args.gradients:
         failures += check_gradients()
+    if args.relations:
+        failures += check_relations()
     if args.export:
         if not args.image:
             sys.exit("--export needs --image")

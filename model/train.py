@@ -2,8 +2,9 @@
 frozen MobileNetV2 backbone, with the all-pair loss and/or NetVLAD's triplet loss (Kuse & Shen).
 
     .venv/bin/python model/train.py --config model/train/config.toml [--relocd target/release/relocd]
+        [--set SECTION.KEY=VALUE ...]
 
-(`relocd model train --config FILE` runs this with --relocd set to itself.) The config file's
+(`relocd model train --config FILE [--set ...]` runs this with --relocd set to itself.) The config file's
 comments document every key. Relative paths in it are resolved against the project directory.
 Outputs under [output] dir: metrics.json (per-epoch figures of every loss), plots/*.png, and per
 loss <loss>/head (the same files as model/head, for model/build.py) and <loss>/models/
@@ -37,6 +38,7 @@ import relocd_model as rm  # noqa: E402
 import train_data as td  # noqa: E402
 import train_head as th  # noqa: E402
 import train_plots  # noqa: E402
+import train_scenes  # noqa: E402
 
 # section -> key -> (type, check(value) -> error text or None). Every key is required: the
 # committed config states each value, so a missing key is an error, not a silent default.
@@ -54,10 +56,20 @@ def _losses(v):
     return None
 
 
+_files = lambda v: None if all(isinstance(x, str) for x in v) else "must be a list of mission files"  # noqa: E731
+_share = lambda v: None if 0 <= v <= 1 else "must be in [0, 1]"  # noqa: E731
+_at_least_1 = lambda v: None if v >= 1 else "must be >= 1"  # noqa: E731
+
 SCHEMA = {
     "data": {
-        "train_missions": (list, lambda v: None if v and all(isinstance(x, str) for x in v) else "must be a non-empty list of mission files"),
-        "val_missions": (list, lambda v: None if v and all(isinstance(x, str) for x in v) else "must be a non-empty list of mission files"),
+        "train_missions": (list, _files),
+        "val_missions": (list, _files),
+        "train_rooms": (int, _nonneg),
+        "val_rooms": (int, _nonneg),
+        "train_room_seed": (int, _nonneg),
+        "val_room_seed": (int, _nonneg),
+        "fit_images": (str, _any),
+        "textures": (str, _any),
         "corridor": (str, _any),
         "backbone": (str, _any),
         "init_head": (str, _any),
@@ -68,13 +80,24 @@ SCHEMA = {
         "negatives": (int, _pos),
         "train_tuples": (int, _pos),
         "val_tuples": (int, _pos),
+        "positive_min_overlap": (float, lambda v: None if 0 < v <= 1 else "must be in (0, 1]"),
         "positive_max_distance_m": (float, _pos),
         "positive_max_angle_deg": (float, _angle),
         "positive_min_gap_s": (float, _nonneg),
-        "negative_min_distance_m": (float, _pos),
-        "negative_min_angle_deg": (float, _angle),
+        "negative_max_overlap": (float, lambda v: None if 0 <= v < 1 else "must be in [0, 1)"),
+        "other_room_negatives": (float, _share),
+        "hard_negative_pool": (int, _nonneg),
         "corridor_negative_min_offset": (int, _pos),
         "seed": (int, _nonneg),
+    },
+    "augment": {
+        "probability": (float, _share),
+        "roll_deg_max": (float, _nonneg),
+        "blur_sigma_px_max": (float, _nonneg),
+        "gain_max": (float, _at_least_1),
+        "gamma_max": (float, _at_least_1),
+        "vignette_max": (float, _share),
+        "noise_std_dn_max": (float, _nonneg),
     },
     "train": {
         "losses": (list, _losses),
@@ -96,8 +119,9 @@ class ConfigError(Exception):
     pass
 
 
-def load_config(path):
-    """Reads and checks the TOML config; every error names the file and the key."""
+def load_config(path, overrides=()):
+    """Reads and checks the TOML config, with `SECTION.KEY=VALUE` overrides (TOML values)
+    applied first; every error names the file (or the override) and the key."""
     try:
         with open(path, "rb") as f:
             raw = tomllib.load(f)
@@ -105,6 +129,16 @@ def load_config(path):
         raise ConfigError(f"{path}: {e.strerror}") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    for o in overrides:
+        name, sep, value = o.partition("=")
+        section, dot, key = name.strip().partition(".")
+        if not sep or not dot or section not in SCHEMA or key not in SCHEMA[section]:
+            raise ConfigError(f"--set {o!r}: expected SECTION.KEY=VALUE with a key of the config (e.g. tuples.seed=1)")
+        try:
+            v = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            raise ConfigError(f"--set {o!r}: the value is not TOML (strings need quotes)") from None
+        raw.setdefault(section, {})[key] = v
     cfg = {}
     for section, keys in SCHEMA.items():
         got = raw.get(section)
@@ -129,7 +163,14 @@ def load_config(path):
     unknown = sorted(set(raw) - set(SCHEMA))
     if unknown:
         raise ConfigError(f"{path}: [{unknown[0]}]: unknown section")
-    for section, key in (("data", "backbone"), ("data", "init_head"), ("data", "cache_dir"), ("output", "dir")):
+    d = cfg["data"]
+    if not (d["train_missions"] or d["train_rooms"]) or not (d["val_missions"] or d["val_rooms"]):
+        raise ConfigError(f"{path}: [data]: training and validation each need missions or rooms (train_missions/train_rooms, val_missions/val_rooms)")
+    if d["train_rooms"] and d["val_rooms"] and d["train_room_seed"] == d["val_room_seed"]:
+        raise ConfigError(f"{path}: [data] val_room_seed: must differ from train_room_seed (validation rooms are held out)")
+    if cfg["tuples"]["hard_negative_pool"] and cfg["tuples"]["hard_negative_pool"] < cfg["tuples"]["negatives"]:
+        raise ConfigError(f"{path}: [tuples] hard_negative_pool: must be 0 (off) or >= negatives")
+    for section, key in (("data", "backbone"), ("data", "init_head"), ("data", "cache_dir"), ("data", "fit_images"), ("data", "textures"), ("output", "dir")):
         cfg[section][key] = _in_project(cfg[section][key])
     cfg["data"]["train_missions"] = [_in_project(p) for p in cfg["data"]["train_missions"]]
     cfg["data"]["val_missions"] = [_in_project(p) for p in cfg["data"]["val_missions"]]
@@ -139,6 +180,8 @@ def load_config(path):
         for p in cfg["data"][key]:
             if not os.path.isfile(p):
                 raise ConfigError(f"{path}: [data] {key}: {p} does not exist")
+    if (d["train_rooms"] or d["val_rooms"]) and not os.path.isdir(d["fit_images"]):
+        raise ConfigError(f"{path}: [data] fit_images: {d['fit_images']} is not a folder (the rooms' texture photographs)")
     if cfg["data"]["corridor"] and not os.path.isdir(cfg["data"]["corridor"]):
         raise ConfigError(f"{path}: [data] corridor: {cfg['data']['corridor']} is not a folder (\"\" leaves the corridor out)")
     return cfg
@@ -149,40 +192,65 @@ def _in_project(p):
 
 
 class Split:
-    """Frames of several sequences: features [F, N, 96] and tuples indexing them."""
+    """Frames of several sequences: features [F, N, C] and tuples indexing them."""
 
     def __init__(self):
         self.features, self.tuples, self.names = [], [], []
         self.pools = []  # per sequence: (positive matrix, negative matrix, frame offset)
 
-    def add_sequences(self, missions, cfg, relocd, count, rng):
+    def add_sequences(self, sources, cfg, relocd, count, rng, augmentation):
+        """sources: (name, mission file, texture folder or None) of each sequence."""
         t = cfg["tuples"]
-        per = [count // len(missions) + (i < count % len(missions)) for i in range(len(missions))]
-        for mission, k in zip(missions, per):
-            name = os.path.splitext(os.path.basename(mission))[0]
-            seq = os.path.join(cfg["data"]["cache_dir"], "scenes", name)
-            td.render_mission(relocd, mission, seq)
-            paths, times, centres, axes = td.read_sequence(seq)
-            feats = td.cached_features(paths, cfg["data"]["backbone"], os.path.join(cfg["data"]["cache_dir"], "features", name + ".npz"))
-            pos, neg = td.place_relations(times, centres, axes, t)
+        cache = cfg["data"]["cache_dir"]
+        per = [count // len(sources) + (i < count % len(sources)) for i in range(len(sources))]
+        for (name, mission, textures), k in zip(sources, per):
+            seq = os.path.join(cache, "scenes", name)
+            td.render_mission(relocd, mission, seq, textures)
+            paths, times, centres, rotations, intrinsics, resolution = td.read_sequence(seq)
+            points = td.wall_points(centres, rotations, intrinsics, resolution, td.room_size(mission))
+            overlap = td.view_overlap(points, centres, rotations, intrinsics, resolution)
+            aug = (augmentation, len(self.names)) if augmentation else None
+            tag = "-aug" if aug else ""
+            feats = td.cached_features(paths, cfg["data"]["backbone"], os.path.join(cache, "features", name + tag + ".npz"), aug)
+            pos, neg = td.place_relations(times, centres, rotations, overlap, t)
             offset = sum(len(f) for f in self.features)
             self.features.append(feats)
             self.names.append(name)
             self.pools.append((pos, neg, offset))
-            tup = td.draw_tuples(pos, neg, offset, k, t["positives"], t["negatives"], rng)
+            tup = self._draw(len(self.pools) - 1, k, t["negatives"], rng)
             if len(tup) == 0:
                 raise td.DataError(f"{seq}: no frame has {t['positives']} positives and {t['negatives']} negatives under the [tuples] rule of the config")
             self.tuples.append(tup)
         self.features = np.concatenate(self.features)
         self.tuples = np.concatenate(self.tuples)
 
-    def redraw(self, cfg, count, rng):
-        """A fresh draw of `count` tuples over the same sequences (one per training epoch)."""
+    def _draw(self, i, count, n, rng):
+        pos, neg, off = self.pools[i]
+        return td.draw_tuples(pos, neg, off, count, self.m, n, rng)
+
+    def redraw(self, cfg, count, rng, params=None):
+        """A fresh draw of `count` tuples over the same sequences (one per training epoch).
+        A share of the negatives (other_room_negatives) comes from the other sequences; with a
+        hard_negative_pool and the current params, each tuple keeps the n negatives of its pool
+        that score highest against its query."""
         t = cfg["tuples"]
+        pool = t["hard_negative_pool"] if params is not None else 0
+        n = pool or t["negatives"]
         per = [count // len(self.pools) + (i < count % len(self.pools)) for i in range(len(self.pools))]
-        return np.concatenate([
-            td.draw_tuples(pos, neg, off, k, t["positives"], t["negatives"], rng) for (pos, neg, off), k in zip(self.pools, per)
-        ])
+        tuples = np.concatenate([self._draw(i, k, n, rng) for i, k in enumerate(per)])
+        tuples = td.other_room_negatives(tuples, 1 + t["positives"], self.ranges(), t["other_room_negatives"], rng)
+        if pool:
+            desc = describe_all(params, self.features)
+            scores = np.einsum("td,tjd->tj", desc[tuples[:, 0]], desc[tuples[:, 1 + t["positives"]:]])
+            keep = np.argsort(-scores, axis=1)[:, :t["negatives"]]
+            negs = np.take_along_axis(tuples[:, 1 + t["positives"]:], keep, 1)
+            tuples = np.concatenate([tuples[:, :1 + t["positives"]], negs], 1)
+        return tuples
+
+    def ranges(self):
+        """(first frame, end) of each sequence in the concatenated features."""
+        ends = [off for _, _, off in self.pools[1:]] + [len(self.features)]
+        return [(off, end) for (_, _, off), end in zip(self.pools, ends)]
 
 
 def tuple_stats(desc, rows, kind, margin):
@@ -243,7 +311,7 @@ def train_one(kind, params, cfg, train, train_fixed, val, corridor, seed):
     _progress(kind, history[0], c["epochs"])
     t_start = time.time()
     for epoch in range(1, c["epochs"] + 1):
-        tuples = train.redraw(cfg, len(train_fixed), rng)
+        tuples = train.redraw(cfg, len(train_fixed), rng, params)
         tuples = tuples[rng.permutation(len(tuples))]
         batches = range(0, len(tuples), c["batch_tuples"])
         running = []
@@ -354,9 +422,11 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", required=True)
     ap.add_argument("--relocd", help="relocd binary: renders missing scenes and scores heads with `relocd eval vpr`")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="overrides one config value (TOML syntax), checked like the file's; repeatable")
     args = ap.parse_args()
     try:
-        cfg = load_config(args.config)
+        cfg = load_config(args.config, args.set)
         run(cfg, args)
     except (ConfigError, td.DataError, RuntimeError, ValueError, OSError) as e:  # each names its file
         sys.exit(f"train: {e}")
@@ -367,7 +437,7 @@ def run(cfg, args):
     rng = np.random.default_rng(cfg["tuples"]["seed"])
     out_dir = cfg["output"]["dir"]
     os.makedirs(out_dir, exist_ok=True)
-    train, val = td_split(cfg, args.relocd, "train_missions", "train_tuples", rng), td_split(cfg, args.relocd, "val_missions", "val_tuples", rng)
+    train, val = td_split(cfg, args.relocd, "train", rng), td_split(cfg, args.relocd, "val", rng)
     corridor = None
     if cfg["data"]["corridor"]:
         qp, rp, gt = td.read_corridor(cfg["data"]["corridor"])
@@ -421,9 +491,16 @@ def run(cfg, args):
     print(f"train: done in {summary['wall_seconds']:.0f} s; metrics {os.path.join(out_dir, 'metrics.json')}, plots {os.path.join(out_dir, 'plots')}", flush=True)
 
 
-def td_split(cfg, relocd, missions_key, count_key, rng):
+def td_split(cfg, relocd, part, rng):
+    """The training ("train") or validation ("val") split: its missions and generated rooms.
+    Only training frames are augmented."""
+    d = cfg["data"]
+    sources = [(os.path.splitext(os.path.basename(m))[0], m, None) for m in d[f"{part}_missions"]]
+    if d[f"{part}_rooms"]:
+        sources += train_scenes.generate(os.path.join(d["cache_dir"], "rooms"), d[f"{part}_rooms"], d[f"{part}_room_seed"], d["textures"], d["fit_images"])
     s = Split()
-    s.add_sequences(cfg["data"][missions_key], cfg, relocd, cfg["tuples"][count_key], rng)
+    s.m = cfg["tuples"]["positives"]
+    s.add_sequences(sources, cfg, relocd, cfg["tuples"][f"{part}_tuples"], rng, cfg["augment"] if part == "train" else None)
     return s
 
 

@@ -207,10 +207,12 @@ pub struct AslReader {
 }
 
 fn read_file(path: &Path) -> Result<String, DatasetError> {
-    std::fs::read_to_string(path).map_err(|source| DatasetError::Read {
-        file: path.to_path_buf(),
-        source,
-    })
+    crate::util::text_file::read_text(path, crate::util::text_file::TABLE_MAX_BYTES).map_err(
+        |source| DatasetError::Read {
+            file: path.to_path_buf(),
+            source,
+        },
+    )
 }
 
 /// The data lines of a csv: 1-based line number and comma-separated, trimmed fields; `#` lines

@@ -679,10 +679,12 @@ impl Params {
     /// Loads and validates a parameters file.
     pub fn load(path: &Path) -> Result<Params, ParamsError> {
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| ParamsError::Read {
-            file: file.clone(),
-            source,
-        })?;
+        let text =
+            crate::util::text_file::read_text(path, crate::util::text_file::CONFIG_MAX_BYTES)
+                .map_err(|source| ParamsError::Read {
+                    file: file.clone(),
+                    source,
+                })?;
         Self::from_yaml_str(&text, &file)
     }
 
@@ -690,6 +692,12 @@ impl Params {
     /// reported, each with its dotted key path: wrong types, values out of range, unknown keys.
     /// Keys that are absent keep their defaults (a file may set only what it changes).
     pub fn from_yaml_str(text: &str, file: &str) -> Result<Params, ParamsError> {
+        crate::util::text_file::check_yaml_nesting(text).map_err(|(line, what)| {
+            ParamsError::Syntax {
+                file: file.to_string(),
+                message: format!("line {line}: {what}"),
+            }
+        })?;
         let doc: Yaml = serde_norway::from_str(text).map_err(|e| ParamsError::Syntax {
             file: file.to_string(),
             message: e.to_string(),

@@ -47,10 +47,11 @@ pub fn is_finite_pose(p: &Isometry3<f64>) -> bool {
 /// Reads a TUM trajectory. The quaternion is normalised; a zero-length one is an error.
 pub fn read_tum(path: &Path) -> Result<Vec<StampedPose>, TrajectoryError> {
     let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|source| TrajectoryError::Read {
-        file: file.clone(),
-        source,
-    })?;
+    let text = crate::util::text_file::read_text(path, crate::util::text_file::TABLE_MAX_BYTES)
+        .map_err(|source| TrajectoryError::Read {
+            file: file.clone(),
+            source,
+        })?;
     parse_tum(&text, &file)
 }
 
@@ -212,10 +213,11 @@ pub fn write_keyframes_csv(path: &Path, rows: &[KeyframeRow]) -> Result<(), Traj
 
 pub fn read_keyframes_csv(path: &Path) -> Result<Vec<KeyframeRow>, TrajectoryError> {
     let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|source| TrajectoryError::Read {
-        file: file.clone(),
-        source,
-    })?;
+    let text = crate::util::text_file::read_text(path, crate::util::text_file::TABLE_MAX_BYTES)
+        .map_err(|source| TrajectoryError::Read {
+            file: file.clone(),
+            source,
+        })?;
     let mut rows = Vec::new();
     for (n, line) in text.lines().enumerate().skip(1) {
         let bad = |message: String| TrajectoryError::Parse {

@@ -1,5 +1,5 @@
 //! `relocd model train`: the losses and their gradients (model/test_train.py: explicit loops,
-//! finite differences), a tiny real training run (render, cache, train, export) whose all-pair
+//! finite differences), the view-overlap tuple rule, a tiny real training run (render, cache, train, export) whose all-pair
 //! loss must fall, and the error for a malformed config.
 
 mod common;
@@ -29,6 +29,12 @@ fn tiny_config(dir: &Path) -> String {
         r#"[data]
 train_missions = ["{m}"]
 val_missions = ["{m}"]
+train_rooms = 0
+val_rooms = 0
+train_room_seed = 0
+val_room_seed = 1
+fit_images = ""
+textures = "build/textures"
 corridor = ""
 backbone = "build/models/relocd_mobilenetv2_f13.onnx"
 init_head = "model/head"
@@ -38,13 +44,23 @@ positives = 6
 negatives = 6
 train_tuples = 32
 val_tuples = 16
+positive_min_overlap = 0.25
 positive_max_distance_m = 1.0
 positive_max_angle_deg = 30.0
 positive_min_gap_s = 3.0
-negative_min_distance_m = 2.5
-negative_min_angle_deg = 75.0
+negative_max_overlap = 0.0
+other_room_negatives = 0.0
+hard_negative_pool = 8
 corridor_negative_min_offset = 10
 seed = 0
+[augment]
+probability = 1.0
+roll_deg_max = 5.0
+blur_sigma_px_max = 1.5
+gain_max = 1.6
+gamma_max = 1.3
+vignette_max = 0.8
+noise_std_dn_max = 6.0
 [train]
 losses = ["all_pair", "triplet"]
 margin = 0.1
@@ -82,6 +98,12 @@ fn run_train(config: &Path) -> (bool, String) {
 fn losses_and_gradients_match_explicit_loops_and_finite_differences() {
     // Loss and gradient checks of both losses.
     common::run_checks("test_train.py", &["--gradients"], 4);
+}
+
+#[test]
+fn view_overlap_makes_turned_views_positives_and_opposite_walls_negatives() {
+    // The tuple rule on hand-placed cameras (model/test_train.py --relations).
+    common::run_checks("test_train.py", &["--relations"], 6);
 }
 
 #[test]

@@ -78,6 +78,25 @@ fn malformed_yaml_names_the_file() {
 }
 
 #[test]
+fn hostile_files_are_refused_before_parsing() {
+    // 200 KB of nested brackets once cost 53 s of CPU before the parser gave up.
+    let (ok, err) = check(&format!("vio: {}\n", "[".repeat(200_000)));
+    assert!(!ok);
+    assert!(
+        err.contains("p.yaml is not valid YAML: line 1: more than 32 nested brackets"),
+        "{err}"
+    );
+    // A device is not read until memory runs out; a file over the size limit is not read.
+    let out = relocd(&["params", "check", "/dev/zero"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("/dev/zero: not a regular file"), "{err}");
+    let (ok, err) = check(&format!("# {}\n", "x".repeat(2 << 20)));
+    assert!(!ok);
+    assert!(err.contains("more than the limit of 1048576"), "{err}");
+}
+
+#[test]
 fn shipped_defaults_file_matches_the_parameter_table() {
     let generated = relocd(&["params", "default"]);
     assert!(generated.status.success());

@@ -149,6 +149,37 @@ fn a_recorded_euroc_sequence_replays_through_the_daemon() {
 }
 
 #[test]
+fn mission_values_are_checked_before_anything_is_allocated() {
+    // Each case once crashed or misbehaved: a NaN time panicked the renderer, 1e9 s asked it for
+    // 640 GB, a NaN heading rendered NaN ground truth, NaN noise rendered NaN pixels. Each is
+    // now an error that names the key.
+    use relocd::sitl::mission::Mission;
+    let mission = |t1: &str, yaw1: &str, render: &str| {
+        format!(
+            "name: x\nscene: {{room_size_m: [8, 6, 3], seed: 1}}\n{render}trajectory:\n  waypoints:\n    \
+             - {{t_s: 0, position_m: [1, 1, 1], yaw_deg: 0}}\n    \
+             - {{t_s: {t1}, position_m: [2, 1, 1], yaw_deg: {yaw1}}}\n"
+        )
+    };
+    assert!(Mission::parse(&mission("1", "0", ""), Path::new("m.yaml")).is_ok());
+    for (t1, yaw1, render, key) in [
+        (".nan", "0", "", "trajectory.waypoints[1].t_s"),
+        ("1e9", "0", "", "trajectory.waypoints[1].t_s"),
+        ("-.inf", "0", "", "trajectory.waypoints[1].t_s"),
+        ("3000", "0", "camera_rate_hz: 200\n", "trajectory"),
+        ("1", ".nan", "", "trajectory.waypoints[1].yaw_deg"),
+        ("1", "0", "render: {noise_std_dn: .nan}\n", "render"),
+    ] {
+        let text = mission(t1, yaw1, render);
+        let e = Mission::parse(&text, Path::new("m.yaml")).expect_err(&text);
+        assert!(
+            e.to_string().contains(&format!("m.yaml: {key}")),
+            "{text}: {e}"
+        );
+    }
+}
+
+#[test]
 fn a_mission_must_say_what_it_replays() {
     use relocd::sitl::mission::Mission;
     let both = "name: x\ndataset: /data\nscene: {room_size_m: [8, 6, 3], seed: 1}\n\

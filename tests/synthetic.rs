@@ -13,6 +13,7 @@ use relocd::params::Params;
 use relocd::sitl::flight::flu_from_imu;
 use relocd::sitl::mission::Mission;
 use relocd::sitl::render::{NoiseSpec, Scene, default_texture_dir, euroc_cameras, render_sequence};
+use relocd::sitl::replay::prepare_sequence;
 
 fn mission(extra: &str) -> Mission {
     let text = format!(
@@ -288,4 +289,46 @@ fn geometry_recovers_rendered_relative_poses_facing_a_corner() {
     let cases = [(0.0, 0.2, 0.0), (0.4, 0.0, 5.0), (0.5, 0.5, 15.0)];
     let errors = rendered_pair_errors(&scene, &a_vehicle, &cases, 3..11);
     assert_within_bounds(&errors, "facing a corner");
+}
+
+#[test]
+fn renders_racing_into_one_cache_all_read_a_complete_sequence() {
+    // Four threads ask for the same uncached sequence at once (as parallel sweeps sharing a
+    // cache do). Each must get every frame, with no partial folder left behind.
+    let cache = tempfile::tempdir().expect("temporary cache");
+    let textures = default_texture_dir();
+    let m = mission("camera_rate_hz: 20\n");
+    let counts: Vec<usize> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..4)
+            .map(|_| {
+                s.spawn(|| {
+                    let seq = prepare_sequence(&m, cache.path(), &textures).expect("sequence");
+                    for f in &seq.frames {
+                        let png = std::fs::read(&f.left).expect("left frame readable");
+                        assert!(
+                            png.starts_with(b"\x89PNG"),
+                            "{:?} is not a whole PNG",
+                            f.left
+                        );
+                    }
+                    seq.frames.len()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("thread"))
+            .collect()
+    });
+    assert!(
+        counts[0] >= 2 && counts.iter().all(|&c| c == counts[0]),
+        "{counts:?}"
+    );
+    let left: Vec<String> = std::fs::read_dir(cache.path())
+        .expect("cache")
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .collect();
+    assert_eq!(left.len(), 1, "cache holds {left:?}");
+    assert!(!left[0].starts_with(".partial"), "{left:?}");
 }

@@ -238,8 +238,10 @@ fn sweep(
     let p = load_params(params_file)?;
     let overrides = match params_file {
         Some(f) => {
+            // Already checked (size, nesting, values) by load_params above.
             let text =
-                std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
+                relocd::util::text_file::read_text(f, relocd::util::text_file::CONFIG_MAX_BYTES)
+                    .with_context(|| format!("reading {}", f.display()))?;
             Some(
                 serde_norway::from_str::<serde_norway::Value>(&text)
                     .with_context(|| format!("parsing {}", f.display()))?,

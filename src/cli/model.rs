@@ -33,6 +33,10 @@ pub enum ModelAction {
     Train {
         #[arg(long)]
         config: PathBuf,
+        /// Overrides one config value, `SECTION.KEY=VALUE` in TOML syntax (repeatable), e.g.
+        /// `--set tuples.seed=1 --set 'output.dir="build/train/seed1"'`: one row of a study.
+        #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+        overrides: Vec<String>,
     },
     /// Load the descriptor model as the daemon would and print its contract.
     Info {
@@ -92,18 +96,19 @@ pub fn command(action: ModelAction) -> anyhow::Result<ExitCode> {
                 ],
             )?;
         }
-        ModelAction::Train { config } => {
+        ModelAction::Train { config, overrides } => {
             // The script renders missing scenes and scores the heads with this same binary.
             let relocd = std::env::current_exe().context("locating the relocd binary")?;
-            run_model_tool(
-                "train.py",
-                &[
-                    "--config".as_ref(),
-                    config.as_os_str(),
-                    "--relocd".as_ref(),
-                    relocd.as_os_str(),
-                ],
-            )?;
+            let mut args: Vec<&std::ffi::OsStr> = vec![
+                "--config".as_ref(),
+                config.as_os_str(),
+                "--relocd".as_ref(),
+                relocd.as_os_str(),
+            ];
+            for o in &overrides {
+                args.extend([std::ffi::OsStr::new("--set"), std::ffi::OsStr::new(o)]);
+            }
+            run_model_tool("train.py", &args)?;
         }
         ModelAction::Info {
             model,

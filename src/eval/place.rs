@@ -76,7 +76,7 @@ fn read_ground_truth(
     queries: usize,
     refs: usize,
 ) -> Result<Vec<HashSet<usize>>, EvalError> {
-    let text = std::fs::read_to_string(path)
+    let text = crate::util::text_file::read_text(path, crate::util::text_file::TABLE_MAX_BYTES)
         .map_err(|e| dataset_err(path, format!("cannot read: {e}")))?;
     let mut gt = vec![HashSet::new(); queries];
     for (n, line) in text.lines().enumerate() {

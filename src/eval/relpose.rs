@@ -194,10 +194,12 @@ impl EvalReport {
 }
 
 fn read_text(path: &Path) -> Result<String, EvalError> {
-    std::fs::read_to_string(path).map_err(|source| EvalError::Read {
-        file: path.display().to_string(),
-        source,
-    })
+    crate::util::text_file::read_text(path, crate::util::text_file::TABLE_MAX_BYTES).map_err(
+        |source| EvalError::Read {
+            file: path.display().to_string(),
+            source,
+        },
+    )
 }
 
 fn numbers(fields: &[&str], file: &Path, line: usize) -> Result<Vec<f64>, EvalError> {

@@ -113,10 +113,12 @@ impl std::fmt::Debug for StereoRectification {
 }
 
 fn read_text(path: &Path) -> Result<String, CalibrationError> {
-    std::fs::read_to_string(path).map_err(|source| CalibrationError::Read {
-        file: path.display().to_string(),
-        source,
-    })
+    crate::util::text_file::read_text(path, crate::util::text_file::CONFIG_MAX_BYTES).map_err(
+        |source| CalibrationError::Read {
+            file: path.display().to_string(),
+            source,
+        },
+    )
 }
 
 /// Parses YAML that may begin with OpenCV's `%YAML:1.0` directive (not valid YAML 1.1/1.2: the
@@ -128,6 +130,12 @@ fn parse_yaml(text: &str, file: &str) -> Result<Yaml, CalibrationError> {
         .filter(|l| !l.trim_start().starts_with("%YAML"))
         .collect::<Vec<_>>()
         .join("\n");
+    crate::util::text_file::check_yaml_nesting(&body).map_err(|(line, what)| {
+        CalibrationError::Syntax {
+            file: file.to_string(),
+            message: format!("line {line}: {what}"),
+        }
+    })?;
     serde_norway::from_str(&body).map_err(|e| CalibrationError::Syntax {
         file: file.to_string(),
         message: e.to_string(),

@@ -60,6 +60,12 @@ fn default_camera_rate_hz() -> f64 {
     20.0
 }
 
+/// Longest flight a mission may describe, seconds (a limit on untrusted input: the renderer
+/// allocates per frame).
+pub const MAX_FLIGHT_S: f64 = 3600.0;
+/// Most frames a rendered mission may ask for (duration × camera rate).
+pub const MAX_RENDERED_FRAMES: f64 = 100_000.0;
+
 /// The virtual room: an axis-aligned box with the origin in a floor corner, x east, y north,
 /// z up (ENU), with textured wall panels and a few boxes and pillars.
 #[derive(Clone, Debug, Deserialize, PartialEq)]
@@ -233,10 +239,12 @@ pub struct Kidnap {
 impl Mission {
     /// Loads and checks a mission file.
     pub fn load(path: &Path) -> Result<Mission, MissionError> {
-        let text = std::fs::read_to_string(path).map_err(|source| MissionError::Read {
-            file: path.to_path_buf(),
-            source,
-        })?;
+        let text =
+            crate::util::text_file::read_text(path, crate::util::text_file::CONFIG_MAX_BYTES)
+                .map_err(|source| MissionError::Read {
+                    file: path.to_path_buf(),
+                    source,
+                })?;
         let mut mission = Self::parse(&text, path)?;
         let folder = path.parent().unwrap_or(Path::new("."));
         let resolve = |file: &mut PathBuf| {
@@ -258,6 +266,13 @@ impl Mission {
 
     /// Parses mission text; `file` names the source in errors.
     pub fn parse(text: &str, file: &Path) -> Result<Mission, MissionError> {
+        crate::util::text_file::check_yaml_nesting(text).map_err(|(line, what)| {
+            MissionError::Invalid {
+                file: file.to_path_buf(),
+                path: format!("line {line}"),
+                message: what,
+            }
+        })?;
         let de = serde_norway::Deserializer::from_str(text);
         let mission: Mission =
             serde_path_to_error::deserialize(de).map_err(|e| MissionError::Invalid {
@@ -333,10 +348,20 @@ impl Mission {
                 ));
             }
             for (i, p) in w.iter().enumerate() {
-                if i > 0 && p.t_s <= w[i - 1].t_s {
+                let t_path = format!("trajectory.waypoints[{i}].t_s");
+                if !(p.t_s.is_finite() && (0.0..=MAX_FLIGHT_S).contains(&p.t_s)) {
                     return Err(bad(
-                        &format!("trajectory.waypoints[{i}].t_s"),
-                        "times must increase".to_string(),
+                        &t_path,
+                        format!("{} s is not a time in [0, {MAX_FLIGHT_S}] s", p.t_s),
+                    ));
+                }
+                if i > 0 && p.t_s <= w[i - 1].t_s {
+                    return Err(bad(&t_path, "times must increase".to_string()));
+                }
+                if !p.yaw_deg.is_finite() {
+                    return Err(bad(
+                        &format!("trajectory.waypoints[{i}].yaw_deg"),
+                        format!("{} is not a finite heading in degrees", p.yaw_deg),
                     ));
                 }
                 let inside = p
@@ -355,10 +380,43 @@ impl Mission {
                 }
             }
         }
-        if self.render.noise_std_dn < 0.0 || !(0.0..0.5).contains(&self.render.exposure_jitter) {
+        if let Some(d) = self.waypoint_duration_s() {
+            let frames = d * self.camera_rate_hz;
+            if frames > MAX_RENDERED_FRAMES {
+                return Err(bad(
+                    "trajectory",
+                    format!(
+                        "{d} s at {} Hz is {frames:.0} frames to render, more than {MAX_RENDERED_FRAMES}",
+                        self.camera_rate_hz
+                    ),
+                ));
+            }
+        }
+        if let TrajectorySpec::EurocGroundtruth {
+            offset_m,
+            duration_s,
+            ..
+        } = trajectory
+        {
+            if offset_m.iter().any(|c| !c.is_finite()) {
+                return Err(bad(
+                    "trajectory.euroc_groundtruth.offset_m",
+                    "coordinates must be finite numbers".to_string(),
+                ));
+            }
+            if duration_s.is_some_and(|d| d.is_nan() || d <= 0.0 || d > MAX_FLIGHT_S) {
+                return Err(bad(
+                    "trajectory.euroc_groundtruth.duration_s",
+                    format!("must be in (0, {MAX_FLIGHT_S}] s"),
+                ));
+            }
+        }
+        if !(0.0..=255.0).contains(&self.render.noise_std_dn)
+            || !(0.0..0.5).contains(&self.render.exposure_jitter)
+        {
             return Err(bad(
                 "render",
-                "noise_std_dn must be >= 0 and exposure_jitter in [0, 0.5)".to_string(),
+                "noise_std_dn must be in [0, 255] and exposure_jitter in [0, 0.5)".to_string(),
             ));
         }
         self.check_common(file)

@@ -10,6 +10,7 @@
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use nalgebra::Isometry3;
@@ -133,14 +134,31 @@ pub fn prepare_sequence(
                 mission.scene, mission.trajectory, mission.render, mission.camera_rate_hz
             );
             let root = cache.join(format!("{}-{:016x}", mission.name, fnv1a(&key)));
-            let fresh = !root.join("mav0/cam1/data.csv").is_file();
+            let complete = |root: &Path| root.join("mav0/cam1/data.csv").is_file();
+            let fresh = !complete(&root);
             if fresh {
-                let partial = cache.join(format!(".partial-{}", std::process::id()));
+                // Rendered into a folder of its own, then renamed into place in one step: a
+                // cached sequence is complete or absent, whatever other renders run beside it.
+                static PARTS: AtomicU64 = AtomicU64::new(0);
+                let partial = cache.join(format!(
+                    ".partial-{}-{}",
+                    std::process::id(),
+                    PARTS.fetch_add(1, Ordering::Relaxed)
+                ));
                 let _ = std::fs::remove_dir_all(&partial);
                 tracing::info!(mission = %mission.name, into = %root.display(), "rendering the sequence (cached for later runs)");
                 render::render_sequence(mission, textures, &partial, None)?;
-                let _ = std::fs::remove_dir_all(&root);
-                std::fs::rename(&partial, &root).map_err(io("moving the render to", &root))?;
+                if root.is_dir() && !complete(&root) {
+                    // Left by a render that was killed before this scheme.
+                    let _ = std::fs::remove_dir_all(&root);
+                }
+                if let Err(e) = std::fs::rename(&partial, &root) {
+                    // Another render of the same sequence got there first; it is identical.
+                    if !complete(&root) {
+                        return Err(io("moving the render to", &root)(e));
+                    }
+                    let _ = std::fs::remove_dir_all(&partial);
+                }
             }
             (root, fresh)
         }

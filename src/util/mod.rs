@@ -7,3 +7,4 @@ pub mod pose;
 pub mod process;
 pub mod rng;
 pub mod stats;
+pub mod text_file;
