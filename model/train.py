@@ -101,6 +101,7 @@ SCHEMA = {
     },
     "train": {
         "losses": (list, _losses),
+        "frozen": (list, lambda v: None if all(x in th.PARAMS for x in v) and len(set(v)) == len(v) else f"must be a list of distinct names from {list(th.PARAMS)}"),
         "margin": (float, _pos),
         "epochs": (int, _pos),
         "batch_tuples": (int, _pos),
@@ -301,7 +302,7 @@ def train_one(kind, params, cfg, train, train_fixed, val, corridor, seed):
     """Trains one loss from params; returns (params, per-epoch metrics, seconds)."""
     c = cfg["train"]
     params = {k: v.copy() for k, v in params.items()}
-    opt = th.AdaDelta(params, c["adadelta_rho"], c["adadelta_eps"], c["weight_decay"])
+    opt = th.AdaDelta(params, c["adadelta_rho"], c["adadelta_eps"], c["weight_decay"], frozen=c["frozen"])
     grad = autograd.value_and_grad(th.batch_loss)
     rng = np.random.default_rng(seed)  # the same draws for every loss
     lr, best, since_best = c["learning_rate"], np.inf, 0
@@ -458,6 +459,7 @@ def run(cfg, args):
             "init_head": os.path.relpath(cfg["data"]["init_head"], PROJECT),
             "init_alpha_512": alpha,
             "epochs": cfg["train"]["epochs"],
+            "frozen": cfg["train"]["frozen"],
             "train_sequences": train.names,
             "backbone_sha256": rm.sha256_file(rm.weights_path()),
             "numpy": np.__version__,

@@ -78,15 +78,17 @@ def batch_loss(params, features, tuples, kind, margin):
 
 class AdaDelta:
     """AdaDelta (Zeiler 2012) with L2 weight decay added to the gradient and a learning-rate
-    multiplier (1.0 is plain AdaDelta)."""
+    multiplier (1.0 is plain AdaDelta). Arrays named in `frozen` keep their initial values."""
 
-    def __init__(self, params, rho, eps, weight_decay):
-        self.rho, self.eps, self.weight_decay = rho, eps, weight_decay
+    def __init__(self, params, rho, eps, weight_decay, frozen=()):
+        self.rho, self.eps, self.weight_decay, self.frozen = rho, eps, weight_decay, set(frozen)
         self.g2 = {k: np.zeros_like(v) for k, v in params.items()}
         self.d2 = {k: np.zeros_like(v) for k, v in params.items()}
 
     def step(self, params, grads, lr):
         for k in params:
+            if k in self.frozen:
+                continue
             g = grads[k] + self.weight_decay * params[k]
             self.g2[k] = self.rho * self.g2[k] + (1 - self.rho) * g * g
             delta = -np.sqrt(self.d2[k] + self.eps) / np.sqrt(self.g2[k] + self.eps) * g

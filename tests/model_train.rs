@@ -63,6 +63,7 @@ vignette_max = 0.8
 noise_std_dn_max = 6.0
 [train]
 losses = ["all_pair", "triplet"]
+frozen = []
 margin = 0.1
 epochs = 3
 batch_tuples = 8
