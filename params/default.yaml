@@ -236,6 +236,12 @@ mavlink:
   # MAVLink component id (197 = MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)
   # range: [1, 255]; default: 197
   component_id: 197
+  # the autopilot's component on system system_id (1 = MAV_COMP_ID_AUTOPILOT1): the only sender whose TIMESYNC replies are used and, with the ground station, whose PARAM_SET is applied
+  # range: [1, 255]; default: 1
+  autopilot_component_id: 1
+  # system id of the ground station that may set parameters (QGroundControl, Mission Planner and MAVProxy use 255); PARAM_SET from any other sender is ignored and counted
+  # range: [1, 255]; default: 255
+  gcs_system_id: 255
   # message carrying the corrected pose
   # range: vision_position_estimate | odometry; default: "vision_position_estimate"; [FC_POSE_MSG]; (live)
   pose_message: "vision_position_estimate"

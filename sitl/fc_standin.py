@@ -7,7 +7,11 @@ device path with ?baud=N), answers TIMESYNC requests with its own clock like an 
 prints every message it receives as one JSON line: {"t": seconds since start, "msg": name,
 "src": [system, component], "mono_ns": receive time on CLOCK_MONOTONIC, ...fields}. ACTIONS_JSON is a list of
 {"at_s": T, "do": "param_list" | "param_read" | "param_set", "id": ..., "value": ...} sent to
-system 1, component 197 at their time (after the first message from relocd has arrived).
+system 1, component 197 at their time (after the first message from relocd has arrived); an
+action may carry "src": [system, component] to send as another sender (the stand-in is system
+1, component 1) and "target": [system, component]. {"do": "forge_timesync", "tc1": N, "src":
+[s, c]} answers relocd's next TIMESYNC request first with that clock from that sender, as an
+attacker on the link would.
 The first line, {"msg": "READY"}, says the connection is open. With --tlog FILE every message
 received is also recorded in the MAVProxy/pymavlink telemetry-log format (per message: the
 receive time as a big-endian uint64 of microseconds since the UNIX epoch, then the raw
@@ -48,6 +52,21 @@ def open_link(url):
     return mavutil.mavlink_connection(url, source_system=1, source_component=1)
 
 
+class sender:
+    """Sends as another (system, component) inside a `with` block; None keeps the stand-in's."""
+
+    def __init__(self, conn, src):
+        self.mav, self.src = conn.mav, src
+
+    def __enter__(self):
+        self.saved = (self.mav.srcSystem, self.mav.srcComponent)
+        if self.src:
+            self.mav.srcSystem, self.mav.srcComponent = self.src
+
+    def __exit__(self, *_):
+        self.mav.srcSystem, self.mav.srcComponent = self.saved
+
+
 def main(url, duration_s, actions, tlog_path=None, quiet=False):
     conn = open_link(url)
     tlog = open(tlog_path, "wb") if tlog_path else None
@@ -57,6 +76,7 @@ def main(url, duration_s, actions, tlog_path=None, quiet=False):
     start = time.monotonic()
     first_seen = None
     pending = sorted(actions, key=lambda a: a["at_s"])
+    forge = None
     while time.monotonic() - start < duration_s:
         msg = conn.recv_match(blocking=True, timeout=0.02)
         now = time.monotonic() - start
@@ -71,16 +91,25 @@ def main(url, duration_s, actions, tlog_path=None, quiet=False):
                 print(json.dumps({"t": now, "mono_ns": time.monotonic_ns(), "msg": msg.get_type(),
                                   "src": [msg.get_srcSystem(), msg.get_srcComponent()], **d}), flush=True)
             if msg.get_type() == "TIMESYNC" and msg.tc1 == 0:
+                if forge is not None:
+                    with sender(conn, forge.get("src")):
+                        conn.mav.timesync_send(int(forge["tc1"]), msg.ts1)
+                    forge = None
                 conn.mav.timesync_send(time.monotonic_ns() + CLOCK_OFFSET_NS, msg.ts1)
         while pending and first_seen is not None and now >= pending[0]["at_s"]:
             a = pending.pop(0)
-            if a["do"] == "param_list":
-                conn.mav.param_request_list_send(TARGET_SYSTEM, TARGET_COMPONENT)
-            elif a["do"] == "param_read":
-                conn.mav.param_request_read_send(TARGET_SYSTEM, TARGET_COMPONENT, a["id"].encode(), -1)
-            elif a["do"] == "param_set":
-                ptype = a.get("type", mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
-                conn.mav.param_set_send(TARGET_SYSTEM, TARGET_COMPONENT, a["id"].encode(), float(a["value"]), ptype)
+            ts, tc = a.get("target", (TARGET_SYSTEM, TARGET_COMPONENT))
+            if a["do"] == "forge_timesync":
+                forge = a
+                continue
+            with sender(conn, a.get("src")):
+                if a["do"] == "param_list":
+                    conn.mav.param_request_list_send(ts, tc)
+                elif a["do"] == "param_read":
+                    conn.mav.param_request_read_send(ts, tc, a["id"].encode(), -1)
+                elif a["do"] == "param_set":
+                    ptype = a.get("type", mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+                    conn.mav.param_set_send(ts, tc, a["id"].encode(), float(a["value"]), ptype)
     return 0
 
 

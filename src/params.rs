@@ -652,6 +652,12 @@ define_params! {
         component_id: u8 = 197,
             kind: Kind::Int { min: 1, max: 255 }, unit: "", mav: None, live: false,
             doc: "MAVLink component id (197 = MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)";
+        autopilot_component_id: u8 = 1,
+            kind: Kind::Int { min: 1, max: 255 }, unit: "", mav: None, live: false,
+            doc: "the autopilot's component on system system_id (1 = MAV_COMP_ID_AUTOPILOT1): the only sender whose TIMESYNC replies are used and, with the ground station, whose PARAM_SET is applied";
+        gcs_system_id: u8 = 255,
+            kind: Kind::Int { min: 1, max: 255 }, unit: "", mav: None, live: false,
+            doc: "system id of the ground station that may set parameters (QGroundControl, Mission Planner and MAVProxy use 255); PARAM_SET from any other sender is ignored and counted";
         pose_message: PoseMessage = PoseMessage::VisionPositionEstimate,
             kind: Kind::Choice(PoseMessage::WORDS), unit: "", mav: Some("FC_POSE_MSG"), live: true,
             doc: "message carrying the corrected pose";

@@ -561,6 +561,51 @@ fn ground_station_parameters_list_read_set_reject_and_persist() {
 }
 
 #[test]
+fn only_the_autopilot_and_the_ground_station_steer() {
+    // An attacker on the link (#17): PARAM_SET from a foreign system, from the autopilot's
+    // system but another component, and broadcast to (0, 0), and a forged TIMESYNC reply
+    // (sysid 77, tc1 = 1e18 ns) racing the autopilot's. None may change anything; the ground
+    // station (255) and the autopilot (1, 1) still set parameters.
+    let (_dir, port, service, params) = rig("steer", "udpout", "");
+    let actions = r#"[
+        {"at_s": 0.5, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.5, "src": [99, 1]},
+        {"at_s": 0.6, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.51, "src": [1, 5]},
+        {"at_s": 0.7, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.52, "src": [255, 190], "target": [0, 0]},
+        {"at_s": 0.8, "do": "forge_timesync", "tc1": 1e18, "src": [77, 1]},
+        {"at_s": 1.2, "do": "param_set", "id": "VIO_KID_FEAT", "value": 25, "type": 6, "src": [255, 190]},
+        {"at_s": 1.4, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.7},
+        {"at_s": 1.6, "do": "forge_timesync", "tc1": -5, "src": [1, 1]}
+    ]"#;
+    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 5.0, actions);
+    let daemon = Daemon::start(&params);
+    let feeder = feed_steady(&service);
+    let summary = daemon.stop_after(Duration::from_millis(4500));
+    let _ = feeder.join();
+    let msgs = standin.messages();
+
+    assert_eq!(summary["link"]["foreign_ignored"], 4, "{}", summary["link"]);
+    assert_eq!(summary["link"]["params_set"], 2, "{}", summary["link"]);
+    assert!(summary["link"]["timesync_rejected"].as_u64().unwrap_or(0) >= 1);
+    let saved = relocd::params::Params::load(&params).expect("saved params");
+    assert!((saved.place_recognition.threshold - 0.7).abs() < 1e-6);
+    assert_eq!(saved.vio.kidnap_min_feat, 25);
+    // Every pose stays on the autopilot's clock (monotonic + 5 s), never the forged 1e18 ns.
+    let vpe = of_type(&msgs, "VISION_POSITION_ESTIMATE");
+    let late: Vec<f64> = vpe
+        .iter()
+        .filter(|m| m["t"].as_f64().unwrap_or(0.0) > 1.0)
+        .map(|m| {
+            m["usec"].as_f64().unwrap_or(0.0) * 1e3 - (m["mono_ns"].as_f64().unwrap_or(0.0) + 5e9)
+        })
+        .collect();
+    assert!(!late.is_empty(), "no poses after the forged reply");
+    assert!(
+        late.iter().all(|d| d.abs() < 30e6),
+        "time_usec moved off the autopilot clock: {late:?} ns"
+    );
+}
+
+#[test]
 fn a_publisher_that_crashes_and_restarts_is_received_again() {
     let (_dir, _, service, params) = rig("restart", "udpout", "");
     let daemon = Daemon::start(&params);

@@ -184,6 +184,8 @@ pub async fn run_daemon(
             connection: params.mavlink.connection.clone(),
             system_id: params.mavlink.system_id,
             component_id: params.mavlink.component_id,
+            autopilot_component_id: params.mavlink.autopilot_component_id,
+            gcs_system_id: params.mavlink.gcs_system_id,
             params_file: config.params_file,
         },
         LinkInputs {

@@ -112,6 +112,12 @@ pub struct LinkStats {
     pub connects: u64,
     pub params_set: u64,
     pub params_rejected: u64,
+    /// PARAM_SET and TIMESYNC replies ignored because of who sent them or how they were
+    /// addressed (a foreign system or component, a broadcast PARAM_SET).
+    pub foreign_ignored: u64,
+    /// TIMESYNC replies ignored for their content (a clock at or below zero, a jump not yet
+    /// confirmed by consistent samples).
+    pub timesync_rejected: u64,
     pub timesync_offset_ns: Option<i64>,
 }
 
@@ -130,6 +136,11 @@ pub struct LinkConfig {
     pub connection: String,
     pub system_id: u8,
     pub component_id: u8,
+    /// The autopilot is (system_id, autopilot_component_id): its TIMESYNC replies are the only
+    /// ones used.
+    pub autopilot_component_id: u8,
+    /// With the autopilot, the only sender whose PARAM_SET is applied.
+    pub gcs_system_id: u8,
     /// Where accepted ground-station changes are persisted (atomically); `None` keeps them in
     /// memory only.
     pub params_file: Option<PathBuf>,
@@ -320,23 +331,47 @@ async fn serve(config: LinkConfig, mut inputs: LinkInputs) -> LinkStats {
 struct TimeSync {
     /// autopilot_ns − local_ns, filtered.
     offset_ns: Option<i64>,
+    /// A jump away from `offset_ns` and how many consistent samples have confirmed it.
+    jump: Option<(i64, u32)>,
 }
 
 impl TimeSync {
     /// Round trips slower than this are ignored: their midpoint is too uncertain.
     const MAX_RTT_NS: i64 = 50_000_000;
+    /// Samples this close to the estimate refine it; farther ones are a jump.
+    const JUMP_NS: i64 = 100_000_000;
+    /// Consistent samples needed before a jump (an autopilot reboot) is adopted, so that one
+    /// stray or forged reply cannot move every pose's time.
+    const JUMP_CONFIRMATIONS: u32 = 3;
 
-    fn observe(&mut self, sent_local_ns: i64, autopilot_ns: i64, now_local_ns: i64) {
+    /// Takes a reply to our request `sent_local_ns`; false when it was not used.
+    fn observe(&mut self, sent_local_ns: i64, autopilot_ns: i64, now_local_ns: i64) -> bool {
         let rtt = now_local_ns - sent_local_ns;
-        if !(0..=Self::MAX_RTT_NS).contains(&rtt) {
-            return;
+        if !(0..=Self::MAX_RTT_NS).contains(&rtt) || autopilot_ns <= 0 {
+            return false;
         }
         let sample = autopilot_ns - (sent_local_ns + now_local_ns) / 2;
-        self.offset_ns = Some(match self.offset_ns {
-            // Jumps beyond 100 ms mean the autopilot rebooted: take the new offset at once.
-            Some(old) if (sample - old).abs() < 100_000_000 => old + (sample - old) / 8,
-            _ => sample,
-        });
+        match self.offset_ns {
+            None => self.offset_ns = Some(sample),
+            Some(old) if (sample - old).abs() < Self::JUMP_NS => {
+                self.offset_ns = Some(old + (sample - old) / 8);
+                self.jump = None;
+            }
+            Some(_) => {
+                let seen = match self.jump {
+                    Some((j, n)) if (sample - j).abs() < Self::JUMP_NS => n + 1,
+                    _ => 1,
+                };
+                if seen >= Self::JUMP_CONFIRMATIONS {
+                    self.offset_ns = Some(sample);
+                    self.jump = None;
+                    return true;
+                }
+                self.jump = Some((sample, seen));
+                return false;
+            }
+        }
+        true
     }
 
     /// `time_usec` for a moment: the autopilot's clock once synced, else the local one.
@@ -458,6 +493,15 @@ impl Link<'_> {
         self.stats.poses_sent += 1;
     }
 
+    fn from_autopilot(&self, header: &MavHeader) -> bool {
+        header.system_id == u32::from(self.config.system_id)
+            && header.component_id == self.config.autopilot_component_id
+    }
+
+    fn may_set_params(&self, header: &MavHeader) -> bool {
+        self.from_autopilot(header) || header.system_id == u32::from(self.config.gcs_system_id)
+    }
+
     fn addressed_to_us(&self, target_system: u8, target_component: u8) -> bool {
         (target_system == 0 || target_system == self.config.system_id)
             && (target_component == 0 || target_component == self.config.component_id)
@@ -482,7 +526,14 @@ impl Link<'_> {
                 }))
                 .await;
             }
-            MavMessage::TIMESYNC(t) => timesync.observe(t.ts1, t.tc1, now_mono_ns(t0)),
+            MavMessage::TIMESYNC(_) if !self.from_autopilot(&header) => {
+                self.stats.foreign_ignored += 1;
+            }
+            MavMessage::TIMESYNC(t) => {
+                if !timesync.observe(t.ts1, t.tc1, now_mono_ns(t0)) {
+                    self.stats.timesync_rejected += 1;
+                }
+            }
             MavMessage::PARAM_REQUEST_LIST(r)
                 if self.addressed_to_us(r.target_system, r.target_component) =>
             {
@@ -507,8 +558,21 @@ impl Link<'_> {
                 }
             }
             MavMessage::PARAM_SET(s)
-                if self.addressed_to_us(s.target_system, s.target_component) =>
+                if !self.may_set_params(&header)
+                    || s.target_system != self.config.system_id
+                    || s.target_component != self.config.component_id =>
             {
+                // Only the autopilot and the ground station steer, and only by name.
+                self.stats.foreign_ignored += 1;
+                tracing::warn!(
+                    system = header.system_id,
+                    component = header.component_id,
+                    target_system = s.target_system,
+                    target_component = s.target_component,
+                    "PARAM_SET ignored: not from the autopilot or ground station, or not addressed to relocd"
+                );
+            }
+            MavMessage::PARAM_SET(s) => {
                 self.handle_param_set(
                     &params_protocol::id_text(&s.param_id),
                     s.param_value,
@@ -570,6 +634,29 @@ impl Link<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn one_forged_timesync_reply_cannot_move_the_clock_but_a_real_reboot_does() {
+        let mut ts = TimeSync::default();
+        // Replies 1 ms after each request, autopilot clock 5 s ahead.
+        let reply = |ts: &mut TimeSync, t: i64, offset: i64| {
+            ts.observe(t, t + 500_000 + offset, t + 1_000_000)
+        };
+        assert!(reply(&mut ts, 1_000_000_000, 5_000_000_000));
+        assert_eq!(ts.offset_ns, Some(5_000_000_000));
+        // A forged clock (tc1 = 1e18 ns), a negative one, and a reply to no recent request.
+        assert!(!reply(&mut ts, 2_000_000_000, 1_000_000_000_000_000_000));
+        assert!(!ts.observe(3_000_000_000, -5, 3_001_000_000));
+        assert!(!ts.observe(1_000_000_000, 9_000_000_000, 4_000_000_000));
+        assert_eq!(ts.offset_ns, Some(5_000_000_000));
+        // An autopilot reboot: its clock restarts, and three consistent replies confirm it.
+        let after = -3_000_000_000;
+        assert!(!reply(&mut ts, 5_000_000_000, after));
+        assert!(!reply(&mut ts, 6_000_000_000, after));
+        assert_eq!(ts.offset_ns, Some(5_000_000_000));
+        assert!(reply(&mut ts, 7_000_000_000, after));
+        assert_eq!(ts.offset_ns, Some(after));
+    }
 
     #[test]
     fn events_that_find_the_queue_full_are_dropped_and_counted() {
