@@ -565,7 +565,7 @@ fn only_the_autopilot_and_the_ground_station_steer() {
     // An attacker on the link (#17): PARAM_SET from a foreign system, from the autopilot's
     // system but another component, and broadcast to (0, 0), and a forged TIMESYNC reply
     // (sysid 77, tc1 = 1e18 ns) racing the autopilot's. None may change anything; the ground
-    // station (255) and the autopilot (1, 1) still set parameters.
+    // station (255) and the autopilot (1, 1) still set parameters, with the right param_type.
     let (_dir, port, service, params) = rig("steer", "udpout", "");
     let actions = r#"[
         {"at_s": 0.5, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.5, "src": [99, 1]},
@@ -573,6 +573,7 @@ fn only_the_autopilot_and_the_ground_station_steer() {
         {"at_s": 0.7, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.52, "src": [255, 190], "target": [0, 0]},
         {"at_s": 0.8, "do": "forge_timesync", "tc1": 1e18, "src": [77, 1]},
         {"at_s": 1.2, "do": "param_set", "id": "VIO_KID_FEAT", "value": 25, "type": 6, "src": [255, 190]},
+        {"at_s": 1.3, "do": "param_set", "id": "VIO_KID_FEAT", "value": 40, "src": [255, 190]},
         {"at_s": 1.4, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.7},
         {"at_s": 1.6, "do": "forge_timesync", "tc1": -5, "src": [1, 1]}
     ]"#;
@@ -585,6 +586,8 @@ fn only_the_autopilot_and_the_ground_station_steer() {
 
     assert_eq!(summary["link"]["foreign_ignored"], 4, "{}", summary["link"]);
     assert_eq!(summary["link"]["params_set"], 2, "{}", summary["link"]);
+    // The set of an integer parameter announced as REAL32 is refused, not cast.
+    assert_eq!(summary["link"]["params_rejected"], 1, "{}", summary["link"]);
     assert!(summary["link"]["timesync_rejected"].as_u64().unwrap_or(0) >= 1);
     let saved = relocd::params::Params::load(&params).expect("saved params");
     assert!((saved.place_recognition.threshold - 0.7).abs() < 1e-6);

@@ -576,6 +576,7 @@ impl Link<'_> {
                 self.handle_param_set(
                     &params_protocol::id_text(&s.param_id),
                     s.param_value,
+                    s.param_type,
                     params,
                 )
                 .await;
@@ -584,9 +585,15 @@ impl Link<'_> {
         }
     }
 
-    async fn handle_param_set(&mut self, id: &str, value: f32, params: &watch::Sender<Params>) {
+    async fn handle_param_set(
+        &mut self,
+        id: &str,
+        value: f32,
+        ty: apm::MavParamType,
+        params: &watch::Sender<Params>,
+    ) {
         let mut candidate = params.borrow().clone();
-        let outcome = params_protocol::apply_set(&mut candidate, id, value);
+        let outcome = params_protocol::apply_set(&mut candidate, id, value, ty);
         let index = match outcome {
             Ok(index) => {
                 // Persist before taking effect: what the ground station sees acknowledged

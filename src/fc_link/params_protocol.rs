@@ -88,13 +88,19 @@ pub fn index_of(id: &str) -> Option<usize> {
     Params::mav_params().position(|p| p.mav_id == Some(id))
 }
 
-/// Applies a `PARAM_SET`. On success returns the index of the changed parameter; on rejection
-/// the parameters are unchanged and the reason names the parameter and the expectation.
-pub fn apply_set(params: &mut Params, id: &str, x: f32) -> Result<usize, String> {
+/// Applies a `PARAM_SET` of `x` announced as type `ty`. On success returns the index of the
+/// changed parameter; on rejection the parameters are unchanged and the reason names the
+/// parameter and the expectation. A type other than the one the parameter is announced with
+/// is refused: the sender has encoded the value for another parameter.
+pub fn apply_set(params: &mut Params, id: &str, x: f32, ty: MavParamType) -> Result<usize, String> {
     let index = index_of(id).ok_or_else(|| format!("{id}: no such parameter"))?;
     let info = Params::mav_params()
         .nth(index)
         .ok_or_else(|| format!("{id}: no such parameter"))?;
+    let want = mav_type(&info.kind);
+    if ty != want {
+        return Err(format!("{id}: param_type {ty:?}, expected {want:?}"));
+    }
     let value = from_f32(info, x).map_err(|e| format!("{id}: {e}"))?;
     params.set(info.path, &value).map_err(|e| match e {
         SetError::Rejected { message, .. } => format!("{id}: {message}"),
@@ -115,30 +121,38 @@ pub fn id_text(raw: &mavlink::types::CharArray<16>) -> String {
 mod tests {
     use super::*;
 
+    const REAL: MavParamType = MavParamType::MAV_PARAM_TYPE_REAL32;
+    const INT: MavParamType = MavParamType::MAV_PARAM_TYPE_INT32;
+
     #[test]
     fn set_round_trips_each_kind_and_rejects_bad_values() {
         let mut p = Params::default();
-        assert!(apply_set(&mut p, "PR_THRESHOLD", 0.65).is_ok());
+        assert!(apply_set(&mut p, "PR_THRESHOLD", 0.65, REAL).is_ok());
         assert!((p.place_recognition.threshold - 0.65).abs() < 1e-6);
-        assert!(apply_set(&mut p, "VIO_KID_FEAT", 25.0).is_ok());
+        assert!(apply_set(&mut p, "VIO_KID_FEAT", 25.0, INT).is_ok());
         assert_eq!(p.vio.kidnap_min_feat, 25);
-        assert!(apply_set(&mut p, "FC_POSE_MSG", 1.0).is_ok());
+        assert!(apply_set(&mut p, "FC_POSE_MSG", 1.0, INT).is_ok());
         assert_eq!(p.mavlink.pose_message, crate::params::PoseMessage::Odometry);
 
         let before = p.clone();
-        let e = apply_set(&mut p, "PR_THRESHOLD", 1.5)
+        let e = apply_set(&mut p, "PR_THRESHOLD", 1.5, REAL)
             .err()
             .unwrap_or_default();
         assert!(e.contains("outside the range [0, 1]"), "{e}");
-        let e = apply_set(&mut p, "VIO_KID_FEAT", 2.5)
+        let e = apply_set(&mut p, "VIO_KID_FEAT", 2.5, INT)
             .err()
             .unwrap_or_default();
         assert!(e.contains("not an integer"), "{e}");
-        let e = apply_set(&mut p, "FC_POSE_MSG", 7.0)
+        let e = apply_set(&mut p, "FC_POSE_MSG", 7.0, INT)
             .err()
             .unwrap_or_default();
         assert!(e.contains("not an index"), "{e}");
-        assert!(apply_set(&mut p, "NO_SUCH", 1.0).is_err());
+        assert!(apply_set(&mut p, "NO_SUCH", 1.0, REAL).is_err());
+        // 25 encoded as a float for an integer parameter: refused, not cast.
+        let e = apply_set(&mut p, "VIO_KID_FEAT", 30.0, REAL)
+            .err()
+            .unwrap_or_default();
+        assert!(e.contains("expected MAV_PARAM_TYPE_INT32"), "{e}");
         assert_eq!(p, before, "a rejected set changed the parameters");
     }
 
