@@ -493,13 +493,13 @@ impl Link<'_> {
         self.stats.poses_sent += 1;
     }
 
-    fn from_autopilot(&self, header: &MavHeader) -> bool {
+    fn is_autopilot(&self, header: &MavHeader) -> bool {
         header.system_id == u32::from(self.config.system_id)
             && header.component_id == self.config.autopilot_component_id
     }
 
     fn may_set_params(&self, header: &MavHeader) -> bool {
-        self.from_autopilot(header) || header.system_id == u32::from(self.config.gcs_system_id)
+        self.is_autopilot(header) || header.system_id == u32::from(self.config.gcs_system_id)
     }
 
     fn addressed_to_us(&self, target_system: u8, target_component: u8) -> bool {
@@ -526,13 +526,12 @@ impl Link<'_> {
                 }))
                 .await;
             }
-            MavMessage::TIMESYNC(_) if !self.from_autopilot(&header) => {
+            MavMessage::TIMESYNC(_) if !self.is_autopilot(&header) => {
                 self.stats.foreign_ignored += 1;
             }
             MavMessage::TIMESYNC(t) => {
-                if !timesync.observe(t.ts1, t.tc1, now_mono_ns(t0)) {
-                    self.stats.timesync_rejected += 1;
-                }
+                let used = timesync.observe(t.ts1, t.tc1, now_mono_ns(t0));
+                self.stats.timesync_rejected += u64::from(!used);
             }
             MavMessage::PARAM_REQUEST_LIST(r)
                 if self.addressed_to_us(r.target_system, r.target_component) =>
