@@ -195,7 +195,8 @@ def _in_project(p):
 class Split:
     """Frames of several sequences: features [F, N, C] and tuples indexing them."""
 
-    def __init__(self):
+    def __init__(self, positives):
+        self.m = positives
         self.features, self.tuples, self.names = [], [], []
         self.pools = []  # per sequence: (positive matrix, negative matrix, frame offset)
 
@@ -500,8 +501,7 @@ def td_split(cfg, relocd, part, rng):
     sources = [(os.path.splitext(os.path.basename(m))[0], m, None) for m in d[f"{part}_missions"]]
     if d[f"{part}_rooms"]:
         sources += train_scenes.generate(os.path.join(d["cache_dir"], "rooms"), d[f"{part}_rooms"], d[f"{part}_room_seed"], d["textures"], d["fit_images"])
-    s = Split()
-    s.m = cfg["tuples"]["positives"]
+    s = Split(cfg["tuples"]["positives"])
     s.add_sequences(sources, cfg, relocd, cfg["tuples"][f"{part}_tuples"], rng, cfg["augment"] if part == "train" else None)
     return s
 
