@@ -1,5 +1,6 @@
-"""Data for model/train.py: rendered sequences with ground-truth camera poses, the VPR-Bench
-corridor, cached backbone features, and the (query, positives, negatives) tuples.
+"""Data for model/train.py: rendered sequences with ground-truth camera poses, their view
+overlap (wall footprints), camera augmentations, the VPR-Bench corridor, cached backbone
+features, and the (query, positives, negatives) tuples.
 
 A frame's place is its left camera's centre and optical axis in the ground-truth world frame
 (EuRoC ASL layout: the body pose of state_groundtruth_estimate0 composed with cam0's T_BS).
