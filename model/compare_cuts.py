@@ -47,7 +47,7 @@ def fitted_network(sd, f, cut, width):
     else:
         x, squash = f, None
     c, alpha = fit.fit_clusters(fit.normalise(x), rng)
-    assign = rm._coupled_assignment(c, alpha)
+    assign = rm.coupled_assignment(c, alpha)
     return rm.netvlad_graph(sd, cut, squash, c.astype(np.float32), assign, f"cut{cut}_squash{width}")
 
 

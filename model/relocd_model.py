@@ -151,7 +151,7 @@ HEAD_ARRAYS = ("squash_weight", "squash_bias", "centroids_512", "centroids_1536"
 ASSIGN_ARRAYS = ("assign_weight_512", "assign_bias_512")
 
 
-def _coupled_assignment(centroids, alpha):
+def coupled_assignment(centroids, alpha):
     """The fitted head's soft assignment as (w, b): logits alpha * (c_k/|c_k|) . x, no bias."""
     unit = centroids / np.linalg.norm(centroids, axis=1, keepdims=True)
     return (alpha * unit).astype(np.float32), np.zeros(len(centroids), np.float32)
@@ -188,8 +188,8 @@ def load_head(head_dir):
     if trained:
         arrays["assign_512"] = (arrays.pop("assign_weight_512"), arrays.pop("assign_bias_512"))
     else:
-        arrays["assign_512"] = _coupled_assignment(arrays["centroids_512"], float(meta["alpha_512"]))
-    arrays["assign_1536"] = _coupled_assignment(arrays["centroids_1536"], float(meta["alpha_1536"]))
+        arrays["assign_512"] = coupled_assignment(arrays["centroids_512"], float(meta["alpha_512"]))
+    arrays["assign_1536"] = coupled_assignment(arrays["centroids_1536"], float(meta["alpha_1536"]))
     return arrays, meta
 
 

@@ -107,6 +107,18 @@ fn of_type<'a>(msgs: &'a [Value], t: &str) -> Vec<&'a Value> {
     msgs.iter().filter(|m| m["msg"] == t).collect()
 }
 
+/// For each pose received after `after_s`: its `time_usec` minus the stand-in's autopilot clock
+/// at arrival (its monotonic clock + 5 s), in ns.
+fn autopilot_clock_error_ns(poses: &[&Value], after_s: f64) -> Vec<f64> {
+    poses
+        .iter()
+        .filter(|m| m["t"].as_f64().unwrap_or(0.0) > after_s)
+        .map(|m| {
+            m["usec"].as_f64().unwrap_or(0.0) * 1e3 - (m["mono_ns"].as_f64().unwrap_or(0.0) + 5e9)
+        })
+        .collect()
+}
+
 fn write_params(dir: &Path, service: &str, connection: &str, extra: &str) -> PathBuf {
     let path = dir.join("params.yaml");
     let yaml = format!(
@@ -225,13 +237,7 @@ fn udp_vision_position_estimate_frames_rate_heartbeat_and_reset_counter() {
     }
     // TIMESYNC: once the stand-in answered, time_usec is in its clock (monotonic + 5 s), and
     // the pose left us within a few ms of its arrival.
-    let synced: Vec<f64> = vpe
-        .iter()
-        .filter(|m| m["t"].as_f64().unwrap_or(0.0) > 2.0)
-        .map(|m| {
-            m["usec"].as_f64().unwrap_or(0.0) * 1e3 - (m["mono_ns"].as_f64().unwrap_or(0.0) + 5e9)
-        })
-        .collect();
+    let synced = autopilot_clock_error_ns(&vpe, 2.0);
     assert!(!synced.is_empty());
     assert!(
         synced.iter().all(|d| d.abs() < 30e6),
@@ -594,13 +600,7 @@ fn only_the_autopilot_and_the_ground_station_steer() {
     assert_eq!(saved.vio.kidnap_min_feat, 25);
     // Every pose stays on the autopilot's clock (monotonic + 5 s), never the forged 1e18 ns.
     let vpe = of_type(&msgs, "VISION_POSITION_ESTIMATE");
-    let late: Vec<f64> = vpe
-        .iter()
-        .filter(|m| m["t"].as_f64().unwrap_or(0.0) > 1.0)
-        .map(|m| {
-            m["usec"].as_f64().unwrap_or(0.0) * 1e3 - (m["mono_ns"].as_f64().unwrap_or(0.0) + 5e9)
-        })
-        .collect();
+    let late = autopilot_clock_error_ns(&vpe, 1.0);
     assert!(!late.is_empty(), "no poses after the forged reply");
     assert!(
         late.iter().all(|d| d.abs() < 30e6),

@@ -349,7 +349,7 @@ impl Mission {
             }
             for (i, p) in w.iter().enumerate() {
                 let t_path = format!("trajectory.waypoints[{i}].t_s");
-                if !(p.t_s.is_finite() && (0.0..=MAX_FLIGHT_S).contains(&p.t_s)) {
+                if !(0.0..=MAX_FLIGHT_S).contains(&p.t_s) {
                     return Err(bad(
                         &t_path,
                         format!("{} s is not a time in [0, {MAX_FLIGHT_S}] s", p.t_s),
