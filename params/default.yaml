@@ -239,9 +239,27 @@ mavlink:
   # the autopilot's component on system system_id (1 = MAV_COMP_ID_AUTOPILOT1): the only sender whose TIMESYNC replies are used and, with the ground station, whose PARAM_SET is applied
   # range: [1, 255]; default: 1
   autopilot_component_id: 1
-  # system id of the ground station that may set parameters (QGroundControl, Mission Planner and MAVProxy use 255); PARAM_SET from any other sender is ignored and counted
-  # range: [1, 255]; default: 255
-  gcs_system_id: 255
+  # system ids of the ground stations that may set parameters (QGroundControl, Mission Planner and MAVProxy use 255); PARAM_SET from any other sender is ignored and counted
+  # range: system ids 1..255, comma-separated; default: "255"
+  gcs_system_ids: "255"
+  # take MAVLink 1 frames; off by default, since PX4 and ArduPilot speak MAVLink 2 and MAVLink 1 cannot be signed (always refused while signing is on)
+  # range: true | false; default: false
+  accept_mavlink1: false
+  # local address of a udpout or udpbcast socket; empty: the interface that reaches the destination (loopback for loopback), never every interface
+  # range: an IPv4 or IPv6 address, or empty; default: ""
+  bind_address: ""
+  # MAVLink 2 signing: file holding the 32-byte secret key as 64 hex characters, readable by its owner only (chmod 600); empty: signing off. With signing on, every frame sent is signed and every frame received must be
+  # range: text (may be empty); default: ""
+  signing_key_file: ""
+  # MAVLink 2 signing: the link id put in relocd's signatures
+  # range: [0, 255]; default: 0
+  signing_link_id: 0
+  # MAVLink 2 signing: still take unsigned HEARTBEAT and RADIO_STATUS (as PX4 does; a radio cannot sign what it inserts); relocd acts on neither
+  # range: true | false; default: false
+  signing_unsigned_heartbeat_radio: false
+  # no pose from the VIO for this long turns the heartbeat from ACTIVE to CRITICAL, with a STATUSTEXT, until poses come again
+  # unit: s; range: [0.1, 10]; default: 0.5; [FC_VIO_TIMEOUT]; (live)
+  vio_timeout_s: 0.5
   # message carrying the corrected pose
   # range: vision_position_estimate | odometry; default: "vision_position_estimate"; [FC_POSE_MSG]; (live)
   pose_message: "vision_position_estimate"

@@ -24,9 +24,13 @@ enum Command {
     /// Run the daemon: VIO and keyframes in over iceoryx2, corrected poses out over MAVLink,
     /// until SIGINT or SIGTERM. Prints a JSON summary of its counters on exit.
     Run {
-        /// Parameters file; ground-station changes are persisted back into it.
+        /// Parameters file (read only: ground-station changes go to the state folder).
         #[arg(long, default_value = "params/default.yaml")]
         params: PathBuf,
+        /// State folder: ground-station parameter overrides and the signing timestamp
+        /// (default: $STATE_DIRECTORY, $XDG_STATE_HOME/relocd or ~/.local/state/relocd).
+        #[arg(long)]
+        state_dir: Option<PathBuf>,
         /// Override `mavlink.connection` (e.g. udpout:127.0.0.1:14540, serial:/dev/ttyACM0:921600).
         #[arg(long)]
         mavlink: Option<String>,
@@ -78,9 +82,10 @@ fn main() -> ExitCode {
     let result = match Cli::parse().command {
         Command::Run {
             params,
+            state_dir,
             mavlink,
             trajectory_out,
-        } => cli::run::command(params, mavlink, trajectory_out),
+        } => cli::run::command(params, state_dir, mavlink, trajectory_out),
         Command::Sitl { replay, action } => cli::sitl::command(replay, action),
         Command::Eval { action } => cli::eval::command(action),
         Command::Bench { action } => cli::bench::command(action),

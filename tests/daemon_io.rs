@@ -17,10 +17,14 @@ struct Daemon {
 }
 
 impl Daemon {
-    /// Starts `relocd run` and waits until its input services are open.
+    /// Starts `relocd run` and waits until its input services are open; its state folder is
+    /// `state` beside the params file.
     fn start(params: &Path) -> Daemon {
+        let state = params.with_file_name("state");
         let mut child = Command::new(env!("CARGO_BIN_EXE_relocd"))
             .args(["run", "--params", params.to_str().expect("path")])
+            .arg("--state-dir")
+            .arg(&state)
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
@@ -496,22 +500,34 @@ fn serial_pty_pair_carries_poses_and_survives_the_device_vanishing() {
 }
 
 #[test]
-fn ground_station_parameters_list_read_set_reject_and_persist() {
-    let (_dir, port, _, params) = rig("params", "udpout", "");
+fn ground_station_parameters_list_read_set_reject_and_persist_apart_from_the_users_file() {
+    let (dir, port, _, params) = rig("params", "udpout", "");
+    // The user's file: comments, their own mode, reached through a symlink.
+    let user_text = format!(
+        "# my drone\n{}# tuned by hand\n",
+        std::fs::read_to_string(&params).expect("params")
+    );
+    let real = dir.path().join("mine.yaml");
+    std::fs::write(&real, &user_text).expect("write");
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(&real, std::fs::Permissions::from_mode(0o600)).expect("chmod");
+    }
+    std::fs::remove_file(&params).expect("rm");
+    std::os::unix::fs::symlink(&real, &params).expect("symlink");
     let count = relocd::params::Params::mav_params().count();
     let actions = r#"[
         {"at_s": 0.3, "do": "param_list"},
         {"at_s": 1.0, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.65},
         {"at_s": 1.5, "do": "param_set", "id": "PR_THRESHOLD", "value": 1.5},
         {"at_s": 2.0, "do": "param_set", "id": "VIO_KID_FEAT", "value": 25, "type": 6},
+        {"at_s": 2.2, "do": "param_set", "id": "PG_MAX_ITER", "value": 20, "type": 6},
+        {"at_s": 2.3, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.6, "type": 200},
         {"at_s": 2.5, "do": "param_read", "id": "PR_THRESHOLD"}
     ]"#;
-    // The last request goes out at 2.5 s; the rest of the window lets its reply through even
-    // when the link task is stalled in the params file's fsync under parallel test load (the
-    // write still happens inside the link task; #17 moves it out).
-    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 6.0, actions);
+    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 4.0, actions);
     let daemon = Daemon::start(&params);
-    let summary = daemon.stop_after(Duration::from_millis(5800));
+    let summary = daemon.stop_after(Duration::from_millis(3800));
     let msgs = standin.messages();
 
     let values = of_type(&msgs, "PARAM_VALUE");
@@ -526,8 +542,9 @@ fn ground_station_parameters_list_read_set_reject_and_persist() {
         .filter(|m| m["param_id"] == "PR_THRESHOLD")
         .map(|m| m["param_value"].as_f64().unwrap_or(-1.0))
         .collect();
-    // list (0.8), accepted set (0.65), rejected set answered with the unchanged 0.65, read (0.65).
-    assert_eq!(threshold.len(), 4, "{threshold:?}");
+    // list (0.8), accepted set (0.65), rejected set answered with the unchanged 0.65, the set
+    // of an unknown param_type answered likewise, read (0.65).
+    assert_eq!(threshold.len(), 5, "{threshold:?}");
     assert!((threshold[0] - 0.8).abs() < 1e-6);
     assert!(
         threshold[1..].iter().all(|v| (v - 0.65).abs() < 1e-6),
@@ -537,19 +554,59 @@ fn ground_station_parameters_list_read_set_reject_and_persist() {
         .iter()
         .filter_map(|m| m["text"].as_str())
         .collect();
-    assert!(
-        texts
-            .iter()
-            .any(|t| t.contains("PR_THRESHOLD") && t.contains("outside")),
-        "{texts:?}"
-    );
-    assert_eq!(summary["link"]["params_set"], 2);
-    assert_eq!(summary["link"]["params_rejected"], 1);
+    // Long texts arrive in 50-character chunks, in order.
+    let joined = texts.concat();
+    for expected in [
+        "PR_THRESHOLD: 1.5 is outside",
+        "PR_THRESHOLD: param_type 200 is no MAV_PARAM_TYPE",
+        "PG_MAX_ITER stored; takes effect at restart",
+    ] {
+        assert!(joined.contains(expected), "{expected:?} not in {texts:?}");
+    }
+    assert_eq!(summary["link"]["params_set"], 3);
+    assert_eq!(summary["link"]["params_rejected"], 2);
 
-    // Persisted atomically into the params file: a restarted daemon has the new values.
-    let saved = relocd::params::Params::load(&params).expect("saved params load");
-    assert!((saved.place_recognition.threshold - 0.65).abs() < 1e-6);
-    assert_eq!(saved.vio.kidnap_min_feat, 25);
+    // The user's file is untouched (bytes, mode, symlink); the changes are in the overrides.
+    assert_eq!(
+        std::fs::read_to_string(&real).ok().as_deref(),
+        Some(user_text.as_str())
+    );
+    assert!(std::fs::symlink_metadata(&params).is_ok_and(|m| m.file_type().is_symlink()));
+    let overrides = dir.path().join("state/param_overrides.yaml");
+    let text = std::fs::read_to_string(&overrides).expect("overrides file");
+    assert!(
+        text.contains("threshold: 0.65") && text.contains("kidnap_min_feat: 25"),
+        "{text}"
+    );
+    assert!(
+        !text.contains("connection"),
+        "only ground-station changes: {text}"
+    );
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(&real)
+            .map(|m| m.permissions().mode() & 0o777)
+            .ok();
+        assert_eq!(mode, Some(0o600));
+    }
+    // `params list` says where each value comes from.
+    let list = Command::new(env!("CARGO_BIN_EXE_relocd"))
+        .args(["params", "list", "--json", "--file"])
+        .arg(&params)
+        .arg("--state-dir")
+        .arg(dir.path().join("state"))
+        .output()
+        .expect("params list");
+    let rows: Value = serde_json::from_slice(&list.stdout).expect("list JSON");
+    assert_eq!(
+        rows["place_recognition.threshold"]["source"],
+        "ground station"
+    );
+    assert_eq!(rows["mavlink.connection"]["source"], "file");
+    assert_eq!(rows["pose_graph.max_iterations"]["live"], false);
+    assert_eq!(rows["vio.max_speed_mps"]["source"], "default");
+
+    // A restarted daemon has the new values.
     let standin = Standin::start(
         &format!("udpin:127.0.0.1:{port}"),
         2.0,
@@ -595,7 +652,10 @@ fn only_the_autopilot_and_the_ground_station_steer() {
     // The set of an integer parameter announced as REAL32 is refused, not cast.
     assert_eq!(summary["link"]["params_rejected"], 1, "{}", summary["link"]);
     assert!(summary["link"]["timesync_rejected"].as_u64().unwrap_or(0) >= 1);
-    let saved = relocd::params::Params::load(&params).expect("saved params");
+    let overrides = params.with_file_name("state").join("param_overrides.yaml");
+    let mut saved = relocd::params::Params::load(&params).expect("params");
+    let o = relocd::params::overrides::Overrides::load(&overrides).expect("overrides");
+    saved.apply(&o.entries(), "overrides").expect("apply");
     assert!((saved.place_recognition.threshold - 0.7).abs() < 1e-6);
     assert_eq!(saved.vio.kidnap_min_feat, 25);
     // Every pose stays on the autopilot's clock (monotonic + 5 s), never the forged 1e18 ns.
@@ -775,6 +835,8 @@ fn a_corrupt_descriptor_model_fails_start_up_with_one_clear_error() {
     );
     let out = Command::new(env!("CARGO_BIN_EXE_relocd"))
         .args(["run", "--params", params.to_str().expect("path")])
+        .arg("--state-dir")
+        .arg(dir.path().join("state"))
         .output()
         .expect("run relocd");
     assert!(!out.status.success(), "relocd started with a corrupt model");
@@ -792,6 +854,9 @@ fn an_unusable_calibration_or_link_string_fails_start_up_with_one_clear_error() 
     let dir = tempfile::tempdir().expect("tmp");
     let broken = dir.path().join("camchain.yaml");
     std::fs::write(&broken, "cam0: {intrinsics: [1, 2]}\n").expect("write");
+    // A signing key others may read is refused, naming the fix.
+    let open_key = dir.path().join("signing.key");
+    std::fs::write(&open_key, "ab".repeat(32)).expect("write");
     for (name, connection, extra, expect) in [
         (
             "missing_calib",
@@ -811,18 +876,34 @@ fn an_unusable_calibration_or_link_string_fails_start_up_with_one_clear_error() 
             String::new(),
             "mavlink.connection",
         ),
+        (
+            "readable_key",
+            "udpout:127.0.0.1:9",
+            format!("  signing_key_file: \"{}\"\n", open_key.display()),
+            "chmod 600",
+        ),
+        (
+            "bad_gcs_ids",
+            "udpout:127.0.0.1:9",
+            "  gcs_system_ids: \"255, 0\"\n".to_string(),
+            "mavlink.gcs_system_ids",
+        ),
     ] {
         let sub = dir.path().join(name);
         std::fs::create_dir_all(&sub).expect("dir");
         let params = write_params(&sub, &service_name(name), connection, &extra);
         let out = Command::new(env!("CARGO_BIN_EXE_relocd"))
             .args(["run", "--params", params.to_str().expect("path")])
+            .arg("--state-dir")
+            .arg(sub.join("state"))
             .output()
             .expect("run relocd");
         assert!(!out.status.success(), "{name}: relocd started");
         let stderr = String::from_utf8_lossy(&out.stderr);
         let errors: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error:")).collect();
         assert_eq!(errors.len(), 1, "{name}: {stderr}");
-        assert!(errors[0].contains(expect), "{name}: {stderr}");
+        // The error names the file or key (a parameters file's problems follow on their own
+        // lines).
+        assert!(stderr.contains(expect), "{name}: {stderr}");
     }
 }

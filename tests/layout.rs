@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 /// The daemon and the stages it runs, with what they may never import.
 const FLIGHT_CODE: &[&str] = &[
-    "params.rs",
+    "params",
     "ipc.rs",
     "trajectory.rs",
     "util",

@@ -88,10 +88,19 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
         .build()
         .map_err(setup("starting the tokio runtime"))?;
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let link = crate::fc_link::LinkConfig::from_params(
+        &params.mavlink,
+        None,
+        crate::params::overrides::Overrides::default(),
+    )
+    .map_err(|e| BenchError::Setup {
+        what: "the link's parameters",
+        source: std::io::Error::other(e),
+    })?;
     let daemon = runtime.spawn(daemon::run_daemon(
         DaemonConfig {
             params,
-            params_file: None,
+            link,
             image_stages: None,
         },
         stop_rx,

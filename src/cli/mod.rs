@@ -20,6 +20,33 @@ pub fn load_params(file: &Option<PathBuf>) -> anyhow::Result<Params> {
     }
 }
 
+/// The daemon's state folder (ground-station overrides, signing timestamp): `--state-dir`,
+/// else systemd's `$STATE_DIRECTORY`, else `$XDG_STATE_HOME/relocd`, else
+/// `~/.local/state/relocd`.
+pub fn state_dir(given: Option<PathBuf>) -> anyhow::Result<PathBuf> {
+    if let Some(d) = given {
+        return Ok(d);
+    }
+    let env = |k: &str| {
+        std::env::var_os(k)
+            .filter(|v| !v.is_empty())
+            .map(PathBuf::from)
+    };
+    if let Some(d) = std::env::var("STATE_DIRECTORY")
+        .ok()
+        .and_then(|v| v.split(':').next().map(PathBuf::from))
+        .filter(|d| !d.as_os_str().is_empty())
+    {
+        return Ok(d);
+    }
+    if let Some(d) = env("XDG_STATE_HOME") {
+        return Ok(d.join("relocd"));
+    }
+    env("HOME")
+        .map(|h| h.join(".local/state/relocd"))
+        .ok_or_else(|| anyhow::anyhow!("no state folder: pass --state-dir (HOME is not set)"))
+}
+
 /// Paths given on the command line relative to the project directory, like parameter paths.
 pub fn in_project(p: &std::path::Path) -> PathBuf {
     if p.is_absolute() {

@@ -5,16 +5,23 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Subcommand;
-use relocd::params::{PARAMS, Params, ParamsError};
+use relocd::params::overrides::{self, Overrides};
+use relocd::params::{PARAMS, Params, ParamsError, entries_from_yaml_str};
 
 #[derive(Subcommand)]
 pub enum ParamsAction {
     /// Validate a parameters file; every problem is reported with its key path.
     Check { file: PathBuf },
-    /// Print every parameter with its value, unit and range (defaults, or those of --file).
+    /// Print every parameter with its value, where the value comes from (default, the file, or
+    /// a ground station's override in the state folder), unit, range, and whether a change
+    /// takes effect live or at restart.
     List {
         #[arg(long)]
         file: Option<PathBuf>,
+        /// State folder whose ground-station overrides to layer over --file (as `relocd run
+        /// --state-dir`); without it, overrides are not shown.
+        #[arg(long)]
+        state_dir: Option<PathBuf>,
         /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
@@ -39,23 +46,52 @@ pub fn command(action: ParamsAction) -> anyhow::Result<ExitCode> {
             }
             Err(e) => Err(e.into()),
         },
-        ParamsAction::List { file, json } => {
-            let params = match &file {
-                Some(f) => Params::load(f).with_context(|| "loading parameters for listing")?,
-                None => Params::default(),
+        ParamsAction::List {
+            file,
+            state_dir,
+            json,
+        } => {
+            let mut params = Params::default();
+            let mut from_file = std::collections::HashSet::new();
+            if let Some(f) = &file {
+                let name = f.display().to_string();
+                let text = relocd::util::text_file::read_text(
+                    f,
+                    relocd::util::text_file::CONFIG_MAX_BYTES,
+                )
+                .with_context(|| format!("reading parameters {name}"))?;
+                let entries = entries_from_yaml_str(&text, &name)?;
+                params.apply(&entries, &name)?;
+                from_file.extend(entries.iter().map(|e| e.info.path));
+            }
+            let overrides = match &state_dir {
+                Some(d) => {
+                    let o = overrides::file_in(d);
+                    let loaded = Overrides::load(&o)?;
+                    params.apply(&loaded.entries(), &o.display().to_string())?;
+                    loaded
+                }
+                None => Overrides::default(),
             };
+            let source = |path: &str| {
+                if overrides.contains(path) {
+                    "ground station"
+                } else if from_file.contains(path) {
+                    "file"
+                } else {
+                    "default"
+                }
+            };
+            let value_of = |path: &str| params.get(path).map(|v| v.to_string()).unwrap_or_default();
             if json {
                 let rows: serde_json::Map<String, serde_json::Value> = PARAMS
                     .iter()
                     .map(|p| {
-                        let value = params
-                            .get(p.path)
-                            .map(|v| v.to_string())
-                            .unwrap_or_default();
                         (
                             p.path.to_string(),
                             serde_json::json!({
-                                "value": value, "unit": p.unit, "range": p.kind.range_text(),
+                                "value": value_of(p.path), "source": source(p.path),
+                                "unit": p.unit, "range": p.kind.range_text(),
                                 "mav_id": p.mav_id, "live": p.live,
                             }),
                         )
@@ -64,19 +100,17 @@ pub fn command(action: ParamsAction) -> anyhow::Result<ExitCode> {
                 println!("{}", serde_json::Value::Object(rows));
             } else {
                 println!(
-                    "{:<32} {:<16} {:<40} {:<18} range",
-                    "name", "mavlink id", "value", "unit"
+                    "{:<34} {:<16} {:<32} {:<15} {:<8} {:<18} range",
+                    "name", "mavlink id", "value", "source", "applies", "unit"
                 );
                 for p in PARAMS {
-                    let value = params
-                        .get(p.path)
-                        .map(|v| v.to_string())
-                        .unwrap_or_default();
                     println!(
-                        "{:<32} {:<16} {:<40} {:<18} {}",
+                        "{:<34} {:<16} {:<32} {:<15} {:<8} {:<18} {}",
                         p.path,
                         p.mav_id.unwrap_or("-"),
-                        value,
+                        value_of(p.path),
+                        source(p.path),
+                        if p.live { "live" } else { "restart" },
                         p.unit,
                         p.kind.range_text()
                     );

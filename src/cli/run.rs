@@ -4,16 +4,36 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
+use relocd::fc_link::LinkConfig;
 use relocd::params::Params;
+use relocd::params::overrides::{self, Overrides};
 use relocd::trajectory::KeyframeRow;
 
 pub fn command(
     params_file: PathBuf,
+    state_dir: Option<PathBuf>,
     mavlink: Option<String>,
     trajectory_out: Option<PathBuf>,
 ) -> anyhow::Result<ExitCode> {
     let mut params = Params::load(&params_file)
         .with_context(|| format!("loading parameters from {}", params_file.display()))?;
+    // Ground-station changes of earlier runs, layered over the user's file (never written).
+    let state_dir = super::state_dir(state_dir)?;
+    create_private_dir(&state_dir)?;
+    let overrides_file = overrides::file_in(&state_dir);
+    let overrides = Overrides::load(&overrides_file).with_context(|| {
+        format!(
+            "loading ground-station overrides {}",
+            overrides_file.display()
+        )
+    })?;
+    params
+        .apply(&overrides.entries(), &overrides_file.display().to_string())
+        .with_context(|| format!("applying {}", overrides_file.display()))?;
+    if !overrides.is_empty() {
+        tracing::info!(file = %overrides_file.display(), count = overrides.entries().len(), "ground-station overrides applied");
+    }
+    // A command-line override holds for this run only.
     if let Some(url) = mavlink {
         params.mavlink.connection = url;
     }
@@ -21,6 +41,8 @@ pub fn command(
     // rather than at the first keyframe.
     relocd::fc_link::check_connection(&params.mavlink.connection)
         .map_err(|e| anyhow::anyhow!("mavlink.connection: {e}"))?;
+    let link = LinkConfig::from_params(&params.mavlink, Some(state_dir), overrides)
+        .context("start-up check of the MAVLink link")?;
     let descriptor = relocd::place::descriptor::Descriptor::load(&params.descriptor)
         .context("start-up check of the descriptor model (descriptor.model_path)")?;
     tracing::info!(model = %params.descriptor.model_path, "descriptor model loads");
@@ -42,7 +64,7 @@ pub fn command(
         relocd::daemon::run_daemon(
             relocd::daemon::DaemonConfig {
                 params,
-                params_file: Some(params_file),
+                link,
                 image_stages,
             },
             stop_rx,
@@ -69,6 +91,19 @@ pub fn command(
         serde_json::to_string(&outcome.summary).context("summary as JSON")?
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// The state folder, created owner-only when missing (it holds the signing timestamp).
+fn create_private_dir(dir: &std::path::Path) -> anyhow::Result<()> {
+    use std::os::unix::fs::DirBuilderExt;
+    if dir.is_dir() {
+        return Ok(());
+    }
+    std::fs::DirBuilder::new()
+        .recursive(true)
+        .mode(0o700)
+        .create(dir)
+        .with_context(|| format!("creating the state folder {}", dir.display()))
 }
 
 /// SIGINT or SIGTERM (what systemd and Ctrl-C send).

@@ -22,7 +22,6 @@ pub mod queue;
 pub mod verify;
 mod vio_input;
 
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
@@ -80,7 +79,8 @@ pub enum PipelineError {
 /// Everything the daemon needs to start.
 pub struct DaemonConfig {
     pub params: Params,
-    pub params_file: Option<PathBuf>,
+    /// How the link is set up; its parameters come from `params.mavlink`.
+    pub link: LinkConfig,
     /// The descriptor model and stereo calibration of the image stages; `None` runs the VIO
     /// path alone (keyframes are validated and counted, no loops are closed).
     pub image_stages: Option<(Descriptor, StereoCalibration)>,
@@ -180,14 +180,7 @@ pub async fn run_daemon(
     );
 
     let link = tokio::spawn(fc_link::run(
-        LinkConfig {
-            connection: params.mavlink.connection.clone(),
-            system_id: params.mavlink.system_id,
-            component_id: params.mavlink.component_id,
-            autopilot_component_id: params.mavlink.autopilot_component_id,
-            gcs_system_id: params.mavlink.gcs_system_id,
-            params_file: config.params_file,
-        },
+        config.link,
         LinkInputs {
             pose: pose_rx,
             state: state_rx,

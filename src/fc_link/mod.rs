@@ -5,18 +5,22 @@
 
 pub mod frames;
 pub mod params_protocol;
+pub mod signing;
+pub mod wire;
 
+use std::net::IpAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
-use mavlink::{AsyncMavConnection, MavHeader};
 use nalgebra::{UnitQuaternion, Vector3};
 use tokio::sync::{mpsc, watch};
 
+use crate::params::overrides::{self, Overrides};
 use crate::params::{Params, PoseMessage};
+use signing::Signer;
 
 /// A corrected pose ready to send, still in the VIO convention (ENU world, FLU body); the link
 /// converts it to NED/FRD.
@@ -119,6 +123,22 @@ pub struct LinkStats {
     /// confirmed by consistent samples).
     pub timesync_rejected: u64,
     pub timesync_offset_ns: Option<i64>,
+    /// Received bytes that began no valid frame (noise, a cut-off frame, a bad CRC).
+    pub bytes_skipped: u64,
+    /// MAVLink 1 frames dropped (`mavlink.accept_mavlink1: false`, or signing on).
+    pub mavlink1_rejected: u64,
+    /// With signing on: frames without a signature (beyond what the unsigned policy takes),
+    /// with a wrong one, with a replayed timestamp, or opening a stream with an old one.
+    pub unsigned_rejected: u64,
+    pub bad_signature: u64,
+    pub replayed: u64,
+    pub old_timestamp: u64,
+    /// Ground-station changes written to the overrides file, and failed writes.
+    pub overrides_saved: u64,
+    pub overrides_save_errors: u64,
+    /// Times the heartbeat left ACTIVE because no pose had come from the VIO for
+    /// `mavlink.vio_timeout_s`.
+    pub vio_stalls: u64,
 }
 
 /// What the link has done with the poses, for the daemon's progress service: `seq` of the
@@ -130,20 +150,89 @@ pub struct LinkProgress {
     pub sent: AtomicU64,
 }
 
+/// MAVLink 2 signing of the link.
+#[derive(Clone, Debug)]
+pub struct SigningConfig {
+    pub key: signing::SecretKey,
+    pub link_id: u8,
+    pub unsigned: signing::UnsignedPolicy,
+}
+
 /// How the link is set up; fixed for the life of the task.
 #[derive(Clone, Debug)]
 pub struct LinkConfig {
     pub connection: String,
+    /// Local address of `udpout`/`udpbcast`; `None`: the interface that reaches the
+    /// destination.
+    pub bind: Option<IpAddr>,
     pub system_id: u8,
     pub component_id: u8,
     /// The autopilot is (system_id, autopilot_component_id): its TIMESYNC replies are the only
     /// ones used.
     pub autopilot_component_id: u8,
-    /// With the autopilot, the only sender whose PARAM_SET is applied.
-    pub gcs_system_id: u8,
-    /// Where accepted ground-station changes are persisted (atomically); `None` keeps them in
-    /// memory only.
-    pub params_file: Option<PathBuf>,
+    /// With the autopilot, the only senders whose PARAM_SET is applied.
+    pub gcs_system_ids: Vec<u8>,
+    pub accept_mavlink1: bool,
+    pub signing: Option<SigningConfig>,
+    /// Where the daemon keeps its state: the overrides file of ground-station changes and the
+    /// signing timestamp. `None` keeps both in memory only.
+    pub state_dir: Option<PathBuf>,
+    /// Ground-station changes already in force (loaded from the overrides file at start).
+    pub overrides: Overrides,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LinkSetupError {
+    #[error("mavlink.gcs_system_ids: {0}")]
+    GcsIds(String),
+    #[error("mavlink.bind_address: {0:?} is not an IP address")]
+    BindAddress(String),
+    #[error("mavlink.signing_key_file: {0}")]
+    Key(#[from] signing::KeyError),
+}
+
+impl LinkConfig {
+    /// The link of `p` (the `mavlink` parameters): sender ids and bind address parsed, the
+    /// signing key read and checked, so that a bad setting fails start-up with its key named.
+    pub fn from_params(
+        p: &crate::params::MavlinkParams,
+        state_dir: Option<PathBuf>,
+        overrides: Overrides,
+    ) -> Result<LinkConfig, LinkSetupError> {
+        let gcs_system_ids =
+            crate::params::parse_system_ids(&p.gcs_system_ids).map_err(LinkSetupError::GcsIds)?;
+        let bind = match p.bind_address.trim() {
+            "" => None,
+            a => Some(
+                a.parse::<IpAddr>()
+                    .map_err(|_| LinkSetupError::BindAddress(a.to_string()))?,
+            ),
+        };
+        let signing = match p.signing_key_file.trim() {
+            "" => None,
+            f => Some(SigningConfig {
+                key: signing::SecretKey::load(std::path::Path::new(f))?,
+                link_id: p.signing_link_id,
+                unsigned: if p.signing_unsigned_heartbeat_radio {
+                    signing::UnsignedPolicy::HeartbeatRadio
+                } else {
+                    signing::UnsignedPolicy::None
+                },
+            }),
+        };
+        Ok(LinkConfig {
+            connection: p.connection.clone(),
+            bind,
+            system_id: p.system_id,
+            component_id: p.component_id,
+            autopilot_component_id: p.autopilot_component_id,
+            gcs_system_ids,
+            accept_mavlink1: p.accept_mavlink1,
+            signing,
+            state_dir,
+            overrides,
+        })
+    }
 }
 
 /// The ends the rest of the daemon uses to feed the link.
@@ -163,12 +252,12 @@ pub struct LinkInputs {
 const BACKOFF_MIN: Duration = Duration::from_millis(200);
 const BACKOFF_MAX: Duration = Duration::from_secs(5);
 const HEARTBEAT_PERIOD: Duration = Duration::from_secs(1);
+/// How often the link looks for a VIO that stopped (well inside `mavlink.vio_timeout_s`).
+const STALL_CHECK_PERIOD: Duration = Duration::from_millis(50);
 /// TIMESYNC request period until the autopilot's clock is known (then HEARTBEAT_PERIOD).
 const TIMESYNC_UNSYNCED_PERIOD: Duration = Duration::from_millis(200);
 /// STATUSTEXT carries at most 50 characters per chunk.
 const STATUSTEXT_LEN: usize = 50;
-
-type Conn = Arc<mavlink::AsyncConnection<MavMessage>>;
 
 fn now_mono_ns(t0: Instant) -> i64 {
     t0.elapsed().as_nanos() as i64
@@ -196,29 +285,124 @@ pub fn check_connection(url: &str) -> Result<(), String> {
     Ok(())
 }
 
-/// Runs the link until shutdown; returns its counters.
+/// Runs the link until shutdown; returns its counters. Ground-station changes still being
+/// written when it ends are written before it returns.
 pub async fn run(config: LinkConfig, inputs: LinkInputs) -> LinkStats {
     let dropped = inputs.events.dropped.clone();
-    let mut stats = serve(config, inputs).await;
+    let persister = config
+        .state_dir
+        .as_deref()
+        .map(|d| Persister::start(overrides::file_in(d)));
+    let (mut stats, signer) = serve(&config, inputs, persister.as_ref()).await;
+    if let Some(p) = persister {
+        let (saved, errors) = tokio::task::spawn_blocking(move || p.finish())
+            .await
+            .unwrap_or((0, 1));
+        stats.overrides_saved = saved;
+        stats.overrides_save_errors = errors;
+    }
+    if let Some((path, ts)) = signer.and_then(|mut s| s.due_for_persisting(true))
+        && let Err(e) = signing::persist(&path, ts)
+    {
+        tracing::warn!(file = %path.display(), error = %e, "signing timestamp not saved");
+    }
     stats.events_dropped = dropped.load(Ordering::Relaxed);
     stats
 }
 
-async fn serve(config: LinkConfig, mut inputs: LinkInputs) -> LinkStats {
+/// Writes the overrides file on a thread of its own, so that a slow disk never holds up the
+/// link: each change is queued, and a burst is written once, newest state last.
+struct Persister {
+    tx: Option<std::sync::mpsc::Sender<Overrides>>,
+    thread: Option<std::thread::JoinHandle<(u64, u64)>>,
+}
+
+impl Persister {
+    fn start(path: PathBuf) -> Persister {
+        let (tx, rx) = std::sync::mpsc::channel::<Overrides>();
+        let thread = std::thread::Builder::new()
+            .name("param-overrides".to_string())
+            .spawn(move || {
+                let (mut saved, mut errors) = (0u64, 0u64);
+                while let Ok(mut latest) = rx.recv() {
+                    while let Ok(newer) = rx.try_recv() {
+                        latest = newer;
+                    }
+                    match latest.save(&path) {
+                        Ok(()) => saved += 1,
+                        Err(e) => {
+                            errors += 1;
+                            tracing::error!(error = %e, "ground-station parameter change not saved; it holds until restart");
+                        }
+                    }
+                }
+                (saved, errors)
+            });
+        match thread {
+            Ok(t) => Persister {
+                tx: Some(tx),
+                thread: Some(t),
+            },
+            Err(e) => {
+                tracing::error!(error = %e, "cannot start the overrides writer; ground-station changes hold until restart");
+                Persister {
+                    tx: None,
+                    thread: None,
+                }
+            }
+        }
+    }
+
+    fn submit(&self, o: &Overrides) {
+        if let Some(tx) = &self.tx {
+            let _ = tx.send(o.clone());
+        }
+    }
+
+    /// Waits for the queued writes; returns (writes, failed writes).
+    fn finish(mut self) -> (u64, u64) {
+        self.tx = None;
+        self.thread
+            .take()
+            .and_then(|t| t.join().ok())
+            .unwrap_or((0, 0))
+    }
+}
+
+async fn serve(
+    config: &LinkConfig,
+    mut inputs: LinkInputs,
+    persister: Option<&Persister>,
+) -> (LinkStats, Option<Signer>) {
     let mut stats = LinkStats::default();
     let mut backoff = BACKOFF_MIN;
     let t0 = Instant::now();
     let mut seq: u8 = 0;
     let mut timesync = TimeSync::default();
+    let mut overrides = config.overrides.clone();
+    let mut signer = config.signing.clone().map(|s| {
+        Signer::new(
+            s.key,
+            s.link_id,
+            s.unsigned,
+            config
+                .state_dir
+                .as_deref()
+                .map(|d| d.join(SIGNING_TIMESTAMP_FILE)),
+        )
+    });
+    let skipped = Arc::new(AtomicU64::new(0));
+    let mut health = Health::default();
     loop {
         if *inputs.shutdown.borrow() {
-            return stats;
+            break;
         }
-        let conn: Conn = match mavlink::connect_async::<MavMessage>(&config.connection).await {
-            Ok(mut c) => {
-                c.set_allow_recv_any_version(true);
-                Arc::new(c)
-            }
+        let opened = match wire::Endpoint::parse(&config.connection) {
+            Ok(endpoint) => wire::open(&endpoint, config.bind, skipped.clone()).await,
+            Err(e) => Err(e),
+        };
+        let (writer, mut in_rx, recv_task) = match opened {
+            Ok(o) => o,
             Err(e) => {
                 tracing::warn!(connection = %config.connection, error = %e, retry_in_ms = backoff.as_millis() as u64, "MAVLink link not available");
                 tokio::select! {
@@ -231,47 +415,47 @@ async fn serve(config: LinkConfig, mut inputs: LinkInputs) -> LinkStats {
         };
         stats.connects += 1;
         backoff = BACKOFF_MIN;
-        tracing::info!(connection = %config.connection, "MAVLink link open");
-
-        // Received messages come through a channel from their own task: `recv` is not
-        // cancel-safe, so it must not sit in the select below. The task ends when the link drops.
-        let (in_tx, mut in_rx) = mpsc::channel::<(MavHeader, MavMessage)>(64);
-        let reader = conn.clone();
-        let recv_task = tokio::spawn(async move {
-            loop {
-                match reader.recv().await {
-                    Ok(m) => {
-                        if in_tx.send(m).await.is_err() {
-                            return;
-                        }
-                    }
-                    Err(mavlink::error::MessageReadError::Io(e))
-                        if e.kind() != std::io::ErrorKind::InvalidData =>
-                    {
-                        tracing::warn!(error = %e, "MAVLink link dropped");
-                        return;
-                    }
-                    // A corrupt frame (bad CRC, unknown id) is skipped; the link stays up.
-                    Err(e) => tracing::debug!(error = %e, "MAVLink frame skipped"),
-                }
-            }
-        });
+        tracing::info!(connection = %config.connection, signing = signer.is_some(), "MAVLink link open");
 
         let mut link = Link {
-            conn,
-            config: &config,
+            writer,
+            config,
             seq: &mut seq,
             stats: &mut stats,
+            signer: signer.as_mut(),
         };
         let mut heartbeat = tokio::time::interval(HEARTBEAT_PERIOD);
+        let mut stall_check = tokio::time::interval(STALL_CHECK_PERIOD);
         let mut timesync_tick = tokio::time::interval(TIMESYNC_UNSYNCED_PERIOD);
         let mut last_timesync: Option<Instant> = None;
         let mut last_pose_sent_ns: Option<i64> = None;
         let reason = loop {
             tokio::select! {
                 _ = heartbeat.tick() => {
-                    let state = *inputs.state.borrow();
+                    let state = health.reported(*inputs.state.borrow());
                     link.send_heartbeat(state).await;
+                    if let Some((path, ts)) = link.signer.as_mut().and_then(|s| s.due_for_persisting(false)) {
+                        tokio::task::spawn_blocking(move || {
+                            if let Err(e) = signing::persist(&path, ts) {
+                                tracing::warn!(file = %path.display(), error = %e, "signing timestamp not saved");
+                            }
+                        });
+                    }
+                }
+                _ = stall_check.tick() => {
+                    let timeout = Duration::from_secs_f64(inputs.params.borrow().mavlink.vio_timeout_s);
+                    let state = *inputs.state.borrow();
+                    if let Some(stalled) = health.check(state, timeout) {
+                        link.send_heartbeat(health.reported(state)).await;
+                        let text = if stalled {
+                            link.stats.vio_stalls += 1;
+                            format!("relocd: VIO stopped: no pose for {:.1} s", timeout.as_secs_f64())
+                        } else {
+                            "relocd: VIO poses again".to_string()
+                        };
+                        let severity = if stalled { apm::MavSeverity::MAV_SEVERITY_CRITICAL } else { apm::MavSeverity::MAV_SEVERITY_NOTICE };
+                        link.send_statustext(&Event { severity, text }).await;
+                    }
                 }
                 _ = timesync_tick.tick() => {
                     // Fast until the first round trip is accepted, then at the heartbeat rate.
@@ -279,14 +463,17 @@ async fn serve(config: LinkConfig, mut inputs: LinkInputs) -> LinkStats {
                         || last_timesync.is_none_or(|t: Instant| t.elapsed() >= HEARTBEAT_PERIOD);
                     if due {
                         last_timesync = Some(Instant::now());
+                        let ts1 = now_mono_ns(t0);
+                        timesync.requested(ts1);
                         link.send(&MavMessage::TIMESYNC(apm::TIMESYNC_DATA {
-                            tc1: 0, ts1: now_mono_ns(t0), target_system: 0, target_component: 0,
+                            tc1: 0, ts1, target_system: 0, target_component: 0,
                         })).await;
                     }
                 }
                 changed = inputs.pose.changed() => {
                     if changed.is_err() { break "pose source closed"; }
                     let Some(pose) = inputs.pose.borrow_and_update().clone() else { continue };
+                    health.pose_arrived();
                     let (message, rate_hz) = {
                         let p = inputs.params.borrow();
                         (p.mavlink.pose_message, p.mavlink.pose_rate_hz)
@@ -309,20 +496,62 @@ async fn serve(config: LinkConfig, mut inputs: LinkInputs) -> LinkStats {
                         None => break "event source closed",
                     }
                 }
-                msg = in_rx.recv() => {
-                    let Some((header, msg)) = msg else { break "link dropped" };
-                    link.handle(header, msg, &inputs.params, &mut timesync, t0).await;
+                frame = in_rx.recv() => {
+                    let Some(frame) = frame else { break "link dropped" };
+                    link.handle(frame, &inputs.params, &mut timesync, t0, &mut overrides, persister).await;
                 }
                 _ = inputs.shutdown.changed() => break "shutdown",
             }
         };
         recv_task.abort();
         stats.timesync_offset_ns = timesync.offset_ns;
+        stats.bytes_skipped = skipped.load(Ordering::Relaxed);
         if reason == "shutdown" || reason.ends_with("closed") {
-            return stats;
+            break;
         }
         tracing::warn!(reason, "MAVLink link lost; re-opening");
         tokio::time::sleep(backoff).await;
+    }
+    (stats, signer)
+}
+
+/// File in the state folder holding the last signing timestamp.
+pub const SIGNING_TIMESTAMP_FILE: &str = "signing_timestamp";
+
+/// Whether poses are still coming: the heartbeat may say ACTIVE only while they do.
+#[derive(Default)]
+struct Health {
+    last_pose: Option<Instant>,
+    stalled: bool,
+    state: Option<LinkState>,
+}
+
+impl Health {
+    fn pose_arrived(&mut self) {
+        self.last_pose = Some(Instant::now());
+    }
+
+    /// `Some(true)` when the VIO just stopped, `Some(false)` when it just came back.
+    fn check(&mut self, state: LinkState, timeout: Duration) -> Option<bool> {
+        if self.state.replace(state) != Some(state) && state == LinkState::Active {
+            // Poses held back while kidnapped resume with this state: count from now.
+            self.last_pose = self.last_pose.map(|_| Instant::now());
+        }
+        let stalled =
+            state == LinkState::Active && self.last_pose.is_some_and(|t| t.elapsed() > timeout);
+        if stalled == self.stalled {
+            return None;
+        }
+        self.stalled = stalled;
+        Some(stalled)
+    }
+
+    fn reported(&self, state: LinkState) -> LinkState {
+        if self.stalled && state == LinkState::Active {
+            LinkState::Critical
+        } else {
+            state
+        }
     }
 }
 
@@ -333,6 +562,8 @@ struct TimeSync {
     offset_ns: Option<i64>,
     /// A jump away from `offset_ns` and how many consistent samples have confirmed it.
     jump: Option<(i64, u32)>,
+    /// `ts1` of our recent requests: a reply must echo one of them, once.
+    pending: std::collections::VecDeque<i64>,
 }
 
 impl TimeSync {
@@ -343,9 +574,23 @@ impl TimeSync {
     /// Consistent samples needed before a jump (an autopilot reboot) is adopted, so that one
     /// stray or forged reply cannot move every pose's time.
     const JUMP_CONFIRMATIONS: u32 = 3;
+    /// Requests remembered (a reply to an older one is too slow anyway).
+    const PENDING: usize = 8;
+
+    /// Remembers a request sent with `ts1`.
+    fn requested(&mut self, ts1: i64) {
+        if self.pending.len() == Self::PENDING {
+            self.pending.pop_front();
+        }
+        self.pending.push_back(ts1);
+    }
 
     /// Takes a reply to our request `sent_local_ns`; false when it was not used.
     fn observe(&mut self, sent_local_ns: i64, autopilot_ns: i64, now_local_ns: i64) -> bool {
+        let Some(i) = self.pending.iter().position(|t| *t == sent_local_ns) else {
+            return false;
+        };
+        self.pending.remove(i);
         let rtt = now_local_ns - sent_local_ns;
         if !(0..=Self::MAX_RTT_NS).contains(&rtt) || autopilot_ns <= 0 {
             return false;
@@ -383,21 +628,28 @@ impl TimeSync {
 }
 
 struct Link<'a> {
-    conn: Conn,
+    writer: wire::Writer,
     config: &'a LinkConfig,
     seq: &'a mut u8,
     stats: &'a mut LinkStats,
+    signer: Option<&'a mut Signer>,
 }
 
 impl Link<'_> {
     async fn send(&mut self, msg: &MavMessage) {
-        let header = MavHeader {
-            system_id: u32::from(self.config.system_id),
-            component_id: self.config.component_id,
-            sequence: *self.seq,
-        };
+        let signed = self.signer.is_some();
+        let mut frame = wire::encode_v2(
+            self.config.system_id,
+            self.config.component_id,
+            *self.seq,
+            msg,
+            signed,
+        );
+        if let Some(s) = self.signer.as_mut() {
+            s.sign(&mut frame);
+        }
         *self.seq = self.seq.wrapping_add(1);
-        if let Err(e) = self.conn.send(&header, msg).await {
+        if let Err(e) = self.writer.send(&frame).await {
             self.stats.send_errors += 1;
             // Log the first and then every 100th failure: a dead UDP peer must not flood logs.
             if self.stats.send_errors % 100 == 1 {
@@ -493,13 +745,12 @@ impl Link<'_> {
         self.stats.poses_sent += 1;
     }
 
-    fn is_autopilot(&self, header: &MavHeader) -> bool {
-        header.system_id == u32::from(self.config.system_id)
-            && header.component_id == self.config.autopilot_component_id
+    fn is_autopilot(&self, system: u8, component: u8) -> bool {
+        system == self.config.system_id && component == self.config.autopilot_component_id
     }
 
-    fn may_set_params(&self, header: &MavHeader) -> bool {
-        self.is_autopilot(header) || header.system_id == u32::from(self.config.gcs_system_id)
+    fn may_set_params(&self, system: u8, component: u8) -> bool {
+        self.is_autopilot(system, component) || self.config.gcs_system_ids.contains(&system)
     }
 
     fn addressed_to_us(&self, target_system: u8, target_component: u8) -> bool {
@@ -507,26 +758,95 @@ impl Link<'_> {
             && (target_component == 0 || target_component == self.config.component_id)
     }
 
+    /// The link's policy on a received frame: its protocol version, then its signature.
+    fn admit(&mut self, frame: &wire::RawFrame) -> bool {
+        if frame.version() == mavlink::MavlinkVersion::V1
+            && (!self.config.accept_mavlink1 || self.signer.is_some())
+        {
+            // MAVLink 1 cannot be signed; with signing on it is refused like any unsigned
+            // frame, except that the unsigned policy is not applied to it.
+            self.stats.mavlink1_rejected += 1;
+            return false;
+        }
+        let Some(signer) = self.signer.as_mut() else {
+            return true;
+        };
+        match signer.verify(frame) {
+            Ok(()) => true,
+            Err(r) => {
+                let count = match r {
+                    signing::Refusal::Unsigned => &mut self.stats.unsigned_rejected,
+                    signing::Refusal::BadSignature => &mut self.stats.bad_signature,
+                    signing::Refusal::Replayed => &mut self.stats.replayed,
+                    signing::Refusal::Old => &mut self.stats.old_timestamp,
+                };
+                *count += 1;
+                if *count == 1 || *count % 100 == 0 {
+                    tracing::warn!(refusal = ?r, system = frame.system_id(), component = frame.component_id(), count = *count, "MAVLink frame refused by signing");
+                }
+                false
+            }
+        }
+    }
+
     async fn handle(
         &mut self,
-        header: MavHeader,
-        msg: MavMessage,
+        frame: wire::RawFrame,
         params: &watch::Sender<Params>,
         timesync: &mut TimeSync,
         t0: Instant,
+        overrides: &mut Overrides,
+        persister: Option<&Persister>,
     ) {
+        if !self.admit(&frame) {
+            return;
+        }
+        let (system, component) = (frame.system_id(), frame.component_id());
+        if let Some(from) = frame.from
+            && self.writer.learns_reply_address()
+            && self.may_set_params(system, component)
+        {
+            // `udpin`: replies go to whoever the autopilot or a ground station last spoke
+            // from, never to an arbitrary sender.
+            self.writer.set_reply_address(from);
+        }
+        let msg = match frame.decode() {
+            wire::Decoded::Message(m) => *m,
+            wire::Decoded::ParamSetOfUnknownType {
+                target_system,
+                target_component,
+                param_id,
+                param_type,
+            } => {
+                if self.may_set_params(system, component)
+                    && target_system == self.config.system_id
+                    && target_component == self.config.component_id
+                {
+                    self.reject(
+                        &param_id,
+                        &format!("{param_id}: param_type {param_type} is no MAV_PARAM_TYPE"),
+                    )
+                    .await;
+                    self.send_current_value(&param_id, params).await;
+                } else {
+                    self.stats.foreign_ignored += 1;
+                }
+                return;
+            }
+            wire::Decoded::Undecodable => return,
+        };
         match msg {
             MavMessage::TIMESYNC(t) if t.tc1 == 0 => {
                 // A request from the peer: answer with our clock.
                 self.send(&MavMessage::TIMESYNC(apm::TIMESYNC_DATA {
                     tc1: now_mono_ns(t0),
                     ts1: t.ts1,
-                    target_system: u8::try_from(header.system_id).unwrap_or(0),
-                    target_component: header.component_id,
+                    target_system: system,
+                    target_component: component,
                 }))
                 .await;
             }
-            MavMessage::TIMESYNC(_) if !self.is_autopilot(&header) => {
+            MavMessage::TIMESYNC(_) if !self.is_autopilot(system, component) => {
                 self.stats.foreign_ignored += 1;
             }
             MavMessage::TIMESYNC(t) => {
@@ -557,18 +877,18 @@ impl Link<'_> {
                 }
             }
             MavMessage::PARAM_SET(s)
-                if !self.may_set_params(&header)
+                if !self.may_set_params(system, component)
                     || s.target_system != self.config.system_id
                     || s.target_component != self.config.component_id =>
             {
-                // Only the autopilot and the ground station steer, and only by name.
+                // Only the autopilot and the ground stations steer, and only by name.
                 self.stats.foreign_ignored += 1;
                 tracing::warn!(
-                    system = header.system_id,
-                    component = header.component_id,
+                    system,
+                    component,
                     target_system = s.target_system,
                     target_component = s.target_component,
-                    "PARAM_SET ignored: not from the autopilot or ground station, or not addressed to relocd"
+                    "PARAM_SET ignored: not from the autopilot or a ground station, or not addressed to relocd"
                 );
             }
             MavMessage::PARAM_SET(s) => {
@@ -577,6 +897,8 @@ impl Link<'_> {
                     s.param_value,
                     s.param_type,
                     params,
+                    overrides,
+                    persister,
                 )
                 .await;
             }
@@ -590,38 +912,40 @@ impl Link<'_> {
         value: f32,
         ty: apm::MavParamType,
         params: &watch::Sender<Params>,
+        overrides: &mut Overrides,
+        persister: Option<&Persister>,
     ) {
         let mut candidate = params.borrow().clone();
-        let outcome = params_protocol::apply_set(&mut candidate, id, value, ty);
-        let index = match outcome {
-            Ok(index) => {
-                // Persist before taking effect: what the ground station sees acknowledged
-                // survives a restart.
-                let persisted = match &self.config.params_file {
-                    Some(path) => candidate.save_atomic(path).map_err(|e| e.to_string()),
-                    None => Ok(()),
-                };
-                match persisted {
-                    Ok(()) => {
-                        params.send_replace(candidate);
-                        self.stats.params_set += 1;
-                        tracing::info!(param = id, value, "parameter set by ground station");
-                        Some(index)
+        match params_protocol::apply_set(&mut candidate, id, value, ty) {
+            Ok(info) => {
+                if let Some(v) = candidate.get(info.path) {
+                    overrides.record(info, v.clone());
+                    if let Some(p) = persister {
+                        p.submit(overrides);
                     }
-                    Err(e) => {
-                        self.reject(id, &format!("{id} not saved: {e}")).await;
-                        params_protocol::index_of(id)
-                    }
+                    tracing::info!(param = id, value = %v, "parameter set by ground station");
+                }
+                params.send_replace(candidate);
+                self.stats.params_set += 1;
+                if !info.live {
+                    self.send_statustext(&Event {
+                        severity: apm::MavSeverity::MAV_SEVERITY_NOTICE,
+                        text: format!("relocd: {id} stored; takes effect at restart"),
+                    })
+                    .await;
                 }
             }
-            Err(reason) => {
-                self.reject(id, &reason).await;
-                params_protocol::index_of(id)
-            }
-        };
+            Err(reason) => self.reject(id, &reason).await,
+        }
         // Always answer with the value now in force (unchanged after a rejection).
+        self.send_current_value(id, params).await;
+    }
+
+    async fn send_current_value(&mut self, id: &str, params: &watch::Sender<Params>) {
         let snapshot = params.borrow().clone();
-        if let Some(v) = index.and_then(|i| params_protocol::param_value(&snapshot, i)) {
+        if let Some(v) =
+            params_protocol::index_of(id).and_then(|i| params_protocol::param_value(&snapshot, i))
+        {
             self.send(&MavMessage::PARAM_VALUE(v)).await;
         }
     }
@@ -646,14 +970,18 @@ mod tests {
         let mut ts = TimeSync::default();
         // Replies 1 ms after each request, autopilot clock 5 s ahead.
         let reply = |ts: &mut TimeSync, t: i64, offset: i64| {
+            ts.requested(t);
             ts.observe(t, t + 500_000 + offset, t + 1_000_000)
         };
         assert!(reply(&mut ts, 1_000_000_000, 5_000_000_000));
         assert_eq!(ts.offset_ns, Some(5_000_000_000));
         // A forged clock (tc1 = 1e18 ns), a negative one, and a reply to no recent request.
         assert!(!reply(&mut ts, 2_000_000_000, 1_000_000_000_000_000_000));
+        ts.requested(3_000_000_000);
         assert!(!ts.observe(3_000_000_000, -5, 3_001_000_000));
-        assert!(!ts.observe(1_000_000_000, 9_000_000_000, 4_000_000_000));
+        // A reply to a request answered already, and to one never made.
+        assert!(!ts.observe(1_000_000_000, 5_000_500_000 + 1_000_000_000, 1_001_000_000));
+        assert!(!ts.observe(3_500_000_000, 8_500_500_000, 3_501_000_000));
         assert_eq!(ts.offset_ns, Some(5_000_000_000));
         // An autopilot reboot: its clock restarts, and three consistent replies confirm it.
         let after = -3_000_000_000;

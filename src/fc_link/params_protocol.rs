@@ -16,7 +16,9 @@ pub fn mav_type(kind: &Kind) -> MavParamType {
         Kind::Int { .. } | Kind::Choice(_) => MavParamType::MAV_PARAM_TYPE_INT32,
         Kind::Bool => MavParamType::MAV_PARAM_TYPE_UINT8,
         // Text parameters carry no MAVLink id (checked by a params test); never announced.
-        Kind::Text { .. } => MavParamType::MAV_PARAM_TYPE_REAL32,
+        Kind::Text { .. } | Kind::SystemIds | Kind::IpAddress => {
+            MavParamType::MAV_PARAM_TYPE_REAL32
+        }
     }
 }
 
@@ -44,7 +46,11 @@ fn from_f32(info: &ParamInfo, x: f32) -> Result<Value, String> {
         Ok(x as i64)
     };
     match &info.kind {
-        Kind::Real { .. } => Ok(Value::Real(f64::from(x))),
+        // The shortest decimal that is this f32 (0.65, not 0.6499999761581421): what the
+        // ground station's user typed.
+        Kind::Real { .. } => Ok(Value::Real(
+            x.to_string().parse::<f64>().unwrap_or(f64::from(x)),
+        )),
         Kind::Int { .. } => integral().map(Value::Int),
         Kind::Bool => match integral()? {
             0 => Ok(Value::Bool(false)),
@@ -65,7 +71,9 @@ fn from_f32(info: &ParamInfo, x: f32) -> Result<Value, String> {
                     )
                 })
         }
-        Kind::Text { .. } => Err("text parameters cannot be set over MAVLink".to_string()),
+        Kind::Text { .. } | Kind::SystemIds | Kind::IpAddress => {
+            Err("text parameters cannot be set over MAVLink".to_string())
+        }
     }
 }
 
@@ -88,15 +96,17 @@ pub fn index_of(id: &str) -> Option<usize> {
     Params::mav_params().position(|p| p.mav_id == Some(id))
 }
 
-/// Applies a `PARAM_SET` of `x` announced as type `ty`. On success returns the index of the
-/// changed parameter; on rejection the parameters are unchanged and the reason names the
+/// Applies a `PARAM_SET` of `x` announced as type `ty`. On success returns the changed
+/// parameter; on rejection the parameters are unchanged and the reason names the
 /// parameter and the expectation. A type other than the one the parameter is announced with
 /// is refused: the sender has encoded the value for another parameter.
-pub fn apply_set(params: &mut Params, id: &str, x: f32, ty: MavParamType) -> Result<usize, String> {
-    let index = index_of(id).ok_or_else(|| format!("{id}: no such parameter"))?;
-    let info = Params::mav_params()
-        .nth(index)
-        .ok_or_else(|| format!("{id}: no such parameter"))?;
+pub fn apply_set(
+    params: &mut Params,
+    id: &str,
+    x: f32,
+    ty: MavParamType,
+) -> Result<&'static ParamInfo, String> {
+    let info = crate::params::by_mav_id(id).ok_or_else(|| format!("{id}: no such parameter"))?;
     let want = mav_type(&info.kind);
     if ty != want {
         return Err(format!("{id}: param_type {ty:?}, expected {want:?}"));
@@ -106,7 +116,7 @@ pub fn apply_set(params: &mut Params, id: &str, x: f32, ty: MavParamType) -> Res
         SetError::Rejected { message, .. } => format!("{id}: {message}"),
         SetError::Unknown(p) => format!("{id}: no parameter {p}"),
     })?;
-    Ok(index)
+    Ok(info)
 }
 
 /// The `param_id` of a received message as text (NUL padding removed).

@@ -501,7 +501,8 @@ fn start_standin(options: &ReplayOptions, port: u16, tlog: &Path) -> Result<Guar
     Ok(standin)
 }
 
-/// Starts `relocd run` on `params_file`, its log in `out/daemon.log`.
+/// Starts `relocd run` on `params_file`, its log in `out/daemon.log` and its state folder in
+/// a fresh `out/state` (a replay never inherits a ground station's changes).
 fn start_daemon(
     options: &ReplayOptions,
     params_file: &Path,
@@ -509,11 +510,17 @@ fn start_daemon(
 ) -> Result<Guard, SitlError> {
     let log_file = options.out.join("daemon.log");
     let log = std::fs::File::create(&log_file).map_err(io("creating", &log_file))?;
+    let state = options.out.join("state");
+    if state.exists() {
+        std::fs::remove_dir_all(&state).map_err(io("clearing", &state))?;
+    }
     Ok(Guard(Some(
         Command::new(&options.daemon_bin)
             .arg("run")
             .arg("--params")
             .arg(params_file)
+            .arg("--state-dir")
+            .arg(&state)
             .arg("--trajectory-out")
             .arg(trajectory_csv)
             .env(

@@ -3,6 +3,8 @@
 //! documented `params/default.yaml`, the ground-station view) is derived from that table, so the
 //! documentation cannot drift from the code.
 
+pub mod overrides;
+
 use std::fmt;
 use std::path::Path;
 
@@ -51,6 +53,10 @@ pub enum Kind {
     },
     /// One of a fixed set of words; sent over MAVLink as the word's index.
     Choice(&'static [&'static str]),
+    /// MAVLink system ids 1..255, comma-separated (a single one may be written as a number).
+    SystemIds,
+    /// An IP address, or empty for "chosen automatically".
+    IpAddress,
 }
 
 impl Kind {
@@ -63,6 +69,8 @@ impl Kind {
             Kind::Text { non_empty: true } => "non-empty text".to_string(),
             Kind::Text { non_empty: false } => "text (may be empty)".to_string(),
             Kind::Choice(words) => words.join(" | "),
+            Kind::SystemIds => "system ids 1..255, comma-separated".to_string(),
+            Kind::IpAddress => "an IPv4 or IPv6 address, or empty".to_string(),
         }
     }
 
@@ -71,7 +79,7 @@ impl Kind {
             Kind::Real { .. } => format!("a number in {}", self.range_text()),
             Kind::Int { .. } => format!("an integer in {}", self.range_text()),
             Kind::Bool => "true or false".to_string(),
-            Kind::Text { .. } => self.range_text(),
+            Kind::Text { .. } | Kind::SystemIds | Kind::IpAddress => self.range_text(),
             Kind::Choice(_) => format!("one of {}", self.range_text()),
         }
     }
@@ -111,9 +119,42 @@ impl Kind {
                 Ok(v.clone())
             }
             (Kind::Choice(words), Value::Text(s)) if words.contains(&s.as_str()) => Ok(v.clone()),
+            (Kind::SystemIds, Value::Int(i)) => Kind::SystemIds.accept(&Value::Text(i.to_string())),
+            (Kind::SystemIds, Value::Text(s)) => {
+                let ids = parse_system_ids(s)?;
+                Ok(Value::Text(
+                    ids.iter().map(u8::to_string).collect::<Vec<_>>().join(", "),
+                ))
+            }
+            (Kind::IpAddress, Value::Text(s)) => {
+                if s.is_empty() || s.parse::<std::net::IpAddr>().is_ok() {
+                    Ok(v.clone())
+                } else {
+                    Err(format!("{s:?} is not an IP address"))
+                }
+            }
             _ => bad(),
         }
     }
+}
+
+/// The ids of a [`Kind::SystemIds`] text; the error names the bad one.
+pub fn parse_system_ids(text: &str) -> Result<Vec<u8>, String> {
+    let ids: Result<Vec<u8>, String> = text
+        .split(',')
+        .map(str::trim)
+        .map(|w| {
+            w.parse::<u8>()
+                .ok()
+                .filter(|i| *i > 0)
+                .ok_or_else(|| format!("{w:?} is not a system id in 1..255"))
+        })
+        .collect();
+    let ids = ids?;
+    if ids.is_empty() {
+        return Err("at least one system id is needed".to_string());
+    }
+    Ok(ids)
 }
 
 /// A Rust type that can hold a parameter.
@@ -297,7 +338,7 @@ pub enum ParamsError {
         file: String,
         problems: Vec<Problem>,
     },
-    #[error("cannot write parameters file {file}: {source}")]
+    #[error("cannot write {file}: {source}")]
     Write {
         file: String,
         source: std::io::Error,
@@ -655,9 +696,27 @@ define_params! {
         autopilot_component_id: u8 = 1,
             kind: Kind::Int { min: 1, max: 255 }, unit: "", mav: None, live: false,
             doc: "the autopilot's component on system system_id (1 = MAV_COMP_ID_AUTOPILOT1): the only sender whose TIMESYNC replies are used and, with the ground station, whose PARAM_SET is applied";
-        gcs_system_id: u8 = 255,
-            kind: Kind::Int { min: 1, max: 255 }, unit: "", mav: None, live: false,
-            doc: "system id of the ground station that may set parameters (QGroundControl, Mission Planner and MAVProxy use 255); PARAM_SET from any other sender is ignored and counted";
+        gcs_system_ids: String = "255".to_string(),
+            kind: Kind::SystemIds, unit: "", mav: None, live: false,
+            doc: "system ids of the ground stations that may set parameters (QGroundControl, Mission Planner and MAVProxy use 255); PARAM_SET from any other sender is ignored and counted";
+        accept_mavlink1: bool = false,
+            kind: Kind::Bool, unit: "", mav: None, live: false,
+            doc: "take MAVLink 1 frames; off by default, since PX4 and ArduPilot speak MAVLink 2 and MAVLink 1 cannot be signed (always refused while signing is on)";
+        bind_address: String = String::new(),
+            kind: Kind::IpAddress, unit: "", mav: None, live: false,
+            doc: "local address of a udpout or udpbcast socket; empty: the interface that reaches the destination (loopback for loopback), never every interface";
+        signing_key_file: String = String::new(),
+            kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
+            doc: "MAVLink 2 signing: file holding the 32-byte secret key as 64 hex characters, readable by its owner only (chmod 600); empty: signing off. With signing on, every frame sent is signed and every frame received must be";
+        signing_link_id: u8 = 0,
+            kind: Kind::Int { min: 0, max: 255 }, unit: "", mav: None, live: false,
+            doc: "MAVLink 2 signing: the link id put in relocd's signatures";
+        signing_unsigned_heartbeat_radio: bool = false,
+            kind: Kind::Bool, unit: "", mav: None, live: false,
+            doc: "MAVLink 2 signing: still take unsigned HEARTBEAT and RADIO_STATUS (as PX4 does; a radio cannot sign what it inserts); relocd acts on neither";
+        vio_timeout_s: f64 = 0.5,
+            kind: Kind::Real { min: 0.1, max: 10.0 }, unit: "s", mav: Some("FC_VIO_TIMEOUT"), live: true,
+            doc: "no pose from the VIO for this long turns the heartbeat from ACTIVE to CRITICAL, with a STATUSTEXT, until poses come again";
         pose_message: PoseMessage = PoseMessage::VisionPositionEstimate,
             kind: Kind::Choice(PoseMessage::WORDS), unit: "", mav: Some("FC_POSE_MSG"), live: true,
             doc: "message carrying the corrected pose";
@@ -698,101 +757,23 @@ impl Params {
     /// reported, each with its dotted key path: wrong types, values out of range, unknown keys.
     /// Keys that are absent keep their defaults (a file may set only what it changes).
     pub fn from_yaml_str(text: &str, file: &str) -> Result<Params, ParamsError> {
-        crate::util::text_file::check_yaml_nesting(text).map_err(|(line, what)| {
-            ParamsError::Syntax {
-                file: file.to_string(),
-                message: format!("line {line}: {what}"),
-            }
-        })?;
-        let doc: Yaml = serde_norway::from_str(text).map_err(|e| ParamsError::Syntax {
-            file: file.to_string(),
-            message: e.to_string(),
-        })?;
         let mut params = Params::default();
-        let mut problems = Vec::new();
-        let root = match &doc {
-            Yaml::Null => return Ok(params),
-            Yaml::Mapping(m) => m,
-            other => {
-                return Err(ParamsError::Invalid {
-                    file: file.to_string(),
-                    problems: vec![Problem {
-                        path: "(top level)".to_string(),
-                        message: format!(
-                            "expected a mapping of sections, found {}",
-                            describe_yaml(other)
-                        ),
-                    }],
-                });
-            }
-        };
-        for (skey, svalue) in root {
-            let Some(section) = skey.as_str() else {
-                problems.push(Problem {
-                    path: format!("{skey:?}"),
-                    message: "section names must be text".to_string(),
-                });
-                continue;
-            };
-            if !SECTIONS.iter().any(|(name, _)| *name == section) {
-                problems.push(Problem {
-                    path: section.to_string(),
-                    message: format!(
-                        "unknown section (known: {})",
-                        SECTIONS
-                            .iter()
-                            .map(|(n, _)| *n)
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ),
-                });
-                continue;
-            }
-            let fields = match svalue {
-                Yaml::Mapping(m) => m,
-                Yaml::Null => continue,
-                other => {
-                    problems.push(Problem {
-                        path: section.to_string(),
-                        message: format!(
-                            "expected a mapping of keys, found {}",
-                            describe_yaml(other)
-                        ),
-                    });
-                    continue;
-                }
-            };
-            for (fkey, fvalue) in fields {
-                let key = fkey.as_str().unwrap_or("?");
-                let path = format!("{section}.{key}");
-                let Some(info) = PARAMS.iter().find(|p| p.path == path) else {
-                    problems.push(Problem {
-                        path,
-                        message: "unknown key".to_string(),
-                    });
-                    continue;
-                };
-                let accepted = yaml_to_value(fvalue)
-                    .ok_or_else(|| {
-                        format!(
-                            "expected {}, found {}",
-                            info.kind.expected(),
-                            describe_yaml(fvalue)
-                        )
-                    })
-                    .and_then(|v| info.kind.accept(&v));
-                match accepted {
-                    Ok(v) if params.store(info.path, &v) => {}
-                    Ok(v) => problems.push(Problem {
-                        path,
-                        message: format!("{v} does not fit the parameter's type"),
-                    }),
-                    Err(message) => problems.push(Problem { path, message }),
-                }
-            }
-        }
+        params.apply(&entries_from_yaml_str(text, file)?, file)?;
+        Ok(params)
+    }
+
+    /// Sets validated entries (of a file named `file`) over these parameters.
+    pub fn apply(&mut self, entries: &[Entry], file: &str) -> Result<(), ParamsError> {
+        let problems: Vec<Problem> = entries
+            .iter()
+            .filter(|e| !self.store(e.info.path, &e.value))
+            .map(|e| Problem {
+                path: e.info.path.to_string(),
+                message: format!("{} does not fit the parameter's type", e.value),
+            })
+            .collect();
         if problems.is_empty() {
-            Ok(params)
+            Ok(())
         } else {
             Err(ParamsError::Invalid {
                 file: file.to_string(),
@@ -822,7 +803,7 @@ impl Params {
     }
 
     /// The whole parameter set as a documented YAML file (what `params/default.yaml` holds for
-    /// the defaults, and what a ground-station change is persisted as).
+    /// the defaults).
     pub fn to_documented_yaml(&self) -> String {
         let mut out = String::from(
             "# relocd parameters. Generated by `relocd params default`; edit values freely.\n\
@@ -860,39 +841,116 @@ impl Params {
         out
     }
 
-    /// Writes the parameters atomically: a temporary file in the same directory is written and
-    /// fsynced, then renamed over `path`, so a crash leaves either the old or the new file.
-    pub fn save_atomic(&self, path: &Path) -> Result<(), ParamsError> {
-        use std::io::Write;
-        let file = path.display().to_string();
-        let err = |source| ParamsError::Write {
-            file: file.clone(),
-            source,
-        };
-        let dir = path
-            .parent()
-            .filter(|d| !d.as_os_str().is_empty())
-            .unwrap_or(Path::new("."));
-        let name = path
-            .file_name()
-            .map(|n| n.to_string_lossy().to_string())
-            .unwrap_or_else(|| "params.yaml".to_string());
-        let tmp = dir.join(format!(".{name}.tmp.{}", std::process::id()));
-        let mut f = std::fs::File::create(&tmp).map_err(err)?;
-        f.write_all(self.to_documented_yaml().as_bytes())
-            .map_err(err)?;
-        f.sync_all().map_err(err)?;
-        std::fs::rename(&tmp, path).map_err(err)?;
-        if let Ok(d) = std::fs::File::open(dir) {
-            // Persist the rename itself; a directory that cannot be synced is not an error.
-            let _ = d.sync_all();
-        }
-        Ok(())
-    }
-
     /// Parameters a ground station sees, in MAVLink index order.
     pub fn mav_params() -> impl Iterator<Item = &'static ParamInfo> {
         PARAMS.iter().filter(|p| p.mav_id.is_some())
+    }
+}
+
+/// One validated `key: value` of a parameters file.
+#[derive(Clone, Debug)]
+pub struct Entry {
+    pub info: &'static ParamInfo,
+    pub value: Value,
+}
+
+/// The validated `key: value` entries of a parameters text, in file order; `file` names the
+/// source in errors. Every problem is reported with its dotted key path: wrong types, values
+/// out of range, unknown keys.
+pub fn entries_from_yaml_str(text: &str, file: &str) -> Result<Vec<Entry>, ParamsError> {
+    crate::util::text_file::check_yaml_nesting(text).map_err(|(line, what)| {
+        ParamsError::Syntax {
+            file: file.to_string(),
+            message: format!("line {line}: {what}"),
+        }
+    })?;
+    let doc: Yaml = serde_norway::from_str(text).map_err(|e| ParamsError::Syntax {
+        file: file.to_string(),
+        message: e.to_string(),
+    })?;
+    let mut entries = Vec::new();
+    let mut problems = Vec::new();
+    let root = match &doc {
+        Yaml::Null => return Ok(entries),
+        Yaml::Mapping(m) => m,
+        other => {
+            return Err(ParamsError::Invalid {
+                file: file.to_string(),
+                problems: vec![Problem {
+                    path: "(top level)".to_string(),
+                    message: format!(
+                        "expected a mapping of sections, found {}",
+                        describe_yaml(other)
+                    ),
+                }],
+            });
+        }
+    };
+    for (skey, svalue) in root {
+        let Some(section) = skey.as_str() else {
+            problems.push(Problem {
+                path: format!("{skey:?}"),
+                message: "section names must be text".to_string(),
+            });
+            continue;
+        };
+        if !SECTIONS.iter().any(|(name, _)| *name == section) {
+            problems.push(Problem {
+                path: section.to_string(),
+                message: format!(
+                    "unknown section (known: {})",
+                    SECTIONS
+                        .iter()
+                        .map(|(n, _)| *n)
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            });
+            continue;
+        }
+        let fields = match svalue {
+            Yaml::Mapping(m) => m,
+            Yaml::Null => continue,
+            other => {
+                problems.push(Problem {
+                    path: section.to_string(),
+                    message: format!("expected a mapping of keys, found {}", describe_yaml(other)),
+                });
+                continue;
+            }
+        };
+        for (fkey, fvalue) in fields {
+            let key = fkey.as_str().unwrap_or("?");
+            let path = format!("{section}.{key}");
+            let Some(info) = PARAMS.iter().find(|p| p.path == path) else {
+                problems.push(Problem {
+                    path,
+                    message: "unknown key".to_string(),
+                });
+                continue;
+            };
+            let accepted = yaml_to_value(fvalue)
+                .ok_or_else(|| {
+                    format!(
+                        "expected {}, found {}",
+                        info.kind.expected(),
+                        describe_yaml(fvalue)
+                    )
+                })
+                .and_then(|v| info.kind.accept(&v));
+            match accepted {
+                Ok(value) => entries.push(Entry { info, value }),
+                Err(message) => problems.push(Problem { path, message }),
+            }
+        }
+    }
+    if problems.is_empty() {
+        Ok(entries)
+    } else {
+        Err(ParamsError::Invalid {
+            file: file.to_string(),
+            problems,
+        })
     }
 }
 
@@ -913,7 +971,10 @@ mod tests {
             assert!(id.len() <= MAV_PARAM_ID_LEN, "{id} is longer than 16");
             assert!(seen.insert(id), "{id} is used twice");
             assert!(
-                !matches!(p.kind, Kind::Text { .. }),
+                !matches!(
+                    p.kind,
+                    Kind::Text { .. } | Kind::SystemIds | Kind::IpAddress
+                ),
                 "{} is text and cannot be a MAVLink parameter",
                 p.path
             );

@@ -1,0 +1,142 @@
+//! Parameters set from a ground station, kept apart from the user's parameters file.
+//!
+//! The user's file is theirs: comments, layout, mode and symlinks stay as they made them, and a
+//! command-line override is never written anywhere. What a ground station sets over MAVLink
+//! goes into an overrides file in the daemon's state folder, which is layered over the user's
+//! file at the next start. Deleting the overrides file (or a key of it) returns to the user's
+//! values.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use super::{Entry, PARAMS, ParamInfo, ParamsError, Value, entries_from_yaml_str};
+use crate::util::text_file;
+
+/// Name of the overrides file inside the state folder.
+pub const FILE_NAME: &str = "param_overrides.yaml";
+
+/// The overrides file of a state folder.
+pub fn file_in(state_dir: &Path) -> PathBuf {
+    state_dir.join(FILE_NAME)
+}
+
+/// Ground-station values by parameter path.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Overrides {
+    values: BTreeMap<&'static str, Value>,
+}
+
+impl Overrides {
+    /// Reads an overrides file, validated like a parameters file (every problem is reported with
+    /// its key). No file means no overrides. Temporaries left by a writer that was killed are
+    /// removed first.
+    pub fn load(path: &Path) -> Result<Overrides, ParamsError> {
+        let removed = text_file::remove_stale_temporaries(path);
+        if removed > 0 {
+            tracing::info!(file = %path.display(), removed, "removed temporaries of an interrupted overrides write");
+        }
+        let file = path.display().to_string();
+        let text = match text_file::read_text(path, text_file::CONFIG_MAX_BYTES) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Overrides::default()),
+            Err(source) => return Err(ParamsError::Read { file, source }),
+        };
+        let mut o = Overrides::default();
+        for e in entries_from_yaml_str(&text, &file)? {
+            o.values.insert(e.info.path, e.value);
+        }
+        Ok(o)
+    }
+
+    /// Records a value a ground station set (already validated by [`super::Params::set`]).
+    pub fn record(&mut self, info: &'static ParamInfo, value: Value) {
+        self.values.insert(info.path, value);
+    }
+
+    pub fn contains(&self, path: &str) -> bool {
+        self.values.contains_key(path)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.values.is_empty()
+    }
+
+    /// The overrides as entries, in parameter-table order, for [`super::Params::apply`].
+    pub fn entries(&self) -> Vec<Entry> {
+        PARAMS
+            .iter()
+            .filter_map(|info| {
+                self.values.get(info.path).map(|v| Entry {
+                    info,
+                    value: v.clone(),
+                })
+            })
+            .collect()
+    }
+
+    /// The file text: one section per group of overridden keys, each with its unit and range.
+    pub fn to_yaml(&self) -> String {
+        let mut out = String::from(
+            "# relocd: parameters set from a ground station, layered over the parameters file at\n\
+             # start. relocd writes this file; delete a key (or the file) to return to the\n\
+             # parameters file's value.\n",
+        );
+        let mut section = "";
+        for e in self.entries() {
+            let (s, key) = e.info.path.split_once('.').unwrap_or(("", e.info.path));
+            if s != section {
+                out.push_str(&format!("{s}:\n"));
+                section = s;
+            }
+            let unit = if e.info.unit.is_empty() {
+                String::new()
+            } else {
+                format!("unit: {}; ", e.info.unit)
+            };
+            out.push_str(&format!(
+                "  {key}: {}  # {unit}range: {}\n",
+                super::value_to_yaml_text(&e.value),
+                e.info.kind.range_text()
+            ));
+        }
+        out
+    }
+
+    /// Writes the file atomically (see [`text_file::write_atomic`]); a new file is 0600.
+    pub fn save(&self, path: &Path) -> Result<(), ParamsError> {
+        text_file::write_atomic(path, self.to_yaml().as_bytes(), 0o600).map_err(|source| {
+            ParamsError::Write {
+                file: path.display().to_string(),
+                source,
+            }
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::Params;
+
+    #[test]
+    fn overrides_round_trip_and_layer_over_the_users_values() {
+        let dir = tempfile::tempdir().expect("temporary folder");
+        let path = file_in(dir.path());
+        assert!(Overrides::load(&path).expect("no file").is_empty());
+        let mut params =
+            Params::from_yaml_str("vio:\n  kidnap_min_feat: 30\n", "user").expect("user file");
+        let mut o = Overrides::default();
+        let info = crate::params::by_mav_id("PR_THRESHOLD").expect("PR_THRESHOLD");
+        o.record(info, Value::Real(0.65));
+        o.save(&path).expect("save");
+        let back = Overrides::load(&path).expect("load");
+        assert_eq!(back, o);
+        params.apply(&back.entries(), "overrides").expect("apply");
+        assert_eq!(params.place_recognition.threshold, 0.65);
+        assert_eq!(params.vio.kidnap_min_feat, 30, "the user's value stays");
+        // A hand-edited overrides file is validated like a parameters file.
+        std::fs::write(&path, "place_recognition:\n  threshold: 7\n").expect("edit");
+        let e = Overrides::load(&path).expect_err("out of range");
+        assert!(e.to_string().contains("place_recognition.threshold"), "{e}");
+    }
+}
