@@ -1,6 +1,6 @@
 """Flight-controller stand-in built on pymavlink (independent of relocd's MAVLink code).
 
-Usage: fc_standin.py CONNECTION DURATION_S [ACTIONS_JSON] [--tlog FILE] [--quiet]
+Usage: fc_standin.py CONNECTION DURATION_S [ACTIONS_JSON] [--tlog FILE] [--quiet] [--sign HEX]
 
 Opens CONNECTION as pymavlink understands it (udpin:HOST:PORT, tcpin:HOST:PORT, or a serial
 device path with ?baud=N), answers TIMESYNC requests with its own clock like an autopilot, and
@@ -12,6 +12,16 @@ action may carry "src": [system, component] to send as another sender (the stand
 1, component 1) and "target": [system, component]. {"do": "forge_timesync", "tc1": N, "src":
 [s, c]} answers relocd's next TIMESYNC request first with that clock from that sender, as an
 attacker on the link would.
+With --sign HEX (a 64-hex-character key) the link is signed with pymavlink's own MAVLink 2
+signing: what it sends is signed, and what it receives must be (a frame that fails is
+skipped). A param_set may then carry "key": HEX (signed with another key), "unsigned": true,
+"old_link_id": N (a new stream whose timestamp is two minutes old), "mavlink1": true (a
+MAVLink 1 frame, packed by hand), "record": NAME (keep the frame's bytes) or be
+{"do": "replay", "name": NAME} (send recorded bytes again). {"do": "garbage", "hex": H} sends
+raw bytes; {"do": "burst", "n": N, "id": ..., "value": ..., "type": ...} sends N PARAM_SETs
+back to back; a param_read may carry "prefix_hex": H, bytes sent in front of it in the same
+datagram. Each action sent is printed as {"msg": "SENT", "t": ..., "do": ...}. The last line,
+{"msg": "SIGNING", ...}, gives pymavlink's signature counters.
 The first line, {"msg": "READY"}, says the connection is open. With --tlog FILE every message
 received is also recorded in the MAVProxy/pymavlink telemetry-log format (per message: the
 receive time as a big-endian uint64 of microseconds since the UNIX epoch, then the raw
@@ -22,8 +32,10 @@ import json
 import math
 import os
 import signal
+import socket
 import struct
 import sys
+import threading
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -67,8 +79,43 @@ class sender:
         self.mav.srcSystem, self.mav.srcComponent = self.saved
 
 
-def main(url, duration_s, actions, tlog_path=None, quiet=False):
+def mavlink1_param_set(seq, src, target, pid, value, ptype):
+    """A MAVLink 1 PARAM_SET frame (message 23, CRC extra 168), packed by hand."""
+    payload = struct.pack("<fBB16sB", value, target[0], target[1], pid.encode(), ptype)
+    body = struct.pack("<BBBBB", len(payload), seq, src[0], src[1], 23) + payload
+    crc = mavutil.mavlink.x25crc(body)
+    crc.accumulate(bytes([168]))
+    return bytes([0xFE]) + body + struct.pack("<H", crc.crc)
+
+
+def send_param_set(conn, a, ts, tc, recorded):
+    ptype = a.get("type", mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+    if a.get("mavlink1"):
+        src = a.get("src") or (conn.mav.srcSystem, conn.mav.srcComponent)
+        conn.write(mavlink1_param_set(0, src, (ts, tc), a["id"], float(a["value"]), ptype))
+        return
+    signing = conn.mav.signing
+    saved = (signing.secret_key, signing.sign_outgoing, signing.link_id, signing.timestamp)
+    if "key" in a:
+        signing.secret_key = bytes.fromhex(a["key"])
+    if a.get("unsigned"):
+        signing.sign_outgoing = False
+    if "old_link_id" in a:
+        signing.link_id = int(a["old_link_id"])
+        signing.timestamp = saved[3] - 2 * 60 * 100_000
+    msg = conn.mav.param_set_encode(ts, tc, a["id"].encode(), float(a["value"]), ptype)
+    conn.mav.send(msg)
+    if "record" in a:
+        recorded[a["record"]] = bytes(msg.get_msgbuf())
+    signing.secret_key, signing.sign_outgoing, signing.link_id = saved[:3]
+    signing.timestamp = max(signing.timestamp, saved[3])
+
+
+def main(url, duration_s, actions, tlog_path=None, quiet=False, sign_key=None):
     conn = open_link(url)
+    if sign_key is not None:
+        conn.setup_signing(bytes.fromhex(sign_key), sign_outgoing=True, link_id=1)
+    recorded = {}
     tlog = open(tlog_path, "wb") if tlog_path else None
     # SIGTERM ends the loop normally, so the log is closed cleanly.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
@@ -80,9 +127,10 @@ def main(url, duration_s, actions, tlog_path=None, quiet=False):
     while time.monotonic() - start < duration_s:
         msg = conn.recv_match(blocking=True, timeout=0.02)
         now = time.monotonic() - start
+        if msg is not None and first_seen is None:
+            # Anything from relocd counts, also a frame that fails our signature check.
+            first_seen = now
         if msg is not None and msg.get_type() != "BAD_DATA":
-            if first_seen is None:
-                first_seen = now
             if tlog is not None:
                 tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(msg.get_msgbuf()))
                 tlog.flush()
@@ -98,6 +146,8 @@ def main(url, duration_s, actions, tlog_path=None, quiet=False):
                 conn.mav.timesync_send(time.monotonic_ns() + CLOCK_OFFSET_NS, msg.ts1)
         while pending and first_seen is not None and now >= pending[0]["at_s"]:
             a = pending.pop(0)
+            if not quiet:
+                print(json.dumps({"t": now, "msg": "SENT", "do": a["do"]}), flush=True)
             ts, tc = a.get("target", (TARGET_SYSTEM, TARGET_COMPONENT))
             if a["do"] == "forge_timesync":
                 forge = a
@@ -106,10 +156,30 @@ def main(url, duration_s, actions, tlog_path=None, quiet=False):
                 if a["do"] == "param_list":
                     conn.mav.param_request_list_send(ts, tc)
                 elif a["do"] == "param_read":
-                    conn.mav.param_request_read_send(ts, tc, a["id"].encode(), -1)
+                    msg = conn.mav.param_request_read_encode(ts, tc, a["id"].encode(), -1)
+                    frame = msg.pack(conn.mav)
+                    conn.write(bytes.fromhex(a.get("prefix_hex", "")) + frame)
                 elif a["do"] == "param_set":
+                    send_param_set(conn, a, ts, tc, recorded)
+                elif a["do"] == "replay":
+                    conn.write(recorded[a["name"]])
+                elif a["do"] == "garbage":
+                    conn.write(bytes.fromhex(a["hex"]))
+                elif a["do"] == "burst":
+                    # From a thread with an encoder of its own, so that receiving (and its
+                    # time stamps) goes on meanwhile under the stand-in's own ids.
+                    src = a.get("src") or (conn.mav.srcSystem, conn.mav.srcComponent)
+                    enc = mavutil.mavlink.MAVLink(None, srcSystem=src[0], srcComponent=src[1])
                     ptype = a.get("type", mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
-                    conn.mav.param_set_send(ts, tc, a["id"].encode(), float(a["value"]), ptype)
+                    frames = [enc.param_set_encode(ts, tc, a["id"].encode(), float(a["value"]),
+                                                   ptype).pack(enc) for _ in range(int(a["n"]))]
+                    # Room for every reply: they come back faster than Python parses them.
+                    conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+                    threading.Thread(target=lambda fs=frames: [conn.write(f) for f in fs],
+                                     daemon=True).start()
+    s = conn.mav.signing
+    print(json.dumps({"msg": "SIGNING", "goodsig": s.goodsig_count, "badsig": s.badsig_count,
+                      "unsigned": s.unsigned_count, "reject": s.reject_count}), flush=True)
     return 0
 
 
@@ -117,6 +187,13 @@ if __name__ == "__main__":
     args = sys.argv[1:]
     quiet = "--quiet" in args
     args = [a for a in args if a != "--quiet"]
+    sign_key = None
+    if "--sign" in args:
+        i = args.index("--sign")
+        if i + 1 >= len(args):
+            sys.exit("fc_standin.py: --sign needs a key (64 hex characters)")
+        sign_key = args[i + 1]
+        del args[i:i + 2]
     tlog_path = None
     if "--tlog" in args:
         i = args.index("--tlog")
@@ -127,4 +204,4 @@ if __name__ == "__main__":
     if len(args) < 2:
         sys.exit(__doc__)
     acts = json.loads(args[2]) if len(args) > 2 else []
-    sys.exit(main(args[0], float(args[1]), acts, tlog_path, quiet))
+    sys.exit(main(args[0], float(args[1]), acts, tlog_path, quiet, sign_key))

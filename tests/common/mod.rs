@@ -1,6 +1,8 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
+pub mod link_rig;
+
 use std::path::PathBuf;
 
 /// The real data beside the checkout (`../shared/data`), or `$RELOCD_SHARED_DATA`. Absent on a
