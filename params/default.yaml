@@ -47,6 +47,9 @@ vio:
   # VIO samples implying a faster motion than this since the previous one are dropped as absurd jumps
   # unit: m/s; range: [0.1, 200]; default: 20.0; [VIO_MAX_SPEED]; (live)
   max_speed_mps: 20.0
+  # a VIO sample this much earlier than the previous one of its session is a VIO that re-initialised with its clock restarted: a new world and a reset_counter step, as for a new session id; a smaller step back is a sample out of order and dropped
+  # unit: s; range: [0.001, 3600]; default: 1.0; [VIO_CLK_RESTART]; (live)
+  clock_restart_s: 1.0
   # tracked-feature count below which the vehicle counts as kidnapped (paper: 10)
   # unit: features; range: [0, 10000]; default: 10; [VIO_KID_FEAT]; (live)
   kidnap_min_feat: 10

@@ -298,8 +298,17 @@ impl Validator {
         reason
     }
 
-    /// Validates a VIO sample; on success returns it with its quaternion renormalised.
-    pub fn vio(&mut self, s: &VioSample, max_speed_mps: f64) -> Result<VioSample, DropReason> {
+    /// Validates a VIO sample; on success returns it with its quaternion renormalised, and
+    /// whether its clock restarted: within one session, a time at least `clock_restart_ns`
+    /// before the previous sample's is a VIO that re-initialised without a new session id
+    /// (the caller starts a new world), while a smaller step back is a sample out of order
+    /// and dropped.
+    pub fn vio(
+        &mut self,
+        s: &VioSample,
+        max_speed_mps: f64,
+        clock_restart_ns: u64,
+    ) -> Result<(VioSample, bool), DropReason> {
         let q = s.orientation_world_body_xyzw;
         if !finite(&s.position_world_m) || !finite(&q) || !finite(&s.velocity_world_mps) {
             return Err(self.drop(DropReason::NonFinite, format!("{s:?}")));
@@ -311,31 +320,35 @@ impl Validator {
                 format!("|q| = {norm} at t = {} ns", s.timestamp_ns),
             ));
         }
+        let mut clock_restarted = false;
         if let Some((session, t_ns, p)) = self.last
             && session == s.session_id
         {
-            if s.timestamp_ns <= t_ns {
+            if s.timestamp_ns.saturating_add(clock_restart_ns) <= t_ns {
+                clock_restarted = true;
+            } else if s.timestamp_ns <= t_ns {
                 return Err(self.drop(
                     DropReason::TimeBackwards,
                     format!("t = {} ns after {t_ns} ns", s.timestamp_ns),
                 ));
-            }
-            let dt_s = (s.timestamp_ns - t_ns) as f64 * 1e-9;
-            let d = (0..3)
-                .map(|i| (s.position_world_m[i] - p[i]).powi(2))
-                .sum::<f64>()
-                .sqrt();
-            if d / dt_s > max_speed_mps {
-                return Err(self.drop(
-                    DropReason::AbsurdJump,
-                    format!("{d:.3} m in {dt_s:.4} s at t = {} ns", s.timestamp_ns),
-                ));
+            } else {
+                let dt_s = (s.timestamp_ns - t_ns) as f64 * 1e-9;
+                let d = (0..3)
+                    .map(|i| (s.position_world_m[i] - p[i]).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                if d / dt_s > max_speed_mps {
+                    return Err(self.drop(
+                        DropReason::AbsurdJump,
+                        format!("{d:.3} m in {dt_s:.4} s at t = {} ns", s.timestamp_ns),
+                    ));
+                }
             }
         }
         self.last = Some((s.session_id, s.timestamp_ns, s.position_world_m));
         let mut ok = *s;
         ok.orientation_world_body_xyzw = q.map(|x| x / norm);
-        Ok(ok)
+        Ok((ok, clock_restarted))
     }
 
     /// Validates a keyframe header against the payload it came with.

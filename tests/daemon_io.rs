@@ -680,3 +680,77 @@ fn an_unusable_calibration_or_link_string_fails_start_up_with_one_clear_error() 
         assert!(stderr.contains(expect), "{name}: {stderr}");
     }
 }
+
+#[test]
+fn a_vio_clock_restart_is_a_reinitialisation_and_a_stopped_vio_is_not_active() {
+    let (_dir, port, service, params) = rig("clock", "udpout", "");
+    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 7.5, "[]");
+    let daemon = Daemon::start(&params);
+    // 2 s of samples, then the VIO re-initialises in the same session with its clock back at
+    // the start (as a VIO process restarted without a new session id does), 2 s more, a stop
+    // of 1.5 s, and 1 s of samples again.
+    let first = (0..100).map(|i| sample(i, 1, [1.0, 2.0, 3.0]));
+    let restarted = (0..100).map(|i| sample(i, 1, [5.0, 2.0, 3.0]));
+    publish(&service, first.chain(restarted), 50.0);
+    std::thread::sleep(Duration::from_millis(1500));
+    publish(
+        &service,
+        (100..150).map(|i| sample(i, 1, [5.0, 2.0, 3.0])),
+        50.0,
+    );
+    let summary = daemon.stop_after(Duration::from_millis(800));
+    let msgs = standin.messages();
+    let input = &summary["input"];
+    assert_eq!(input["vio_clock_restarts"], 1, "{input}");
+    assert_eq!(input["vio_accepted"], 250, "{input}");
+    assert!(input["dropped"]["time_backwards"].is_null(), "{input}");
+    let texts = of_type(&msgs, "STATUSTEXT")
+        .iter()
+        .filter_map(|m| m["text"].as_str())
+        .collect::<Vec<_>>()
+        .concat();
+    assert!(texts.contains("clock restarted in session 1"), "{texts}");
+    assert!(texts.contains("VIO stopped"), "{texts}");
+    assert!(texts.contains("VIO poses again"), "{texts}");
+    // The reset_counter steps at the re-initialisation.
+    let vpe = of_type(&msgs, "VISION_POSITION_ESTIMATE");
+    let counters: Vec<u64> = vpe
+        .iter()
+        .filter_map(|m| m["reset_counter"].as_u64())
+        .collect();
+    assert!(counters.windows(2).any(|w| w[1] > w[0]), "{counters:?}");
+    // The heartbeat leaves ACTIVE (4) for CRITICAL (5) within 1 s of the last pose before the stop, and is
+    // ACTIVE again once poses come back.
+    let times: Vec<f64> = vpe.iter().filter_map(|m| m["t"].as_f64()).collect();
+    let stop_at = times
+        .windows(2)
+        .find(|w| w[1] - w[0] > 1.0)
+        .map(|w| w[0])
+        .expect("no gap in the poses");
+    let hb = of_type(&msgs, "HEARTBEAT");
+    let critical_at = hb
+        .iter()
+        .filter(|m| m["system_status"] == 5)
+        .filter_map(|m| m["t"].as_f64())
+        .find(|t| *t > stop_at)
+        .unwrap_or_else(|| {
+            panic!(
+                "no CRITICAL heartbeat after the VIO stopped at {stop_at}: {:?} {texts}",
+                hb.iter()
+                    .map(|m| (m["t"].as_f64(), m["system_status"].as_u64()))
+                    .collect::<Vec<_>>()
+            )
+        });
+    assert!(
+        critical_at - stop_at <= 1.0,
+        "CRITICAL {:.2} s after the last pose",
+        critical_at - stop_at
+    );
+    assert!(
+        hb.iter()
+            .any(|m| m["system_status"] == 4 && m["t"].as_f64().unwrap_or(0.0) > critical_at + 0.1),
+        "not ACTIVE again after the VIO resumed"
+    );
+    // The stop, and the end of the feed before the daemon stops.
+    assert_eq!(summary["link"]["vio_stalls"], 2, "{}", summary["link"]);
+}

@@ -53,6 +53,8 @@ pub struct InputStats {
     pub keyframes_handled: u64,
     pub dropped: std::collections::BTreeMap<String, u64>,
     pub vio_sessions: u64,
+    /// VIO clocks that restarted within a session (each treated as a re-initialisation).
+    pub vio_clock_restarts: u64,
     pub worlds_started: u64,
     pub reset_counter: u8,
     /// `reset_counter` steps by cause: a VIO re-initialisation, or a jump of our correction

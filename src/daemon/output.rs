@@ -21,7 +21,7 @@ use crate::util::pose::pose_from_parts;
 /// Tracks what makes `reset_counter` step.
 #[derive(Default)]
 pub(super) struct ResetTracker {
-    session: Option<u32>,
+    session: Option<u64>,
     pub(super) counter: u8,
     pub(super) steps_vio: u64,
     pub(super) steps_correction: u64,
@@ -30,7 +30,7 @@ pub(super) struct ResetTracker {
 impl ResetTracker {
     /// The counter for a sent sample of `session` whose correction did (`jump`) or did not
     /// make the pose jump.
-    pub(super) fn update(&mut self, session: u32, jump: bool) -> u8 {
+    pub(super) fn update(&mut self, session: u64, jump: bool) -> u8 {
         let new_session = self.session.is_some_and(|s| s != session);
         self.session = Some(session);
         if new_session {

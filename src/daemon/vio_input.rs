@@ -84,6 +84,12 @@ fn open_ports(params: &Params) -> Result<Ports, IpcError> {
     })
 }
 
+/// A VIO session as the stages see it: a clock restart within a publisher's session is a
+/// re-initialisation like a new session id, so it gets a session of its own.
+fn effective_session(session_id: u32, clock_restarts: u32) -> u64 {
+    u64::from(clock_restarts) << 32 | u64::from(session_id)
+}
+
 /// State of the input thread between messages.
 struct InputState {
     stats: InputStats,
@@ -92,7 +98,10 @@ struct InputState {
     detector: KidnapDetector,
     worlds: WorldTracker,
     corrector: PoseCorrector,
-    session: Option<u32>,
+    /// The VIO session as the stages see it: the publisher's session id in the low 32 bits and
+    /// the number of clock restarts within it above ([`effective_session`]).
+    session: Option<u64>,
+    clock_restarts: u32,
     /// `seq` of the last pose handed to the link, and the number of the last sample received.
     last_put: u64,
     keyframe_latency: LatencyHistogram,
@@ -130,6 +139,7 @@ pub(super) fn input_thread(
             worlds: WorldTracker::default(),
             corrector: PoseCorrector::new(&p.pose_graph),
             session: None,
+            clock_restarts: 0,
             last_put: 0,
             keyframe_latency: LatencyHistogram::default(),
             progress: None,
@@ -257,13 +267,24 @@ fn on_vio_sample(
 ) {
     let received = Instant::now();
     st.stats.vio_received += 1;
-    let max_speed = ends.params.borrow().vio.max_speed_mps;
-    let Ok(sample) = st.validator.vio(&sample, max_speed) else {
+    let (max_speed, restart_s) = {
+        let p = ends.params.borrow();
+        (p.vio.max_speed_mps, p.vio.clock_restart_s)
+    };
+    let Ok((sample, clock_restarted)) =
+        st.validator
+            .vio(&sample, max_speed, (restart_s * 1e9) as u64)
+    else {
         return;
     };
     st.stats.vio_accepted += 1;
-    if st.session != Some(sample.session_id) {
-        st.session = Some(sample.session_id);
+    if clock_restarted {
+        st.clock_restarts += 1;
+        st.stats.vio_clock_restarts += 1;
+    }
+    let session = effective_session(sample.session_id, st.clock_restarts);
+    if st.session != Some(session) {
+        st.session = Some(session);
         st.stats.vio_sessions += 1;
     }
     let t_ns = sample.timestamp_ns as i64;
@@ -274,10 +295,7 @@ fn on_vio_sample(
             .start(NewWorldCause::Start)
             .map(|w| (w, NewWorldCause::Start));
     }
-    match st
-        .detector
-        .update(t_ns, u64::from(sample.session_id), sample.tracked_features)
-    {
+    match st.detector.update(t_ns, session, sample.tracked_features) {
         Ok(Some(KidnapSignal::NewWorld { cause, .. })) => {
             let (severity, text) = match cause {
                 NewWorldCause::FeatureCollapse {
@@ -292,9 +310,16 @@ fn on_vio_sample(
                         ),
                     )
                 }
+                NewWorldCause::SessionChange { to, .. } if clock_restarted => (
+                    MavSeverity::MAV_SEVERITY_WARNING,
+                    format!(
+                        "relocd: VIO clock restarted in session {}: re-initialised",
+                        to as u32
+                    ),
+                ),
                 NewWorldCause::SessionChange { to, .. } => (
                     MavSeverity::MAV_SEVERITY_WARNING,
-                    format!("relocd: VIO re-initialised (session {to})"),
+                    format!("relocd: VIO re-initialised (session {})", to as u32),
                 ),
                 NewWorldCause::Start => (
                     MavSeverity::MAV_SEVERITY_INFO,
@@ -342,7 +367,7 @@ fn on_vio_sample(
     let corrections = corrections.borrow().clone();
     let vio_pose = world_from_body(&sample);
     let corrected = st.corrector.correct(&corrections, world, &vio_pose);
-    let counter = st.resets.update(sample.session_id, corrected.reset);
+    let counter = st.resets.update(session, corrected.reset);
     let ref_from_world = corrected.ref_from_body * vio_pose.inverse();
     let mut pose = corrected_pose(&sample, &ref_from_world, received, counter);
     pose.seq = st.stats.vio_received;
@@ -368,7 +393,7 @@ fn on_keyframe(
     let min_features = ends.params.borrow().vio.kidnap_min_feat;
     let usable = st.detector.state() == TrackingState::Tracking
         && header.tracked_features >= min_features
-        && st.session == Some(header.session_id);
+        && st.session == Some(effective_session(header.session_id, st.clock_restarts));
     let (Some(stages), true, Some(world)) = (stages, usable, st.worlds.current) else {
         if !usable {
             st.stats.keyframes_skipped += 1;
@@ -393,7 +418,7 @@ fn on_keyframe(
         seq: st.stats.keyframes_accepted,
         t_ns: header.timestamp_ns as i64,
         world,
-        vio_session: u64::from(header.session_id),
+        vio_session: effective_session(header.session_id, st.clock_restarts),
         world_from_body: pose_from_parts(
             header.position_world_m,
             normalised(header.orientation_world_body_xyzw),

@@ -504,6 +504,9 @@ define_params! {
         max_speed_mps: f64 = 20.0,
             kind: Kind::Real { min: 0.1, max: 200.0 }, unit: "m/s", mav: Some("VIO_MAX_SPEED"), live: true,
             doc: "VIO samples implying a faster motion than this since the previous one are dropped as absurd jumps";
+        clock_restart_s: f64 = 1.0,
+            kind: Kind::Real { min: 0.001, max: 3600.0 }, unit: "s", mav: Some("VIO_CLK_RESTART"), live: true,
+            doc: "a VIO sample this much earlier than the previous one of its session is a VIO that re-initialised with its clock restarted: a new world and a reset_counter step, as for a new session id; a smaller step back is a sample out of order and dropped";
         kidnap_min_feat: u32 = 10,
             kind: Kind::Int { min: 0, max: 10000 }, unit: "features", mav: Some("VIO_KID_FEAT"), live: true,
             doc: "tracked-feature count below which the vehicle counts as kidnapped (paper: 10)";
