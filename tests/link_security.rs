@@ -338,3 +338,72 @@ fn mavlink1_frames_are_refused_unless_allowed() {
     );
     assert_eq!(summary["link"]["params_set"], 1);
 }
+
+#[test]
+fn sigkill_during_persistence_leaves_a_valid_overrides_file_and_no_temporaries() {
+    let (dir, port, _, params) = rig("sigkill", "udpout", "");
+    let user = std::fs::read(&params).expect("params");
+    let state = dir.path().join("state");
+    let overrides = state.join("param_overrides.yaml");
+    let temporaries = || -> Vec<String> {
+        std::fs::read_dir(&state)
+            .map(|d| {
+                d.filter_map(|e| e.ok())
+                    .map(|e| e.file_name().to_string_lossy().to_string())
+                    .filter(|n| n.contains(".tmp."))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    // Kill moments spread over the burst by a fixed pseudo-random sequence.
+    let mut seed: u64 = 0x2545_f491_4f6c_dd1d;
+    let mut left_behind = 0;
+    for round in 0..20 {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        let value = 0.5 + 0.01 * f64::from(round);
+        let actions = format!(
+            r#"[{{"at_s": 0.1, "do": "burst", "n": 400, "id": "PR_THRESHOLD", "value": {value}, "src": [255, 190]}}]"#
+        );
+        let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 1.5, &actions);
+        if round > 0 {
+            // Kills rarely land inside the millisecond a write takes, so one that did is
+            // planted too: a half-written temporary of a dead process.
+            std::fs::write(
+                state.join(format!(".param_overrides.yaml.tmp.{}.0", 4_000_000 + round)),
+                "place_recognition:\n  thresh",
+            )
+            .expect("planted temporary");
+        }
+        let mut daemon = Daemon::start(&params);
+        // The start removed what the previous round's kill left.
+        assert!(
+            temporaries().is_empty(),
+            "round {round}: {:?}",
+            temporaries()
+        );
+        std::thread::sleep(Duration::from_millis(250 + seed % 400));
+        daemon.child.kill().expect("SIGKILL");
+        let _ = daemon.child.wait();
+        let _ = standin.messages();
+        left_behind += temporaries().len();
+        if overrides.exists() {
+            // Whatever moment the kill hit, the file is one complete version.
+            let o = relocd::params::overrides::Overrides::load(&overrides);
+            assert!(o.is_ok(), "round {round}: {:?}", o.err());
+        }
+    }
+    eprintln!(
+        "20 SIGKILLs: {left_behind} temporaries left behind by the kills, all removed at the next start"
+    );
+    let daemon = Daemon::start(&params);
+    assert!(temporaries().is_empty(), "{:?}", temporaries());
+    let _ = daemon.stop();
+    assert!(overrides.exists(), "no write completed in 20 rounds");
+    assert_eq!(
+        std::fs::read(&params).expect("params"),
+        user,
+        "the user's file changed"
+    );
+}
