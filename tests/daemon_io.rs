@@ -320,10 +320,13 @@ fn serial_pty_pair_carries_poses_and_survives_the_device_vanishing() {
 #[test]
 fn ground_station_parameters_list_read_set_reject_and_persist_apart_from_the_users_file() {
     let (dir, port, _, params) = rig("params", "udpout", "");
-    // The user's file: comments, their own mode, reached through a symlink.
+    // The user's file: comments, their own mode, reached through a symlink, and a connection
+    // that the command line overrides.
     let user_text = format!(
         "# my drone\n{}# tuned by hand\n",
-        std::fs::read_to_string(&params).expect("params")
+        std::fs::read_to_string(&params)
+            .expect("params")
+            .replace(&format!("127.0.0.1:{port}"), "127.0.0.1:9")
     );
     let real = dir.path().join("mine.yaml");
     std::fs::write(&real, &user_text).expect("write");
@@ -344,7 +347,9 @@ fn ground_station_parameters_list_read_set_reject_and_persist_apart_from_the_use
         {"at_s": 2.5, "do": "param_read", "id": "PR_THRESHOLD"}
     ]"#;
     let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 4.0, actions);
-    let daemon = Daemon::start(&params);
+    // The connection comes from the command line this time: it must not be stored anywhere.
+    let url = format!("udpout:127.0.0.1:{port}");
+    let daemon = Daemon::start_with(&params, &["--mavlink", &url]);
     let summary = daemon.stop_after(Duration::from_millis(3800));
     let msgs = standin.messages();
 
@@ -430,7 +435,7 @@ fn ground_station_parameters_list_read_set_reject_and_persist_apart_from_the_use
         2.0,
         r#"[{"at_s": 0.3, "do": "param_read", "id": "VIO_KID_FEAT"}]"#,
     );
-    let daemon = Daemon::start(&params);
+    let daemon = Daemon::start_with(&params, &["--mavlink", &url]);
     let _ = daemon.stop_after(Duration::from_millis(1800));
     let msgs = standin.messages();
     let read: Vec<_> = of_type(&msgs, "PARAM_VALUE")

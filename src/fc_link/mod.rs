@@ -1,7 +1,17 @@
 //! The flight-controller link: one tokio task owns the MAVLink connection and sends the
 //! corrected pose, heartbeats and events, answers the parameter protocol and keeps a TIMESYNC
 //! estimate of the autopilot's clock. A link that drops (TCP peer gone, serial device
-//! unplugged) is re-opened with back-off while the rest of the daemon keeps running.
+//! unplugged) is re-opened with back-off while the rest of the daemon keeps running. Every
+//! received frame passes the link's policy first: protocol version, signature, then who sent
+//! it (`docs/security.md`).
+//!
+//! | file | part |
+//! |---|---|
+//! | `mod.rs` | the link task, sender policy, heartbeat health, TIMESYNC, the overrides writer |
+//! | `wire.rs` | framing (resynchronising), encoding, the UDP/TCP/serial transports |
+//! | `signing.rs` | MAVLink 2 signing: key file, signatures, replay and stale-stream checks |
+//! | `params_protocol.rs` | PARAM_* messages to and from the parameter table |
+//! | `frames.rs` | ENU/FLU to NED/FRD |
 
 pub mod frames;
 pub mod params_protocol;

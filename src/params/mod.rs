@@ -1,7 +1,8 @@
 //! Typed daemon parameters: one table declares every tunable with its unit, range, default and
 //! MAVLink `param_id`, and everything else (the struct, YAML loading with per-field errors, the
 //! documented `params/default.yaml`, the ground-station view) is derived from that table, so the
-//! documentation cannot drift from the code.
+//! documentation cannot drift from the code. What a ground station sets is kept apart, in the
+//! overrides file of the state folder ([`overrides`]).
 
 pub mod overrides;
 

@@ -19,11 +19,17 @@ impl Daemon {
     /// Starts `relocd run` and waits until its input services are open; its state folder is
     /// `state` beside the params file.
     pub fn start(params: &Path) -> Daemon {
+        Self::start_with(params, &[])
+    }
+
+    /// As [`Daemon::start`], with more `relocd run` arguments.
+    pub fn start_with(params: &Path, extra: &[&str]) -> Daemon {
         let state = params.with_file_name("state");
         let mut child = Command::new(env!("CARGO_BIN_EXE_relocd"))
             .args(["run", "--params", params.to_str().expect("path")])
             .arg("--state-dir")
             .arg(&state)
+            .args(extra)
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
