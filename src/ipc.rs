@@ -61,9 +61,12 @@ pub struct KeyframeHeader {
 }
 
 impl KeyframeHeader {
-    /// Payload length this header announces: both images.
-    pub fn payload_len(&self) -> usize {
-        2 * self.stride_bytes as usize * self.height as usize
+    /// Payload length this header announces: both images; `None` when it does not fit a
+    /// `usize` (a header from an untrusted publisher may claim anything).
+    pub fn payload_len(&self) -> Option<usize> {
+        (self.stride_bytes as usize)
+            .checked_mul(self.height as usize)?
+            .checked_mul(2)
     }
 }
 
@@ -241,6 +244,26 @@ mod tests {
         assert_eq!(size_of::<KeyframeHeader>(), 88);
         assert_eq!(align_of::<KeyframeHeader>(), 8);
     }
+
+    /// Found by the `ipc_validator` fuzz target: a header whose stride and height multiply past
+    /// `usize` overflowed while the drop message was written.
+    #[test]
+    fn a_header_whose_size_overflows_is_dropped_not_a_crash() {
+        let h = KeyframeHeader {
+            timestamp_ns: 1,
+            session_id: 0,
+            width: 1,
+            height: u32::MAX,
+            stride_bytes: u32::MAX,
+            pixel_format: PIXEL_FORMAT_MONO8,
+            tracked_features: 0,
+            position_world_m: [0.0; 3],
+            orientation_world_body_xyzw: [0.0, 0.0, 0.0, 1.0],
+        };
+        assert_eq!(h.payload_len(), None);
+        let mut v = Validator::default();
+        assert_eq!(v.keyframe(&h, 0), Err(DropReason::ImageSize));
+    }
 }
 
 /// Why an input message was dropped at the boundary.
@@ -361,12 +384,12 @@ impl Validator {
             && (1..=MAX_IMAGE_SIDE).contains(&h.width)
             && (1..=MAX_IMAGE_SIDE).contains(&h.height)
             && h.stride_bytes >= h.width
-            && h.payload_len() == payload_len;
+            && h.payload_len() == Some(payload_len);
         if !size_ok {
             return Err(self.drop(
                 DropReason::ImageSize,
                 format!(
-                    "{}x{} stride {} format {} with {payload_len} payload bytes (expected {})",
+                    "{}x{} stride {} format {} with {payload_len} payload bytes (expected {:?})",
                     h.width,
                     h.height,
                     h.stride_bytes,

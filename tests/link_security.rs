@@ -407,3 +407,43 @@ fn sigkill_during_persistence_leaves_a_valid_overrides_file_and_no_temporaries()
         "the user's file changed"
     );
 }
+
+#[test]
+fn udpin_answers_the_autopilot_and_never_a_stranger_who_spoke_last() {
+    use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
+    use relocd::fc_link::wire::{Decoded, encode_v2, frames_of_datagram};
+    let (_dir, port, _, params) = rig("udpin", "udpin", "");
+    let daemon = Daemon::start(&params);
+    let heartbeat = MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA::default());
+    let autopilot = UdpSocket::bind("127.0.0.1:0").expect("bind");
+    let stranger = UdpSocket::bind("127.0.0.1:0").expect("bind");
+    for s in [&autopilot, &stranger] {
+        s.set_read_timeout(Some(Duration::from_millis(100)))
+            .expect("timeout");
+    }
+    let relocd = format!("127.0.0.1:{port}");
+    // Heard from: how many relocd frames each socket gets over 2 s, while the autopilot (1, 1)
+    // and then a stranger (system 77) each send a heartbeat every 100 ms.
+    let mut got = [0usize; 2];
+    let mut seq = 0u8;
+    let start = std::time::Instant::now();
+    while start.elapsed() < Duration::from_secs(2) {
+        seq = seq.wrapping_add(1);
+        let _ = autopilot.send_to(&encode_v2(1, 1, seq, &heartbeat, false), &relocd);
+        let _ = stranger.send_to(&encode_v2(77, 1, seq, &heartbeat, false), &relocd);
+        let mut buf = [0u8; 2048];
+        for (i, s) in [&autopilot, &stranger].into_iter().enumerate() {
+            while let Ok(n) = s.recv(&mut buf) {
+                got[i] += frames_of_datagram(&buf[..n], None)
+                    .0
+                    .iter()
+                    .filter(|f| f.system_id() == 1 && f.component_id() == 197)
+                    .filter(|f| matches!(f.decode(), Decoded::Message(_)))
+                    .count();
+            }
+        }
+    }
+    let _ = daemon.stop();
+    assert!(got[0] >= 3, "the autopilot heard {} frames", got[0]);
+    assert_eq!(got[1], 0, "the stranger got relocd's frames");
+}

@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# Builds the fuzz targets with libFuzzer's coverage instrumentation (the flags cargo-fuzz
+# passes, on the stable toolchain) and runs each for SECONDS (default 60) from its corpus in
+# fuzz/corpus/TARGET, seeded from the project's own files. A crash is kept in
+# fuzz/artifacts/TARGET and fails the run.
+#   fuzz/run.sh [SECONDS] [TARGET...]
+set -euo pipefail
+cd "$(dirname "$0")"
+seconds=${1:-60}
+shift || true
+targets=("$@")
+[ ${#targets[@]} -gt 0 ] || targets=(params_loader mission_loader ipc_validator mavlink_input)
+triple=$(rustc -vV | sed -n 's/^host: //p')
+export RUSTFLAGS="-Cpasses=sancov-module -Cllvm-args=-sanitizer-coverage-level=4 \
+ -Cllvm-args=-sanitizer-coverage-inline-8bit-counters -Cllvm-args=-sanitizer-coverage-pc-table \
+ -Cllvm-args=-sanitizer-coverage-trace-compares --cfg fuzzing -Cdebug-assertions -Coverflow-checks"
+echo "fuzz: building ${targets[*]} (instrumented, $triple)"
+cargo build --release --locked --target "$triple" --target-dir ../target/fuzz "${targets[@]/#/--bin=}"
+seed() {  # target -> seed files from the project
+  case $1 in
+    params_loader) ls ../params/*.yaml ;;
+    mission_loader) ls ../missions/*.yaml ;;
+    *) ;;
+  esac
+}
+status=0
+for t in "${targets[@]}"; do
+  mkdir -p "corpus/$t" "artifacts/$t"
+  for f in $(seed "$t"); do cp -n "$f" "corpus/$t/" ; done
+  echo "fuzz: $t for ${seconds} s"
+  log="artifacts/$t/last_run.log"
+  rc=0
+  "../target/fuzz/$triple/release/$t" "corpus/$t" -max_total_time="$seconds" \
+    -max_len=65536 -rss_limit_mb=4096 -artifact_prefix="artifacts/$t/" -print_final_stats=1 \
+    >"$log" 2>&1 || rc=$?
+  grep -E "^(#[0-9]+ +DONE|Done [0-9]+ runs|stat::number_of_executed_units|stat::peak_rss_mb|SUMMARY|thread .* panicked)" "$log" || true
+  if [ "$rc" -ne 0 ]; then
+    tail -n 40 "$log"
+    echo "fuzz: $t FOUND A CRASH (input kept in fuzz/artifacts/$t)"; status=1
+  fi
+done
+exit $status
