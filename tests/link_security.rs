@@ -244,11 +244,13 @@ fn udp_local_addresses(pid: u32) -> Vec<String> {
 #[test]
 fn udpout_listens_on_loopback_only_and_hears_only_its_peer_and_resyncs_after_a_cut_off_header() {
     let (_dir, port, service, params) = rig("bind", "udpout", "");
-    // A cut-off MAVLink 2 header (10 bytes announcing a 16-byte payload) in front of a
-    // PARAM_REQUEST_READ, in one datagram: the request must still be answered at once.
+    // A cut-off MAVLink 2 header (announcing a 255-byte payload) in front of a
+    // PARAM_REQUEST_READ in one datagram, then one as a datagram of its own before another
+    // read: both reads must be answered at once (relocd 7e34895 never answered the second; the
+    // bogus frame swallowed it).
     let actions = r#"[
-        {"at_s": 0.5, "do": "param_read", "id": "PR_THRESHOLD", "prefix_hex": "fd1000000001010000"},
-        {"at_s": 0.6, "do": "garbage", "hex": "fd10000000"},
+        {"at_s": 0.5, "do": "param_read", "id": "PR_THRESHOLD", "prefix_hex": "fdff00000001010000"},
+        {"at_s": 0.6, "do": "garbage", "hex": "fdff0000000101000000"},
         {"at_s": 0.61, "do": "param_read", "id": "VIO_KID_FEAT"}
     ]"#;
     let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 3.0, actions);

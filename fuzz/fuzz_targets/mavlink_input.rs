@@ -1,13 +1,13 @@
 //! MAVLink input: arbitrary bytes as datagrams and as a stream are framed, decoded, checked
 //! by the signing policy and, for PARAM_SET, applied to a parameter set, without a panic; a
-//! frame taken from a stream is the same frame taken from a datagram.
+//! frame taken from a datagram is also taken from the same bytes as a stream.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
 use mavlink::dialects::ardupilotmega::MavMessage;
 use relocd::fc_link::params_protocol;
 use relocd::fc_link::signing::{SecretKey, Signer, UnsignedPolicy};
-use relocd::fc_link::wire::{Decoded, StreamDeframer, frames_of_datagram};
+use relocd::fc_link::wire::{Decoded, MAX_FRAME, StreamDeframer, frames_of_datagram};
 use relocd::params::Params;
 
 fuzz_target!(|data: &[u8]| {
@@ -17,6 +17,9 @@ fuzz_target!(|data: &[u8]| {
     for chunk in data.chunks(7) {
         deframer.push(chunk, &mut streamed);
     }
+    // A stream waits for the rest of a frame a start byte announces; zeros (which start none)
+    // settle every such wait, as later traffic would.
+    deframer.push(&[0u8; MAX_FRAME], &mut streamed);
     for f in &frames {
         assert!(
             streamed.iter().any(|s| s.bytes == f.bytes),

@@ -24,6 +24,11 @@ pub const SIGNATURE_LEN: usize = 13;
 pub const IFLAG_SIGNED: u8 = 0x01;
 /// Longest frame: MAVLink 2 header, 255 payload bytes, CRC and signature.
 pub const MAX_FRAME: usize = HEADER_V2 + 255 + 2 + SIGNATURE_LEN;
+/// Frames received and not yet handled by the link, at most: a burst waits here rather than
+/// overflowing the socket (each frame is at most [`MAX_FRAME`] bytes).
+const INBOUND_FRAMES: usize = 4096;
+/// Receive buffer asked of the kernel for a UDP link, bytes.
+const UDP_RECEIVE_BUFFER: usize = 2 << 20;
 /// PARAM_SET's message id: a PARAM_SET the dialect cannot decode (an unknown `param_type`)
 /// still gets an answer.
 const PARAM_SET_ID: u32 = 23;
@@ -186,7 +191,8 @@ fn scan(buf: &[u8]) -> Step {
     Step::Frame(len)
 }
 
-/// Frames of one UDP datagram; a frame cut off at its end is dropped with it.
+/// Frames of one UDP datagram, and how many of its bytes began none. A start byte whose frame
+/// would run past the datagram is skipped like any other byte that begins no frame.
 pub fn frames_of_datagram(datagram: &[u8], from: Option<SocketAddr>) -> (Vec<RawFrame>, usize) {
     let mut frames = Vec::new();
     let mut skipped = 0;
@@ -204,9 +210,11 @@ pub fn frames_of_datagram(datagram: &[u8], from: Option<SocketAddr>) -> (Vec<Raw
                 skipped += n;
                 at += n;
             }
+            // A frame cannot continue past its datagram: this start byte begins none, but a
+            // frame may still start after it.
             Step::Incomplete => {
-                skipped += datagram.len() - at;
-                break;
+                skipped += 1;
+                at += 1;
             }
         }
     }
@@ -403,7 +411,7 @@ pub async fn open(
     skipped: std::sync::Arc<std::sync::atomic::AtomicU64>,
 ) -> std::io::Result<(Writer, Inbound, tokio::task::JoinHandle<()>)> {
     use std::sync::atomic::Ordering;
-    let (tx, rx) = mpsc::channel::<RawFrame>(256);
+    let (tx, rx) = mpsc::channel::<RawFrame>(INBOUND_FRAMES);
     match endpoint {
         Endpoint::UdpOut(dest) | Endpoint::UdpBroadcast(dest) | Endpoint::UdpIn(dest) => {
             let (local, connected) = match endpoint {
@@ -425,6 +433,12 @@ pub async fn open(
                 }
             };
             let socket = tokio::net::UdpSocket::bind(local).await?;
+            // Room for a burst (400 PARAM_SETs back to back) while the link answers; the
+            // kernel caps the request at net.core.rmem_max.
+            let sock = socket2::SockRef::from(&socket);
+            if let Err(e) = sock.set_recv_buffer_size(UDP_RECEIVE_BUFFER) {
+                tracing::warn!(error = %e, "cannot enlarge the MAVLink UDP receive buffer");
+            }
             if connected {
                 // A connected socket hears only its peer: datagrams from anyone else are
                 // dropped by the kernel.
@@ -433,7 +447,11 @@ pub async fn open(
             if matches!(endpoint, Endpoint::UdpBroadcast(_)) {
                 socket.set_broadcast(true)?;
             }
-            tracing::info!(local = %socket.local_addr()?, "MAVLink UDP socket bound");
+            tracing::info!(
+                local = %socket.local_addr()?,
+                receive_buffer_bytes = sock.recv_buffer_size().unwrap_or(0),
+                "MAVLink UDP socket bound"
+            );
             let socket = std::sync::Arc::new(socket);
             let reader = socket.clone();
             let task = tokio::spawn(async move {
@@ -571,11 +589,13 @@ mod tests {
         assert_eq!(out.len(), 2, "both whole frames after the cut-off one");
         assert_eq!(out[0].sequence(), 7);
         assert_eq!(out[0].decode(), Decoded::Message(Box::new(heartbeat())));
-        // Datagram: a cut-off frame at its end is dropped, the one before it kept.
+        // Datagram: a cut-off frame costs its own bytes, whether a whole frame comes before it
+        // or after it.
         let mut datagram = good.clone();
         datagram.extend_from_slice(truncated);
+        datagram.extend_from_slice(&good);
         let (frames, skipped) = frames_of_datagram(&datagram, None);
-        assert_eq!(frames.len(), 1);
+        assert_eq!(frames.len(), 2);
         assert_eq!(skipped, truncated.len());
     }
 
