@@ -11,7 +11,7 @@ system 1, component 197 at their time (after the first message from relocd has a
 action may carry "src": [system, component] to send as another sender (the stand-in is system
 1, component 1) and "target": [system, component]. {"do": "forge_timesync", "tc1": N, "src":
 [s, c]} answers relocd's next TIMESYNC request first with that clock from that sender, as an
-attacker on the link would.
+attacker on the link would ("unsigned": true sends it unsigned on a signed link).
 With --sign HEX (a 64-hex-character key) the link is signed with pymavlink's own MAVLink 2
 signing: what it sends is signed, and what it receives must be (a frame that fails is
 skipped). A param_set may then carry "key": HEX (signed with another key), "unsigned": true,
@@ -140,8 +140,12 @@ def main(url, duration_s, actions, tlog_path=None, quiet=False, sign_key=None):
                                   "src": [msg.get_srcSystem(), msg.get_srcComponent()], **d}), flush=True)
             if msg.get_type() == "TIMESYNC" and msg.tc1 == 0:
                 if forge is not None:
+                    signing = conn.mav.signing
+                    saved = signing.sign_outgoing
+                    signing.sign_outgoing = saved and not forge.get("unsigned")
                     with sender(conn, forge.get("src")):
                         conn.mav.timesync_send(int(forge["tc1"]), msg.ts1)
+                    signing.sign_outgoing = saved
                     forge = None
                 conn.mav.timesync_send(time.monotonic_ns() + CLOCK_OFFSET_NS, msg.ts1)
         while pending and first_seen is not None and now >= pending[0]["at_s"]:

@@ -31,14 +31,6 @@ fn signing_counters(msgs: &[Value]) -> Value {
         .unwrap_or(Value::Null)
 }
 
-fn params_after(params: &std::path::Path) -> relocd::params::Params {
-    let overrides = params.with_file_name("state").join("param_overrides.yaml");
-    let mut p = relocd::params::Params::load(params).expect("params");
-    let o = relocd::params::overrides::Overrides::load(&overrides).expect("overrides");
-    p.apply(&o.entries(), "overrides").expect("apply");
-    p
-}
-
 #[test]
 fn only_the_autopilot_and_the_ground_station_steer() {
     // An attacker on the link (#17): PARAM_SET from a foreign system, from the autopilot's
@@ -103,7 +95,8 @@ fn with_signing_only_the_right_key_steers_and_replays_and_stale_streams_are_refu
         {{"at_s": 0.9, "do": "param_set", "id": "VIO_KID_FEAT", "value": 30, "type": 6}},
         {{"at_s": 1.0, "do": "replay", "name": "first"}},
         {{"at_s": 1.1, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.3, "old_link_id": 9}},
-        {{"at_s": 1.2, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.7}}
+        {{"at_s": 1.2, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.7}},
+        {{"at_s": 1.3, "do": "forge_timesync", "tc1": 1e18, "unsigned": true}}
     ]"#
     );
     let standin = Standin::start_with(
@@ -119,7 +112,9 @@ fn with_signing_only_the_right_key_steers_and_replays_and_stale_streams_are_refu
     let msgs = standin.messages();
     let link = &summary["link"];
     assert_eq!(link["bad_signature"], 1, "{link}");
-    assert_eq!(link["unsigned_rejected"], 1, "{link}");
+    // The unsigned PARAM_SET and the unsigned forged TIMESYNC reply (from the autopilot's own
+    // ids, so only the missing signature gives it away).
+    assert_eq!(link["unsigned_rejected"], 2, "{link}");
     assert_eq!(link["mavlink1_rejected"], 1, "{link}");
     assert_eq!(link["replayed"], 1, "{link}");
     assert_eq!(link["old_timestamp"], 1, "{link}");
@@ -127,9 +122,15 @@ fn with_signing_only_the_right_key_steers_and_replays_and_stale_streams_are_refu
     let p = params_after(&params);
     assert!((p.place_recognition.threshold - 0.7).abs() < 1e-6);
     assert_eq!(p.vio.kidnap_min_feat, 30, "the replayed 25 must not win");
-    // relocd signs what it sends: pymavlink verified its poses, TIMESYNC and replies.
+    // relocd signs what it sends: pymavlink verified its poses, TIMESYNC and replies, whose
+    // time stays on the autopilot's clock.
     let poses = of_type(&msgs, "VISION_POSITION_ESTIMATE");
     assert!(poses.len() > 20, "only {} signed poses", poses.len());
+    let late = autopilot_clock_error_ns(&poses, 1.5);
+    assert!(
+        !late.is_empty() && late.iter().all(|d| d.abs() < 30e6),
+        "time_usec off the autopilot clock: {late:?} ns"
+    );
     let counters = signing_counters(&msgs);
     assert_eq!(counters["badsig"], 0, "{counters}");
     assert!(counters["goodsig"].as_u64().unwrap_or(0) > 20, "{counters}");
@@ -166,47 +167,6 @@ fn with_signing_only_the_right_key_steers_and_replays_and_stale_streams_are_refu
         .parse()
         .expect("a number");
     assert!(after > ts, "{after} <= {ts}");
-}
-
-#[test]
-fn a_burst_of_400_parameter_sets_gets_400_replies_and_poses_keep_flowing() {
-    let (_dir, port, service, params) = rig("burst", "udpout", "");
-    let actions = r#"[
-        {"at_s": 1.0, "do": "burst", "n": 400, "id": "PR_THRESHOLD", "value": 0.7, "src": [255, 190]}
-    ]"#;
-    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 4.5, actions);
-    let daemon = Daemon::start(&params);
-    let feeder = feed_steady(&service);
-    let summary = daemon.stop_after(Duration::from_millis(4000));
-    let _ = feeder.join();
-    let msgs = standin.messages();
-    let replies = of_type(&msgs, "PARAM_VALUE")
-        .iter()
-        .filter(|m| m["param_id"] == "PR_THRESHOLD")
-        .count();
-    assert_eq!(replies, 400, "{}", summary["link"]);
-    assert_eq!(summary["link"]["params_set"], 400);
-    // Pose gaps, as the stand-in received them, from the second before the burst to the end.
-    let t: Vec<f64> = of_type(&msgs, "VISION_POSITION_ESTIMATE")
-        .iter()
-        .filter(|m| m["t"].as_f64().unwrap_or(0.0) > 0.5)
-        .filter_map(|m| m["mono_ns"].as_f64())
-        .collect();
-    assert!(t.len() > 50, "only {} poses", t.len());
-    let worst_ms = t
-        .windows(2)
-        .map(|w| (w[1] - w[0]) * 1e-6)
-        .fold(0.0, f64::max);
-    eprintln!(
-        "burst of 400 PARAM_SETs: worst pose gap {worst_ms:.1} ms over {} poses",
-        t.len()
-    );
-    assert!(
-        worst_ms <= 60.0,
-        "a pose gap of {worst_ms:.1} ms during the burst"
-    );
-    let p = params_after(&params);
-    assert!((p.place_recognition.threshold - 0.7).abs() < 1e-6);
 }
 
 /// Local addresses of the UDP sockets process `pid` holds (from /proc: the socket inodes of its

@@ -204,3 +204,13 @@ pub fn publish(service: &str, samples: impl IntoIterator<Item = VioSample>, rate
 pub fn service_name(test: &str) -> String {
     format!("relocd/test/{test}/{}", std::process::id())
 }
+
+/// The parameters a daemon started on `params` would run with: the file with the overrides
+/// file of its state folder layered over it.
+pub fn params_after(params: &Path) -> relocd::params::Params {
+    let overrides = params.with_file_name("state").join("param_overrides.yaml");
+    let mut p = relocd::params::Params::load(params).expect("params");
+    let o = relocd::params::overrides::Overrides::load(&overrides).expect("overrides");
+    p.apply(&o.entries(), "overrides").expect("apply");
+    p
+}
