@@ -22,7 +22,7 @@ fuzz_target!(|data: &[u8]| {
     deframer.push(&[0u8; MAX_FRAME], &mut streamed);
     for f in &frames {
         assert!(
-            streamed.iter().any(|s| s.bytes == f.bytes),
+            streamed.iter().any(|s| s.bytes() == f.bytes()),
             "a datagram frame lost in a stream"
         );
     }

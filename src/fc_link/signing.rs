@@ -195,8 +195,8 @@ impl Signer {
         let mut ts = [0u8; 8];
         ts[..6].copy_from_slice(&block[1..7]);
         let ts = u64::from_le_bytes(ts);
-        let n = frame.bytes.len();
-        if signature(&self.key, &frame.bytes[..n - 6]) != block[7..13] {
+        let bytes = frame.bytes();
+        if signature(&self.key, &bytes[..bytes.len() - 6]) != block[7..13] {
             return Err(Refusal::BadSignature);
         }
         let stream = (block[0], frame.system_id(), frame.component_id());

@@ -33,15 +33,21 @@ const UDP_RECEIVE_BUFFER: usize = 2 << 20;
 /// still gets an answer.
 const PARAM_SET_ID: u32 = 23;
 
-/// One whole frame with a good CRC, as it came off the link.
+/// One whole frame with a good CRC, as it came off the link. Only the scanner makes one, so
+/// its header fields are always there.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RawFrame {
-    pub bytes: Vec<u8>,
+    bytes: Vec<u8>,
     /// The socket address it came from (UDP only).
     pub from: Option<SocketAddr>,
 }
 
 impl RawFrame {
+    /// The whole frame, start byte to signature.
+    pub fn bytes(&self) -> &[u8] {
+        &self.bytes
+    }
+
     pub fn version(&self) -> MavlinkVersion {
         if self.bytes[0] == STX_V2 {
             MavlinkVersion::V2
