@@ -1,29 +1,38 @@
-//! MAVLink input: arbitrary bytes as datagrams and as a stream are framed, decoded, checked
+//! MAVLink input: arbitrary bytes as a datagram and as a stream are framed, decoded, checked
 //! by the signing policy and, for PARAM_SET, applied to a parameter set, without a panic; a
-//! frame taken from a datagram is also taken from the same bytes as a stream.
+//! stream's frames do not depend on its read sizes, and each frame taken is one whole frame.
+//! (A stream may legitimately miss a frame a datagram finds: a start byte whose frame runs
+//! past a datagram's end is skipped there, while a stream waits for the bytes that follow.)
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
 use mavlink::dialects::ardupilotmega::MavMessage;
 use relocd::fc_link::params_protocol;
 use relocd::fc_link::signing::{SecretKey, Signer, UnsignedPolicy};
-use relocd::fc_link::wire::{Decoded, MAX_FRAME, StreamDeframer, frames_of_datagram};
+use relocd::fc_link::wire::{Decoded, StreamDeframer, frames_of_datagram};
 use relocd::params::Params;
 
 fuzz_target!(|data: &[u8]| {
     let (frames, _) = frames_of_datagram(data, None);
-    let mut deframer = StreamDeframer::default();
+    // A stream's frames do not depend on how its bytes were cut into reads.
+    let mut in_pieces = StreamDeframer::default();
     let mut streamed = Vec::new();
     for chunk in data.chunks(7) {
-        deframer.push(chunk, &mut streamed);
+        in_pieces.push(chunk, &mut streamed);
     }
-    // A stream waits for the rest of a frame a start byte announces; zeros (which start none)
-    // settle every such wait, as later traffic would.
-    deframer.push(&[0u8; MAX_FRAME], &mut streamed);
-    for f in &frames {
+    let mut at_once = StreamDeframer::default();
+    let mut whole = Vec::new();
+    at_once.push(data, &mut whole);
+    assert_eq!(
+        streamed, whole,
+        "the frames of a stream depend on its read sizes"
+    );
+    // Every frame taken is exactly one frame when scanned again.
+    for f in frames.iter().chain(&streamed) {
+        let (again, skipped) = frames_of_datagram(f.bytes(), None);
         assert!(
-            streamed.iter().any(|s| s.bytes() == f.bytes()),
-            "a datagram frame lost in a stream"
+            again.len() == 1 && skipped == 0,
+            "a frame that is not one frame"
         );
     }
     let key = SecretKey::from_hex(&"5a".repeat(32)).expect("key");
