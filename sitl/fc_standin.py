@@ -187,24 +187,24 @@ def main(url, duration_s, actions, tlog_path=None, quiet=False, sign_key=None):
     return 0
 
 
+def take_option(args, name, what):
+    """Removes `name VALUE` from args and returns VALUE (None when absent)."""
+    if name not in args:
+        return None
+    i = args.index(name)
+    if i + 1 >= len(args):
+        sys.exit(f"fc_standin.py: {name} needs {what}")
+    value = args[i + 1]
+    del args[i:i + 2]
+    return value
+
+
 if __name__ == "__main__":
     args = sys.argv[1:]
     quiet = "--quiet" in args
     args = [a for a in args if a != "--quiet"]
-    sign_key = None
-    if "--sign" in args:
-        i = args.index("--sign")
-        if i + 1 >= len(args):
-            sys.exit("fc_standin.py: --sign needs a key (64 hex characters)")
-        sign_key = args[i + 1]
-        del args[i:i + 2]
-    tlog_path = None
-    if "--tlog" in args:
-        i = args.index("--tlog")
-        if i + 1 >= len(args):
-            sys.exit("fc_standin.py: --tlog needs a file name")
-        tlog_path = args[i + 1]
-        del args[i:i + 2]
+    sign_key = take_option(args, "--sign", "a key (64 hex characters)")
+    tlog_path = take_option(args, "--tlog", "a file name")
     if len(args) < 2:
         sys.exit(__doc__)
     acts = json.loads(args[2]) if len(args) > 2 else []

@@ -337,6 +337,15 @@ fn sigkill_during_persistence_leaves_a_valid_overrides_file_and_no_temporaries()
                 "place_recognition:\n  thresh",
             )
             .expect("planted temporary");
+            // Reading the overrides (as `params list` does) leaves it alone: it could be a
+            // running daemon's write in progress.
+            let listed = std::process::Command::new(env!("CARGO_BIN_EXE_relocd"))
+                .args(["params", "list", "--json", "--state-dir"])
+                .arg(&state)
+                .output()
+                .expect("params list");
+            assert!(listed.status.success());
+            assert_eq!(temporaries().len(), 1, "params list removed a temporary");
         }
         let mut daemon = Daemon::start(&params);
         // The start removed what the previous round's kill left.

@@ -21,6 +21,7 @@ pub fn command(
     let state_dir = super::state_dir(state_dir)?;
     create_private_dir(&state_dir)?;
     let overrides_file = overrides::file_in(&state_dir);
+    Overrides::remove_stale_temporaries(&overrides_file);
     let overrides = Overrides::load(&overrides_file).with_context(|| {
         format!(
             "loading ground-station overrides {}",

@@ -273,26 +273,10 @@ fn now_mono_ns(t0: Instant) -> i64 {
     t0.elapsed().as_nanos() as i64
 }
 
-/// Checks the form of a connection string (`udpout:HOST:PORT`, `udpin:`, `udpbcast:`,
-/// `tcpout:`, `tcpin:`, `serial:DEVICE:BAUD`) so that a typo fails at start-up instead of
-/// being retried for ever; whether the peer is there is the link's business at run time.
+/// Checks the form of a connection string (see [`wire::Endpoint::parse`]); whether the peer
+/// is there is the link's business at run time.
 pub fn check_connection(url: &str) -> Result<(), String> {
-    let expected = "expected udpout:HOST:PORT, udpin:HOST:PORT, udpbcast:HOST:PORT, tcpout:HOST:PORT, tcpin:HOST:PORT or serial:DEVICE:BAUD";
-    let Some((scheme, rest)) = url.split_once(':') else {
-        return Err(format!("{url:?}: no scheme; {expected}"));
-    };
-    let Some((left, number)) = rest.rsplit_once(':') else {
-        return Err(format!("{url:?}: missing ':PORT' or ':BAUD'; {expected}"));
-    };
-    let number_ok = match scheme {
-        "udpout" | "udpin" | "udpbcast" | "tcpout" | "tcpin" => number.parse::<u16>().is_ok(),
-        "serial" => number.parse::<u32>().is_ok_and(|b| b > 0),
-        _ => return Err(format!("{url:?}: unknown scheme {scheme:?}; {expected}")),
-    };
-    if left.is_empty() || !number_ok {
-        return Err(format!("{url:?}: bad host/device or port/baud; {expected}"));
-    }
-    Ok(())
+    wire::Endpoint::parse(url).map(|_| ())
 }
 
 /// Runs the link until shutdown; returns its counters. Ground-station changes still being
@@ -403,14 +387,19 @@ async fn serve(
     });
     let skipped = Arc::new(AtomicU64::new(0));
     let mut health = Health::default();
+    let endpoint = match wire::Endpoint::parse(&config.connection) {
+        Ok(e) => e,
+        Err(e) => {
+            // Start-up checks the string first; reaching this is a caller that did not.
+            tracing::error!(error = %e, "mavlink.connection unusable; the link does not start");
+            return (stats, signer);
+        }
+    };
     loop {
         if *inputs.shutdown.borrow() {
             break;
         }
-        let opened = match wire::Endpoint::parse(&config.connection) {
-            Ok(endpoint) => wire::open(&endpoint, config.bind, skipped.clone()).await,
-            Err(e) => Err(e),
-        };
+        let opened = wire::open(&endpoint, config.bind, skipped.clone()).await;
         let (writer, mut in_rx, recv_task) = match opened {
             Ok(o) => o,
             Err(e) => {

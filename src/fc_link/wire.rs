@@ -293,14 +293,15 @@ pub fn encode_v2(
     out
 }
 
-/// How the link's connection string is opened.
+/// A connection string, checked but not resolved: host names are looked up each time the link
+/// is opened, so a peer that moves is found again.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Endpoint {
-    UdpOut(SocketAddr),
-    UdpIn(SocketAddr),
-    UdpBroadcast(SocketAddr),
-    TcpOut(SocketAddr),
-    TcpIn(SocketAddr),
+    UdpOut(String),
+    UdpIn(String),
+    UdpBroadcast(String),
+    TcpOut(String),
+    TcpIn(String),
     Serial { device: String, baud: u32 },
 }
 
@@ -315,25 +316,42 @@ fn resolve(host_port: &str) -> std::io::Result<SocketAddr> {
 }
 
 impl Endpoint {
-    /// Parses a connection string checked by `check_connection`; host names are resolved.
-    pub fn parse(url: &str) -> std::io::Result<Endpoint> {
-        let bad = || std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("{url:?}"));
-        let (scheme, rest) = url.split_once(':').ok_or_else(bad)?;
-        Ok(match scheme {
-            "udpout" => Endpoint::UdpOut(resolve(rest)?),
-            "udpin" => Endpoint::UdpIn(resolve(rest)?),
-            "udpbcast" => Endpoint::UdpBroadcast(resolve(rest)?),
-            "tcpout" => Endpoint::TcpOut(resolve(rest)?),
-            "tcpin" => Endpoint::TcpIn(resolve(rest)?),
-            "serial" => {
-                let (device, baud) = rest.rsplit_once(':').ok_or_else(bad)?;
-                Endpoint::Serial {
-                    device: device.to_string(),
-                    baud: baud.parse().map_err(|_| bad())?,
-                }
-            }
-            _ => return Err(bad()),
-        })
+    /// Parses `udpout:HOST:PORT`, `udpin:`, `udpbcast:`, `tcpout:`, `tcpin:` or
+    /// `serial:DEVICE:BAUD`; the error says what is wrong and what is expected, so that a typo
+    /// fails at start-up instead of being retried for ever.
+    pub fn parse(url: &str) -> Result<Endpoint, String> {
+        let expected = "expected udpout:HOST:PORT, udpin:HOST:PORT, udpbcast:HOST:PORT, tcpout:HOST:PORT, tcpin:HOST:PORT or serial:DEVICE:BAUD";
+        let Some((scheme, rest)) = url.split_once(':') else {
+            return Err(format!("{url:?}: no scheme; {expected}"));
+        };
+        let Some((left, number)) = rest.rsplit_once(':') else {
+            return Err(format!("{url:?}: missing ':PORT' or ':BAUD'; {expected}"));
+        };
+        let bad = || format!("{url:?}: bad host/device or port/baud; {expected}");
+        if left.is_empty() {
+            return Err(bad());
+        }
+        let net = |make: fn(String) -> Endpoint| {
+            number
+                .parse::<u16>()
+                .map(|_| make(rest.to_string()))
+                .map_err(|_| bad())
+        };
+        match scheme {
+            "udpout" => net(Endpoint::UdpOut),
+            "udpin" => net(Endpoint::UdpIn),
+            "udpbcast" => net(Endpoint::UdpBroadcast),
+            "tcpout" => net(Endpoint::TcpOut),
+            "tcpin" => net(Endpoint::TcpIn),
+            "serial" => match number.parse::<u32>() {
+                Ok(baud) if baud > 0 => Ok(Endpoint::Serial {
+                    device: left.to_string(),
+                    baud,
+                }),
+                _ => Err(bad()),
+            },
+            _ => Err(format!("{url:?}: unknown scheme {scheme:?}; {expected}")),
+        }
     }
 }
 
@@ -419,13 +437,16 @@ pub async fn open(
     use std::sync::atomic::Ordering;
     let (tx, rx) = mpsc::channel::<RawFrame>(INBOUND_FRAMES);
     match endpoint {
-        Endpoint::UdpOut(dest) | Endpoint::UdpBroadcast(dest) | Endpoint::UdpIn(dest) => {
+        Endpoint::UdpOut(host_port)
+        | Endpoint::UdpBroadcast(host_port)
+        | Endpoint::UdpIn(host_port) => {
+            let dest = resolve(host_port)?;
             let (local, connected) = match endpoint {
-                Endpoint::UdpIn(_) => (*dest, false),
+                Endpoint::UdpIn(_) => (dest, false),
                 Endpoint::UdpOut(_) => {
                     let ip = match bind {
                         Some(ip) => ip,
-                        None => source_address_for(*dest)?,
+                        None => source_address_for(dest)?,
                     };
                     (SocketAddr::new(ip, 0), true)
                 }
@@ -483,7 +504,7 @@ pub async fn open(
             });
             let dest = match endpoint {
                 Endpoint::UdpIn(_) => None,
-                _ => Some(*dest),
+                _ => Some(dest),
             };
             Ok((
                 Writer::Udp {
@@ -495,27 +516,15 @@ pub async fn open(
                 task,
             ))
         }
-        Endpoint::TcpOut(addr) => {
-            let stream = tokio::net::TcpStream::connect(addr).await?;
-            let _ = stream.set_nodelay(true);
-            let (r, w) = stream.into_split();
-            Ok((
-                Writer::Stream(Box::new(w)),
-                rx,
-                spawn_stream_reader(r, tx, skipped),
-            ))
+        Endpoint::TcpOut(host_port) => {
+            let stream = tokio::net::TcpStream::connect(resolve(host_port)?).await?;
+            Ok(tcp_link(stream, rx, tx, skipped))
         }
-        Endpoint::TcpIn(addr) => {
-            let listener = tokio::net::TcpListener::bind(addr).await?;
+        Endpoint::TcpIn(host_port) => {
+            let listener = tokio::net::TcpListener::bind(resolve(host_port)?).await?;
             let (stream, peer) = listener.accept().await?;
             tracing::info!(%peer, "MAVLink TCP peer connected");
-            let _ = stream.set_nodelay(true);
-            let (r, w) = stream.into_split();
-            Ok((
-                Writer::Stream(Box::new(w)),
-                rx,
-                spawn_stream_reader(r, tx, skipped),
-            ))
+            Ok(tcp_link(stream, rx, tx, skipped))
         }
         Endpoint::Serial { device, baud } => {
             use tokio_serial::SerialPortBuilderExt;
@@ -530,6 +539,22 @@ pub async fn open(
             ))
         }
     }
+}
+
+/// The two halves of a connected TCP stream (Nagle off: poses are small and late is useless).
+fn tcp_link(
+    stream: tokio::net::TcpStream,
+    rx: Inbound,
+    tx: mpsc::Sender<RawFrame>,
+    skipped: std::sync::Arc<std::sync::atomic::AtomicU64>,
+) -> (Writer, Inbound, tokio::task::JoinHandle<()>) {
+    let _ = stream.set_nodelay(true);
+    let (r, w) = stream.into_split();
+    (
+        Writer::Stream(Box::new(w)),
+        rx,
+        spawn_stream_reader(r, tx, skipped),
+    )
 }
 
 fn spawn_stream_reader<R: tokio::io::AsyncRead + Send + Unpin + 'static>(
@@ -603,6 +628,34 @@ mod tests {
         let (frames, skipped) = frames_of_datagram(&datagram, None);
         assert_eq!(frames.len(), 2);
         assert_eq!(skipped, truncated.len());
+    }
+
+    #[test]
+    fn connection_strings_parse_without_resolving_and_typos_say_what_is_expected() {
+        assert_eq!(
+            Endpoint::parse("udpout:fc.local:14540"),
+            Ok(Endpoint::UdpOut("fc.local:14540".to_string()))
+        );
+        assert_eq!(
+            Endpoint::parse("serial:/dev/ttyTHS1:921600"),
+            Ok(Endpoint::Serial {
+                device: "/dev/ttyTHS1".to_string(),
+                baud: 921_600
+            })
+        );
+        for (url, says) in [
+            ("127.0.0.1", "no scheme"),
+            ("udp:127.0.0.1:1", "unknown scheme"),
+            ("tcpin:0.0.0.0:70000", "bad host/device or port/baud"),
+            ("serial:/dev/ttyUSB0:0", "bad host/device or port/baud"),
+            ("udpout:localhost", "missing ':PORT'"),
+        ] {
+            let e = Endpoint::parse(url).expect_err(url);
+            assert!(
+                e.contains(says) && e.contains("expected udpout:HOST:PORT"),
+                "{url}: {e}"
+            );
+        }
     }
 
     #[test]

@@ -28,13 +28,9 @@ pub struct Overrides {
 
 impl Overrides {
     /// Reads an overrides file, validated like a parameters file (every problem is reported with
-    /// its key). No file means no overrides. Temporaries left by a writer that was killed are
-    /// removed first.
+    /// its key). No file means no overrides. Reading changes nothing (`params list` reads a
+    /// running daemon's file); the daemon calls [`Overrides::remove_stale_temporaries`] first.
     pub fn load(path: &Path) -> Result<Overrides, ParamsError> {
-        let removed = text_file::remove_stale_temporaries(path);
-        if removed > 0 {
-            tracing::info!(file = %path.display(), removed, "removed temporaries of an interrupted overrides write");
-        }
         let file = path.display().to_string();
         let text = match text_file::read_text(path, text_file::CONFIG_MAX_BYTES) {
             Ok(t) => t,
@@ -46,6 +42,15 @@ impl Overrides {
             o.values.insert(e.info.path, e.value);
         }
         Ok(o)
+    }
+
+    /// Removes the temporaries a writer killed mid-write left beside `path`; only the daemon
+    /// that is about to own the file may do this (a running one may be writing one now).
+    pub fn remove_stale_temporaries(path: &Path) {
+        let removed = text_file::remove_stale_temporaries(path);
+        if removed > 0 {
+            tracing::info!(file = %path.display(), removed, "removed temporaries of an interrupted overrides write");
+        }
     }
 
     /// Records a value a ground station set (already validated by [`super::Params::set`]).
