@@ -20,6 +20,7 @@ pub mod eval;
 pub mod fc_link;
 pub mod geometry;
 pub mod ipc;
+pub mod map_store;
 pub mod params;
 pub mod place;
 pub mod pose_graph;

@@ -13,6 +13,7 @@ const FLIGHT_CODE: &[&str] = &[
     "geometry",
     "pose_graph",
     "fc_link",
+    "map_store",
     "daemon",
 ];
 const TOOLING: &[&str] = &["sitl", "eval", "bench", "dataset", "cli"];
