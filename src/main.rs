@@ -69,6 +69,11 @@ enum Command {
         #[command(subcommand)]
         action: cli::params::ParamsAction,
     },
+    /// Map files: info, integrity check.
+    Map {
+        #[command(subcommand)]
+        action: cli::map::MapAction,
+    },
 }
 
 fn main() -> ExitCode {
@@ -91,6 +96,7 @@ fn main() -> ExitCode {
         Command::Bench { action } => cli::bench::command(action),
         Command::Model { action } => cli::model::command(action),
         Command::Params { action } => cli::params::command(action),
+        Command::Map { action } => cli::map::command(action),
     };
     match result {
         Ok(code) => code,

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod eval;
+pub mod map;
 pub mod model;
 pub mod params;
 pub mod run;

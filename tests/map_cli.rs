@@ -1,0 +1,90 @@
+//! `relocd map info` and `relocd map check` on real map files (#18 groundwork).
+
+use std::process::Command;
+
+use nalgebra::Isometry3;
+use relocd::geometry::{KeyframeFeatures, RectifiedCamera};
+use relocd::map_store::{MapKeyframe, MapStore};
+use serde_json::Value;
+
+fn camera() -> RectifiedCamera {
+    RectifiedCamera {
+        width_px: 640,
+        height_px: 480,
+        f_px: 400.0,
+        cx_px: 320.0,
+        cy_px: 240.0,
+        baseline_m: 0.1,
+        body_from_cam: Isometry3::identity(),
+    }
+}
+
+fn map_with(path: &std::path::Path, n: u64) {
+    let mut m = MapStore::create(path, "model-a", &camera()).expect("create");
+    let kfs: Vec<MapKeyframe> = (0..n)
+        .map(|id| MapKeyframe {
+            id,
+            t_ns: id as i64 * 500_000_000,
+            world: (id % 2) as u32,
+            world_from_body: Isometry3::translation(id as f64, 0.0, 1.0),
+            descriptor: vec![0.044; 512],
+            features: KeyframeFeatures::from_parts(
+                camera(),
+                vec![[10.0, 20.0]; 50],
+                vec![[7u8; 32]; 50],
+                vec![2.0; 50],
+            )
+            .expect("features"),
+        })
+        .collect();
+    m.append(&kfs).expect("append");
+}
+
+fn relocd(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_relocd"))
+        .args(args)
+        .output()
+        .expect("run relocd")
+}
+
+#[test]
+fn info_counts_and_check_passes_a_good_map_and_names_a_broken_one() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let path = dir.path().join("flight.relocd");
+    map_with(&path, 9);
+    let file = path.to_str().expect("path");
+    let out = relocd(&["map", "info", file, "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let info: Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    assert_eq!(info["keyframes"], 9);
+    assert_eq!(info["worlds"], 2);
+    assert_eq!(info["model_sha256"], "model-a");
+    assert_eq!(info["last_t_ns"], 4_000_000_000i64);
+    let out = relocd(&["map", "check", file]);
+    assert!(out.status.success());
+    assert!(String::from_utf8_lossy(&out.stdout).contains("ok (9 keyframes)"));
+
+    // Half a file: refused with the file named, and not modified.
+    let bytes = std::fs::read(&path).expect("read");
+    let half = dir.path().join("half.relocd");
+    std::fs::write(&half, &bytes[..bytes.len() / 2]).expect("write");
+    let out = relocd(&["map", "check", half.to_str().expect("path"), "--json"]);
+    assert!(!out.status.success());
+    let verdict: Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    assert_eq!(verdict["ok"], false);
+    assert!(
+        verdict["detail"]
+            .as_str()
+            .unwrap_or("")
+            .contains("half.relocd"),
+        "{verdict}"
+    );
+    assert_eq!(
+        std::fs::read(&half).expect("read"),
+        &bytes[..bytes.len() / 2]
+    );
+}
