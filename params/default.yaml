@@ -228,6 +228,21 @@ pose_graph:
   # unit: keyframes; range: [1, 1000000]; default: 20; [PG_MIN_GAP]
   min_loop_gap: 20
 
+# The map file that outlives a flight (docs/map_store.md).
+map:
+  # map file (SQLite): loaded at start-up when it exists, so that the flight relocalizes into it, and written as keyframes come; relative paths are in the state folder (--state-dir); empty: no map
+  # range: text (may be empty); default: ""
+  path: ""
+  # a damaged map file is never written; stop: refuse to run; fresh: start a new map beside it
+  # range: stop | fresh; default: "stop"
+  on_corrupt: "stop"
+  # what this run adds to the map: all (every processed keyframe, its worlds, loops and corrections) or none (read only)
+  # range: all | none; default: "all"
+  keep: "all"
+  # longest wait before what is pending is committed; a power cut loses at most this much of the flight (0: every keyframe is its own transaction)
+  # unit: s; range: [0, 10]; default: 0.5
+  batch_s: 0.5
+
 # MAVLink link to the flight controller.
 mavlink:
   # mavlink connection string: udpout:HOST:PORT, udpin:HOST:PORT, tcpout:HOST:PORT, tcpin:HOST:PORT, serial:DEVICE:BAUD

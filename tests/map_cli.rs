@@ -4,7 +4,7 @@ use std::process::Command;
 
 use nalgebra::Isometry3;
 use relocd::geometry::{KeyframeFeatures, RectifiedCamera};
-use relocd::map_store::{MapKeyframe, MapStore};
+use relocd::map_store::{MapKeyframe, MapStore, WriteBatch};
 use serde_json::Value;
 
 fn camera() -> RectifiedCamera {
@@ -21,7 +21,7 @@ fn camera() -> RectifiedCamera {
 
 fn map_with(path: &std::path::Path, n: u64) {
     let mut m = MapStore::create(path, "model-a", &camera()).expect("create");
-    let kfs: Vec<MapKeyframe> = (0..n)
+    let keyframes: Vec<MapKeyframe> = (0..n)
         .map(|id| MapKeyframe {
             id,
             t_ns: id as i64 * 500_000_000,
@@ -37,7 +37,11 @@ fn map_with(path: &std::path::Path, n: u64) {
             .expect("features"),
         })
         .collect();
-    m.append(&kfs).expect("append");
+    let batch = WriteBatch {
+        keyframes,
+        ..WriteBatch::default()
+    };
+    m.write(&batch).expect("write");
 }
 
 fn relocd(args: &[&str]) -> std::process::Output {

@@ -102,6 +102,8 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
             params,
             link,
             image_stages: None,
+            map: None,
+            state_dir: None,
         },
         stop_rx,
     ));

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
+use relocd::daemon::map::{MapSession, map_file};
 use relocd::fc_link::LinkConfig;
 use relocd::params::Params;
 use relocd::params::overrides::{self, Overrides};
@@ -42,13 +43,28 @@ pub fn command(
     // rather than at the first keyframe.
     relocd::fc_link::check_connection(&params.mavlink.connection)
         .map_err(|e| anyhow::anyhow!("mavlink.connection: {e}"))?;
-    let link = LinkConfig::from_params(&params.mavlink, Some(state_dir), overrides)
+    let link = LinkConfig::from_params(&params.mavlink, Some(state_dir.clone()), overrides)
         .context("start-up check of the MAVLink link")?;
     let descriptor = relocd::place::descriptor::Descriptor::load(&params.descriptor)
         .context("start-up check of the descriptor model (descriptor.model_path)")?;
     tracing::info!(model = %params.descriptor.model_path, "descriptor model loads");
     let calibration = relocd::daemon::image_stages::load_calibration(&params)
         .context("start-up check of the stereo calibration")?;
+    let map = match (map_file(&params.map, &state_dir), &calibration) {
+        (None, _) => None,
+        (Some(file), None) => {
+            tracing::warn!(file = %file.display(), "map.path is set but camera.calibration is empty: no map without the image stages");
+            None
+        }
+        (Some(file), Some(c)) => {
+            let camera = c
+                .rectification()
+                .context("start-up check of the stereo calibration")?
+                .camera;
+            MapSession::open(&params.map, file.clone(), descriptor.identity(), &camera)
+                .with_context(|| format!("start-up check of the map file {} (map.path)", file.display()))?
+        }
+    };
     let image_stages = calibration.map(|c| (descriptor, c));
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -67,6 +83,8 @@ pub fn command(
                 params,
                 link,
                 image_stages,
+                map,
+                state_dir: Some(state_dir),
             },
             stop_rx,
         )

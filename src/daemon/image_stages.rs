@@ -18,6 +18,7 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use opencv::core::{Mat, MatTraitConst};
 use tokio::sync::watch;
 
+use super::map::{self, MapSession, MapStats, MapThread, PriorDescriptor};
 use super::metrics::{LatencySummary, StageLatencies};
 use super::queue::{Completion, KeyframeJob, StageItem, StageQueue, settled};
 use super::verify::{Described, LoopRecord, MergeRecord, Verified, VerifyOutcome, verify_loop};
@@ -49,6 +50,8 @@ pub enum StageError {
     Graph(#[from] PoseGraphError),
     #[error(transparent)]
     Place(#[from] crate::place::detector::PlaceError),
+    #[error(transparent)]
+    Map(#[from] map::MapError),
 }
 
 /// Figures of the image stages, in the shutdown summary.
@@ -73,6 +76,8 @@ pub struct StageStats {
     pub merges: Vec<MergeRecord>,
     /// What the stored keyframes keep (features, descriptors, records), bytes per keyframe.
     pub bytes_per_keyframe: f64,
+    /// The map file, when `map.path` is set.
+    pub map: Option<MapStats>,
     pub latency: BTreeMap<String, LatencySummary>,
 }
 
@@ -90,6 +95,8 @@ pub struct ImageStages {
     corrections: watch::Receiver<Arc<Corrections>>,
     describe: JoinHandle<DescribeOutcome>,
     verify: JoinHandle<VerifyOutcome>,
+    map: Option<JoinHandle<MapStats>>,
+    first_world: u32,
 }
 
 struct DescribeOutcome {
@@ -127,13 +134,16 @@ pub fn load_calibration(params: &Params) -> Result<Option<StereoCalibration>, St
 }
 
 impl ImageStages {
-    /// Starts the stages; fails when the calibration cannot be rectified or a thread cannot
-    /// start.
+    /// Starts the stages (and the map thread, with a map); fails when the calibration cannot
+    /// be rectified or a thread cannot start. `fatal` gets an error found later that must stop
+    /// the daemon.
     pub fn start(
         params: watch::Receiver<Params>,
         descriptor: Descriptor,
         calibration: &StereoCalibration,
         events: EventSender,
+        map: Option<MapSession>,
+        fatal: watch::Sender<Option<String>>,
     ) -> Result<ImageStages, StageError> {
         let p = params.borrow().clone();
         crate::geometry::single_threaded_opencv().map_err(StageError::OpenCv)?;
@@ -147,6 +157,23 @@ impl ImageStages {
         let corrections = solver.corrections();
         let queue = Arc::new(StageQueue::new(p.camera.queue_keyframes as usize));
         let completions = Arc::new(Mutex::new(VecDeque::new()));
+        let first_world = map.as_ref().map_or(0, MapSession::first_world);
+        let (map_thread, map_ends) = match map {
+            Some(session) => {
+                let (t, ends) = map::start(session, events.clone(), fatal)?;
+                (Some(t), Some(ends))
+            }
+            None => (None, None),
+        };
+        let (map_handle, map_records) = match map_thread {
+            Some(MapThread { handle, records }) => (Some(handle), records),
+            None => (None, None),
+        };
+        let (prior_descriptors, prior_features) = match map_ends {
+            Some(e) => (e.describe, e.verify),
+            None => (None, None),
+        };
+        let keep_descriptors = map_records.is_some();
         // Two keyframes in hand between the stages: enough to overlap them, little memory.
         let (to_verify, verify_rx) = sync_channel::<Verified>(2);
         let describe = {
@@ -156,7 +183,11 @@ impl ImageStages {
             std::thread::Builder::new()
                 .name("describe".to_string())
                 .spawn(move || {
-                    describe_loop(&queue, params, worlds, descriptor, frontend, to_verify)
+                    let ends = DescribeEnds {
+                        prior: prior_descriptors,
+                        keep_descriptors,
+                    };
+                    describe_loop(&queue, params, worlds, descriptor, frontend, to_verify, ends)
                 })
                 .map_err(|source| StageError::Thread {
                     stage: "describe",
@@ -167,7 +198,15 @@ impl ImageStages {
             let completions = completions.clone();
             std::thread::Builder::new()
                 .name("verify".to_string())
-                .spawn(move || verify_loop(verify_rx, params, solver, events, &completions))
+                .spawn(move || {
+                    let ends = super::verify::VerifyEnds {
+                        events,
+                        prior: prior_features,
+                        map: map_records,
+                        first_world,
+                    };
+                    verify_loop(verify_rx, params, solver, ends, &completions)
+                })
                 .map_err(|source| StageError::Thread {
                     stage: "verify",
                     source,
@@ -179,7 +218,14 @@ impl ImageStages {
             corrections,
             describe,
             verify,
+            map: map_handle,
+            first_world,
         })
+    }
+
+    /// This run's first world: the worlds before it are a loaded map's.
+    pub fn first_world(&self) -> u32 {
+        self.first_world
     }
 
     /// Queues an item for the stages without waiting; returns the `seq` of a keyframe dropped
@@ -208,6 +254,13 @@ impl ImageStages {
         self.queue.close();
         let d = self.describe.join().ok();
         let v = self.verify.join().ok();
+        // The verify stage hung up on the map thread: it commits what is pending and ends.
+        let map = self.map.map(|h| {
+            h.join().unwrap_or_else(|_| {
+                tracing::error!("the map thread panicked; its figures are lost");
+                MapStats::default()
+            })
+        });
         let (dropped, max_depth) = self.queue.figures();
         let Some(v) = v else {
             tracing::error!("the verify stage panicked; its figures are lost");
@@ -217,6 +270,10 @@ impl ImageStages {
             };
         };
         let mut stats = v.stats;
+        stats.map = map.map(|mut m| {
+            m.relocalized_t_ns = v.relocalized_t_ns;
+            m
+        });
         let mut latency = v.latency;
         stats.keyframes_dropped = dropped;
         stats.queue_max_depth = max_depth;
@@ -240,6 +297,14 @@ impl ImageStages {
     }
 }
 
+/// The `describe` stage's ends to the map thread.
+struct DescribeEnds {
+    /// The prior map's descriptors, sent once.
+    prior: Option<std::sync::mpsc::Receiver<Vec<PriorDescriptor>>>,
+    /// Hand each keyframe's descriptor on, for the map file.
+    keep_descriptors: bool,
+}
+
 /// The `describe` stage; `worlds` tells it which worlds the pose graph has joined.
 fn describe_loop(
     queue: &StageQueue,
@@ -248,8 +313,28 @@ fn describe_loop(
     mut descriptor: Descriptor,
     mut frontend: StereoFrontend,
     out: SyncSender<Verified>,
+    ends: DescribeEnds,
 ) -> DescribeOutcome {
     let mut detector = LoopDetector::new(descriptor.dim(), &params.borrow().place_recognition);
+    // The map's keyframes are searchable before the first live keyframe is described; until
+    // the map thread has them, keyframes wait in the queue (the VIO path does not).
+    if let Some(prior) = ends.prior.and_then(|rx| rx.recv().ok()) {
+        let mut refused = 0usize;
+        for p in prior {
+            let r = KeyframeRef {
+                id: p.graph_id,
+                world: 0,
+                t_ns: p.t_ns,
+            };
+            if let Err(e) = detector.add_prior(r, &p.descriptor) {
+                refused += 1;
+                tracing::debug!(keyframe = p.graph_id, error = %e, "map keyframe not searchable");
+            }
+        }
+        if refused > 0 {
+            tracing::warn!(refused, "map keyframes whose descriptor does not fit the model are not searchable");
+        }
+    }
     let mut latency = StageLatencies::default();
     let (mut failed, mut queued) = (0, 0);
     while let Some(item) = queue.pop() {
@@ -288,6 +373,7 @@ fn describe_loop(
             features,
             candidates,
             turned,
+            descriptor: whole_image,
         } = match describe_one(
             &job,
             &mut descriptor,
@@ -304,6 +390,7 @@ fn describe_loop(
                     features: None,
                     candidates: Vec::new(),
                     turned: Vec::new(),
+                    descriptor: Vec::new(),
                 }
             }
         };
@@ -317,6 +404,11 @@ fn describe_loop(
             features,
             candidates,
             turned,
+            descriptor: if ends.keep_descriptors {
+                whole_image
+            } else {
+                Vec::new()
+            },
         };
         // The images go with the job here.
         drop(job);
@@ -348,6 +440,7 @@ struct DescribeResult {
     features: Option<KeyframeFeatures>,
     candidates: Vec<LoopCandidate>,
     turned: Vec<TurnedView>,
+    descriptor: Vec<f32>,
 }
 
 fn describe_one(
@@ -406,5 +499,6 @@ fn describe_one(
         features: Some(features),
         candidates,
         turned,
+        descriptor: d,
     })
 }

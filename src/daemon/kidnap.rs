@@ -119,11 +119,21 @@ impl KidnapDetector {
 #[derive(Default)]
 pub(super) struct WorldTracker {
     pub(super) current: Option<WorldId>,
+    /// The run's first world: a prior map's worlds come before it.
+    first: u32,
     blind: bool,
     pub(super) has_keyframes: bool,
 }
 
 impl WorldTracker {
+    /// A tracker whose first world is `first` (the worlds before it belong to a loaded map).
+    pub(super) fn starting_at(first: u32) -> Self {
+        WorldTracker {
+            first,
+            ..WorldTracker::default()
+        }
+    }
+
     /// Applies a new-world signal; returns the world to announce when one starts.
     pub(super) fn start(&mut self, cause: NewWorldCause) -> Option<WorldId> {
         if matches!(cause, NewWorldCause::SessionChange { .. }) && self.blind && !self.has_keyframes
@@ -131,7 +141,7 @@ impl WorldTracker {
             self.blind = false;
             return None;
         }
-        let next = WorldId(self.current.map_or(0, |w| w.0 + 1));
+        let next = WorldId(self.current.map_or(self.first, |w| w.0 + 1));
         self.current = Some(next);
         self.blind = matches!(cause, NewWorldCause::FeatureCollapse { .. });
         self.has_keyframes = false;

@@ -12,10 +12,12 @@
 //! | `queue.rs` | the bounded keyframe queue in front of the image stages |
 //! | `image_stages.rs` | the `describe` thread: descriptor, features, loop candidates |
 //! | `verify.rs` | the `verify` thread: geometric check, keyframe store, pose-graph inputs |
+//! | `map.rs` | the `map` thread: the prior map loaded, the flight written to the map file |
 //! | `metrics.rs` | latency histograms for the status log and the summary |
 
 pub mod image_stages;
 pub mod kidnap;
+pub mod map;
 pub mod metrics;
 pub mod output;
 pub mod queue;
@@ -76,6 +78,8 @@ pub enum PipelineError {
     Stages(#[from] StageError),
     #[error("cannot start the VIO input thread")]
     Thread(#[source] std::io::Error),
+    #[error("{0}")]
+    Fatal(String),
 }
 
 /// Everything the daemon needs to start.
@@ -86,6 +90,11 @@ pub struct DaemonConfig {
     /// The descriptor model and stereo calibration of the image stages; `None` runs the VIO
     /// path alone (keyframes are validated and counted, no loops are closed).
     pub image_stages: Option<(Descriptor, StereoCalibration)>,
+    /// The map file, checked and open (`map.path`); needs the image stages.
+    pub map: Option<map::MapSession>,
+    /// The state folder (`relocd run --state-dir`): `reset_counter` continues there from one
+    /// daemon to the next. `None`: every run starts the counter at 0.
+    pub state_dir: Option<std::path::PathBuf>,
 }
 
 /// CPU and memory of the whole process over the run.
@@ -102,7 +111,7 @@ pub struct ProcessStats {
 const EVENT_QUEUE: usize = 64;
 
 /// Summary of a daemon run, printed on shutdown.
-#[derive(Debug, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct RunSummary {
     pub input: InputStats,
     pub link: LinkStats,
@@ -132,6 +141,7 @@ pub async fn run_daemon(
     let (event_tx, event_rx) = fc_link::event_queue(EVENT_QUEUE);
     let link_progress = Arc::new(LinkProgress::default());
     let link_shutdown = shutdown.clone();
+    let (fatal_tx, mut fatal_rx) = watch::channel::<Option<String>>(None);
 
     let stages = match config.image_stages {
         Some((descriptor, calibration)) => Some(ImageStages::start(
@@ -139,6 +149,8 @@ pub async fn run_daemon(
             descriptor,
             &calibration,
             event_tx.clone(),
+            config.map,
+            fatal_tx.clone(),
         )?),
         None => {
             tracing::warn!(
@@ -159,6 +171,7 @@ pub async fn run_daemon(
             state_tx,
             event_tx,
             stop: stop.clone(),
+            reset_counter_file: config.state_dir.map(|d| d.join("reset_counter")),
         };
         std::thread::Builder::new()
             .name("vio-input".to_string())
@@ -192,7 +205,16 @@ pub async fn run_daemon(
             shutdown: link_shutdown,
         },
     ));
-    let _ = shutdown.wait_for(|s| *s).await;
+    // `fatal_tx` lives to here, so the wait below ends only on an error sent.
+    let _keep_fatal_open = &fatal_tx;
+    tokio::select! {
+        _ = shutdown.wait_for(|s| *s) => {}
+        _ = fatal_rx.wait_for(Option::is_some) => {}
+    }
+    let fatal = fatal_rx.borrow().clone();
+    if let Some(e) = &fatal {
+        tracing::error!(error = %e, "stopping");
+    }
     stop.store(true, Ordering::Relaxed);
     // A stage that panicked loses only its counters; say so rather than report zeros silently.
     let link_stats = link.await.unwrap_or_else(|e| {
@@ -215,6 +237,9 @@ pub async fn run_daemon(
         cpu_cores: if wall_s > 0.0 { cpu_s / wall_s } else { 0.0 },
         peak_rss_mb: process::peak_rss_mb().unwrap_or(0.0),
     };
+    if let Some(e) = fatal {
+        return Err(PipelineError::Fatal(e));
+    }
     let (stages, trajectory) = match outcome {
         Some(o) => (Some(o.stats), o.trajectory),
         None => (None, Vec::new()),

@@ -6,6 +6,7 @@
 //! is expressed in (a world joined an older one), or a correction change above
 //! `pose_graph.reset_jump_m` / `_deg`. Several reasons on one sample make one step.
 
+use std::path::PathBuf;
 use std::time::Instant;
 
 use nalgebra::{Isometry3, Vector3};
@@ -25,9 +26,38 @@ pub(super) struct ResetTracker {
     pub(super) counter: u8,
     pub(super) steps_vio: u64,
     pub(super) steps_correction: u64,
+    /// Where the counter is kept for the next daemon (`reset_counter` in the state folder).
+    file: Option<PathBuf>,
 }
 
 impl ResetTracker {
+    /// A tracker that continues the counter of the daemon that ran before (kept in `file`),
+    /// one step on: the autopilot cannot know whether a new process sends in the old frame.
+    pub(super) fn continued(file: PathBuf) -> Self {
+        let before = std::fs::read_to_string(&file)
+            .ok()
+            .and_then(|t| t.trim().parse::<u8>().ok());
+        let mut t = ResetTracker {
+            counter: before.map_or(0, |c| c.wrapping_add(1)),
+            file: Some(file),
+            ..ResetTracker::default()
+        };
+        t.save();
+        t
+    }
+
+    /// Writes the counter for the next daemon (replaced whole: a torn write is never read).
+    fn save(&mut self) {
+        let Some(file) = &self.file else { return };
+        let tmp = file.with_extension("tmp");
+        let r = std::fs::write(&tmp, format!("{}\n", self.counter))
+            .and_then(|()| std::fs::rename(&tmp, file));
+        if let Err(e) = r {
+            tracing::warn!(file = %file.display(), error = %e, "reset_counter not saved; the next daemon may repeat it");
+            self.file = None;
+        }
+    }
+
     /// The counter for a sent sample of `session` whose correction did (`jump`) or did not
     /// make the pose jump.
     pub(super) fn update(&mut self, session: u64, jump: bool) -> u8 {
@@ -40,6 +70,7 @@ impl ResetTracker {
         }
         if new_session || jump {
             self.counter = self.counter.wrapping_add(1);
+            self.save();
         }
         self.counter
     }

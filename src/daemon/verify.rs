@@ -8,14 +8,15 @@
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::Mutex;
-use std::sync::mpsc::Receiver;
-use std::time::Instant;
+use std::sync::mpsc::{Receiver, Sender};
+use std::time::{Duration, Instant};
 
 use mavlink::dialects::ardupilotmega::MavSeverity;
 use nalgebra::Isometry3;
 use tokio::sync::watch;
 
 use super::image_stages::{StageStats, vio_body_from_calibration};
+use super::map::{MapRecord, PriorFeatures};
 use super::metrics::StageLatencies;
 use super::queue::Completion;
 use crate::fc_link::EventSender;
@@ -41,6 +42,8 @@ pub(super) struct Described {
     pub(super) candidates: Vec<LoopCandidate>,
     /// Turned views of this keyframe's left image, for its relocalisation candidates.
     pub(super) turned: Vec<TurnedView>,
+    /// The whole-image descriptor, when the map file keeps it (else empty).
+    pub(super) descriptor: Vec<f32>,
 }
 
 /// What the `describe` stage hands on, in order.
@@ -130,7 +133,23 @@ pub(super) struct VerifyOutcome {
     pub(super) latency: StageLatencies,
     pub(super) trajectory: Vec<CorrectedKeyframe>,
     pub(super) feature_bytes: usize,
+    /// VIO time of the keyframe whose loop joined this flight to the prior map.
+    pub(super) relocalized_t_ns: Option<i64>,
 }
+
+/// The `verify` stage's ends: the pilot's events and the map thread.
+pub(super) struct VerifyEnds {
+    pub(super) events: EventSender,
+    /// The prior map's features, sent once by the map thread.
+    pub(super) prior: Option<Receiver<PriorFeatures>>,
+    /// Records for the map file (`None`: nothing is kept).
+    pub(super) map: Option<Sender<MapRecord>>,
+    /// This flight's first world: the worlds before it are the map's.
+    pub(super) first_world: u32,
+}
+
+/// World corrections go to the map file at most this often (and at every merge).
+const MAP_CORRECTIONS_PERIOD: Duration = Duration::from_secs(1);
 
 /// The `verify` stage between keyframes.
 struct Verifier {
@@ -145,6 +164,9 @@ struct Verifier {
     sent: u64,
     /// Inputs of the keyframe being handled (and the world starts before it).
     batch: Vec<GraphInput>,
+    map: Option<Sender<MapRecord>>,
+    /// Version of the corrections last sent to the map file, and when.
+    map_corrections: (u64, Instant),
 }
 
 /// Runs the `verify` stage until the `describe` stage hangs up.
@@ -152,7 +174,7 @@ pub(super) fn verify_loop(
     rx: Receiver<Verified>,
     params: watch::Receiver<Params>,
     solver: GraphSolver,
-    events: EventSender,
+    ends: VerifyEnds,
     completions: &Mutex<VecDeque<Completion>>,
 ) -> VerifyOutcome {
     let vio_from_calibration = vio_body_from_calibration(&params.borrow().camera);
@@ -163,12 +185,20 @@ pub(super) fn verify_loop(
         store: KeyframeStore::default(),
         records: Records {
             stats: StageStats::default(),
-            events,
+            events: ends.events,
+            first_world: ends.first_world,
+            map_keyframes: 0,
+            relocalized_t_ns: None,
         },
         latency: StageLatencies::default(),
         sent: 0,
         batch: Vec::new(),
+        map: ends.map,
+        map_corrections: (0, Instant::now()),
     };
+    if let Some(prior) = ends.prior {
+        v.load_prior(&prior);
+    }
     while let Ok(item) = rx.recv() {
         match item {
             Verified::NewWorld { t_ns, cause } => {
@@ -187,6 +217,43 @@ pub(super) fn verify_loop(
 }
 
 impl Verifier {
+    /// The map's keyframes: their features into the store, their poses into world 0 of the
+    /// graph (before any live input), the map's other worlds as empty ones.
+    fn load_prior(&mut self, prior: &Receiver<PriorFeatures>) {
+        let Ok(p) = prior.recv() else {
+            return;
+        };
+        let mut keyframes = Vec::with_capacity(p.keyframes.len());
+        for (id, t_ns, map_from_body, features) in p.keyframes {
+            keyframes.push(Keyframe {
+                id,
+                t_ns,
+                vio_session: u64::MAX,
+                world_from_body: map_from_body,
+            });
+            self.store.insert(id, features, t_ns, WorldId(0));
+        }
+        self.records.map_keyframes = keyframes.len();
+        let input = GraphInput::PriorMap {
+            worlds: p.worlds,
+            keyframes,
+        };
+        match self.solver.send_batch(vec![input]) {
+            Ok(()) => self.sent += 1,
+            Err(e) => tracing::error!(error = %e, "pose graph gone; the map is not loaded"),
+        }
+    }
+
+    /// Sends a record to the map thread; a map thread that ended is reported once.
+    fn send_to_map(&mut self, r: MapRecord) {
+        if let Some(tx) = &self.map
+            && tx.send(r).is_err()
+        {
+            tracing::error!("the map thread ended; nothing more is written to the map");
+            self.map = None;
+        }
+    }
+
     /// Stores a keyframe, checks its candidate and sends its batch to the graph.
     fn keyframe(&mut self, kf: Described) -> Completion {
         if let Some(features) = kf.features {
@@ -197,6 +264,16 @@ impl Verifier {
                 world_from_body: kf.world_from_body,
             }));
             self.records.stats.keyframes_in_graph += 1;
+            if self.map.is_some() {
+                self.send_to_map(MapRecord::Keyframe {
+                    seq: kf.seq,
+                    t_ns: kf.t_ns,
+                    world: kf.world,
+                    world_from_body: kf.world_from_body,
+                    descriptor: kf.descriptor,
+                    features: features.clone(),
+                });
+            }
             self.store.insert(kf.seq, features, kf.t_ns, kf.world);
             for c in &kf.candidates {
                 let turned = if c.query.id == kf.seq {
@@ -216,8 +293,9 @@ impl Verifier {
                 }
             }
         }
-        self.records
-            .graph_events(self.solver.drain_events(), &self.store);
+        let events = self.solver.drain_events();
+        self.map_events(&events);
+        self.records.graph_events(events, &self.store);
         Completion {
             seq: kf.seq,
             graph_inputs: self.sent,
@@ -269,6 +347,14 @@ impl Verifier {
                     query_from_matched_m: query_from_matched.translation.vector.into(),
                     query_from_matched_xyzw: query_from_matched.rotation.coords.into(),
                 });
+                if self.map.is_some() {
+                    self.send_to_map(MapRecord::Loop {
+                        query: c.query.id,
+                        matched: c.matched.id,
+                        query_from_matched,
+                        inliers: pnp.inliers as u32,
+                    });
+                }
                 self.batch.push(GraphInput::Loop(LoopMeasurement {
                     query: c.query.id,
                     matched: c.matched.id,
@@ -295,8 +381,36 @@ impl Verifier {
         }
     }
 
-    /// Applies everything sent, then hands back the figures and the final trajectory.
-    fn finish(self) -> VerifyOutcome {
+    /// New worlds, and the newest world corrections (at a merge, else at most once per
+    /// [`MAP_CORRECTIONS_PERIOD`]), for the map file.
+    fn map_events(&mut self, events: &[Event]) {
+        if self.map.is_none() {
+            return;
+        }
+        let mut merged = false;
+        for e in events {
+            match e {
+                Event::WorldCreated { world, t_ns, cause } => self.send_to_map(MapRecord::World {
+                    world: *world,
+                    t_ns: *t_ns,
+                    cause: *cause,
+                }),
+                Event::WorldsMerged(_) => merged = true,
+                _ => {}
+            }
+        }
+        let c = self.solver.corrections().borrow().clone();
+        let (version, at) = self.map_corrections;
+        if c.version != version && (merged || at.elapsed() >= MAP_CORRECTIONS_PERIOD) {
+            self.map_corrections = (c.version, Instant::now());
+            self.send_to_map(MapRecord::Corrections(c));
+        }
+    }
+
+    /// Applies everything sent, then hands back the figures and the final trajectory (and
+    /// sends both to the map file).
+    fn finish(mut self) -> VerifyOutcome {
+        let map = self.map.take();
         let Verifier {
             solver,
             store,
@@ -304,21 +418,33 @@ impl Verifier {
             latency,
             ..
         } = self;
-        let trajectory = match solver.finish() {
+        let (trajectory, switches, corrections) = match solver.finish() {
             Ok((graph, events)) => {
                 records.graph_events(events, &store);
-                graph.corrected_keyframes()
+                (
+                    graph.corrected_keyframes(),
+                    graph.loop_switches(),
+                    graph.corrections(),
+                )
             }
             Err(e) => {
                 tracing::error!(error = %e, "pose graph lost; no final trajectory");
-                Vec::new()
+                (Vec::new(), Vec::new(), Default::default())
             }
         };
+        if let Some(tx) = map {
+            let _ = tx.send(MapRecord::Corrections(std::sync::Arc::new(corrections)));
+            let _ = tx.send(MapRecord::Final {
+                trajectory: trajectory.clone(),
+                switches,
+            });
+        }
         VerifyOutcome {
             stats: records.stats,
             latency,
             trajectory,
             feature_bytes: store.stored_bytes(),
+            relocalized_t_ns: records.relocalized_t_ns,
         }
     }
 
@@ -336,6 +462,11 @@ impl Verifier {
 struct Records {
     stats: StageStats,
     events: EventSender,
+    /// This flight's first world; the worlds before it are the prior map's.
+    first_world: u32,
+    /// Keyframes of the prior map (0: no map loaded).
+    map_keyframes: usize,
+    relocalized_t_ns: Option<i64>,
 }
 
 impl Records {
@@ -394,6 +525,18 @@ impl Records {
         );
         tracing::info!(%text, query = m.via_loop.0, matched = m.via_loop.1, "merge");
         self.events.send(MavSeverity::MAV_SEVERITY_NOTICE, text);
+        // The flight's output is in the map's frame from now on: waypoints of earlier flights
+        // hold again.
+        if self.map_keyframes > 0
+            && m.reference.0 == 0
+            && m.world.0 >= self.first_world
+            && self.relocalized_t_ns.is_none()
+        {
+            self.relocalized_t_ns = Some(t_ns);
+            let text = format!("relocd: relocalized in map (world {})", m.world.0);
+            tracing::info!(%text, keyframes = self.map_keyframes, "relocalized in the prior map");
+            self.events.send(MavSeverity::MAV_SEVERITY_NOTICE, text);
+        }
         self.stats.merges.push(MergeRecord {
             world: m.world.0,
             previous_reference: m.previous_reference.0,

@@ -43,6 +43,8 @@ pub(super) struct InputEnds {
     pub(super) state_tx: watch::Sender<LinkState>,
     pub(super) event_tx: EventSender,
     pub(super) stop: Arc<AtomicBool>,
+    /// Where `reset_counter` is kept between daemons (`None`: each run starts at 0).
+    pub(super) reset_counter_file: Option<std::path::PathBuf>,
 }
 
 type Service = iceoryx2::service::ipc::Service;
@@ -134,9 +136,12 @@ pub(super) fn input_thread(
         InputState {
             stats: InputStats::default(),
             validator: Validator::default(),
-            resets: ResetTracker::default(),
+            resets: ends
+                .reset_counter_file
+                .clone()
+                .map_or_else(ResetTracker::default, ResetTracker::continued),
             detector: KidnapDetector::new(&p.vio),
-            worlds: WorldTracker::default(),
+            worlds: WorldTracker::starting_at(stages.as_ref().map_or(0, ImageStages::first_world)),
             corrector: PoseCorrector::new(&p.pose_graph),
             session: None,
             clock_restarts: 0,
@@ -321,7 +326,7 @@ fn on_vio_sample(
                     MavSeverity::MAV_SEVERITY_WARNING,
                     format!("relocd: VIO re-initialised (session {})", to as u32),
                 ),
-                NewWorldCause::Start => (
+                NewWorldCause::Start | NewWorldCause::PriorMap => (
                     MavSeverity::MAV_SEVERITY_INFO,
                     "relocd: first world".to_string(),
                 ),

@@ -6,7 +6,12 @@
 //! A store records its format version and the identity (SHA-256) of the descriptor model that
 //! made its descriptors: a map of another model is refused, not mixed. A store that fails
 //! SQLite's integrity check is reported with its file and never written.
+//!
+//! The map frame is the frame of world 0, the first world the file ever held: a keyframe is in
+//! the map when its world joined world 0's set, and its map pose is the last correction written
+//! for it (or for its world).
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
@@ -28,6 +33,20 @@ CREATE TABLE camera (
     f_px REAL NOT NULL, cx_px REAL NOT NULL, cy_px REAL NOT NULL, baseline_m REAL NOT NULL,
     body_from_cam_xyz BLOB NOT NULL, body_from_cam_xyzw BLOB NOT NULL
 ) STRICT;
+CREATE TABLE flights (
+    id INTEGER PRIMARY KEY,
+    started_unix_ns INTEGER NOT NULL,
+    relocd_version TEXT NOT NULL
+) STRICT;
+CREATE TABLE worlds (
+    id INTEGER PRIMARY KEY,
+    flight INTEGER NOT NULL,
+    t_ns INTEGER NOT NULL,
+    cause TEXT NOT NULL,
+    reference INTEGER NOT NULL,
+    ref_from_world_xyz BLOB NOT NULL,
+    ref_from_world_xyzw BLOB NOT NULL
+) STRICT;
 CREATE TABLE keyframes (
     id INTEGER PRIMARY KEY,
     t_ns INTEGER NOT NULL,
@@ -39,6 +58,21 @@ CREATE TABLE keyframes (
     orb BLOB NOT NULL,
     depth_m BLOB NOT NULL,
     checksum INTEGER NOT NULL
+) STRICT;
+CREATE TABLE loops (
+    query INTEGER NOT NULL,
+    matched INTEGER NOT NULL,
+    query_from_matched_xyz BLOB NOT NULL,
+    query_from_matched_xyzw BLOB NOT NULL,
+    inliers INTEGER NOT NULL,
+    switch REAL,
+    PRIMARY KEY (query, matched)
+) STRICT;
+CREATE TABLE corrected (
+    id INTEGER PRIMARY KEY,
+    reference INTEGER NOT NULL,
+    ref_from_body_xyz BLOB NOT NULL,
+    ref_from_body_xyzw BLOB NOT NULL
 ) STRICT;
 ";
 
@@ -65,12 +99,33 @@ pub enum MapStoreError {
     },
     #[error("map {file} is corrupt ({detail}); it was left untouched")]
     Corrupt { file: PathBuf, detail: String },
-    #[error("map {file}: keyframe {id}: {what}")]
+    #[error("map {file} exists already; a new map never replaces a file")]
+    Exists { file: PathBuf },
+    #[error("map {file}: {table} row {id}: {what}")]
     Record {
         file: PathBuf,
+        table: &'static str,
         id: i64,
         what: String,
     },
+}
+
+impl MapStoreError {
+    /// Whether the file itself is unusable (corrupt, truncated, foreign, another version), as
+    /// opposed to usable but refused (another model) or an I/O failure.
+    pub fn is_damage(&self) -> bool {
+        matches!(
+            self,
+            MapStoreError::NotAMap { .. }
+                | MapStoreError::Version { .. }
+                | MapStoreError::Corrupt { .. }
+                | MapStoreError::Record { .. }
+        ) || matches!(
+            self,
+            MapStoreError::Sqlite { source: rusqlite::Error::SqliteFailure(e, _), .. }
+                if matches!(e.code, rusqlite::ErrorCode::DatabaseCorrupt | rusqlite::ErrorCode::NotADatabase)
+        )
+    }
 }
 
 /// One keyframe as the store holds it.
@@ -86,14 +141,110 @@ pub struct MapKeyframe {
     pub features: KeyframeFeatures,
 }
 
+/// One world (a VIO frame) and its newest correction.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MapWorld {
+    pub id: u32,
+    pub flight: u32,
+    /// When it started (ns, VIO clock of its flight).
+    pub t_ns: i64,
+    /// Why it started (`start`, `feature_collapse`, `session_change`).
+    pub cause: String,
+    /// The oldest world of its set: the frame its corrected poses are in.
+    pub reference: u32,
+    /// `T_reference←world` at its newest graph node.
+    pub ref_from_world: Isometry3<f64>,
+}
+
+/// A verified loop between two stored keyframes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MapLoop {
+    pub query: u64,
+    pub matched: u64,
+    /// Matched FLU body in the query FLU body.
+    pub query_from_matched: Isometry3<f64>,
+    pub inliers: u32,
+    /// The switch variable after the flight's last solve (1: fully on); `None` until then.
+    pub switch: Option<f64>,
+}
+
+/// A keyframe's corrected pose in the frame of its world's reference.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MapCorrection {
+    pub id: u64,
+    pub reference: u32,
+    pub ref_from_body: Isometry3<f64>,
+}
+
+/// A world's newest correction: the reference of its set and `T_reference←world`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct WorldCorrection {
+    pub world: u32,
+    pub reference: u32,
+    pub ref_from_world: Isometry3<f64>,
+}
+
+/// What one transaction writes: all of it is in the file afterwards, or (after a crash) none.
+/// Records are applied in the order of the fields.
+#[derive(Clone, Debug, Default)]
+pub struct WriteBatch {
+    pub keyframes: Vec<MapKeyframe>,
+    /// New worlds (a world known already keeps its correction).
+    pub worlds: Vec<MapWorld>,
+    pub world_corrections: Vec<WorldCorrection>,
+    pub loops: Vec<MapLoop>,
+    /// `(query, matched, switch)` of loops already written.
+    pub loop_switches: Vec<(u64, u64, f64)>,
+    pub corrections: Vec<MapCorrection>,
+}
+
+impl WriteBatch {
+    pub fn is_empty(&self) -> bool {
+        self.keyframes.is_empty()
+            && self.worlds.is_empty()
+            && self.world_corrections.is_empty()
+            && self.loops.is_empty()
+            && self.loop_switches.is_empty()
+            && self.corrections.is_empty()
+    }
+}
+
+/// A stored keyframe in the map frame, for relocalization.
+#[derive(Clone, Debug)]
+pub struct PriorKeyframe {
+    pub id: u64,
+    pub t_ns: i64,
+    /// Map (world 0's reference frame) ← FLU body.
+    pub map_from_body: Isometry3<f64>,
+    pub descriptor: Vec<f32>,
+    pub features: KeyframeFeatures,
+}
+
+/// What a daemon loads of a map at start-up.
+#[derive(Debug, Default)]
+pub struct PriorMap {
+    /// Keyframes in the map frame, in file order.
+    pub keyframes: Vec<PriorKeyframe>,
+    /// Keyframes of worlds that never joined the map (not loaded).
+    pub unmerged_keyframes: usize,
+    /// The first world id a new flight may use.
+    pub next_world: u32,
+    /// The first keyframe id a new flight may use.
+    pub next_keyframe_id: u64,
+}
+
 /// What `relocd map info` reports.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct MapInfo {
     pub file: String,
     pub format_version: i64,
     pub model_sha256: String,
+    pub flights: u64,
     pub keyframes: u64,
     pub worlds: u64,
+    /// Keyframes whose world joined the map frame (world 0's set).
+    pub keyframes_in_map: u64,
+    pub loops: u64,
     pub first_t_ns: Option<i64>,
     pub last_t_ns: Option<i64>,
     pub file_bytes: u64,
@@ -163,12 +314,36 @@ fn xyzw(q: &UnitQuaternion<f64>) -> [f64; 4] {
     [q.i, q.j, q.k, q.w]
 }
 
+/// A pose as its two BLOBs.
+fn pose_blobs(p: &Isometry3<f64>) -> (Vec<u8>, Vec<u8>) {
+    let t = p.translation.vector;
+    (f64s_blob(&[t.x, t.y, t.z]), f64s_blob(&xyzw(&p.rotation)))
+}
+
+/// A pose from its two BLOBs; `None` when they have the wrong length or are not finite.
+fn blobs_pose(xyz: &[u8], q: &[u8]) -> Option<Isometry3<f64>> {
+    let (t, q) = (blob_f64s::<3>(xyz)?, blob_f64s::<4>(q)?);
+    let finite = t.iter().chain(q.iter()).all(|x| x.is_finite());
+    let norm = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+    (finite && (norm - 1.0).abs() < 1e-3).then(|| isometry(t, q))
+}
+
+fn now_unix_ns() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as i64)
+}
+
 impl MapStore {
     fn sqlite(&self) -> impl Fn(rusqlite::Error) -> MapStoreError + '_ {
         |source| MapStoreError::Sqlite {
             file: self.file.clone(),
             source,
         }
+    }
+
+    pub fn file(&self) -> &Path {
+        &self.file
     }
 
     /// Creates a new map file for descriptors of the model `model_sha256`; an existing file is
@@ -183,70 +358,86 @@ impl MapStore {
             file: file.clone(),
             source,
         };
+        if path.exists() {
+            return Err(MapStoreError::Exists { file });
+        }
         let flags = OpenFlags::SQLITE_OPEN_READ_WRITE
             | OpenFlags::SQLITE_OPEN_CREATE
             | OpenFlags::SQLITE_OPEN_NO_MUTEX;
-        if path.exists() {
-            return Err(MapStoreError::Corrupt {
-                file,
-                detail: "a file of that name exists already".to_string(),
-            });
-        }
         let conn = Connection::open_with_flags(path, flags).map_err(err)?;
+        // Everything, identity included, in one transaction: a file cut off here holds no
+        // tables and is refused as not a map rather than read half-made.
+        let t = camera.body_from_cam.translation.vector;
         conn.execute_batch(&format!(
-            "PRAGMA application_id = {APPLICATION_ID}; PRAGMA journal_mode = WAL;
-             PRAGMA synchronous = NORMAL; BEGIN; {SCHEMA} COMMIT;"
+            "PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL;
+             BEGIN; PRAGMA application_id = {APPLICATION_ID}; {SCHEMA}"
         ))
         .map_err(err)?;
-        let store = MapStore { conn, file };
-        let e = store.sqlite();
-        store
-            .conn
-            .execute(
-                "INSERT INTO meta (key, value) VALUES ('format_version', ?1), ('model_sha256', ?2)",
-                params![FORMAT_VERSION.to_string(), model_sha256],
-            )
-            .map_err(&e)?;
-        let t = camera.body_from_cam.translation.vector;
-        store
-            .conn
-            .execute(
-                "INSERT INTO camera VALUES (0, ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
-                params![
-                    camera.width_px,
-                    camera.height_px,
-                    camera.f_px,
-                    camera.cx_px,
-                    camera.cy_px,
-                    camera.baseline_m,
-                    f64s_blob(&[t.x, t.y, t.z]),
-                    f64s_blob(&xyzw(&camera.body_from_cam.rotation)),
-                ],
-            )
-            .map_err(&e)?;
-        drop(e);
-        Ok(store)
+        conn.execute(
+            "INSERT INTO meta (key, value) VALUES ('format_version', ?1), ('model_sha256', ?2)",
+            params![FORMAT_VERSION.to_string(), model_sha256],
+        )
+        .map_err(err)?;
+        conn.execute(
+            "INSERT INTO camera VALUES (0, ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+            params![
+                camera.width_px,
+                camera.height_px,
+                camera.f_px,
+                camera.cx_px,
+                camera.cy_px,
+                camera.baseline_m,
+                f64s_blob(&[t.x, t.y, t.z]),
+                f64s_blob(&xyzw(&camera.body_from_cam.rotation)),
+            ],
+        )
+        .map_err(err)?;
+        conn.execute_batch("COMMIT").map_err(err)?;
+        Ok(MapStore { conn, file })
     }
 
     /// Opens a map file read-only and checks it: a relocd map, this format version, SQLite's
     /// integrity check. The file is not modified, whatever it holds.
     pub fn open_read_only(path: &Path) -> Result<MapStore, MapStoreError> {
-        let file = path.to_path_buf();
-        let conn = Connection::open_with_flags(
-            path,
-            OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
-        )
-        .map_err(|source| MapStoreError::Sqlite {
-            file: file.clone(),
-            source,
-        })?;
-        let store = MapStore { conn, file };
+        let store = Self::open_header(path, false)?;
         store.check()?;
         Ok(store)
     }
 
-    /// The checks of [`MapStore::open_read_only`].
-    pub fn check(&self) -> Result<(), MapStoreError> {
+    /// Opens a map file after the quick checks only (a relocd map of this format version):
+    /// [`MapStore::check`] and the keyframes' checksums, which read the whole file, come later.
+    /// `writable` opens it to add to it; nothing is written until then.
+    pub fn open_header(path: &Path, writable: bool) -> Result<MapStore, MapStoreError> {
+        let mode = if writable {
+            OpenFlags::SQLITE_OPEN_READ_WRITE
+        } else {
+            OpenFlags::SQLITE_OPEN_READ_ONLY
+        };
+        let file = path.to_path_buf();
+        if !path.is_file() {
+            return Err(MapStoreError::Corrupt {
+                file,
+                detail: "no such file".to_string(),
+            });
+        }
+        let conn = Connection::open_with_flags(path, mode | OpenFlags::SQLITE_OPEN_NO_MUTEX)
+            .map_err(|source| MapStoreError::Sqlite {
+                file: file.clone(),
+                source,
+            })?;
+        let store = MapStore { conn, file };
+        store.check_header()?;
+        if writable {
+            store
+                .conn
+                .execute_batch("PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL;")
+                .map_err(store.sqlite())?;
+        }
+        Ok(store)
+    }
+
+    /// A relocd map of this format version.
+    fn check_header(&self) -> Result<(), MapStoreError> {
         let corrupt = |detail: String| MapStoreError::Corrupt {
             file: self.file.clone(),
             detail,
@@ -261,13 +452,6 @@ impl MapStore {
                 found: app,
             });
         }
-        let verdict: String = self
-            .conn
-            .query_row("PRAGMA integrity_check(1)", [], |r| r.get(0))
-            .map_err(|e| corrupt(e.to_string()))?;
-        if verdict != "ok" {
-            return Err(corrupt(verdict));
-        }
         let version = self.meta("format_version")?;
         let found = version.parse::<i64>().unwrap_or(-1);
         if found != FORMAT_VERSION {
@@ -279,20 +463,74 @@ impl MapStore {
         Ok(())
     }
 
+    /// The quick checks, then SQLite's integrity check of the whole file.
+    pub fn check(&self) -> Result<(), MapStoreError> {
+        self.check_header()?;
+        let verdict: String = self
+            .conn
+            .query_row("PRAGMA integrity_check(1)", [], |r| r.get(0))
+            .map_err(|e| MapStoreError::Corrupt {
+                file: self.file.clone(),
+                detail: e.to_string(),
+            })?;
+        if verdict != "ok" {
+            return Err(MapStoreError::Corrupt {
+                file: self.file.clone(),
+                detail: verdict,
+            });
+        }
+        Ok(())
+    }
+
+    /// The first world id and the keyframe id base a new flight may use: worlds are numbered
+    /// after every world that holds keyframes (a world without any, such as one a kidnap
+    /// started just before the daemon stopped, is reused), keyframes are stored as
+    /// `seq + base` (`seq` counts from 1).
+    pub fn next_ids(&self) -> Result<(u32, u64), MapStoreError> {
+        let corrupt = |e: rusqlite::Error| MapStoreError::Corrupt {
+            file: self.file.clone(),
+            detail: e.to_string(),
+        };
+        let max_world: Option<i64> = self
+            .conn
+            .query_row(
+                "SELECT MAX(world) FROM keyframes",
+                [],
+                |r| r.get(0),
+            )
+            .map_err(corrupt)?;
+        let max_id: Option<i64> = self
+            .conn
+            .query_row("SELECT MAX(id) FROM keyframes", [], |r| r.get(0))
+            .map_err(corrupt)?;
+        Ok((
+            max_world.map_or(0, |w| w as u32 + 1),
+            max_id.map_or(0, |i| i as u64),
+        ))
+    }
+
     fn meta(&self, key: &str) -> Result<String, MapStoreError> {
         self.conn
             .query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get(0))
             .optional()
-            .map_err(self.sqlite())?
+            .map_err(|e| MapStoreError::Corrupt {
+                file: self.file.clone(),
+                detail: e.to_string(),
+            })?
             .ok_or_else(|| MapStoreError::Corrupt {
                 file: self.file.clone(),
                 detail: format!("no {key} in its meta table"),
             })
     }
 
+    /// The descriptor model's identity the map was built with.
+    pub fn model(&self) -> Result<String, MapStoreError> {
+        self.meta("model_sha256")
+    }
+
     /// Refuses a map whose descriptors come from another model.
     pub fn require_model(&self, model_sha256: &str) -> Result<(), MapStoreError> {
-        let stored = self.meta("model_sha256")?;
+        let stored = self.model()?;
         if stored != model_sha256 {
             return Err(MapStoreError::Model {
                 file: self.file.clone(),
@@ -303,9 +541,20 @@ impl MapStore {
         Ok(())
     }
 
-    /// Appends keyframes in one transaction: all of them are in the file afterwards, or (after
-    /// a crash) none.
-    pub fn append(&mut self, keyframes: &[MapKeyframe]) -> Result<(), MapStoreError> {
+    /// Records a new flight (one daemon run that writes) and returns its id.
+    pub fn begin_flight(&mut self) -> Result<u32, MapStoreError> {
+        let e = self.sqlite();
+        self.conn
+            .execute(
+                "INSERT INTO flights (started_unix_ns, relocd_version) VALUES (?1, ?2)",
+                params![now_unix_ns(), env!("CARGO_PKG_VERSION")],
+            )
+            .map_err(&e)?;
+        Ok(self.conn.last_insert_rowid() as u32)
+    }
+
+    /// Writes a batch in one transaction.
+    pub fn write(&mut self, batch: &WriteBatch) -> Result<(), MapStoreError> {
         let file = self.file.clone();
         let err = |source| MapStoreError::Sqlite {
             file: file.clone(),
@@ -318,8 +567,7 @@ impl MapStore {
                     "INSERT INTO keyframes VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10)",
                 )
                 .map_err(err)?;
-            for k in keyframes {
-                let t = k.world_from_body.translation.vector;
+            for k in &batch.keyframes {
                 let kp: Vec<f32> = k
                     .features
                     .keypoints_px()
@@ -327,9 +575,10 @@ impl MapStore {
                     .flatten()
                     .copied()
                     .collect();
+                let (xyz, q) = pose_blobs(&k.world_from_body);
                 let blobs = [
-                    f64s_blob(&[t.x, t.y, t.z]),
-                    f64s_blob(&xyzw(&k.world_from_body.rotation)),
+                    xyz,
+                    q,
                     f32s_blob(&k.descriptor),
                     f32s_blob(&kp),
                     k.features.descriptors().iter().flatten().copied().collect(),
@@ -353,8 +602,71 @@ impl MapStore {
                     ])
                     .map_err(err)?;
             }
+            let mut world = tx
+                .prepare_cached(
+                    "INSERT INTO worlds VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7) ON CONFLICT (id) DO UPDATE
+                     SET flight = excluded.flight, t_ns = excluded.t_ns, cause = excluded.cause",
+                )
+                .map_err(err)?;
+            for w in &batch.worlds {
+                let (xyz, q) = pose_blobs(&w.ref_from_world);
+                world
+                    .execute(params![w.id, w.flight, w.t_ns, w.cause, w.reference, xyz, q])
+                    .map_err(err)?;
+            }
+            let mut world_correction = tx
+                .prepare_cached(
+                    "UPDATE worlds SET reference = ?2, ref_from_world_xyz = ?3,
+                     ref_from_world_xyzw = ?4 WHERE id = ?1",
+                )
+                .map_err(err)?;
+            for w in &batch.world_corrections {
+                let (xyz, q) = pose_blobs(&w.ref_from_world);
+                world_correction
+                    .execute(params![w.world, w.reference, xyz, q])
+                    .map_err(err)?;
+            }
+            let mut lp = tx
+                .prepare_cached("INSERT OR REPLACE INTO loops VALUES (?1, ?2, ?3, ?4, ?5, ?6)")
+                .map_err(err)?;
+            for l in &batch.loops {
+                let (xyz, q) = pose_blobs(&l.query_from_matched);
+                lp.execute(params![
+                    l.query as i64,
+                    l.matched as i64,
+                    xyz,
+                    q,
+                    l.inliers,
+                    l.switch
+                ])
+                .map_err(err)?;
+            }
+            let mut switch = tx
+                .prepare_cached("UPDATE loops SET switch = ?3 WHERE query = ?1 AND matched = ?2")
+                .map_err(err)?;
+            for (q, m, s) in &batch.loop_switches {
+                switch
+                    .execute(params![*q as i64, *m as i64, s])
+                    .map_err(err)?;
+            }
+            let mut corrected = tx
+                .prepare_cached("INSERT OR REPLACE INTO corrected VALUES (?1, ?2, ?3, ?4)")
+                .map_err(err)?;
+            for c in &batch.corrections {
+                let (xyz, q) = pose_blobs(&c.ref_from_body);
+                corrected
+                    .execute(params![c.id as i64, c.reference, xyz, q])
+                    .map_err(err)?;
+            }
         }
         tx.commit().map_err(err)
+    }
+
+    /// Folds the write-ahead log into the file (a clean shutdown does this).
+    pub fn checkpoint(&self) -> Result<(), MapStoreError> {
+        self.conn
+            .execute_batch("PRAGMA wal_checkpoint(TRUNCATE);")
+            .map_err(self.sqlite())
     }
 
     fn camera(&self) -> Result<RectifiedCamera, MapStoreError> {
@@ -376,7 +688,9 @@ impl MapStore {
                     r.get::<_, Vec<u8>>(8)?,
                 ))
             })
-            .map_err(self.sqlite())?;
+            .optional()
+            .map_err(self.sqlite())?
+            .ok_or_else(|| bad("no row"))?;
         let (width_px, height_px, f_px, cx_px, cy_px, baseline_m, xyz, q) = row;
         Ok(RectifiedCamera {
             width_px,
@@ -385,97 +699,237 @@ impl MapStore {
             cx_px,
             cy_px,
             baseline_m,
-            body_from_cam: isometry(
-                blob_f64s(&xyz).ok_or_else(|| bad("translation"))?,
-                blob_f64s(&q).ok_or_else(|| bad("rotation"))?,
-            ),
+            body_from_cam: blobs_pose(&xyz, &q).ok_or_else(|| bad("body_from_cam"))?,
         })
     }
 
-    /// Every keyframe, in id order.
+    /// Every keyframe, in id order, each checked against its checksum.
     pub fn keyframes(&self) -> Result<Vec<MapKeyframe>, MapStoreError> {
         let camera = self.camera()?;
         let mut stmt = self
             .conn
             .prepare("SELECT * FROM keyframes ORDER BY id")
             .map_err(self.sqlite())?;
+        let mut rows = stmt.query([]).map_err(self.sqlite())?;
+        let mut out = Vec::new();
+        while let Some(r) = rows.next().map_err(self.sqlite())? {
+            out.push(self.keyframe_row(r, &camera)?);
+        }
+        Ok(out)
+    }
+
+    fn keyframe_row(
+        &self,
+        r: &rusqlite::Row<'_>,
+        camera: &RectifiedCamera,
+    ) -> Result<MapKeyframe, MapStoreError> {
+        let e = self.sqlite();
+        let id: i64 = r.get(0).map_err(&e)?;
+        let t_ns: i64 = r.get(1).map_err(&e)?;
+        let world: u32 = r.get(2).map_err(&e)?;
+        let blob = |i: usize| r.get_ref(i).and_then(|v| Ok(v.as_blob()?)).map_err(&e);
+        let (xyz, q, desc, kp, orb, depth) =
+            (blob(3)?, blob(4)?, blob(5)?, blob(6)?, blob(7)?, blob(8)?);
+        let checksum: i64 = r.get(9).map_err(&e)?;
+        let bad = |what: &str| MapStoreError::Record {
+            file: self.file.clone(),
+            table: "keyframes",
+            id,
+            what: what.to_string(),
+        };
+        if row_checksum(id, t_ns, world, &[xyz, q, desc, kp, orb, depth]) != checksum {
+            return Err(MapStoreError::Corrupt {
+                file: self.file.clone(),
+                detail: format!("keyframe {id} does not match its checksum"),
+            });
+        }
+        let kp = blob_f32s(kp).ok_or_else(|| bad("keypoints are not f32 pairs"))?;
+        if !kp.len().is_multiple_of(2) || !orb.len().is_multiple_of(32) {
+            return Err(bad("keypoints or ORB descriptors have a partial entry"));
+        }
+        let keypoints: Vec<[f32; 2]> = kp.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
+        let descriptors: Vec<[u8; 32]> = orb
+            .chunks_exact(32)
+            .filter_map(|c| c.try_into().ok())
+            .collect();
+        let depth = blob_f32s(depth).ok_or_else(|| bad("depths are not f32"))?;
+        let features = KeyframeFeatures::from_parts(camera.clone(), keypoints, descriptors, depth)
+            .map_err(|e| bad(&e.to_string()))?;
+        let descriptor = blob_f32s(desc).ok_or_else(|| bad("descriptor is not f32"))?;
+        if descriptor.is_empty() || descriptor.iter().any(|x| !x.is_finite()) {
+            return Err(bad("descriptor is empty or not finite"));
+        }
+        Ok(MapKeyframe {
+            id: id as u64,
+            t_ns,
+            world,
+            world_from_body: blobs_pose(xyz, q).ok_or_else(|| bad("world_from_body"))?,
+            descriptor,
+            features,
+        })
+    }
+
+    /// Every world, in id order.
+    pub fn worlds(&self) -> Result<Vec<MapWorld>, MapStoreError> {
+        let mut stmt = self
+            .conn
+            .prepare("SELECT * FROM worlds ORDER BY id")
+            .map_err(self.sqlite())?;
         let rows = stmt
             .query_map([], |r| {
                 Ok((
-                    r.get::<_, i64>(0)?,
-                    r.get::<_, i64>(1)?,
-                    r.get::<_, u32>(2)?,
-                    r.get::<_, Vec<u8>>(3)?,
-                    r.get::<_, Vec<u8>>(4)?,
+                    r.get::<_, u32>(0)?,
+                    r.get::<_, u32>(1)?,
+                    r.get::<_, i64>(2)?,
+                    r.get::<_, String>(3)?,
+                    r.get::<_, u32>(4)?,
                     r.get::<_, Vec<u8>>(5)?,
                     r.get::<_, Vec<u8>>(6)?,
-                    r.get::<_, Vec<u8>>(7)?,
-                    r.get::<_, Vec<u8>>(8)?,
-                    r.get::<_, i64>(9)?,
                 ))
             })
             .map_err(self.sqlite())?;
         let mut out = Vec::new();
         for row in rows {
-            let (id, t_ns, world, xyz, q, desc, kp, orb, depth, checksum) =
-                row.map_err(self.sqlite())?;
-            let bad = |what: &str| MapStoreError::Record {
+            let (id, flight, t_ns, cause, reference, xyz, q) = row.map_err(self.sqlite())?;
+            let ref_from_world = blobs_pose(&xyz, &q).ok_or_else(|| MapStoreError::Record {
                 file: self.file.clone(),
+                table: "worlds",
+                id: i64::from(id),
+                what: "ref_from_world is not a finite pose".to_string(),
+            })?;
+            out.push(MapWorld {
                 id,
-                what: what.to_string(),
-            };
-            let blobs: [&[u8]; 6] = [&xyz, &q, &desc, &kp, &orb, &depth];
-            if row_checksum(id, t_ns, world, &blobs) != checksum {
-                return Err(MapStoreError::Corrupt {
-                    file: self.file.clone(),
-                    detail: format!("keyframe {id} does not match its checksum"),
-                });
-            }
-            let kp = blob_f32s(&kp).ok_or_else(|| bad("keypoints are not f32 pairs"))?;
-            if !kp.len().is_multiple_of(2) || !orb.len().is_multiple_of(32) {
-                return Err(bad("keypoints or ORB descriptors have a partial entry"));
-            }
-            let keypoints: Vec<[f32; 2]> = kp.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
-            let descriptors: Vec<[u8; 32]> = orb
-                .chunks_exact(32)
-                .filter_map(|c| c.try_into().ok())
-                .collect();
-            let depth = blob_f32s(&depth).ok_or_else(|| bad("depths are not f32"))?;
-            let features =
-                KeyframeFeatures::from_parts(camera.clone(), keypoints, descriptors, depth)
-                    .map_err(|e| bad(&e.to_string()))?;
-            out.push(MapKeyframe {
-                id: id as u64,
+                flight,
                 t_ns,
-                world,
-                world_from_body: isometry(
-                    blob_f64s(&xyz).ok_or_else(|| bad("position"))?,
-                    blob_f64s(&q).ok_or_else(|| bad("orientation"))?,
-                ),
-                descriptor: blob_f32s(&desc).ok_or_else(|| bad("descriptor is not f32"))?,
-                features,
+                cause,
+                reference,
+                ref_from_world,
             });
         }
         Ok(out)
     }
 
+    /// The newest corrected pose of every keyframe that has one.
+    pub fn corrections(&self) -> Result<HashMap<u64, MapCorrection>, MapStoreError> {
+        let mut stmt = self
+            .conn
+            .prepare("SELECT * FROM corrected")
+            .map_err(self.sqlite())?;
+        let rows = stmt
+            .query_map([], |r| {
+                Ok((
+                    r.get::<_, i64>(0)?,
+                    r.get::<_, u32>(1)?,
+                    r.get::<_, Vec<u8>>(2)?,
+                    r.get::<_, Vec<u8>>(3)?,
+                ))
+            })
+            .map_err(self.sqlite())?;
+        let mut out = HashMap::new();
+        for row in rows {
+            let (id, reference, xyz, q) = row.map_err(self.sqlite())?;
+            let ref_from_body = blobs_pose(&xyz, &q).ok_or_else(|| MapStoreError::Record {
+                file: self.file.clone(),
+                table: "corrected",
+                id,
+                what: "ref_from_body is not a finite pose".to_string(),
+            })?;
+            out.insert(
+                id as u64,
+                MapCorrection {
+                    id: id as u64,
+                    reference,
+                    ref_from_body,
+                },
+            );
+        }
+        Ok(out)
+    }
+
+    /// Every keyframe's pose in the map frame, or `None` for keyframes whose world never
+    /// joined world 0's set: its corrected pose when written, otherwise its world's newest
+    /// correction applied to its VIO pose.
+    pub fn map_poses(
+        &self,
+        keyframes: &[MapKeyframe],
+    ) -> Result<Vec<Option<Isometry3<f64>>>, MapStoreError> {
+        let worlds: HashMap<u32, MapWorld> =
+            self.worlds()?.into_iter().map(|w| (w.id, w)).collect();
+        let corrected = self.corrections()?;
+        Ok(keyframes
+            .iter()
+            .map(|k| {
+                if let Some(c) = corrected.get(&k.id).filter(|c| c.reference == 0) {
+                    return Some(c.ref_from_body);
+                }
+                match worlds.get(&k.world) {
+                    Some(w) if w.reference == 0 => Some(w.ref_from_world * k.world_from_body),
+                    None if k.world == 0 => Some(k.world_from_body),
+                    _ => None,
+                }
+            })
+            .collect())
+    }
+
+    /// What a new flight loads: the keyframes in the map frame, and the ids it may use.
+    pub fn prior_map(&self) -> Result<PriorMap, MapStoreError> {
+        let keyframes = self.keyframes()?;
+        let poses = self.map_poses(&keyframes)?;
+        let (next_world, next_keyframe_id) = self.next_ids()?;
+        let mut prior = PriorMap {
+            next_world,
+            next_keyframe_id,
+            ..PriorMap::default()
+        };
+        for (k, pose) in keyframes.into_iter().zip(poses) {
+            match pose {
+                Some(map_from_body) => prior.keyframes.push(PriorKeyframe {
+                    id: k.id,
+                    t_ns: k.t_ns,
+                    map_from_body,
+                    descriptor: k.descriptor,
+                    features: k.features,
+                }),
+                None => prior.unmerged_keyframes += 1,
+            }
+        }
+        Ok(prior)
+    }
+
     /// Counts, span and size, for `relocd map info`.
     pub fn info(&self) -> Result<MapInfo, MapStoreError> {
-        let (keyframes, worlds, first, last): (i64, i64, Option<i64>, Option<i64>) = self
+        let e = self.sqlite();
+        let (keyframes, first, last): (i64, Option<i64>, Option<i64>) = self
             .conn
             .query_row(
-                "SELECT COUNT(*), COUNT(DISTINCT world), MIN(t_ns), MAX(t_ns) FROM keyframes",
+                "SELECT COUNT(*), MIN(t_ns), MAX(t_ns) FROM keyframes",
                 [],
-                |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?)),
+                |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
             )
-            .map_err(self.sqlite())?;
+            .map_err(&e)?;
+        let count = |sql: &str| -> Result<i64, MapStoreError> {
+            self.conn.query_row(sql, [], |r| r.get(0)).map_err(&e)
+        };
+        let flights = count("SELECT COUNT(*) FROM flights")?;
+        let worlds = count(
+            "SELECT COUNT(*) FROM (SELECT id FROM worlds UNION SELECT DISTINCT world FROM keyframes)",
+        )?;
+        let loops = count("SELECT COUNT(*) FROM loops")?;
+        let keyframes_in_map = count(
+            "SELECT COUNT(*) FROM keyframes k LEFT JOIN worlds w ON w.id = k.world
+             LEFT JOIN corrected c ON c.id = k.id
+             WHERE c.reference = 0 OR w.reference = 0 OR (w.id IS NULL AND k.world = 0)",
+        )?;
         let file_bytes = std::fs::metadata(&self.file).map(|m| m.len()).unwrap_or(0);
         Ok(MapInfo {
             file: self.file.display().to_string(),
             format_version: FORMAT_VERSION,
-            model_sha256: self.meta("model_sha256")?,
+            model_sha256: self.model()?,
+            flights: flights as u64,
             keyframes: keyframes as u64,
             worlds: worlds as u64,
+            keyframes_in_map: keyframes_in_map as u64,
+            loops: loops as u64,
             first_t_ns: first,
             last_t_ns: last,
             file_bytes,
@@ -525,8 +979,11 @@ mod tests {
 
     fn write_map(path: &Path, n: u64) {
         let mut m = MapStore::create(path, "abc123", &camera()).expect("create");
-        let kfs: Vec<MapKeyframe> = (0..n).map(keyframe).collect();
-        m.append(&kfs).expect("append");
+        let batch = WriteBatch {
+            keyframes: (0..n).map(keyframe).collect(),
+            ..WriteBatch::default()
+        };
+        m.write(&batch).expect("write");
     }
 
     #[test]
@@ -557,7 +1014,7 @@ mod tests {
         assert_eq!(a.features.with_depth(), b.features.with_depth());
         assert_eq!(a.features.camera(), &camera());
         let info = m.info().expect("info");
-        assert_eq!((info.keyframes, info.worlds), (25, 3));
+        assert_eq!((info.keyframes, info.worlds, info.keyframes_in_map), (25, 3, 10));
         // The size budget of #18: at most 64 KB per keyframe (300 features here).
         assert!(
             info.bytes_per_keyframe.unwrap_or(f64::MAX) < 64.0 * 1024.0,

@@ -275,6 +275,27 @@ param_choice! {
 }
 
 param_choice! {
+    /// What the daemon does when the map file is damaged (truncated, bit-flipped, not a map).
+    MapOnCorrupt {
+        /// Refuse to run: the operator decides (the file is left untouched).
+        Stop = "stop",
+        /// Leave the damaged file untouched and start a fresh map beside it
+        /// (`NAME.fresh-UNIXSECONDS.relocd`).
+        Fresh = "fresh",
+    }
+}
+
+param_choice! {
+    /// Which keyframes of this run are added to the map file.
+    MapKeep {
+        /// Every keyframe the image stages process, with its worlds, loops and corrections.
+        All = "all",
+        /// None: the map is only read (relocalization into it, nothing added).
+        None = "none",
+    }
+}
+
+param_choice! {
     /// Degrees of freedom optimised by the pose graph.
     GraphDof {
         /// Full SE(3) corrections.
@@ -685,6 +706,21 @@ define_params! {
         min_loop_gap: u32 = 20,
             kind: Kind::Int { min: 1, max: 1000000 }, unit: "keyframes", mav: Some("PG_MIN_GAP"), live: false,
             doc: "a loop inside one world must span at least this many keyframes (shorter ones repeat the odometry)";
+    }
+    /// The map file that outlives a flight (docs/map_store.md).
+    map: MapParams {
+        path: String = String::new(),
+            kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
+            doc: "map file (SQLite): loaded at start-up when it exists, so that the flight relocalizes into it, and written as keyframes come; relative paths are in the state folder (--state-dir); empty: no map";
+        on_corrupt: MapOnCorrupt = MapOnCorrupt::Stop,
+            kind: Kind::Choice(MapOnCorrupt::WORDS), unit: "", mav: None, live: false,
+            doc: "a damaged map file is never written; stop: refuse to run; fresh: start a new map beside it";
+        keep: MapKeep = MapKeep::All,
+            kind: Kind::Choice(MapKeep::WORDS), unit: "", mav: None, live: false,
+            doc: "what this run adds to the map: all (every processed keyframe, its worlds, loops and corrections) or none (read only)";
+        batch_s: f64 = 0.5,
+            kind: Kind::Real { min: 0.0, max: 10.0 }, unit: "s", mav: None, live: false,
+            doc: "longest wait before what is pending is committed; a power cut loses at most this much of the flight (0: every keyframe is its own transaction)";
     }
     /// MAVLink link to the flight controller.
     mavlink: MavlinkParams {

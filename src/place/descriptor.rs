@@ -56,6 +56,23 @@ pub struct Descriptor {
     height_px: u32,
     dim: usize,
     input: Array4<f32>,
+    /// SHA-256 of the model file and the input size: descriptors of two identities are not
+    /// comparable (a map records the one that made it).
+    identity: String,
+}
+
+/// `sha256:HEX@WxH` of a model file read for an input of `width_px` x `height_px`.
+fn model_identity(path: &Path, width_px: u32, height_px: u32) -> Result<String, DescriptorError> {
+    use sha2::{Digest, Sha256};
+    let bytes = std::fs::read(path).map_err(|e| DescriptorError::Contract {
+        path: path.to_path_buf(),
+        message: format!("cannot read the model file to hash it: {e}"),
+    })?;
+    let hex: String = Sha256::digest(&bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    Ok(format!("sha256:{hex}@{width_px}x{height_px}"))
 }
 
 impl Descriptor {
@@ -106,12 +123,14 @@ impl Descriptor {
                 )));
             }
         };
+        let identity = model_identity(path, width_px, height_px)?;
         let mut descriptor = Descriptor {
             model,
             width_px,
             height_px,
             dim,
             input: Array4::zeros((1, 3, height_px as usize, width_px as usize)),
+            identity,
         };
         // A textured test image: a constant one could make a model's output degenerate.
         let probe: Vec<u8> = (0..height_px * width_px)
@@ -135,6 +154,11 @@ impl Descriptor {
             "descriptor model loaded"
         );
         Ok(descriptor)
+    }
+
+    /// The model's identity: `sha256:HEX@WxH` of the model file and the network input size.
+    pub fn identity(&self) -> &str {
+        &self.identity
     }
 
     /// Descriptor dimension D.

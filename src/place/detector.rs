@@ -422,6 +422,8 @@ pub struct LoopDetector {
     /// The reference world of every world's set, by world id, as the pose graph last reported
     /// it; a world not listed is alone.
     references: Vec<u32>,
+    /// Time of the newest keyframe added live (prior-map keyframes have other flights' clocks).
+    last_t_ns: Option<i64>,
 }
 
 impl LoopDetector {
@@ -432,7 +434,15 @@ impl LoopDetector {
             params: params.clone(),
             run: None,
             references: Vec::new(),
+            last_t_ns: None,
         }
+    }
+
+    /// Stores a keyframe of a map loaded at start-up: searchable like any other, never a query.
+    pub fn add_prior(&mut self, keyframe: KeyframeRef, descriptor: &[f32]) -> Result<(), PlaceError> {
+        self.index.push(descriptor)?;
+        self.keyframes.push(keyframe);
+        Ok(())
     }
 
     /// Applies changed live parameters (threshold, window, agreement, relocalisation); the
@@ -524,15 +534,16 @@ impl LoopDetector {
         keyframe: KeyframeRef,
         descriptor: &[f32],
     ) -> Result<Vec<LoopCandidate>, PlaceError> {
-        if let Some(prev) = self.keyframes.last()
-            && keyframe.t_ns <= prev.t_ns
+        if let Some(previous_ns) = self.last_t_ns
+            && keyframe.t_ns <= previous_ns
         {
             return Err(PlaceError::TimeOrder {
                 id: keyframe.id,
                 t_ns: keyframe.t_ns,
-                previous_ns: prev.t_ns,
+                previous_ns,
             });
         }
+        self.last_t_ns = Some(keyframe.t_ns);
         let alone = self.is_alone(keyframe.world);
         let best = self.best_match(&keyframe, descriptor)?;
         let reloc = if alone && self.params.reloc_candidates > 0 {

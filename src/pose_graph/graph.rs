@@ -148,6 +148,59 @@ impl PoseGraph {
         events
     }
 
+    /// Loads a map saved by earlier flights, before anything else: `worlds` worlds are created
+    /// (the live flight's worlds are numbered after them), and `keyframes`, whose poses are
+    /// already in the map frame, all go into world 0, the map's reference. Their times come
+    /// from several flights' clocks, so they need not increase.
+    pub fn load_prior(
+        &mut self,
+        worlds: u32,
+        keyframes: Vec<Keyframe>,
+    ) -> Result<Vec<Event>, PoseGraphError> {
+        if !self.worlds.is_empty() {
+            return Err(PoseGraphError::PriorAfterStart);
+        }
+        if worlds == 0 && !keyframes.is_empty() {
+            return Err(PoseGraphError::PriorWithoutWorld);
+        }
+        let mut events = Vec::new();
+        for w in 0..worlds {
+            let t_ns = if w == 0 {
+                keyframes.first().map_or(0, |k| k.t_ns)
+            } else {
+                0
+            };
+            events.extend(self.start_world(t_ns, NewWorldCause::PriorMap));
+        }
+        for kf in keyframes {
+            if !is_finite_pose(&kf.world_from_body) {
+                return Err(PoseGraphError::NonFiniteKeyframe { id: kf.id });
+            }
+            if self.index.contains_key(&kf.id) {
+                return Err(PoseGraphError::DuplicateKeyframe { id: kf.id });
+            }
+            let prev = self.world_keyframes[0].last().map(|&i| &self.keyframes[i]);
+            let path_m = prev.map_or(0.0, |p| {
+                p.path_m
+                    + (kf.world_from_body.translation.vector - p.world_from_body.translation.vector)
+                        .norm()
+            });
+            let idx = self.keyframes.len();
+            self.keyframes.push(KeyframeRecord {
+                id: kf.id,
+                t_ns: kf.t_ns,
+                world: WorldId(0),
+                seq: self.world_keyframes[0].len() as u32,
+                path_m,
+                world_from_body: kf.world_from_body,
+            });
+            self.world_keyframes[0].push(idx);
+            self.index.insert(kf.id, idx);
+            self.world_session[0] = Some(kf.vio_session);
+        }
+        Ok(events)
+    }
+
     /// Adds a keyframe to the current world; a first keyframe or a new VIO session starts a
     /// world first.
     pub fn add_keyframe(&mut self, kf: Keyframe) -> Result<Vec<Event>, PoseGraphError> {

@@ -117,6 +117,10 @@ pub enum PoseGraphError {
         query: KeyframeId,
         matched: KeyframeId,
     },
+    #[error("a prior map can only be loaded into an empty pose graph")]
+    PriorAfterStart,
+    #[error("a prior map with keyframes needs at least one world")]
+    PriorWithoutWorld,
     #[error("cannot start the pose-graph solver thread")]
     SolverSpawn(#[source] std::io::Error),
     #[error("the pose-graph solver thread {0}")]

@@ -22,6 +22,12 @@ pub enum GraphInput {
     },
     Keyframe(Keyframe),
     Loop(LoopMeasurement),
+    /// The map loaded at start-up: `worlds` worlds, `keyframes` in world 0 (see
+    /// [`PoseGraph::load_prior`]); only as the first input.
+    PriorMap {
+        worlds: u32,
+        keyframes: Vec<Keyframe>,
+    },
 }
 
 /// The pose graph in its own thread: inputs go in over a channel, and after each batch that
@@ -118,6 +124,9 @@ fn solver_loop(
                 GraphInput::NewWorld { t_ns, cause } => Ok(graph.start_world(t_ns, cause)),
                 GraphInput::Keyframe(kf) => graph.add_keyframe(kf),
                 GraphInput::Loop(l) => graph.add_loop(&l),
+                GraphInput::PriorMap { worlds, keyframes } => {
+                    graph.load_prior(worlds, keyframes)
+                }
             };
             match outcome {
                 Ok(list) => emit(list),

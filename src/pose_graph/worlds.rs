@@ -33,6 +33,8 @@ pub enum NewWorldCause {
     FeatureCollapse { features: u32, below_for_s: f64 },
     /// The VIO reported a different session id: it re-initialised in a new frame.
     SessionChange { from: u64, to: u64 },
+    /// A world of the map file loaded at start-up (world 0 holds the map's keyframes).
+    PriorMap,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]

@@ -51,7 +51,8 @@ pub struct Mission {
     #[serde(default)]
     pub params: Option<serde_norway::Value>,
     /// Time windows in which the camera is blocked and the VIO loses track; at the end of each,
-    /// the VIO re-initialises in a new world frame.
+    /// the VIO re-initialises in a new world frame. A window with `restart: true` also stops
+    /// the daemon and starts a new one (see [`Kidnap::restart`]).
     #[serde(default)]
     pub kidnaps: Vec<Kidnap>,
 }
@@ -234,6 +235,11 @@ impl Default for ReplaySpec {
 pub struct Kidnap {
     pub start_s: f64,
     pub end_s: f64,
+    /// relocd is off during this window: the daemon is stopped at its start and a new one
+    /// started at its end (a reboot, or the gap between two flights). With a map file the new
+    /// daemon loads what the old one saved.
+    #[serde(default)]
+    pub restart: bool,
 }
 
 impl Mission {

@@ -286,7 +286,9 @@ pub struct ReplayRecord {
     pub keyframes: u64,
     /// Wall time of publishing (rendering excluded).
     pub replay_s: f64,
+    /// The last daemon's summary, and those of the daemons before it (`restart` kidnaps).
     pub summary: RunSummary,
+    pub earlier: Vec<RunSummary>,
     pub trajectory_csv: PathBuf,
     pub tlog: PathBuf,
 }
@@ -442,8 +444,26 @@ impl DaemonWatch {
         Ok(())
     }
 
+    /// Stops this daemon and starts another on the same services (a `restart` kidnap);
+    /// returns the stopped one's summary.
+    fn restart(
+        &mut self,
+        options: &ReplayOptions,
+        params_file: &Path,
+        trajectory_csv: &Path,
+        run: usize,
+    ) -> Result<RunSummary, SitlError> {
+        let summary = self.stop(&options.daemon_bin)?;
+        // What the stopped daemon published last must not pass for the new one's start.
+        while let Ok(Some(_)) = self.progress.receive() {}
+        self.child = start_daemon(options, params_file, trajectory_csv, run)?;
+        self.latest = Progress::default();
+        self.started()?;
+        Ok(summary)
+    }
+
     /// Stops the daemon with SIGTERM and reads the JSON summary it prints last.
-    fn stop(mut self, daemon_bin: &Path) -> Result<RunSummary, SitlError> {
+    fn stop(&mut self, daemon_bin: &Path) -> Result<RunSummary, SitlError> {
         let mut child = self
             .child
             .0
@@ -501,17 +521,24 @@ fn start_standin(options: &ReplayOptions, port: u16, tlog: &Path) -> Result<Guar
     Ok(standin)
 }
 
-/// Starts `relocd run` on `params_file`, its log in `out/daemon.log` and its state folder in
-/// a fresh `out/state` (a replay never inherits a ground station's changes).
+/// Starts `relocd run` on `params_file`, its log in `out/daemon.log` (`daemon.N.log` for the
+/// N-th restart) and its state folder in a fresh `out/state` (a replay never inherits a
+/// ground station's changes).
 fn start_daemon(
     options: &ReplayOptions,
     params_file: &Path,
     trajectory_csv: &Path,
+    run: usize,
 ) -> Result<Guard, SitlError> {
-    let log_file = options.out.join("daemon.log");
+    let log_file = options.out.join(if run == 0 {
+        "daemon.log".to_string()
+    } else {
+        format!("daemon.{run}.log")
+    });
     let log = std::fs::File::create(&log_file).map_err(io("creating", &log_file))?;
     let state = options.out.join("state");
-    if state.exists() {
+    // A restarted daemon keeps the folder (its reset_counter continues, as on a drone).
+    if run == 0 && state.exists() {
         std::fs::remove_dir_all(&state).map_err(io("clearing", &state))?;
     }
     Ok(Guard(Some(
@@ -543,6 +570,28 @@ struct ReplayPorts {
     /// Service names, for errors.
     vio_service: String,
     keyframe_service: String,
+}
+
+impl ReplayPorts {
+    /// New publishers on the same services, without the old ones' history: the VIO of a new
+    /// flight starts afresh, so a daemon started after a `restart` kidnap does not get the
+    /// sample published before it as its first.
+    fn reopen(&mut self) -> Result<(), SitlError> {
+        let node = ipc::node()?;
+        self.vio = ipc::vio_service(&node, &self.vio_service)?
+            .publisher_builder()
+            .create()
+            .map_err(ipc::port_err("VIO publisher creation", &self.vio_service))?;
+        self.keyframes = ipc::keyframe_service(&node, &self.keyframe_service)?
+            .publisher_builder()
+            .initial_max_slice_len(2 * self.image_size.0 * self.image_size.1)
+            .create()
+            .map_err(ipc::port_err(
+                "keyframe publisher creation",
+                &self.keyframe_service,
+            ))?;
+        Ok(())
+    }
 }
 
 /// Opens the publishers (keyframes of `w`×`h` stereo images) and the progress subscriber.
@@ -602,7 +651,18 @@ pub fn run_replay(
     std::fs::create_dir_all(out).map_err(io("creating", out))?;
     let service = format!("relocd/sitl/{}/{}", std::process::id(), mission.name);
     let port = free_udp_port()?;
-    let params = daemon_params(mission, seq, &service, port)?;
+    let mut params = daemon_params(mission, seq, &service, port)?;
+    // A mission with restarts keeps its map in the output folder, new at each replay.
+    if mission.kidnaps.iter().any(|k| k.restart) && params.map.path.trim().is_empty() {
+        let map = std::path::absolute(out.join("map.relocd")).map_err(io("resolving", out))?;
+        for suffix in ["", "-wal", "-shm"] {
+            let f = PathBuf::from(format!("{}{suffix}", map.display()));
+            if f.exists() {
+                std::fs::remove_file(&f).map_err(io("removing the old", &f))?;
+            }
+        }
+        params.map.path = map.display().to_string();
+    }
     let params_file = out.join("params.yaml");
     std::fs::write(&params_file, params.to_documented_yaml())
         .map_err(io("writing", &params_file))?;
@@ -610,9 +670,9 @@ pub fn run_replay(
     let trajectory_csv = out.join("keyframes.csv");
 
     let mut standin = start_standin(options, port, &tlog)?;
-    let child = start_daemon(options, &params_file, &trajectory_csv)?;
+    let child = start_daemon(options, &params_file, &trajectory_csv, 0)?;
     let (w, h) = image_size(&seq.frames[0].left)?;
-    let (ports, progress) = open_ports(&params, w, h)?;
+    let (mut ports, progress) = open_ports(&params, w, h)?;
     let mut daemon = DaemonWatch {
         child,
         progress,
@@ -620,10 +680,10 @@ pub fn run_replay(
     };
     daemon.started()?;
     let started = Instant::now();
-    let (samples, keyframes) =
-        publish_flight(mission, seq, vio, options, &ports, &mut daemon, print)?;
+    let files = (params_file.as_path(), trajectory_csv.as_path());
+    let flown = publish_flight(mission, seq, vio, options, &mut ports, &mut daemon, files, print)?;
     daemon.wait_for(
-        |p| p.keyframes_handled >= keyframes,
+        |p| p.keyframes_handled >= flown.last_daemon_keyframes,
         DRAIN_TIMEOUT,
         "the last keyframes",
     )?;
@@ -636,33 +696,52 @@ pub fn run_replay(
         let _ = c.wait();
     }
     Ok(ReplayRecord {
-        samples,
-        keyframes,
+        samples: flown.samples,
+        keyframes: flown.keyframes,
         replay_s,
         summary,
+        earlier: flown.earlier,
         trajectory_csv,
         tlog,
     })
 }
 
+/// What [`publish_flight`] published.
+struct Flown {
+    samples: Vec<PublishedSample>,
+    keyframes: u64,
+    /// Keyframes sent to the daemon running now (the progress it reports counts those).
+    last_daemon_keyframes: u64,
+    /// Summaries of the daemons stopped at `restart` kidnaps, in order.
+    earlier: Vec<RunSummary>,
+}
+
 /// Publishes the flight: every VIO sample, and a keyframe every `replay.keyframe_every`
 /// frames. Deterministic mode waits for the daemon to handle each message; real-time mode
-/// paces on the recording's clock. Returns what was published and the keyframe count.
+/// paces on the recording's clock. In a `restart` kidnap nothing is published: the daemon
+/// is stopped at its start and another started at its end.
+#[allow(clippy::too_many_arguments)]
 fn publish_flight(
     mission: &Mission,
     seq: &Sequence,
     vio: &[VioPose],
     options: &ReplayOptions,
-    ports: &ReplayPorts,
+    ports: &mut ReplayPorts,
     daemon: &mut DaemonWatch,
+    (params_file, trajectory_csv): (&Path, &Path),
     print: &mut dyn FnMut(&str),
-) -> Result<(Vec<PublishedSample>, u64), SitlError> {
+) -> Result<Flown, SitlError> {
     let (w, h) = ports.image_size;
     let t_first = seq.frames[0].t_ns;
     let flight_s = (seq.frames[seq.frames.len() - 1].t_ns - t_first) as f64 * 1e-9;
     let every = mission.replay.keyframe_every as usize;
     let mut samples = Vec::with_capacity(vio.len());
-    let (mut sent_vio, mut sent_kf) = (0u64, 0u64);
+    let mut sent_kf = 0u64;
+    // Counts of the daemon running now, the poses sent by those before it, and their
+    // summaries; `off`: between a restart kidnap's start and end.
+    let (mut daemon_vio, mut daemon_kf, mut poses_before) = (0u64, 0u64, 0u64);
+    let mut earlier = Vec::new();
+    let mut off = false;
     let imu_from_flu = flu_from_imu().inverse();
     let started = Instant::now();
     let mut last_line = Instant::now();
@@ -677,6 +756,39 @@ fn publish_flight(
         h,
     );
     for (i, (frame, v)) in seq.frames.iter().zip(vio).enumerate() {
+        let keyframe = i % every == 0;
+        let t_s = (frame.t_ns - t_first) as f64 * 1e-9;
+        let restarting = mission
+            .kidnaps
+            .iter()
+            .any(|k| k.restart && t_s >= k.start_s && t_s < k.end_s);
+        if restarting {
+            if keyframe {
+                // The decoder runs ahead over every keyframe frame; keep it in step.
+                let _ = decoded.recv();
+            }
+            if !off {
+                daemon.wait_for(
+                    |p| p.keyframes_handled >= daemon_kf,
+                    DRAIN_TIMEOUT,
+                    "the keyframes before a restart",
+                )?;
+                std::thread::sleep(LINK_FLUSH);
+                poses_before += daemon.latest.poses_sent;
+                print(&format!("replay: {t_s:.1} s: daemon stopped (restart kidnap)"));
+                off = true;
+            }
+            continue;
+        }
+        if off {
+            let run = earlier.len() + 1;
+            // Replaced before the new daemon subscribes (it runs from the new flight's first
+            // sample, like any daemon started with its VIO).
+            ports.reopen()?;
+            earlier.push(daemon.restart(options, params_file, trajectory_csv, run)?);
+            print(&format!("replay: {t_s:.1} s: daemon started again"));
+            (daemon_vio, daemon_kf, off) = (0, 0, false);
+        }
         if options.realtime {
             let due = Duration::from_nanos((frame.t_ns - t_first).max(0) as u64);
             if let Some(wait) = due.checked_sub(started.elapsed()) {
@@ -690,8 +802,7 @@ fn publish_flight(
             .write_payload(vio_sample(v))
             .send()
             .map_err(ipc::port_err("VIO send", &ports.vio_service))?;
-        sent_vio += 1;
-        let keyframe = i % every == 0;
+        daemon_vio += 1;
         samples.push(PublishedSample {
             t_ns: frame.t_ns,
             wall_ns: wall_ns(),
@@ -702,11 +813,11 @@ fn publish_flight(
         });
         if !options.realtime {
             let before = daemon.latest.poses_sent;
-            daemon.wait_for(|p| p.vio_handled >= sent_vio, STEP_TIMEOUT, "a VIO sample")?;
+            daemon.wait_for(|p| p.vio_handled >= daemon_vio, STEP_TIMEOUT, "a VIO sample")?;
             if daemon.latest.poses_sent > before
                 && let Some(s) = samples.last_mut()
             {
-                s.pose_index = Some(daemon.latest.poses_sent);
+                s.pose_index = Some(poses_before + daemon.latest.poses_sent);
             }
         }
         if keyframe {
@@ -715,9 +826,10 @@ fn publish_flight(
                 .map_err(|_| SitlError::Setup("the image decoder stopped".to_string()))??;
             publish_keyframe(ports, images, v, w, h)?;
             sent_kf += 1;
+            daemon_kf += 1;
             if !options.realtime {
                 daemon.wait_for(
-                    |p| p.keyframes_handled >= sent_kf,
+                    |p| p.keyframes_handled >= daemon_kf,
                     STEP_TIMEOUT,
                     "a keyframe",
                 )?;
@@ -734,7 +846,12 @@ fn publish_flight(
             daemon.poll()?;
         }
     }
-    Ok((samples, sent_kf))
+    Ok(Flown {
+        samples,
+        keyframes: sent_kf,
+        last_daemon_keyframes: daemon_kf,
+        earlier,
+    })
 }
 
 fn vio_sample(v: &VioPose) -> VioSample {

@@ -16,6 +16,7 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use super::mission::Mission;
 use super::replay::{PublishedSample, ReplayRecord, Sequence, SitlError};
 use super::tlog::{TlogRecord, read_tlog};
+use crate::daemon::RunSummary;
 use crate::daemon::image_stages::StageStats;
 use crate::daemon::metrics::LatencySummary;
 use crate::daemon::verify::{LoopRecord, MergeRecord};
@@ -93,6 +94,17 @@ pub struct SitlReport {
     /// Output jumps above [`JUMP_M`] without a `reset_counter` step.
     pub unflagged_jumps: u64,
     pub bytes_per_keyframe: f64,
+    /// Missions with a `restart` kidnap and a map file: whether the flight after the last
+    /// restart relocalized into the map the earlier daemons saved.
+    pub map_relocalized: Option<bool>,
+    /// From that flight's first revisit of a mapped place to its relocalization (s).
+    pub map_relocalization_delay_s: Option<f64>,
+    /// Output ATE of that flight after relocalization, in the map frame: its poses put into
+    /// the truth frame by the alignment of the earlier flights' keyframes alone (not
+    /// re-aligned), so an offset between the flights' frames counts in full (m).
+    pub ate_output_map_m: Option<f64>,
+    /// The last daemon's map figures (load time, keyframes loaded and written).
+    pub map: Option<crate::daemon::map::MapStats>,
     pub timing: TimingFigures,
 }
 
@@ -226,11 +238,12 @@ pub fn build_report(
         .map(|s| s.t_ns)
         .ok_or_else(|| err("the replay published nothing".to_string()))?;
     let flight_s = (samples[samples.len() - 1].t_ns - t0) as f64 * 1e-9;
-    let stages = record.summary.stages.clone().unwrap_or_default();
+    let summary = combined_summary(record);
+    let stages = summary.stages.clone().unwrap_or_default();
     let by_time: HashMap<i64, &PublishedSample> = samples.iter().map(|s| (s.t_ns, s)).collect();
 
     let raw = raw_vio_figures(samples)?;
-    let worlds_started = record.summary.input.worlds_started;
+    let worlds_started = summary.input.worlds_started;
     if worlds_started != raw.sessions as u64 {
         tracing::warn!(
             worlds = worlds_started,
@@ -277,7 +290,8 @@ pub fn build_report(
     )?;
     plot_errors(&out.join("error.png"), &matched, mission, t0, &online)?;
 
-    let summary = &record.summary;
+    let map = map_figures(mission, &kidnaps, &rows, &online, &by_time, &stages, t0)?;
+    let summary = &summary;
     let mut latency = stages.latency.clone();
     latency.insert(
         "keyframe_total".to_string(),
@@ -316,6 +330,10 @@ pub fn build_report(
         expected_reset_steps,
         unflagged_jumps: output.unflagged_jumps,
         bytes_per_keyframe: stages.bytes_per_keyframe,
+        map_relocalized: map.relocalized,
+        map_relocalization_delay_s: map.delay_s,
+        ate_output_map_m: map.ate_output_m,
+        map: stages.map.clone(),
         timing: TimingFigures {
             replay_s: record.replay_s,
             realtime_factor: flight_s / record.replay_s.max(1e-9),
@@ -323,6 +341,101 @@ pub fn build_report(
             peak_rss_mb: summary.process.peak_rss_mb,
             latency,
         },
+    })
+}
+
+/// The last daemon's summary with the counts, loops and merges of the daemons stopped before
+/// it (`restart` kidnaps) added: world ids continue from one daemon to the next.
+fn combined_summary(record: &ReplayRecord) -> RunSummary {
+    let mut all = record.summary.clone();
+    let mut stages = all.stages.take().unwrap_or_default();
+    let (mut loops, mut merges) = (Vec::new(), Vec::new());
+    for e in &record.earlier {
+        all.input.worlds_started += e.input.worlds_started;
+        if let Some(s) = &e.stages {
+            stages.keyframes_in_graph += s.keyframes_in_graph;
+            stages.keyframes_dropped += s.keyframes_dropped;
+            stages.candidates += s.candidates;
+            stages.loops_accepted += s.loops_accepted;
+            for (k, v) in &s.loops_rejected {
+                *stages.loops_rejected.entry(k.clone()).or_default() += v;
+            }
+            loops.extend(s.loops.iter().cloned());
+            merges.extend(s.merges.iter().cloned());
+        }
+    }
+    loops.append(&mut stages.loops);
+    merges.append(&mut stages.merges);
+    stages.loops = loops;
+    stages.merges = merges;
+    all.stages = record.summary.stages.as_ref().map(|_| stages);
+    all
+}
+
+/// The map figures of a mission with a `restart` kidnap.
+struct MapFigures {
+    relocalized: Option<bool>,
+    delay_s: Option<f64>,
+    ate_output_m: Option<f64>,
+}
+
+fn map_figures(
+    mission: &Mission,
+    kidnaps: &[KidnapOutcome],
+    rows: &[KeyframeRow],
+    online: &[(&PublishedSample, &OutputPose)],
+    by_time: &HashMap<i64, &PublishedSample>,
+    stages: &StageStats,
+    t0: i64,
+) -> Result<MapFigures, SitlError> {
+    let none = MapFigures {
+        relocalized: None,
+        delay_s: None,
+        ate_output_m: None,
+    };
+    let (Some(restart), Some(map)) = (
+        mission.kidnaps.iter().rposition(|k| k.restart),
+        &stages.map,
+    ) else {
+        return Ok(none);
+    };
+    let (start_ns, end_ns) = (
+        t0 + (mission.kidnaps[restart].start_s * 1e9) as i64,
+        t0 + (mission.kidnaps[restart].end_s * 1e9) as i64,
+    );
+    let secs = |t_ns: i64| (t_ns - t0) as f64 * 1e-9;
+    let relocalized_s = map.relocalized_t_ns.map(secs);
+    let delay_s = relocalized_s
+        .zip(kidnaps.get(restart).and_then(|k| k.first_revisit_s))
+        .map(|(r, v)| r - v);
+    // The map frame in the truth frame, from the earlier flights' keyframes only.
+    let before: Vec<&KeyframeRow> = rows
+        .iter()
+        .filter(|r| r.reference == 0 && r.t_ns < start_ns && by_time.contains_key(&r.t_ns))
+        .collect();
+    let est: Vec<Isometry3<f64>> = before.iter().map(|r| r.ref_from_body).collect();
+    let truth: Vec<Isometry3<f64>> = before
+        .iter()
+        .map(|r| by_time[&r.t_ns].truth_from_body)
+        .collect();
+    let ate_output_m = if est.len() >= 3 && relocalized_s.is_some() {
+        let (_, truth_from_map) = ate(&est, &truth)?;
+        let squares: Vec<f64> = online
+            .iter()
+            .filter(|(s, _)| s.t_ns >= end_ns)
+            .map(|(s, o)| {
+                let p = truth_from_map * o.ref_from_body;
+                (p.translation.vector - s.truth_from_body.translation.vector).norm_squared()
+            })
+            .collect();
+        (!squares.is_empty()).then(|| rms(&squares))
+    } else {
+        None
+    };
+    Ok(MapFigures {
+        relocalized: Some(relocalized_s.is_some()),
+        delay_s,
+        ate_output_m,
     })
 }
 
@@ -826,6 +939,16 @@ pub fn summary_lines(r: &SitlReport) -> Vec<String> {
         "reset_counter steps {} (expected {}), unflagged jumps {}",
         r.reset_steps, r.expected_reset_steps, r.unflagged_jumps
     ));
+    if let Some(relocalized) = r.map_relocalized {
+        lines.push(format!(
+            "map: {} after the last restart, {} s after the first revisit, output ATE in the map frame {} m; loaded {} keyframes in {} s",
+            if relocalized { "relocalized" } else { "NOT relocalized" },
+            opt(r.map_relocalization_delay_s),
+            opt(r.ate_output_map_m),
+            r.map.as_ref().map_or(0, |m| m.loaded_keyframes),
+            opt(r.map.as_ref().map(|m| m.load_s)),
+        ));
+    }
     lines.push(format!(
         "timing: replay {:.1} s, {:.1}x real time, daemon {:.2} cores, peak RSS {:.0} MB, {:.0} bytes per keyframe",
         r.timing.replay_s, r.timing.realtime_factor, r.timing.daemon_cpu_cores, r.timing.peak_rss_mb, r.bytes_per_keyframe

@@ -467,6 +467,7 @@ fn join_parts(first: &Sequence, second: &Sequence, root: &Path) -> Result<Kidnap
     Ok(Kidnap {
         start_s: secs(last.t_ns + period_ns),
         end_s: secs(next.t_ns + shift),
+        restart: false,
     })
 }
 

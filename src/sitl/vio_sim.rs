@@ -175,6 +175,7 @@ mod tests {
         let kidnaps = [Kidnap {
             start_s: 4.0,
             end_s: 5.0,
+            restart: false,
         }];
         let spec = VioSpec::default();
         let vio = simulate(VioSource::Simulated { truth: &truth }, &spec, &kidnaps, 0);
