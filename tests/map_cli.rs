@@ -4,7 +4,7 @@ use std::process::Command;
 
 use nalgebra::Isometry3;
 use relocd::geometry::{KeyframeFeatures, RectifiedCamera};
-use relocd::map_store::{MapKeyframe, MapStore, WriteBatch};
+use relocd::map_store::{MapKeyframe, MapStore, MapWorld, WorldCorrection, WriteBatch};
 use serde_json::Value;
 
 fn camera() -> RectifiedCamera {
@@ -91,4 +91,87 @@ fn info_counts_and_check_passes_a_good_map_and_names_a_broken_one() {
         std::fs::read(&half).expect("read"),
         &bytes[..bytes.len() / 2]
     );
+}
+
+#[test]
+fn export_writes_each_world_in_its_own_frame_and_the_joined_ones_in_the_map_frame() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let path = dir.path().join("flight.relocd");
+    map_with(&path, 9);
+    // World 1 joined world 0, 10 m east of it; world 2 (no keyframes) stays alone.
+    let mut m = MapStore::open_header(&path, true).expect("open");
+    let world = |id: u32| MapWorld {
+        id,
+        flight: 1,
+        t_ns: 0,
+        cause: "start".to_string(),
+        reference: id,
+        ref_from_world: Isometry3::identity(),
+    };
+    let batch = WriteBatch {
+        worlds: vec![world(0), world(1), world(2)],
+        world_corrections: vec![WorldCorrection {
+            world: 1,
+            reference: 0,
+            ref_from_world: Isometry3::translation(10.0, 0.0, 0.0),
+        }],
+        ..WriteBatch::default()
+    };
+    m.write(&batch).expect("write");
+    drop(m);
+    let out_dir = dir.path().join("tum");
+    let out = relocd(&[
+        "map",
+        "export",
+        path.to_str().expect("path"),
+        "--tum",
+        out_dir.to_str().expect("path"),
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    let files: Vec<(String, u64)> = v["files"]
+        .as_array()
+        .expect("files")
+        .iter()
+        .map(|f| {
+            let name = f["file"]
+                .as_str()
+                .unwrap_or("")
+                .rsplit('/')
+                .next()
+                .unwrap_or("");
+            (name.to_string(), f["keyframes"].as_u64().unwrap_or(0))
+        })
+        .collect();
+    assert_eq!(
+        files,
+        vec![
+            ("world_0.tum".to_string(), 5),
+            ("world_0_map.tum".to_string(), 5),
+            ("world_1.tum".to_string(), 4),
+            ("world_1_map.tum".to_string(), 4),
+        ]
+    );
+    // Keyframe 1 sits at x = 1 m in world 1, so at 11 m in the map frame.
+    let tum = std::fs::read_to_string(out_dir.join("world_1_map.tum")).expect("read");
+    let first: Vec<f64> = tum
+        .lines()
+        .find(|l| !l.starts_with('#'))
+        .expect("a pose")
+        .split_whitespace()
+        .map(|x| x.parse().expect("number"))
+        .collect();
+    assert!((first[0] - 0.5).abs() < 1e-9, "{first:?}");
+    assert!((first[1] - 11.0).abs() < 1e-9, "{first:?}");
+    let info: Value = serde_json::from_slice(
+        &relocd(&["map", "info", path.to_str().expect("path"), "--json"]).stdout,
+    )
+    .expect("JSON");
+    assert_eq!(info["keyframes_in_map"], 9);
+    assert_eq!(info["worlds"], 3);
 }

@@ -8,9 +8,13 @@ use std::process::Command;
 use serde_json::Value;
 
 fn replay(out: &Path) -> Value {
+    replay_mission("missions/default.yaml", out)
+}
+
+fn replay_mission(mission: &str, out: &Path) -> Value {
     let output = Command::new(env!("CARGO_BIN_EXE_relocd"))
         .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .args(["sitl", "missions/default.yaml", "--json", "--out"])
+        .args(["sitl", mission, "--json", "--out"])
         .arg(out)
         .output()
         .expect("run relocd sitl");
@@ -77,6 +81,36 @@ fn default_mission_recovers_every_kidnap_through_the_real_daemon_and_repeats_exa
         v
     };
     assert_eq!(strip(&first), strip(&second));
+}
+
+/// #18: flight 1 builds the map file; relocd is off while the vehicle is carried; flight 2's
+/// new daemon loads the map, and its VIO starts in a new frame. Its output must come back in
+/// the map's frame within 2 s of its first revisit.
+#[test]
+fn a_second_flight_relocalizes_into_the_first_flights_map() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("two");
+    let r = replay_mission("missions/two_flights.yaml", &out);
+    let f = |k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k} in {r}"));
+    assert_eq!(r["map_relocalized"], true, "{r}");
+    let delay = f("map_relocalization_delay_s");
+    assert!((0.0..=2.0).contains(&delay), "{r}");
+    assert!(f("ate_output_map_m") <= 0.10, "{r}");
+    let map = &r["map"];
+    // Flight 1's keyframes were loaded (all of them joined world 0), and flight 2's were added.
+    let loaded = map["loaded_keyframes"].as_u64().expect("loaded");
+    assert!(loaded >= 50, "{map}");
+    assert_eq!(map["file_keyframes"], r["keyframes"], "{map}");
+    assert!(map["file_bytes_per_keyframe"].as_f64().expect("size") <= 64.0 * 1024.0);
+    assert_eq!(map["write_errors"], 0);
+    // The restart and the relocalization are each told by a reset_counter step; nothing else
+    // jumps.
+    assert_eq!(r["reset_steps"], r["expected_reset_steps"], "{r}");
+    assert_eq!(r["unflagged_jumps"], 0, "{r}");
+    assert!(
+        out.join("daemon.1.log").is_file(),
+        "the second daemon's log"
+    );
 }
 
 #[path = "common/mod.rs"]

@@ -62,7 +62,12 @@ pub fn command(
                 .context("start-up check of the stereo calibration")?
                 .camera;
             MapSession::open(&params.map, file.clone(), descriptor.identity(), &camera)
-                .with_context(|| format!("start-up check of the map file {} (map.path)", file.display()))?
+                .with_context(|| {
+                    format!(
+                        "start-up check of the map file {} (map.path)",
+                        file.display()
+                    )
+                })?
         }
     };
     let image_stages = calibration.map(|c| (descriptor, c));

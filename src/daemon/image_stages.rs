@@ -187,7 +187,9 @@ impl ImageStages {
                         prior: prior_descriptors,
                         keep_descriptors,
                     };
-                    describe_loop(&queue, params, worlds, descriptor, frontend, to_verify, ends)
+                    describe_loop(
+                        &queue, params, worlds, descriptor, frontend, to_verify, ends,
+                    )
                 })
                 .map_err(|source| StageError::Thread {
                     stage: "describe",
@@ -332,7 +334,10 @@ fn describe_loop(
             }
         }
         if refused > 0 {
-            tracing::warn!(refused, "map keyframes whose descriptor does not fit the model are not searchable");
+            tracing::warn!(
+                refused,
+                "map keyframes whose descriptor does not fit the model are not searchable"
+            );
         }
     }
     let mut latency = StageLatencies::default();

@@ -220,6 +220,9 @@ pub struct MapStats {
     /// Transactions that failed; their records were kept and written with the next one.
     pub write_errors: u64,
     pub commit: LatencySummary,
+    /// The file at shutdown: keyframes in it, and its size per keyframe (bytes).
+    pub file_keyframes: u64,
+    pub file_bytes_per_keyframe: Option<f64>,
     /// VIO time of the keyframe whose loop joined this flight to the map (relocalization).
     pub relocalized_t_ns: Option<i64>,
 }
@@ -455,15 +458,16 @@ impl Writer {
             self.commit(stats, &mut latency);
         }
         self.commit(stats, &mut latency);
-        if let Some(store) = &self.store
-            && let Err(e) = store.checkpoint()
-        {
-            tracing::warn!(error = %e, "map: write-ahead log not folded in (it is replayed at the next open)");
+        if let Some(store) = &self.store {
+            if let Err(e) = store.checkpoint() {
+                tracing::warn!(error = %e, "map: write-ahead log not folded in (it is replayed at the next open)");
+            }
+            if let Ok(info) = store.info() {
+                stats.file_keyframes = info.keyframes;
+                stats.file_bytes_per_keyframe = info.bytes_per_keyframe;
+            }
         }
-        stats.commit = latency
-            .summaries()
-            .remove("map_commit")
-            .unwrap_or_default();
+        stats.commit = latency.summaries().remove("map_commit").unwrap_or_default();
     }
 
     fn commit(&mut self, stats: &mut MapStats, latency: &mut super::metrics::StageLatencies) {

@@ -493,11 +493,7 @@ impl MapStore {
         };
         let max_world: Option<i64> = self
             .conn
-            .query_row(
-                "SELECT MAX(world) FROM keyframes",
-                [],
-                |r| r.get(0),
-            )
+            .query_row("SELECT MAX(world) FROM keyframes", [], |r| r.get(0))
             .map_err(corrupt)?;
         let max_id: Option<i64> = self
             .conn
@@ -611,7 +607,15 @@ impl MapStore {
             for w in &batch.worlds {
                 let (xyz, q) = pose_blobs(&w.ref_from_world);
                 world
-                    .execute(params![w.id, w.flight, w.t_ns, w.cause, w.reference, xyz, q])
+                    .execute(params![
+                        w.id,
+                        w.flight,
+                        w.t_ns,
+                        w.cause,
+                        w.reference,
+                        xyz,
+                        q
+                    ])
                     .map_err(err)?;
             }
             let mut world_correction = tx
@@ -1014,7 +1018,10 @@ mod tests {
         assert_eq!(a.features.with_depth(), b.features.with_depth());
         assert_eq!(a.features.camera(), &camera());
         let info = m.info().expect("info");
-        assert_eq!((info.keyframes, info.worlds, info.keyframes_in_map), (25, 3, 10));
+        assert_eq!(
+            (info.keyframes, info.worlds, info.keyframes_in_map),
+            (25, 3, 10)
+        );
         // The size budget of #18: at most 64 KB per keyframe (300 features here).
         assert!(
             info.bytes_per_keyframe.unwrap_or(f64::MAX) < 64.0 * 1024.0,

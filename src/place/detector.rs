@@ -439,7 +439,11 @@ impl LoopDetector {
     }
 
     /// Stores a keyframe of a map loaded at start-up: searchable like any other, never a query.
-    pub fn add_prior(&mut self, keyframe: KeyframeRef, descriptor: &[f32]) -> Result<(), PlaceError> {
+    pub fn add_prior(
+        &mut self,
+        keyframe: KeyframeRef,
+        descriptor: &[f32],
+    ) -> Result<(), PlaceError> {
         self.index.push(descriptor)?;
         self.keyframes.push(keyframe);
         Ok(())

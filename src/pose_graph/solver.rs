@@ -124,9 +124,7 @@ fn solver_loop(
                 GraphInput::NewWorld { t_ns, cause } => Ok(graph.start_world(t_ns, cause)),
                 GraphInput::Keyframe(kf) => graph.add_keyframe(kf),
                 GraphInput::Loop(l) => graph.add_loop(&l),
-                GraphInput::PriorMap { worlds, keyframes } => {
-                    graph.load_prior(worlds, keyframes)
-                }
+                GraphInput::PriorMap { worlds, keyframes } => graph.load_prior(worlds, keyframes),
             };
             match outcome {
                 Ok(list) => emit(list),

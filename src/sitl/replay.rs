@@ -681,7 +681,16 @@ pub fn run_replay(
     daemon.started()?;
     let started = Instant::now();
     let files = (params_file.as_path(), trajectory_csv.as_path());
-    let flown = publish_flight(mission, seq, vio, options, &mut ports, &mut daemon, files, print)?;
+    let flown = publish_flight(
+        mission,
+        seq,
+        vio,
+        options,
+        &mut ports,
+        &mut daemon,
+        files,
+        print,
+    )?;
     daemon.wait_for(
         |p| p.keyframes_handled >= flown.last_daemon_keyframes,
         DRAIN_TIMEOUT,
@@ -775,7 +784,9 @@ fn publish_flight(
                 )?;
                 std::thread::sleep(LINK_FLUSH);
                 poses_before += daemon.latest.poses_sent;
-                print(&format!("replay: {t_s:.1} s: daemon stopped (restart kidnap)"));
+                print(&format!(
+                    "replay: {t_s:.1} s: daemon stopped (restart kidnap)"
+                ));
                 off = true;
             }
             continue;
@@ -813,7 +824,11 @@ fn publish_flight(
         });
         if !options.realtime {
             let before = daemon.latest.poses_sent;
-            daemon.wait_for(|p| p.vio_handled >= daemon_vio, STEP_TIMEOUT, "a VIO sample")?;
+            daemon.wait_for(
+                |p| p.vio_handled >= daemon_vio,
+                STEP_TIMEOUT,
+                "a VIO sample",
+            )?;
             if daemon.latest.poses_sent > before
                 && let Some(s) = samples.last_mut()
             {

@@ -393,10 +393,8 @@ fn map_figures(
         delay_s: None,
         ate_output_m: None,
     };
-    let (Some(restart), Some(map)) = (
-        mission.kidnaps.iter().rposition(|k| k.restart),
-        &stages.map,
-    ) else {
+    let (Some(restart), Some(map)) = (mission.kidnaps.iter().rposition(|k| k.restart), &stages.map)
+    else {
         return Ok(none);
     };
     let (start_ns, end_ns) = (
