@@ -23,8 +23,11 @@ fn micro() -> Option<PathBuf> {
     Some(shared.join("euroc/V1_01_easy_micro/mav0"))
 }
 
+/// A decoded stereo pair: left and right mono8 pixels, width and height.
+type StereoFrame = (Vec<u8>, Vec<u8>, u32, u32);
+
 /// The four stereo pairs of the micro sequence, decoded.
-fn stereo_frames(mav0: &Path) -> Vec<(Vec<u8>, Vec<u8>, u32, u32)> {
+fn stereo_frames(mav0: &Path) -> Vec<StereoFrame> {
     let mut names: Vec<PathBuf> = std::fs::read_dir(mav0.join("cam0/data"))
         .expect("cam0")
         .map(|e| e.expect("entry").path())
@@ -61,7 +64,7 @@ fn write_params(dir: &Path, service: &str, mav0: &Path, map: &Path, extra: &str)
 /// continues from `*clock` (one VIO session over all daemons, as one long flight).
 fn feed(
     service: String,
-    frames: Arc<Vec<(Vec<u8>, Vec<u8>, u32, u32)>>,
+    frames: Arc<Vec<StereoFrame>>,
     clock: Arc<AtomicU64>,
     stop: Arc<AtomicBool>,
 ) -> std::thread::JoinHandle<()> {
@@ -88,7 +91,7 @@ fn feed(
                 .write_payload(s)
                 .send()
                 .expect("send");
-            if i % 5 == 0 {
+            if i.is_multiple_of(5) {
                 let (l, r, _, _) = &frames[(i as usize / 5) % frames.len()];
                 let mut k = kf.loan_slice_uninit(2 * w * h).expect("loan");
                 *k.user_header_mut() = KeyframeHeader {
@@ -207,7 +210,10 @@ fn sigkill_at_random_moments_never_corrupts_the_map_or_loses_more_than_a_second(
     }
     // Most kills must land while earlier keyframes were already written, or the test says
     // nothing.
-    assert!(rounds_with_writes >= kills / 2, "{rounds_with_writes} of {kills} kills");
+    assert!(
+        rounds_with_writes >= kills / 2,
+        "{rounds_with_writes} of {kills} kills"
+    );
     assert!(
         total_before > kills,
         "the daemons wrote only {total_before} keyframes"

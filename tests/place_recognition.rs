@@ -165,6 +165,35 @@ fn an_unjoined_world_sends_its_top_matches_in_other_worlds_at_once() {
     assert!(got.iter().all(|c| c.matched.world == 1 && c.score > 0.6));
 }
 
+/// #18: a prior map's keyframes are searchable at once by a new flight's first query, and
+/// their times (other flights' clocks, here later than the live ones) do not count for the
+/// live flight's time order.
+#[test]
+fn a_prior_maps_keyframes_are_relocalisation_candidates_from_the_first_query() {
+    let mut p = params(150);
+    p.reloc_candidates = 1;
+    p.reloc_min_score = 0.5;
+    let mut det = LoopDetector::new(DIM, &p);
+    for i in 0..10 {
+        let r = KeyframeRef {
+            id: (1 << 62) | i,
+            world: 0,
+            t_ns: 50_000_000_000 + i as i64,
+        };
+        det.add_prior(r, &basis(i as usize)).expect("prior");
+    }
+    assert!(matches!(
+        det.add_prior(kf(99, 0), &[0.0; 3]),
+        Err(PlaceError::Dimension { .. })
+    ));
+    // The live flight is world 1, its clock far behind the map's.
+    let got = det.add(kf(1, 1), &scripted(7, 40, 0.6)).expect("add");
+    assert_eq!(got.len(), 1);
+    assert_eq!(got[0].matched.id, (1 << 62) | 7);
+    assert_eq!(got[0].rule, CandidateRule::Relocalisation);
+    assert!(det.add(kf(2, 1), &basis(41)).is_ok());
+}
+
 #[test]
 fn bad_descriptors_and_time_order_are_errors() {
     let mut det = LoopDetector::new(DIM, &params(0));

@@ -396,3 +396,58 @@ fn agreeing_loops_on_one_small_object_do_not_join_worlds() {
         "{joined:?}"
     );
 }
+
+/// #18: a map loaded at start-up is world 0 (its keyframes already in the map frame, their
+/// times from several flights' clocks), the map's other world ids are reserved, and a live
+/// world that revisits it joins it: its corrections put its VIO poses into the map frame.
+#[test]
+fn a_live_world_joins_a_prior_map_loaded_into_world_0() {
+    let mut g = PoseGraph::new(PoseGraphParams::default());
+    // Keyframes of two earlier flights: the second flight's clock restarted.
+    let prior: Vec<Keyframe> = (0..72)
+        .map(|i| Keyframe {
+            id: (1 << 62) | i as u64,
+            t_ns: if i < 40 { i as i64 } else { i as i64 - 40 } * 100_000_000,
+            vio_session: u64::MAX,
+            world_from_body: circle(i),
+        })
+        .collect();
+    g.load_prior(3, prior).expect("prior map");
+    assert_eq!(g.worlds().len(), 3);
+    assert!(matches!(
+        g.load_prior(1, Vec::new()),
+        Err(PoseGraphError::PriorAfterStart)
+    ));
+    // The live flight: world 3, in a VIO frame of its own.
+    g.start_world(0, NewWorldCause::Start);
+    let w3_from_map = Isometry3::new(Vector3::new(-4.0, 1.0, 0.0), Vector3::new(0.0, 0.0, 0.7));
+    for i in 0..30u64 {
+        g.add_keyframe(keyframe(i + 1, 7, w3_from_map * circle(i as usize)))
+            .expect("live keyframe");
+    }
+    let mut merged = false;
+    for (query, matched) in [(10u64, 9usize), (20, 19)] {
+        let l = LoopMeasurement {
+            query,
+            matched: (1 << 62) | matched as u64,
+            query_from_matched: circle(query as usize - 1).inverse() * circle(matched),
+            inliers: 90,
+            support: wall_support(),
+        };
+        let events = g.add_loop(&l).expect("loop");
+        merged |= events.iter().any(|e| {
+            matches!(e, Event::WorldsMerged(m) if m.world == WorldId(3) && m.reference == WorldId(0))
+        });
+    }
+    assert!(merged, "the live world joined the map");
+    g.solve().expect("solve");
+    let c = g.corrections();
+    let w3 = c.get(WorldId(3)).expect("w3");
+    assert_eq!(w3.reference, WorldId(0));
+    let err = w3.ref_from_world * w3_from_map;
+    assert!(
+        err.translation.vector.norm() < 1e-3 && err.rotation.angle() < 1e-4,
+        "T_map←w3 off by {} m",
+        err.translation.vector.norm()
+    );
+}

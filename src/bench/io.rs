@@ -2,7 +2,13 @@
 //! arriving at a UDP peer on loopback, through the real daemon path (validation, correction,
 //! the link task). Each sample carries its index in `x`, so every received pose is matched to
 //! the instant its sample was published.
+//!
+//! With a [`KeyframeLoad`], real stereo keyframes are published beside the samples, so the
+//! image stages (and, with a map file, the map thread) compete for the cores while the VIO
+//! path is timed: the difference between a run with the map and one without is what writing
+//! the map adds to the latency.
 
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -36,6 +42,50 @@ pub enum BenchError {
     Daemon(#[source] PipelineError),
     #[error("the daemon under test panicked")]
     DaemonPanicked(#[source] tokio::task::JoinError),
+    #[error("keyframe load: {0}")]
+    Keyframes(String),
+}
+
+/// Keyframes published beside the samples, so that the image stages run during the bench.
+pub struct KeyframeLoad {
+    /// A EuRoC `mav0` folder: its calibration, and its stereo frames (cycled) as keyframes.
+    pub mav0: PathBuf,
+    /// A keyframe with every n-th sample.
+    pub every: usize,
+    /// The map file to write (a new one); `None`: the image stages without a map.
+    pub map: Option<PathBuf>,
+}
+
+/// A decoded stereo pair: left and right mono8 pixels, width and height.
+type StereoFrame = (Vec<u8>, Vec<u8>, u32, u32);
+
+/// The stereo frames of a EuRoC `mav0` folder, decoded.
+fn stereo_frames(mav0: &Path) -> Result<Vec<StereoFrame>, BenchError> {
+    let bad = |e: String| BenchError::Keyframes(format!("{}: {e}", mav0.display()));
+    let mut left: Vec<PathBuf> = std::fs::read_dir(mav0.join("cam0/data"))
+        .map_err(|e| bad(e.to_string()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "png"))
+        .collect();
+    left.sort();
+    let mut out = Vec::new();
+    for l in left {
+        let Some(name) = l.file_name() else { continue };
+        let r = mav0.join("cam1/data").join(name);
+        let a = crate::util::image::read_mono8(&l).map_err(|e| bad(e.to_string()))?;
+        let b = crate::util::image::read_mono8(&r).map_err(|e| bad(e.to_string()))?;
+        if (a.width, a.height) != (b.width, b.height) {
+            return Err(bad(format!(
+                "{} and its right image differ in size",
+                l.display()
+            )));
+        }
+        out.push((a.data, b.data, a.width, a.height));
+    }
+    if out.is_empty() {
+        return Err(bad("no stereo frames in cam0/data".to_string()));
+    }
+    Ok(out)
 }
 
 #[derive(Debug, serde::Serialize)]
@@ -46,10 +96,18 @@ pub struct IoLatency {
     pub latency_ms_p99: f64,
     pub latency_ms_max: f64,
     pub rate_hz: f64,
+    pub keyframes_sent: usize,
+    /// Keyframes the map thread wrote (with a map file).
+    pub map_keyframes_written: Option<u64>,
 }
 
-/// Publishes `count` samples at `rate_hz` into a daemon started in this process and measures.
-pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
+/// Publishes `count` samples at `rate_hz` (and keyframes, with `load`) into a daemon started
+/// in this process and measures.
+pub fn run(
+    count: usize,
+    rate_hz: f64,
+    load: Option<&KeyframeLoad>,
+) -> Result<IoLatency, BenchError> {
     let setup =
         |what: &'static str| move |source: std::io::Error| BenchError::Setup { what, source };
     let port = std::net::UdpSocket::bind("127.0.0.1:0")
@@ -62,6 +120,42 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
     params.ipc.keyframe_service = format!("{service}/kf");
     params.mavlink.connection = format!("udpout:127.0.0.1:{port}");
     params.mavlink.pose_rate_hz = 200.0;
+    let stages_err =
+        |what: &str, e: &dyn std::fmt::Display| BenchError::Keyframes(format!("{what}: {e}"));
+    let (image_stages, map, frames) = match load {
+        None => (None, None, Vec::new()),
+        Some(l) => {
+            params.camera.calibration = l.mav0.display().to_string();
+            let descriptor = crate::place::descriptor::Descriptor::load(&params.descriptor)
+                .map_err(|e| stages_err("descriptor model", &e))?;
+            let calibration = daemon::image_stages::load_calibration(&params)
+                .map_err(|e| stages_err("calibration", &e))?
+                .ok_or_else(|| BenchError::Keyframes("no calibration".to_string()))?;
+            let map = match &l.map {
+                None => None,
+                Some(file) => {
+                    params.map.path = file.display().to_string();
+                    let camera = calibration
+                        .rectification()
+                        .map_err(|e| stages_err("rectification", &e))?
+                        .camera;
+                    daemon::map::MapSession::open(
+                        &params.map,
+                        file.clone(),
+                        descriptor.identity(),
+                        &camera,
+                    )
+                    .map_err(|e| stages_err("map file", &e))?
+                }
+            };
+            (
+                Some((descriptor, calibration)),
+                map,
+                stereo_frames(&l.mav0)?,
+            )
+        }
+    };
+    let every = load.map_or(usize::MAX, |l| l.every.max(1));
 
     let peer = mavlink::connect::<MavMessage>(&format!("udpin:127.0.0.1:{port}"))
         .map_err(setup("opening the UDP peer"))?;
@@ -101,8 +195,8 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
         DaemonConfig {
             params,
             link,
-            image_stages: None,
-            map: None,
+            image_stages,
+            map,
             state_dir: None,
         },
         stop_rx,
@@ -116,6 +210,18 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
         .publisher_builder()
         .create()
         .map_err(ipc::port_err("publisher creation", &vio_service))?;
+    let kf_service = format!("{service}/kf");
+    let kf_publisher = match frames.first() {
+        None => None,
+        Some((_, _, w, h)) => Some(
+            ipc::keyframe_service(&node, &kf_service)?
+                .publisher_builder()
+                .initial_max_slice_len(2 * (*w as usize) * (*h as usize))
+                .create()
+                .map_err(ipc::port_err("keyframe publisher creation", &kf_service))?,
+        ),
+    };
+    let mut keyframes_sent = 0;
     let period = Duration::from_secs_f64(1.0 / rate_hz);
     let start = Instant::now();
     for i in 0..count {
@@ -138,6 +244,30 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
             .write_payload(sample)
             .send()
             .map_err(ipc::port_err("VIO send", &vio_service))?;
+        if let Some(kf) = &kf_publisher
+            && i % every == 0
+        {
+            let (l, r, w, h) = &frames[keyframes_sent % frames.len()];
+            let n = (*w as usize) * (*h as usize);
+            let mut k = kf
+                .loan_slice_uninit(2 * n)
+                .map_err(ipc::port_err("keyframe loan", &kf_service))?;
+            *k.user_header_mut() = ipc::KeyframeHeader {
+                timestamp_ns: sample.timestamp_ns,
+                session_id: sample.session_id,
+                width: *w,
+                height: *h,
+                stride_bytes: *w,
+                pixel_format: ipc::PIXEL_FORMAT_MONO8,
+                tracked_features: sample.tracked_features,
+                position_world_m: sample.position_world_m,
+                orientation_world_body_xyzw: sample.orientation_world_body_xyzw,
+            };
+            k.write_from_fn(|j| if j < n { l[j] } else { r[j - n] })
+                .send()
+                .map_err(ipc::port_err("keyframe send", &kf_service))?;
+            keyframes_sent += 1;
+        }
         if (i + 1) % (count / 5).max(1) == 0 {
             tracing::info!(sent = i + 1, of = count, "bench io");
         }
@@ -148,10 +278,15 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
     let elapsed = start.elapsed().as_secs_f64();
     // The daemon holds the receiver until it has stopped, so this send cannot fail before.
     stop_tx.send_replace(true);
-    runtime
+    let outcome = runtime
         .block_on(daemon)
         .map_err(BenchError::DaemonPanicked)?
         .map_err(BenchError::Daemon)?;
+    let map_keyframes_written = outcome
+        .summary
+        .stages
+        .and_then(|s| s.map)
+        .map(|m| m.keyframes_written);
 
     let published = published
         .lock()
@@ -182,5 +317,7 @@ pub fn run(count: usize, rate_hz: f64) -> Result<IoLatency, BenchError> {
         latency_ms_p99: percentile(&ms, 0.99),
         latency_ms_max: ms[ms.len() - 1],
         rate_hz: count as f64 / elapsed,
+        keyframes_sent,
+        map_keyframes_written,
     })
 }

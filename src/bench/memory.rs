@@ -47,24 +47,13 @@ pub fn bench_memory(
     dim: usize,
 ) -> Result<MemoryReport, MemoryBenchError> {
     let before = process::rss_mb().unwrap_or(0.0);
-    // EuRoC's 752×480 rectified left camera: its size bounds the stored keypoints.
-    let camera = RectifiedCamera {
-        width_px: 752,
-        height_px: 480,
-        f_px: 435.0,
-        cx_px: 367.0,
-        cy_px: 252.0,
-        baseline_m: 0.11,
-        body_from_cam: Isometry3::identity(),
-    };
+    let camera = euroc_camera();
     let mut rng = SimRng::new(7);
     let mut detector = LoopDetector::new(dim, &params.place_recognition);
     let mut graph = PoseGraph::new(params.pose_graph.clone());
     let mut store = KeyframeStore::default();
     for k in 0..keyframes {
-        let mut d: Vec<f32> = (0..dim).map(|_| rng.normal() as f32).collect();
-        let n = d.iter().map(|x| x * x).sum::<f32>().sqrt();
-        d.iter_mut().for_each(|x| *x /= n);
+        let d = synthetic_descriptor(&mut rng, dim);
         let t_ns = k as i64 * 100_000_000;
         let kf = KeyframeRef {
             id: k as u64,
@@ -78,27 +67,7 @@ pub fn bench_memory(
             vio_session: 1,
             world_from_body: Isometry3::translation(k as f64 * 0.1, 0.0, 0.0),
         })?;
-        let f = KeyframeFeatures::from_parts(
-            camera.clone(),
-            (0..features)
-                .map(|_| {
-                    [
-                        (rng.uniform() * 751.0) as f32,
-                        (rng.uniform() * 479.0) as f32,
-                    ]
-                })
-                .collect(),
-            (0..features).map(|_| [rng.below(256) as u8; 32]).collect(),
-            (0..features)
-                .map(|i| {
-                    if i % 2 == 0 {
-                        1.0 + rng.uniform() as f32
-                    } else {
-                        f32::NAN
-                    }
-                })
-                .collect(),
-        )?;
+        let f = synthetic_features(&mut rng, &camera, features)?;
         store.insert(k as u64, f, t_ns, WorldId(0));
     }
     let held = store.stored_bytes() + detector.memory_bytes();
@@ -111,4 +80,53 @@ pub fn bench_memory(
         rss_after_mb: after,
         peak_rss_mb: process::peak_rss_mb().unwrap_or(after),
     })
+}
+
+/// EuRoC's 752×480 rectified left camera: its size bounds the stored keypoints.
+pub(crate) fn euroc_camera() -> RectifiedCamera {
+    RectifiedCamera {
+        width_px: 752,
+        height_px: 480,
+        f_px: 435.0,
+        cx_px: 367.0,
+        cy_px: 252.0,
+        baseline_m: 0.11,
+        body_from_cam: Isometry3::identity(),
+    }
+}
+
+/// A random unit descriptor of `dim` values.
+pub(crate) fn synthetic_descriptor(rng: &mut SimRng, dim: usize) -> Vec<f32> {
+    let mut d: Vec<f32> = (0..dim).map(|_| rng.normal() as f32).collect();
+    let n = d.iter().map(|x| x * x).sum::<f32>().sqrt();
+    d.iter_mut().for_each(|x| *x /= n);
+    d
+}
+
+/// `n` random features in `camera`'s image, half of them with a stereo depth.
+pub(crate) fn synthetic_features(
+    rng: &mut SimRng,
+    camera: &RectifiedCamera,
+    n: usize,
+) -> Result<KeyframeFeatures, GeometryError> {
+    let (w, h) = (
+        f64::from(camera.width_px) - 1.0,
+        f64::from(camera.height_px) - 1.0,
+    );
+    KeyframeFeatures::from_parts(
+        camera.clone(),
+        (0..n)
+            .map(|_| [(rng.uniform() * w) as f32, (rng.uniform() * h) as f32])
+            .collect(),
+        (0..n).map(|_| [rng.below(256) as u8; 32]).collect(),
+        (0..n)
+            .map(|i| {
+                if i % 2 == 0 {
+                    1.0 + rng.uniform() as f32
+                } else {
+                    f32::NAN
+                }
+            })
+            .collect(),
+    )
 }

@@ -4,12 +4,14 @@
 //! |---|---|
 //! | `io.rs` | VIO sample over iceoryx2 to its MAVLink pose on a UDP peer |
 //! | `memory.rs` | resident memory of the keyframe stores after a long flight |
+//! | `map.rs` | map file: writing it, and loading a large one as a daemon does at start-up |
 //! | `graph.rs` | pose-graph update time with many worlds and keyframes |
 //! | `place.rs` | descriptor networks per frame; descriptor index per query |
 //! | `relpose.rs` | loop-pair geometry per stage |
 
 pub mod graph;
 pub mod io;
+pub mod map;
 pub mod memory;
 pub mod place;
 pub mod relpose;

@@ -72,6 +72,33 @@ pub enum BenchAction {
         samples: usize,
         #[arg(long, default_value_t = 100.0)]
         rate_hz: f64,
+        /// A EuRoC `mav0` folder (calibration and stereo frames): its frames are published as
+        /// keyframes beside the samples, so the image stages run while the latency is timed.
+        #[arg(long)]
+        keyframes: Option<PathBuf>,
+        /// A keyframe with every n-th sample.
+        #[arg(long, default_value_t = 20)]
+        keyframe_every: usize,
+        /// With --keyframes: alternate runs without and with a map file (a new one each run)
+        /// and report what writing the map adds to the latency.
+        #[arg(long)]
+        map: bool,
+        /// Pairs of runs (without, with the map) for --map.
+        #[arg(long, default_value_t = 2)]
+        rounds: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Map file: write a large one, then load it as the daemon does at start-up.
+    Map {
+        #[arg(long, default_value_t = 20_000)]
+        keyframes: usize,
+        /// Stored features per keyframe (geometry.orb_features caps it; 1000 by default).
+        #[arg(long, default_value_t = 1000)]
+        features: usize,
+        /// Folder for the map file (default: a temporary one, removed afterwards).
+        #[arg(long)]
+        dir: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -179,17 +206,104 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
         BenchAction::Io {
             samples,
             rate_hz,
+            keyframes,
+            keyframe_every,
+            map,
+            rounds,
             json,
         } => {
-            let r = relocd::bench::io::run(samples, rate_hz).context("bench io")?;
+            use relocd::bench::io::{IoLatency, KeyframeLoad};
+            let line = |what: &str, r: &IoLatency| {
+                format!(
+                    "bench io{what}: {} samples at {:.1} Hz, {} keyframes, {} poses matched; latency p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms{}",
+                    r.samples_sent,
+                    r.rate_hz,
+                    r.keyframes_sent,
+                    r.poses_matched,
+                    r.latency_ms_p50,
+                    r.latency_ms_p99,
+                    r.latency_ms_max,
+                    r.map_keyframes_written
+                        .map(|n| format!(", {n} keyframes written to the map"))
+                        .unwrap_or_default()
+                )
+            };
+            match (keyframes, map) {
+                (None, true) => anyhow::bail!("bench io --map needs --keyframes MAV0"),
+                (None, false) => {
+                    let r = relocd::bench::io::run(samples, rate_hz, None).context("bench io")?;
+                    print(&line("", &r));
+                    (serde_json::to_value(&r)?, json)
+                }
+                (Some(mav0), false) => {
+                    let load = KeyframeLoad {
+                        mav0,
+                        every: keyframe_every,
+                        map: None,
+                    };
+                    let r = relocd::bench::io::run(samples, rate_hz, Some(&load))
+                        .context("bench io")?;
+                    print(&line(" (image stages)", &r));
+                    (serde_json::to_value(&r)?, json)
+                }
+                (Some(mav0), true) => {
+                    let dir = tempfile::tempdir().context("a folder for the map files")?;
+                    let (mut without, mut with) = (Vec::new(), Vec::new());
+                    for round in 0..rounds.max(1) {
+                        for on in [false, true] {
+                            let load = KeyframeLoad {
+                                mav0: mav0.clone(),
+                                every: keyframe_every,
+                                map: on.then(|| dir.path().join(format!("map-{round}.relocd"))),
+                            };
+                            let r = relocd::bench::io::run(samples, rate_hz, Some(&load))
+                                .context("bench io")?;
+                            print(&line(if on { " (map on)" } else { " (map off)" }, &r));
+                            if on { with.push(r) } else { without.push(r) }
+                        }
+                    }
+                    let mean = |v: &[IoLatency]| {
+                        v.iter().map(|r| r.latency_ms_p99).sum::<f64>() / v.len() as f64
+                    };
+                    let added = mean(&with) - mean(&without);
+                    print(&format!(
+                        "bench io: writing the map adds {added:.3} ms to the p99 latency (mean p99 {:.3} ms with the map, {:.3} ms without, {} rounds)",
+                        mean(&with),
+                        mean(&without),
+                        with.len()
+                    ));
+                    (
+                        serde_json::json!({
+                            "map_added_ms_p99": added,
+                            "with_map": with,
+                            "without_map": without,
+                        }),
+                        json,
+                    )
+                }
+            }
+        }
+        BenchAction::Map {
+            keyframes,
+            features,
+            dir,
+            json,
+        } => {
+            let tmp = tempfile::tempdir().context("a folder for the map file")?;
+            let dir = dir.unwrap_or_else(|| tmp.path().to_path_buf());
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            let r = relocd::bench::map::bench_map(&dir, keyframes, features, &mut print)
+                .context("bench map")?;
             print(&format!(
-                "bench io: {} samples at {:.1} Hz, {} poses matched; latency p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
-                r.samples_sent,
-                r.rate_hz,
-                r.poses_matched,
-                r.latency_ms_p50,
-                r.latency_ms_p99,
-                r.latency_ms_max,
+                "bench map: {} keyframes of {} features: written in {:.1} s ({} per transaction), {:.1} KB per keyframe on disk; loaded in {:.2} s (read and checked {:.2} s, handed to detector and graph {:.2} s)",
+                r.keyframes,
+                r.features_per_keyframe,
+                r.write_s,
+                r.batch,
+                r.bytes_per_keyframe / 1024.0,
+                r.load_s,
+                r.read_s,
+                r.handover_s
             ));
             (serde_json::to_value(&r)?, json)
         }

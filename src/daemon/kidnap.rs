@@ -154,6 +154,15 @@ mod tests {
     use super::*;
 
     #[test]
+    fn after_a_prior_map_the_first_world_is_numbered_after_the_maps() {
+        let mut w = WorldTracker::starting_at(3);
+        assert_eq!(w.start(NewWorldCause::Start), Some(WorldId(3)));
+        w.has_keyframes = true;
+        let cause = NewWorldCause::SessionChange { from: 1, to: 2 };
+        assert_eq!(w.start(cause), Some(WorldId(4)));
+    }
+
+    #[test]
     fn a_reinitialisation_after_a_collapse_stays_in_the_blind_world() {
         let mut w = WorldTracker::default();
         assert_eq!(w.start(NewWorldCause::Start), Some(WorldId(0)));

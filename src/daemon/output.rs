@@ -34,9 +34,16 @@ impl ResetTracker {
     /// A tracker that continues the counter of the daemon that ran before (kept in `file`),
     /// one step on: the autopilot cannot know whether a new process sends in the old frame.
     pub(super) fn continued(file: PathBuf) -> Self {
-        let before = std::fs::read_to_string(&file)
-            .ok()
-            .and_then(|t| t.trim().parse::<u8>().ok());
+        let before = match std::fs::read_to_string(&file) {
+            Ok(t) => {
+                let c = t.trim().parse::<u8>().ok();
+                if c.is_none() {
+                    tracing::warn!(file = %file.display(), "reset_counter file does not hold a number 0..255; starting at 0");
+                }
+                c
+            }
+            Err(_) => None,
+        };
         let mut t = ResetTracker {
             counter: before.map_or(0, |c| c.wrapping_add(1)),
             file: Some(file),
@@ -200,6 +207,28 @@ impl PoseCorrector {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn reset_counter_continues_one_step_on_from_the_daemon_before() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let file = dir.path().join("reset_counter");
+        let mut first = ResetTracker::continued(file.clone());
+        assert_eq!(first.update(1, false), 0, "no daemon ran before");
+        assert_eq!(first.update(2, false), 1);
+        assert_eq!(first.update(2, true), 2);
+        // A restarted daemon (even one killed without a word) starts one step on, so the
+        // autopilot resets its vision source whatever frame the new process sends in.
+        let mut second = ResetTracker::continued(file.clone());
+        assert_eq!(second.update(2, false), 3);
+        std::fs::write(&file, "255\n").expect("write");
+        assert_eq!(
+            ResetTracker::continued(file.clone()).update(1, false),
+            0,
+            "wraps"
+        );
+        std::fs::write(&file, "garbage").expect("write");
+        assert_eq!(ResetTracker::continued(file).update(1, false), 0);
+    }
 
     #[test]
     fn reset_counter_steps_on_session_change_and_jumps_only() {

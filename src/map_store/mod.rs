@@ -251,28 +251,97 @@ pub struct MapInfo {
     pub bytes_per_keyframe: Option<f64>,
 }
 
+/// A keyframe row as SQLite gave it, before its checksum and contents are checked.
+struct RawKeyframe {
+    id: i64,
+    t_ns: i64,
+    world: u32,
+    /// `world_from_body_xyz`, `_xyzw`, `descriptor`, `keypoints_px`, `orb`, `depth_m`.
+    blobs: [Vec<u8>; 6],
+    checksum: i64,
+}
+
+impl RawKeyframe {
+    fn read(r: &rusqlite::Row<'_>) -> rusqlite::Result<RawKeyframe> {
+        Ok(RawKeyframe {
+            id: r.get(0)?,
+            t_ns: r.get(1)?,
+            world: r.get(2)?,
+            blobs: [
+                r.get(3)?,
+                r.get(4)?,
+                r.get(5)?,
+                r.get(6)?,
+                r.get(7)?,
+                r.get(8)?,
+            ],
+            checksum: r.get(9)?,
+        })
+    }
+
+    fn decode(self, file: &Path, camera: &RectifiedCamera) -> Result<MapKeyframe, MapStoreError> {
+        let id = self.id;
+        let bad = |what: &str| MapStoreError::Record {
+            file: file.to_path_buf(),
+            table: "keyframes",
+            id,
+            what: what.to_string(),
+        };
+        let [xyz, q, desc, kp, orb, depth] = &self.blobs;
+        let refs: [&[u8]; 6] = [xyz, q, desc, kp, orb, depth];
+        if row_checksum(id, self.t_ns, self.world, &refs) != self.checksum {
+            return Err(MapStoreError::Corrupt {
+                file: file.to_path_buf(),
+                detail: format!("keyframe {id} does not match its checksum"),
+            });
+        }
+        let kp = blob_f32s(kp).ok_or_else(|| bad("keypoints are not f32 pairs"))?;
+        if !kp.len().is_multiple_of(2) || !orb.len().is_multiple_of(32) {
+            return Err(bad("keypoints or ORB descriptors have a partial entry"));
+        }
+        let keypoints: Vec<[f32; 2]> = kp.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
+        let descriptors: Vec<[u8; 32]> = orb
+            .chunks_exact(32)
+            .filter_map(|c| c.try_into().ok())
+            .collect();
+        let depth = blob_f32s(depth).ok_or_else(|| bad("depths are not f32"))?;
+        let features = KeyframeFeatures::from_parts(camera.clone(), keypoints, descriptors, depth)
+            .map_err(|e| bad(&e.to_string()))?;
+        let descriptor = blob_f32s(desc).ok_or_else(|| bad("descriptor is not f32"))?;
+        if descriptor.is_empty() || descriptor.iter().any(|x| !x.is_finite()) {
+            return Err(bad("descriptor is empty or not finite"));
+        }
+        Ok(MapKeyframe {
+            id: id as u64,
+            t_ns: self.t_ns,
+            world: self.world,
+            world_from_body: blobs_pose(xyz, q).ok_or_else(|| bad("world_from_body"))?,
+            descriptor,
+            features,
+        })
+    }
+}
+
 /// An open map file.
 pub struct MapStore {
     conn: Connection,
     file: PathBuf,
 }
 
-/// First 8 bytes of the SHA-256 of a keyframe row's values: SQLite's integrity check covers
-/// the file's structure, this covers the contents (a flipped bit inside a descriptor).
+/// CRC-32 (IEEE 802.3, as zlib's `crc32`) of a keyframe row's values: SQLite's integrity
+/// check covers the file's structure, this covers the contents (a flipped bit inside a
+/// descriptor). A CRC, not a cryptographic hash: it finds damage, and at several GB/s it keeps
+/// a 20,000-keyframe map loading within its time budget.
 fn row_checksum(id: i64, t_ns: i64, world: u32, blobs: &[&[u8]]) -> i64 {
-    use sha2::{Digest, Sha256};
-    let mut h = Sha256::new();
-    h.update(id.to_le_bytes());
-    h.update(t_ns.to_le_bytes());
-    h.update(world.to_le_bytes());
+    let mut h = crc32fast::Hasher::new();
+    h.update(&id.to_le_bytes());
+    h.update(&t_ns.to_le_bytes());
+    h.update(&world.to_le_bytes());
     for b in blobs {
-        h.update((b.len() as u64).to_le_bytes());
+        h.update(&(b.len() as u64).to_le_bytes());
         h.update(b);
     }
-    let d = h.finalize();
-    let mut first = [0u8; 8];
-    first.copy_from_slice(&d[..8]);
-    i64::from_le_bytes(first)
+    i64::from(h.finalize())
 }
 
 fn f64s_blob(xs: &[f64]) -> Vec<u8> {
@@ -421,6 +490,13 @@ impl MapStore {
             });
         }
         let conn = Connection::open_with_flags(path, mode | OpenFlags::SQLITE_OPEN_NO_MUTEX)
+            .map_err(|source| MapStoreError::Sqlite {
+                file: file.clone(),
+                source,
+            })?;
+        // Reads through a memory map: a large map is read page by page, and a system call per
+        // 4 KiB page costs more than the copy.
+        conn.execute_batch("PRAGMA mmap_size = 4294967296;")
             .map_err(|source| MapStoreError::Sqlite {
                 file: file.clone(),
                 source,
@@ -707,69 +783,51 @@ impl MapStore {
         })
     }
 
-    /// Every keyframe, in id order, each checked against its checksum.
+    /// Every keyframe, in id order, each checked against its checksum. SQLite reads the rows
+    /// on this thread while the others check and decode them, a chunk at a time.
     pub fn keyframes(&self) -> Result<Vec<MapKeyframe>, MapStoreError> {
+        const CHUNK: usize = 128;
         let camera = self.camera()?;
         let mut stmt = self
             .conn
             .prepare("SELECT * FROM keyframes ORDER BY id")
             .map_err(self.sqlite())?;
         let mut rows = stmt.query([]).map_err(self.sqlite())?;
-        let mut out = Vec::new();
-        while let Some(r) = rows.next().map_err(self.sqlite())? {
-            out.push(self.keyframe_row(r, &camera)?);
-        }
-        Ok(out)
-    }
-
-    fn keyframe_row(
-        &self,
-        r: &rusqlite::Row<'_>,
-        camera: &RectifiedCamera,
-    ) -> Result<MapKeyframe, MapStoreError> {
-        let e = self.sqlite();
-        let id: i64 = r.get(0).map_err(&e)?;
-        let t_ns: i64 = r.get(1).map_err(&e)?;
-        let world: u32 = r.get(2).map_err(&e)?;
-        let blob = |i: usize| r.get_ref(i).and_then(|v| Ok(v.as_blob()?)).map_err(&e);
-        let (xyz, q, desc, kp, orb, depth) =
-            (blob(3)?, blob(4)?, blob(5)?, blob(6)?, blob(7)?, blob(8)?);
-        let checksum: i64 = r.get(9).map_err(&e)?;
-        let bad = |what: &str| MapStoreError::Record {
-            file: self.file.clone(),
-            table: "keyframes",
-            id,
-            what: what.to_string(),
-        };
-        if row_checksum(id, t_ns, world, &[xyz, q, desc, kp, orb, depth]) != checksum {
-            return Err(MapStoreError::Corrupt {
-                file: self.file.clone(),
-                detail: format!("keyframe {id} does not match its checksum"),
+        let file = self.file.as_path();
+        std::thread::scope(|scope| {
+            let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<RawKeyframe>>(2);
+            let camera = &camera;
+            let decoder = scope.spawn(move || {
+                use rayon::prelude::*;
+                let mut out = Vec::new();
+                for chunk in rx {
+                    let decoded: Result<Vec<MapKeyframe>, MapStoreError> = chunk
+                        .into_par_iter()
+                        .map(|raw| raw.decode(file, camera))
+                        .collect();
+                    out.extend(decoded?);
+                }
+                Ok(out)
             });
-        }
-        let kp = blob_f32s(kp).ok_or_else(|| bad("keypoints are not f32 pairs"))?;
-        if !kp.len().is_multiple_of(2) || !orb.len().is_multiple_of(32) {
-            return Err(bad("keypoints or ORB descriptors have a partial entry"));
-        }
-        let keypoints: Vec<[f32; 2]> = kp.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
-        let descriptors: Vec<[u8; 32]> = orb
-            .chunks_exact(32)
-            .filter_map(|c| c.try_into().ok())
-            .collect();
-        let depth = blob_f32s(depth).ok_or_else(|| bad("depths are not f32"))?;
-        let features = KeyframeFeatures::from_parts(camera.clone(), keypoints, descriptors, depth)
-            .map_err(|e| bad(&e.to_string()))?;
-        let descriptor = blob_f32s(desc).ok_or_else(|| bad("descriptor is not f32"))?;
-        if descriptor.is_empty() || descriptor.iter().any(|x| !x.is_finite()) {
-            return Err(bad("descriptor is empty or not finite"));
-        }
-        Ok(MapKeyframe {
-            id: id as u64,
-            t_ns,
-            world,
-            world_from_body: blobs_pose(xyz, q).ok_or_else(|| bad("world_from_body"))?,
-            descriptor,
-            features,
+            let mut chunk = Vec::with_capacity(CHUNK);
+            let read: Result<(), MapStoreError> = (|| {
+                while let Some(r) = rows.next().map_err(self.sqlite())? {
+                    chunk.push(RawKeyframe::read(r).map_err(self.sqlite())?);
+                    if chunk.len() == CHUNK && tx.send(std::mem::take(&mut chunk)).is_err() {
+                        // The decoder stopped at a bad row: its error is the one to report.
+                        return Ok(());
+                    }
+                }
+                let _ = tx.send(chunk);
+                Ok(())
+            })();
+            drop(tx);
+            let decoded = decoder.join().map_err(|_| MapStoreError::Corrupt {
+                file: file.to_path_buf(),
+                detail: "the keyframe decoder panicked".to_string(),
+            })?;
+            read?;
+            decoded
         })
     }
 

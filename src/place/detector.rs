@@ -547,7 +547,6 @@ impl LoopDetector {
                 previous_ns,
             });
         }
-        self.last_t_ns = Some(keyframe.t_ns);
         let alone = self.is_alone(keyframe.world);
         let best = self.best_match(&keyframe, descriptor)?;
         let reloc = if alone && self.params.reloc_candidates > 0 {
@@ -561,6 +560,7 @@ impl LoopDetector {
         };
         self.index.push(descriptor)?;
         self.keyframes.push(keyframe);
+        self.last_t_ns = Some(keyframe.t_ns);
         let mut out = Vec::new();
         if let Some(hit) = self.closure(best) {
             out.push(self.candidate(keyframe, hit, CandidateRule::LoopClosure));
