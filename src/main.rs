@@ -69,7 +69,7 @@ enum Command {
         #[command(subcommand)]
         action: cli::params::ParamsAction,
     },
-    /// Map files: info, integrity check.
+    /// Map files: info, integrity check, TUM export.
     Map {
         #[command(subcommand)]
         action: cli::map::MapAction,

@@ -99,6 +99,8 @@ pub enum MapStoreError {
     },
     #[error("map {file} is corrupt ({detail}); it was left untouched")]
     Corrupt { file: PathBuf, detail: String },
+    #[error("map {file} does not exist")]
+    Missing { file: PathBuf },
     #[error("map {file} exists already; a new map never replaces a file")]
     Exists { file: PathBuf },
     #[error("map {file}: {table} row {id}: {what}")]
@@ -484,10 +486,7 @@ impl MapStore {
         };
         let file = path.to_path_buf();
         if !path.is_file() {
-            return Err(MapStoreError::Corrupt {
-                file,
-                detail: "no such file".to_string(),
-            });
+            return Err(MapStoreError::Missing { file });
         }
         let conn = Connection::open_with_flags(path, mode | OpenFlags::SQLITE_OPEN_NO_MUTEX)
             .map_err(|source| MapStoreError::Sqlite {
