@@ -299,10 +299,13 @@ fn map_thread(
                 tracing::error!(error = %e, "map not loaded");
                 events.send(
                     MavSeverity::MAV_SEVERITY_ERROR,
-                    "relocd: map damaged, not loaded".to_string(),
+                    "relocd: map not loaded".to_string(),
                 );
                 session.store = None;
-                if e.is_damage() && session.on_corrupt == MapOnCorrupt::Fresh {
+                if !e.is_damage() {
+                    // Not the file's fault (an I/O error): this run flies without the map and
+                    // writes nothing to it.
+                } else if session.on_corrupt == MapOnCorrupt::Fresh {
                     let camera = session.camera.clone();
                     match session.damaged(e) {
                         Ok(s) => {
