@@ -111,6 +111,27 @@ fn a_second_flight_relocalizes_into_the_first_flights_map() {
         out.join("daemon.1.log").is_file(),
         "the second daemon's log"
     );
+    // The autopilot (and the pilot's ground station) are told, in the .tlog it recorded.
+    let texts: Vec<String> = relocd::sitl::tlog::read_tlog(&out.join("flight.tlog"))
+        .expect("tlog")
+        .into_iter()
+        .filter_map(|r| match r.message {
+            mavlink::dialects::ardupilotmega::MavMessage::STATUSTEXT(t) => Some(
+                t.text
+                    .to_str()
+                    .unwrap_or("")
+                    .trim_end_matches('\0')
+                    .to_string(),
+            ),
+            _ => None,
+        })
+        .collect();
+    assert!(
+        texts
+            .iter()
+            .any(|t| t.starts_with("relocd: relocalized in map")),
+        "{texts:?}"
+    );
 }
 
 #[path = "common/mod.rs"]
