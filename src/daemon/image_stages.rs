@@ -288,8 +288,10 @@ impl ImageStages {
         } else {
             tracing::error!("the describe stage panicked; its figures are lost");
         }
-        if stats.keyframes_in_graph > 0 {
-            stats.bytes_per_keyframe = bytes as f64 / stats.keyframes_in_graph as f64;
+        // The stores also hold the prior map's keyframes.
+        let held = stats.keyframes_in_graph + stats.map.as_ref().map_or(0, |m| m.loaded_keyframes);
+        if held > 0 {
+            stats.bytes_per_keyframe = bytes as f64 / held as f64;
         }
         stats.latency = latency.summaries();
         StageOutcome {
