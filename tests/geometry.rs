@@ -382,3 +382,33 @@ fn eval_command_prints_the_json_keys() {
             .is_some_and(|x| x > 0.0 && x < 2.5)
     );
 }
+
+/// `relocd bench keyframe --json` times what one keyframe costs and says what it is made of.
+#[test]
+fn bench_keyframe_prints_ms_per_keyframe_as_the_sum_of_its_parts() {
+    let Some(dir) = data("euroc/lcd_pairs", "bench keyframe command") else {
+        return;
+    };
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_relocd"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["bench", "keyframe", "--rounds", "1", "--pairs"])
+        .arg(&dir)
+        .arg("--json")
+        .output()
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let last = stdout.lines().last().unwrap_or_default();
+    let v: serde_json::Value = serde_json::from_str(last).unwrap_or_else(|e| panic!("{e}: {last}"));
+    assert_eq!(v["keyframes"], 2);
+    let part = |k: &str| v[k].as_f64().unwrap_or_else(|| panic!("{k}: {v}"));
+    for k in ["descriptor_ms", "features_ms", "check_ms"] {
+        assert!(part(k) > 0.0, "{k}: {v}");
+    }
+    let sum = part("descriptor_ms") + part("features_ms") + part("check_ms");
+    assert!((part("ms_per_keyframe") - sum).abs() < 1e-6, "{v}");
+}

@@ -75,3 +75,89 @@ pub fn bench_relpose(
         cpu_ms_per_pair,
     })
 }
+
+/// Mean times of `relocd bench keyframe`: what one arriving keyframe costs on one thread, end
+/// to end in the image stages: its descriptor, its features, and one loop candidate's check
+/// (against a keyframe whose features were stored when it arrived).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct KeyframeReport {
+    pub keyframes: usize,
+    pub width_px: u32,
+    pub height_px: u32,
+    pub descriptor_ms: f64,
+    pub features_ms: f64,
+    pub check_ms: f64,
+    pub ms_per_keyframe: f64,
+    /// On-CPU time of `ms_per_keyframe` (leaves out waits for a core); `None` where unavailable.
+    pub cpu_ms_per_keyframe: Option<f64>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum KeyframeBenchError {
+    #[error(transparent)]
+    Eval(#[from] EvalError),
+    #[error(transparent)]
+    Descriptor(#[from] crate::place::descriptor::DescriptorError),
+    #[error("image as OpenCV matrix: {0}")]
+    OpenCv(#[from] opencv::Error),
+}
+
+/// Times the query keyframe of every positive pair `rounds` times over.
+pub fn bench_keyframe(
+    set: &PairSet,
+    params: &GeometryParams,
+    descriptor: &mut crate::place::descriptor::Descriptor,
+    rounds: u32,
+) -> Result<KeyframeReport, KeyframeBenchError> {
+    use opencv::core::{Mat, MatTraitConst};
+    use std::time::Instant;
+    let mut frontend = StereoFrontend::new(&set.calibration, params).map_err(EvalError::from)?;
+    let (mut d_ms, mut f_ms, mut c_ms) = (0.0, 0.0, 0.0);
+    let mut cpu_ns = Some(0u64);
+    let mut n = 0usize;
+    for _ in 0..rounds.max(1) {
+        for &(i, j) in &set.positives {
+            let (a, b) = (&set.frames[i], &set.frames[j]);
+            let stored = frontend
+                .keyframe_features(&b.left, &b.right, b.width, b.height)
+                .map_err(EvalError::from)?;
+            let left = Mat::new_rows_cols_with_data(a.height as i32, a.width as i32, &a.left)?
+                .try_clone()?;
+            let c0 = thread_cpu_ns();
+            let t0 = Instant::now();
+            descriptor.describe(&left)?;
+            let t1 = Instant::now();
+            let fa = frontend
+                .keyframe_features(&a.left, &a.right, a.width, a.height)
+                .map_err(EvalError::from)?;
+            let t2 = Instant::now();
+            relative_pose_timed(&fa, &stored, params).map_err(EvalError::from)?;
+            let t3 = Instant::now();
+            let c1 = thread_cpu_ns();
+            d_ms += (t1 - t0).as_secs_f64() * 1e3;
+            f_ms += (t2 - t1).as_secs_f64() * 1e3;
+            c_ms += (t3 - t2).as_secs_f64() * 1e3;
+            cpu_ns = match (cpu_ns, c0, c1) {
+                (Some(acc), Some(a0), Some(a1)) => Some(acc + a1.saturating_sub(a0)),
+                _ => None,
+            };
+            n += 1;
+        }
+    }
+    let k = 1.0 / n.max(1) as f64;
+    let (width_px, height_px) = set
+        .frames
+        .first()
+        .map(|f| (f.width, f.height))
+        .unwrap_or_default();
+    Ok(KeyframeReport {
+        keyframes: n,
+        width_px,
+        height_px,
+        descriptor_ms: d_ms * k,
+        features_ms: f_ms * k,
+        check_ms: c_ms * k,
+        ms_per_keyframe: (d_ms + f_ms + c_ms) * k,
+        cpu_ms_per_keyframe: cpu_ns.map(|c| c as f64 * 1e-6 * k),
+    })
+}

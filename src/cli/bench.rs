@@ -45,6 +45,19 @@ pub enum BenchAction {
         #[arg(long)]
         json: bool,
     },
+    /// ms per keyframe on one thread, end to end in the image stages: descriptor, ORB and
+    /// stereo features, one loop candidate's check (real EuRoC stereo pairs).
+    Keyframe {
+        /// Pairs to time (default: $RELOCD_SHARED_DATA or ../shared/data, euroc/lcd_pairs).
+        #[arg(long)]
+        pairs: Option<PathBuf>,
+        #[arg(long, default_value_t = 20)]
+        rounds: u32,
+        #[arg(long)]
+        params: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
     /// ms per frame (one thread) of the 512-D, 1536-D and VGG16-shaped networks.
     Descriptor {
         /// Folder holding the built networks.
@@ -178,6 +191,43 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             params,
             json,
         } => return relpose(pairs, rounds, &params, json),
+        BenchAction::Keyframe {
+            pairs,
+            rounds,
+            params,
+            json,
+        } => {
+            use relocd::eval::relpose;
+            let mut params = load_params(&params)?;
+            params.descriptor.threads = 1;
+            let dir = pairs.unwrap_or_else(relpose::default_pairs_dir);
+            relocd::geometry::single_threaded_opencv()?;
+            let set = relpose::load_pairs(&dir)
+                .with_context(|| format!("loading pairs from {}", dir.display()))?;
+            let mut descriptor = relocd::place::descriptor::Descriptor::load(&params.descriptor)
+                .context("loading the descriptor model (descriptor.model_path)")?;
+            let r = relocd::bench::relpose::bench_keyframe(
+                &set,
+                &params.geometry,
+                &mut descriptor,
+                rounds,
+            )
+            .context("timing keyframes")?;
+            print(&format!(
+                "bench keyframe: {} keyframes at {}x{}, 1 thread: {:.2} ms per keyframe = descriptor {:.2} + features {:.2} + one check {:.2}{}",
+                r.keyframes,
+                r.width_px,
+                r.height_px,
+                r.ms_per_keyframe,
+                r.descriptor_ms,
+                r.features_ms,
+                r.check_ms,
+                r.cpu_ms_per_keyframe
+                    .map(|c| format!(" ({c:.2} ms on the CPU)"))
+                    .unwrap_or_default()
+            ));
+            (serde_json::to_value(&r)?, json)
+        }
         BenchAction::Descriptor {
             models,
             iterations,
