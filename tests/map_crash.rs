@@ -12,6 +12,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use common::link_rig::{Daemon, sample, service_name};
+use relocd::bench::io::{StereoFrame, stereo_frames};
 use relocd::ipc::{self, KeyframeHeader, PIXEL_FORMAT_MONO8};
 use relocd::map_store::MapStore;
 
@@ -21,29 +22,6 @@ fn micro() -> Option<PathBuf> {
         return None;
     };
     Some(shared.join("euroc/V1_01_easy_micro/mav0"))
-}
-
-/// A decoded stereo pair: left and right mono8 pixels, width and height.
-type StereoFrame = (Vec<u8>, Vec<u8>, u32, u32);
-
-/// The four stereo pairs of the micro sequence, decoded.
-fn stereo_frames(mav0: &Path) -> Vec<StereoFrame> {
-    let mut names: Vec<PathBuf> = std::fs::read_dir(mav0.join("cam0/data"))
-        .expect("cam0")
-        .map(|e| e.expect("entry").path())
-        .collect();
-    names.sort();
-    names
-        .iter()
-        .map(|l| {
-            let r = mav0.join("cam1/data").join(l.file_name().expect("name"));
-            let (a, b) = (
-                relocd::util::image::read_mono8(l).expect("left"),
-                relocd::util::image::read_mono8(&r).expect("right"),
-            );
-            (a.data, b.data, a.width, a.height)
-        })
-        .collect()
 }
 
 fn write_params(dir: &Path, service: &str, mav0: &Path, map: &Path, extra: &str) -> PathBuf {
@@ -150,7 +128,7 @@ fn stored_keyframes(map: &Path) -> Vec<u64> {
 #[test]
 fn sigkill_at_random_moments_never_corrupts_the_map_or_loses_more_than_a_second() {
     let Some(mav0) = micro() else { return };
-    let frames = Arc::new(stereo_frames(&mav0));
+    let frames = Arc::new(stereo_frames(&mav0).expect("the micro sequence's frames"));
     let dir = tempfile::tempdir().expect("tmp");
     let map = dir.path().join("map.relocd");
     let service = service_name("map-crash");
@@ -232,7 +210,7 @@ fn sigkill_at_random_moments_never_corrupts_the_map_or_loses_more_than_a_second(
 #[test]
 fn a_damaged_map_stops_the_daemon_or_is_set_aside_and_never_written() {
     let Some(mav0) = micro() else { return };
-    let frames = Arc::new(stereo_frames(&mav0));
+    let frames = Arc::new(stereo_frames(&mav0).expect("the micro sequence's frames"));
     let dir = tempfile::tempdir().expect("tmp");
     let map = dir.path().join("map.relocd");
     let service = service_name("map-damaged");

@@ -57,10 +57,10 @@ pub struct KeyframeLoad {
 }
 
 /// A decoded stereo pair: left and right mono8 pixels, width and height.
-type StereoFrame = (Vec<u8>, Vec<u8>, u32, u32);
+pub type StereoFrame = (Vec<u8>, Vec<u8>, u32, u32);
 
-/// The stereo frames of a EuRoC `mav0` folder, decoded.
-fn stereo_frames(mav0: &Path) -> Result<Vec<StereoFrame>, BenchError> {
+/// The stereo frames of a EuRoC `mav0` folder (`cam0/data`, `cam1/data`), decoded.
+pub fn stereo_frames(mav0: &Path) -> Result<Vec<StereoFrame>, BenchError> {
     let bad = |e: String| BenchError::Keyframes(format!("{}: {e}", mav0.display()));
     let mut left: Vec<PathBuf> = std::fs::read_dir(mav0.join("cam0/data"))
         .map_err(|e| bad(e.to_string()))?

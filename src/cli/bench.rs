@@ -11,6 +11,20 @@ use relocd::sitl::mission::Mission;
 
 use super::{in_project, load_params, machine};
 
+/// The arguments of the benchmarks timed on the real EuRoC loop pairs.
+#[derive(clap::Args)]
+pub struct PairBenchArgs {
+    /// Pairs to time (default: $RELOCD_SHARED_DATA or ../shared/data, euroc/lcd_pairs).
+    #[arg(long)]
+    pairs: Option<PathBuf>,
+    #[arg(long, default_value_t = 20)]
+    rounds: u32,
+    #[arg(long)]
+    params: Option<PathBuf>,
+    #[arg(long)]
+    json: bool,
+}
+
 #[derive(Subcommand)]
 pub enum BenchAction {
     /// Pose graph update time on a scripted multi-world run (one loop added, graph re-solved).
@@ -34,30 +48,10 @@ pub enum BenchAction {
         json: bool,
     },
     /// Milliseconds per loop pair from raw 752x480 stereo images, one thread, per stage.
-    Relpose {
-        /// Pairs to time (default: $RELOCD_SHARED_DATA or ../shared/data, euroc/lcd_pairs).
-        #[arg(long)]
-        pairs: Option<PathBuf>,
-        #[arg(long, default_value_t = 20)]
-        rounds: u32,
-        #[arg(long)]
-        params: Option<PathBuf>,
-        #[arg(long)]
-        json: bool,
-    },
+    Relpose(PairBenchArgs),
     /// ms per keyframe on one thread, end to end in the image stages: descriptor, ORB and
     /// stereo features, one loop candidate's check (real EuRoC stereo pairs).
-    Keyframe {
-        /// Pairs to time (default: $RELOCD_SHARED_DATA or ../shared/data, euroc/lcd_pairs).
-        #[arg(long)]
-        pairs: Option<PathBuf>,
-        #[arg(long, default_value_t = 20)]
-        rounds: u32,
-        #[arg(long)]
-        params: Option<PathBuf>,
-        #[arg(long)]
-        json: bool,
-    },
+    Keyframe(PairBenchArgs),
     /// ms per frame (one thread) of the 512-D, 1536-D and VGG16-shaped networks.
     Descriptor {
         /// Folder holding the built networks.
@@ -185,18 +179,18 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             );
             (serde_json::to_value(&r)?, json)
         }
-        BenchAction::Relpose {
+        BenchAction::Relpose(PairBenchArgs {
             pairs,
             rounds,
             params,
             json,
-        } => return relpose(pairs, rounds, &params, json),
-        BenchAction::Keyframe {
+        }) => return relpose(pairs, rounds, &params, json),
+        BenchAction::Keyframe(PairBenchArgs {
             pairs,
             rounds,
             params,
             json,
-        } => {
+        }) => {
             use relocd::eval::relpose;
             let mut params = load_params(&params)?;
             params.descriptor.threads = 1;

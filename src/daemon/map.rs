@@ -324,21 +324,22 @@ fn map_thread(
         }
     }
     stats.loaded_keyframes = prior.len() as u64;
-    let descriptors = prior
-        .iter()
-        .map(|k| PriorDescriptor {
-            graph_id: prior_graph_id(k.id),
-            t_ns: k.t_ns,
-            descriptor: k.descriptor.clone(),
-        })
-        .collect();
-    let features = PriorFeatures {
+    let mut descriptors = Vec::with_capacity(prior.len());
+    let mut features = PriorFeatures {
         worlds,
-        keyframes: prior
-            .into_iter()
-            .map(|k| (prior_graph_id(k.id), k.t_ns, k.map_from_body, k.features))
-            .collect(),
+        keyframes: Vec::with_capacity(prior.len()),
     };
+    for k in prior {
+        let graph_id = prior_graph_id(k.id);
+        descriptors.push(PriorDescriptor {
+            graph_id,
+            t_ns: k.t_ns,
+            descriptor: k.descriptor,
+        });
+        features
+            .keyframes
+            .push((graph_id, k.t_ns, k.map_from_body, k.features));
+    }
     // The stages wait for these before their first keyframe; either may have stopped.
     let _ = describe_tx.send(descriptors);
     let _ = verify_tx.send(features);

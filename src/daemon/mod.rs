@@ -205,8 +205,8 @@ pub async fn run_daemon(
             shutdown: link_shutdown,
         },
     ));
-    // `fatal_tx` lives to here, so the wait below ends only on an error sent.
-    let _keep_fatal_open = &fatal_tx;
+    // `fatal_tx` is held to the end of this function, so the wait below ends only on an error
+    // sent, not when the map thread ends.
     tokio::select! {
         _ = shutdown.wait_for(|s| *s) => {}
         _ = fatal_rx.wait_for(Option::is_some) => {}

@@ -976,6 +976,7 @@ impl MapStore {
             "SELECT COUNT(*) FROM (SELECT id FROM worlds UNION SELECT DISTINCT world FROM keyframes)",
         )?;
         let loops = count("SELECT COUNT(*) FROM loops")?;
+        // The rule of `map_poses`, counted in SQL so that `map info` need not read keyframes.
         let keyframes_in_map = count(
             "SELECT COUNT(*) FROM keyframes k LEFT JOIN worlds w ON w.id = k.world
              LEFT JOIN corrected c ON c.id = k.id

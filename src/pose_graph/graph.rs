@@ -173,43 +173,50 @@ impl PoseGraph {
             events.extend(self.start_world(t_ns, NewWorldCause::PriorMap));
         }
         for kf in keyframes {
-            if !is_finite_pose(&kf.world_from_body) {
-                return Err(PoseGraphError::NonFiniteKeyframe { id: kf.id });
-            }
-            if self.index.contains_key(&kf.id) {
-                return Err(PoseGraphError::DuplicateKeyframe { id: kf.id });
-            }
-            let prev = self.world_keyframes[0].last().map(|&i| &self.keyframes[i]);
-            let path_m = prev.map_or(0.0, |p| {
-                p.path_m
-                    + (kf.world_from_body.translation.vector - p.world_from_body.translation.vector)
-                        .norm()
-            });
-            let idx = self.keyframes.len();
-            self.keyframes.push(KeyframeRecord {
-                id: kf.id,
-                t_ns: kf.t_ns,
-                world: WorldId(0),
-                seq: self.world_keyframes[0].len() as u32,
-                path_m,
-                world_from_body: kf.world_from_body,
-            });
-            self.world_keyframes[0].push(idx);
-            self.index.insert(kf.id, idx);
+            self.check_new(&kf)?;
             self.world_session[0] = Some(kf.vio_session);
+            self.append(WorldId(0), kf);
         }
         Ok(events)
     }
 
-    /// Adds a keyframe to the current world; a first keyframe or a new VIO session starts a
-    /// world first.
-    pub fn add_keyframe(&mut self, kf: Keyframe) -> Result<Vec<Event>, PoseGraphError> {
+    /// A keyframe the graph can take: a finite pose and an id not seen yet.
+    fn check_new(&self, kf: &Keyframe) -> Result<(), PoseGraphError> {
         if !is_finite_pose(&kf.world_from_body) {
             return Err(PoseGraphError::NonFiniteKeyframe { id: kf.id });
         }
         if self.index.contains_key(&kf.id) {
             return Err(PoseGraphError::DuplicateKeyframe { id: kf.id });
         }
+        Ok(())
+    }
+
+    /// Appends a checked keyframe to `world`, with the path length the world has flown.
+    fn append(&mut self, world: WorldId, kf: Keyframe) {
+        let wi = world.0 as usize;
+        let path_m = self.world_keyframes[wi].last().map_or(0.0, |&last| {
+            let prev = &self.keyframes[last];
+            prev.path_m
+                + (kf.world_from_body.translation.vector - prev.world_from_body.translation.vector)
+                    .norm()
+        });
+        let idx = self.keyframes.len();
+        self.keyframes.push(KeyframeRecord {
+            id: kf.id,
+            t_ns: kf.t_ns,
+            world,
+            seq: self.world_keyframes[wi].len() as u32,
+            path_m,
+            world_from_body: kf.world_from_body,
+        });
+        self.world_keyframes[wi].push(idx);
+        self.index.insert(kf.id, idx);
+    }
+
+    /// Adds a keyframe to the current world; a first keyframe or a new VIO session starts a
+    /// world first.
+    pub fn add_keyframe(&mut self, kf: Keyframe) -> Result<Vec<Event>, PoseGraphError> {
+        self.check_new(&kf)?;
         let mut events = Vec::new();
         match self.worlds.current() {
             None => events.extend(self.start_world(kf.t_ns, NewWorldCause::Start)),
@@ -244,23 +251,7 @@ impl PoseGraph {
             }
         }
         self.world_session[wi] = Some(kf.vio_session);
-        let path_m = self.world_keyframes[wi].last().map_or(0.0, |&last| {
-            let prev = &self.keyframes[last];
-            prev.path_m
-                + (kf.world_from_body.translation.vector - prev.world_from_body.translation.vector)
-                    .norm()
-        });
-        let idx = self.keyframes.len();
-        self.keyframes.push(KeyframeRecord {
-            id: kf.id,
-            t_ns: kf.t_ns,
-            world,
-            seq: self.world_keyframes[wi].len() as u32,
-            path_m,
-            world_from_body: kf.world_from_body,
-        });
-        self.world_keyframes[wi].push(idx);
-        self.index.insert(kf.id, idx);
+        self.append(world, kf);
         Ok(events)
     }
 
