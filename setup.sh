@@ -2,11 +2,12 @@
 # Installs what relocd needs on a fresh Debian 12 machine; safe to run again (each step is
 # skipped when already done). Steps: Debian packages for the OpenCV and iceoryx2 builds, the
 # project's Python virtualenv (.venv) with the pinned requirements (it also carries
-# libonnxruntime.so for the daemon), then the build outputs under build/.
+# libonnxruntime.so for the daemon), the build outputs under build/, then cargo-deb.
 set -euo pipefail
 cd "$(dirname "$0")"
 
-APT_PACKAGES=(libopencv-dev clang libclang-dev pkg-config socat)
+# dpkg-dev: dpkg-shlibdeps, with which cargo-deb finds the package's library dependencies.
+APT_PACKAGES=(libopencv-dev clang libclang-dev pkg-config socat dpkg-dev)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
@@ -67,5 +68,13 @@ if ((stale)); then
   .venv/bin/python model/build.py --out build/models
 else
   echo "setup: descriptor models up to date"
+fi
+# cargo-deb (crates.io), which builds the Debian package (Cargo.toml, [package.metadata.deb]).
+CARGO_DEB_VERSION=3.8.0
+if [ "$(cargo deb --version 2>/dev/null)" != "cargo-deb $CARGO_DEB_VERSION" ]; then
+  echo "setup: installing cargo-deb $CARGO_DEB_VERSION (about 3 minutes)"
+  cargo install -q --locked cargo-deb --version "$CARGO_DEB_VERSION"
+else
+  echo "setup: cargo-deb present"
 fi
 echo "setup: done"

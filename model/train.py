@@ -384,7 +384,8 @@ def eval_vpr(relocd, model, corridor, out_dir):
     """Corridor Recall@1/@5 and PR-AUC of an ONNX model with `relocd eval vpr` (the daemon's code)."""
     params = os.path.join(out_dir, "eval_params.yaml")
     with open(params, "w") as f:
-        f.write(f"descriptor:\n  model_path: {json.dumps(model)}\n")
+        # A params file's relative paths are taken from its own folder: name the model absolutely.
+        f.write(f"descriptor:\n  model_path: {json.dumps(os.path.abspath(model))}\n")
     r = subprocess.run([relocd, "eval", "vpr", "--dataset", corridor, "--params", params, "--json",
                         "--plot", os.path.join(out_dir, "vpr_pr.png")], capture_output=True, text=True)
     if r.returncode != 0:

@@ -17,8 +17,8 @@ ipc:
 
 # The stereo camera of the keyframes and the image stages' queue.
 camera:
-  # stereo calibration: a Kalibr camchain YAML or an EuRoC mav0 folder (cam0/ and cam1/sensor.yaml); relative paths against the project directory; empty: keyframes are validated and counted but no loops are closed
-  # range: text (may be empty); default: ""
+  # stereo calibration: a Kalibr camchain YAML or an EuRoC mav0 folder (cam0/ and cam1/sensor.yaml); empty: keyframes are validated and counted but no loops are closed
+  # range: a path (relative: from this file's folder), or empty; default: ""
   calibration: ""
   # x (forward) of the calibration's body frame in the VIO's FLU body frame
   # unit: m; range: [-10, 10]; default: 0.0
@@ -59,11 +59,11 @@ vio:
 
 # Whole-image descriptor (ONNX Runtime).
 descriptor:
-  # ONNX descriptor model; relative paths are resolved against the project directory
-  # range: non-empty text; default: "build/models/relocd_netvlad_512.onnx"
-  model_path: "build/models/relocd_netvlad_512.onnx"
-  # path of libonnxruntime.so; empty means: ORT_DYLIB_PATH, then the project's .venv
-  # range: text (may be empty); default: ""
+  # ONNX descriptor model; empty: the shipped relocd_netvlad_512.onnx (build/models/ in a checkout, /usr/share/relocd/models/ installed)
+  # range: a path (relative: from this file's folder), or empty; default: ""
+  model_path: ""
+  # path of libonnxruntime.so; ORT_DYLIB_PATH, when set, wins; empty: in a checkout, its .venv's (an install has none of its own)
+  # range: a path (relative: from this file's folder), or empty; default: ""
   ort_library: ""
   # width the keyframe is resized to before the descriptor network
   # unit: px; range: [32, 4096]; default: 320
@@ -230,7 +230,7 @@ pose_graph:
 
 # The map file that outlives a flight (docs/map_store.md).
 map:
-  # map file (SQLite): loaded at start-up when it exists, so that the flight relocalizes into it, and written as keyframes come; relative paths are in the state folder (--state-dir); empty: no map
+  # map file (SQLite): loaded at start-up when it exists, so that the flight relocalizes into it, and written as keyframes come; a relative path is in the state folder (--state-dir, /var/lib/relocd installed), not beside this file, since a map is state; empty: no map
   # range: text (may be empty); default: ""
   path: ""
   # a damaged map file is never written; stop: refuse to run; fresh: start a new map beside it
@@ -267,7 +267,7 @@ mavlink:
   # range: an IPv4 or IPv6 address, or empty; default: ""
   bind_address: ""
   # MAVLink 2 signing: file holding the 32-byte secret key as 64 hex characters, readable by its owner only (chmod 600); empty: signing off. With signing on, every frame sent is signed and every frame received must be
-  # range: text (may be empty); default: ""
+  # range: a path (relative: from this file's folder), or empty; default: ""
   signing_key_file: ""
   # MAVLink 2 signing: the link id put in relocd's signatures
   # range: [0, 255]; default: 0

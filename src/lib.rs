@@ -19,6 +19,7 @@ pub mod dataset;
 pub mod eval;
 pub mod fc_link;
 pub mod geometry;
+pub mod install;
 pub mod ipc;
 pub mod map_store;
 pub mod params;

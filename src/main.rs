@@ -24,11 +24,13 @@ enum Command {
     /// Run the daemon: VIO and keyframes in over iceoryx2, corrected poses out over MAVLink,
     /// until SIGINT or SIGTERM. Prints a JSON summary of its counters on exit.
     Run {
-        /// Parameters file (read only: ground-station changes go to the state folder).
-        #[arg(long, default_value = "params/default.yaml")]
-        params: PathBuf,
-        /// State folder: ground-station parameter overrides and the signing timestamp
-        /// (default: $STATE_DIRECTORY, $XDG_STATE_HOME/relocd or ~/.local/state/relocd).
+        /// Parameters file (read only: ground-station changes go to the state folder; default:
+        /// params/default.yaml in a checkout, /etc/relocd/relocd.yaml installed).
+        #[arg(long)]
+        params: Option<PathBuf>,
+        /// State folder: ground-station parameter overrides, the signing timestamp, maps
+        /// (default: $STATE_DIRECTORY, else $RELOCD_STATE_DIR, else $XDG_STATE_HOME/relocd or
+        /// ~/.local/state/relocd in a checkout and /var/lib/relocd installed).
         #[arg(long)]
         state_dir: Option<PathBuf>,
         /// Override `mavlink.connection` (e.g. udpout:127.0.0.1:14540, serial:/dev/ttyACM0:921600).

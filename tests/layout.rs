@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 const FLIGHT_CODE: &[&str] = &[
     "params",
     "ipc.rs",
+    "install.rs",
     "trajectory.rs",
     "util",
     "place",

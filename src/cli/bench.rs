@@ -9,7 +9,7 @@ use relocd::bench::place as place_bench;
 use relocd::params::Params;
 use relocd::sitl::mission::Mission;
 
-use super::{in_project, load_params, machine};
+use super::{load_params, machine};
 
 /// The arguments of the benchmarks timed on the real EuRoC loop pairs.
 #[derive(clap::Args)]
@@ -54,9 +54,9 @@ pub enum BenchAction {
     Keyframe(PairBenchArgs),
     /// ms per frame (one thread) of the 512-D, 1536-D and VGG16-shaped networks.
     Descriptor {
-        /// Folder holding the built networks.
-        #[arg(long, default_value = "build/models")]
-        models: PathBuf,
+        /// Folder holding the built networks (default: build/models in a checkout).
+        #[arg(long)]
+        models: Option<PathBuf>,
         #[arg(long, default_value_t = 20)]
         iterations: usize,
         #[arg(long)]
@@ -229,7 +229,7 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
         } => {
             let ort_library = Params::default().descriptor.ort_library;
             let figures = place_bench::bench_descriptor(
-                &in_project(&models),
+                &models.unwrap_or_else(|| relocd::install::layout().models_dir.0.clone()),
                 &ort_library,
                 iterations,
                 &mut print,

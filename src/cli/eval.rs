@@ -7,11 +7,9 @@ use anyhow::Context;
 use clap::Subcommand;
 use relocd::eval::place as place_eval;
 use relocd::place::descriptor::Descriptor;
-use relocd::place::onnx_runtime::project_dir;
-use relocd::sitl::replay::ReplayOptions;
 use relocd::sitl::viewpoint;
 
-use super::{in_project, load_params, machine};
+use super::{load_params, machine, replay_options};
 
 #[derive(Subcommand)]
 pub enum EvalAction {
@@ -80,9 +78,9 @@ pub enum EvalAction {
         /// Daemon parameters for every scenario (defaults otherwise).
         #[arg(long)]
         params: Option<PathBuf>,
-        /// Where rendered parts are cached.
-        #[arg(long, default_value = "build/sitl/cache")]
-        cache: PathBuf,
+        /// Where rendered parts are cached (default: as `relocd sitl`).
+        #[arg(long)]
+        cache: Option<PathBuf>,
         /// Folder of texture photographs (default: build/textures from ./setup.sh).
         #[arg(long)]
         textures: Option<PathBuf>,
@@ -181,7 +179,6 @@ pub fn command(action: EvalAction) -> anyhow::Result<ExitCode> {
             let mut d = Descriptor::load(&p).context("loading the descriptor model")?;
             let r = place_eval::eval_vpr(&mut d, &dataset)
                 .with_context(|| format!("evaluating on {}", dataset.display()))?;
-            let plot = in_project(&plot);
             let title = format!(
                 "{} {}x{}: R@1 {:.3} R@5 {:.3} PR-AUC {:.3}",
                 dataset
@@ -231,7 +228,7 @@ fn sweep(
     spec: &viewpoint::SweepSpec,
     out: &std::path::Path,
     params_file: &Option<PathBuf>,
-    cache: &std::path::Path,
+    cache: &Option<PathBuf>,
     textures: Option<PathBuf>,
     json: bool,
 ) -> anyhow::Result<ExitCode> {
@@ -250,18 +247,13 @@ fn sweep(
         None => None,
     };
     let mut d = Descriptor::load(&p.descriptor).context("loading the descriptor model")?;
-    let out = in_project(out);
     let options = viewpoint::SweepOptions {
-        out: out.clone(),
-        cache: in_project(cache),
+        out: out.to_path_buf(),
+        cache: cache
+            .clone()
+            .unwrap_or_else(|| relocd::install::layout().cache_dir.0.clone()),
         textures: textures.unwrap_or_else(relocd::sitl::render::default_texture_dir),
-        replay: ReplayOptions {
-            out: out.clone(),
-            realtime: false,
-            daemon_bin: std::env::current_exe().context("finding the relocd binary")?,
-            python: project_dir().join(".venv/bin/python"),
-            standin: project_dir().join("sitl/fc_standin.py"),
-        },
+        replay: replay_options(out.to_path_buf(), false)?,
         params: overrides,
     };
     let started = std::time::Instant::now();
@@ -323,7 +315,6 @@ fn loops(
         "threshold {} with {} consistent queries: precision {precision} ({} of {} candidates correct), recall {:.3}",
         pr.threshold, pr.consistent_queries, r.correct_candidates, r.candidates, r.recall
     );
-    let plot = in_project(plot);
     let title = format!(
         "{}: best-match PR-AUC {:.3} (threshold swept)",
         sequence
@@ -332,7 +323,7 @@ fn loops(
             .unwrap_or_default(),
         r.pr_auc
     );
-    place_eval::plot_pr_curve(&r.pr_curve, &title, &plot).context("writing the PR plot")?;
+    place_eval::plot_pr_curve(&r.pr_curve, &title, plot).context("writing the PR plot")?;
     println!(
         "PR-AUC {:.3} (best match per query, threshold swept, no consistency rule); PR curve: {}",
         r.pr_auc,

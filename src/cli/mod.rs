@@ -11,8 +11,9 @@ pub mod sitl;
 use std::path::PathBuf;
 
 use anyhow::Context;
+use relocd::install::layout;
 use relocd::params::Params;
-use relocd::place::onnx_runtime::project_dir;
+use relocd::sitl::replay::ReplayOptions;
 
 pub fn load_params(file: &Option<PathBuf>) -> anyhow::Result<Params> {
     match file {
@@ -21,40 +22,40 @@ pub fn load_params(file: &Option<PathBuf>) -> anyhow::Result<Params> {
     }
 }
 
-/// The daemon's state folder (ground-station overrides, signing timestamp): `--state-dir`,
-/// else systemd's `$STATE_DIRECTORY`, else `$XDG_STATE_HOME/relocd`, else
-/// `~/.local/state/relocd`.
-pub fn state_dir(given: Option<PathBuf>) -> anyhow::Result<PathBuf> {
+/// The daemon's state folder (ground-station overrides, signing timestamp, maps) and why it is
+/// that one: `--state-dir`, else systemd's `$STATE_DIRECTORY`, else the layout's
+/// (`$RELOCD_STATE_DIR`; `$XDG_STATE_HOME/relocd` or `~/.local/state/relocd` in a checkout;
+/// `/var/lib/relocd` installed).
+pub fn state_dir(given: Option<PathBuf>) -> (PathBuf, String) {
     if let Some(d) = given {
-        return Ok(d);
+        return (d, "--state-dir".to_string());
     }
-    let env = |k: &str| {
-        std::env::var_os(k)
-            .filter(|v| !v.is_empty())
-            .map(PathBuf::from)
-    };
     if let Some(d) = std::env::var("STATE_DIRECTORY")
         .ok()
         .and_then(|v| v.split(':').next().map(PathBuf::from))
         .filter(|d| !d.as_os_str().is_empty())
     {
-        return Ok(d);
+        return (d, "$STATE_DIRECTORY (systemd)".to_string());
     }
-    if let Some(d) = env("XDG_STATE_HOME") {
-        return Ok(d.join("relocd"));
-    }
-    env("HOME")
-        .map(|h| h.join(".local/state/relocd"))
-        .ok_or_else(|| anyhow::anyhow!("no state folder: pass --state-dir (HOME is not set)"))
+    let (d, origin) = &layout().state_dir;
+    (d.clone(), origin.to_string())
 }
 
-/// Paths given on the command line relative to the project directory, like parameter paths.
-pub fn in_project(p: &std::path::Path) -> PathBuf {
-    if p.is_absolute() {
-        p.to_path_buf()
-    } else {
-        project_dir().join(p)
-    }
+/// How a replay reaches the daemon (this binary) and the flight-controller stand-in of this
+/// layout (`relocd::install`).
+pub fn replay_options(out: PathBuf, realtime: bool) -> anyhow::Result<ReplayOptions> {
+    Ok(ReplayOptions {
+        out,
+        realtime,
+        daemon_bin: std::env::current_exe().context("finding the relocd binary")?,
+        python: layout().python.0.clone(),
+        standin: layout().standin_script.0.clone(),
+    })
+}
+
+/// The parameters file named on the command line, else this layout's default one.
+pub fn params_file(given: Option<PathBuf>) -> PathBuf {
+    given.unwrap_or_else(|| layout().default_params.0.clone())
 }
 
 /// The machine a figure was measured on, printed beside it.

@@ -6,9 +6,8 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Subcommand;
 use relocd::place::descriptor::{Descriptor, resolve_model_path};
-use relocd::place::onnx_runtime::project_dir;
 
-use super::{in_project, load_params};
+use super::load_params;
 
 #[derive(Subcommand)]
 pub enum ModelAction {
@@ -52,14 +51,17 @@ pub enum ModelAction {
 
 /// Runs a script of the Python model tooling in the project's .venv.
 fn run_model_tool(script: &str, args: &[&std::ffi::OsStr]) -> anyhow::Result<()> {
-    let python = project_dir().join(".venv/bin/python");
+    let checkout = relocd::install::layout()
+        .require_checkout("the model tooling")
+        .map_err(anyhow::Error::msg)?;
+    let python = checkout.join(".venv/bin/python");
     anyhow::ensure!(
         python.exists(),
         "{} is missing: run ./setup.sh to create the Python environment of the model tooling",
         python.display()
     );
     let status = std::process::Command::new(&python)
-        .arg(project_dir().join("model").join(script))
+        .arg(checkout.join("model").join(script))
         .args(args)
         .status()
         .with_context(|| format!("starting {} model/{script}", python.display()))?;
@@ -70,13 +72,9 @@ fn run_model_tool(script: &str, args: &[&std::ffi::OsStr]) -> anyhow::Result<()>
 pub fn command(action: ModelAction) -> anyhow::Result<ExitCode> {
     match action {
         ModelAction::Build { out } => {
-            run_model_tool(
-                "build.py",
-                &["--out".as_ref(), in_project(&out).as_os_str()],
-            )?;
+            run_model_tool("build.py", &["--out".as_ref(), out.as_os_str()])?;
         }
         ModelAction::Fit { images, head, out } => {
-            let head = in_project(&head);
             run_model_tool(
                 "fit.py",
                 &[
@@ -92,7 +90,7 @@ pub fn command(action: ModelAction) -> anyhow::Result<ExitCode> {
                     "--head".as_ref(),
                     head.as_os_str(),
                     "--out".as_ref(),
-                    in_project(&out).as_os_str(),
+                    out.as_os_str(),
                 ],
             )?;
         }
@@ -119,7 +117,7 @@ pub fn command(action: ModelAction) -> anyhow::Result<ExitCode> {
             if let Some(m) = model {
                 p.model_path = m.display().to_string();
             }
-            let path = resolve_model_path(&p.model_path);
+            let (path, _) = resolve_model_path(&p.model_path);
             let d = Descriptor::load(&p)
                 .with_context(|| format!("loading descriptor model {}", path.display()))?;
             let m = d.model();

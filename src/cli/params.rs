@@ -10,8 +10,9 @@ use relocd::params::{PARAMS, Params, ParamsError, entries_from_yaml_str};
 
 #[derive(Subcommand)]
 pub enum ParamsAction {
-    /// Validate a parameters file; every problem is reported with its key path.
-    Check { file: PathBuf },
+    /// Validate a parameters file (default: the one `relocd run` reads); every problem is
+    /// reported with its key path.
+    Check { file: Option<PathBuf> },
     /// Print every parameter with its value, where the value comes from (default, the file, or
     /// a ground station's override in the state folder), unit, range, and whether a change
     /// takes effect live or at restart.
@@ -32,20 +33,10 @@ pub enum ParamsAction {
 
 pub fn command(action: ParamsAction) -> anyhow::Result<ExitCode> {
     match action {
-        ParamsAction::Check { file } => match Params::load(&file) {
-            Ok(_) => {
-                println!("{}: ok ({} parameters)", file.display(), PARAMS.len());
-                Ok(ExitCode::SUCCESS)
-            }
-            Err(ParamsError::Invalid { file, problems }) => {
-                for p in &problems {
-                    eprintln!("{file}: {p}");
-                }
-                eprintln!("{file}: {} problem(s)", problems.len());
-                Ok(ExitCode::FAILURE)
-            }
-            Err(e) => Err(e.into()),
-        },
+        ParamsAction::Check { file } => {
+            let file = super::params_file(file);
+            check(&file)
+        }
         ParamsAction::List {
             file,
             state_dir,
@@ -122,5 +113,23 @@ pub fn command(action: ParamsAction) -> anyhow::Result<ExitCode> {
             print!("{}", Params::default().to_documented_yaml());
             Ok(ExitCode::SUCCESS)
         }
+    }
+}
+
+/// `relocd params check`: every problem of `file`, each with its key path.
+fn check(file: &std::path::Path) -> anyhow::Result<ExitCode> {
+    match Params::load(file) {
+        Ok(_) => {
+            println!("{}: ok ({} parameters)", file.display(), PARAMS.len());
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(ParamsError::Invalid { file, problems }) => {
+            for p in &problems {
+                eprintln!("{file}: {p}");
+            }
+            eprintln!("{file}: {} problem(s)", problems.len());
+            Ok(ExitCode::FAILURE)
+        }
+        Err(e) => Err(e.into()),
     }
 }

@@ -10,19 +10,33 @@ use relocd::params::Params;
 use relocd::params::overrides::{self, Overrides};
 use relocd::trajectory::KeyframeRow;
 
+/// One start-up line per file the daemon reads or writes, with where its name came from, so
+/// that an install can be checked from its journal.
+fn file_line(what: &str, path: &std::path::Path, from: &str) {
+    tracing::info!(file = %path.display(), from, "{what}");
+}
+
 pub fn command(
-    params_file: PathBuf,
+    params_file: Option<PathBuf>,
     state_dir: Option<PathBuf>,
     mavlink: Option<String>,
     trajectory_out: Option<PathBuf>,
 ) -> anyhow::Result<ExitCode> {
+    let params_from = match &params_file {
+        Some(_) => "--params".to_string(),
+        None => format!("default ({})", relocd::install::layout().default_params.1),
+    };
+    let params_file = super::params_file(params_file);
     let mut params = Params::load(&params_file)
         .with_context(|| format!("loading parameters from {}", params_file.display()))?;
+    file_line("parameters", &params_file, &params_from);
     // Ground-station changes of earlier runs, layered over the user's file (never written).
-    let state_dir = super::state_dir(state_dir)?;
+    let (state_dir, state_from) = super::state_dir(state_dir);
     create_private_dir(&state_dir)?;
+    file_line("state folder", &state_dir, &state_from);
     let overrides_file = overrides::file_in(&state_dir);
     Overrides::remove_stale_temporaries(&overrides_file);
+    file_line("ground-station overrides", &overrides_file, "state folder");
     let overrides = Overrides::load(&overrides_file).with_context(|| {
         format!(
             "loading ground-station overrides {}",
@@ -45,11 +59,28 @@ pub fn command(
         .map_err(|e| anyhow::anyhow!("mavlink.connection: {e}"))?;
     let link = LinkConfig::from_params(&params.mavlink, Some(state_dir.clone()), overrides)
         .context("start-up check of the MAVLink link")?;
+    if !params.mavlink.signing_key_file.is_empty() {
+        let key = std::path::Path::new(&params.mavlink.signing_key_file);
+        file_line("signing key", key, "mavlink.signing_key_file");
+    }
     let descriptor = relocd::place::descriptor::Descriptor::load(&params.descriptor)
         .context("start-up check of the descriptor model (descriptor.model_path)")?;
-    tracing::info!(model = %params.descriptor.model_path, "descriptor model loads");
+    let (model, model_from) =
+        relocd::place::descriptor::resolve_model_path(&params.descriptor.model_path);
+    file_line("descriptor model", &model, &model_from);
+    let runtime = relocd::place::onnx_runtime::runtime(&params.descriptor.ort_library)
+        .context("ONNX Runtime")?;
+    file_line(
+        "ONNX Runtime library",
+        &runtime.located.path,
+        &runtime.located.source.to_string(),
+    );
     let calibration = relocd::daemon::image_stages::load_calibration(&params)
         .context("start-up check of the stereo calibration")?;
+    if calibration.is_some() {
+        let c = std::path::Path::new(&params.camera.calibration);
+        file_line("stereo calibration", c, "camera.calibration");
+    }
     let map = match (map_file(&params.map, &state_dir), &calibration) {
         (None, _) => None,
         (Some(file), None) => {
@@ -57,6 +88,7 @@ pub fn command(
             None
         }
         (Some(file), Some(c)) => {
+            file_line("map", &file, "map.path");
             let camera = c
                 .rectification()
                 .context("start-up check of the stereo calibration")?

@@ -5,12 +5,11 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use relocd::place::onnx_runtime::project_dir;
 use relocd::sitl::mission::Mission;
-use relocd::sitl::replay::{self, ReplayOptions};
+use relocd::sitl::replay;
 use relocd::sitl::report;
 
-use super::in_project;
+use super::replay_options;
 
 #[derive(Args)]
 pub struct ReplayArgs {
@@ -24,10 +23,12 @@ pub struct ReplayArgs {
     /// daemon goes).
     #[arg(long)]
     realtime: bool,
-    /// Where rendered sequences are cached.
-    #[arg(long, default_value = "build/sitl/cache")]
-    cache: PathBuf,
-    /// Folder of texture photographs (default: build/textures from ./setup.sh).
+    /// Where rendered sequences are cached (default: build/sitl/cache in a checkout,
+    /// ~/.cache/relocd installed).
+    #[arg(long)]
+    cache: Option<PathBuf>,
+    /// Folder of texture photographs (default: build/textures from ./setup.sh, or the
+    /// package's).
     #[arg(long)]
     textures: Option<PathBuf>,
     /// Print the report as one JSON object on the last line.
@@ -93,7 +94,9 @@ fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
     let textures = args
         .textures
         .unwrap_or_else(relocd::sitl::render::default_texture_dir);
-    let cache = in_project(&args.cache);
+    let cache = args
+        .cache
+        .unwrap_or_else(|| relocd::install::layout().cache_dir.0.clone());
     let seq = replay::prepare_sequence(&mission, &cache, &textures)
         .with_context(|| format!("preparing the sequence of {}", mission_file.display()))?;
     println!(
@@ -107,13 +110,7 @@ fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
         }
     );
     let vio = replay::vio_poses(&mission, &seq).context("the mission's VIO")?;
-    let options = ReplayOptions {
-        out: out.clone(),
-        realtime: args.realtime,
-        daemon_bin: std::env::current_exe().context("finding the relocd binary")?,
-        python: project_dir().join(".venv/bin/python"),
-        standin: project_dir().join("sitl/fc_standin.py"),
-    };
+    let options = replay_options(out.clone(), args.realtime)?;
     let record = replay::run_replay(&mission, &seq, &vio, &options, &mut |l| println!("{l}"))
         .context("replaying the mission through the daemon")?;
     let r = report::build_report(&mission, &seq, &record, args.realtime, &out)

@@ -124,8 +124,9 @@ pub fn load_calibration(params: &Params) -> Result<Option<StereoCalibration>, St
     if raw.is_empty() {
         return Ok(None);
     }
-    let path = crate::place::descriptor::resolve_model_path(raw);
-    StereoCalibration::load(&path)
+    // A parameters file's relative path was made absolute when it was loaded.
+    let path = std::path::Path::new(raw);
+    StereoCalibration::load(path)
         .map(Some)
         .map_err(|source| StageError::Calibration {
             path: path.display().to_string(),

@@ -14,6 +14,7 @@
 //! | `verify.rs` | the `verify` thread: geometric check, keyframe store, pose-graph inputs |
 //! | `map.rs` | the `map` thread: the prior map loaded, the flight written to the map file |
 //! | `metrics.rs` | latency histograms for the status log and the summary |
+//! | `systemd.rs` | readiness, stopping and the watchdog for the service manager |
 
 pub mod image_stages;
 pub mod kidnap;
@@ -21,11 +22,12 @@ pub mod map;
 pub mod metrics;
 pub mod output;
 pub mod queue;
+pub mod systemd;
 pub mod verify;
 mod vio_input;
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
 
 use tokio::sync::watch;
@@ -162,6 +164,7 @@ pub async fn run_daemon(
 
     // The input thread must have its services before we report started.
     let stop = Arc::new(AtomicBool::new(false));
+    let beats = Arc::new(AtomicU64::new(0));
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
     let input = {
         let ends = InputEnds {
@@ -171,6 +174,7 @@ pub async fn run_daemon(
             state_tx,
             event_tx,
             stop: stop.clone(),
+            beats: beats.clone(),
             reset_counter_file: config.state_dir.map(|d| d.join("reset_counter")),
         };
         std::thread::Builder::new()
@@ -193,6 +197,12 @@ pub async fn run_daemon(
         mavlink = %params.mavlink.connection,
         "relocd running"
     );
+    let notifier = systemd::Notifier::from_env().map(Arc::new);
+    let watchdog = notifier.as_ref().map(|n| {
+        n.send("READY=1\nSTATUS=VIO and keyframe services open");
+        systemd::watchdog_period()
+            .map(|period| tokio::spawn(systemd::watchdog(n.clone(), period, beats)))
+    });
 
     let link = tokio::spawn(fc_link::run(
         config.link,
@@ -214,6 +224,12 @@ pub async fn run_daemon(
     let fatal = fatal_rx.borrow().clone();
     if let Some(e) = &fatal {
         tracing::error!(error = %e, "stopping");
+    }
+    if let Some(n) = &notifier {
+        n.send("STOPPING=1");
+    }
+    if let Some(Some(w)) = watchdog {
+        w.abort();
     }
     stop.store(true, Ordering::Relaxed);
     // A stage that panicked loses only its counters; say so rather than report zeros silently.

@@ -45,6 +45,8 @@ pub(super) struct InputEnds {
     pub(super) stop: Arc<AtomicBool>,
     /// Where `reset_counter` is kept between daemons (`None`: each run starts at 0).
     pub(super) reset_counter_file: Option<std::path::PathBuf>,
+    /// One more per loop: the watchdog's sign that this thread is not stuck.
+    pub(super) beats: Arc<std::sync::atomic::AtomicU64>,
 }
 
 type Service = iceoryx2::service::ipc::Service;
@@ -153,6 +155,7 @@ pub(super) fn input_thread(
     let mut last_cleanup = Instant::now();
     let mut last_status = Instant::now();
     while !ends.stop.load(Ordering::Relaxed) {
+        ends.beats.fetch_add(1, Ordering::Relaxed);
         if last_cleanup.elapsed() >= DEAD_NODE_CLEANUP {
             // A publisher that crashed leaves its port behind; removing it lets its restarted
             // self (or a C++ publisher that does no cleanup of its own) connect again.

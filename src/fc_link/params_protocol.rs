@@ -16,7 +16,7 @@ pub fn mav_type(kind: &Kind) -> MavParamType {
         Kind::Int { .. } | Kind::Choice(_) => MavParamType::MAV_PARAM_TYPE_INT32,
         Kind::Bool => MavParamType::MAV_PARAM_TYPE_UINT8,
         // Text parameters carry no MAVLink id (checked by a params test); never announced.
-        Kind::Text { .. } | Kind::SystemIds | Kind::IpAddress => {
+        Kind::Text { .. } | Kind::SystemIds | Kind::IpAddress | Kind::FilePath => {
             MavParamType::MAV_PARAM_TYPE_REAL32
         }
     }
@@ -71,7 +71,7 @@ fn from_f32(info: &ParamInfo, x: f32) -> Result<Value, String> {
                     )
                 })
         }
-        Kind::Text { .. } | Kind::SystemIds | Kind::IpAddress => {
+        Kind::Text { .. } | Kind::SystemIds | Kind::IpAddress | Kind::FilePath => {
             Err("text parameters cannot be set over MAVLink".to_string())
         }
     }

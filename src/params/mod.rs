@@ -58,6 +58,9 @@ pub enum Kind {
     SystemIds,
     /// An IP address, or empty for "chosen automatically".
     IpAddress,
+    /// A file or folder, or empty; relative paths are taken from the folder of the parameters
+    /// file that sets them, so a file means the same wherever `relocd` is started.
+    FilePath,
 }
 
 impl Kind {
@@ -72,6 +75,7 @@ impl Kind {
             Kind::Choice(words) => words.join(" | "),
             Kind::SystemIds => "system ids 1..255, comma-separated".to_string(),
             Kind::IpAddress => "an IPv4 or IPv6 address, or empty".to_string(),
+            Kind::FilePath => "a path (relative: from this file's folder), or empty".to_string(),
         }
     }
 
@@ -80,7 +84,9 @@ impl Kind {
             Kind::Real { .. } => format!("a number in {}", self.range_text()),
             Kind::Int { .. } => format!("an integer in {}", self.range_text()),
             Kind::Bool => "true or false".to_string(),
-            Kind::Text { .. } | Kind::SystemIds | Kind::IpAddress => self.range_text(),
+            Kind::Text { .. } | Kind::SystemIds | Kind::IpAddress | Kind::FilePath => {
+                self.range_text()
+            }
             Kind::Choice(_) => format!("one of {}", self.range_text()),
         }
     }
@@ -119,6 +125,7 @@ impl Kind {
                 }
                 Ok(v.clone())
             }
+            (Kind::FilePath, Value::Text(_)) => Ok(v.clone()),
             (Kind::Choice(words), Value::Text(s)) if words.contains(&s.as_str()) => Ok(v.clone()),
             (Kind::SystemIds, Value::Int(i)) => Kind::SystemIds.accept(&Value::Text(i.to_string())),
             (Kind::SystemIds, Value::Text(s)) => {
@@ -497,8 +504,8 @@ define_params! {
     /// The stereo camera of the keyframes and the image stages' queue.
     camera: CameraParams {
         calibration: String = String::new(),
-            kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
-            doc: "stereo calibration: a Kalibr camchain YAML or an EuRoC mav0 folder (cam0/ and cam1/sensor.yaml); relative paths against the project directory; empty: keyframes are validated and counted but no loops are closed";
+            kind: Kind::FilePath, unit: "", mav: None, live: false,
+            doc: "stereo calibration: a Kalibr camchain YAML or an EuRoC mav0 folder (cam0/ and cam1/sensor.yaml); empty: keyframes are validated and counted but no loops are closed";
         body_x_m: f64 = 0.0,
             kind: Kind::Real { min: -10.0, max: 10.0 }, unit: "m", mav: None, live: false,
             doc: "x (forward) of the calibration's body frame in the VIO's FLU body frame";
@@ -538,12 +545,12 @@ define_params! {
     }
     /// Whole-image descriptor (ONNX Runtime).
     descriptor: DescriptorParams {
-        model_path: String = "build/models/relocd_netvlad_512.onnx".to_string(),
-            kind: Kind::Text { non_empty: true }, unit: "", mav: None, live: false,
-            doc: "ONNX descriptor model; relative paths are resolved against the project directory";
+        model_path: String = String::new(),
+            kind: Kind::FilePath, unit: "", mav: None, live: false,
+            doc: "ONNX descriptor model; empty: the shipped relocd_netvlad_512.onnx (build/models/ in a checkout, /usr/share/relocd/models/ installed)";
         ort_library: String = String::new(),
-            kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
-            doc: "path of libonnxruntime.so; empty means: ORT_DYLIB_PATH, then the project's .venv";
+            kind: Kind::FilePath, unit: "", mav: None, live: false,
+            doc: "path of libonnxruntime.so; ORT_DYLIB_PATH, when set, wins; empty: in a checkout, its .venv's (an install has none of its own)";
         input_width: u32 = 320,
             kind: Kind::Int { min: 32, max: 4096 }, unit: "px", mav: None, live: false,
             doc: "width the keyframe is resized to before the descriptor network";
@@ -711,7 +718,7 @@ define_params! {
     map: MapParams {
         path: String = String::new(),
             kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
-            doc: "map file (SQLite): loaded at start-up when it exists, so that the flight relocalizes into it, and written as keyframes come; relative paths are in the state folder (--state-dir); empty: no map";
+            doc: "map file (SQLite): loaded at start-up when it exists, so that the flight relocalizes into it, and written as keyframes come; a relative path is in the state folder (--state-dir, /var/lib/relocd installed), not beside this file, since a map is state; empty: no map";
         on_corrupt: MapOnCorrupt = MapOnCorrupt::Stop,
             kind: Kind::Choice(MapOnCorrupt::WORDS), unit: "", mav: None, live: false,
             doc: "a damaged map file is never written; stop: refuse to run; fresh: start a new map beside it";
@@ -746,7 +753,7 @@ define_params! {
             kind: Kind::IpAddress, unit: "", mav: None, live: false,
             doc: "local address of a udpout or udpbcast socket; empty: the interface that reaches the destination (loopback for loopback), never every interface";
         signing_key_file: String = String::new(),
-            kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
+            kind: Kind::FilePath, unit: "", mav: None, live: false,
             doc: "MAVLink 2 signing: file holding the 32-byte secret key as 64 hex characters, readable by its owner only (chmod 600); empty: signing off. With signing on, every frame sent is signed and every frame received must be";
         signing_link_id: u8 = 0,
             kind: Kind::Int { min: 0, max: 255 }, unit: "", mav: None, live: false,
@@ -781,7 +788,8 @@ impl IpcParams {
 }
 
 impl Params {
-    /// Loads and validates a parameters file.
+    /// Loads and validates a parameters file; its relative paths ([`Kind::FilePath`]) are
+    /// made absolute against its folder.
     pub fn load(path: &Path) -> Result<Params, ParamsError> {
         let file = path.display().to_string();
         let text =
@@ -790,7 +798,26 @@ impl Params {
                     file: file.clone(),
                     source,
                 })?;
-        Self::from_yaml_str(&text, &file)
+        let mut params = Self::from_yaml_str(&text, &file)?;
+        let folder = std::path::absolute(path)
+            .ok()
+            .and_then(|p| p.parent().map(Path::to_path_buf))
+            .unwrap_or_default();
+        params.resolve_paths(&folder);
+        Ok(params)
+    }
+
+    /// Makes every relative [`Kind::FilePath`] parameter absolute against `folder`.
+    pub fn resolve_paths(&mut self, folder: &Path) {
+        for info in PARAMS.iter().filter(|p| matches!(p.kind, Kind::FilePath)) {
+            if let Some(Value::Text(s)) = self.get(info.path)
+                && !s.is_empty()
+                && Path::new(&s).is_relative()
+            {
+                let abs = folder.join(&s).display().to_string();
+                self.store(info.path, &Value::Text(abs));
+            }
+        }
     }
 
     /// Parses YAML text; `file` names the source in errors. Every problem in the text is
@@ -1013,7 +1040,7 @@ mod tests {
             assert!(
                 !matches!(
                     p.kind,
-                    Kind::Text { .. } | Kind::SystemIds | Kind::IpAddress
+                    Kind::Text { .. } | Kind::SystemIds | Kind::IpAddress | Kind::FilePath
                 ),
                 "{} is text and cannot be a MAVLink parameter",
                 p.path
@@ -1028,6 +1055,28 @@ mod tests {
             let v = d.get(p.path).unwrap_or(Value::Bool(false));
             assert!(p.kind.accept(&v).is_ok(), "{} default {v} rejected", p.path);
         }
+    }
+
+    #[test]
+    fn a_files_relative_paths_are_taken_from_its_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("conf/relocd.yaml");
+        std::fs::create_dir_all(file.parent().unwrap()).unwrap();
+        std::fs::write(
+            &file,
+            "camera:\n  calibration: cal/camchain.yaml\ndescriptor:\n  model_path: /opt/m.onnx\nmap:\n  path: flights.rlmap\n",
+        )
+        .unwrap();
+        let p = Params::load(&file).unwrap();
+        let folder = std::path::absolute(dir.path().join("conf")).unwrap();
+        assert_eq!(
+            Path::new(&p.camera.calibration),
+            folder.join("cal/camchain.yaml")
+        );
+        assert_eq!(p.descriptor.model_path, "/opt/m.onnx", "absolute stays");
+        assert_eq!(p.descriptor.ort_library, "", "empty stays empty");
+        // A map is state: its relative path is the state folder's, not the file's.
+        assert_eq!(p.map.path, "flights.rlmap");
     }
 
     #[test]

@@ -15,7 +15,7 @@ use opencv::imgproc;
 use opencv::prelude::*;
 
 use crate::params::DescriptorParams;
-use crate::place::onnx_runtime::{OnnxError, OnnxModel, project_dir, runtime};
+use crate::place::onnx_runtime::{OnnxError, OnnxModel, runtime};
 
 /// Largest accepted deviation of a descriptor's L2 norm from 1.
 pub const UNIT_NORM_TOLERANCE: f32 = 1e-3;
@@ -39,14 +39,18 @@ fn cv_err(what: &'static str) -> impl Fn(opencv::Error) -> DescriptorError {
     }
 }
 
-/// Resolves a parameter path: relative paths are taken from the project directory.
-pub fn resolve_model_path(model_path: &str) -> PathBuf {
-    let p = Path::new(model_path);
-    if p.is_absolute() {
-        p.to_path_buf()
-    } else {
-        project_dir().join(p)
+/// The model file `descriptor.model_path` names, and why it is that one: empty means the
+/// shipped model of this layout ([`crate::install`]); a file's relative paths were made
+/// absolute when it was loaded, so one still relative came from the command line (the working
+/// folder).
+pub fn resolve_model_path(model_path: &str) -> (PathBuf, String) {
+    if model_path.trim().is_empty() {
+        let (p, origin) = crate::install::layout().default_model();
+        return (p, format!("shipped model ({origin})"));
     }
+    let p = Path::new(model_path);
+    let abs = std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf());
+    (abs, "descriptor.model_path".to_string())
 }
 
 /// The descriptor network with its ONNX Runtime session (one per process stage, reused).
@@ -79,7 +83,7 @@ impl Descriptor {
     /// Loads the model named by the parameters and checks it (see the module doc).
     pub fn load(params: &DescriptorParams) -> Result<Descriptor, DescriptorError> {
         Self::open(
-            &resolve_model_path(&params.model_path),
+            &resolve_model_path(&params.model_path).0,
             &params.ort_library,
             params.input_width,
             params.input_height,

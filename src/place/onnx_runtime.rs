@@ -15,7 +15,7 @@ use ort::value::TensorRef;
 /// Environment variable that names the ONNX Runtime library (the same one `ort` itself reads).
 pub const ORT_DYLIB_ENV: &str = "ORT_DYLIB_PATH";
 
-/// The project's own virtualenv, made by `setup.sh`, relative to the project directory.
+/// The checkout's own virtualenv, made by `setup.sh`.
 pub const PROJECT_VENV: &str = ".venv";
 
 /// Where the runtime library was found.
@@ -45,7 +45,7 @@ pub struct LocatedRuntime {
 #[derive(Debug, thiserror::Error, Clone)]
 pub enum OnnxError {
     #[error(
-        "ONNX Runtime library not found; looked for: {0}. Run ./setup.sh, or point {ORT_DYLIB_ENV} or descriptor.ort_library at libonnxruntime.so"
+        "ONNX Runtime library not found; looked for: {0}. Point {ORT_DYLIB_ENV} or descriptor.ort_library at libonnxruntime.so (in a checkout, ./setup.sh installs one)"
     )]
     NotFound(String),
     #[error("{source_name} names {path}, which does not exist")]
@@ -75,11 +75,6 @@ pub enum OnnxError {
     },
 }
 
-/// The project directory: where `Cargo.toml`, `.venv` and `build/` live in a checkout.
-pub fn project_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
 fn venv_library(venv: &Path) -> Option<PathBuf> {
     let lib = std::fs::read_dir(venv.join("lib")).ok()?;
     let mut candidates: Vec<PathBuf> = lib
@@ -99,7 +94,8 @@ fn venv_library(venv: &Path) -> Option<PathBuf> {
 }
 
 /// Finds the ONNX Runtime library: `ORT_DYLIB_PATH`, then `params_path` (the parameter
-/// `descriptor.ort_library`, empty for unset), then the project's virtualenv.
+/// `descriptor.ort_library`, empty for unset), then, in a source checkout, its virtualenv. An
+/// install has no library of its own (the board decides which build fits, README).
 pub fn locate(params_path: &str) -> Result<LocatedRuntime, OnnxError> {
     if let Some(p) = std::env::var_os(ORT_DYLIB_ENV).filter(|p| !p.is_empty()) {
         let path = PathBuf::from(p);
@@ -127,17 +123,26 @@ pub fn locate(params_path: &str) -> Result<LocatedRuntime, OnnxError> {
             source: RuntimeSource::Params,
         });
     }
-    let venv = project_dir().join(PROJECT_VENV);
-    venv_library(&venv)
+    let venv = crate::install::layout()
+        .checkout
+        .as_ref()
+        .map(|c| c.join(PROJECT_VENV));
+    venv.as_deref()
+        .and_then(venv_library)
         .map(|path| LocatedRuntime {
             path,
             source: RuntimeSource::ProjectVenv,
         })
         .ok_or_else(|| {
-            OnnxError::NotFound(format!(
-                "${ORT_DYLIB_ENV} (unset), descriptor.ort_library (empty), {}/lib/python*/site-packages/onnxruntime/capi/libonnxruntime.so*",
-                venv.display()
-            ))
+            OnnxError::NotFound(match &venv {
+                Some(v) => format!(
+                    "${ORT_DYLIB_ENV} (unset), descriptor.ort_library (empty), {}/lib/python*/site-packages/onnxruntime/capi/libonnxruntime.so*",
+                    v.display()
+                ),
+                None => format!(
+                    "${ORT_DYLIB_ENV} (unset), descriptor.ort_library (empty); an installed relocd has no library of its own"
+                ),
+            })
         })
 }
 

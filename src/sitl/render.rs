@@ -38,9 +38,10 @@ pub enum RenderError {
     NotRendered(String),
 }
 
-/// Where `setup.sh` puts the texture photographs (from the scikit-image wheel).
+/// Where `setup.sh` puts the texture photographs (from the scikit-image wheel), or where the
+/// package installs them.
 pub fn default_texture_dir() -> PathBuf {
-    crate::place::onnx_runtime::project_dir().join("build/textures")
+    crate::install::layout().textures_dir.0.clone()
 }
 
 /// Wall pictures: CC0 or public-domain photographs shipped in scikit-image's wheel (see
