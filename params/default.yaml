@@ -74,6 +74,9 @@ descriptor:
   # ONNX Runtime intra-op threads of the descriptor network
   # unit: threads; range: [1, 64]; default: 1
   threads: 1
+  # where ONNX Runtime runs the descriptor network: cpu, or cuda / tensorrt with a library built for them (start-up fails, naming this key, when the library lacks it)
+  # range: cpu | cuda | tensorrt; default: "cpu"
+  execution_provider: "cpu"
 
 # Store-and-compare loop candidates.
 place_recognition:

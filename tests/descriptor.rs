@@ -7,6 +7,7 @@ use std::path::Path;
 
 use opencv::core::{CV_8UC3, Mat, Scalar};
 use opencv::prelude::*;
+use relocd::params::ExecutionProvider;
 use relocd::place::descriptor::{Descriptor, DescriptorError};
 use relocd::place::onnx_runtime::OnnxError;
 
@@ -70,6 +71,7 @@ fn rust_descriptor_matches_python_reference() {
         320,
         240,
         1,
+        ExecutionProvider::Cpu,
     )
     .expect("descriptor loads");
     assert_eq!(d.dim(), 512);
@@ -114,14 +116,14 @@ fn startup_rejects_corrupt_model_wrong_shape_and_bad_images() {
     let models = common::build_models(&["netvlad_512", "backbone"]);
     let corrupt = models.path().join("corrupt.onnx");
     std::fs::write(&corrupt, b"this is not an ONNX protobuf").expect("write");
-    match Descriptor::open(&corrupt, "", 320, 240, 1) {
+    match Descriptor::open(&corrupt, "", 320, 240, 1, ExecutionProvider::Cpu) {
         Err(DescriptorError::Onnx(OnnxError::Model { path, .. })) => assert_eq!(path, corrupt),
         Err(e) => panic!("unexpected error {e}"),
         Ok(_) => panic!("a corrupt model was accepted"),
     }
     // The backbone gives [1, 96, h, w] feature maps, not a [1, D] descriptor.
     let backbone = models.path().join("relocd_mobilenetv2_f13.onnx");
-    match Descriptor::open(&backbone, "", 320, 240, 1) {
+    match Descriptor::open(&backbone, "", 320, 240, 1, ExecutionProvider::Cpu) {
         Err(e @ DescriptorError::Contract { .. }) => {
             assert!(
                 e.to_string().contains("output must be float32 [1, D]"),
@@ -137,6 +139,7 @@ fn startup_rejects_corrupt_model_wrong_shape_and_bad_images() {
         160,
         120,
         1,
+        ExecutionProvider::Cpu,
     )
     .expect("descriptor loads");
     let colour = Mat::new_rows_cols_with_default(120, 160, CV_8UC3, Scalar::all(0.0)).expect("mat");

@@ -6,6 +6,7 @@ mod common;
 use std::process::Command;
 
 use ndarray::{Array2, IxDyn};
+use relocd::params::ExecutionProvider;
 use relocd::place::onnx_runtime::{OnnxError, OnnxModel, runtime};
 
 #[test]
@@ -26,7 +27,7 @@ fn tiny_model_runs_and_matches_reference() {
     let b: Vec<f32> = serde_json::from_value(weights["b"].clone()).expect("b");
 
     let rt = runtime("").expect("ONNX Runtime must load from the project's .venv");
-    let mut model = OnnxModel::load(rt, &onnx_path, 1).expect("load model");
+    let mut model = OnnxModel::load(rt, &onnx_path, 1, ExecutionProvider::Cpu).expect("load model");
     assert_eq!(model.input_shape, vec![1, 4]);
     assert_eq!(model.output_shape, vec![1, 3]);
 
@@ -50,14 +51,37 @@ fn corrupt_model_is_a_clear_load_error() {
     let path = dir.path().join("corrupt.onnx");
     std::fs::write(&path, b"this is not a protobuf model").expect("write");
     let rt = runtime("").expect("ONNX Runtime must load from the project's .venv");
-    match OnnxModel::load(rt, &path, 1) {
+    match OnnxModel::load(rt, &path, 1, ExecutionProvider::Cpu) {
         Err(OnnxError::Model { path: p, .. }) => assert_eq!(p, path),
         Err(other) => panic!("expected a model error, got {other}"),
         Ok(_) => panic!("a corrupt model loaded"),
     }
     let missing = dir.path().join("absent.onnx");
-    let err = OnnxModel::load(rt, &missing, 1)
+    let err = OnnxModel::load(rt, &missing, 1, ExecutionProvider::Cpu)
         .err()
         .map(|e| e.to_string());
     assert!(err.is_some_and(|e| e.contains("absent.onnx") && e.contains("no such file")));
+}
+
+#[test]
+fn a_gpu_provider_the_library_lacks_is_refused_by_name() {
+    // The PyPI wheel of the .venv is CPU only.
+    let rt = runtime("").expect("ONNX Runtime must load from the project's .venv");
+    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("build/models/relocd_netvlad_512.onnx");
+    for provider in [ExecutionProvider::Cuda, ExecutionProvider::Tensorrt] {
+        match OnnxModel::load(rt, &model, 1, provider) {
+            Err(e @ OnnxError::Provider { .. }) => {
+                let text = e.to_string();
+                assert!(
+                    text.starts_with(&format!("descriptor.execution_provider {provider}"))
+                        && text.contains("was not built with it"),
+                    "{text}"
+                );
+            }
+            Err(other) => panic!("{provider}: expected a provider error, got {other}"),
+            Ok(_) => panic!("{provider}: loaded on a CPU-only library"),
+        }
+    }
+    assert!(OnnxModel::load(rt, &model, 1, ExecutionProvider::Cpu).is_ok());
 }

@@ -8,7 +8,7 @@ use std::time::Instant;
 use opencv::core::Mat;
 use opencv::prelude::*;
 
-use crate::params::IndexMode;
+use crate::params::{ExecutionProvider, IndexMode};
 use crate::place::descriptor::{Descriptor, DescriptorError};
 use crate::place::detector::{DescriptorIndex, PlaceError, dot_f32, sum_f32};
 use crate::util::rng::SimRng;
@@ -220,7 +220,14 @@ pub fn bench_descriptor(
     let mut out = serde_json::Map::new();
     let mut ms_of = std::collections::HashMap::new();
     for (key, file, w, h, n) in runs {
-        let mut d = Descriptor::open(&models.join(file), ort_library, w, h, 1)?;
+        let mut d = Descriptor::open(
+            &models.join(file),
+            ort_library,
+            w,
+            h,
+            1,
+            ExecutionProvider::Cpu,
+        )?;
         let ms = time_descriptor(&mut d, n)?;
         print(&format!(
             "{key:<18} {ms:8.2} ms  ({file}, {}-D, median of {n}, 1 thread)",

@@ -246,6 +246,12 @@ macro_rules! param_choice {
             }
         }
 
+        impl fmt::Display for $name {
+            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str(self.word())
+            }
+        }
+
         impl ParamType for $name {
             fn from_value(v: &Value) -> Option<Self> {
                 match v {
@@ -299,6 +305,18 @@ param_choice! {
         All = "all",
         /// None: the map is only read (relocalization into it, nothing added).
         None = "none",
+    }
+}
+
+param_choice! {
+    /// Where ONNX Runtime runs the descriptor network; the library must be built with it.
+    ExecutionProvider {
+        /// ONNX Runtime's own CPU kernels (every build).
+        Cpu = "cpu",
+        /// NVIDIA CUDA (onnxruntime-gpu, or NVIDIA's build for Jetson).
+        Cuda = "cuda",
+        /// NVIDIA TensorRT, with CUDA for what TensorRT does not take.
+        Tensorrt = "tensorrt",
     }
 }
 
@@ -560,6 +578,9 @@ define_params! {
         threads: u32 = 1,
             kind: Kind::Int { min: 1, max: 64 }, unit: "threads", mav: None, live: false,
             doc: "ONNX Runtime intra-op threads of the descriptor network";
+        execution_provider: ExecutionProvider = ExecutionProvider::Cpu,
+            kind: Kind::Choice(ExecutionProvider::WORDS), unit: "", mav: None, live: false,
+            doc: "where ONNX Runtime runs the descriptor network: cpu, or cuda / tensorrt with a library built for them (start-up fails, naming this key, when the library lacks it)";
     }
     /// Store-and-compare loop candidates.
     place_recognition: PlaceRecognitionParams {

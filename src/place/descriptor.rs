@@ -88,19 +88,22 @@ impl Descriptor {
             params.input_width,
             params.input_height,
             params.threads as usize,
+            params.execution_provider,
         )
     }
 
-    /// Loads `path` for `width_px` x `height_px` inputs on `threads` intra-op threads.
+    /// Loads `path` for `width_px` x `height_px` inputs on `threads` intra-op threads of
+    /// `provider`.
     pub fn open(
         path: &Path,
         ort_library: &str,
         width_px: u32,
         height_px: u32,
         threads: usize,
+        provider: crate::params::ExecutionProvider,
     ) -> Result<Descriptor, DescriptorError> {
         let rt = runtime(ort_library)?;
-        let model = OnnxModel::load(rt, path, threads)?;
+        let model = OnnxModel::load(rt, path, threads, provider)?;
         let contract = |message: String| DescriptorError::Contract {
             path: path.to_path_buf(),
             message,

@@ -9,6 +9,8 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
 use ndarray::{ArrayD, ArrayViewD};
+
+use crate::params::ExecutionProvider;
 use ort::session::Session;
 use ort::value::TensorRef;
 
@@ -68,6 +70,11 @@ pub enum OnnxError {
     },
     #[error("model {path}: {message}")]
     Contract { path: PathBuf, message: String },
+    #[error("descriptor.execution_provider {provider}: {message}")]
+    Provider {
+        provider: ExecutionProvider,
+        message: String,
+    },
     #[error("inference failed on model {path}: {source}")]
     Run {
         path: PathBuf,
@@ -183,6 +190,40 @@ pub fn runtime(params_path: &str) -> Result<&'static Runtime, OnnxError> {
         .map_err(Clone::clone)
 }
 
+/// The registration of a GPU provider, after checking that the library was built with it;
+/// `None` for the CPU, which every session has.
+fn gpu_provider(
+    rt: &Runtime,
+    provider: ExecutionProvider,
+) -> Result<Option<ort::ep::ExecutionProviderDispatch>, OnnxError> {
+    use ort::ep::ExecutionProvider as _;
+    let (available, dispatch) = match provider {
+        ExecutionProvider::Cpu => return Ok(None),
+        ExecutionProvider::Cuda => (
+            ort::ep::CUDA::is_available(),
+            ort::ep::CUDA::default().build(),
+        ),
+        ExecutionProvider::Tensorrt => (
+            ort::ep::TensorRT::is_available(),
+            ort::ep::TensorRT::default().build(),
+        ),
+    };
+    match available {
+        Ok(true) => Ok(Some(dispatch)),
+        Ok(false) => Err(OnnxError::Provider {
+            provider,
+            message: format!(
+                "the ONNX Runtime library {} was not built with it (the PyPI wheel onnxruntime is CPU only: use onnxruntime-gpu, or NVIDIA's build on a Jetson)",
+                rt.located.path.display()
+            ),
+        }),
+        Err(e) => Err(OnnxError::Provider {
+            provider,
+            message: e.to_string(),
+        }),
+    }
+}
+
 /// A model with one f32 input and one f32 output, with their static shapes checked at load so a
 /// wrong model fails at start-up rather than at the first frame.
 pub struct OnnxModel {
@@ -197,8 +238,14 @@ pub struct OnnxModel {
 }
 
 impl OnnxModel {
-    /// Loads a model on `threads` intra-op threads.
-    pub fn load(rt: &Runtime, path: &Path, threads: usize) -> Result<OnnxModel, OnnxError> {
+    /// Loads a model on `threads` intra-op threads of `provider`; a GPU provider that the
+    /// library lacks, or that cannot start, is an error rather than a silent fall back to CPU.
+    pub fn load(
+        rt: &Runtime,
+        path: &Path,
+        threads: usize,
+        provider: ExecutionProvider,
+    ) -> Result<OnnxModel, OnnxError> {
         let model_err = |source: Option<ort::Error>| OnnxError::Model {
             path: path.to_path_buf(),
             source: source.map(Arc::new),
@@ -206,10 +253,19 @@ impl OnnxModel {
         if !path.is_file() {
             return Err(model_err(None));
         }
-        let session = Session::builder(&rt.env)
+        let mut builder = Session::builder(&rt.env)
             .map_err(|e| model_err(Some(e)))?
             .with_intra_threads(threads)
-            .map_err(|e| model_err(Some(e.into())))?
+            .map_err(|e| model_err(Some(e.into())))?;
+        if let Some(ep) = gpu_provider(rt, provider)? {
+            builder = builder
+                .with_execution_providers([ep.error_on_failure()])
+                .map_err(|e| OnnxError::Provider {
+                    provider,
+                    message: e.to_string(),
+                })?;
+        }
+        let session = builder
             .commit_from_file(path)
             .map_err(|e| model_err(Some(e)))?;
         let contract = |message: String| OnnxError::Contract {
