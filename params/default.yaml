@@ -110,6 +110,9 @@ geometry:
   # ORB keypoints detected per image; a keyframe stores at most this many (about 44 bytes each)
   # unit: features; range: [100, 20000]; default: 1000; [GEO_ORB_FEAT]; (live)
   orb_features: 1000
+  # ORB pyramid levels (scale factor 1.2 each; OpenCV's default 8 spans 3.6x in scale); fewer levels cost less ORB time (docs/deployment.md) and match a smaller range of distances
+  # unit: levels; range: [1, 12]; default: 8; [GEO_ORB_LEVELS]; (live)
+  orb_levels: 8
   # largest row difference of a left-right match in the rectified images (at pyramid level 0)
   # unit: px; range: [0, 10]; default: 2.0; [GEO_STEREO_ROW]; (live)
   stereo_row_px: 2.0

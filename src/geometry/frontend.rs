@@ -13,9 +13,8 @@ use super::{GeometryError, RectifiedCamera, StageTimes, back_project, cv_err, ms
 use crate::geometry::calibration::{StereoCalibration, StereoRectification};
 use crate::params::GeometryParams;
 
-/// ORB's pyramid (OpenCV defaults: 8 levels, factor 1.2).
+/// ORB's pyramid scale factor (OpenCV's default); the levels are `geometry.orb_levels`.
 const ORB_SCALE: f32 = 1.2;
-const ORB_LEVELS: i32 = 8;
 
 /// What a keyframe keeps for later loop checks: about 44 bytes per feature (pixel 8, descriptor
 /// 32, depth 4), so 1000 features take 44 KB.
@@ -121,11 +120,11 @@ pub struct StereoFrontend {
     orb: Ptr<ORB>,
 }
 
-fn make_orb(features: u32) -> Result<Ptr<ORB>, GeometryError> {
+fn make_orb(params: &GeometryParams) -> Result<Ptr<ORB>, GeometryError> {
     ORB::create(
-        features as i32,
+        params.orb_features as i32,
         ORB_SCALE,
-        ORB_LEVELS,
+        params.orb_levels as i32,
         31,
         0,
         2,
@@ -160,7 +159,7 @@ impl StereoFrontend {
             rectification,
             camera,
             params: params.clone(),
-            orb: make_orb(params.orb_features)?,
+            orb: make_orb(params)?,
         })
     }
 
@@ -171,8 +170,10 @@ impl StereoFrontend {
     /// Applies changed (live) parameters to later keyframes.
     pub fn set_params(&mut self, params: &GeometryParams) -> Result<(), GeometryError> {
         check_params(params)?;
-        if params.orb_features != self.params.orb_features {
-            self.orb = make_orb(params.orb_features)?;
+        if (params.orb_features, params.orb_levels)
+            != (self.params.orb_features, self.params.orb_levels)
+        {
+            self.orb = make_orb(params)?;
         }
         self.params = params.clone();
         Ok(())
@@ -216,9 +217,8 @@ impl StereoFrontend {
         let cap = self.params.orb_features as usize;
         let (l_kps, l_desc) = detect(&mut self.orb, &l_rect, cap, Placement::CornerPoint)?;
         // Right keypoints only pick the stereo match (same row, within the disparity range) and
-        // seed its search, which measures the disparity itself: the Harris maximum keeps them
-        // on their row, the corner point would add nothing.
-        let (r_kps, r_desc) = detect(&mut self.orb, &r_rect, cap, Placement::Harris)?;
+        // seed its search, which measures the disparity itself: their level pixel is enough.
+        let (r_kps, r_desc) = detect(&mut self.orb, &r_rect, cap, Placement::Grid)?;
         times.orb_ms = ms_since(t);
 
         let t = Instant::now();
@@ -457,16 +457,15 @@ const HARRIS_HALF: i32 = 3;
 /// FAST's corner is not always the Harris maximum, and a fit away from the maximum is no fit.
 const CLIMB_STEPS: usize = 2;
 
-/// The images ORB detects in: level `k` is `cvRound(size / 1.2^k)` pixels, resized from level
-/// `k − 1` with bilinear interpolation, as OpenCV's ORB builds them. Level 0 is the image.
-fn orb_pyramid(img: &Mat) -> Result<Vec<Mat>, GeometryError> {
-    let mut levels: Vec<Mat> = Vec::with_capacity(ORB_LEVELS as usize);
-    for k in 1..ORB_LEVELS {
+/// The images ORB detects in, levels 1 to `top`: level `k` is `cvRound(size / 1.2^k)` pixels,
+/// resized from level `k − 1` with bilinear interpolation, as OpenCV's ORB builds them. Level 0
+/// is the image.
+fn orb_pyramid(img: &Mat, top: i32) -> Result<Vec<Mat>, GeometryError> {
+    let mut levels: Vec<Mat> = Vec::with_capacity(top.max(0) as usize);
+    for k in 1..=top {
         let scale = orb_level_scale(k);
-        let size = opencv::core::Size::new(
-            (img.cols() as f32 * (1.0 / scale)).round() as i32,
-            (img.rows() as f32 * (1.0 / scale)).round() as i32,
-        );
+        let size =
+            opencv::core::Size::new(level_px(img.cols(), scale), level_px(img.rows(), scale));
         let mut next = Mat::default();
         opencv::imgproc::resize(
             levels.last().unwrap_or(img),
@@ -480,6 +479,11 @@ fn orb_pyramid(img: &Mat) -> Result<Vec<Mat>, GeometryError> {
         levels.push(next);
     }
     Ok(levels)
+}
+
+/// Pixels of a level at `scale` along an axis of `full_px`, as OpenCV's ORB sizes it.
+fn level_px(full_px: i32, scale: f32) -> i32 {
+    (full_px as f32 * (1.0 / scale)).round() as i32
 }
 
 /// OpenCV's `getScale`: `pow(scaleFactor, level)` in double precision, stored as float.
@@ -510,19 +514,42 @@ fn harris_3x3(v: GrayView<'_>, x: i32, y: i32) -> Option<[[f32; 3]; 3]> {
             *cell = [gx * gx, gy * gy, gx * gy];
         }
     }
+    // Box sums by rows, then by columns, each window from its neighbour. The products are
+    // integers below 2^24 even when summed over a block, so f32 keeps them exact and the result
+    // equals the direct sum.
     let side = 2 * HARRIS_HALF as usize + 1;
+    let mut by_row = [[[0f32; 3]; 3]; PATCH];
+    for (row, sums) in products.iter().zip(by_row.iter_mut()) {
+        let mut s = [0f32; 3];
+        for p in &row[..side] {
+            for c in 0..3 {
+                s[c] += p[c];
+            }
+        }
+        sums[0] = s;
+        for dx in 1..3 {
+            for c in 0..3 {
+                s[c] += row[dx + side - 1][c] - row[dx - 1][c];
+            }
+            sums[dx] = s;
+        }
+    }
     let mut out = [[0f32; 3]; 3];
-    for (dy, out_row) in out.iter_mut().enumerate() {
-        for (dx, cell) in out_row.iter_mut().enumerate() {
-            let (mut xx, mut yy, mut xy) = (0.0f32, 0.0f32, 0.0f32);
-            for row in &products[dy..dy + side] {
-                for p in &row[dx..dx + side] {
-                    xx += p[0];
-                    yy += p[1];
-                    xy += p[2];
+    for dx in 0..3 {
+        let mut s = [0f32; 3];
+        for sums in &by_row[..side] {
+            for c in 0..3 {
+                s[c] += sums[dx][c];
+            }
+        }
+        for (dy, out_row) in out.iter_mut().enumerate() {
+            if dy > 0 {
+                for c in 0..3 {
+                    s[c] += by_row[dy + side - 1][dx][c] - by_row[dy - 1][dx][c];
                 }
             }
-            *cell = xx * yy - xy * xy - HARRIS_K * (xx + yy) * (xx + yy);
+            let [xx, yy, xy] = s;
+            out_row[dx] = xx * yy - xy * xy - HARRIS_K * (xx + yy) * (xx + yy);
         }
     }
     Some(out)
@@ -631,9 +658,9 @@ fn corner_points(level: &Mat, points: &mut [[f32; 2]]) -> Result<(), GeometryErr
 /// How keypoints are placed at full resolution.
 #[derive(Clone, Copy, PartialEq)]
 enum Placement {
-    /// The sub-pixel Harris maximum on the keypoint's level.
-    Harris,
-    /// The Harris maximum, then the corner point.
+    /// The keypoint's level pixel (centre-aligned to level 0): no search, so no pyramid.
+    Grid,
+    /// The sub-pixel Harris maximum on the keypoint's level, then the corner point.
     CornerPoint,
 }
 
@@ -650,42 +677,43 @@ fn level0_positions(
     img: &Mat,
     placement: Placement,
 ) -> Result<Vec<[f32; 2]>, GeometryError> {
-    let levels = orb_pyramid(img)?;
-    let octaves: Vec<i32> = kps
-        .iter()
-        .map(|k| k.octave().clamp(0, ORB_LEVELS - 1))
-        .collect();
+    let octaves: Vec<i32> = kps.iter().map(|k| k.octave().clamp(0, 31)).collect();
+    let top = octaves.iter().copied().max().unwrap_or(0);
+    // Only the levels that hold a keypoint are rebuilt, and only to search on them.
+    let levels = match placement {
+        Placement::CornerPoint => orb_pyramid(img, top)?,
+        Placement::Grid => Vec::new(),
+    };
     let mut out = vec![[0f32; 2]; kps.len()];
-    for octave in 0..ORB_LEVELS {
+    for octave in 0..=top {
         let members: Vec<usize> = (0..kps.len()).filter(|&i| octaves[i] == octave).collect();
         if members.is_empty() {
             continue;
         }
-        let level = match octave.checked_sub(1) {
-            Some(k) => levels.get(k as usize).unwrap_or(img),
-            None => img,
-        };
-        let view = gray_view(level)?;
         let scale = orb_level_scale(octave);
         let mut points: Vec<[f32; 2]> = members
             .iter()
             .map(|&i| {
                 let p = kps.get(i).map_err(cv_err("reading ORB keypoints"))?.pt();
-                let level_px = [p.x / scale, p.y / scale];
-                Ok(harris_maximum(view, level_px).unwrap_or(level_px))
+                Ok([p.x / scale, p.y / scale])
             })
             .collect::<Result<_, GeometryError>>()?;
         if placement == Placement::CornerPoint {
+            let level = match octave.checked_sub(1) {
+                Some(k) => levels.get(k as usize).unwrap_or(img),
+                None => img,
+            };
+            let view = gray_view(level)?;
+            for p in &mut points {
+                *p = harris_maximum(view, *p).unwrap_or(*p);
+            }
             corner_points(level, &mut points)?;
         }
-        let axis = |p: f32, full_px: i32, level_px: usize| {
-            (p + 0.5) * (full_px as f32 / level_px.max(1) as f32) - 0.5
+        let axis = |p: f32, full_px: i32| {
+            (p + 0.5) * (full_px as f32 / level_px(full_px, scale).max(1) as f32) - 0.5
         };
         for (&i, [x, y]) in members.iter().zip(points) {
-            out[i] = [
-                axis(x, img.cols(), view.width),
-                axis(y, img.rows(), view.height),
-            ];
+            out[i] = [axis(x, img.cols()), axis(y, img.rows())];
         }
     }
     Ok(out)

@@ -614,6 +614,9 @@ define_params! {
         orb_features: u32 = 1000,
             kind: Kind::Int { min: 100, max: 20000 }, unit: "features", mav: Some("GEO_ORB_FEAT"), live: true,
             doc: "ORB keypoints detected per image; a keyframe stores at most this many (about 44 bytes each)";
+        orb_levels: u32 = 8,
+            kind: Kind::Int { min: 1, max: 12 }, unit: "levels", mav: Some("GEO_ORB_LEVELS"), live: true,
+            doc: "ORB pyramid levels (scale factor 1.2 each; OpenCV's default 8 spans 3.6x in scale); fewer levels cost less ORB time (docs/deployment.md) and match a smaller range of distances";
         stereo_row_px: f64 = 2.0,
             kind: Kind::Real { min: 0.0, max: 10.0 }, unit: "px", mav: Some("GEO_STEREO_ROW"), live: true,
             doc: "largest row difference of a left-right match in the rectified images (at pyramid level 0)";
