@@ -19,7 +19,15 @@ MULTIARCH=aarch64-linux-gnu
 OPENCV_MODULES=core,imgproc,features2d,calib3d,imgcodecs,flann
 
 echo "cross: host packages"
-DEBIAN_FRONTEND=noninteractive apt-get install -y -q gcc-$MULTIARCH g++-$MULTIARCH qemu-user debootstrap >/dev/null
+# qemu-user 7.2 of Debian 12 runs relocd, but ONNX Runtime's CPU probe (cpuinfo) crashes on the
+# host's x86 /proc/cpuinfo there; qemu 10 (bookworm-backports) emulates an aarch64 one.
+BACKPORTS=/etc/apt/sources.list.d/relocd-cross-backports.list
+if ! apt-cache policy qemu-user | grep -q backports; then
+  echo "deb http://deb.debian.org/debian bookworm-backports main" > "$BACKPORTS"
+  apt-get update -q >/dev/null
+fi
+DEBIAN_FRONTEND=noninteractive apt-get install -y -q gcc-$MULTIARCH g++-$MULTIARCH debootstrap >/dev/null
+DEBIAN_FRONTEND=noninteractive apt-get install -y -q -t bookworm-backports qemu-user >/dev/null
 rustup target list --installed | grep -qx $TARGET || rustup target add $TARGET
 
 if [ ! -f "$SYSROOT/usr/include/opencv4/opencv2/core.hpp" ]; then
@@ -32,11 +40,18 @@ if [ ! -f "$SYSROOT/usr/include/opencv4/opencv2/core.hpp" ]; then
 fi
 
 LIBS="$SYSROOT/usr/lib/$MULTIARCH"
+# What the packages' postinst would have made with update-alternatives (BLAS and LAPACK, which
+# OpenCV's core links).
+for alt in blas/libblas.so.3 lapack/liblapack.so.3; do
+  [ -e "$LIBS/$(basename $alt)" ] || ln -s "$alt" "$LIBS/$(basename $alt)"
+done
 export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=$MULTIARCH-gcc
-export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUSTFLAGS="-C link-arg=-L$LIBS -C link-arg=-Wl,-rpath-link,$LIBS -C link-arg=-Wl,-rpath-link,$SYSROOT/lib/$MULTIARCH"
+# --sysroot: the arm64 libc linker scripts name /lib/... paths that only mean the sysroot there.
+export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUSTFLAGS="-C link-arg=--sysroot=$SYSROOT -C link-arg=-Wl,-rpath-link,$LIBS -C link-arg=-Wl,-rpath-link,$SYSROOT/lib/$MULTIARCH"
 export CC_aarch64_unknown_linux_gnu=$MULTIARCH-gcc
 export CXX_aarch64_unknown_linux_gnu=$MULTIARCH-g++
-export OPENCV_INCLUDE_PATHS="$SYSROOT/usr/include/opencv4"
+# cvconfig.h (what the opencv crate reads the build features from) is in the multiarch folder.
+export OPENCV_INCLUDE_PATHS="$SYSROOT/usr/include/$MULTIARCH/opencv4,$SYSROOT/usr/include/opencv4"
 export OPENCV_LINK_PATHS="$LIBS"
 export OPENCV_LINK_LIBS=$(echo "$OPENCV_MODULES" | sed "s/\([a-z0-9]*\)/opencv_\1/g")
 export BINDGEN_EXTRA_CLANG_ARGS_aarch64_unknown_linux_gnu="--target=$MULTIARCH"
@@ -50,7 +65,7 @@ ORT_VERSION=$(.venv/bin/python -c "import onnxruntime; print(onnxruntime.__versi
 ORT_DIR=build/cross/onnxruntime-$ORT_VERSION-aarch64
 if [ ! -d "$ORT_DIR" ]; then
   .venv/bin/python -m pip download -q --disable-pip-version-check --no-deps --only-binary=:all: \
-    --platform manylinux_2_27_aarch64 --python-version 3.11 "onnxruntime==$ORT_VERSION" -d build/cross/wheels
+    --platform manylinux_2_28_aarch64 --platform manylinux_2_27_aarch64 --platform manylinux2014_aarch64 --python-version 3.11 "onnxruntime==$ORT_VERSION" -d build/cross/wheels
   mkdir -p "$ORT_DIR"
   .venv/bin/python - build/cross/wheels "$ORT_DIR" <<'PY'
 import pathlib, sys, zipfile
@@ -65,6 +80,7 @@ fi
 
 run() { echo "+ qemu-aarch64 relocd $*"; ORT_DYLIB_PATH=$PWD/$ORT_DIR/libonnxruntime.so \
   qemu-aarch64 -L "$SYSROOT" target/$TARGET/release/relocd "$@"; }
+echo "cross: $(qemu-aarch64 --version | head -1)"
 run --version
 run params check params/default.yaml
 time run model info --json | tail -1

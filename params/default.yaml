@@ -161,7 +161,7 @@ geometry:
   # 3-D-3-D inlier threshold: distance of the two stereo measurements (u, v, disparity) in keyframe B
   # unit: px; range: [0.1, 50]; default: 3.0; [GEO_ICP_PX]; (live)
   icp_error_px: 3.0
-  # RANSAC iterations of the 3-D-3-D alignment
+  # RANSAC samples of the 3-D-3-D alignment at most (fewer once a clean sample is 99.9 % certain)
   # unit: iterations; range: [10, 10000]; default: 200; [GEO_ICP_ITER]; (live)
   icp_iterations: 200
   # 3-D-3-D inliers below which a candidate is rejected

@@ -622,7 +622,12 @@ pub fn rigid_ransac(
     let unit = vec![1.0; n];
     let mut rng = SimRng::new(0x5EED);
     let mut best: Vec<usize> = Vec::new();
-    for _ in 0..iterations {
+    // As PnP's RANSAC: at most `iterations` samples, fewer once the best inlier fraction says
+    // one clean sample has been drawn with RANSAC_CONFIDENCE.
+    let mut needed = iterations as usize;
+    let mut drawn = 0;
+    while drawn < needed {
+        drawn += 1;
         let s = [rng.index(n), rng.index(n), rng.index(n)];
         if s[0] == s[1] || s[1] == s[2] || s[0] == s[2] {
             continue;
@@ -632,6 +637,7 @@ pub fn rigid_ransac(
         };
         let inl = inliers_of(&pose);
         if inl.len() > best.len() {
+            needed = needed.min(samples_needed(inl.len() as f64 / n as f64, 3));
             best = inl;
         }
     }

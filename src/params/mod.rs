@@ -667,7 +667,7 @@ define_params! {
             doc: "3-D-3-D inlier threshold: distance of the two stereo measurements (u, v, disparity) in keyframe B";
         icp_iterations: u32 = 200,
             kind: Kind::Int { min: 10, max: 10000 }, unit: "iterations", mav: Some("GEO_ICP_ITER"), live: true,
-            doc: "RANSAC iterations of the 3-D-3-D alignment";
+            doc: "RANSAC samples of the 3-D-3-D alignment at most (fewer once a clean sample is 99.9 % certain)";
         min_icp_inliers: u32 = 30,
             kind: Kind::Int { min: 3, max: 10000 }, unit: "correspondences", mav: Some("GEO_ICP_MIN_INL"), live: true,
             doc: "3-D-3-D inliers below which a candidate is rejected";
