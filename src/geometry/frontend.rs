@@ -835,6 +835,39 @@ mod tests {
     }
 
     #[test]
+    fn harris_box_sums_equal_the_direct_sums() {
+        let (w, h) = (40usize, 30usize);
+        let mut rng = crate::util::rng::SimRng::new(11);
+        let data: Vec<u8> = (0..w * h).map(|_| rng.index(256) as u8).collect();
+        let v = GrayView {
+            data: &data,
+            width: w,
+            height: h,
+        };
+        let at = |x: i32, y: i32| f32::from(data[y as usize * w + x as usize]);
+        for (x, y) in [(6, 6), (20, 15), (33, 23)] {
+            let fast = harris_3x3(v, x, y).unwrap();
+            for dy in 0..3 {
+                for dx in 0..3 {
+                    let (cx, cy) = (x + dx - 1, y + dy - 1);
+                    let (mut xx, mut yy, mut xy) = (0f32, 0f32, 0f32);
+                    for py in cy - HARRIS_HALF..=cy + HARRIS_HALF {
+                        for px in cx - HARRIS_HALF..=cx + HARRIS_HALF {
+                            let gx = at(px + 1, py) - at(px - 1, py);
+                            let gy = at(px, py + 1) - at(px, py - 1);
+                            xx += gx * gx;
+                            yy += gy * gy;
+                            xy += gx * gy;
+                        }
+                    }
+                    let direct = xx * yy - xy * xy - HARRIS_K * (xx + yy) * (xx + yy);
+                    assert_eq!(fast[dy as usize][dx as usize], direct, "({cx}, {cy})");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn corner_point_lands_on_a_warped_junction() {
         let (img, side, truth) = warped_corner();
         let mat = Mat::new_rows_cols_with_data::<u8>(side as i32, side as i32, &img)
