@@ -47,9 +47,13 @@ pub struct Mission {
     #[serde(default)]
     pub replay: ReplaySpec,
     /// Daemon parameters for this mission, in the layout of `params/default.yaml` (keys not
-    /// given keep their defaults).
+    /// given keep their defaults; relative paths are taken from the mission's folder, as a
+    /// parameters file's are from its own).
     #[serde(default)]
     pub params: Option<serde_norway::Value>,
+    /// The folder of the mission file (empty for a mission parsed from text).
+    #[serde(skip)]
+    pub folder: PathBuf,
     /// Time windows in which the camera is blocked and the VIO loses track; at the end of each,
     /// the VIO re-initialises in a new world frame. A window with `restart: true` also stops
     /// the daemon and starts a new one (see [`Kidnap::restart`]).
@@ -267,6 +271,7 @@ impl Mission {
         if let Some(r) = &mut mission.vio.recorded {
             resolve(r);
         }
+        mission.folder = std::path::absolute(folder).unwrap_or_else(|_| folder.to_path_buf());
         Ok(mission)
     }
 

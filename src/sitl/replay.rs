@@ -320,14 +320,7 @@ pub fn daemon_params(
     service: &str,
     port: u16,
 ) -> Result<Params, SitlError> {
-    let mut params = match &mission.params {
-        None => Params::default(),
-        Some(v) => {
-            let text = serde_norway::to_string(v).map_err(|e| SitlError::Params(e.to_string()))?;
-            Params::from_yaml_str(&text, "mission params")
-                .map_err(|e| SitlError::Params(e.to_string()))?
-        }
-    };
+    let mut params = mission_params(mission)?;
     params.ipc.vio_service = format!("{service}/vio");
     params.ipc.keyframe_service = format!("{service}/kf");
     params.ipc.progress_service = format!("{service}/progress");
@@ -336,6 +329,18 @@ pub fn daemon_params(
     params.camera.calibration = abs.display().to_string();
     set_imu_extrinsic(&mut params)?;
     Ok(params)
+}
+
+/// The mission's `params:` over the defaults, its relative paths taken from the mission's folder.
+fn mission_params(mission: &Mission) -> Result<Params, SitlError> {
+    let Some(v) = &mission.params else {
+        return Ok(Params::default());
+    };
+    let text = serde_norway::to_string(v).map_err(|e| SitlError::Params(e.to_string()))?;
+    let mut p = Params::from_yaml_str(&text, "mission params")
+        .map_err(|e| SitlError::Params(e.to_string()))?;
+    p.resolve_paths(&mission.folder);
+    Ok(p)
 }
 
 fn free_udp_port() -> Result<u16, SitlError> {
@@ -969,4 +974,28 @@ fn publish_keyframe(
         .send()
         .map_err(ipc::port_err("keyframe send", &ports.keyframe_service))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_missions_parameter_paths_are_taken_from_its_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("m.yaml");
+        std::fs::write(
+            &file,
+            "name: m\ndataset: seq\nparams:\n  mavlink:\n    signing_key_file: keys/link.hex\n",
+        )
+        .unwrap();
+        let mission = Mission::load(&file).unwrap();
+        let p = mission_params(&mission).unwrap();
+        assert_eq!(
+            Path::new(&p.mavlink.signing_key_file),
+            std::path::absolute(dir.path())
+                .unwrap()
+                .join("keys/link.hex")
+        );
+    }
 }

@@ -230,6 +230,7 @@ impl Room {
             vio: VioSpec::default(),
             replay: ReplaySpec { keyframe_every: 1 },
             params: None,
+            folder: PathBuf::new(),
             kidnaps: Vec::new(),
         };
         mission.validate(Path::new(&mission.name))?;
@@ -623,6 +624,7 @@ fn run_scenario(
         },
         replay: ReplaySpec { keyframe_every: 1 },
         params: options.params.clone(),
+        folder: PathBuf::new(),
         kidnaps: vec![kidnap.clone()],
     };
     let seq = replay::prepare_sequence(&mission, &options.cache, &options.textures)?;
