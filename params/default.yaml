@@ -293,3 +293,81 @@ mavlink:
   # what is sent while kidnapped
   # range: stop | dead_reckon; default: "stop"; [FC_KIDNAP_OUT]; (live)
   kidnap_output: "stop"
+
+# `relocd bridge ros2`: ROS 2 odometry and stereo images in, relocd's iceoryx2 services (the ipc section) out.
+ros2:
+  # DDS domain (ROS_DOMAIN_ID) of the VIO's ROS 2 nodes
+  # range: [0, 232]; default: 0
+  domain_id: 0
+  # local IPv4 address DDS discovery and data use; 127.0.0.1 (the default) reaches ROS 2 nodes on this computer only; empty: every interface
+  # range: an IPv4 or IPv6 address, or empty; default: "127.0.0.1"
+  interface_address: "127.0.0.1"
+  # let DDS discover peers by multicast (239.255.0.1), needed for nodes on other computers; off: start-up fails if interface_address is multicast-capable (loopback is not), so nothing leaves the selected unicast interface
+  # range: true | false; default: false
+  allow_multicast: false
+  # nav_msgs/msg/Odometry topic of the VIO
+  # range: non-empty text; default: "/odom"
+  odometry_topic: "/odom"
+  # sensor_msgs/msg/Image topic of the left camera (mono8, bgr8 or rgb8), rectified or not as camera.calibration says
+  # range: non-empty text; default: "/stereo/left/image_raw"
+  left_image_topic: "/stereo/left/image_raw"
+  # sensor_msgs/msg/Image topic of the right camera
+  # range: non-empty text; default: "/stereo/right/image_raw"
+  right_image_topic: "/stereo/right/image_raw"
+  # subscribe with RELIABLE QoS; off (BEST_EFFORT) matches both best-effort sensor-data publishers and reliable ones
+  # range: true | false; default: false
+  reliable: false
+  # x (forward) of the odometry's child frame in relocd's FLU body frame
+  # unit: m; range: [-10, 10]; default: 0.0
+  body_x_m: 0.0
+  # y (left) of the odometry's child frame in relocd's FLU body frame
+  # unit: m; range: [-10, 10]; default: 0.0
+  body_y_m: 0.0
+  # z (up) of the odometry's child frame in relocd's FLU body frame
+  # unit: m; range: [-10, 10]; default: 0.0
+  body_z_m: 0.0
+  # roll of the odometry's child frame in relocd's FLU body frame (Z-Y-X Euler angles; a camera frame, z forward, x right: roll -90, yaw -90)
+  # unit: deg; range: [-180, 180]; default: 0.0
+  body_roll_deg: 0.0
+  # pitch of the odometry's child frame in relocd's FLU body frame
+  # unit: deg; range: [-90, 90]; default: 0.0
+  body_pitch_deg: 0.0
+  # yaw of the odometry's child frame in relocd's FLU body frame
+  # unit: deg; range: [-180, 180]; default: 0.0
+  body_yaw_deg: 0.0
+  # feature count reported while the VIO tracks (ROS odometry carries none); must be above vio.kidnap_min_feat
+  # unit: features; range: [1, 100000]; default: 100
+  tracked_features: 100
+  # no odometry for this long while images still come means the VIO lost track: one sample with 0 features is sent, and the next odometry starts a new session (a new world)
+  # unit: s; range: [0.01, 60]; default: 0.5
+  odometry_max_gap_s: 0.5
+  # an odometry position this far from where the previous one's velocity predicts is a VIO re-initialisation: a new session
+  # unit: m; range: [0.01, 1000]; default: 0.5
+  reinit_jump_m: 0.5
+  # an odometry position variance above this (or NaN) is sent with 0 tracked features (the VIO reports it is lost)
+  # unit: m^2; range: [0.000001, 1000000]; default: 1.0
+  lost_position_variance_m2: 1.0
+  # a stereo pair this long after the last keyframe is a keyframe
+  # unit: s; range: [0.01, 60]; default: 0.25
+  keyframe_interval_s: 0.25
+  # no two keyframes closer in time than this, whatever the motion
+  # unit: s; range: [0, 60]; default: 0.05
+  keyframe_min_interval_s: 0.05
+  # a stereo pair this far from the last keyframe is a keyframe
+  # unit: m; range: [0.01, 100]; default: 0.3
+  keyframe_distance_m: 0.3
+  # a stereo pair turned this much from the last keyframe is a keyframe
+  # unit: deg; range: [0.1, 180]; default: 10.0
+  keyframe_angle_deg: 10.0
+  # left and right stamps this close are one stereo pair
+  # unit: s; range: [0, 0.1]; default: 0.002
+  stereo_tolerance_s: 0.002
+  # odometry kept to interpolate the pose at an image stamp; older images are dropped
+  # unit: s; range: [0.1, 60]; default: 2.0
+  odometry_history_s: 2.0
+  # stereo pairs held while their second image or odometry past their stamp is awaited (each holds one shared-memory keyframe); the oldest is dropped and counted beyond this
+  # unit: pairs; range: [1, 64]; default: 4
+  pending_pairs: 4
+  # larger images are refused (and counted) before anything is allocated for them
+  # unit: px; range: [1024, 67108864]; default: 4194304
+  max_image_pixels: 4194304

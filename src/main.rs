@@ -41,6 +41,11 @@ enum Command {
         #[arg(long)]
         trajectory_out: Option<PathBuf>,
     },
+    /// Bridges from other middleware into the daemon's iceoryx2 input.
+    Bridge {
+        #[command(subcommand)]
+        action: cli::bridge::BridgeAction,
+    },
     /// Software-in-the-loop: replay a mission through the real daemon and report
     /// (`relocd sitl MISSION --out DIR`), or only render its synthetic sequence
     /// (`relocd sitl render MISSION --out DIR`).
@@ -79,11 +84,18 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    // RustDDS (the ROS 2 bridge) logs what is normal in a unicast-only setup as warnings and
+    // errors, many per second; it is silent unless RUST_LOG names it (RUST_LOG=info,rustdds=info).
+    let rust_log = std::env::var("RUST_LOG").unwrap_or_default();
+    let mut filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    if !rust_log.contains("rustdds")
+        && let Ok(d) = "rustdds=off".parse()
+    {
+        filter = filter.add_directive(d);
+    }
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
+        .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .init();
     let result = match Cli::parse().command {
@@ -93,6 +105,7 @@ fn main() -> ExitCode {
             mavlink,
             trajectory_out,
         } => cli::run::command(params, state_dir, mavlink, trajectory_out),
+        Command::Bridge { action } => cli::bridge::command(action),
         Command::Sitl { replay, action } => cli::sitl::command(replay, action),
         Command::Eval { action } => cli::eval::command(action),
         Command::Bench { action } => cli::bench::command(action),

@@ -253,7 +253,7 @@ fn sweep(
             .clone()
             .unwrap_or_else(|| relocd::install::layout().cache_dir.0.clone()),
         textures: textures.unwrap_or_else(relocd::sitl::render::default_texture_dir),
-        replay: replay_options(out.to_path_buf(), false)?,
+        replay: replay_options(out.to_path_buf(), false, Default::default())?,
         params: overrides,
     };
     let started = std::time::Instant::now();

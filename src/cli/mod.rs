@@ -1,6 +1,7 @@
 //! The subcommands of the `relocd` binary, one module each, and what they share.
 
 pub mod bench;
+pub mod bridge;
 pub mod eval;
 pub mod map;
 pub mod model;
@@ -13,7 +14,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use relocd::install::layout;
 use relocd::params::Params;
-use relocd::sitl::replay::ReplayOptions;
+use relocd::sitl::replay::{ReplayInput, ReplayOptions};
 
 pub fn load_params(file: &Option<PathBuf>) -> anyhow::Result<Params> {
     match file {
@@ -43,10 +44,15 @@ pub fn state_dir(given: Option<PathBuf>) -> (PathBuf, String) {
 
 /// How a replay reaches the daemon (this binary) and the flight-controller stand-in of this
 /// layout (`relocd::install`).
-pub fn replay_options(out: PathBuf, realtime: bool) -> anyhow::Result<ReplayOptions> {
+pub fn replay_options(
+    out: PathBuf,
+    realtime: bool,
+    input: ReplayInput,
+) -> anyhow::Result<ReplayOptions> {
     Ok(ReplayOptions {
         out,
         realtime,
+        input,
         daemon_bin: std::env::current_exe().context("finding the relocd binary")?,
         python: layout().python.0.clone(),
         standin: layout().standin_script.0.clone(),

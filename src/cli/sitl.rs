@@ -34,6 +34,17 @@ pub struct ReplayArgs {
     /// Print the report as one JSON object on the last line.
     #[arg(long)]
     json: bool,
+    /// How the VIO and keyframes reach the daemon: iceoryx2 (published by the replay), or
+    /// ros2 (ROS 2 messages from a Cyclone DDS publisher through `relocd bridge ros2`, always
+    /// in real time).
+    #[arg(long, value_enum, default_value_t = Input::Iceoryx2)]
+    input: Input,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Input {
+    Iceoryx2,
+    Ros2,
 }
 
 #[derive(Subcommand)]
@@ -110,10 +121,15 @@ fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
         }
     );
     let vio = replay::vio_poses(&mission, &seq).context("the mission's VIO")?;
-    let options = replay_options(out.clone(), args.realtime)?;
+    let input = match args.input {
+        Input::Iceoryx2 => replay::ReplayInput::Iceoryx2,
+        Input::Ros2 => replay::ReplayInput::Ros2,
+    };
+    let realtime = args.realtime || input == replay::ReplayInput::Ros2;
+    let options = replay_options(out.clone(), realtime, input)?;
     let record = replay::run_replay(&mission, &seq, &vio, &options, &mut |l| println!("{l}"))
         .context("replaying the mission through the daemon")?;
-    let r = report::build_report(&mission, &seq, &record, args.realtime, &out)
+    let r = report::build_report(&mission, &seq, &record, realtime, &out)
         .context("building the report")?;
     let json = serde_json::to_string_pretty(&r)?;
     std::fs::write(out.join("report.json"), &json)

@@ -798,6 +798,85 @@ define_params! {
             kind: Kind::Choice(KidnapOutput::WORDS), unit: "", mav: Some("FC_KIDNAP_OUT"), live: true,
             doc: "what is sent while kidnapped";
     }
+    /// `relocd bridge ros2`: ROS 2 odometry and stereo images in, relocd's iceoryx2 services
+    /// (the ipc section) out.
+    ros2: Ros2Params {
+        domain_id: u32 = 0,
+            kind: Kind::Int { min: 0, max: 232 }, unit: "", mav: None, live: false,
+            doc: "DDS domain (ROS_DOMAIN_ID) of the VIO's ROS 2 nodes";
+        interface_address: String = "127.0.0.1".to_string(),
+            kind: Kind::IpAddress, unit: "", mav: None, live: false,
+            doc: "local IPv4 address DDS discovery and data use; 127.0.0.1 (the default) reaches ROS 2 nodes on this computer only; empty: every interface";
+        allow_multicast: bool = false,
+            kind: Kind::Bool, unit: "", mav: None, live: false,
+            doc: "let DDS discover peers by multicast (239.255.0.1), needed for nodes on other computers; off: start-up fails if interface_address is multicast-capable (loopback is not), so nothing leaves the selected unicast interface";
+        odometry_topic: String = "/odom".to_string(),
+            kind: Kind::Text { non_empty: true }, unit: "", mav: None, live: false,
+            doc: "nav_msgs/msg/Odometry topic of the VIO";
+        left_image_topic: String = "/stereo/left/image_raw".to_string(),
+            kind: Kind::Text { non_empty: true }, unit: "", mav: None, live: false,
+            doc: "sensor_msgs/msg/Image topic of the left camera (mono8, bgr8 or rgb8), rectified or not as camera.calibration says";
+        right_image_topic: String = "/stereo/right/image_raw".to_string(),
+            kind: Kind::Text { non_empty: true }, unit: "", mav: None, live: false,
+            doc: "sensor_msgs/msg/Image topic of the right camera";
+        reliable: bool = false,
+            kind: Kind::Bool, unit: "", mav: None, live: false,
+            doc: "subscribe with RELIABLE QoS; off (BEST_EFFORT) matches both best-effort sensor-data publishers and reliable ones";
+        body_x_m: f64 = 0.0,
+            kind: Kind::Real { min: -10.0, max: 10.0 }, unit: "m", mav: None, live: false,
+            doc: "x (forward) of the odometry's child frame in relocd's FLU body frame";
+        body_y_m: f64 = 0.0,
+            kind: Kind::Real { min: -10.0, max: 10.0 }, unit: "m", mav: None, live: false,
+            doc: "y (left) of the odometry's child frame in relocd's FLU body frame";
+        body_z_m: f64 = 0.0,
+            kind: Kind::Real { min: -10.0, max: 10.0 }, unit: "m", mav: None, live: false,
+            doc: "z (up) of the odometry's child frame in relocd's FLU body frame";
+        body_roll_deg: f64 = 0.0,
+            kind: Kind::Real { min: -180.0, max: 180.0 }, unit: "deg", mav: None, live: false,
+            doc: "roll of the odometry's child frame in relocd's FLU body frame (Z-Y-X Euler angles; a camera frame, z forward, x right: roll -90, yaw -90)";
+        body_pitch_deg: f64 = 0.0,
+            kind: Kind::Real { min: -90.0, max: 90.0 }, unit: "deg", mav: None, live: false,
+            doc: "pitch of the odometry's child frame in relocd's FLU body frame";
+        body_yaw_deg: f64 = 0.0,
+            kind: Kind::Real { min: -180.0, max: 180.0 }, unit: "deg", mav: None, live: false,
+            doc: "yaw of the odometry's child frame in relocd's FLU body frame";
+        tracked_features: u32 = 100,
+            kind: Kind::Int { min: 1, max: 100000 }, unit: "features", mav: None, live: false,
+            doc: "feature count reported while the VIO tracks (ROS odometry carries none); must be above vio.kidnap_min_feat";
+        odometry_max_gap_s: f64 = 0.5,
+            kind: Kind::Real { min: 0.01, max: 60.0 }, unit: "s", mav: None, live: false,
+            doc: "no odometry for this long while images still come means the VIO lost track: one sample with 0 features is sent, and the next odometry starts a new session (a new world)";
+        reinit_jump_m: f64 = 0.5,
+            kind: Kind::Real { min: 0.01, max: 1000.0 }, unit: "m", mav: None, live: false,
+            doc: "an odometry position this far from where the previous one's velocity predicts is a VIO re-initialisation: a new session";
+        lost_position_variance_m2: f64 = 1.0,
+            kind: Kind::Real { min: 1e-6, max: 1e6 }, unit: "m^2", mav: None, live: false,
+            doc: "an odometry position variance above this (or NaN) is sent with 0 tracked features (the VIO reports it is lost)";
+        keyframe_interval_s: f64 = 0.25,
+            kind: Kind::Real { min: 0.01, max: 60.0 }, unit: "s", mav: None, live: false,
+            doc: "a stereo pair this long after the last keyframe is a keyframe";
+        keyframe_min_interval_s: f64 = 0.05,
+            kind: Kind::Real { min: 0.0, max: 60.0 }, unit: "s", mav: None, live: false,
+            doc: "no two keyframes closer in time than this, whatever the motion";
+        keyframe_distance_m: f64 = 0.3,
+            kind: Kind::Real { min: 0.01, max: 100.0 }, unit: "m", mav: None, live: false,
+            doc: "a stereo pair this far from the last keyframe is a keyframe";
+        keyframe_angle_deg: f64 = 10.0,
+            kind: Kind::Real { min: 0.1, max: 180.0 }, unit: "deg", mav: None, live: false,
+            doc: "a stereo pair turned this much from the last keyframe is a keyframe";
+        stereo_tolerance_s: f64 = 0.002,
+            kind: Kind::Real { min: 0.0, max: 0.1 }, unit: "s", mav: None, live: false,
+            doc: "left and right stamps this close are one stereo pair";
+        odometry_history_s: f64 = 2.0,
+            kind: Kind::Real { min: 0.1, max: 60.0 }, unit: "s", mav: None, live: false,
+            doc: "odometry kept to interpolate the pose at an image stamp; older images are dropped";
+        pending_pairs: u32 = 4,
+            kind: Kind::Int { min: 1, max: 64 }, unit: "pairs", mav: None, live: false,
+            doc: "stereo pairs held while their second image or odometry past their stamp is awaited (each holds one shared-memory keyframe); the oldest is dropped and counted beyond this";
+        max_image_pixels: u32 = 4194304,
+            kind: Kind::Int { min: 1024, max: 67108864 }, unit: "px", mav: None, live: false,
+            doc: "larger images are refused (and counted) before anything is allocated for them";
+    }
 }
 
 impl IpcParams {

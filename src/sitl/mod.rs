@@ -6,6 +6,7 @@ pub mod mission;
 pub mod render;
 pub mod replay;
 pub mod report;
+pub mod ros2_replay;
 pub mod tlog;
 pub mod viewpoint;
 pub mod vio_sim;

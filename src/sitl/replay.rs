@@ -253,11 +253,23 @@ pub fn vio_poses(mission: &Mission, seq: &Sequence) -> Result<Vec<VioPose>, Sitl
     }
 }
 
+/// The route by which the replay's VIO and keyframes reach the daemon.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum ReplayInput {
+    /// Published by the replay on the daemon's iceoryx2 services.
+    #[default]
+    Iceoryx2,
+    /// Published as ROS 2 messages by a Cyclone DDS peer (`sitl/ros2_publisher.py`), through
+    /// `relocd bridge ros2`; always in real time ([`super::ros2_replay`]).
+    Ros2,
+}
+
 /// How the replay is run.
 #[derive(Clone, Debug)]
 pub struct ReplayOptions {
     pub out: PathBuf,
     pub realtime: bool,
+    pub input: ReplayInput,
     /// The `relocd` binary that runs the daemon.
     pub daemon_bin: PathBuf,
     /// Python with pymavlink, and the stand-in script.
@@ -351,7 +363,7 @@ fn free_udp_port() -> Result<u16, SitlError> {
 }
 
 /// A child process that is killed if the replay fails half-way.
-struct Guard(Option<Child>);
+pub(super) struct Guard(pub(super) Option<Child>);
 
 impl Drop for Guard {
     fn drop(&mut self) {
@@ -362,13 +374,13 @@ impl Drop for Guard {
     }
 }
 
-fn signal(child: &Child, sig: &str) {
+pub(super) fn signal(child: &Child, sig: &str) {
     let _ = Command::new("kill")
         .args([format!("-{sig}"), child.id().to_string()])
         .status();
 }
 
-fn wall_ns() -> i64 {
+pub(super) fn wall_ns() -> i64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos() as i64)
@@ -377,24 +389,24 @@ fn wall_ns() -> i64 {
 /// How long the daemon may take to start, to handle one message, and to finish the queue.
 const START_TIMEOUT: Duration = Duration::from_secs(30);
 const STEP_TIMEOUT: Duration = Duration::from_secs(30);
-const DRAIN_TIMEOUT: Duration = Duration::from_secs(120);
+pub(super) const DRAIN_TIMEOUT: Duration = Duration::from_secs(120);
 /// The daemon's link sends what it took within a few ms; this leaves the last poses time to
 /// reach the stand-in before the daemon is stopped.
 const LINK_FLUSH: Duration = Duration::from_millis(300);
-const PROGRESS_LINE_PERIOD: Duration = Duration::from_secs(5);
+pub(super) const PROGRESS_LINE_PERIOD: Duration = Duration::from_secs(5);
 
 type Service = iceoryx2::service::ipc::Service;
 
 /// The daemon child process and its progress service: the replay's view of how far it got.
-struct DaemonWatch {
+pub(super) struct DaemonWatch {
     child: Guard,
     progress: iceoryx2::port::subscriber::Subscriber<Service, Progress, ()>,
-    latest: Progress,
+    pub(super) latest: Progress,
 }
 
 impl DaemonWatch {
     /// The newest progress published, if any; fails when the daemon has exited.
-    fn poll(&mut self) -> Result<Option<Progress>, SitlError> {
+    pub(super) fn poll(&mut self) -> Result<Option<Progress>, SitlError> {
         let mut got = None;
         while let Ok(Some(p)) = self.progress.receive() {
             got = Some(*p.payload());
@@ -426,7 +438,7 @@ impl DaemonWatch {
     }
 
     /// Waits until the progress satisfies `done`.
-    fn wait_for(
+    pub(super) fn wait_for(
         &mut self,
         done: impl Fn(&Progress) -> bool,
         timeout: Duration,
@@ -599,18 +611,22 @@ impl ReplayPorts {
     }
 }
 
-/// Opens the publishers (keyframes of `w`×`h` stereo images) and the progress subscriber.
-fn open_ports(
+/// Subscribes to the daemon's progress service.
+fn progress_subscriber(
     params: &Params,
-    w: usize,
-    h: usize,
-) -> Result<
-    (
-        ReplayPorts,
-        iceoryx2::port::subscriber::Subscriber<Service, Progress, ()>,
-    ),
-    SitlError,
-> {
+) -> Result<iceoryx2::port::subscriber::Subscriber<Service, Progress, ()>, SitlError> {
+    let node = ipc::node()?;
+    Ok(ipc::progress_service(&node, &params.ipc.progress_service)?
+        .subscriber_builder()
+        .create()
+        .map_err(ipc::port_err(
+            "progress subscriber creation",
+            &params.ipc.progress_service,
+        ))?)
+}
+
+/// Opens the publishers (keyframes of `w`×`h` stereo images).
+fn open_ports(params: &Params, w: usize, h: usize) -> Result<ReplayPorts, SitlError> {
     let node = ipc::node()?;
     let vio = ipc::vio_service(&node, &params.ipc.vio_service)?
         .publisher_builder()
@@ -627,21 +643,13 @@ fn open_ports(
             "keyframe publisher creation",
             &params.ipc.keyframe_service,
         ))?;
-    let progress = ipc::progress_service(&node, &params.ipc.progress_service)?
-        .subscriber_builder()
-        .create()
-        .map_err(ipc::port_err(
-            "progress subscriber creation",
-            &params.ipc.progress_service,
-        ))?;
-    let ports = ReplayPorts {
+    Ok(ReplayPorts {
         vio,
         keyframes,
         image_size: (w, h),
         vio_service: params.ipc.vio_service.clone(),
         keyframe_service: params.ipc.keyframe_service.clone(),
-    };
-    Ok((ports, progress))
+    })
 }
 
 /// Runs the replay: stand-in, daemon, publishing, shutdown. `print` gets progress lines.
@@ -668,6 +676,9 @@ pub fn run_replay(
         }
         params.map.path = map.display().to_string();
     }
+    if options.input == ReplayInput::Ros2 {
+        super::ros2_replay::configure(mission, &mut params, &service)?;
+    }
     let params_file = out.join("params.yaml");
     std::fs::write(&params_file, params.to_documented_yaml())
         .map_err(io("writing", &params_file))?;
@@ -677,7 +688,7 @@ pub fn run_replay(
     let mut standin = start_standin(options, port, &tlog)?;
     let child = start_daemon(options, &params_file, &trajectory_csv, 0)?;
     let (w, h) = image_size(&seq.frames[0].left)?;
-    let (mut ports, progress) = open_ports(&params, w, h)?;
+    let progress = progress_subscriber(&params)?;
     let mut daemon = DaemonWatch {
         child,
         progress,
@@ -686,16 +697,24 @@ pub fn run_replay(
     daemon.started()?;
     let started = Instant::now();
     let files = (params_file.as_path(), trajectory_csv.as_path());
-    let flown = publish_flight(
-        mission,
-        seq,
-        vio,
-        options,
-        &mut ports,
-        &mut daemon,
-        files,
-        print,
-    )?;
+    let flown = match options.input {
+        ReplayInput::Iceoryx2 => {
+            let mut ports = open_ports(&params, w, h)?;
+            publish_flight(
+                mission,
+                seq,
+                vio,
+                options,
+                &mut ports,
+                &mut daemon,
+                files,
+                print,
+            )?
+        }
+        ReplayInput::Ros2 => {
+            super::ros2_replay::fly(&params, seq, vio, options, &params_file, &mut daemon, print)?
+        }
+    };
     daemon.wait_for(
         |p| p.keyframes_handled >= flown.last_daemon_keyframes,
         DRAIN_TIMEOUT,
@@ -709,8 +728,19 @@ pub fn run_replay(
         signal(&c, "TERM");
         let _ = c.wait();
     }
+    let mut samples = flown.samples;
+    if options.input == ReplayInput::Ros2 {
+        // The bridge chose the keyframes: those the daemon kept are in its trajectory.
+        let kept: std::collections::HashSet<i64> = trajectory::read_keyframes_csv(&trajectory_csv)?
+            .iter()
+            .map(|r| r.t_ns)
+            .collect();
+        for s in &mut samples {
+            s.keyframe = kept.contains(&s.t_ns);
+        }
+    }
     Ok(ReplayRecord {
-        samples: flown.samples,
+        samples,
         keyframes: flown.keyframes,
         replay_s,
         summary,
@@ -721,13 +751,13 @@ pub fn run_replay(
 }
 
 /// What [`publish_flight`] published.
-struct Flown {
-    samples: Vec<PublishedSample>,
-    keyframes: u64,
+pub(super) struct Flown {
+    pub(super) samples: Vec<PublishedSample>,
+    pub(super) keyframes: u64,
     /// Keyframes sent to the daemon running now (the progress it reports counts those).
-    last_daemon_keyframes: u64,
+    pub(super) last_daemon_keyframes: u64,
     /// Summaries of the daemons stopped at `restart` kidnaps, in order.
-    earlier: Vec<RunSummary>,
+    pub(super) earlier: Vec<RunSummary>,
 }
 
 /// Publishes the flight: every VIO sample, and a keyframe every `replay.keyframe_every`
