@@ -193,8 +193,9 @@ def main():
     left_w = DataWriter(dp, topic(a.left, Image), qos=sensor)
     right_w = DataWriter(dp, topic(a.right, Image), qos=sensor)
     wait_matched([odo_w, left_w, right_w], a.match_timeout_s)
-    # Matching is seen on this side first; give the bridge's side a moment to finish.
-    time.sleep(0.5)
+    # Matching is seen on this side first; give the bridge's side a moment to finish (a
+    # best-effort sample sent before the reader has matched this writer is lost).
+    time.sleep(1.0)
     print("ros2_publisher: readers matched, publishing", flush=True)
 
     first = rows[0][0][0]

@@ -36,7 +36,11 @@ fn assert_cyclone_unicast_only(xml: &str) {
         squashed.contains(r#"<Peeraddress="127.0.0.1"/>"#),
         "unicast peer on the local host: {xml}"
     );
-    assert_eq!(squashed.matches("<Peeraddress=").count(), 1, "one peer: {xml}");
+    assert_eq!(
+        squashed.matches("<Peeraddress=").count(),
+        1,
+        "one peer: {xml}"
+    );
     assert!(
         !squashed.contains("239.") && !squashed.contains("spdp"),
         "{xml}"
@@ -119,7 +123,10 @@ const T0: u64 = 1_700_000_000_000_000_000;
 
 /// A small feed of `n` frames of `w`×`h` PNGs (a gradient that moves with the frame), the
 /// vehicle flying +x at 1 m/s; returns the feed file and the frames' pixels.
-fn small_feed(dir: &Path, n: usize, w: i32, h: i32) -> (PathBuf, Vec<(Vec<u8>, Vec<u8>)>) {
+/// Left and right pixels of one frame.
+type StereoPixels = (Vec<u8>, Vec<u8>);
+
+fn small_feed(dir: &Path, n: usize, w: i32, h: i32) -> (PathBuf, Vec<StereoPixels>) {
     use opencv::core::{CV_8UC1, Mat, Scalar, Vector};
     use opencv::prelude::*;
     let t0 = T0;
@@ -202,24 +209,26 @@ fn the_bridge_publishes_exact_pixels_and_poses_and_counts_bad_input() {
             .expect("bridge"),
     );
     let publisher = common::venv_python();
-    let mut child = Command::new(&publisher)
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl/ros2_publisher.py"))
-        .arg(&feed)
-        .arg("--published")
-        .arg(dir.path().join("published.csv"))
-        .args(["--odometry", &p.ros2.odometry_topic])
-        .args(["--left", &p.ros2.left_image_topic])
-        .args(["--right", &p.ros2.right_image_topic])
-        .args([
-            "--domain",
-            &p.ros2.domain_id.to_string(),
-            "--bad",
-            "--rate",
-            "2",
-        ])
-        .env("CYCLONEDDS_URI", format!("file://{}", cyclone.display()))
-        .spawn()
-        .expect("publisher");
+    let mut child = Killed(
+        Command::new(&publisher)
+            .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl/ros2_publisher.py"))
+            .arg(&feed)
+            .arg("--published")
+            .arg(dir.path().join("published.csv"))
+            .args(["--odometry", &p.ros2.odometry_topic])
+            .args(["--left", &p.ros2.left_image_topic])
+            .args(["--right", &p.ros2.right_image_topic])
+            .args([
+                "--domain",
+                &p.ros2.domain_id.to_string(),
+                "--bad",
+                "--rate",
+                "2",
+            ])
+            .env("CYCLONEDDS_URI", format!("file://{}", cyclone.display()))
+            .spawn()
+            .expect("publisher"),
+    );
     // Received while the publisher runs (the keyframe service buffers only a few).
     let mut keyframes = Vec::new();
     let mut samples = Vec::new();
@@ -233,7 +242,7 @@ fn the_bridge_publishes_exact_pixels_and_poses_and_counts_bad_input() {
             samples.push(*s.payload());
         }
         if finished.is_none()
-            && let Some(status) = child.try_wait().expect("publisher status")
+            && let Some(status) = child.0.try_wait().expect("publisher status")
         {
             assert!(status.success(), "ros2_publisher.py failed: {status}");
             finished = Some(Instant::now());

@@ -2,6 +2,7 @@
 //!
 //! | file | benchmark |
 //! |---|---|
+//! | `bridge.rs` | ROS 2 odometry through `relocd bridge ros2` to its iceoryx2 VIO sample |
 //! | `io.rs` | VIO sample over iceoryx2 to its MAVLink pose on a UDP peer |
 //! | `memory.rs` | resident memory of the keyframe stores after a long flight |
 //! | `map.rs` | map file: writing it, and loading a large one as a daemon does at start-up |
@@ -9,6 +10,7 @@
 //! | `place.rs` | descriptor networks per frame; descriptor index per query |
 //! | `relpose.rs` | loop-pair geometry per stage |
 
+pub mod bridge;
 pub mod graph;
 pub mod io;
 pub mod map;

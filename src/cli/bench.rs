@@ -73,6 +73,23 @@ pub enum BenchAction {
         #[arg(long)]
         json: bool,
     },
+    /// Latency that `relocd bridge ros2` adds to the pose path: ROS 2 odometry written on DDS
+    /// (loopback) to its VIO sample on iceoryx2, with stereo images beside it.
+    Bridge {
+        #[arg(long, default_value_t = 2000)]
+        samples: usize,
+        #[arg(long, default_value_t = 200.0)]
+        rate_hz: f64,
+        /// A stereo pair with every n-th sample (0: none).
+        #[arg(long, default_value_t = 10)]
+        image_every: usize,
+        #[arg(long, default_value_t = 752)]
+        width: u32,
+        #[arg(long, default_value_t = 480)]
+        height: u32,
+        #[arg(long)]
+        json: bool,
+    },
     /// Latency from a VIO sample over iceoryx2 to its MAVLink pose on a UDP peer (loopback).
     Io {
         #[arg(long, default_value_t = 2000)]
@@ -246,6 +263,34 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             let figures = place_bench::bench_index(large_rows, queries, shortlist, &mut print)
                 .context("benchmarking the descriptor index")?;
             (figures, json)
+        }
+        BenchAction::Bridge {
+            samples,
+            rate_hz,
+            image_every,
+            width,
+            height,
+            json,
+        } => {
+            let r = relocd::bench::bridge::run(samples, rate_hz, image_every, (width, height))
+                .context("bench bridge")?;
+            print(&format!(
+                "bench bridge: {} odometry samples at {:.0} Hz, {} of them received; {} stereo pairs of {}x{} mono8, {} keyframes; added latency (DDS write to iceoryx2 receive) p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms; the bridge's own share (DDS receipt to iceoryx2 send) p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+                r.samples_sent,
+                r.rate_hz,
+                r.samples_received,
+                r.image_pairs_sent,
+                r.image_width,
+                r.image_height,
+                r.keyframes_received,
+                r.latency_ms_p50,
+                r.latency_ms_p99,
+                r.latency_ms_max,
+                r.bridge_ms_p50,
+                r.bridge_ms_p99,
+                r.bridge_ms_max
+            ));
+            (serde_json::to_value(&r)?, json)
         }
         BenchAction::Io {
             samples,

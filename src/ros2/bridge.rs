@@ -93,6 +93,11 @@ pub struct BridgeCounters {
     pub pairs_without_pose: u64,
     pub pairs_not_keyframes: u64,
     pub keyframes_published: u64,
+    /// The transport's figures of the bridge's own time on the pose path (DDS: from the
+    /// reader's receipt of an odometry message to its sample's iceoryx2 send), ms.
+    pub pose_latency_ms_p50: f64,
+    pub pose_latency_ms_p99: f64,
+    pub pose_latency_ms_max: f64,
 }
 
 /// Left or right camera.

@@ -165,6 +165,42 @@ impl<'a> CdrReader<'a> {
     }
 }
 
+/// A little-endian XCDR1 (`CDR_LE`) writer, for the bridge's benchmark publisher and tests.
+#[derive(Debug, Default)]
+pub struct CdrWriter(pub Vec<u8>);
+
+impl CdrWriter {
+    fn align(&mut self, n: usize) {
+        while !self.0.len().is_multiple_of(n) {
+            self.0.push(0);
+        }
+    }
+    pub fn u8(&mut self, v: u8) {
+        self.0.push(v);
+    }
+    pub fn u32(&mut self, v: u32) {
+        self.align(4);
+        self.0.extend(v.to_le_bytes());
+    }
+    pub fn i32(&mut self, v: i32) {
+        self.align(4);
+        self.0.extend(v.to_le_bytes());
+    }
+    pub fn f64(&mut self, v: f64) {
+        self.align(8);
+        self.0.extend(v.to_le_bytes());
+    }
+    pub fn string(&mut self, s: &str) {
+        self.u32(s.len() as u32 + 1);
+        self.0.extend(s.as_bytes());
+        self.0.push(0);
+    }
+    pub fn bytes(&mut self, b: &[u8]) {
+        self.u32(b.len() as u32);
+        self.0.extend(b);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

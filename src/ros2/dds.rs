@@ -327,6 +327,7 @@ pub fn run(p: &Params, stop: &Arc<AtomicBool>) -> Result<BridgeCounters, DdsErro
         keyframe_service = %p.ipc.keyframe_service,
         "bridging ROS 2 to relocd"
     );
+    let mut latency = PoseLatency::default();
     let mut events = Events::with_capacity(16);
     let mut last_line = Instant::now();
     let mut published = 0u64;
@@ -336,10 +337,16 @@ pub fn run(p: &Params, stop: &Arc<AtomicBool>) -> Result<BridgeCounters, DdsErro
         {
             return Err(DdsError::Poll(e));
         }
+        // The readers' wake-ups are edge-triggered: clear them before taking, so that data
+        // arriving during the takes wakes the next poll.
+        odometry.drain_read_notifications();
+        left.drain_read_notifications();
+        right.drain_read_notifications();
         loop {
             let mut busy = false;
             while let Ok(Some(o)) = odometry.try_take_one_with(OdometryDecoder) {
                 busy = true;
+                let received = o.receive_instant;
                 let out = {
                     let mut st = state.borrow_mut();
                     match o.into_value() {
@@ -352,12 +359,15 @@ pub fn run(p: &Params, stop: &Arc<AtomicBool>) -> Result<BridgeCounters, DdsErro
                     }
                 };
                 published += send(&vio, out, &vio_service);
+                latency.record(&received);
             }
+            // One image per camera, then the odometry again: a pose never waits behind more
+            // than two image copies.
             for (reader, side, name) in [
                 (&left, Side::Left, &r.left_image_topic),
                 (&right, Side::Right, &r.right_image_topic),
             ] {
-                while let Ok(Some(s)) = reader.try_take_one_with(ImageDecoder {
+                if let Ok(Some(s)) = reader.try_take_one_with(ImageDecoder {
                     side,
                     state: &state,
                 }) {
@@ -399,9 +409,43 @@ pub fn run(p: &Params, stop: &Arc<AtomicBool>) -> Result<BridgeCounters, DdsErro
             );
         }
     }
-    let counters = state.borrow().bridge.counters.clone();
+    let mut counters = state.borrow().bridge.counters.clone();
+    latency.fill(&mut counters);
     tracing::info!(published, "bridge stopped");
     Ok(counters)
+}
+
+/// Time from an odometry message's arrival in the DDS reader to its VIO sample's iceoryx2
+/// send: the bridge's own share of the pose path. The latest [`PoseLatency::KEPT`] are kept.
+#[derive(Default)]
+struct PoseLatency {
+    ms: Vec<f64>,
+    next: usize,
+}
+
+impl PoseLatency {
+    const KEPT: usize = 100_000;
+
+    fn record(&mut self, received: &rustdds::Timestamp) {
+        let ms = rustdds::Timestamp::now()
+            .duration_since(*received)
+            .to_nanoseconds() as f64
+            * 1e-6;
+        if self.ms.len() < Self::KEPT {
+            self.ms.push(ms);
+        } else {
+            self.ms[self.next] = ms;
+        }
+        self.next = (self.next + 1) % Self::KEPT;
+    }
+
+    fn fill(&self, c: &mut BridgeCounters) {
+        let mut v = self.ms.clone();
+        v.sort_by(f64::total_cmp);
+        c.pose_latency_ms_p50 = crate::util::stats::percentile(&v, 0.5);
+        c.pose_latency_ms_p99 = crate::util::stats::percentile(&v, 0.99);
+        c.pose_latency_ms_max = v.last().copied().unwrap_or(f64::NAN);
+    }
 }
 
 /// Publishes the bridge's output; returns how many messages went out.

@@ -8,7 +8,7 @@
 
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 
-use super::cdr::{CdrError, CdrReader, Encoding};
+use super::cdr::{CdrError, CdrReader, CdrWriter, Encoding};
 
 pub const ODOMETRY_TYPE: &str = "nav_msgs::msg::dds_::Odometry_";
 pub const IMAGE_TYPE: &str = "sensor_msgs::msg::dds_::Image_";
@@ -78,6 +78,8 @@ pub fn decode_odometry(body: &[u8], enc: Encoding) -> Result<Odometry, CdrError>
     let cov = r.f64_array::<36>("pose.covariance")?;
     let lin = vec3(&mut r, "twist.twist.linear")?;
     let ang = vec3(&mut r, "twist.twist.angular")?;
+    // Read, though unused, so that a message cut short anywhere is refused.
+    let _twist_covariance = r.f64_array::<36>("twist.covariance")?;
     finite("pose.pose.position", p.as_slice())?;
     finite("pose.pose.orientation", &q)?;
     finite("twist.twist", &[lin.x, lin.y, lin.z, ang.x, ang.y, ang.z])?;
@@ -200,9 +202,7 @@ impl Image<'_> {
             let src = &self.data[y * step..];
             match self.encoding {
                 PixelEncoding::Mono8 => {
-                    for (d, s) in dst.iter_mut().zip(&src[..w]) {
-                        d.write(*s);
-                    }
+                    dst.write_copy_of_slice(&src[..w]);
                 }
                 PixelEncoding::Bgr8 | PixelEncoding::Rgb8 => {
                     let (ri, bi) = if self.encoding == PixelEncoding::Rgb8 {
@@ -222,64 +222,75 @@ impl Image<'_> {
     }
 }
 
+fn encode_header(w: &mut CdrWriter, t_ns: u64, frame: &str) {
+    w.i32((t_ns / 1_000_000_000) as i32);
+    w.u32((t_ns % 1_000_000_000) as u32);
+    w.string(frame);
+}
+
+/// `nav_msgs/msg/Odometry` as XCDR1 (the body, without the encapsulation header), with a
+/// 1 cm / 0.5 deg pose covariance; for the bridge's benchmark and tests.
+pub fn encode_odometry(
+    t_ns: u64,
+    world_from_child: &Isometry3<f64>,
+    v_child: Vector3<f64>,
+) -> Vec<u8> {
+    let mut w = CdrWriter::default();
+    encode_header(&mut w, t_ns, "odom");
+    w.string("imu");
+    let p = world_from_child.translation.vector;
+    let q = world_from_child.rotation.coords;
+    [p.x, p.y, p.z, q.x, q.y, q.z, q.w]
+        .iter()
+        .for_each(|x| w.f64(*x));
+    let var = [1e-4, 1e-4, 1e-4, 7.6e-5, 7.6e-5, 7.6e-5];
+    (0..36).for_each(|i| w.f64(if i % 7 == 0 { var[i / 7] } else { 0.0 }));
+    [v_child.x, v_child.y, v_child.z, 0.0, 0.0, 0.0]
+        .iter()
+        .for_each(|x| w.f64(*x));
+    (0..36).for_each(|_| w.f64(0.0));
+    w.0
+}
+
+/// `sensor_msgs/msg/Image` as XCDR1 (the body); for the bridge's benchmark and tests.
+pub fn encode_image(
+    t_ns: u64,
+    width: u32,
+    height: u32,
+    encoding: &str,
+    step: u32,
+    data: &[u8],
+) -> Vec<u8> {
+    let mut w = CdrWriter::default();
+    encode_header(&mut w, t_ns, "camera");
+    w.u32(height);
+    w.u32(width);
+    w.string(encoding);
+    w.u8(0);
+    w.u32(step);
+    w.bytes(data);
+    w.0
+}
+
 #[cfg(test)]
-pub(crate) mod tests {
+mod tests {
     use super::*;
 
-    /// A little-endian XCDR1 writer of the two messages, for tests (the CI tests use Python
-    /// writers, which are independent of this code).
-    #[derive(Default)]
-    pub struct Writer(pub Vec<u8>);
-
-    impl Writer {
-        fn align(&mut self, n: usize) {
-            while !self.0.len().is_multiple_of(n) {
-                self.0.push(0);
-            }
-        }
-        pub fn u32(&mut self, v: u32) {
-            self.align(4);
-            self.0.extend(v.to_le_bytes());
-        }
-        pub fn f64(&mut self, v: f64) {
-            self.align(8);
-            self.0.extend(v.to_le_bytes());
-        }
-        pub fn string(&mut self, s: &str) {
-            self.u32(s.len() as u32 + 1);
-            self.0.extend(s.as_bytes());
-            self.0.push(0);
-        }
-        pub fn header(&mut self, t_ns: u64, frame: &str) {
-            self.u32((t_ns / 1_000_000_000) as u32);
-            self.u32((t_ns % 1_000_000_000) as u32);
-            self.string(frame);
-        }
+    fn odometry_bytes(t_ns: u64, p: [f64; 3], q_xyzw: [f64; 4], v_child: [f64; 3]) -> Vec<u8> {
+        let q = Quaternion::new(q_xyzw[3], q_xyzw[0], q_xyzw[1], q_xyzw[2]);
+        encode_odometry(
+            t_ns,
+            &Isometry3::from_parts(
+                Translation3::new(p[0], p[1], p[2]),
+                UnitQuaternion::new_unchecked(q),
+            ),
+            Vector3::from(v_child),
+        )
     }
 
-    pub fn odometry_bytes(t_ns: u64, p: [f64; 3], q_xyzw: [f64; 4], v_child: [f64; 3]) -> Vec<u8> {
-        let mut w = Writer::default();
-        w.header(t_ns, "odom");
-        w.string("imu");
-        p.iter().chain(&q_xyzw).for_each(|x| w.f64(*x));
-        (0..36).for_each(|i| w.f64(if i % 7 == 0 { 1e-4 } else { 0.0 }));
-        v_child.iter().chain(&[0.0; 3]).for_each(|x| w.f64(*x));
-        (0..36).for_each(|_| w.f64(0.0));
-        w.0
-    }
-
-    pub fn image_bytes(t_ns: u64, w_px: u32, h_px: u32, encoding: &str, data: &[u8]) -> Vec<u8> {
-        let mut w = Writer::default();
-        w.header(t_ns, "cam");
-        w.u32(h_px);
-        w.u32(w_px);
-        w.string(encoding);
-        w.0.push(0);
+    fn image_bytes(t_ns: u64, w_px: u32, h_px: u32, encoding: &str, data: &[u8]) -> Vec<u8> {
         let bpp = if encoding == "mono8" { 1 } else { 3 };
-        w.u32(w_px * bpp);
-        w.u32(data.len() as u32);
-        w.0.extend(data);
-        w.0
+        encode_image(t_ns, w_px, h_px, encoding, w_px * bpp, data)
     }
 
     const LE1: Encoding = Encoding {
