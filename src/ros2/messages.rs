@@ -202,7 +202,16 @@ impl Image<'_> {
             let src = &self.data[y * step..];
             match self.encoding {
                 PixelEncoding::Mono8 => {
-                    dst.write_copy_of_slice(&src[..w]);
+                    // SAFETY: `MaybeUninit<u8>` has the layout of `u8`; `dst` and `src` hold
+                    // at least `w` bytes each (the row was checked against `data`) and do not
+                    // overlap (one is the message buffer, the other the loan).
+                    unsafe {
+                        std::ptr::copy_nonoverlapping(
+                            src.as_ptr(),
+                            dst.as_mut_ptr().cast::<u8>(),
+                            w,
+                        );
+                    }
                 }
                 PixelEncoding::Bgr8 | PixelEncoding::Rgb8 => {
                     let (ri, bi) = if self.encoding == PixelEncoding::Rgb8 {
