@@ -366,8 +366,8 @@ ros2:
   # unit: s; range: [0.1, 60]; default: 2.0
   odometry_history_s: 2.0
   # stereo pairs held while their second image or odometry past their stamp is awaited (each holds one shared-memory keyframe); the oldest is dropped and counted beyond this
-  # unit: pairs; range: [1, 64]; default: 4
-  pending_pairs: 4
+  # unit: pairs; range: [1, 64]; default: 8
+  pending_pairs: 8
   # larger images are refused (and counted) before anything is allocated for them
   # unit: px; range: [1024, 67108864]; default: 4194304
   max_image_pixels: 4194304

@@ -16,6 +16,7 @@ const FLIGHT_CODE: &[&str] = &[
     "fc_link",
     "map_store",
     "daemon",
+    "ros2",
 ];
 const TOOLING: &[&str] = &["sitl", "eval", "bench", "dataset", "cli"];
 

@@ -870,7 +870,7 @@ define_params! {
         odometry_history_s: f64 = 2.0,
             kind: Kind::Real { min: 0.1, max: 60.0 }, unit: "s", mav: None, live: false,
             doc: "odometry kept to interpolate the pose at an image stamp; older images are dropped";
-        pending_pairs: u32 = 4,
+        pending_pairs: u32 = 8,
             kind: Kind::Int { min: 1, max: 64 }, unit: "pairs", mav: None, live: false,
             doc: "stereo pairs held while their second image or odometry past their stamp is awaited (each holds one shared-memory keyframe); the oldest is dropped and counted beyond this";
         max_image_pixels: u32 = 4194304,

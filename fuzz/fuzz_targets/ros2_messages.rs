@@ -1,0 +1,32 @@
+//! The ROS 2 message decoders of `relocd bridge ros2`: arbitrary bytes, under every CDR
+//! encapsulation the bridge takes, decode to an error or to a message that holds what the
+//! decoder promises; a decoded image's rows fit its data, and turning it into mono8 stays inside.
+#![no_main]
+
+use libfuzzer_sys::fuzz_target;
+use relocd::ros2::cdr::Encoding;
+use relocd::ros2::messages::{decode_image, decode_odometry};
+
+fuzz_target!(|data: &[u8]| {
+    let Ok((enc, body)) = Encoding::split_encapsulated(data) else {
+        return;
+    };
+    if let Ok(o) = decode_odometry(body, enc) {
+        let q = o.world_from_child.rotation.coords;
+        assert!((q.norm() - 1.0).abs() < 1e-9, "|q| = {}", q.norm());
+        assert!(
+            o.world_from_child
+                .translation
+                .vector
+                .iter()
+                .all(|x| x.is_finite())
+        );
+    }
+    // Small enough that the fuzzer reaches accepted images; the bridge's default is 4 Mpx.
+    if let Ok(im) = decode_image(body, enc, 1 << 16) {
+        let n = im.width as usize * im.height as usize;
+        assert!(n <= 1 << 16);
+        let mut out = vec![std::mem::MaybeUninit::new(0u8); n];
+        im.write_mono8(&mut out);
+    }
+});
