@@ -152,6 +152,18 @@ def image(t_ns, pixels, encoding="mono8"):
     )
 
 
+def read_feed(path):
+    """The feed's rows: ([t_ns, odometry, 10 pose and velocity numbers], left, right, black)."""
+    rows = []
+    with open(path) as f:
+        for r in csv.reader(f):
+            if not r or r[0].startswith("#"):
+                continue
+            nums = [int(r[0]), int(r[1])] + [float(x) for x in r[2:12]]
+            rows.append((nums, r[12], r[13], r[14] == "1"))
+    return rows
+
+
 def wait_matched(writers, timeout_s):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -175,13 +187,7 @@ def main():
     ap.add_argument("--bad", action="store_true")
     a = ap.parse_args()
 
-    rows = []
-    with open(a.feed) as f:
-        for r in csv.reader(f):
-            if not r or r[0].startswith("#"):
-                continue
-            nums = [int(r[0]), int(r[1])] + [float(x) for x in r[2:12]]
-            rows.append((nums, r[12], r[13], r[14] == "1"))
+    rows = read_feed(a.feed)
 
     dp = DomainParticipant(a.domain)
     # Sensor-data QoS for the images (best effort, as camera drivers publish); the odometry

@@ -79,7 +79,8 @@ fn sitl(out: &Path, input: &str) -> Value {
 }
 
 #[test]
-fn the_default_mission_through_ros2_gets_the_worlds_and_merges_of_the_iceoryx2_replay() {
+fn the_default_mission_through_ros2_and_as_a_bag_gets_the_worlds_and_merges_of_the_iceoryx2_replay()
+{
     let dir = tempfile::tempdir().expect("tempdir");
     let ros = sitl(&dir.path().join("ros2"), "ros2");
     let out = dir.path().join("ros2");
@@ -117,6 +118,101 @@ fn the_default_mission_through_ros2_gets_the_worlds_and_merges_of_the_iceoryx2_r
     // The bridge found every re-initialisation itself (ROS odometry has no session id).
     let log = std::fs::read_to_string(out.join("ros2_publisher.log")).expect("publisher log");
     assert!(log.contains("published 1201 frames"), "{log}");
+
+    // The same flight as a rosbag2 MCAP file from an independent writer (Python mcap, Cyclone
+    // DDS's CDR), replayed with `relocd sitl --bag`: the same worlds and merges.
+    let p = Params::load(&out.join("params.yaml")).expect("params.yaml");
+    let bag = dir.path().join("flight.mcap");
+    let status = Command::new(common::venv_python())
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl/ros2_bag_writer.py"))
+        .arg(out.join("ros2_feed.csv"))
+        .arg(&bag)
+        .args(["--odometry", &p.ros2.odometry_topic])
+        .args(["--left", &p.ros2.left_image_topic])
+        .args(["--right", &p.ros2.right_image_topic])
+        // A 4 Hz camera: the keyframe rate, and a bag of about 120 MB rather than 600.
+        .args(["--image-every", "5"])
+        .status()
+        .expect("ros2_bag_writer.py");
+    assert!(status.success());
+    let replayed = bag_replay(&bag, &out.join("params.yaml"), &dir.path().join("bag"));
+    assert_eq!(replayed["worlds_created"], 4, "{replayed}");
+    assert_eq!(replayed["worlds_unmerged"], 0, "{replayed}");
+    assert!(replayed["damaged"].is_null(), "{replayed}");
+    let merge_links = |r: &Value| -> Vec<String> {
+        r["merges"]
+            .as_array()
+            .expect("merges")
+            .iter()
+            .map(|m| m.as_str().unwrap_or("").to_string())
+            .collect()
+    };
+    let iox_links: Vec<String> = links(&iox)
+        .iter()
+        .enumerate()
+        .map(|(i, l)| format!("world {} {}", i + 1, l.as_str().unwrap_or("")))
+        .collect();
+    assert_eq!(merge_links(&replayed), iox_links, "{replayed}");
+    assert!(
+        replayed["ate_corrected_m"]
+            .as_f64()
+            .is_some_and(|a| a <= 0.10),
+        "{replayed}"
+    );
+    assert_eq!(replayed["bridge"]["sessions"], 4, "{replayed}");
+
+    // A truncated bag replays up to the damage and says so.
+    let cut = dir.path().join("cut.mcap");
+    let bytes = std::fs::read(&bag).expect("bag");
+    std::fs::write(&cut, &bytes[..bytes.len() / 8]).expect("cut bag");
+    let short = bag_replay(&cut, &out.join("params.yaml"), &dir.path().join("cut"));
+    assert!(short["damaged"].is_string(), "{short}");
+    assert!(
+        short["bridge"]["vio_samples_published"].as_u64() > Some(0),
+        "{short}"
+    );
+
+    // A bag without the configured topics is one clear error naming the topic.
+    let wrong = dir.path().join("wrong.yaml");
+    std::fs::write(&wrong, "ros2:\n  odometry_topic: /no/such/odom\n").expect("params");
+    let o = relocd()
+        .args(["sitl", "--bag"])
+        .arg(&bag)
+        .arg("--params")
+        .arg(&wrong)
+        .arg("--out")
+        .arg(dir.path().join("wrong"))
+        .output()
+        .expect("relocd sitl --bag");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("/no/such/odom") && err.contains("flight.mcap"),
+        "{err}"
+    );
+}
+
+fn bag_replay(bag: &Path, params: &Path, out: &Path) -> Value {
+    let o = relocd()
+        .args(["sitl", "--json", "--bag"])
+        .arg(bag)
+        .arg("--params")
+        .arg(params)
+        .arg("--ground-truth")
+        .arg(params.with_file_name("ros2_truth.tum"))
+        .arg("--out")
+        .arg(out)
+        .output()
+        .expect("relocd sitl --bag");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "relocd sitl --bag failed: {}\n{stdout}\n{}",
+        o.status,
+        String::from_utf8_lossy(&o.stderr)
+    );
+    eprintln!("{stdout}");
+    serde_json::from_str(stdout.lines().last().expect("a JSON line")).expect("JSON")
 }
 
 const T0: u64 = 1_700_000_000_000_000_000;

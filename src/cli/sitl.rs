@@ -14,8 +14,19 @@ use super::replay_options;
 #[derive(Args)]
 pub struct ReplayArgs {
     /// Mission file (see missions/).
-    #[arg(required = true)]
+    #[arg(required_unless_present = "bag")]
     mission: Option<PathBuf>,
+    /// Replay a rosbag2 MCAP file instead of a mission: its `ros2` topics (odometry, stereo
+    /// images) through the bridge's rules into the daemon, in lockstep (needs --params).
+    #[arg(long, conflicts_with = "mission", requires = "params")]
+    bag: Option<PathBuf>,
+    /// With --bag: the parameters (ros2 topics and extrinsic, camera calibration) of the
+    /// vehicle that recorded it.
+    #[arg(long)]
+    params: Option<PathBuf>,
+    /// With --bag: ground truth of the FLU body as a TUM file, for the ATE.
+    #[arg(long, requires = "bag")]
+    ground_truth: Option<PathBuf>,
     /// Folder for the report, the .tlog, the TUM files and the plots.
     #[arg(long, required = true)]
     out: Option<PathBuf>,
@@ -97,7 +108,61 @@ pub fn command(replay: ReplayArgs, action: Option<SitlAction>) -> anyhow::Result
     }
 }
 
+fn run_bag(args: ReplayArgs, bag: PathBuf) -> anyhow::Result<ExitCode> {
+    let (Some(out), Some(params)) = (args.out, args.params) else {
+        anyhow::bail!("relocd sitl --bag needs --params FILE and --out DIR");
+    };
+    let options = replay_options(out.clone(), false, replay::ReplayInput::Iceoryx2)?;
+    let r = relocd::sitl::bag::run_bag(
+        &bag,
+        &params,
+        args.ground_truth.as_deref(),
+        &options,
+        &mut |l| println!("{l}"),
+    )
+    .with_context(|| format!("replaying {}", bag.display()))?;
+    let c = &r.bridge;
+    println!(
+        "bag {}: {} messages ({} on other topics), {} odometry ({} bad, {} out of order), {} images ({} bad), {} VIO samples, {} keyframes, {} sessions",
+        r.bag,
+        r.messages,
+        r.other_topics.values().sum::<u64>(),
+        c.odometry_received,
+        c.odometry_bad,
+        c.odometry_out_of_order,
+        c.images_received,
+        c.images_bad,
+        c.vio_samples_published,
+        c.keyframes_published,
+        c.sessions
+    );
+    if let Some(d) = &r.damaged {
+        println!("bag damaged: {d}; replayed up to there");
+    }
+    println!(
+        "worlds: {} created, {} unmerged; loops accepted {}; merges {:?}; reset_counter steps {}",
+        r.worlds_created, r.worlds_unmerged, r.loops_accepted, r.merges, r.reset_steps
+    );
+    match r.ate_corrected_m {
+        Some(a) => println!(
+            "ATE corrected {a:.3} m over {} keyframes of world 0's set",
+            r.keyframes_compared
+        ),
+        None => println!("no ground truth given (--ground-truth): no ATE"),
+    }
+    let json = serde_json::to_string_pretty(&r)?;
+    std::fs::write(out.join("report.json"), &json)
+        .with_context(|| format!("writing {}", out.join("report.json").display()))?;
+    if args.json {
+        println!("{}", serde_json::to_string(&r)?);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
+    if let Some(bag) = args.bag.clone() {
+        return run_bag(args, bag);
+    }
     let (Some(mission_file), Some(out)) = (args.mission, args.out) else {
         anyhow::bail!("relocd sitl needs a MISSION file and --out DIR");
     };

@@ -1,6 +1,7 @@
 //! Software-in-the-loop: missions, the synthetic sequence renderer, the simulated VIO, the
 //! replay through the real daemon and its report, and the viewpoint sweep built on them.
 
+pub mod bag;
 pub mod flight;
 pub mod mission;
 pub mod render;

@@ -75,7 +75,10 @@ pub enum SitlError {
     },
 }
 
-fn io<'a>(what: &'static str, path: &'a Path) -> impl Fn(std::io::Error) -> SitlError + 'a {
+pub(super) fn io<'a>(
+    what: &'static str,
+    path: &'a Path,
+) -> impl Fn(std::io::Error) -> SitlError + 'a {
     move |source| SitlError::Io {
         what,
         path: path.to_path_buf(),
@@ -355,7 +358,7 @@ fn mission_params(mission: &Mission) -> Result<Params, SitlError> {
     Ok(p)
 }
 
-fn free_udp_port() -> Result<u16, SitlError> {
+pub(super) fn free_udp_port() -> Result<u16, SitlError> {
     std::net::UdpSocket::bind("127.0.0.1:0")
         .and_then(|s| s.local_addr())
         .map(|a| a.port())
@@ -388,19 +391,19 @@ pub(super) fn wall_ns() -> i64 {
 
 /// How long the daemon may take to start, to handle one message, and to finish the queue.
 const START_TIMEOUT: Duration = Duration::from_secs(30);
-const STEP_TIMEOUT: Duration = Duration::from_secs(30);
+pub(super) const STEP_TIMEOUT: Duration = Duration::from_secs(30);
 pub(super) const DRAIN_TIMEOUT: Duration = Duration::from_secs(120);
 /// The daemon's link sends what it took within a few ms; this leaves the last poses time to
 /// reach the stand-in before the daemon is stopped.
-const LINK_FLUSH: Duration = Duration::from_millis(300);
+pub(super) const LINK_FLUSH: Duration = Duration::from_millis(300);
 pub(super) const PROGRESS_LINE_PERIOD: Duration = Duration::from_secs(5);
 
 type Service = iceoryx2::service::ipc::Service;
 
 /// The daemon child process and its progress service: the replay's view of how far it got.
 pub(super) struct DaemonWatch {
-    child: Guard,
-    progress: iceoryx2::port::subscriber::Subscriber<Service, Progress, ()>,
+    pub(super) child: Guard,
+    pub(super) progress: iceoryx2::port::subscriber::Subscriber<Service, Progress, ()>,
     pub(super) latest: Progress,
 }
 
@@ -423,7 +426,7 @@ impl DaemonWatch {
     }
 
     /// Waits for the daemon's first progress message, sent once its ports are open.
-    fn started(&mut self) -> Result<(), SitlError> {
+    pub(super) fn started(&mut self) -> Result<(), SitlError> {
         let start = Instant::now();
         while self.poll()?.is_none() {
             if start.elapsed() > START_TIMEOUT {
@@ -480,7 +483,7 @@ impl DaemonWatch {
     }
 
     /// Stops the daemon with SIGTERM and reads the JSON summary it prints last.
-    fn stop(&mut self, daemon_bin: &Path) -> Result<RunSummary, SitlError> {
+    pub(super) fn stop(&mut self, daemon_bin: &Path) -> Result<RunSummary, SitlError> {
         let mut child = self
             .child
             .0
@@ -505,7 +508,11 @@ impl DaemonWatch {
 }
 
 /// Starts `sitl/fc_standin.py` on `udpin:127.0.0.1:PORT`, recording `tlog`; waits for READY.
-fn start_standin(options: &ReplayOptions, port: u16, tlog: &Path) -> Result<Guard, SitlError> {
+pub(super) fn start_standin(
+    options: &ReplayOptions,
+    port: u16,
+    tlog: &Path,
+) -> Result<Guard, SitlError> {
     let mut standin = Guard(Some(
         Command::new(&options.python)
             .arg(&options.standin)
@@ -541,7 +548,7 @@ fn start_standin(options: &ReplayOptions, port: u16, tlog: &Path) -> Result<Guar
 /// Starts `relocd run` on `params_file`, its log in `out/daemon.log` (`daemon.N.log` for the
 /// N-th restart) and its state folder in a fresh `out/state` (a replay never inherits a
 /// ground station's changes).
-fn start_daemon(
+pub(super) fn start_daemon(
     options: &ReplayOptions,
     params_file: &Path,
     trajectory_csv: &Path,
@@ -612,7 +619,7 @@ impl ReplayPorts {
 }
 
 /// Subscribes to the daemon's progress service.
-fn progress_subscriber(
+pub(super) fn progress_subscriber(
     params: &Params,
 ) -> Result<iceoryx2::port::subscriber::Subscriber<Service, Progress, ()>, SitlError> {
     let node = ipc::node()?;

@@ -133,6 +133,18 @@ pub(super) fn fly(
     let feed = out.join("ros2_feed.csv");
     let published = out.join("ros2_published.csv");
     write_feed(&feed, seq, vio)?;
+    // The FLU body's truth at every frame, beside the feed: what a bag made from the feed is
+    // compared with (`relocd sitl --bag ... --ground-truth`).
+    let imu_from_flu = flu_from_imu().inverse();
+    let truth: Vec<crate::trajectory::StampedPose> = seq
+        .frames
+        .iter()
+        .map(|f| crate::trajectory::StampedPose {
+            t_ns: f.t_ns,
+            world_from_body: f.truth_imu * imu_from_flu,
+        })
+        .collect();
+    crate::trajectory::write_tum(&out.join("ros2_truth.tum"), &truth)?;
     let cyclone = out.join("cyclonedds.xml");
     std::fs::write(&cyclone, cyclonedds_config()).map_err(|e| SitlError::Io {
         what: "writing",
