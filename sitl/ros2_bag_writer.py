@@ -15,12 +15,10 @@ import argparse
 import os
 import sys
 
-import numpy as np
-from PIL import Image as PILImage
 from mcap.writer import CompressionType, Writer
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from ros2_publisher import image, odometry, read_feed  # noqa: E402
+from ros2_publisher import image, odometry, read_feed, stereo_pixels  # noqa: E402
 
 # The message definitions as rosbag2 stores them (the top type, then each nested type).
 SEP = "\n" + "=" * 80 + "\n"
@@ -68,7 +66,6 @@ def main():
         odo_ch = w.register_channel(a.odometry, "cdr", odo_schema)
         left_ch = w.register_channel(a.left, "cdr", img_schema)
         right_ch = w.register_channel(a.right, "cdr", img_schema)
-        black = None
         for seq, (nums, left, right, is_black) in enumerate(rows):
             t_ns = nums[0]
             if nums[1]:
@@ -76,13 +73,7 @@ def main():
                               data=odometry(t_ns, nums).serialize())
             if seq % a.image_every:
                 continue
-            if is_black:
-                if black is None:
-                    black = np.zeros_like(np.asarray(PILImage.open(left).convert("L")))
-                l_px = r_px = black
-            else:
-                l_px = np.asarray(PILImage.open(left).convert("L"))
-                r_px = np.asarray(PILImage.open(right).convert("L"))
+            l_px, r_px = stereo_pixels(left, right, is_black)
             w.add_message(left_ch, log_time=t_ns, publish_time=t_ns, sequence=seq,
                           data=image(t_ns, l_px).serialize())
             w.add_message(right_ch, log_time=t_ns, publish_time=t_ns, sequence=seq,

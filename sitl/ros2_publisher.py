@@ -164,6 +164,14 @@ def read_feed(path):
     return rows
 
 
+def stereo_pixels(left, right, black):
+    """A row's mono8 images: its PNGs, or black images of their size (a blocked camera)."""
+    l_px = np.asarray(PILImage.open(left).convert("L"))
+    if black:
+        return np.zeros_like(l_px), np.zeros_like(l_px)
+    return l_px, np.asarray(PILImage.open(right).convert("L"))
+
+
 def wait_matched(writers, timeout_s):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -216,7 +224,6 @@ def main():
         time.sleep(0.5)
 
     start = time.monotonic()
-    black = None
     with open(a.published, "w") as out:
         for i, (nums, left, right, is_black) in enumerate(rows):
             t_ns = nums[0]
@@ -224,13 +231,7 @@ def main():
             wait = due - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
-            if is_black:
-                if black is None:
-                    black = np.zeros_like(np.asarray(PILImage.open(left).convert("L")))
-                l_px = r_px = black
-            else:
-                l_px = np.asarray(PILImage.open(left).convert("L"))
-                r_px = np.asarray(PILImage.open(right).convert("L"))
+            l_px, r_px = stereo_pixels(left, right, is_black)
             wall_ns = time.time_ns()
             if nums[1]:
                 odo_w.write(odometry(t_ns, nums))

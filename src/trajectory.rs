@@ -192,6 +192,23 @@ pub struct KeyframeRow {
     pub ref_from_body: Isometry3<f64>,
 }
 
+/// The reference world of world 0's set (the frame its merged keyframes are in) and how many
+/// worlds of a final keyframe trajectory ended outside that set.
+pub fn first_set(rows: &[KeyframeRow]) -> (u32, u64) {
+    let reference0 = rows
+        .iter()
+        .find(|r| r.world == 0)
+        .map_or(0, |r| r.reference);
+    let mut outside: Vec<u32> = rows
+        .iter()
+        .filter(|r| r.reference != reference0)
+        .map(|r| r.world)
+        .collect();
+    outside.sort_unstable();
+    outside.dedup();
+    (reference0, outside.len() as u64)
+}
+
 /// Header line of the keyframe CSV.
 pub const KEYFRAME_CSV_HEADER: &str = "t_ns,id,world,reference,x_m,y_m,z_m,qx,qy,qz,qw";
 
@@ -257,6 +274,28 @@ pub fn read_keyframes_csv(path: &Path) -> Result<Vec<KeyframeRow>, TrajectoryErr
 mod tests {
     use super::*;
     use crate::util::rng::SimRng;
+
+    #[test]
+    fn the_first_set_is_world_0s_reference_and_counts_worlds_left_outside() {
+        let row = |world, reference| KeyframeRow {
+            t_ns: 0,
+            id: 0,
+            world,
+            reference,
+            ref_from_body: Isometry3::identity(),
+        };
+        // Worlds 1 and 2 joined world 0 (reference 0); world 3 (two keyframes) and 4 did not.
+        let rows = [
+            row(0, 0),
+            row(1, 0),
+            row(2, 0),
+            row(3, 3),
+            row(3, 3),
+            row(4, 3),
+        ];
+        assert_eq!(first_set(&rows), (0, 2));
+        assert_eq!(first_set(&[]), (0, 0));
+    }
 
     #[test]
     fn tum_round_trips_and_reports_bad_lines() {

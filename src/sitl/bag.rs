@@ -276,20 +276,7 @@ pub fn run_bag(
     }
 
     let rows = trajectory::read_keyframes_csv(&trajectory_csv)?;
-    let reference0 = rows
-        .iter()
-        .find(|k| k.world == 0)
-        .map_or(0, |k| k.reference);
-    let mut worlds: Vec<u32> = rows.iter().map(|k| k.world).collect();
-    worlds.sort_unstable();
-    worlds.dedup();
-    let worlds_unmerged = worlds
-        .iter()
-        .filter(|w| {
-            rows.iter()
-                .any(|k| k.world == **w && k.reference != reference0)
-        })
-        .count() as u64;
+    let (reference0, worlds_unmerged) = trajectory::first_set(&rows);
     let (mut est, mut gt): (Vec<Vector3<f64>>, Vec<Vector3<f64>>) = (Vec::new(), Vec::new());
     if let Some(truth) = &truth {
         for k in rows.iter().filter(|k| k.reference == reference0) {

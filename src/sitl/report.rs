@@ -491,10 +491,7 @@ fn corrected_figures<'a>(
     rows: &'a [KeyframeRow],
     by_time: &HashMap<i64, &PublishedSample>,
 ) -> Result<CorrectedFigures<'a>, SitlError> {
-    let reference0 = rows
-        .iter()
-        .find(|r| r.world == 0)
-        .map_or(0, |r| r.reference);
+    let (reference0, worlds_unmerged) = trajectory::first_set(rows);
     let merged: Vec<&KeyframeRow> = rows
         .iter()
         .filter(|r| r.reference == reference0 && by_time.contains_key(&r.t_ns))
@@ -507,16 +504,6 @@ fn corrected_figures<'a>(
     let (ate_m, align) = ate(&est, &truth)?;
     let t: Vec<i64> = merged.iter().map(|r| r.t_ns).collect();
     let rpe_m = rms(&rpe_squares(&est, &truth, &vec![0; est.len()], &t));
-    let mut worlds: Vec<u32> = rows.iter().map(|r| r.world).collect();
-    worlds.sort_unstable();
-    worlds.dedup();
-    let worlds_unmerged = worlds
-        .iter()
-        .filter(|w| {
-            rows.iter()
-                .any(|r| r.world == **w && r.reference != reference0)
-        })
-        .count() as u64;
     Ok(CorrectedFigures {
         reference0,
         merged,
