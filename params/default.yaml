@@ -371,3 +371,21 @@ ros2:
   # larger images are refused (and counted) before anything is allocated for them
   # unit: px; range: [1024, 67108864]; default: 4194304
   max_image_pixels: 4194304
+
+# Flight recording as MCAP (`relocd run --record`, docs/recording.md).
+record:
+  # MCAP file the flight is recorded into (what the daemon received and decided; opens in Foxglove, replays with relocd sitl --recording); {start} is replaced by the start time in UNIX seconds; a relative path is in the state folder; empty: no recording
+  # range: text (may be empty); default: ""
+  path: ""
+  # the stereo images of every Nth accepted keyframe are recorded (1: all, which a replay needs to close the same loops; 0: none; headers are always recorded)
+  # unit: keyframes; range: [0, 10000]; default: 1
+  image_every: 1
+  # recorded images are reduced by this factor in width and height (box average); 1: full size, which a replay needs
+  # unit: factor; range: [1, 8]; default: 1
+  image_downscale: 1
+  # bytes that may wait for the recorder's disk writes; an item that finds the queue full is dropped and counted, never waited for
+  # unit: MiB; range: [1, 16384]; default: 256
+  queue_mb: 256
+  # MCAP chunk compression: none, lz4 (fast, the default) or zstd (smaller, more CPU)
+  # range: none | lz4 | zstd; default: "lz4"
+  compression: "lz4"

@@ -25,6 +25,7 @@ pub mod map_store;
 pub mod params;
 pub mod place;
 pub mod pose_graph;
+pub mod record;
 pub mod ros2;
 pub mod sitl;
 pub mod trajectory;

@@ -40,6 +40,10 @@ enum Command {
         /// world, reference world, position ENU m, quaternion xyzw of the FLU body).
         #[arg(long)]
         trajectory_out: Option<PathBuf>,
+        /// Record the flight as MCAP into this file (overrides `record.path`): what the daemon
+        /// received and decided, for Foxglove and `relocd sitl --recording`.
+        #[arg(long)]
+        record: Option<PathBuf>,
     },
     /// Bridges from other middleware into the daemon's iceoryx2 input.
     Bridge {
@@ -104,7 +108,8 @@ fn main() -> ExitCode {
             state_dir,
             mavlink,
             trajectory_out,
-        } => cli::run::command(params, state_dir, mavlink, trajectory_out),
+            record,
+        } => cli::run::command(params, state_dir, mavlink, trajectory_out, record),
         Command::Bridge { action } => cli::bridge::command(action),
         Command::Sitl { replay, action } => cli::sitl::command(replay, action),
         Command::Eval { action } => cli::eval::command(action),

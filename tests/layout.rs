@@ -17,6 +17,7 @@ const FLIGHT_CODE: &[&str] = &[
     "map_store",
     "daemon",
     "ros2",
+    "record",
 ];
 const TOOLING: &[&str] = &["sitl", "eval", "bench", "dataset", "cli"];
 

@@ -1,13 +1,22 @@
-//! The ROS 2 message decoders of `relocd bridge ros2`: arbitrary bytes, under every CDR
-//! encapsulation the bridge takes, decode to an error or to a message that holds what the
-//! decoder promises; a decoded image's rows fit its data, and turning it into mono8 stays inside.
+//! The CDR message decoders: those of `relocd bridge ros2` and those of flight recordings
+//! (`relocd sitl --recording`). Arbitrary bytes, under every CDR encapsulation taken, decode to
+//! an error or to a message that holds what the decoder promises; a decoded image's rows fit
+//! its data, and turning it into mono8 stays inside.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
 use relocd::ros2::cdr::Encoding;
+use relocd::record::messages as recorded;
 use relocd::ros2::messages::{decode_image, decode_odometry};
 
 fuzz_target!(|data: &[u8]| {
+    let _ = recorded::decode_vio_sample(data);
+    let _ = recorded::decode_keyframe_in(data);
+    let _ = recorded::decode_loop_verdict(data);
+    let _ = recorded::decode_world_merge(data);
+    if let Ok((_, height, step, pixels)) = recorded::decode_raw_image(data) {
+        assert_eq!(pixels.len() as u64, u64::from(step) * u64::from(height));
+    }
     let Ok((enc, body)) = Encoding::split_encapsulated(data) else {
         return;
     };

@@ -198,6 +198,7 @@ pub fn run(
             image_stages,
             map,
             state_dir: None,
+            record: None,
         },
         stop_rx,
     ));

@@ -68,7 +68,7 @@ pub fn bench_memory(
             world_from_body: Isometry3::translation(k as f64 * 0.1, 0.0, 0.0),
         })?;
         let f = synthetic_features(&mut rng, &camera, features)?;
-        store.insert(k as u64, f, t_ns, WorldId(0));
+        store.insert(k as u64, f, (t_ns, WorldId(0), Isometry3::identity()));
     }
     let held = store.stored_bytes() + detector.memory_bytes();
     let after = process::rss_mb().unwrap_or(0.0);

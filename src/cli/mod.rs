@@ -56,6 +56,7 @@ pub fn replay_options(
         daemon_bin: std::env::current_exe().context("finding the relocd binary")?,
         python: layout().python.0.clone(),
         standin: layout().standin_script.0.clone(),
+        record: None,
     })
 }
 

@@ -21,6 +21,7 @@ pub fn command(
     state_dir: Option<PathBuf>,
     mavlink: Option<String>,
     trajectory_out: Option<PathBuf>,
+    record: Option<PathBuf>,
 ) -> anyhow::Result<ExitCode> {
     let params_from = match &params_file {
         Some(_) => "--params".to_string(),
@@ -102,6 +103,18 @@ pub fn command(
                 })?
         }
     };
+    let record = match (&record, params.record.path.trim()) {
+        (None, "") => None,
+        (Some(file), _) => Some((file.clone(), "--record")),
+        (None, p) => Some((relocd::record::recording_path(p, &state_dir), "record.path")),
+    };
+    let record = match record {
+        None => None,
+        Some((file, from)) => {
+            file_line("flight recording", &file, from);
+            Some(start_recording(&file, &params, descriptor.identity())?)
+        }
+    };
     let image_stages = calibration.map(|c| (descriptor, c));
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -122,6 +135,7 @@ pub fn command(
                 image_stages,
                 map,
                 state_dir: Some(state_dir),
+                record,
             },
             stop_rx,
         )
@@ -147,6 +161,38 @@ pub fn command(
         serde_json::to_string(&outcome.summary).context("summary as JSON")?
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// Opens the flight recording, with the parameters, the model's identity and the calibration's
+/// files in it, so that `relocd sitl --recording` can replay it on another computer.
+fn start_recording(
+    file: &std::path::Path,
+    params: &Params,
+    model_identity: &str,
+) -> anyhow::Result<relocd::record::RecordSession> {
+    use relocd::geometry::calibration::StereoCalibration;
+    let mut calibration_files = Vec::new();
+    if !params.camera.calibration.is_empty() {
+        for (name, path) in
+            StereoCalibration::source_files(std::path::Path::new(&params.camera.calibration))
+        {
+            let text = relocd::util::text_file::read_text(
+                &path,
+                relocd::util::text_file::CONFIG_MAX_BYTES,
+            )
+            .with_context(|| format!("reading {} for the recording", path.display()))?;
+            calibration_files.push((name, text.into_bytes()));
+        }
+    }
+    relocd::record::RecordSession::start(
+        file,
+        relocd::record::StartInfo {
+            params,
+            model_identity: model_identity.to_string(),
+            calibration_files,
+        },
+    )
+    .context("start-up of the flight recording")
 }
 
 /// The state folder, created owner-only when missing (it holds the signing timestamp).

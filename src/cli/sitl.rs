@@ -14,16 +14,23 @@ use super::replay_options;
 #[derive(Args)]
 pub struct ReplayArgs {
     /// Mission file (see missions/).
-    #[arg(required_unless_present = "bag")]
+    #[arg(required_unless_present_any = ["bag", "recording"])]
     mission: Option<PathBuf>,
     /// Replay a rosbag2 MCAP file instead of a mission: its `ros2` topics (odometry, stereo
     /// images) through the bridge's rules into the daemon, in lockstep (needs --params).
     #[arg(long, conflicts_with = "mission", requires = "params")]
     bag: Option<PathBuf>,
+    /// Replay a flight recording (`relocd run --record`) through a fresh daemon and compare
+    /// its loops and merges with the live run's; its own parameters unless --params is given.
+    #[arg(long, conflicts_with_all = ["mission", "bag"])]
+    recording: Option<PathBuf>,
     /// With --bag: the parameters (ros2 topics and extrinsic, camera calibration) of the
-    /// vehicle that recorded it.
+    /// vehicle that recorded it. With --recording: parameters to try instead of the recorded.
     #[arg(long)]
     params: Option<PathBuf>,
+    /// The daemon records the replayed flight into this MCAP file (as `relocd run --record`).
+    #[arg(long, conflicts_with = "recording")]
+    record: Option<PathBuf>,
     /// With --bag: ground truth of the FLU body as a TUM file, for the ATE.
     #[arg(long, requires = "bag")]
     ground_truth: Option<PathBuf>,
@@ -112,7 +119,8 @@ fn run_bag(args: ReplayArgs, bag: PathBuf) -> anyhow::Result<ExitCode> {
     let (Some(out), Some(params)) = (args.out, args.params) else {
         anyhow::bail!("relocd sitl --bag needs --params FILE and --out DIR");
     };
-    let options = replay_options(out.clone(), false, replay::ReplayInput::Iceoryx2)?;
+    let mut options = replay_options(out.clone(), false, replay::ReplayInput::Iceoryx2)?;
+    options.record = args.record.clone();
     let r = relocd::sitl::bag::run_bag(
         &bag,
         &params,
@@ -159,9 +167,67 @@ fn run_bag(args: ReplayArgs, bag: PathBuf) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+fn run_recording(args: ReplayArgs, recording: PathBuf) -> anyhow::Result<ExitCode> {
+    let Some(out) = args.out else {
+        anyhow::bail!("relocd sitl --recording needs --out DIR");
+    };
+    let options = replay_options(out.clone(), false, replay::ReplayInput::Iceoryx2)?;
+    let r = relocd::sitl::recording::run_recording(
+        &recording,
+        args.params.as_deref(),
+        &options,
+        &mut |l| println!("{l}"),
+    )
+    .context("replaying the recording")?;
+    println!(
+        "recording {}: {} messages, {} VIO samples, {} keyframes ({} without images), {} bad; parameters from {}",
+        r.recording,
+        r.messages,
+        r.vio_samples,
+        r.keyframes,
+        r.keyframes_without_images,
+        r.bad_messages,
+        r.params_from
+    );
+    if let Some(d) = &r.damaged {
+        println!("recording damaged: {d}; replayed up to there");
+    }
+    if r.model_identity_live != r.model_identity_replay {
+        println!(
+            "descriptor model differs: live {}, replay {}",
+            r.model_identity_live, r.model_identity_replay
+        );
+    }
+    for (name, d) in [("live", &r.live), ("replay", &r.replay)] {
+        println!(
+            "{name}: {} candidates, {} loops accepted, merges {:?}",
+            d.candidates,
+            d.loops_accepted.len(),
+            d.merges
+                .iter()
+                .map(|m| format!("world {} joined {} ({})", m.world, m.reference, m.link))
+                .collect::<Vec<_>>()
+        );
+    }
+    match &r.first_difference {
+        None => println!("same loops and merges as the live run"),
+        Some(d) => println!("differs from the live run: {d}"),
+    }
+    let json = serde_json::to_string_pretty(&r)?;
+    std::fs::write(out.join("report.json"), &json)
+        .with_context(|| format!("writing {}", out.join("report.json").display()))?;
+    if args.json {
+        println!("{}", serde_json::to_string(&r)?);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
     if let Some(bag) = args.bag.clone() {
         return run_bag(args, bag);
+    }
+    if let Some(recording) = args.recording.clone() {
+        return run_recording(args, recording);
     }
     let (Some(mission_file), Some(out)) = (args.mission, args.out) else {
         anyhow::bail!("relocd sitl needs a MISSION file and --out DIR");
@@ -191,7 +257,8 @@ fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
         Input::Ros2 => replay::ReplayInput::Ros2,
     };
     let realtime = args.realtime || input == replay::ReplayInput::Ros2;
-    let options = replay_options(out.clone(), realtime, input)?;
+    let mut options = replay_options(out.clone(), realtime, input)?;
+    options.record = args.record.clone();
     let record = replay::run_replay(&mission, &seq, &vio, &options, &mut |l| println!("{l}"))
         .context("replaying the mission through the daemon")?;
     let r = report::build_report(&mission, &seq, &record, realtime, &out)

@@ -12,7 +12,7 @@ use std::collections::{BTreeMap, VecDeque};
 use std::sync::mpsc::{SyncSender, sync_channel};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use opencv::core::{Mat, MatTraitConst};
@@ -145,6 +145,7 @@ impl ImageStages {
         events: EventSender,
         map: Option<MapSession>,
         fatal: watch::Sender<Option<String>>,
+        recorder: crate::record::Recorder,
     ) -> Result<ImageStages, StageError> {
         let p = params.borrow().clone();
         crate::geometry::single_threaded_opencv().map_err(StageError::OpenCv)?;
@@ -158,6 +159,7 @@ impl ImageStages {
         let corrections = solver.corrections();
         let queue = Arc::new(StageQueue::new(p.camera.queue_keyframes as usize));
         let completions = Arc::new(Mutex::new(VecDeque::new()));
+        let verified = Arc::new(Mutex::new(VerifyProgress::default()));
         let first_world = map.as_ref().map_or(0, MapSession::first_world);
         let (map_thread, map_ends) = match map {
             Some(session) => {
@@ -181,12 +183,14 @@ impl ImageStages {
             let queue = queue.clone();
             let params = params.clone();
             let worlds = corrections.clone();
+            let verified = verified.clone();
             std::thread::Builder::new()
                 .name("describe".to_string())
                 .spawn(move || {
                     let ends = DescribeEnds {
                         prior: prior_descriptors,
                         keep_descriptors,
+                        verified,
                     };
                     describe_loop(
                         &queue, params, worlds, descriptor, frontend, to_verify, ends,
@@ -207,8 +211,9 @@ impl ImageStages {
                         prior: prior_features,
                         map: map_records,
                         first_world,
+                        recorder,
                     };
-                    verify_loop(verify_rx, params, solver, ends, &completions)
+                    verify_loop(verify_rx, params, solver, ends, &completions, &verified)
                 })
                 .map_err(|source| StageError::Thread {
                     stage: "verify",
@@ -308,6 +313,54 @@ struct DescribeEnds {
     prior: Option<std::sync::mpsc::Receiver<Vec<PriorDescriptor>>>,
     /// Hand each keyframe's descriptor on, for the map file.
     keep_descriptors: bool,
+    /// How far the `verify` stage got.
+    verified: Arc<Mutex<VerifyProgress>>,
+}
+
+/// The last keyframe the `verify` stage finished, and the graph inputs it had sent by then.
+#[derive(Clone, Copy, Debug, Default)]
+pub(super) struct VerifyProgress {
+    pub(super) seq: u64,
+    pub(super) graph_inputs: u64,
+}
+
+/// How long the `describe` stage waits for the graph to apply the previous keyframe before it
+/// goes on with the joins it has (a stage that stopped must not stall the others).
+const JOIN_WAIT_LIMIT: Duration = Duration::from_secs(2);
+
+/// Brings the detector's world joins to where the pose graph stands once the keyframe sent
+/// before has been verified and applied, so that the candidates of a keyframe do not depend on
+/// how the threads were scheduled: a flight and its lockstep replay (`relocd sitl
+/// --recording`) propose the same ones. Called after the descriptor and the features, so they
+/// still overlap the previous keyframe's verification. Returns how long it waited.
+fn sync_world_joins(
+    detector: &mut LoopDetector,
+    worlds: &mut watch::Receiver<Arc<Corrections>>,
+    verified: &Mutex<VerifyProgress>,
+    last_sent: Option<u64>,
+) -> Duration {
+    let start = Instant::now();
+    if let Some(prev) = last_sent {
+        loop {
+            let v = *verified.lock().unwrap_or_else(|p| p.into_inner());
+            if v.seq >= prev && worlds.borrow().inputs >= v.graph_inputs {
+                break;
+            }
+            if start.elapsed() > JOIN_WAIT_LIMIT {
+                tracing::warn!(
+                    keyframe = prev,
+                    "the pose graph did not catch up; candidates use the joins known so far"
+                );
+                break;
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+    if worlds.has_changed().unwrap_or(false) {
+        let c = worlds.borrow_and_update();
+        detector.set_world_references(c.worlds.iter().map(|w| w.reference.0));
+    }
+    start.elapsed()
 }
 
 /// The `describe` stage; `worlds` tells it which worlds the pose graph has joined.
@@ -345,6 +398,7 @@ fn describe_loop(
     }
     let mut latency = StageLatencies::default();
     let (mut failed, mut queued) = (0, 0);
+    let mut last_sent = None;
     while let Some(item) = queue.pop() {
         let job = match item {
             StageItem::NewWorld { t_ns, cause, .. } => {
@@ -364,10 +418,6 @@ fn describe_loop(
                 tracing::warn!(error = %e, "new geometry parameters not applied");
             }
         }
-        if worlds.has_changed().unwrap_or(false) {
-            let c = worlds.borrow_and_update();
-            detector.set_world_references(c.worlds.iter().map(|w| w.reference.0));
-        }
         // Each turn set (0: off) gives a left and a right view.
         let turn_yaws_deg: Vec<f64> = {
             let g = &params.borrow().geometry;
@@ -384,11 +434,12 @@ fn describe_loop(
             descriptor: whole_image,
         } = match describe_one(
             &job,
-            &mut descriptor,
-            &mut frontend,
-            &mut detector,
+            (&mut descriptor, &mut frontend, &mut detector),
             &mut latency,
             &turn_yaws_deg,
+            &mut |detector: &mut LoopDetector| {
+                sync_world_joins(detector, &mut worlds, &ends.verified, last_sent)
+            },
         ) {
             Ok(x) => x,
             Err(e) => {
@@ -420,6 +471,7 @@ fn describe_loop(
         };
         // The images go with the job here.
         drop(job);
+        last_sent = Some(described.seq);
         if out.send(Verified::Keyframe(Box::new(described))).is_err() {
             break;
         }
@@ -451,13 +503,14 @@ struct DescribeResult {
     descriptor: Vec<f32>,
 }
 
+/// One keyframe through the `describe` stage; `sync` brings the detector's world joins up to
+/// date before it is searched ([`sync_world_joins`]).
 fn describe_one(
     job: &KeyframeJob,
-    descriptor: &mut Descriptor,
-    frontend: &mut StereoFrontend,
-    detector: &mut LoopDetector,
+    (descriptor, frontend, detector): (&mut Descriptor, &mut StereoFrontend, &mut LoopDetector),
     latency: &mut StageLatencies,
     turn_yaws_deg: &[f64],
+    sync: &mut dyn FnMut(&mut LoopDetector) -> Duration,
 ) -> Result<DescribeResult, DescribeError> {
     let left = Mat::new_rows_cols_with_data(job.height as i32, job.width as i32, &job.left)?
         .try_clone()?;
@@ -478,6 +531,7 @@ fn describe_one(
     let (features, features_time) = f?;
     latency.record("descriptor", describe_time);
     latency.record("features", features_time);
+    latency.record("join_wait", sync(detector));
     let t = Instant::now();
     let candidates = detector.add(
         KeyframeRef {

@@ -38,6 +38,7 @@ use crate::ipc::IpcError;
 use crate::params::Params;
 use crate::place::descriptor::Descriptor;
 use crate::pose_graph::CorrectedKeyframe;
+use crate::record::{RecordSession, RecordStats, Recorder};
 use crate::util::process;
 use image_stages::{ImageStages, StageError, StageStats};
 use metrics::LatencySummary;
@@ -97,6 +98,8 @@ pub struct DaemonConfig {
     /// The state folder (`relocd run --state-dir`): `reset_counter` continues there from one
     /// daemon to the next. `None`: every run starts the counter at 0.
     pub state_dir: Option<std::path::PathBuf>,
+    /// The flight recording, started (`record.path`); `None`: not recorded.
+    pub record: Option<RecordSession>,
 }
 
 /// CPU and memory of the whole process over the run.
@@ -120,6 +123,9 @@ pub struct RunSummary {
     /// `None` when the image stages were off.
     pub stages: Option<StageStats>,
     pub process: ProcessStats,
+    /// `None` when the flight was not recorded.
+    #[serde(default)]
+    pub record: Option<RecordStats>,
 }
 
 /// What a daemon run leaves behind.
@@ -140,7 +146,14 @@ pub async fn run_daemon(
     let (params_tx, params_rx) = watch::channel(params.clone());
     let (pose_tx, pose_rx) = watch::channel::<Option<PoseOut>>(None);
     let (state_tx, state_rx) = watch::channel(LinkState::Standby);
+    let recorder = config
+        .record
+        .as_ref()
+        .map_or_else(Recorder::default, RecordSession::recorder);
     let (event_tx, event_rx) = fc_link::event_queue(EVENT_QUEUE);
+    let event_tx = event_tx.recording(recorder.clone());
+    let mut link_config = config.link;
+    link_config.recorder = recorder.clone();
     let link_progress = Arc::new(LinkProgress::default());
     let link_shutdown = shutdown.clone();
     let (fatal_tx, mut fatal_rx) = watch::channel::<Option<String>>(None);
@@ -153,6 +166,7 @@ pub async fn run_daemon(
             event_tx.clone(),
             config.map,
             fatal_tx.clone(),
+            recorder.clone(),
         )?),
         None => {
             tracing::warn!(
@@ -176,6 +190,7 @@ pub async fn run_daemon(
             stop: stop.clone(),
             beats: beats.clone(),
             reset_counter_file: config.state_dir.map(|d| d.join("reset_counter")),
+            recorder,
         };
         std::thread::Builder::new()
             .name("vio-input".to_string())
@@ -205,7 +220,7 @@ pub async fn run_daemon(
     });
 
     let link = tokio::spawn(fc_link::run(
-        config.link,
+        link_config,
         LinkInputs {
             pose: pose_rx,
             state: state_rx,
@@ -260,13 +275,20 @@ pub async fn run_daemon(
         Some(o) => (Some(o.stats), o.trajectory),
         None => (None, Vec::new()),
     };
+    let mut summary = RunSummary {
+        input: input_stats,
+        link: link_stats,
+        stages,
+        process,
+        record: None,
+    };
+    // Every stage has stopped: the recording is complete and can be closed with the summary.
+    if let Some(session) = config.record {
+        let json = serde_json::to_string(&summary).unwrap_or_default();
+        summary.record = Some(session.finish(json));
+    }
     Ok(RunOutcome {
-        summary: RunSummary {
-            input: input_stats,
-            link: link_stats,
-            stages,
-            process,
-        },
+        summary,
         trajectory,
     })
 }

@@ -27,6 +27,8 @@ use crate::pose_graph::worlds::{Merge, MergeLink, NewWorldCause, WorldId};
 use crate::pose_graph::{
     CorrectedKeyframe, Event, GraphInput, GraphSolver, Keyframe, LoopMeasurement,
 };
+use crate::record::messages::{Verdict, WorldMerge};
+use crate::record::{Item, Recorder};
 
 /// A keyframe after the `describe` stage: its images are gone, its features and loop candidate
 /// (if any) come with it.
@@ -95,6 +97,8 @@ struct StoredKeyframe {
     features: KeyframeFeatures,
     t_ns: i64,
     world: WorldId,
+    /// FLU body in its VIO world (ENU), for the recording's loop edges.
+    world_from_body: Isometry3<f64>,
 }
 
 /// The keyframes a long flight accumulates in the `verify` stage, by keyframe id.
@@ -105,7 +109,12 @@ pub struct KeyframeStore {
 }
 
 impl KeyframeStore {
-    pub fn insert(&mut self, id: u64, features: KeyframeFeatures, t_ns: i64, world: WorldId) {
+    pub fn insert(
+        &mut self,
+        id: u64,
+        features: KeyframeFeatures,
+        (t_ns, world, world_from_body): (i64, WorldId, Isometry3<f64>),
+    ) {
         self.feature_bytes += features.stored_bytes();
         self.keyframes.insert(
             id,
@@ -113,6 +122,7 @@ impl KeyframeStore {
                 features,
                 t_ns,
                 world,
+                world_from_body,
             },
         );
     }
@@ -146,6 +156,8 @@ pub(super) struct VerifyEnds {
     pub(super) map: Option<Sender<MapRecord>>,
     /// This flight's first world: the worlds before it are the map's.
     pub(super) first_world: u32,
+    /// Verdicts, merges and world corrections are recorded here (when on).
+    pub(super) recorder: Recorder,
 }
 
 /// World corrections go to the map file at most this often (and at every merge).
@@ -167,6 +179,8 @@ struct Verifier {
     map: Option<Sender<MapRecord>>,
     /// Version of the corrections last sent to the map file, and when.
     map_corrections: (u64, Instant),
+    /// Version of the corrections last recorded.
+    recorded_corrections: u64,
 }
 
 /// Runs the `verify` stage until the `describe` stage hangs up.
@@ -176,6 +190,7 @@ pub(super) fn verify_loop(
     solver: GraphSolver,
     ends: VerifyEnds,
     completions: &Mutex<VecDeque<Completion>>,
+    verified: &Mutex<super::image_stages::VerifyProgress>,
 ) -> VerifyOutcome {
     let vio_from_calibration = vio_body_from_calibration(&params.borrow().camera);
     let mut v = Verifier {
@@ -189,12 +204,14 @@ pub(super) fn verify_loop(
             first_world: ends.first_world,
             map_keyframes: 0,
             relocalized_t_ns: None,
+            recorder: ends.recorder,
         },
         latency: StageLatencies::default(),
         sent: 0,
         batch: Vec::new(),
         map: ends.map,
         map_corrections: (0, Instant::now()),
+        recorded_corrections: 0,
     };
     if let Some(prior) = ends.prior {
         v.load_prior(&prior);
@@ -206,6 +223,11 @@ pub(super) fn verify_loop(
             }
             Verified::Keyframe(kf) => {
                 let done = v.keyframe(*kf);
+                *verified.lock().unwrap_or_else(|p| p.into_inner()) =
+                    super::image_stages::VerifyProgress {
+                        seq: done.seq,
+                        graph_inputs: done.graph_inputs,
+                    };
                 completions
                     .lock()
                     .unwrap_or_else(|p| p.into_inner())
@@ -231,7 +253,8 @@ impl Verifier {
                 vio_session: u64::MAX,
                 world_from_body: map_from_body,
             });
-            self.store.insert(id, features, t_ns, WorldId(0));
+            self.store
+                .insert(id, features, (t_ns, WorldId(0), map_from_body));
         }
         self.records.map_keyframes = keyframes.len();
         let input = GraphInput::PriorMap {
@@ -274,7 +297,8 @@ impl Verifier {
                     features: features.clone(),
                 });
             }
-            self.store.insert(kf.seq, features, kf.t_ns, kf.world);
+            self.store
+                .insert(kf.seq, features, (kf.t_ns, kf.world, kf.world_from_body));
             for c in &kf.candidates {
                 let turned = if c.query.id == kf.seq {
                     kf.turned.as_slice()
@@ -296,6 +320,16 @@ impl Verifier {
         let events = self.solver.drain_events();
         self.map_events(&events);
         self.records.graph_events(events, &self.store);
+        if self.records.recorder.is_on() {
+            let c = self.solver.corrections().borrow().clone();
+            if c.version != self.recorded_corrections {
+                self.recorded_corrections = c.version;
+                self.records.recorder.record(Item::Corrections {
+                    t_ns: kf.t_ns,
+                    corrections: c,
+                });
+            }
+        }
         Completion {
             seq: kf.seq,
             graph_inputs: self.sent,
@@ -309,7 +343,7 @@ impl Verifier {
         let t = Instant::now();
         let (Some(q), Some(m)) = (self.store.get(c.query.id), self.store.get(c.matched.id)) else {
             self.latency.record("geometry", t.elapsed());
-            self.reject("features_missing");
+            self.reject(c, "features_missing");
             return;
         };
         let verdict = relative_pose_turned(
@@ -318,7 +352,7 @@ impl Verifier {
             &m.features,
             &self.params.borrow().geometry,
         );
-        let matched_world = m.world.0;
+        let (matched_world, world_from_matched) = (m.world.0, m.world_from_body);
         self.latency.record("geometry", t.elapsed());
         match verdict {
             Ok(LoopVerdict::Accepted {
@@ -331,7 +365,7 @@ impl Verifier {
                 self.records.stats.loops_accepted += 1;
                 let query_from_matched =
                     self.vio_from_calibration * a_from_b * self.vio_from_calibration.inverse();
-                self.records.stats.loops.push(LoopRecord {
+                let record = LoopRecord {
                     query_id: c.query.id,
                     matched_id: c.matched.id,
                     query_t_ns: c.query.t_ns,
@@ -346,7 +380,20 @@ impl Verifier {
                     turned_yaw_deg: counts.turned_yaw_deg,
                     query_from_matched_m: query_from_matched.translation.vector.into(),
                     query_from_matched_xyzw: query_from_matched.rotation.coords.into(),
-                });
+                };
+                if self.records.recorder.is_on() {
+                    // The loop as a line in the matched keyframe's world: from it to where the
+                    // measured pose puts the query.
+                    let query_there = world_from_matched * query_from_matched.inverse();
+                    self.records.recorder.record(Item::Verdict {
+                        verdict: verdict_of(&record, true, ""),
+                        edge: Some((
+                            world_from_matched.translation.vector.into(),
+                            query_there.translation.vector.into(),
+                        )),
+                    });
+                }
+                self.records.stats.loops.push(record);
                 if self.map.is_some() {
                     self.send_to_map(MapRecord::Loop {
                         query: c.query.id,
@@ -372,11 +419,11 @@ impl Verifier {
                     ?counts,
                     "loop candidate rejected"
                 );
-                self.reject(reason.code());
+                self.reject(c, reason.code());
             }
             Err(e) => {
                 tracing::warn!(error = %e, "geometric check failed");
-                self.reject("error");
+                self.reject(c, "error");
             }
         }
     }
@@ -448,13 +495,53 @@ impl Verifier {
         }
     }
 
-    fn reject(&mut self, reason: &str) {
+    fn reject(&mut self, c: &LoopCandidate, reason: &str) {
         *self
             .records
             .stats
             .loops_rejected
             .entry(reason.to_string())
             .or_default() += 1;
+        if self.records.recorder.is_on() {
+            let record = LoopRecord {
+                query_id: c.query.id,
+                matched_id: c.matched.id,
+                query_t_ns: c.query.t_ns,
+                matched_t_ns: c.matched.t_ns,
+                query_world: c.query.world,
+                matched_world: c.matched.world,
+                score: c.score,
+                pnp_inliers: 0,
+                view_agreement: 0.0,
+                support_m: 0.0,
+                turned_yaw_deg: 0,
+                query_from_matched_m: [0.0; 3],
+                query_from_matched_xyzw: [0.0, 0.0, 0.0, 1.0],
+            };
+            self.records.recorder.record(Item::Verdict {
+                verdict: verdict_of(&record, false, reason),
+                edge: None,
+            });
+        }
+    }
+}
+
+/// A loop record as the recording writes it.
+fn verdict_of(r: &LoopRecord, accepted: bool, reason: &str) -> Verdict {
+    Verdict {
+        query_id: r.query_id,
+        matched_id: r.matched_id,
+        query_t_ns: r.query_t_ns,
+        matched_t_ns: r.matched_t_ns,
+        query_world: r.query_world,
+        matched_world: r.matched_world,
+        score: r.score,
+        accepted,
+        reason: reason.to_string(),
+        pnp_inliers: r.pnp_inliers,
+        turned_yaw_deg: r.turned_yaw_deg,
+        query_from_matched_m: r.query_from_matched_m,
+        query_from_matched_xyzw: r.query_from_matched_xyzw,
     }
 }
 
@@ -467,6 +554,7 @@ struct Records {
     /// Keyframes of the prior map (0: no map loaded).
     map_keyframes: usize,
     relocalized_t_ns: Option<i64>,
+    recorder: Recorder,
 }
 
 impl Records {
@@ -537,6 +625,15 @@ impl Records {
             tracing::info!(%text, keyframes = self.map_keyframes, "relocalized in the prior map");
             self.events.send(MavSeverity::MAV_SEVERITY_NOTICE, text);
         }
+        self.recorder.record(Item::Merge(WorldMerge {
+            t_ns,
+            world: m.world.0,
+            previous_reference: m.previous_reference.0,
+            reference: m.reference.0,
+            query_id: m.via_loop.0,
+            matched_id: m.via_loop.1,
+            link: link.to_string(),
+        }));
         self.stats.merges.push(MergeRecord {
             world: m.world.0,
             previous_reference: m.previous_reference.0,

@@ -23,6 +23,7 @@ use crate::ipc::{self, IpcError, KeyframeHeader, Progress, Validator, VioSample}
 use crate::params::Params;
 use crate::pose_graph::Corrections;
 use crate::pose_graph::worlds::{NewWorldCause, WorldId};
+use crate::record::{Item, Recorder};
 use crate::util::pose::pose_from_parts;
 
 /// How long the input thread sleeps when no message is waiting. Bounded latency (well under the
@@ -47,6 +48,8 @@ pub(super) struct InputEnds {
     pub(super) reset_counter_file: Option<std::path::PathBuf>,
     /// One more per loop: the watchdog's sign that this thread is not stuck.
     pub(super) beats: Arc<std::sync::atomic::AtomicU64>,
+    /// Input as received and the poses handed to the link are recorded here (when on).
+    pub(super) recorder: Recorder,
 }
 
 type Service = iceoryx2::service::ipc::Service;
@@ -275,6 +278,7 @@ fn on_vio_sample(
 ) {
     let received = Instant::now();
     st.stats.vio_received += 1;
+    ends.recorder.record(Item::VioIn(sample));
     let (max_speed, restart_s) = {
         let p = ends.params.borrow();
         (p.vio.max_speed_mps, p.vio.clock_restart_s)
@@ -378,6 +382,15 @@ fn on_vio_sample(
     let counter = st.resets.update(session, corrected.reset);
     let ref_from_world = corrected.ref_from_body * vio_pose.inverse();
     let mut pose = corrected_pose(&sample, &ref_from_world, received, counter);
+    if ends.recorder.is_on() {
+        let q = pose.attitude_enu_flu.coords;
+        ends.recorder.record(Item::Pose {
+            t_ns,
+            reference_world: corrections.get(world).map_or(world.0, |c| c.reference.0),
+            position_m: pose.position_enu_m.into(),
+            orientation_xyzw: [q.x, q.y, q.z, q.w],
+        });
+    }
     pose.seq = st.stats.vio_received;
     if decision == OutputDecision::SendDegraded {
         pose.quality_percent = 1;
@@ -394,7 +407,9 @@ fn on_keyframe(
     payload: &[u8],
 ) {
     st.stats.keyframes_received += 1;
-    if st.validator.keyframe(header, payload.len()).is_err() {
+    let valid = st.validator.keyframe(header, payload.len()).is_ok();
+    ends.recorder.keyframe(header, payload, valid);
+    if !valid {
         return;
     }
     st.stats.keyframes_accepted += 1;

@@ -30,6 +30,7 @@ use tokio::sync::{mpsc, watch};
 
 use crate::params::overrides::{self, Overrides};
 use crate::params::{Params, PoseMessage};
+use crate::record::{Item, Recorder};
 use signing::Signer;
 
 /// A corrected pose ready to send, still in the VIO convention (ENU world, FLU body); the link
@@ -81,10 +82,23 @@ pub struct Event {
 pub struct EventSender {
     tx: mpsc::Sender<Event>,
     dropped: Arc<AtomicU64>,
+    /// Every event is also recorded here, queued for the link or not.
+    recorder: Recorder,
 }
 
 impl EventSender {
+    /// This sender, recording each event it sends into `recorder` too.
+    pub fn recording(self, recorder: Recorder) -> EventSender {
+        EventSender { recorder, ..self }
+    }
+
     pub fn send(&self, severity: apm::MavSeverity, text: String) {
+        if self.recorder.is_on() {
+            self.recorder.record(Item::Log {
+                level: crate::record::log_level(severity as u8),
+                text: text.clone(),
+            });
+        }
         if let Err(e) = self.tx.try_send(Event { severity, text }) {
             let dropped = self.dropped.fetch_add(1, Ordering::Relaxed) + 1;
             let (mpsc::error::TrySendError::Full(event) | mpsc::error::TrySendError::Closed(event)) =
@@ -109,6 +123,7 @@ pub fn event_queue(capacity: usize) -> (EventSender, EventQueue) {
         EventSender {
             tx,
             dropped: dropped.clone(),
+            recorder: Recorder::default(),
         },
         EventQueue { rx, dropped },
     )
@@ -189,6 +204,8 @@ pub struct LinkConfig {
     pub state_dir: Option<PathBuf>,
     /// Ground-station changes already in force (loaded from the overrides file at start).
     pub overrides: Overrides,
+    /// Every frame sent is also recorded here (off unless the daemon records the flight).
+    pub recorder: Recorder,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -241,6 +258,7 @@ impl LinkConfig {
             signing,
             state_dir,
             overrides,
+            recorder: Recorder::default(),
         })
     }
 }
@@ -648,6 +666,9 @@ impl Link<'_> {
             s.sign(&mut frame);
         }
         *self.seq = self.seq.wrapping_add(1);
+        if self.config.recorder.is_on() {
+            self.config.recorder.record(Item::Mavlink(frame.clone()));
+        }
         if let Err(e) = self.writer.send(&frame).await {
             self.stats.send_errors += 1;
             // Log the first and then every 100th failure: a dead UDP peer must not flood logs.

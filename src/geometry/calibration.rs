@@ -400,6 +400,28 @@ impl StereoCalibration {
         )
     }
 
+    /// The files [`StereoCalibration::load`] reads for `path`, each with its name relative to
+    /// the calibration (`cam0/sensor.yaml`, or a Kalibr file's own name), so that a copy laid
+    /// out by those names loads the same.
+    pub fn source_files(path: &Path) -> Vec<(String, std::path::PathBuf)> {
+        if !path.is_dir() {
+            let name = path.file_name().map_or_else(
+                || "camchain.yaml".into(),
+                |n| n.to_string_lossy().into_owned(),
+            );
+            return vec![(name, path.to_path_buf())];
+        }
+        let mav0 = if path.join("mav0").is_dir() {
+            path.join("mav0")
+        } else {
+            path.to_path_buf()
+        };
+        ["cam0/sensor.yaml", "cam1/sensor.yaml"]
+            .iter()
+            .map(|n| (n.to_string(), mav0.join(n)))
+            .collect()
+    }
+
     /// Reads the calibration `path` names: an EuRoC `mav0` folder (or the sequence folder
     /// holding it) with `cam0/sensor.yaml` and `cam1/sensor.yaml`, or a Kalibr camchain file.
     pub fn load(path: &Path) -> Result<Self, CalibrationError> {

@@ -267,6 +267,15 @@ macro_rules! param_choice {
 }
 
 param_choice! {
+    /// How a flight recording's chunks are compressed.
+    RecordCompression {
+        None = "none",
+        Lz4 = "lz4",
+        Zstd = "zstd",
+    }
+}
+
+param_choice! {
     /// Which MAVLink message carries the corrected pose to the autopilot.
     PoseMessage {
         /// `VISION_POSITION_ESTIMATE` (#102): position and attitude; ArduPilot's and PX4's classic input.
@@ -876,6 +885,24 @@ define_params! {
         max_image_pixels: u32 = 4194304,
             kind: Kind::Int { min: 1024, max: 67108864 }, unit: "px", mav: None, live: false,
             doc: "larger images are refused (and counted) before anything is allocated for them";
+    }
+    /// Flight recording as MCAP (`relocd run --record`, docs/recording.md).
+    record: RecordParams {
+        path: String = String::new(),
+            kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
+            doc: "MCAP file the flight is recorded into (what the daemon received and decided; opens in Foxglove, replays with relocd sitl --recording); {start} is replaced by the start time in UNIX seconds; a relative path is in the state folder; empty: no recording";
+        image_every: u32 = 1,
+            kind: Kind::Int { min: 0, max: 10000 }, unit: "keyframes", mav: None, live: false,
+            doc: "the stereo images of every Nth accepted keyframe are recorded (1: all, which a replay needs to close the same loops; 0: none; headers are always recorded)";
+        image_downscale: u32 = 1,
+            kind: Kind::Int { min: 1, max: 8 }, unit: "factor", mav: None, live: false,
+            doc: "recorded images are reduced by this factor in width and height (box average); 1: full size, which a replay needs";
+        queue_mb: u32 = 256,
+            kind: Kind::Int { min: 1, max: 16384 }, unit: "MiB", mav: None, live: false,
+            doc: "bytes that may wait for the recorder's disk writes; an item that finds the queue full is dropped and counted, never waited for";
+        compression: RecordCompression = RecordCompression::Lz4,
+            kind: Kind::Choice(RecordCompression::WORDS), unit: "", mav: None, live: false,
+            doc: "MCAP chunk compression: none, lz4 (fast, the default) or zstd (smaller, more CPU)";
     }
 }
 

@@ -137,7 +137,22 @@ impl<'a> CdrReader<'a> {
     primitive!(u8, u8);
     primitive!(u32, u32);
     primitive!(i32, i32);
+    primitive!(u64, u64);
+    primitive!(i64, i64);
+    primitive!(f32, f32);
     primitive!(f64, f64);
+
+    /// A CDR boolean: one byte, 0 or 1.
+    pub fn bool(&mut self, field: &'static str) -> Result<bool, CdrError> {
+        match self.u8(field)? {
+            0 => Ok(false),
+            1 => Ok(true),
+            b => Err(CdrError::Invalid {
+                field,
+                message: format!("a boolean must be 0 or 1, found {b}"),
+            }),
+        }
+    }
 
     /// A CDR string: length with the NUL, bytes, NUL.
     pub fn string(&mut self, field: &'static str) -> Result<&'a str, CdrError> {
@@ -165,39 +180,80 @@ impl<'a> CdrReader<'a> {
     }
 }
 
-/// A little-endian XCDR1 (`CDR_LE`) writer, for the bridge's benchmark publisher and tests.
+/// A little-endian XCDR1 (`CDR_LE`) writer: the bridge's benchmark publisher and tests, and
+/// flight recordings (`crate::record`).
 #[derive(Debug, Default)]
-pub struct CdrWriter(pub Vec<u8>);
+pub struct CdrWriter {
+    buf: Vec<u8>,
+    /// Where the body starts: alignment counts from there, after any encapsulation header.
+    origin: usize,
+}
+
+/// The encapsulation header of little-endian XCDR1 (`CDR_LE`), as MCAP's `cdr` messages carry it.
+const CDR_LE_HEADER: [u8; 4] = [0x00, 0x01, 0x00, 0x00];
 
 impl CdrWriter {
+    /// A writer of a whole serialized message: the `CDR_LE` header, then the body; `capacity`
+    /// bytes are reserved for the body.
+    pub fn encapsulated(capacity: usize) -> CdrWriter {
+        let mut buf = Vec::with_capacity(CDR_LE_HEADER.len() + capacity);
+        buf.extend(CDR_LE_HEADER);
+        CdrWriter { buf, origin: 4 }
+    }
+    /// The bytes written (with the header, for an [`CdrWriter::encapsulated`] writer).
+    pub fn finish(self) -> Vec<u8> {
+        self.buf
+    }
     fn align(&mut self, n: usize) {
-        while !self.0.len().is_multiple_of(n) {
-            self.0.push(0);
+        while !(self.buf.len() - self.origin).is_multiple_of(n) {
+            self.buf.push(0);
         }
     }
     pub fn u8(&mut self, v: u8) {
-        self.0.push(v);
+        self.buf.push(v);
+    }
+    pub fn bool(&mut self, v: bool) {
+        self.buf.push(u8::from(v));
     }
     pub fn u32(&mut self, v: u32) {
         self.align(4);
-        self.0.extend(v.to_le_bytes());
+        self.buf.extend(v.to_le_bytes());
     }
     pub fn i32(&mut self, v: i32) {
         self.align(4);
-        self.0.extend(v.to_le_bytes());
+        self.buf.extend(v.to_le_bytes());
+    }
+    pub fn u64(&mut self, v: u64) {
+        self.align(8);
+        self.buf.extend(v.to_le_bytes());
+    }
+    pub fn i64(&mut self, v: i64) {
+        self.align(8);
+        self.buf.extend(v.to_le_bytes());
+    }
+    pub fn f32(&mut self, v: f32) {
+        self.align(4);
+        self.buf.extend(v.to_le_bytes());
     }
     pub fn f64(&mut self, v: f64) {
         self.align(8);
-        self.0.extend(v.to_le_bytes());
+        self.buf.extend(v.to_le_bytes());
     }
     pub fn string(&mut self, s: &str) {
         self.u32(s.len() as u32 + 1);
-        self.0.extend(s.as_bytes());
-        self.0.push(0);
+        self.buf.extend(s.as_bytes());
+        self.buf.push(0);
     }
     pub fn bytes(&mut self, b: &[u8]) {
         self.u32(b.len() as u32);
-        self.0.extend(b);
+        self.buf.extend(b);
+    }
+    /// A `uint8[]` of the given length whose bytes `fill` writes in place (no staging copy).
+    pub fn bytes_with(&mut self, len: usize, fill: impl FnOnce(&mut [u8])) {
+        self.u32(len as u32);
+        let start = self.buf.len();
+        self.buf.resize(start + len, 0);
+        fill(&mut self.buf[start..]);
     }
 }
 

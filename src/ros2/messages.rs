@@ -258,7 +258,7 @@ pub fn encode_odometry(
         .iter()
         .for_each(|x| w.f64(*x));
     (0..36).for_each(|_| w.f64(0.0));
-    w.0
+    w.finish()
 }
 
 /// `sensor_msgs/msg/Image` as XCDR1 (the body); for the bridge's benchmark and tests.
@@ -278,7 +278,7 @@ pub fn encode_image(
     w.u8(0);
     w.u32(step);
     w.bytes(data);
-    w.0
+    w.finish()
 }
 
 #[cfg(test)]

@@ -18,19 +18,15 @@ use std::time::Instant;
 use nalgebra::Vector3;
 use serde::Serialize;
 
-use super::replay::{
-    DaemonWatch, LINK_FLUSH, ReplayOptions, STEP_TIMEOUT, SitlError, free_udp_port, io,
-    progress_subscriber, signal, start_daemon, start_standin,
-};
+use super::replay::{ReplayOptions, SitlError, io};
+use super::rig::Rig;
 use crate::dataset::GroundTruth;
-use crate::ipc::{self, Progress};
 use crate::params::Params;
 use crate::ros2::bridge::{Bridge, BridgeConfig, BridgeCounters, Output, Side};
 use crate::ros2::cdr::Encoding;
 use crate::ros2::messages::{self, IMAGE_SCHEMA, ODOMETRY_SCHEMA};
 use crate::trajectory;
 
-type Service = iceoryx2::service::ipc::Service;
 type Slot = Vec<MaybeUninit<u8>>;
 
 /// What a bag replay produced.
@@ -58,68 +54,19 @@ fn bag_err(file: &Path, message: impl std::fmt::Display) -> SitlError {
     SitlError::Setup(format!("{}: {message}", file.display()))
 }
 
-/// The replay's publishers and the daemon it waits on.
-struct Ports {
-    vio: iceoryx2::port::publisher::Publisher<Service, ipc::VioSample, ()>,
-    keyframes: Option<iceoryx2::port::publisher::Publisher<Service, [u8], ipc::KeyframeHeader>>,
-    node: iceoryx2::node::Node<Service>,
-    keyframe_service: String,
-    sent: Progress,
-}
-
-impl Ports {
-    fn send(&mut self, out: Vec<Output<Slot>>, daemon: &mut DaemonWatch) -> Result<(), SitlError> {
-        for o in out {
-            match o {
-                Output::Vio(s) => {
-                    self.vio
-                        .loan_uninit()
-                        .map_err(ipc::port_err("VIO loan", "bag replay"))?
-                        .write_payload(s)
-                        .send()
-                        .map_err(ipc::port_err("VIO send", "bag replay"))?;
-                    self.sent.vio_handled += 1;
-                }
-                Output::Keyframe(header, slot) => {
-                    if self.keyframes.is_none() {
-                        self.keyframes = Some(
-                            ipc::keyframe_service(&self.node, &self.keyframe_service)?
-                                .publisher_builder()
-                                .initial_max_slice_len(slot.len())
-                                .allocation_strategy(
-                                    iceoryx2::prelude::AllocationStrategy::PowerOfTwo,
-                                )
-                                .create()
-                                .map_err(ipc::port_err(
-                                    "keyframe publisher",
-                                    &self.keyframe_service,
-                                ))?,
-                        );
-                    }
-                    let Some(p) = &self.keyframes else {
-                        continue;
-                    };
-                    let mut sample = p
-                        .loan_slice_uninit(slot.len())
-                        .map_err(ipc::port_err("keyframe loan", &self.keyframe_service))?;
-                    *sample.user_header_mut() = header;
-                    // SAFETY: the slot was created initialised (zeros) and then overwritten by
-                    // `Image::write_mono8` with initialised bytes only.
-                    let sample = sample.write_from_fn(|i| unsafe { slot[i].assume_init() });
-                    sample
-                        .send()
-                        .map_err(ipc::port_err("keyframe send", &self.keyframe_service))?;
-                    self.sent.keyframes_handled += 1;
-                }
+/// Publishes the bridge's outputs and waits until the daemon has handled them.
+fn send(rig: &mut Rig, out: Vec<Output<Slot>>) -> Result<(), SitlError> {
+    for o in out {
+        match o {
+            Output::Vio(s) => rig.vio(s)?,
+            // SAFETY: the slot was created initialised (zeros) and then overwritten by
+            // `Image::write_mono8` with initialised bytes only.
+            Output::Keyframe(header, slot) => {
+                rig.keyframe(header, slot.len(), |i| unsafe { slot[i].assume_init() })?
             }
         }
-        let want = self.sent;
-        daemon.wait_for(
-            |p| p.vio_handled >= want.vio_handled && p.keyframes_handled >= want.keyframes_handled,
-            STEP_TIMEOUT,
-            "a bag message",
-        )
     }
+    rig.step("a bag message")
 }
 
 /// Replays `bag` with the parameters of `params_file` (its `ros2` topics and extrinsic, its
@@ -133,7 +80,7 @@ pub fn run_bag(
 ) -> Result<BagReport, SitlError> {
     let out = &options.out;
     std::fs::create_dir_all(out).map_err(io("creating", out))?;
-    let mut params = Params::load(params_file).map_err(|e| SitlError::Params(e.to_string()))?;
+    let params = Params::load(params_file).map_err(|e| SitlError::Params(e.to_string()))?;
     let truth = ground_truth
         .map(|f| trajectory::read_tum(f).map(|poses| GroundTruth { poses }))
         .transpose()?;
@@ -144,36 +91,7 @@ pub fn run_bag(
     let stream = mcap::MessageStream::new(&map)
         .map_err(|e| bag_err(bag, format!("not an MCAP file: {e}")))?;
 
-    let service = format!("relocd/sitl/{}/bag", std::process::id());
-    params.ipc.vio_service = format!("{service}/vio");
-    params.ipc.keyframe_service = format!("{service}/kf");
-    params.ipc.progress_service = format!("{service}/progress");
-    let port = free_udp_port()?;
-    params.mavlink.connection = format!("udpout:127.0.0.1:{port}");
-    let replay_params = out.join("params.yaml");
-    std::fs::write(&replay_params, params.to_documented_yaml())
-        .map_err(io("writing", &replay_params))?;
-    let tlog = out.join("flight.tlog");
-    let trajectory_csv = out.join("keyframes.csv");
-    let mut standin = start_standin(options, port, &tlog)?;
-    let child = start_daemon(options, &replay_params, &trajectory_csv, 0)?;
-    let mut daemon = DaemonWatch {
-        child,
-        progress: progress_subscriber(&params)?,
-        latest: Progress::default(),
-    };
-    daemon.started()?;
-    let node = ipc::node()?;
-    let mut ports = Ports {
-        vio: ipc::vio_service(&node, &params.ipc.vio_service)?
-            .publisher_builder()
-            .create()
-            .map_err(ipc::port_err("VIO publisher", &params.ipc.vio_service))?,
-        keyframes: None,
-        node,
-        keyframe_service: params.ipc.keyframe_service.clone(),
-        sent: Progress::default(),
-    };
+    let mut rig = Rig::start(params.clone(), options, "bag")?;
 
     let r = &params.ros2;
     let mut bridge: Bridge<Slot> = Bridge::new(BridgeConfig::from_params(r));
@@ -241,7 +159,7 @@ pub fn run_bag(
             *other_topics.entry(topic.to_string()).or_insert(0u64) += 1;
             Vec::new()
         };
-        ports.send(out, &mut daemon)?;
+        send(&mut rig, out)?;
         if last_line.elapsed() >= super::replay::PROGRESS_LINE_PERIOD {
             last_line = Instant::now();
             let c = &bridge.counters;
@@ -252,12 +170,8 @@ pub fn run_bag(
         }
     }
     let replay_s = started.elapsed().as_secs_f64();
-    std::thread::sleep(LINK_FLUSH);
-    let summary = daemon.stop(&options.daemon_bin)?;
-    if let Some(mut c) = standin.0.take() {
-        signal(&c, "TERM");
-        let _ = c.wait();
-    }
+    let trajectory_csv = rig.trajectory_csv.clone();
+    let summary = rig.stop(options)?;
     let c = bridge.counters;
     for (topic, n) in [
         (&r.odometry_topic, c.odometry_received),

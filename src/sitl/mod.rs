@@ -4,9 +4,11 @@
 pub mod bag;
 pub mod flight;
 pub mod mission;
+pub mod recording;
 pub mod render;
 pub mod replay;
 pub mod report;
+mod rig;
 pub mod ros2_replay;
 pub mod tlog;
 pub mod viewpoint;

@@ -278,6 +278,9 @@ pub struct ReplayOptions {
     /// Python with pymavlink, and the stand-in script.
     pub python: PathBuf,
     pub standin: PathBuf,
+    /// `relocd sitl --record`: the daemon records the flight into this MCAP file (the N-th
+    /// restarted daemon into `NAME.N.mcap`).
+    pub record: Option<PathBuf>,
 }
 
 /// What was published, for the report.
@@ -560,6 +563,10 @@ pub(super) fn start_daemon(
         format!("daemon.{run}.log")
     });
     let log = std::fs::File::create(&log_file).map_err(io("creating", &log_file))?;
+    let record = options.record.as_ref().map(|f| match run {
+        0 => f.clone(),
+        n => f.with_extension(format!("{n}.mcap")),
+    });
     let state = options.out.join("state");
     // A restarted daemon keeps the folder (its reset_counter continues, as on a drone).
     if run == 0 && state.exists() {
@@ -574,6 +581,11 @@ pub(super) fn start_daemon(
             .arg(&state)
             .arg("--trajectory-out")
             .arg(trajectory_csv)
+            .args(
+                record
+                    .iter()
+                    .flat_map(|f| [std::ffi::OsStr::new("--record"), f.as_os_str()]),
+            )
             .env(
                 "RUST_LOG",
                 std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()),
