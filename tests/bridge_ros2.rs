@@ -222,10 +222,10 @@ const T0: u64 = 1_700_000_000_000_000_000;
 /// Left and right pixels of one frame.
 type StereoPixels = (Vec<u8>, Vec<u8>);
 
-fn small_feed(dir: &Path, n: usize, w: i32, h: i32) -> (PathBuf, Vec<StereoPixels>) {
+/// `n` stereo frames from `t0` at 20 Hz, written as PNGs and a feed file into `dir`.
+fn small_feed(dir: &Path, n: usize, (w, h): (i32, i32), t0: u64) -> (PathBuf, Vec<StereoPixels>) {
     use opencv::core::{CV_8UC1, Mat, Scalar, Vector};
     use opencv::prelude::*;
-    let t0 = T0;
     let mut rows = String::new();
     let mut pixels = Vec::new();
     for i in 0..n {
@@ -267,7 +267,13 @@ impl Drop for Killed {
 fn the_bridge_publishes_exact_pixels_and_poses_and_counts_bad_input() {
     let dir = tempfile::tempdir().expect("tempdir");
     let (w, h, n) = (64, 48, 30);
-    let (feed, pixels) = small_feed(dir.path(), n, w, h);
+    let (feed, pixels) = small_feed(dir.path(), n, (w, h), T0);
+    // A second VIO run after the first one went away: 10 s later on its clock, from a new
+    // publisher process the bridge has to discover while it runs.
+    let second_dir = dir.path().join("second");
+    std::fs::create_dir_all(&second_dir).expect("dir");
+    let t1 = T0 + 10_000_000_000;
+    let (feed2, pixels2) = small_feed(&second_dir, n, (w, h), t1);
     let mut p = Params::default();
     let id = std::process::id();
     p.ipc.vio_service = format!("relocd/test/bridge/{id}/vio");
@@ -304,48 +310,50 @@ fn the_bridge_publishes_exact_pixels_and_poses_and_counts_bad_input() {
             .spawn()
             .expect("bridge"),
     );
-    let publisher = common::venv_python();
-    let mut child = Killed(
-        Command::new(&publisher)
-            .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl/ros2_publisher.py"))
-            .arg(&feed)
+    let publisher = |feed: &Path, bad: bool| {
+        let mut c = Command::new(common::venv_python());
+        c.arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl/ros2_publisher.py"))
+            .arg(feed)
             .arg("--published")
-            .arg(dir.path().join("published.csv"))
+            .arg(feed.with_extension("published.csv"))
             .args(["--odometry", &p.ros2.odometry_topic])
             .args(["--left", &p.ros2.left_image_topic])
             .args(["--right", &p.ros2.right_image_topic])
-            .args([
-                "--domain",
-                &p.ros2.domain_id.to_string(),
-                "--bad",
-                "--rate",
-                "2",
-            ])
-            .env("CYCLONEDDS_URI", format!("file://{}", cyclone.display()))
-            .spawn()
-            .expect("publisher"),
-    );
-    // Received while the publisher runs (the keyframe service buffers only a few).
+            .args(["--domain", &p.ros2.domain_id.to_string(), "--rate", "2"])
+            .env("CYCLONEDDS_URI", format!("file://{}", cyclone.display()));
+        if bad {
+            c.arg("--bad");
+        }
+        Killed(c.spawn().expect("publisher"))
+    };
+    // Received while a publisher runs (the keyframe service buffers only a few).
     let mut keyframes = Vec::new();
     let mut samples = Vec::new();
-    let mut finished: Option<Instant> = None;
-    let since = Instant::now();
-    while finished.is_none_or(|f| f.elapsed() < Duration::from_secs(1)) {
-        while let Ok(Some(s)) = kf_sub.receive() {
-            keyframes.push((*s.user_header(), s.payload().to_vec()));
+    let mut collect = |mut child: Killed| {
+        let mut finished: Option<Instant> = None;
+        let since = Instant::now();
+        while finished.is_none_or(|f| f.elapsed() < Duration::from_secs(1)) {
+            while let Ok(Some(s)) = kf_sub.receive() {
+                keyframes.push((*s.user_header(), s.payload().to_vec()));
+            }
+            while let Ok(Some(s)) = vio_sub.receive() {
+                samples.push(*s.payload());
+            }
+            if finished.is_none()
+                && let Some(status) = child.0.try_wait().expect("publisher status")
+            {
+                assert!(status.success(), "ros2_publisher.py failed: {status}");
+                finished = Some(Instant::now());
+            }
+            assert!(since.elapsed() < Duration::from_secs(90), "publisher hung");
+            std::thread::sleep(Duration::from_millis(5));
         }
-        while let Ok(Some(s)) = vio_sub.receive() {
-            samples.push(*s.payload());
-        }
-        if finished.is_none()
-            && let Some(status) = child.0.try_wait().expect("publisher status")
-        {
-            assert!(status.success(), "ros2_publisher.py failed: {status}");
-            finished = Some(Instant::now());
-        }
-        assert!(since.elapsed() < Duration::from_secs(90), "publisher hung");
-        std::thread::sleep(Duration::from_millis(5));
-    }
+        samples.len()
+    };
+    // The topics appear after the bridge started, go away with the first publisher, and
+    // come back with the second.
+    let first_run = collect(publisher(&feed, true));
+    collect(publisher(&feed2, false));
     Command::new("kill")
         .args(["-TERM", &bridge.0.id().to_string()])
         .status()
@@ -366,15 +374,30 @@ fn the_bridge_publishes_exact_pixels_and_poses_and_counts_bad_input() {
     assert_eq!(c["images_bad"], 1, "mono16 refused: {c}");
     assert_eq!(c["images_size_mismatch"], 1, "8-row left, 9-row right: {c}");
     assert!(c["odometry_out_of_order"].as_u64() >= Some(1), "{c}");
-    // The feed: every odometry forwarded, in one session, with the bridge's feature count.
-    assert_eq!(samples.len(), n + 1, "{c}");
-    assert_eq!(c["sessions"], 1, "{c}");
-    let last = samples.last().expect("a sample");
-    assert!((last.position_world_m[0] - (n - 1) as f64 * 0.05).abs() < 1e-9);
-    assert_eq!(last.tracked_features, p.ros2.tracked_features);
-    assert!(last.timestamp_ns > samples[0].timestamp_ns);
+    // Each feed: every odometry forwarded, with the bridge's feature count; the second run is
+    // a session of its own.
+    assert_eq!(first_run, n + 1, "{c}");
+    assert_eq!(
+        samples.len(),
+        2 * n + 1,
+        "the second publisher was picked up: {c}"
+    );
+    assert_eq!(c["sessions"], 2, "{c}");
+    for (k, run) in [&samples[..first_run], &samples[first_run..]]
+        .iter()
+        .enumerate()
+    {
+        let last = run.last().expect("a sample");
+        assert!((last.position_world_m[0] - (n - 1) as f64 * 0.05).abs() < 1e-9);
+        assert_eq!(last.tracked_features, p.ros2.tracked_features);
+        assert!(last.timestamp_ns > run[0].timestamp_ns);
+        assert!(
+            run.iter()
+                .all(|x| x.session_id == samples[0].session_id + k as u32)
+        );
+    }
     // Keyframes every 0.25 s of stamps (the default interval): frames 0, 5, 10, ...
-    assert!(keyframes.len() >= 5, "{} keyframes; {c}", keyframes.len());
+    assert!(keyframes.len() >= 10, "{} keyframes; {c}", keyframes.len());
     assert_eq!(
         c["keyframes_published"].as_u64(),
         Some(keyframes.len() as u64)
@@ -383,8 +406,17 @@ fn the_bridge_publishes_exact_pixels_and_poses_and_counts_bad_input() {
         keyframes[0].0.timestamp_ns, T0,
         "a session's first pair is a keyframe"
     );
+    assert!(
+        keyframes.iter().any(|k| k.0.timestamp_ns == t1),
+        "the second session's first pair is a keyframe"
+    );
     for (hdr, payload) in &keyframes {
-        let i = ((hdr.timestamp_ns - T0) / 50_000_000) as usize;
+        let (t0, pixels, session) = if hdr.timestamp_ns >= t1 {
+            (t1, &pixels2, 2)
+        } else {
+            (T0, &pixels, 1)
+        };
+        let i = ((hdr.timestamp_ns - t0) / 50_000_000) as usize;
         let (l, r) = &pixels[i];
         assert_eq!(
             (hdr.width, hdr.height, hdr.stride_bytes),
@@ -396,7 +428,7 @@ fn the_bridge_publishes_exact_pixels_and_poses_and_counts_bad_input() {
             (hdr.position_world_m[0] - i as f64 * 0.05).abs() < 1e-9,
             "{hdr:?}"
         );
-        assert_eq!(hdr.session_id, 1);
+        assert_eq!(hdr.session_id, session);
     }
 }
 
