@@ -5,8 +5,8 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use relocd::ros2::cdr::Encoding;
 use relocd::record::messages as recorded;
+use relocd::ros2::cdr::Encoding;
 use relocd::ros2::messages::{decode_image, decode_odometry};
 
 fuzz_target!(|data: &[u8]| {
