@@ -21,7 +21,7 @@ use tokio::sync::watch;
 use super::map::{self, MapSession, MapStats, MapThread, PriorDescriptor};
 use super::metrics::{LatencySummary, StageLatencies};
 use super::queue::{Completion, KeyframeJob, StageItem, StageQueue, settled};
-use super::verify::{Described, LoopRecord, MergeRecord, Verified, VerifyOutcome, verify_loop};
+use super::verify::{Described, Verified, VerifyOutcome, verify_loop};
 use crate::fc_link::EventSender;
 use crate::geometry::calibration::{CalibrationError, StereoCalibration};
 use crate::geometry::{GeometryError, KeyframeFeatures, StereoFrontend, TurnedView};
@@ -29,6 +29,7 @@ use crate::params::{CameraParams, Params};
 use crate::place::descriptor::Descriptor;
 use crate::place::detector::{CandidateRule, KeyframeRef, LoopCandidate, LoopDetector};
 use crate::pose_graph::{CorrectedKeyframe, Corrections, GraphSolver, PoseGraphError};
+use crate::record::messages::{LoopRecord, MergeRecord};
 
 #[derive(Debug, thiserror::Error)]
 pub enum StageError {

@@ -27,7 +27,7 @@ use crate::pose_graph::worlds::{Merge, MergeLink, NewWorldCause, WorldId};
 use crate::pose_graph::{
     CorrectedKeyframe, Event, GraphInput, GraphSolver, Keyframe, LoopMeasurement,
 };
-use crate::record::messages::{Verdict, WorldMerge};
+use crate::record::messages::{LoopRecord, MergeRecord, Verdict};
 use crate::record::{Item, Recorder};
 
 /// A keyframe after the `describe` stage: its images are gone, its features and loop candidate
@@ -52,44 +52,6 @@ pub(super) struct Described {
 pub(super) enum Verified {
     Keyframe(Box<Described>),
     NewWorld { t_ns: i64, cause: NewWorldCause },
-}
-
-/// A verified loop, for the report.
-#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
-pub struct LoopRecord {
-    pub query_id: u64,
-    pub matched_id: u64,
-    pub query_t_ns: i64,
-    pub matched_t_ns: i64,
-    pub query_world: u32,
-    pub matched_world: u32,
-    pub score: f32,
-    pub pnp_inliers: u32,
-    /// Share of the query's features that the loop's pose puts on a like feature of the
-    /// matched keyframe (see `geometry.min_view_agreement`).
-    pub view_agreement: f64,
-    /// How far its inliers' 3-D points reach: standard deviation along their main axis (m).
-    pub support_m: f64,
-    /// Yaw (deg) of the query's turned view the loop was verified on; 0: the plain check.
-    pub turned_yaw_deg: i32,
-    /// The measured pose of the matched keyframe's FLU body in the query keyframe's FLU body:
-    /// position (m) and orientation quaternion (x, y, z, w).
-    pub query_from_matched_m: [f64; 3],
-    pub query_from_matched_xyzw: [f64; 4],
-}
-
-/// A world that joined another set.
-#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
-pub struct MergeRecord {
-    pub world: u32,
-    pub previous_reference: u32,
-    pub reference: u32,
-    /// Time of the query keyframe of the merging loop (ns, VIO clock).
-    pub t_ns: i64,
-    pub query_id: u64,
-    pub matched_id: u64,
-    /// `direct` or `chained` (breadth-first through other worlds).
-    pub link: String,
 }
 
 /// One stored keyframe: its features for later checks, and where it came from for the records.
@@ -386,7 +348,11 @@ impl Verifier {
                     // measured pose puts the query.
                     let query_there = world_from_matched * query_from_matched.inverse();
                     self.records.recorder.record(Item::Verdict {
-                        verdict: verdict_of(&record, true, ""),
+                        verdict: Verdict {
+                            record: record.clone(),
+                            accepted: true,
+                            reason: String::new(),
+                        },
                         edge: Some((
                             world_from_matched.translation.vector.into(),
                             query_there.translation.vector.into(),
@@ -519,29 +485,14 @@ impl Verifier {
                 query_from_matched_xyzw: [0.0, 0.0, 0.0, 1.0],
             };
             self.records.recorder.record(Item::Verdict {
-                verdict: verdict_of(&record, false, reason),
+                verdict: Verdict {
+                    record,
+                    accepted: false,
+                    reason: reason.to_string(),
+                },
                 edge: None,
             });
         }
-    }
-}
-
-/// A loop record as the recording writes it.
-fn verdict_of(r: &LoopRecord, accepted: bool, reason: &str) -> Verdict {
-    Verdict {
-        query_id: r.query_id,
-        matched_id: r.matched_id,
-        query_t_ns: r.query_t_ns,
-        matched_t_ns: r.matched_t_ns,
-        query_world: r.query_world,
-        matched_world: r.matched_world,
-        score: r.score,
-        accepted,
-        reason: reason.to_string(),
-        pnp_inliers: r.pnp_inliers,
-        turned_yaw_deg: r.turned_yaw_deg,
-        query_from_matched_m: r.query_from_matched_m,
-        query_from_matched_xyzw: r.query_from_matched_xyzw,
     }
 }
 
@@ -625,16 +576,7 @@ impl Records {
             tracing::info!(%text, keyframes = self.map_keyframes, "relocalized in the prior map");
             self.events.send(MavSeverity::MAV_SEVERITY_NOTICE, text);
         }
-        self.recorder.record(Item::Merge(WorldMerge {
-            t_ns,
-            world: m.world.0,
-            previous_reference: m.previous_reference.0,
-            reference: m.reference.0,
-            query_id: m.via_loop.0,
-            matched_id: m.via_loop.1,
-            link: link.to_string(),
-        }));
-        self.stats.merges.push(MergeRecord {
+        let record = MergeRecord {
             world: m.world.0,
             previous_reference: m.previous_reference.0,
             reference: m.reference.0,
@@ -642,6 +584,8 @@ impl Records {
             query_id: m.via_loop.0,
             matched_id: m.via_loop.1,
             link: link.to_string(),
-        });
+        };
+        self.recorder.record(Item::Merge(record.clone()));
+        self.stats.merges.push(record);
     }
 }

@@ -162,7 +162,7 @@ pub static KEYFRAME_IN: Schema = Schema {
 /// `relocd_msgs/msg/LoopVerdict`: a loop candidate and the geometric check's verdict.
 pub static LOOP_VERDICT: Schema = Schema {
     name: "relocd_msgs/msg/LoopVerdict",
-    main: "# Time of the query keyframe (VIO clock).\nbuiltin_interfaces/Time timestamp\nuint64 query_id\nuint64 matched_id\nint64 query_t_ns\nint64 matched_t_ns\nuint32 query_world\nuint32 matched_world\nfloat32 score\nbool accepted\n# Why it was rejected (a geometry code); empty when accepted.\nstring reason\nuint32 pnp_inliers\nint32 turned_yaw_deg\n# Accepted: the matched keyframe's FLU body in the query's (m, quaternion x y z w).\nfloat64[3] query_from_matched_m\nfloat64[4] query_from_matched_xyzw\n",
+    main: "# Time of the query keyframe (VIO clock).\nbuiltin_interfaces/Time timestamp\nuint64 query_id\nuint64 matched_id\nint64 query_t_ns\nint64 matched_t_ns\nuint32 query_world\nuint32 matched_world\nfloat32 score\nbool accepted\n# Why it was rejected (a geometry code); empty when accepted.\nstring reason\nuint32 pnp_inliers\n# Accepted: see geometry.min_view_agreement; how far the inliers reach (m).\nfloat64 view_agreement\nfloat64 support_m\nint32 turned_yaw_deg\n# Accepted: the matched keyframe's FLU body in the query's (m, quaternion x y z w).\nfloat64[3] query_from_matched_m\nfloat64[4] query_from_matched_xyzw\n",
     deps: &[TIME],
 };
 
@@ -400,9 +400,10 @@ pub fn decode_raw_image(data: &[u8]) -> Result<(u32, u32, u32, &[u8]), CdrError>
     Ok((width, height, step, data))
 }
 
-/// A loop verdict as recorded: what a replay compares.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct Verdict {
+/// A checked loop candidate, as the report lists accepted loops and the recording writes
+/// every verdict.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LoopRecord {
     pub query_id: u64,
     pub matched_id: u64,
     pub query_t_ns: i64,
@@ -410,31 +411,50 @@ pub struct Verdict {
     pub query_world: u32,
     pub matched_world: u32,
     pub score: f32,
-    pub accepted: bool,
-    pub reason: String,
     pub pnp_inliers: u32,
+    /// Share of the query's features that the loop's pose puts on a like feature of the
+    /// matched keyframe (see `geometry.min_view_agreement`).
+    pub view_agreement: f64,
+    /// How far its inliers' 3-D points reach: standard deviation along their main axis (m).
+    pub support_m: f64,
+    /// Yaw (deg) of the query's turned view the loop was verified on; 0: the plain check.
     pub turned_yaw_deg: i32,
+    /// The measured pose of the matched keyframe's FLU body in the query keyframe's FLU body:
+    /// position (m) and orientation quaternion (x, y, z, w).
     pub query_from_matched_m: [f64; 3],
     pub query_from_matched_xyzw: [f64; 4],
 }
 
+/// A loop verdict as recorded: what a replay compares. A rejected candidate carries its pair
+/// and score, and no measure (zeros, identity orientation).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Verdict {
+    pub record: LoopRecord,
+    pub accepted: bool,
+    /// Why it was rejected (a geometry code); empty when accepted.
+    pub reason: String,
+}
+
 pub fn loop_verdict(v: &Verdict) -> Vec<u8> {
-    let mut w = CdrWriter::encapsulated(160 + v.reason.len());
-    time(&mut w, v.query_t_ns);
-    w.u64(v.query_id);
-    w.u64(v.matched_id);
-    w.i64(v.query_t_ns);
-    w.i64(v.matched_t_ns);
-    w.u32(v.query_world);
-    w.u32(v.matched_world);
-    w.f32(v.score);
+    let r = &v.record;
+    let mut w = CdrWriter::encapsulated(176 + v.reason.len());
+    time(&mut w, r.query_t_ns);
+    w.u64(r.query_id);
+    w.u64(r.matched_id);
+    w.i64(r.query_t_ns);
+    w.i64(r.matched_t_ns);
+    w.u32(r.query_world);
+    w.u32(r.matched_world);
+    w.f32(r.score);
     w.bool(v.accepted);
     w.string(&v.reason);
-    w.u32(v.pnp_inliers);
-    w.i32(v.turned_yaw_deg);
-    v.query_from_matched_m
+    w.u32(r.pnp_inliers);
+    w.f64(r.view_agreement);
+    w.f64(r.support_m);
+    w.i32(r.turned_yaw_deg);
+    r.query_from_matched_m
         .iter()
-        .chain(&v.query_from_matched_xyzw)
+        .chain(&r.query_from_matched_xyzw)
         .for_each(|x| w.f64(*x));
     w.finish()
 }
@@ -444,36 +464,49 @@ pub fn decode_loop_verdict(data: &[u8]) -> Result<Verdict, CdrError> {
     let mut r = CdrReader::new(b, enc);
     r.i32("timestamp.sec")?;
     r.u32("timestamp.nanosec")?;
-    Ok(Verdict {
-        query_id: r.u64("query_id")?,
-        matched_id: r.u64("matched_id")?,
-        query_t_ns: r.i64("query_t_ns")?,
-        matched_t_ns: r.i64("matched_t_ns")?,
-        query_world: r.u32("query_world")?,
-        matched_world: r.u32("matched_world")?,
-        score: r.f32("score")?,
-        accepted: r.bool("accepted")?,
-        reason: r.string("reason")?.to_string(),
+    let (query_id, matched_id) = (r.u64("query_id")?, r.u64("matched_id")?);
+    let (query_t_ns, matched_t_ns) = (r.i64("query_t_ns")?, r.i64("matched_t_ns")?);
+    let (query_world, matched_world) = (r.u32("query_world")?, r.u32("matched_world")?);
+    let score = r.f32("score")?;
+    let accepted = r.bool("accepted")?;
+    let reason = r.string("reason")?.to_string();
+    let record = LoopRecord {
+        query_id,
+        matched_id,
+        query_t_ns,
+        matched_t_ns,
+        query_world,
+        matched_world,
+        score,
         pnp_inliers: r.u32("pnp_inliers")?,
+        view_agreement: r.f64("view_agreement")?,
+        support_m: r.f64("support_m")?,
         turned_yaw_deg: r.i32("turned_yaw_deg")?,
         query_from_matched_m: r.f64_array("query_from_matched_m")?,
         query_from_matched_xyzw: r.f64_array("query_from_matched_xyzw")?,
+    };
+    Ok(Verdict {
+        record,
+        accepted,
+        reason,
     })
 }
 
-/// A world merge as recorded.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct WorldMerge {
-    pub t_ns: i64,
+/// A world that joined another set, as the report lists it and the recording writes it.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MergeRecord {
     pub world: u32,
     pub previous_reference: u32,
     pub reference: u32,
+    /// Time of the query keyframe of the merging loop (ns, VIO clock).
+    pub t_ns: i64,
     pub query_id: u64,
     pub matched_id: u64,
+    /// `direct` or `chained` (breadth-first through other worlds).
     pub link: String,
 }
 
-pub fn world_merge(m: &WorldMerge) -> Vec<u8> {
+pub fn world_merge(m: &MergeRecord) -> Vec<u8> {
     let mut w = CdrWriter::encapsulated(64);
     time(&mut w, m.t_ns);
     w.u32(m.world);
@@ -485,12 +518,12 @@ pub fn world_merge(m: &WorldMerge) -> Vec<u8> {
     w.finish()
 }
 
-pub fn decode_world_merge(data: &[u8]) -> Result<WorldMerge, CdrError> {
+pub fn decode_world_merge(data: &[u8]) -> Result<MergeRecord, CdrError> {
     let (enc, b) = body(data)?;
     let mut r = CdrReader::new(b, enc);
     let sec = r.i32("timestamp.sec")?;
     let nsec = r.u32("timestamp.nanosec")?;
-    Ok(WorldMerge {
+    Ok(MergeRecord {
         t_ns: i64::from(sec) * 1_000_000_000 + i64::from(nsec),
         world: r.u32("world")?,
         previous_reference: r.u32("previous_reference")?,
@@ -571,22 +604,26 @@ mod tests {
     #[test]
     fn verdicts_and_merges_round_trip() {
         let v = Verdict {
-            query_id: 90,
-            matched_id: 12,
-            query_t_ns: 9_000_000_001,
-            matched_t_ns: 1_200_000_000,
-            query_world: 1,
-            matched_world: 0,
-            score: 0.83,
-            accepted: false,
-            reason: "too_few_inliers".to_string(),
-            pnp_inliers: 0,
-            turned_yaw_deg: 30,
-            query_from_matched_m: [0.0; 3],
-            query_from_matched_xyzw: [0.0, 0.0, 0.0, 1.0],
+            record: LoopRecord {
+                query_id: 90,
+                matched_id: 12,
+                query_t_ns: 9_000_000_001,
+                matched_t_ns: 1_200_000_000,
+                query_world: 1,
+                matched_world: 0,
+                score: 0.83,
+                pnp_inliers: 41,
+                view_agreement: 0.37,
+                support_m: 1.25,
+                turned_yaw_deg: 30,
+                query_from_matched_m: [0.5, -0.25, 0.125],
+                query_from_matched_xyzw: [0.0, 0.0, 0.6, 0.8],
+            },
+            accepted: true,
+            reason: String::new(),
         };
         assert_eq!(decode_loop_verdict(&loop_verdict(&v)).unwrap(), v);
-        let m = WorldMerge {
+        let m = MergeRecord {
             t_ns: 9_000_000_001,
             world: 2,
             previous_reference: 2,

@@ -37,7 +37,7 @@ use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use crate::ipc::{KeyframeHeader, VioSample};
 use crate::params::{Params, RecordCompression, RecordParams};
 use crate::pose_graph::Corrections;
-use messages::{KeyframeInfo, Schema, Verdict, WorldMerge};
+use messages::{KeyframeInfo, MergeRecord, Schema, Verdict};
 
 /// The topics of a recording, in the order their channels are declared.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -134,7 +134,7 @@ pub enum Item {
         /// Accepted loops: both keyframes in the matched keyframe's world (ENU, m).
         edge: Option<([f64; 3], [f64; 3])>,
     },
-    Merge(WorldMerge),
+    Merge(MergeRecord),
     Corrections {
         t_ns: i64,
         corrections: Arc<Corrections>,
@@ -622,7 +622,7 @@ impl<W: Write + Seek> Writer<W> {
                     &messages::loop_verdict(&verdict),
                 );
                 if let Some(points) = edge {
-                    let v = &verdict;
+                    let v = &verdict.record;
                     let m = messages::loop_edge(
                         v.query_t_ns,
                         &world_frame(v.matched_world),

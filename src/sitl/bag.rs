@@ -19,9 +19,9 @@ use nalgebra::Vector3;
 use serde::Serialize;
 
 use super::replay::{ReplayOptions, SitlError, io};
-use super::rig::Rig;
+use super::rig::{McapPass, Rig, mcap_pass};
 use crate::dataset::GroundTruth;
-use crate::params::Params;
+use crate::params::{Params, Ros2Params};
 use crate::ros2::bridge::{Bridge, BridgeConfig, BridgeCounters, Output, Side};
 use crate::ros2::cdr::Encoding;
 use crate::ros2::messages::{self, IMAGE_SCHEMA, ODOMETRY_SCHEMA};
@@ -69,6 +69,65 @@ fn send(rig: &mut Rig, out: Vec<Output<Slot>>) -> Result<(), SitlError> {
     rig.step("a bag message")
 }
 
+/// What one bag message gives the bridge; a message on another topic is counted by topic.
+fn feed(
+    bridge: &mut Bridge<Slot>,
+    other_topics: &mut BTreeMap<String, u64>,
+    r: &Ros2Params,
+    m: &mcap::Message<'_>,
+) -> Vec<Output<Slot>> {
+    let max_pixels = u64::from(r.max_image_pixels);
+    let topic = m.channel.topic.as_str();
+    let schema = m.channel.schema.as_ref().map(|s| s.name.as_str());
+    let cdr = m.channel.message_encoding == "cdr";
+    let side = if topic == r.left_image_topic {
+        Some(Side::Left)
+    } else if topic == r.right_image_topic {
+        Some(Side::Right)
+    } else {
+        None
+    };
+    if topic == r.odometry_topic {
+        match Encoding::split_encapsulated(&m.data)
+            .and_then(|(e, body)| messages::decode_odometry(body, e))
+        {
+            Ok(o) if cdr && schema == Some(ODOMETRY_SCHEMA) => bridge.on_odometry(&o),
+            Ok(_) | Err(_) => {
+                bridge.odometry_bad();
+                Vec::new()
+            }
+        }
+    } else if let Some(side) = side {
+        let decoded = Encoding::split_encapsulated(&m.data)
+            .and_then(|(e, body)| messages::decode_image(body, e, max_pixels));
+        match decoded {
+            Ok(im) if cdr && schema == Some(IMAGE_SCHEMA) => {
+                let pixels = im.width as usize * im.height as usize;
+                match bridge.slot_for(side, im.stamp_ns, im.width, im.height, || {
+                    Ok::<_, std::convert::Infallible>(vec![MaybeUninit::new(0u8); 2 * pixels])
+                }) {
+                    Ok(Ok(slot)) => {
+                        let half = match side {
+                            Side::Left => 0..pixels,
+                            Side::Right => pixels..2 * pixels,
+                        };
+                        im.write_mono8(&mut slot[half]);
+                        bridge.image_written(side, im.stamp_ns)
+                    }
+                    _ => Vec::new(),
+                }
+            }
+            Ok(_) | Err(_) => {
+                bridge.image_bad();
+                Vec::new()
+            }
+        }
+    } else {
+        *other_topics.entry(topic.to_string()).or_insert(0u64) += 1;
+        Vec::new()
+    }
+}
+
 /// Replays `bag` with the parameters of `params_file` (its `ros2` topics and extrinsic, its
 /// calibration); `options.out` gets the daemon's log, the `.tlog` and the keyframe trajectory.
 pub fn run_bag(
@@ -91,84 +150,27 @@ pub fn run_bag(
     let stream = mcap::MessageStream::new(&map)
         .map_err(|e| bag_err(bag, format!("not an MCAP file: {e}")))?;
 
-    let mut rig = Rig::start(params.clone(), options, "bag")?;
+    let rig = Rig::start(params.clone(), options, "bag")?;
 
     let r = &params.ros2;
-    let mut bridge: Bridge<Slot> = Bridge::new(BridgeConfig::from_params(r));
-    let max_pixels = u64::from(r.max_image_pixels);
-    let (mut messages, mut other_topics, mut damaged) = (0u64, BTreeMap::new(), None);
+    let bridge: Bridge<Slot> = Bridge::new(BridgeConfig::from_params(r));
     let started = Instant::now();
-    let mut last_line = Instant::now();
-    for m in stream {
-        let m = match m {
-            Ok(m) => m,
-            Err(e) => {
-                let note = format!("damaged after {messages} messages: {e}");
-                tracing::warn!(bag = %bag.display(), "{note}; the replay ends here");
-                damaged = Some(note);
-                break;
-            }
-        };
-        messages += 1;
-        let topic = m.channel.topic.as_str();
-        let schema = m.channel.schema.as_ref().map(|s| s.name.as_str());
-        let cdr = m.channel.message_encoding == "cdr";
-        let side = if topic == r.left_image_topic {
-            Some(Side::Left)
-        } else if topic == r.right_image_topic {
-            Some(Side::Right)
-        } else {
-            None
-        };
-        let out = if topic == r.odometry_topic {
-            match Encoding::split_encapsulated(&m.data)
-                .and_then(|(e, body)| messages::decode_odometry(body, e))
-            {
-                Ok(o) if cdr && schema == Some(ODOMETRY_SCHEMA) => bridge.on_odometry(&o),
-                Ok(_) | Err(_) => {
-                    bridge.odometry_bad();
-                    Vec::new()
-                }
-            }
-        } else if let Some(side) = side {
-            let decoded = Encoding::split_encapsulated(&m.data)
-                .and_then(|(e, body)| messages::decode_image(body, e, max_pixels));
-            match decoded {
-                Ok(im) if cdr && schema == Some(IMAGE_SCHEMA) => {
-                    let pixels = im.width as usize * im.height as usize;
-                    match bridge.slot_for(side, im.stamp_ns, im.width, im.height, || {
-                        Ok::<_, std::convert::Infallible>(vec![MaybeUninit::new(0u8); 2 * pixels])
-                    }) {
-                        Ok(Ok(slot)) => {
-                            let half = match side {
-                                Side::Left => 0..pixels,
-                                Side::Right => pixels..2 * pixels,
-                            };
-                            im.write_mono8(&mut slot[half]);
-                            bridge.image_written(side, im.stamp_ns)
-                        }
-                        _ => Vec::new(),
-                    }
-                }
-                Ok(_) | Err(_) => {
-                    bridge.image_bad();
-                    Vec::new()
-                }
-            }
-        } else {
-            *other_topics.entry(topic.to_string()).or_insert(0u64) += 1;
-            Vec::new()
-        };
-        send(&mut rig, out)?;
-        if last_line.elapsed() >= super::replay::PROGRESS_LINE_PERIOD {
-            last_line = Instant::now();
+    let mut state = (rig, bridge, BTreeMap::new());
+    let McapPass { messages, damaged } = mcap_pass(
+        bag,
+        stream,
+        &mut state,
+        |(rig, bridge, other_topics), m| send(rig, feed(bridge, other_topics, r, m)),
+        |(_, bridge, _), messages| {
             let c = &bridge.counters;
-            print(&format!(
+            format!(
                 "bag replay: {messages} messages, {} VIO samples and {} keyframes sent",
                 c.vio_samples_published, c.keyframes_published
-            ));
-        }
-    }
+            )
+        },
+        print,
+    )?;
+    let (rig, bridge, other_topics) = state;
     let replay_s = started.elapsed().as_secs_f64();
     let trajectory_csv = rig.trajectory_csv.clone();
     let summary = rig.stop(options)?;

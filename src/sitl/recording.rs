@@ -18,12 +18,12 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use super::replay::{PROGRESS_LINE_PERIOD, ReplayOptions, SitlError, io};
-use super::rig::Rig;
+use super::replay::{ReplayOptions, SitlError, io};
+use super::rig::{McapPass, Rig, mcap_pass};
 use crate::daemon::RunSummary;
 use crate::ipc::KeyframeHeader;
 use crate::params::Params;
-use crate::record::messages::{self, KeyframeInfo, Verdict, WorldMerge};
+use crate::record::messages::{self, KeyframeInfo, MergeRecord, Verdict};
 use crate::record::{self, CALIBRATION_ATTACHMENT, METADATA_START, METADATA_SUMMARY, Topic};
 use crate::ros2::cdr::CdrError;
 
@@ -38,14 +38,15 @@ pub struct Decisions {
     /// Accepted loops: (query keyframe, matched keyframe).
     pub loops_accepted: Vec<(u64, u64)>,
     pub loops_rejected: BTreeMap<String, u64>,
-    pub merges: Vec<WorldMerge>,
+    pub merges: Vec<MergeRecord>,
 }
 
 impl Decisions {
     fn add_verdict(&mut self, v: Verdict) {
         self.candidates += 1;
         if v.accepted {
-            self.loops_accepted.push((v.query_id, v.matched_id));
+            self.loops_accepted
+                .push((v.record.query_id, v.record.matched_id));
         } else {
             *self.loops_rejected.entry(v.reason).or_default() += 1;
         }
@@ -262,36 +263,28 @@ pub fn run_recording(
         without_images: 0,
         bad: 0,
     };
-    let (mut messages, mut damaged) = (0u64, None);
     let started = Instant::now();
-    let mut last_line = Instant::now();
-    for m in stream {
-        let m = match m {
-            Ok(m) => m,
-            Err(e) => {
-                let note = format!("damaged after {messages} messages: {e}");
-                tracing::warn!(recording = %recording.display(), "{note}; the replay ends here");
-                damaged = Some(note);
-                break;
-            }
-        };
-        messages += 1;
-        match r.message(&m) {
-            Ok(()) => {}
+    let McapPass { messages, damaged } = mcap_pass(
+        recording,
+        stream,
+        &mut r,
+        |r, m| match r.message(m) {
+            Ok(()) => Ok(()),
             Err(MessageError::Decode(e)) => {
                 tracing::debug!(topic = %m.channel.topic, error = %e, "recorded message dropped");
                 r.bad += 1;
+                Ok(())
             }
-            Err(MessageError::Rig(e)) => return Err(e),
-        }
-        if last_line.elapsed() >= PROGRESS_LINE_PERIOD {
-            last_line = Instant::now();
-            print(&format!(
+            Err(MessageError::Rig(e)) => Err(e),
+        },
+        |r, messages| {
+            format!(
                 "recording replay: {messages} messages, {} VIO samples and {} keyframes sent",
                 r.vio_samples, r.keyframes
-            ));
-        }
-    }
+            )
+        },
+        print,
+    )?;
     if let Some(p) = r.pending.take() {
         r.bad += 1;
         send_black(&mut r.rig, p.header, p.info.payload_bytes)?;
@@ -469,7 +462,7 @@ fn first_difference(live: &Decisions, replay: &Decisions) -> Option<String> {
     for i in 0..n {
         let (a, b) = (live.merges.get(i), replay.merges.get(i));
         if a != b {
-            let show = |m: Option<&WorldMerge>| {
+            let show = |m: Option<&MergeRecord>| {
                 m.map_or("none".to_string(), |m| {
                     format!("world {} joined {} ({})", m.world, m.reference, m.link)
                 })

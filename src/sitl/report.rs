@@ -19,10 +19,10 @@ use super::tlog::{TlogRecord, read_tlog};
 use crate::daemon::RunSummary;
 use crate::daemon::image_stages::StageStats;
 use crate::daemon::metrics::LatencySummary;
-use crate::daemon::verify::{LoopRecord, MergeRecord};
 use crate::dataset::AslReader;
 use crate::eval::place::SamePlace;
 use crate::geometry::calibration::CameraCalibration;
+use crate::record::messages::{LoopRecord, MergeRecord};
 use crate::trajectory::{self, KeyframeRow, StampedPose};
 use crate::util::plot;
 

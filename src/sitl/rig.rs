@@ -2,11 +2,12 @@
 //! the flight controller, a real `relocd run` on the given parameters, and iceoryx2 publishers
 //! that wait, after each message, until the daemon has handled it (lockstep).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 use super::replay::{
-    DaemonWatch, Guard, LINK_FLUSH, ReplayOptions, STEP_TIMEOUT, SitlError, free_udp_port, io,
-    progress_subscriber, signal, start_daemon, start_standin,
+    DaemonWatch, Guard, LINK_FLUSH, PROGRESS_LINE_PERIOD, ReplayOptions, STEP_TIMEOUT, SitlError,
+    free_udp_port, io, progress_subscriber, signal, start_daemon, start_standin,
 };
 use crate::daemon::RunSummary;
 use crate::ipc::{self, KeyframeHeader, Progress, VioSample};
@@ -135,4 +136,45 @@ impl Rig {
         }
         Ok(summary)
     }
+}
+
+/// How far a pass over an MCAP file got.
+pub(super) struct McapPass {
+    pub(super) messages: u64,
+    /// Set when the file ended in damage: what the reader said.
+    pub(super) damaged: Option<String>,
+}
+
+/// Hands the messages of an MCAP file to `each`, in file order, until its end or its first
+/// damage. Damage (a truncated chunk, as a killed recorder leaves) ends the pass with a
+/// warning naming `file`, so that what came before still replays. Every
+/// `PROGRESS_LINE_PERIOD` it prints `progress` of the state and the messages so far.
+pub(super) fn mcap_pass<S>(
+    file: &Path,
+    stream: mcap::MessageStream<'_>,
+    state: &mut S,
+    mut each: impl FnMut(&mut S, &mcap::Message<'_>) -> Result<(), SitlError>,
+    progress: impl Fn(&S, u64) -> String,
+    print: &mut dyn FnMut(&str),
+) -> Result<McapPass, SitlError> {
+    let (mut messages, mut damaged) = (0u64, None);
+    let mut last_line = Instant::now();
+    for m in stream {
+        let m = match m {
+            Ok(m) => m,
+            Err(e) => {
+                let note = format!("damaged after {messages} messages: {e}");
+                tracing::warn!(file = %file.display(), "{note}; the replay ends here");
+                damaged = Some(note);
+                break;
+            }
+        };
+        messages += 1;
+        each(state, &m)?;
+        if last_line.elapsed() >= PROGRESS_LINE_PERIOD {
+            last_line = Instant::now();
+            print(&progress(state, messages));
+        }
+    }
+    Ok(McapPass { messages, damaged })
 }

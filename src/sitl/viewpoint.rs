@@ -260,7 +260,7 @@ pub struct LoopOutcome {
     pub overlap: f64,
     pub pnp_inliers: u32,
     pub view_agreement: f64,
-    /// How far its inliers reach (m, see `LoopRecord::support_m`).
+    /// How far its inliers reach (m, see `record::messages::LoopRecord::support_m`).
     pub support_m: f64,
     /// Yaw (deg) of the turned view it was verified on (0: the plain check).
     pub turned_yaw_deg: i32,
@@ -553,7 +553,7 @@ fn mean(v: &[f64]) -> Option<f64> {
 
 /// The relative-pose error (m, deg) of a loop against the true poses of its keyframes.
 fn loop_error(
-    l: &crate::daemon::verify::LoopRecord,
+    l: &crate::record::messages::LoopRecord,
     truth: &HashMap<i64, Isometry3<f64>>,
 ) -> Option<(f64, f64)> {
     let (q, m) = (truth.get(&l.query_t_ns)?, truth.get(&l.matched_t_ns)?);
