@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use nalgebra::Vector3;
-use opencv::core::{KeyPoint, Mat, Point2f, Ptr, Vector};
+use opencv::core::{KeyPoint, Mat, Ptr, Vector};
 use opencv::features2d::ORB;
 use opencv::prelude::*;
 
@@ -600,59 +600,105 @@ fn harris_maximum(v: GrayView<'_>, p: [f32; 2]) -> Option<[f32; 2]> {
 /// Half side of the corner-point window (7×7, the Harris block) and how far (level px) the
 /// corner point may lie from the Harris maximum before it is not trusted.
 const CORNER_HALF: i32 = HARRIS_HALF;
+const CORNER_SIDE: usize = 2 * CORNER_HALF as usize + 1;
 const CORNER_MAX_MOVE_PX: f32 = 1.5;
-/// cornerSubPix stops after this many iterations or a step below this (level px).
-const CORNER_ITERATIONS: i32 = 8;
-const CORNER_EPS_PX: f64 = 0.01;
+/// The refinement stops after this many iterations or a step below this (level px).
+const CORNER_ITERATIONS: usize = 8;
+const CORNER_EPS_PX: f32 = 0.01;
 
-/// Moves each point of one level image to its corner point (OpenCV `cornerSubPix`: the
-/// least-squares point that the image gradients around it point at). The Harris maximum depends
-/// on how the square window lies over the texture, which changes when a surface is seen from
-/// another angle; where two edges meet, the corner point stays on the junction, because
-/// perspective keeps the edges straight. On the 48 rendered wall pairs of `tests/synthetic.rs`
-/// this cut the worst PnP error from 1.00 cm / 0.20° to 0.69 cm / 0.15° (with the robust PnP
-/// refinement of `pose.rs`). Points near the border, or whose corner point lies more than
+/// Moves each point of one level image to its corner point (Förstner's: the least-squares
+/// point that the image gradients around it point at). The Harris maximum depends on how the
+/// square window lies over the texture, which changes when a surface is seen from another
+/// angle; where two edges meet, the corner point stays on the junction, because perspective
+/// keeps the edges straight. On the 48 rendered wall pairs of `tests/synthetic.rs` this cut the
+/// worst PnP error from 1.00 cm / 0.20° to 0.69 cm / 0.15° (with the robust PnP refinement of
+/// `pose.rs`). Points near the border, or whose corner point lies more than
 /// [`CORNER_MAX_MOVE_PX`] away, keep their Harris position. That bound also drops the corner
 /// point of a sharp, high-contrast corner, whose Harris maximum lies a few pixels inside it;
 /// allowing 3 px, or starting from ORB's pixel instead of the Harris maximum, both measured
 /// worse on the rendered pairs, whose corners are mostly photograph texture.
-fn corner_points(level: &Mat, points: &mut [[f32; 2]]) -> Result<(), GeometryError> {
-    let margin = (CORNER_HALF + 2) as f32;
-    let (w, h) = (level.cols() as f32, level.rows() as f32);
-    let inside: Vec<usize> = (0..points.len())
-        .filter(|&i| {
-            let [x, y] = points[i];
-            x >= margin && y >= margin && x < w - margin - 1.0 && y < h - margin - 1.0
-        })
-        .collect();
-    if inside.is_empty() {
-        return Ok(());
+fn corner_points(v: GrayView<'_>, points: &mut [[f32; 2]]) {
+    // Window weights exp(−(d / half)²) along each axis, as OpenCV's `cornerSubPix` weighs
+    // its window (the method this replaces: same sums, no allocation per point).
+    let mut weight = [0f32; CORNER_SIDE];
+    for (i, w) in weight.iter_mut().enumerate() {
+        let d = (i as f32 - CORNER_HALF as f32) / CORNER_HALF as f32;
+        *w = (-d * d).exp();
     }
-    let mut corners: Vector<Point2f> = inside
-        .iter()
-        .map(|&i| Point2f::new(points[i][0], points[i][1]))
-        .collect();
-    let criteria = opencv::core::TermCriteria::new(
-        opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
-        CORNER_ITERATIONS,
-        CORNER_EPS_PX,
-    )
-    .map_err(cv_err("refining corner points"))?;
-    opencv::imgproc::corner_sub_pix(
-        level,
-        &mut corners,
-        opencv::core::Size::new(CORNER_HALF, CORNER_HALF),
-        opencv::core::Size::new(-1, -1),
-        criteria,
-    )
-    .map_err(cv_err("refining corner points"))?;
-    for (&i, c) in inside.iter().zip(corners.iter()) {
-        let [x, y] = points[i];
-        if c.x.is_finite() && c.y.is_finite() && (c.x - x).hypot(c.y - y) <= CORNER_MAX_MOVE_PX {
-            points[i] = [c.x, c.y];
+    for p in points.iter_mut() {
+        if let Some(c) = corner_point(v, *p, &weight)
+            && (c[0] - p[0]).hypot(c[1] - p[1]) <= CORNER_MAX_MOVE_PX
+        {
+            *p = c;
         }
     }
-    Ok(())
+}
+
+/// The corner point near `start`: each iteration samples the window around the current point
+/// bilinearly, and solves `(Σ w g gᵀ) c = Σ w g gᵀ q` over its pixels `q` with central-difference
+/// gradients `g`. `None` where the window leaves the image or holds no corner (a flat or
+/// single-edge patch, whose system is singular).
+fn corner_point(v: GrayView<'_>, start: [f32; 2], weight: &[f32; CORNER_SIDE]) -> Option<[f32; 2]> {
+    // The sampled patch: the window plus one pixel each side for the gradients.
+    const SIDE: usize = CORNER_SIDE + 2;
+    let reach = (CORNER_HALF + 2) as f32;
+    let (w, h) = (v.width as f32, v.height as f32);
+    let at = |x: usize, y: usize| f32::from(v.data[y * v.width + x]);
+    let mut c = start;
+    for _ in 0..CORNER_ITERATIONS {
+        if !(c[0] >= reach && c[1] >= reach && c[0] < w - reach - 1.0 && c[1] < h - reach - 1.0) {
+            return None;
+        }
+        let (x0, y0) = (c[0].floor(), c[1].floor());
+        let (fx, fy) = (c[0] - x0, c[1] - y0);
+        let (k00, k10, k01, k11) = (
+            (1.0 - fx) * (1.0 - fy),
+            fx * (1.0 - fy),
+            (1.0 - fx) * fy,
+            fx * fy,
+        );
+        let r = CORNER_HALF as usize + 1;
+        let (left, top) = (x0 as usize - r, y0 as usize - r);
+        let mut patch = [[0f32; SIDE]; SIDE];
+        for (j, row) in patch.iter_mut().enumerate() {
+            let y = top + j;
+            for (i, cell) in row.iter_mut().enumerate() {
+                let x = left + i;
+                *cell = k00 * at(x, y)
+                    + k10 * at(x + 1, y)
+                    + k01 * at(x, y + 1)
+                    + k11 * at(x + 1, y + 1);
+            }
+        }
+        let (mut gxx, mut gxy, mut gyy, mut bx, mut by) = (0f32, 0f32, 0f32, 0f32, 0f32);
+        for j in 1..=CORNER_SIDE {
+            let qy = j as f32 - r as f32;
+            for i in 1..=CORNER_SIDE {
+                let qx = i as f32 - r as f32;
+                let m = weight[i - 1] * weight[j - 1];
+                let gx = patch[j][i + 1] - patch[j][i - 1];
+                let gy = patch[j + 1][i] - patch[j - 1][i];
+                let (xx, xy, yy) = (m * gx * gx, m * gx * gy, m * gy * gy);
+                gxx += xx;
+                gxy += xy;
+                gyy += yy;
+                bx += xx * qx + xy * qy;
+                by += xy * qx + yy * qy;
+            }
+        }
+        let det = gxx * gyy - gxy * gxy;
+        let tiny = f32::EPSILON * (gxx + gyy) * (gxx + gyy);
+        if det.is_nan() || det.abs() <= tiny {
+            return None;
+        }
+        // The solution is relative to the window's centre, the current point.
+        let step = [(gyy * bx - gxy * by) / det, (gxx * by - gxy * bx) / det];
+        c = [c[0] + step[0], c[1] + step[1]];
+        if step[0] * step[0] + step[1] * step[1] < CORNER_EPS_PX * CORNER_EPS_PX {
+            break;
+        }
+    }
+    Some(c)
 }
 
 /// How keypoints are placed at full resolution.
@@ -707,7 +753,7 @@ fn level0_positions(
             for p in &mut points {
                 *p = harris_maximum(view, *p).unwrap_or(*p);
             }
-            corner_points(level, &mut points)?;
+            corner_points(view, &mut points);
         }
         let axis = |p: f32, full_px: i32| {
             (p + 0.5) * (full_px as f32 / level_px(full_px, scale).max(1) as f32) - 0.5
@@ -867,12 +913,97 @@ mod tests {
         }
     }
 
+    /// The refinement gives OpenCV's `cornerSubPix` points (same window, weights, iterations
+    /// and stop), near the corners of rectangles at sub-pixel places.
+    #[test]
+    fn corner_points_equal_opencv_corner_sub_pix() {
+        let (w, h) = (96usize, 72usize);
+        let mut rng = crate::util::rng::SimRng::new(5);
+        // Rectangles (x0, y0, x1, y1, grey), drawn with 4×4 supersampling.
+        // One per 24×24 cell, so that no rectangle hides another's corner.
+        let rects: Vec<([f32; 4], f32)> = (0..12)
+            .map(|i| {
+                let (x, y) = (
+                    (i % 4) as f32 * 24.0 + 6.0 + rng.index(40) as f32 / 10.0,
+                    (i / 4) as f32 * 24.0 + 6.0 + rng.index(40) as f32 / 10.0,
+                );
+                let (dx, dy) = (
+                    8.0 + rng.index(40) as f32 / 10.0,
+                    8.0 + rng.index(40) as f32 / 10.0,
+                );
+                ([x, y, x + dx, y + dy], 40.0 + rng.index(180) as f32)
+            })
+            .collect();
+        let mut pixels = vec![0u8; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let mut sum = 0.0;
+                for sy in 0..4 {
+                    for sx in 0..4 {
+                        let (px, py) = (
+                            x as f32 - 0.375 + sx as f32 / 4.0,
+                            y as f32 - 0.375 + sy as f32 / 4.0,
+                        );
+                        let mut grey = 128.0;
+                        for (r, g) in &rects {
+                            if px >= r[0] && px < r[2] && py >= r[1] && py < r[3] {
+                                grey = *g;
+                            }
+                        }
+                        sum += grey;
+                    }
+                }
+                pixels[y * w + x] = (sum / 16.0).round() as u8;
+            }
+        }
+        let img = Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, &pixels)
+            .and_then(|m| m.try_clone())
+            .unwrap_or_default();
+        let view = gray_view(&img).unwrap();
+        // Within a pixel of each rectangle's top-left corner, as a FAST corner is.
+        let starts: Vec<[f32; 2]> = rects
+            .iter()
+            .map(|(r, _)| [r[0] + 0.6, r[1] - 0.7])
+            .collect();
+        let mut ours = starts.clone();
+        corner_points(view, &mut ours);
+        let mut theirs: Vector<opencv::core::Point2f> = starts
+            .iter()
+            .map(|p| opencv::core::Point2f::new(p[0], p[1]))
+            .collect();
+        let criteria = opencv::core::TermCriteria::new(
+            opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
+            CORNER_ITERATIONS as i32,
+            f64::from(CORNER_EPS_PX),
+        )
+        .unwrap();
+        opencv::imgproc::corner_sub_pix(
+            &img,
+            &mut theirs,
+            opencv::core::Size::new(CORNER_HALF, CORNER_HALF),
+            opencv::core::Size::new(-1, -1),
+            criteria,
+        )
+        .unwrap();
+        let mut moved = 0;
+        for ((s, o), t) in starts.iter().zip(&ours).zip(theirs.iter()) {
+            let t = if (t.x - s[0]).hypot(t.y - s[1]) <= CORNER_MAX_MOVE_PX {
+                [t.x, t.y]
+            } else {
+                *s
+            };
+            assert!(
+                (o[0] - t[0]).hypot(o[1] - t[1]) < 0.01,
+                "from {s:?}: ours {o:?}, OpenCV {t:?}"
+            );
+            moved += usize::from(o != s);
+        }
+        assert!(moved >= 10, "only {moved} of {} points moved", starts.len());
+    }
+
     #[test]
     fn corner_point_lands_on_a_warped_junction() {
         let (img, side, truth) = warped_corner();
-        let mat = Mat::new_rows_cols_with_data::<u8>(side as i32, side as i32, &img)
-            .and_then(|m| m.try_clone())
-            .unwrap_or_default();
         let view = GrayView {
             data: &img,
             width: side,
@@ -883,7 +1014,7 @@ mod tests {
         // both.
         for start in [[31.0, 31.0], [32.0, 30.0]] {
             let mut points = [start];
-            assert!(corner_points(&mat, &mut points).is_ok());
+            corner_points(view, &mut points);
             assert!(
                 off(points[0]) < 0.25,
                 "from {start:?}: corner point {:?}, junction {truth:?}",
