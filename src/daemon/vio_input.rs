@@ -236,6 +236,17 @@ pub(super) fn input_thread(
     (stats, outcome)
 }
 
+/// The `w` × `h` pixels of an image whose rows are `stride` bytes apart (the validator checked
+/// `stride >= w` and the length). Row by row, so that each row is one copy: a byte iterator
+/// was 1.3 % of the daemon's CPU at 10 keyframes/s.
+fn unpadded(image: &[u8], stride: usize, w: usize, h: usize) -> Vec<u8> {
+    let mut out = Vec::with_capacity(w * h);
+    for row in image.chunks_exact(stride).take(h) {
+        out.extend_from_slice(&row[..w]);
+    }
+    out
+}
+
 fn settle(st: &mut InputState, c: &Completion) {
     st.stats.keyframes_handled += 1;
     st.keyframe_latency.record(c.enqueued.elapsed());
@@ -429,13 +440,7 @@ fn on_keyframe(
         header.height as usize,
         header.stride_bytes as usize,
     );
-    let unpad = |image: &[u8]| -> Vec<u8> {
-        image
-            .chunks_exact(stride)
-            .flat_map(|row| &row[..w])
-            .copied()
-            .collect()
-    };
+    let unpad = |image: &[u8]| unpadded(image, stride, w, h);
     let (left, right) = payload.split_at(stride * h);
     let job = KeyframeJob {
         seq: st.stats.keyframes_accepted,
@@ -465,4 +470,20 @@ fn on_keyframe(
 fn normalised(q: [f64; 4]) -> [f64; 4] {
     let n = q.iter().map(|x| x * x).sum::<f64>().sqrt();
     if n > 0.0 { q.map(|x| x / n) } else { q }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::unpadded;
+
+    #[test]
+    fn unpadding_keeps_each_row_and_drops_its_padding() {
+        // 3 × 2 pixels in rows of 5 bytes; the padding is 0xEE.
+        let padded = [1, 2, 3, 0xEE, 0xEE, 4, 5, 6, 0xEE, 0xEE];
+        assert_eq!(unpadded(&padded, 5, 3, 2), vec![1, 2, 3, 4, 5, 6]);
+        assert_eq!(
+            unpadded(&padded[..6], 3, 3, 2),
+            vec![1, 2, 3, 0xEE, 0xEE, 4]
+        );
+    }
 }

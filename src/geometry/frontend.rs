@@ -602,8 +602,11 @@ fn harris_maximum(v: GrayView<'_>, p: [f32; 2]) -> Option<[f32; 2]> {
 const CORNER_HALF: i32 = HARRIS_HALF;
 const CORNER_SIDE: usize = 2 * CORNER_HALF as usize + 1;
 const CORNER_MAX_MOVE_PX: f32 = 1.5;
-/// The refinement stops after this many iterations or a step below this (level px).
-const CORNER_ITERATIONS: usize = 8;
+/// The refinement stops after this many iterations or a step below this (level px). EuRoC's
+/// keypoints took 7.4 of at most 8 on average (the 0.01 px step is seldom reached); 3 gave the
+/// same loop-pair and rendered-pair errors within 0.4 cm (`docs/deployment.md`) in a third of
+/// the time.
+const CORNER_ITERATIONS: usize = 3;
 const CORNER_EPS_PX: f32 = 0.01;
 
 /// Moves each point of one level image to its corner point (Förstner's: the least-squares
@@ -620,11 +623,12 @@ const CORNER_EPS_PX: f32 = 0.01;
 fn corner_points(v: GrayView<'_>, points: &mut [[f32; 2]]) {
     // Window weights exp(−(d / half)²) along each axis, as OpenCV's `cornerSubPix` weighs
     // its window (the method this replaces: same sums, no allocation per point).
-    let mut weight = [0f32; CORNER_SIDE];
-    for (i, w) in weight.iter_mut().enumerate() {
+    let axis: [f32; CORNER_SIDE] = std::array::from_fn(|i| {
         let d = (i as f32 - CORNER_HALF as f32) / CORNER_HALF as f32;
-        *w = (-d * d).exp();
-    }
+        (-d * d).exp()
+    });
+    let weight: [[f32; CORNER_SIDE]; CORNER_SIDE] =
+        std::array::from_fn(|j| std::array::from_fn(|i| axis[j] * axis[i]));
     for p in points.iter_mut() {
         if let Some(c) = corner_point(v, *p, &weight)
             && (c[0] - p[0]).hypot(c[1] - p[1]) <= CORNER_MAX_MOVE_PX
@@ -638,12 +642,15 @@ fn corner_points(v: GrayView<'_>, points: &mut [[f32; 2]]) {
 /// bilinearly, and solves `(Σ w g gᵀ) c = Σ w g gᵀ q` over its pixels `q` with central-difference
 /// gradients `g`. `None` where the window leaves the image or holds no corner (a flat or
 /// single-edge patch, whose system is singular).
-fn corner_point(v: GrayView<'_>, start: [f32; 2], weight: &[f32; CORNER_SIDE]) -> Option<[f32; 2]> {
+fn corner_point(
+    v: GrayView<'_>,
+    start: [f32; 2],
+    weight: &[[f32; CORNER_SIDE]; CORNER_SIDE],
+) -> Option<[f32; 2]> {
     // The sampled patch: the window plus one pixel each side for the gradients.
     const SIDE: usize = CORNER_SIDE + 2;
     let reach = (CORNER_HALF + 2) as f32;
     let (w, h) = (v.width as f32, v.height as f32);
-    let at = |x: usize, y: usize| f32::from(v.data[y * v.width + x]);
     let mut c = start;
     for _ in 0..CORNER_ITERATIONS {
         if !(c[0] >= reach && c[1] >= reach && c[0] < w - reach - 1.0 && c[1] < h - reach - 1.0) {
@@ -651,33 +658,32 @@ fn corner_point(v: GrayView<'_>, start: [f32; 2], weight: &[f32; CORNER_SIDE]) -
         }
         let (x0, y0) = (c[0].floor(), c[1].floor());
         let (fx, fy) = (c[0] - x0, c[1] - y0);
-        let (k00, k10, k01, k11) = (
-            (1.0 - fx) * (1.0 - fy),
-            fx * (1.0 - fy),
-            (1.0 - fx) * fy,
-            fx * fy,
-        );
         let r = CORNER_HALF as usize + 1;
         let (left, top) = (x0 as usize - r, y0 as usize - r);
+        // Bilinear sampling as two passes: along the rows, then down the columns.
+        let mut along = [[0f32; SIDE]; SIDE + 1];
+        for (j, out) in along.iter_mut().enumerate() {
+            let start = (top + j) * v.width + left;
+            let src = &v.data[start..start + SIDE + 1];
+            for (o, pair) in out.iter_mut().zip(src.windows(2)) {
+                *o = (1.0 - fx) * f32::from(pair[0]) + fx * f32::from(pair[1]);
+            }
+        }
         let mut patch = [[0f32; SIDE]; SIDE];
-        for (j, row) in patch.iter_mut().enumerate() {
-            let y = top + j;
-            for (i, cell) in row.iter_mut().enumerate() {
-                let x = left + i;
-                *cell = k00 * at(x, y)
-                    + k10 * at(x + 1, y)
-                    + k01 * at(x, y + 1)
-                    + k11 * at(x + 1, y + 1);
+        for (j, out) in patch.iter_mut().enumerate() {
+            for (i, o) in out.iter_mut().enumerate() {
+                *o = (1.0 - fy) * along[j][i] + fy * along[j + 1][i];
             }
         }
         let (mut gxx, mut gxy, mut gyy, mut bx, mut by) = (0f32, 0f32, 0f32, 0f32, 0f32);
         for j in 1..=CORNER_SIDE {
             let qy = j as f32 - r as f32;
+            let (up, row, down) = (&patch[j - 1], &patch[j], &patch[j + 1]);
             for i in 1..=CORNER_SIDE {
                 let qx = i as f32 - r as f32;
-                let m = weight[i - 1] * weight[j - 1];
-                let gx = patch[j][i + 1] - patch[j][i - 1];
-                let gy = patch[j + 1][i] - patch[j - 1][i];
+                let m = weight[j - 1][i - 1];
+                let gx = row[i + 1] - row[i - 1];
+                let gy = down[i] - up[i];
                 let (xx, xy, yy) = (m * gx * gx, m * gx * gy, m * gy * gy);
                 gxx += xx;
                 gxy += xy;
