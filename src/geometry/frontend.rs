@@ -603,10 +603,10 @@ const CORNER_HALF: i32 = HARRIS_HALF;
 const CORNER_SIDE: usize = 2 * CORNER_HALF as usize + 1;
 const CORNER_MAX_MOVE_PX: f32 = 1.5;
 /// The refinement stops after this many iterations or a step below this (level px). EuRoC's
-/// keypoints took 7.4 of at most 8 on average (the 0.01 px step is seldom reached); 3 gave the
-/// same loop-pair and rendered-pair errors within 0.4 cm (`docs/deployment.md`) in a third of
-/// the time.
-const CORNER_ITERATIONS: usize = 3;
+/// keypoints take 7.4 of 8 on average (the 0.01 px step is seldom reached); 3 gave the same
+/// loop-pair errors, but a 45° revisit's turned views verified it 0.5 s later
+/// (`tests/viewpoint.rs`), so all 8 are kept.
+const CORNER_ITERATIONS: usize = 8;
 const CORNER_EPS_PX: f32 = 0.01;
 
 /// Moves each point of one level image to its corner point (Förstner's: the least-squares
