@@ -117,14 +117,43 @@ pub struct StereoFrontend {
     rectification: StereoRectification,
     camera: RectifiedCamera,
     params: GeometryParams,
-    orb: Ptr<ORB>,
+    orb: OrbLevels,
 }
 
-fn make_orb(params: &GeometryParams) -> Result<Ptr<ORB>, GeometryError> {
+/// OpenCV's ORB run on each level of a pyramid that relocd builds, one single-level detector
+/// per level with the share of the features OpenCV's own multi-level ORB gives that level. The
+/// keypoints and descriptors are the multi-level ORB's (`per_level_orb_equals_opencv_multi_level`),
+/// and the keypoint placement searches on the same level images instead of building the
+/// pyramid a second time (about 0.9 ms per image here, docs/deployment.md).
+struct OrbLevels {
+    /// Index: the octave.
+    detectors: Vec<Ptr<ORB>>,
+}
+
+/// OpenCV ORB's split of `features` over `levels` (`computeKeyPoints` in orb.cpp): a geometric
+/// series with ratio 1/1.2 rounded per level, the last level taking what is left.
+fn features_per_level(features: u32, levels: u32) -> Vec<i32> {
+    let factor = 1.0 / ORB_SCALE;
+    let nfeatures = features as i32;
+    let mut desired =
+        nfeatures as f32 * (1.0 - factor) / (1.0 - f64::from(factor).powi(levels as i32) as f32);
+    let mut out = Vec::with_capacity(levels as usize);
+    let mut sum = 0;
+    for _ in 1..levels {
+        let n = desired.round_ties_even() as i32;
+        out.push(n);
+        sum += n;
+        desired *= factor;
+    }
+    out.push((nfeatures - sum).max(0));
+    out
+}
+
+fn orb_detector(features: i32, levels: i32) -> Result<Ptr<ORB>, GeometryError> {
     ORB::create(
-        params.orb_features as i32,
+        features,
         ORB_SCALE,
-        params.orb_levels as i32,
+        levels,
         31,
         0,
         2,
@@ -133,6 +162,14 @@ fn make_orb(params: &GeometryParams) -> Result<Ptr<ORB>, GeometryError> {
         20,
     )
     .map_err(cv_err("creating the ORB detector"))
+}
+
+fn make_orb(params: &GeometryParams) -> Result<OrbLevels, GeometryError> {
+    let detectors = features_per_level(params.orb_features, params.orb_levels)
+        .into_iter()
+        .map(|n| orb_detector(n, 1))
+        .collect::<Result<_, _>>()?;
+    Ok(OrbLevels { detectors })
 }
 
 /// Relations between parameters that their individual ranges cannot express.
@@ -458,8 +495,8 @@ const HARRIS_HALF: i32 = 3;
 const CLIMB_STEPS: usize = 2;
 
 /// The images ORB detects in, levels 1 to `top`: level `k` is `cvRound(size / 1.2^k)` pixels,
-/// resized from level `k − 1` with bilinear interpolation, as OpenCV's ORB builds them. Level 0
-/// is the image.
+/// resized from level `k − 1` with OpenCV's bit-exact bilinear interpolation, as OpenCV's
+/// multi-level ORB builds them. Level 0 is the image.
 fn orb_pyramid(img: &Mat, top: i32) -> Result<Vec<Mat>, GeometryError> {
     let mut levels: Vec<Mat> = Vec::with_capacity(top.max(0) as usize);
     for k in 1..=top {
@@ -710,111 +747,123 @@ fn corner_point(
 /// How keypoints are placed at full resolution.
 #[derive(Clone, Copy, PartialEq)]
 enum Placement {
-    /// The keypoint's level pixel (centre-aligned to level 0): no search, so no pyramid.
+    /// The keypoint's level pixel (centre-aligned to level 0), with no search.
     Grid,
     /// The sub-pixel Harris maximum on the keypoint's level, then the corner point.
     CornerPoint,
 }
 
-/// Full-resolution positions of ORB keypoints, placed on their level as `placement` says (see
-/// [`harris_maximum`] and [`corner_points`]) and mapped to level 0.
+/// Full-resolution positions of one level's ORB keypoints (level pixels `points`), placed on
+/// the level image as `placement` says (see [`harris_maximum`] and [`corner_points`]).
 ///
-/// OpenCV's ORB reports a level's pixel `p` as `p · 1.2^octave`, which puts pixel centres on the
-/// wrong grid: level pixel `p` is centred on `(p + ½) · size / level_size − ½` of the full image
-/// (centre-aligned resizing). The difference grows to about 1.3 px at level 7 towards the image
-/// origin, by an amount that depends on the level, which biases poses from keypoints matched
-/// across levels (a viewpoint moving closer or further).
+/// The level pixel `p` is centred on `(p + ½) · size / level_size − ½` of the full image
+/// (centre-aligned resizing). OpenCV's ORB reports `p · 1.2^octave` instead, which puts pixel
+/// centres on the wrong grid: about 1.3 px off at level 7 towards the image origin, by an
+/// amount that depends on the level, which biases poses from keypoints matched across levels
+/// (a viewpoint moving closer or further).
 fn level0_positions(
-    kps: &Vector<KeyPoint>,
-    img: &Mat,
+    level: &Mat,
+    octave: i32,
+    full: (i32, i32),
+    mut points: Vec<[f32; 2]>,
     placement: Placement,
 ) -> Result<Vec<[f32; 2]>, GeometryError> {
-    let octaves: Vec<i32> = kps.iter().map(|k| k.octave().clamp(0, 31)).collect();
-    let top = octaves.iter().copied().max().unwrap_or(0);
-    // Only the levels that hold a keypoint are rebuilt, and only to search on them.
-    let levels = match placement {
-        Placement::CornerPoint => orb_pyramid(img, top)?,
-        Placement::Grid => Vec::new(),
-    };
-    let mut out = vec![[0f32; 2]; kps.len()];
-    for octave in 0..=top {
-        let members: Vec<usize> = (0..kps.len()).filter(|&i| octaves[i] == octave).collect();
-        if members.is_empty() {
-            continue;
+    if placement == Placement::CornerPoint {
+        let view = gray_view(level)?;
+        for p in &mut points {
+            *p = harris_maximum(view, *p).unwrap_or(*p);
         }
-        let scale = orb_level_scale(octave);
-        let mut points: Vec<[f32; 2]> = members
-            .iter()
-            .map(|&i| {
-                let p = kps.get(i).map_err(cv_err("reading ORB keypoints"))?.pt();
-                Ok([p.x / scale, p.y / scale])
-            })
-            .collect::<Result<_, GeometryError>>()?;
-        if placement == Placement::CornerPoint {
-            let level = match octave.checked_sub(1) {
-                Some(k) => levels.get(k as usize).unwrap_or(img),
-                None => img,
-            };
-            let view = gray_view(level)?;
-            for p in &mut points {
-                *p = harris_maximum(view, *p).unwrap_or(*p);
-            }
-            corner_points(view, &mut points);
-        }
-        let axis = |p: f32, full_px: i32| {
-            (p + 0.5) * (full_px as f32 / level_px(full_px, scale).max(1) as f32) - 0.5
-        };
-        for (&i, [x, y]) in members.iter().zip(points) {
-            out[i] = [axis(x, img.cols()), axis(y, img.rows())];
-        }
+        corner_points(view, &mut points);
     }
-    Ok(out)
+    let scale = orb_level_scale(octave);
+    let axis = |p: f32, full_px: i32| {
+        (p + 0.5) * (full_px as f32 / level_px(full_px, scale).max(1) as f32) - 0.5
+    };
+    Ok(points
+        .into_iter()
+        .map(|[x, y]| [axis(x, full.0), axis(y, full.1)])
+        .collect())
 }
 
-/// ORB keypoints and descriptors of one image, at most `cap` (strongest first when ORB returns more).
+/// Level `octave` of `img`'s pyramid, whose levels 1 and up are `pyramid`.
+fn pyramid_level<'a>(img: &'a Mat, pyramid: &'a [Mat], octave: usize) -> &'a Mat {
+    match octave.checked_sub(1) {
+        Some(k) => pyramid.get(k).unwrap_or(img),
+        None => img,
+    }
+}
+
+/// ORB's output on one pyramid level, in that level's pixels.
+struct LevelFeatures {
+    octave: i32,
+    keypoints: Vector<KeyPoint>,
+    descriptors: Vec<[u8; 32]>,
+}
+
+impl OrbLevels {
+    /// ORB on each level of `img`'s pyramid; also returns the pyramid (levels 1 and up).
+    fn run(&mut self, img: &Mat) -> Result<(Vec<Mat>, Vec<LevelFeatures>), GeometryError> {
+        let pyramid = orb_pyramid(img, self.detectors.len() as i32 - 1)?;
+        let mut levels = Vec::with_capacity(self.detectors.len());
+        for (octave, detector) in self.detectors.iter_mut().enumerate() {
+            let level = pyramid_level(img, &pyramid, octave);
+            let mut keypoints: Vector<KeyPoint> = Vector::new();
+            let mut desc = Mat::default();
+            detector
+                .detect_and_compute_def(level, &opencv::core::no_array(), &mut keypoints, &mut desc)
+                .map_err(cv_err("detecting ORB features"))?;
+            if keypoints.is_empty() {
+                continue;
+            }
+            let bytes = desc
+                .data_bytes()
+                .map_err(cv_err("reading ORB descriptors"))?;
+            if desc.cols() != 32 || bytes.len() != keypoints.len() * 32 {
+                return Err(GeometryError::Features(format!(
+                    "ORB gave {} keypoints but a {}x{} descriptor matrix",
+                    keypoints.len(),
+                    desc.rows(),
+                    desc.cols()
+                )));
+            }
+            let descriptors = bytes
+                .chunks_exact(32)
+                .map(|d| {
+                    let mut arr = [0u8; 32];
+                    arr.copy_from_slice(d);
+                    arr
+                })
+                .collect();
+            levels.push(LevelFeatures {
+                octave: octave as i32,
+                keypoints,
+                descriptors,
+            });
+        }
+        Ok((pyramid, levels))
+    }
+}
+
+/// ORB keypoints and descriptors of one image, at most `cap` (strongest first when ORB returns
+/// more), placed as `placement` says.
 fn detect(
-    orb: &mut Ptr<ORB>,
+    orb: &mut OrbLevels,
     img: &Mat,
     cap: usize,
     placement: Placement,
 ) -> Result<(Vec<StereoKeypoint>, Vec<[u8; 32]>), GeometryError> {
-    let mut kps: Vector<KeyPoint> = Vector::new();
-    let mut desc = Mat::default();
-    orb.detect_and_compute_def(img, &opencv::core::no_array(), &mut kps, &mut desc)
-        .map_err(cv_err("detecting ORB features"))?;
-    if kps.is_empty() {
-        return Ok((Vec::new(), Vec::new()));
+    let (pyramid, levels) = orb.run(img)?;
+    let mut all: Vec<(f32, StereoKeypoint, [u8; 32])> = Vec::with_capacity(cap + cap / 4);
+    for f in levels {
+        let level = pyramid_level(img, &pyramid, f.octave as usize);
+        let points = f.keypoints.iter().map(|k| [k.pt().x, k.pt().y]).collect();
+        let positions =
+            level0_positions(level, f.octave, (img.cols(), img.rows()), points, placement)?;
+        for ((k, d), [x_px, y_px]) in f.keypoints.iter().zip(f.descriptors).zip(positions) {
+            let octave = f.octave;
+            all.push((k.response(), StereoKeypoint { x_px, y_px, octave }, d));
+        }
     }
-    let bytes = desc
-        .data_bytes()
-        .map_err(cv_err("reading ORB descriptors"))?;
-    if desc.cols() != 32 || bytes.len() != kps.len() * 32 {
-        return Err(GeometryError::Features(format!(
-            "ORB gave {} keypoints but a {}x{} descriptor matrix",
-            kps.len(),
-            desc.rows(),
-            desc.cols()
-        )));
-    }
-    let positions = level0_positions(&kps, img, placement)?;
-    let mut all: Vec<(f32, StereoKeypoint, [u8; 32])> = kps
-        .iter()
-        .zip(bytes.chunks_exact(32))
-        .zip(positions)
-        .map(|((k, d), [x_px, y_px])| {
-            let mut arr = [0u8; 32];
-            arr.copy_from_slice(d);
-            (
-                k.response(),
-                StereoKeypoint {
-                    x_px,
-                    y_px,
-                    octave: k.octave(),
-                },
-                arr,
-            )
-        })
-        .collect();
     if all.len() > cap {
         all.sort_by(|a, b| b.0.total_cmp(&a.0));
         all.truncate(cap);
@@ -884,6 +933,95 @@ mod tests {
             ahead.is_some_and(|p| p[0] < cam.cx_px as f32 - 100.0),
             "{ahead:?}"
         );
+    }
+
+    /// Rectangles of random grey at random places, drawn with 4×4 supersampling over a noisy
+    /// background: corners at every scale for ORB.
+    fn rectangles(w: usize, h: usize, seed: u64) -> Vec<u8> {
+        let mut rng = crate::util::rng::SimRng::new(seed);
+        let rects: Vec<([f32; 4], f32)> = (0..400)
+            .map(|_| {
+                let (x, y) = (rng.index(w) as f32, rng.index(h) as f32);
+                let (dx, dy) = (4.0 + rng.index(80) as f32, 4.0 + rng.index(80) as f32);
+                ([x, y, x + dx, y + dy], rng.index(256) as f32)
+            })
+            .collect();
+        (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                let mut grey = 100.0 + rng.index(9) as f32;
+                for (r, g) in &rects {
+                    let mut inside = 0.0;
+                    for s in 0..16 {
+                        let (px, py) = (x + (s % 4) as f32 / 4.0, y + (s / 4) as f32 / 4.0);
+                        if px >= r[0] && px < r[2] && py >= r[1] && py < r[3] {
+                            inside += 1.0 / 16.0;
+                        }
+                    }
+                    grey += inside * (g - grey);
+                }
+                grey.round().clamp(0.0, 255.0) as u8
+            })
+            .collect()
+    }
+
+    /// ORB level by level over relocd's pyramid gives what OpenCV's multi-level ORB gives on
+    /// the whole image: the same keypoints (level pixel, octave, response, angle) and the same
+    /// descriptors.
+    #[test]
+    fn per_level_orb_equals_opencv_multi_level() {
+        let (w, h) = (752usize, 480usize);
+        let params = GeometryParams::default();
+        for seed in [3, 8] {
+            let pixels = rectangles(w, h, seed);
+            let img = Mat::new_rows_cols_with_data::<u8>(h as i32, w as i32, &pixels)
+                .and_then(|m| m.try_clone())
+                .unwrap();
+            let mut multi =
+                orb_detector(params.orb_features as i32, params.orb_levels as i32).unwrap();
+            let mut kps: Vector<KeyPoint> = Vector::new();
+            let mut desc = Mat::default();
+            multi
+                .detect_and_compute_def(&img, &opencv::core::no_array(), &mut kps, &mut desc)
+                .unwrap();
+            let bytes = desc.data_bytes().unwrap();
+            // (octave, level x, level y, response, angle, descriptor), in ORB's order.
+            let key = |octave: i32, x: f32, y: f32, k: &KeyPoint, d: &[u8]| {
+                (
+                    octave,
+                    x.round() as i32,
+                    y.round() as i32,
+                    k.response().to_bits(),
+                    k.angle().to_bits(),
+                    d.to_vec(),
+                )
+            };
+            let theirs: Vec<_> = kps
+                .iter()
+                .zip(bytes.chunks_exact(32))
+                .map(|(k, d)| {
+                    let s = orb_level_scale(k.octave());
+                    key(k.octave(), k.pt().x / s, k.pt().y / s, &k, d)
+                })
+                .collect();
+            let (_, levels) = make_orb(&params).unwrap().run(&img).unwrap();
+            let ours: Vec<_> = levels
+                .iter()
+                .flat_map(|f| {
+                    f.keypoints
+                        .iter()
+                        .zip(&f.descriptors)
+                        .map(|(k, d)| key(f.octave, k.pt().x, k.pt().y, &k, d))
+                })
+                .collect();
+            assert!(theirs.len() > 900, "{} keypoints", theirs.len());
+            let octaves: std::collections::BTreeSet<i32> = ours.iter().map(|k| k.0).collect();
+            assert_eq!(octaves.len(), params.orb_levels as usize, "{octaves:?}");
+            assert_eq!(ours.len(), theirs.len(), "seed {seed}");
+            for (i, (o, t)) in ours.iter().zip(&theirs).enumerate() {
+                assert_eq!(o, t, "seed {seed}, keypoint {i}");
+            }
+        }
     }
 
     #[test]

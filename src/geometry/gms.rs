@@ -94,50 +94,94 @@ fn rotation_pattern(r: usize) -> [usize; 9] {
     p
 }
 
-/// Match counts between cells of A and cells of B for one grid placement.
+/// Match counts between cells of A and cells of B for one grid placement, as compressed rows.
+/// Built by two counting passes, with no sort and no allocation per cell: a loop check builds
+/// 20 placements (5 grids of B × 4 shifts of A).
 struct CellStatistics {
-    /// Per cell of A, the (cell of B, count) pairs it sends matches to, sorted by cell of B.
-    pairs: Vec<Vec<(usize, u32)>>,
+    /// Row `a` is `pairs[start[a]..start[a + 1]]`.
+    start: Vec<usize>,
+    /// Per row, the distinct cells of B that cell `a` of A sends matches to, with the count;
+    /// a handful per cell, so they are scanned, not searched.
+    pairs: Vec<(usize, u32)>,
     /// Matches per cell of A.
     per_cell_a: Vec<u32>,
 }
 
 impl CellStatistics {
     fn new(cells_a: &[Option<usize>], cells_b: &[Option<usize>], n_cells_a: usize) -> Self {
-        let mut keyed: Vec<(usize, usize)> = cells_a
-            .iter()
-            .zip(cells_b)
-            .filter_map(|(a, b)| Some(((*a)?, (*b)?)))
-            .collect();
-        keyed.sort_unstable();
-        let mut pairs = vec![Vec::new(); n_cells_a];
         let mut per_cell_a = vec![0u32; n_cells_a];
-        for (a, b) in keyed {
-            per_cell_a[a] += 1;
-            let list: &mut Vec<(usize, u32)> = &mut pairs[a];
-            match list.last_mut() {
-                Some((last_b, count)) if *last_b == b => *count += 1,
-                _ => list.push((b, 1)),
+        for (a, b) in cells_a.iter().zip(cells_b) {
+            if let (Some(a), Some(_)) = (a, b) {
+                per_cell_a[*a] += 1;
             }
         }
-        CellStatistics { pairs, per_cell_a }
+        // Each row's B cells, bucketed by the cell of A (a counting sort on A).
+        let mut start = Vec::with_capacity(n_cells_a + 1);
+        start.push(0usize);
+        for &n in &per_cell_a {
+            start.push(start[start.len() - 1] + n as usize);
+        }
+        let mut fill = start.clone();
+        let mut bucketed = vec![0usize; start[n_cells_a]];
+        for (a, b) in cells_a.iter().zip(cells_b) {
+            if let (Some(a), Some(b)) = (a, b) {
+                bucketed[fill[*a]] = *b;
+                fill[*a] += 1;
+            }
+        }
+        // Then each row's distinct B cells with their counts, in order of first appearance.
+        let mut pairs: Vec<(usize, u32)> = Vec::with_capacity(bucketed.len());
+        let mut row_start = Vec::with_capacity(n_cells_a + 1);
+        row_start.push(0usize);
+        for a in 0..n_cells_a {
+            let first = pairs.len();
+            for &b in &bucketed[start[a]..start[a + 1]] {
+                match pairs[first..].iter_mut().find(|(cb, _)| *cb == b) {
+                    Some((_, count)) => *count += 1,
+                    None => pairs.push((b, 1)),
+                }
+            }
+            row_start.push(pairs.len());
+        }
+        CellStatistics {
+            start: row_start,
+            pairs,
+            per_cell_a,
+        }
     }
 
-    fn count(&self, a: usize, b: usize) -> u32 {
-        let list = &self.pairs[a];
-        list.binary_search_by_key(&b, |(cb, _)| *cb)
-            .map(|i| list[i].1)
-            .unwrap_or(0)
+    fn row(&self, a: usize) -> &[(usize, u32)] {
+        &self.pairs[self.start[a]..self.start[a + 1]]
     }
 
-    /// For each cell of A, the cell of B receiving most of its matches (the first one on ties).
+    /// `counts[k][j]`: the matches from neighbour `k` of a cell of A to neighbour `j` of a cell
+    /// of B (3×3 neighbourhoods, row-major). Every rotation's score is a sum over this table,
+    /// so the rows are scanned once per cell pairing, not once per rotation.
+    fn neighbourhood_counts(
+        &self,
+        nb_a: &[Option<usize>; 9],
+        nb_b: &[Option<usize>; 9],
+    ) -> [[u32; 9]; 9] {
+        let mut counts = [[0u32; 9]; 9];
+        for (k, la) in nb_a.iter().enumerate() {
+            let Some(la) = *la else { continue };
+            for &(cb, c) in self.row(la) {
+                if let Some(j) = nb_b.iter().position(|lb| *lb == Some(cb)) {
+                    counts[k][j] = c;
+                }
+            }
+        }
+        counts
+    }
+
+    /// For each cell of A, the cell of B receiving most of its matches (the lowest-numbered one
+    /// on ties).
     fn popular_pairs(&self) -> Vec<Option<usize>> {
-        self.pairs
-            .iter()
-            .map(|list| {
+        (0..self.per_cell_a.len())
+            .map(|a| {
                 let mut best: Option<(usize, u32)> = None;
-                for &(b, c) in list {
-                    if best.is_none_or(|(_, bc)| c > bc) {
+                for &(b, c) in self.row(a) {
+                    if best.is_none_or(|(bb, bc)| c > bc || (c == bc && b < bb)) {
                         best = Some((b, c));
                     }
                 }
@@ -146,18 +190,20 @@ impl CellStatistics {
             .collect()
     }
 
-    /// Whether the pairing `a -> b` has enough support in the neighbourhood under rotation `pattern`.
+    /// Whether the pairing `a -> b` has enough support in the neighbourhood under rotation
+    /// `pattern`; `counts` is their [`CellStatistics::neighbourhood_counts`].
     fn verified(
         &self,
         nb_a: &[Option<usize>; 9],
         nb_b: &[Option<usize>; 9],
+        counts: &[[u32; 9]; 9],
         pattern: &[usize; 9],
         factor: f64,
     ) -> bool {
         let (mut score, mut support, mut used) = (0u32, 0u32, 0u32);
         for k in 0..9 {
-            if let (Some(la), Some(lb)) = (nb_a[k], nb_b[pattern[k]]) {
-                score += self.count(la, lb);
+            if let (Some(la), Some(_)) = (nb_a[k], nb_b[pattern[k]]) {
+                score += counts[k][pattern[k]];
                 support += self.per_cell_a[la];
                 used += 1;
             }
@@ -209,23 +255,24 @@ pub fn filter(
         };
         let cells_b: Vec<Option<usize>> = pb.iter().map(|p| grid_b.cell(*p, 0)).collect();
         let mut masks = vec![vec![false; matches.len()]; rotations];
+        // Per rotation, the cell of B each cell of A is verified to pair with.
+        let mut verified = vec![vec![None; grid_a.cells()]; rotations];
         for shifted in &cells_a {
             let stats = CellStatistics::new(shifted, &cells_b, grid_a.cells());
-            let popular = stats.popular_pairs();
-            let neighbours_b: Vec<Option<[Option<usize>; 9]>> = popular
-                .iter()
-                .map(|b| b.map(|b| grid_b.neighbours(b)))
-                .collect();
-            for (mask, pattern) in masks.iter_mut().zip(&patterns) {
-                let verified: Vec<Option<usize>> = (0..grid_a.cells())
-                    .map(|a| {
-                        let b = popular[a]?;
-                        let nb_b = neighbours_b[a].as_ref()?;
-                        stats
-                            .verified(&neighbours_a[a], nb_b, pattern, config.threshold_factor)
-                            .then_some(b)
-                    })
-                    .collect();
+            for (a, b) in stats.popular_pairs().into_iter().enumerate() {
+                let Some(b) = b else {
+                    verified.iter_mut().for_each(|v| v[a] = None);
+                    continue;
+                };
+                let (nb_a, nb_b) = (&neighbours_a[a], grid_b.neighbours(b));
+                let counts = stats.neighbourhood_counts(nb_a, &nb_b);
+                for (v, pattern) in verified.iter_mut().zip(&patterns) {
+                    v[a] = stats
+                        .verified(nb_a, &nb_b, &counts, pattern, config.threshold_factor)
+                        .then_some(b);
+                }
+            }
+            for (mask, verified) in masks.iter_mut().zip(&verified) {
                 for (i, keep) in mask.iter_mut().enumerate() {
                     if let (Some(a), Some(b)) = (shifted[i], cells_b[i])
                         && verified[a] == Some(b)

@@ -608,17 +608,15 @@ pub fn rigid_ransac(
         .iter()
         .map(|p| stereo_measurement(cam_b, p))
         .collect();
-    let inliers_of = |pose: &Isometry3<f64>| -> Vec<usize> {
-        (0..n)
-            .filter(|&i| {
-                let moved = (pose * Point3::from(points_a_m[i])).coords;
-                match (stereo_measurement(cam_b, &moved), meas_b[i]) {
-                    (Some(m), Some(mb)) => (m - mb).norm() <= max_error_px,
-                    _ => false,
-                }
-            })
-            .collect()
+    let inlier = |pose: &Isometry3<f64>, i: usize| {
+        let moved = (pose * Point3::from(points_a_m[i])).coords;
+        match (stereo_measurement(cam_b, &moved), meas_b[i]) {
+            (Some(m), Some(mb)) => (m - mb).norm() <= max_error_px,
+            _ => false,
+        }
     };
+    let inliers_of =
+        |pose: &Isometry3<f64>| -> Vec<usize> { (0..n).filter(|&i| inlier(pose, i)).collect() };
     let unit = vec![1.0; n];
     let mut rng = SimRng::new(0x5EED);
     let mut best: Vec<usize> = Vec::new();
@@ -635,10 +633,11 @@ pub fn rigid_ransac(
         let Some(pose) = kabsch(points_a_m, points_b_m, &unit, &s) else {
             continue;
         };
-        let inl = inliers_of(&pose);
-        if inl.len() > best.len() {
-            needed = needed.min(samples_needed(inl.len() as f64 / n as f64, 3));
-            best = inl;
+        // Counted first: the inlier list is built only for a new best sample.
+        let count = (0..n).filter(|&i| inlier(&pose, i)).count();
+        if count > best.len() {
+            needed = needed.min(samples_needed(count as f64 / n as f64, 3));
+            best = inliers_of(&pose);
         }
     }
     let mut pose = kabsch(points_a_m, points_b_m, &unit, &best)?;

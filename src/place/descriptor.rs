@@ -219,17 +219,28 @@ impl Descriptor {
     pub fn describe(&mut self, mono8: &Mat) -> Result<Vec<f32>, DescriptorError> {
         let resized = self.preprocess(mono8)?;
         let (w, h) = (self.width_px as usize, self.height_px as usize);
-        for r in 0..h {
+        // The grey value in all three channels (the model normalises with ImageNet stats):
+        // the first plane is filled row by row, the other two are copies of it.
+        let input = self.input.as_slice_mut().ok_or_else(|| {
+            DescriptorError::Image("the input tensor is not contiguous".to_string())
+        })?;
+        let (grey, copies) = input.split_at_mut(w * h);
+        for (r, out) in grey.chunks_exact_mut(w).enumerate() {
             let row = resized
                 .at_row::<u8>(r as i32)
                 .map_err(cv_err("reading the resized image"))?;
-            for (c, &v) in row.iter().enumerate().take(w) {
-                // The grey value in all three channels; the model normalises with ImageNet stats.
-                let x = f32::from(v) / 255.0;
-                for ch in 0..3 {
-                    self.input[[0, ch, r, c]] = x;
-                }
+            if row.len() < w {
+                return Err(DescriptorError::Image(format!(
+                    "resized row {r} has {} pixels, expected {w}",
+                    row.len()
+                )));
             }
+            for (o, &v) in out.iter_mut().zip(row) {
+                *o = f32::from(v) / 255.0;
+            }
+        }
+        for plane in copies.chunks_exact_mut(w * h) {
+            plane.copy_from_slice(grey);
         }
         let out = self.model.run(self.input.view().into_dyn())?;
         let path = self.model.path().to_path_buf();
