@@ -40,12 +40,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let publisher = ipc::vio_service(&node, service)?
         .publisher_builder()
         .create()?;
+    // Optional: notifying after each send wakes the daemon at once instead of at its next poll.
+    let waker = ipc::Waker::new(&node, service)?;
     let period = Duration::from_secs_f64(1.0 / rate_hz);
     for i in 0..count {
         let sample = publisher.loan_uninit()?;
         sample
             .write_payload(circle_sample(i, rate_hz, session_id))
             .send()?;
+        waker.wake();
         std::thread::sleep(period);
     }
     // Give slow subscribers a moment before this node's resources go away.

@@ -14,6 +14,9 @@ ipc:
   # iceoryx2 service on which the daemon publishes how much input it has fully handled (the SITL replay's lockstep); empty: vio_service + "/progress"
   # range: text (may be empty); default: ""
   progress_service: ""
+  # Linux real-time priority (SCHED_FIFO) of the threads on the pose path: the daemon's VIO input thread, and relocd bridge ros2's loop and odometry participant; needs CAP_SYS_NICE or systemd's LimitRTPRIO=; 0: ordinary scheduling
+  # unit: priority; range: [0, 99]; default: 0
+  pose_priority: 0
 
 # The stereo camera of the keyframes and the image stages' queue.
 camera:

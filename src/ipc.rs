@@ -80,6 +80,8 @@ pub enum IpcError {
         service: String,
         source: Box<dyn std::error::Error + Send + Sync>,
     },
+    #[error(transparent)]
+    Priority(#[from] crate::util::process::PriorityError),
 }
 
 /// Wraps an iceoryx2 error from `what` on `service`, keeping it as the source.
@@ -158,6 +160,43 @@ pub fn keyframe_service(
         .enable_safe_overflow(true)
         .open_or_create()
         .map_err(port_err("open_or_create", name))
+}
+
+/// The event service beside the publish-subscribe service `name` (same name, the event
+/// pattern). A publisher that notifies it after each send wakes the daemon's input thread at
+/// once; one that does not is still read, by polling (docs/ipc.md).
+pub fn wake_service(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .open_or_create()
+        .map_err(port_err("open_or_create (event)", name))
+}
+
+/// Wakes the daemon after a send on the service `name` (see [`wake_service`]).
+#[derive(Debug)]
+pub struct Waker {
+    notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
+}
+
+impl Waker {
+    pub fn new(node: &Node<ipc::Service>, name: &str) -> Result<Waker, IpcError> {
+        let notifier = wake_service(node, name)?
+            .notifier_builder()
+            .create()
+            .map_err(port_err("notifier creation", name))?;
+        Ok(Waker { notifier })
+    }
+
+    /// Wakes every listener. A failure only costs the daemon its poll interval, so it is logged
+    /// and not returned: the sample itself was sent.
+    pub fn wake(&self) {
+        if let Err(e) = self.notifier.notify() {
+            tracing::debug!(error = ?e, "iceoryx2 wake-up notification failed");
+        }
+    }
 }
 
 /// Keyframes a subscriber buffers before the oldest is overwritten (safe overflow): the image

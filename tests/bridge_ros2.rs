@@ -282,6 +282,11 @@ fn the_bridge_publishes_exact_pixels_and_poses_and_counts_bad_input() {
     p.ros2.odometry_topic = format!("/t{id}/odom");
     p.ros2.left_image_topic = format!("/t{id}/left");
     p.ros2.right_image_topic = format!("/t{id}/right");
+    // The pose path under SCHED_FIFO where this machine allows it (CI runs as root).
+    let fifo = common::fifo_allowed("the bridge's SCHED_FIFO check");
+    if fifo {
+        p.ipc.pose_priority = 5;
+    }
     assert_bridge_unicast_only(&p);
     let params_file = dir.path().join("params.yaml");
     std::fs::write(&params_file, p.to_documented_yaml()).expect("params");
@@ -353,6 +358,24 @@ fn the_bridge_publishes_exact_pixels_and_poses_and_counts_bad_input() {
     // The topics appear after the bridge started, go away with the first publisher, and
     // come back with the second.
     let first_run = collect(publisher(&feed, true));
+    if fifo {
+        // The loop and the odometry participant's threads at the priority; the image
+        // participant's and the signal thread ordinary.
+        let threads = common::thread_policies(bridge.0.id());
+        let at = |policy: i32, prio: u32| {
+            threads
+                .iter()
+                .filter(|(_, pol, pr)| *pol == policy as u32 && *pr == prio)
+                .count()
+        };
+        assert!(at(libc::SCHED_FIFO, 5) >= 2, "{threads:?}");
+        assert!(at(libc::SCHED_OTHER, 0) >= 2, "{threads:?}");
+        assert_eq!(
+            at(libc::SCHED_FIFO, 5) + at(libc::SCHED_OTHER, 0),
+            threads.len(),
+            "{threads:?}"
+        );
+    }
     collect(publisher(&feed2, false));
     Command::new("kill")
         .args(["-TERM", &bridge.0.id().to_string()])

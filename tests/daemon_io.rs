@@ -17,12 +17,20 @@ fn udp_vision_position_estimate_frames_rate_heartbeat_and_reset_counter() {
     let (_dir, port, service, params) = rig("udp_vpe", "udpout", "");
     let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 6.0, "[]");
     let daemon = Daemon::start(&params);
-    // Session 1 for 2 s, then the VIO re-initialises (session 2) for 2 s, all at 50 Hz.
-    let samples = (0..100)
-        .map(|i| sample(i, 1, [1.0, 2.0, 3.0]))
-        .chain((100..200).map(|i| sample(i, 2, [1.0, 2.0, 3.0])));
+    // Session 1 for 2 s, then the VIO re-initialises (session 2) for 2 s, all at 50 Hz. The
+    // first publisher does not wake the daemon (it polls), the restarted one does.
     let started = Instant::now();
-    publish(&service, samples, 50.0);
+    publish(
+        &service,
+        (0..100).map(|i| sample(i, 1, [1.0, 2.0, 3.0])),
+        50.0,
+    );
+    publish_with(
+        &service,
+        (100..200).map(|i| sample(i, 2, [1.0, 2.0, 3.0])),
+        50.0,
+        true,
+    );
     let publish_s = started.elapsed().as_secs_f64();
     std::thread::sleep(Duration::from_millis(1500));
     let summary = daemon.stop();
@@ -111,6 +119,73 @@ fn udp_vision_position_estimate_frames_rate_heartbeat_and_reset_counter() {
     assert_eq!(summary["input"]["vio_accepted"], 200);
     assert_eq!(summary["input"]["reset_counter"], 1);
     assert_eq!(summary["input"]["vio_sessions"], 2);
+    // Each of the second publisher's 100 samples woke the input thread once (none coalesce at
+    // 20 ms apart, unless the thread was busy); the first one's never did.
+    let wakeups = summary["input"]["wakeups"].as_u64().unwrap_or(0);
+    assert!(
+        (50..=100).contains(&wakeups),
+        "{wakeups} wake-ups: {summary}"
+    );
+}
+
+/// `ipc.pose_priority`: the VIO input thread, and only it, runs under SCHED_FIFO, and poses
+/// still flow through it.
+#[test]
+fn the_vio_input_thread_alone_runs_under_sched_fifo_at_ipc_pose_priority() {
+    if !common::fifo_allowed("the SCHED_FIFO check of `relocd run`") {
+        return;
+    }
+    let (_dir, port, service, params) = rig("pose_priority", "udpout", "");
+    let yaml = std::fs::read_to_string(&params).expect("params");
+    std::fs::write(
+        &params,
+        yaml.replacen("ipc:\n", "ipc:\n  pose_priority: 5\n", 1),
+    )
+    .expect("params");
+    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 4.0, "[]");
+    let daemon = Daemon::start(&params);
+    let threads = common::thread_policies(daemon.child.id());
+    publish_with(
+        &service,
+        (0..50).map(|i| sample(i, 1, [1.0, 2.0, 3.0])),
+        50.0,
+        true,
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    let summary = daemon.stop();
+    let fifo: Vec<_> = threads
+        .iter()
+        .filter(|(_, policy, _)| *policy == libc::SCHED_FIFO as u32)
+        .collect();
+    assert_eq!(
+        fifo,
+        [&("vio-input".to_string(), libc::SCHED_FIFO as u32, 5)],
+        "{threads:?}"
+    );
+    assert!(threads.len() > 2, "{threads:?}");
+    assert_eq!(summary["input"]["vio_accepted"], 50, "{summary}");
+    assert!(
+        !of_type(&standin.messages(), "VISION_POSITION_ESTIMATE").is_empty(),
+        "no pose reached the flight controller"
+    );
+
+    // Without CAP_SYS_NICE (dropped by util-linux's setpriv) and with no RLIMIT_RTPRIO, start-up
+    // fails with one error that names the parameter and the fix, rather than running without.
+    let refused = Command::new("setpriv")
+        .args(["--inh-caps=-sys_nice", "--bounding-set=-sys_nice", "--"])
+        .args(["prlimit", "--rtprio=0", "--"])
+        .arg(env!("CARGO_BIN_EXE_relocd"))
+        .args(["run", "--params"])
+        .arg(&params)
+        .output()
+        .expect("setpriv (util-linux)");
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("ipc.pose_priority 5: Linux refused SCHED_FIFO for the vio-input thread")
+            && stderr.contains("CAP_SYS_NICE"),
+        "{stderr}"
+    );
 }
 
 #[test]

@@ -212,6 +212,10 @@ pub fn run(
         .create()
         .map_err(ipc::port_err("publisher creation", &vio_service))?;
     let kf_service = format!("{service}/kf");
+    let wakers = [
+        ipc::Waker::new(&node, &vio_service)?,
+        ipc::Waker::new(&node, &kf_service)?,
+    ];
     let kf_publisher = match frames.first() {
         None => None,
         Some((_, _, w, h)) => Some(
@@ -245,6 +249,7 @@ pub fn run(
             .write_payload(sample)
             .send()
             .map_err(ipc::port_err("VIO send", &vio_service))?;
+        wakers[0].wake();
         if let Some(kf) = &kf_publisher
             && i % every == 0
         {
@@ -267,6 +272,7 @@ pub fn run(
             k.write_from_fn(|j| if j < n { l[j] } else { r[j - n] })
                 .send()
                 .map_err(ipc::port_err("keyframe send", &kf_service))?;
+            wakers[1].wake();
             keyframes_sent += 1;
         }
         if (i + 1) % (count / 5).max(1) == 0 {

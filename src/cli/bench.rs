@@ -87,6 +87,10 @@ pub enum BenchAction {
         width: u32,
         #[arg(long, default_value_t = 480)]
         height: u32,
+        /// `ipc.pose_priority` of the bridge and of the receiver that stands for the daemon:
+        /// SCHED_FIFO at this priority (needs CAP_SYS_NICE); 0: ordinary scheduling.
+        #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=99))]
+        pose_priority: u32,
         #[arg(long)]
         json: bool,
     },
@@ -270,12 +274,19 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             image_every,
             width,
             height,
+            pose_priority,
             json,
         } => {
-            let r = relocd::bench::bridge::run(samples, rate_hz, image_every, (width, height))
-                .context("bench bridge")?;
+            let r = relocd::bench::bridge::run(
+                samples,
+                rate_hz,
+                image_every,
+                (width, height),
+                pose_priority,
+            )
+            .context("bench bridge")?;
             print(&format!(
-                "bench bridge: {} odometry samples at {:.0} Hz, {} of them received; {} stereo pairs of {}x{} mono8, {} keyframes; added latency (DDS write to iceoryx2 receive) p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms; the bridge's own share (DDS receipt to iceoryx2 send) p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+                "bench bridge: {} odometry samples at {:.0} Hz, {} of them received; {} stereo pairs of {}x{} mono8, {} keyframes; pose path priority {}; added latency (DDS write to iceoryx2 receive) p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms; the bridge's own share (DDS receipt to iceoryx2 send) p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
                 r.samples_sent,
                 r.rate_hz,
                 r.samples_received,
@@ -283,6 +294,10 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
                 r.image_width,
                 r.image_height,
                 r.keyframes_received,
+                match r.pose_priority {
+                    0 => "ordinary".to_string(),
+                    n => format!("SCHED_FIFO {n}"),
+                },
                 r.latency_ms_p50,
                 r.latency_ms_p99,
                 r.latency_ms_max,

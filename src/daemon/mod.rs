@@ -71,6 +71,9 @@ pub struct InputStats {
     pub poses_withheld: u64,
     /// Enqueue to settled (graph updated), per keyframe.
     pub keyframe_latency: LatencySummary,
+    /// Times a publisher's notification woke the input thread (`ipc::Waker`; 0 where the
+    /// publishers do not notify and the thread polls).
+    pub wakeups: u64,
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -26,9 +26,17 @@ use crate::pose_graph::worlds::{NewWorldCause, WorldId};
 use crate::record::{Item, Recorder};
 use crate::util::pose::pose_from_parts;
 
-/// How long the input thread sleeps when no message is waiting. Bounded latency (well under the
-/// 2 ms goal) at a few percent of a core.
+/// How long the input thread waits for a message before it looks again while a publisher that
+/// does not wake it (`ipc::Waker`) is connected: such a publisher's samples are read at most
+/// this late, at a few percent of a core (5000 looks a second).
 const IDLE_POLL: Duration = Duration::from_micros(200);
+/// When every publisher wakes it, the thread still looks this often while keyframes are in the
+/// image stages, whose completions it settles and publishes as progress (which the SITL
+/// replay's lockstep waits on; nothing else needs them sooner).
+const IN_FLIGHT_POLL: Duration = Duration::from_millis(1);
+/// When every publisher wakes it and nothing is in flight, it looks this often anyway: for a
+/// publisher that connects without a waker, dead-node cleanup, the status log and a stop.
+const WOKEN_IDLE_POLL: Duration = Duration::from_millis(10);
 
 /// How often the input thread removes the resources of dead iceoryx2 nodes.
 const DEAD_NODE_CLEANUP: Duration = Duration::from_secs(2);
@@ -56,28 +64,70 @@ type Service = iceoryx2::service::ipc::Service;
 type Subscriber<P, H> = iceoryx2::port::subscriber::Subscriber<Service, P, H>;
 type Publisher<P> = iceoryx2::port::publisher::Publisher<Service, P, ()>;
 
+type Listener = iceoryx2::port::listener::Listener<Service>;
+type PubSub<P, H> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Service, P, H>;
+type Event = iceoryx2::service::port_factory::event::PortFactory<Service>;
+
 /// The input thread's iceoryx2 ports.
 struct Ports {
     node: iceoryx2::node::Node<Service>,
+    vio_service: PubSub<VioSample, ()>,
+    keyframe_service: PubSub<[u8], KeyframeHeader>,
     vio: Subscriber<VioSample, ()>,
     keyframes: Subscriber<[u8], KeyframeHeader>,
+    /// Wake-ups from publishers that notify after sending (`ipc::wake_service`).
+    vio_wake_service: Event,
+    keyframe_wake_service: Event,
+    vio_wake: Listener,
+    keyframe_wake: Listener,
     progress: Publisher<Progress>,
+}
+
+impl Ports {
+    /// Whether each service has a notifier for every publisher, so that waiting for wake-ups
+    /// misses no sample. Counted on every wait, because publishers come and go.
+    fn all_publishers_wake(&self) -> bool {
+        use iceoryx2::service::port_factory::PortFactory;
+        let vio = self.vio_service.dynamic_config().number_of_publishers();
+        let kf = self
+            .keyframe_service
+            .dynamic_config()
+            .number_of_publishers();
+        vio <= self.vio_wake_service.dynamic_config().number_of_notifiers()
+            && kf
+                <= self
+                    .keyframe_wake_service
+                    .dynamic_config()
+                    .number_of_notifiers()
+    }
 }
 
 fn open_ports(params: &Params) -> Result<Ports, IpcError> {
     let names = &params.ipc;
     let node = ipc::node()?;
-    let vio = ipc::vio_service(&node, &names.vio_service)?
+    let vio_service = ipc::vio_service(&node, &names.vio_service)?;
+    let vio = vio_service
         .subscriber_builder()
         .create()
         .map_err(ipc::port_err("subscriber creation", &names.vio_service))?;
-    let keyframes = ipc::keyframe_service(&node, &names.keyframe_service)?
+    let keyframe_service = ipc::keyframe_service(&node, &names.keyframe_service)?;
+    let keyframes = keyframe_service
         .subscriber_builder()
         .create()
         .map_err(ipc::port_err(
             "subscriber creation",
             &names.keyframe_service,
         ))?;
+    let listener = |name: &str| -> Result<(Event, Listener), IpcError> {
+        let service = ipc::wake_service(&node, name)?;
+        let listener = service
+            .listener_builder()
+            .create()
+            .map_err(ipc::port_err("listener creation", name))?;
+        Ok((service, listener))
+    };
+    let (vio_wake_service, vio_wake) = listener(&names.vio_service)?;
+    let (keyframe_wake_service, keyframe_wake) = listener(&names.keyframe_service)?;
     let progress_name = names.progress_service_name();
     let progress = ipc::progress_service(&node, &progress_name)?
         .publisher_builder()
@@ -85,8 +135,14 @@ fn open_ports(params: &Params) -> Result<Ports, IpcError> {
         .map_err(ipc::port_err("publisher creation", &progress_name))?;
     Ok(Ports {
         node,
+        vio_service,
+        keyframe_service,
         vio,
         keyframes,
+        vio_wake_service,
+        keyframe_wake_service,
+        vio_wake,
+        keyframe_wake,
         progress,
     })
 }
@@ -121,7 +177,13 @@ pub(super) fn input_thread(
     stages: Option<ImageStages>,
     ready: std::sync::mpsc::Sender<Result<(), IpcError>>,
 ) -> (InputStats, Option<StageOutcome>) {
-    let ports = match open_ports(&ends.params.borrow()) {
+    let opened = {
+        let p = ends.params.borrow();
+        crate::util::process::set_pose_priority(p.ipc.pose_priority, "vio-input")
+            .map_err(IpcError::from)
+            .and_then(|()| open_ports(&p))
+    };
+    let ports = match opened {
         Ok(p) => {
             let _ = ready.send(Ok(()));
             p
@@ -153,6 +215,17 @@ pub(super) fn input_thread(
             last_put: 0,
             keyframe_latency: LatencyHistogram::default(),
             progress: None,
+        }
+    };
+    let set = wait_set();
+    let mut waiting = match set.as_ref().map_err(Clone::clone).and_then(|set| {
+        let guards = attach(set, &ports)?;
+        Ok((set, guards))
+    }) {
+        Ok(w) => Some(w),
+        Err(e) => {
+            tracing::warn!(error = %e, "iceoryx2 wait set not available: polling every {IDLE_POLL:?}");
+            None
         }
     };
     let mut last_cleanup = Instant::now();
@@ -218,7 +291,23 @@ pub(super) fn input_thread(
             );
         }
         if idle {
-            std::thread::sleep(IDLE_POLL);
+            let in_flight = st.stats.keyframes_accepted > st.stats.keyframes_handled;
+            let timeout = match (ports.all_publishers_wake(), in_flight) {
+                (false, _) => IDLE_POLL,
+                (true, true) => IN_FLIGHT_POLL,
+                (true, false) => WOKEN_IDLE_POLL,
+            };
+            match &waiting {
+                Some((set, guards)) => match wait_for_input(set, guards, &ports, timeout) {
+                    Ok(true) => st.stats.wakeups += 1,
+                    Ok(false) => {}
+                    Err(e) => {
+                        tracing::warn!(error = %e, "iceoryx2 wait failed: polling every {IDLE_POLL:?}");
+                        waiting = None;
+                    }
+                },
+                None => std::thread::sleep(IDLE_POLL),
+            }
         }
     }
     let outcome = stages.map(ImageStages::finish);
@@ -234,6 +323,52 @@ pub(super) fn input_thread(
     stats.reset_steps_correction = st.resets.steps_correction;
     stats.keyframe_latency = st.keyframe_latency.summary();
     (stats, outcome)
+}
+
+type WaitSet = iceoryx2::waitset::WaitSet<Service>;
+type WaitGuard<'w, 'a> = iceoryx2::waitset::WaitSetGuard<'w, 'a, Service>;
+
+/// A wait set for the publishers' wake-ups; the daemon handles SIGTERM itself (a clean stop
+/// with a summary), so the set leaves signals alone.
+fn wait_set() -> Result<WaitSet, String> {
+    iceoryx2::waitset::WaitSetBuilder::new()
+        .signal_handling_mode(iceoryx2::prelude::SignalHandlingMode::Disabled)
+        .create::<Service>()
+        .map_err(|e| format!("{e:?}"))
+}
+
+/// Both wake-up listeners attached to `set`.
+fn attach<'w, 'a>(set: &'w WaitSet, ports: &'a Ports) -> Result<[WaitGuard<'w, 'a>; 2], String> {
+    let attach = |l: &'a Listener| set.attach_notification(l).map_err(|e| format!("{e:?}"));
+    Ok([attach(&ports.vio_wake)?, attach(&ports.keyframe_wake)?])
+}
+
+/// Returns once a publisher wakes the thread (`true`, its wake-ups consumed) or `timeout` has
+/// passed (`false`).
+fn wait_for_input(
+    set: &WaitSet,
+    guards: &[WaitGuard<'_, '_>; 2],
+    ports: &Ports,
+    timeout: Duration,
+) -> Result<bool, String> {
+    let mut woken = false;
+    let mut failure = None;
+    set.wait_and_process_once_with_timeout(
+        |id| {
+            for (guard, listener) in guards.iter().zip([&ports.vio_wake, &ports.keyframe_wake]) {
+                if id.has_event_from(guard) {
+                    woken = true;
+                    if let Err(e) = listener.try_wait(|_| {}) {
+                        failure = Some(format!("{e:?}"));
+                    }
+                }
+            }
+            iceoryx2::prelude::CallbackProgression::Continue
+        },
+        timeout,
+    )
+    .map_err(|e| format!("{e:?}"))?;
+    failure.map_or(Ok(woken), Err)
 }
 
 /// The `w` × `h` pixels of an image whose rows are `stride` bytes apart (the validator checked

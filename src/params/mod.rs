@@ -527,6 +527,9 @@ define_params! {
         progress_service: String = String::new(),
             kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
             doc: "iceoryx2 service on which the daemon publishes how much input it has fully handled (the SITL replay's lockstep); empty: vio_service + \"/progress\"";
+        pose_priority: u32 = 0,
+            kind: Kind::Int { min: 0, max: 99 }, unit: "priority", mav: None, live: false,
+            doc: "Linux real-time priority (SCHED_FIFO) of the threads on the pose path: the daemon's VIO input thread, and relocd bridge ros2's loop and odometry participant; needs CAP_SYS_NICE or systemd's LimitRTPRIO=; 0: ordinary scheduling";
     }
     /// The stereo camera of the keyframes and the image stages' queue.
     camera: CameraParams {

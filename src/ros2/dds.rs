@@ -266,6 +266,15 @@ const PROGRESS_LINE_PERIOD: Duration = Duration::from_secs(5);
 
 /// Runs the bridge until `stop` is set; returns its counters.
 pub fn run(p: &Params, stop: &Arc<AtomicBool>) -> Result<BridgeCounters, DdsError> {
+    // The images come through a participant of their own: its own sockets and receive thread,
+    // so that an odometry datagram never waits in one receive loop behind the hundreds of
+    // fragments of an image (`relocd bench bridge`: p99 1.0–1.3 ms with one participant,
+    // 0.67–0.94 ms with two; docs/ros2.md). It is made before this thread takes the pose
+    // path's priority, so that its threads keep the ordinary scheduling; the odometry
+    // participant, made after, inherits SCHED_FIFO with this loop.
+    let image_dp = participant(p)?;
+    crate::util::process::set_pose_priority(p.ipc.pose_priority, "bridge")
+        .map_err(ipc::IpcError::from)?;
     let dp = participant(p)?;
     let node = ipc::node()?;
     let vio_service = p.ipc.vio_service.clone();
@@ -273,11 +282,12 @@ pub fn run(p: &Params, stop: &Arc<AtomicBool>) -> Result<BridgeCounters, DdsErro
         .publisher_builder()
         .create()
         .map_err(ipc::port_err("VIO publisher creation", &vio_service))?;
+    let wakers = [
+        ipc::Waker::new(&node, &vio_service)?,
+        ipc::Waker::new(&node, &p.ipc.keyframe_service)?,
+    ];
     let r = &p.ros2;
-    let sub = dp
-        .create_subscriber(&qos(p, 10))
-        .map_err(dds("subscriber creation"))?;
-    let topic = |name: &str, ty: &str| {
+    let topic = |dp: &DomainParticipant, name: &str, ty: &str| {
         dp.create_topic(
             messages::dds_topic(name),
             ty.to_string(),
@@ -286,15 +296,25 @@ pub fn run(p: &Params, stop: &Arc<AtomicBool>) -> Result<BridgeCounters, DdsErro
         )
         .map_err(dds("topic creation"))
     };
-    let mut odometry: SimpleDataReader<OdometryResult, OdometryAdapter> = sub
+    let subscriber = |dp: &DomainParticipant| {
+        dp.create_subscriber(&qos(p, 10))
+            .map_err(dds("subscriber creation"))
+    };
+    let odometry_sub = subscriber(&dp)?;
+    let mut odometry: SimpleDataReader<OdometryResult, OdometryAdapter> = odometry_sub
         .create_simple_datareader_no_key(
-            &topic(&r.odometry_topic, ODOMETRY_TYPE)?,
+            &topic(&dp, &r.odometry_topic, ODOMETRY_TYPE)?,
             Some(qos(p, 50)),
         )
         .map_err(dds("odometry reader"))?;
+    let image_sub = subscriber(&image_dp)?;
     let image_reader =
         |name: &str| -> Result<SimpleDataReader<ImageOutcome, ImageAdapter>, DdsError> {
-            sub.create_simple_datareader_no_key(&topic(name, IMAGE_TYPE)?, Some(qos(p, 4)))
+            image_sub
+                .create_simple_datareader_no_key(
+                    &topic(&image_dp, name, IMAGE_TYPE)?,
+                    Some(qos(p, 4)),
+                )
                 .map_err(dds("image reader"))
         };
     let mut left = image_reader(&r.left_image_topic)?;
@@ -358,7 +378,7 @@ pub fn run(p: &Params, stop: &Arc<AtomicBool>) -> Result<BridgeCounters, DdsErro
                         }
                     }
                 };
-                published += send(&vio, out, &vio_service);
+                published += send(&vio, &wakers, out, &vio_service);
                 latency.record(&received);
             }
             // One image per camera, then the odometry again: a pose never waits behind more
@@ -389,7 +409,7 @@ pub fn run(p: &Params, stop: &Arc<AtomicBool>) -> Result<BridgeCounters, DdsErro
                             }
                         }
                     };
-                    published += send(&vio, out, &vio_service);
+                    published += send(&vio, &wakers, out, &vio_service);
                 }
             }
             if !busy {
@@ -448,33 +468,46 @@ impl PoseLatency {
     }
 }
 
-/// Publishes the bridge's output; returns how many messages went out.
+/// Publishes the bridge's output and wakes the daemon (`wakers`: VIO, keyframes); returns how
+/// many messages went out.
 fn send(
     vio: &iceoryx2::port::publisher::Publisher<Service, VioSample, ()>,
+    wakers: &[ipc::Waker; 2],
     out: Vec<Output<Slot>>,
     vio_service: &str,
 ) -> u64 {
     let mut n = 0;
+    let mut sent_on = [false; 2];
     for o in out {
-        let sent = match o {
-            Output::Vio(s) => vio
-                .loan_uninit()
-                .map_err(|e| format!("{e:?}"))
-                .and_then(|l| l.write_payload(s).send().map_err(|e| format!("{e:?}"))),
+        let (service, sent) = match o {
+            Output::Vio(s) => (
+                0,
+                vio.loan_uninit()
+                    .map_err(|e| format!("{e:?}"))
+                    .and_then(|l| l.write_payload(s).send().map_err(|e| format!("{e:?}"))),
+            ),
             Output::Keyframe(header, mut slot) => {
                 *slot.user_header_mut() = header;
                 // SAFETY: both halves of the payload were written by `Image::write_mono8`
                 // (one `width * height` image each, checked against the pair's size), which is
                 // every byte of the loan.
                 let sample = unsafe { slot.assume_init() };
-                sample.send().map_err(|e| format!("{e:?}"))
+                (1, sample.send().map_err(|e| format!("{e:?}")))
             }
         };
         match sent {
-            Ok(_) => n += 1,
+            Ok(_) => {
+                n += 1;
+                sent_on[service] = true;
+            }
             Err(e) => {
                 tracing::warn!(service = %vio_service, "iceoryx2 send failed: {e}");
             }
+        }
+    }
+    for (waker, sent) in wakers.iter().zip(sent_on) {
+        if sent {
+            waker.wake();
         }
     }
     n

@@ -287,7 +287,8 @@ pub struct ReplayOptions {
 #[derive(Clone, Debug)]
 pub struct PublishedSample {
     pub t_ns: i64,
-    /// Wall-clock time of publication, ns since the UNIX epoch (the `.tlog` clock).
+    /// Wall-clock time of publication, ns since the UNIX epoch (the `.tlog` clock), taken
+    /// just before the send: a woken daemon can send the pose before the send call returns.
     pub wall_ns: i64,
     pub vio: VioPose,
     /// FLU body in the truth frame.
@@ -601,6 +602,8 @@ pub(super) fn start_daemon(
 struct ReplayPorts {
     vio: iceoryx2::port::publisher::Publisher<Service, VioSample, ()>,
     keyframes: KeyframePublisher,
+    /// Wake the daemon after each send: VIO, keyframes.
+    wakers: [ipc::Waker; 2],
     /// Width and height of the keyframes' images (px), which size the keyframe samples.
     image_size: (usize, usize),
     /// Service names, for errors.
@@ -626,6 +629,10 @@ impl ReplayPorts {
                 "keyframe publisher creation",
                 &self.keyframe_service,
             ))?;
+        self.wakers = [
+            ipc::Waker::new(&node, &self.vio_service)?,
+            ipc::Waker::new(&node, &self.keyframe_service)?,
+        ];
         Ok(())
     }
 }
@@ -662,9 +669,14 @@ fn open_ports(params: &Params, w: usize, h: usize) -> Result<ReplayPorts, SitlEr
             "keyframe publisher creation",
             &params.ipc.keyframe_service,
         ))?;
+    let wakers = [
+        ipc::Waker::new(&node, &params.ipc.vio_service)?,
+        ipc::Waker::new(&node, &params.ipc.keyframe_service)?,
+    ];
     Ok(ReplayPorts {
         vio,
         keyframes,
+        wakers,
         image_size: (w, h),
         vio_service: params.ipc.vio_service.clone(),
         keyframe_service: params.ipc.keyframe_service.clone(),
@@ -860,6 +872,7 @@ fn publish_flight(
                 std::thread::sleep(wait);
             }
         }
+        let published_ns = wall_ns();
         ports
             .vio
             .loan_uninit()
@@ -867,10 +880,11 @@ fn publish_flight(
             .write_payload(vio_sample(v))
             .send()
             .map_err(ipc::port_err("VIO send", &ports.vio_service))?;
+        ports.wakers[0].wake();
         daemon_vio += 1;
         samples.push(PublishedSample {
             t_ns: frame.t_ns,
-            wall_ns: wall_ns(),
+            wall_ns: published_ns,
             vio: v.clone(),
             truth_from_body: frame.truth_imu * imu_from_flu,
             keyframe,
@@ -1022,6 +1036,7 @@ fn publish_keyframe(
         .write_from_fn(|i| if i < w * h { left[i] } else { right[i - w * h] })
         .send()
         .map_err(ipc::port_err("keyframe send", &ports.keyframe_service))?;
+    ports.wakers[1].wake();
     Ok(())
 }
 

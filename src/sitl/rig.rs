@@ -23,6 +23,8 @@ pub(super) struct Rig {
     keyframes: Option<iceoryx2::port::publisher::Publisher<Service, [u8], KeyframeHeader>>,
     node: iceoryx2::node::Node<Service>,
     keyframe_service: String,
+    /// Wake the daemon after each send: VIO, keyframes.
+    wakers: [ipc::Waker; 2],
     sent: Progress,
     /// The daemon's keyframe trajectory (`--trajectory-out`), written when it stops.
     pub(super) trajectory_csv: PathBuf,
@@ -61,6 +63,10 @@ impl Rig {
             .publisher_builder()
             .create()
             .map_err(ipc::port_err("VIO publisher", &params.ipc.vio_service))?;
+        let wakers = [
+            ipc::Waker::new(&node, &params.ipc.vio_service)?,
+            ipc::Waker::new(&node, &params.ipc.keyframe_service)?,
+        ];
         Ok(Rig {
             daemon,
             standin,
@@ -68,6 +74,7 @@ impl Rig {
             keyframes: None,
             node,
             keyframe_service: params.ipc.keyframe_service.clone(),
+            wakers,
             sent: Progress::default(),
             trajectory_csv,
         })
@@ -80,6 +87,7 @@ impl Rig {
             .write_payload(s)
             .send()
             .map_err(ipc::port_err("VIO send", "replay"))?;
+        self.wakers[0].wake();
         self.sent.vio_handled += 1;
         Ok(())
     }
@@ -112,6 +120,7 @@ impl Rig {
             .write_from_fn(byte_at)
             .send()
             .map_err(ipc::port_err("keyframe send", &self.keyframe_service))?;
+        self.wakers[1].wake();
         self.sent.keyframes_handled += 1;
         Ok(())
     }

@@ -183,13 +183,26 @@ pub fn feed_steady(service: &str) -> std::thread::JoinHandle<()> {
     })
 }
 
+/// Publishes `samples` as a VIO that does not wake the daemon (it polls for them).
 pub fn publish(service: &str, samples: impl IntoIterator<Item = VioSample>, rate_hz: f64) {
+    publish_with(service, samples, rate_hz, false)
+}
+
+/// Publishes `samples`, waking the daemon after each (`ipc::Waker`) where `wake` says so.
+pub fn publish_with(
+    service: &str,
+    samples: impl IntoIterator<Item = VioSample>,
+    rate_hz: f64,
+    wake: bool,
+) {
     let node = ipc::node().expect("node");
-    let publisher = ipc::vio_service(&node, &format!("{service}/vio"))
+    let vio_service = format!("{service}/vio");
+    let publisher = ipc::vio_service(&node, &vio_service)
         .expect("service")
         .publisher_builder()
         .create()
         .expect("publisher");
+    let waker = wake.then(|| ipc::Waker::new(&node, &vio_service).expect("waker"));
     for s in samples {
         publisher
             .loan_uninit()
@@ -197,6 +210,9 @@ pub fn publish(service: &str, samples: impl IntoIterator<Item = VioSample>, rate
             .write_payload(s)
             .send()
             .expect("send");
+        if let Some(w) = &waker {
+            w.wake();
+        }
         std::thread::sleep(Duration::from_secs_f64(1.0 / rate_hz));
     }
 }

@@ -102,3 +102,46 @@ pub fn build_models(kinds: &[&str]) -> tempfile::TempDir {
     );
     dir
 }
+
+/// Whether this process may run a thread under SCHED_FIFO (root, CAP_SYS_NICE or an
+/// RLIMIT_RTPRIO), tried on a thread of its own; otherwise prints a visible skip notice for
+/// `what`, as [`skip_without_shared`] does.
+pub fn fifo_allowed(what: &str) -> bool {
+    use std::io::Write;
+    let allowed = std::thread::spawn(|| relocd::util::process::set_pose_priority(1, "probe"))
+        .join()
+        .is_ok_and(|r| r.is_ok());
+    if !allowed {
+        let line = format!(
+            "SKIPPED: {what} needs SCHED_FIFO (root or CAP_SYS_NICE), which this process may not use\n"
+        );
+        let _ = std::io::stderr().lock().write_all(line.as_bytes());
+    }
+    allowed
+}
+
+/// Each thread of process `pid` as (name, Linux scheduling policy, real-time priority), read
+/// from `/proc/PID/task/*/comm` and fields 41 and 40 of its `stat`.
+pub fn thread_policies(pid: u32) -> Vec<(String, u32, u32)> {
+    let mut out = Vec::new();
+    let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).expect("/proc task list");
+    for task in tasks.map_while(Result::ok) {
+        let (Ok(name), Ok(stat)) = (
+            std::fs::read_to_string(task.path().join("comm")),
+            std::fs::read_to_string(task.path().join("stat")),
+        ) else {
+            continue; // the thread ended meanwhile
+        };
+        // Fields after the parenthesised name: the 3rd field of the line is the first here.
+        let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+        let fields: Vec<&str> = rest.split_whitespace().collect();
+        let field = |n: usize| {
+            fields
+                .get(n - 3)
+                .and_then(|f| f.parse().ok())
+                .expect("stat")
+        };
+        out.push((name.trim().to_string(), field(41), field(40)));
+    }
+    out
+}
