@@ -23,20 +23,38 @@ seed() {  # target -> seed files from the project
     *) ;;
   esac
 }
+# One target: its corpus seeded, SECONDS of fuzzing, its summary; fails when it found a crash.
+fuzz_one() {
+  local t=$1 log="artifacts/$1/last_run.log" rc=0
+  "../target/fuzz/$triple/release/$t" "corpus/$t" -max_total_time="$seconds" \
+    -max_len=65536 -rss_limit_mb=4096 -artifact_prefix="artifacts/$t/" -print_final_stats=1 \
+    >"$log" 2>&1 || rc=$?
+  echo "fuzz: $t done"
+  grep -E "^(#[0-9]+ +DONE|Done [0-9]+ runs|stat::number_of_executed_units|stat::peak_rss_mb|SUMMARY|thread .* panicked)" "$log" || true
+  if [ "$rc" -ne 0 ]; then
+    tail -n 40 "$log"
+    echo "fuzz: $t FOUND A CRASH (input kept in fuzz/artifacts/$t)"
+    return 1
+  fi
+}
+# libFuzzer runs one process per target, so as many targets run side by side as there are
+# cores: each still gets SECONDS on a core of its own, in less wall time. Each target's output
+# is printed once it ends, so the lines of two targets do not interleave.
+jobs=$(nproc)
 status=0
+pids=()
 for t in "${targets[@]}"; do
   mkdir -p "corpus/$t" "artifacts/$t"
   for f in $(seed "$t"); do cp -n "$f" "corpus/$t/" ; done
   echo "fuzz: $t for ${seconds} s"
-  log="artifacts/$t/last_run.log"
-  rc=0
-  "../target/fuzz/$triple/release/$t" "corpus/$t" -max_total_time="$seconds" \
-    -max_len=65536 -rss_limit_mb=4096 -artifact_prefix="artifacts/$t/" -print_final_stats=1 \
-    >"$log" 2>&1 || rc=$?
-  grep -E "^(#[0-9]+ +DONE|Done [0-9]+ runs|stat::number_of_executed_units|stat::peak_rss_mb|SUMMARY|thread .* panicked)" "$log" || true
-  if [ "$rc" -ne 0 ]; then
-    tail -n 40 "$log"
-    echo "fuzz: $t FOUND A CRASH (input kept in fuzz/artifacts/$t)"; status=1
+  fuzz_one "$t" >"artifacts/$t/summary.txt" 2>&1 &
+  pids+=("$!:$t")
+  if [ ${#pids[@]} -ge "$jobs" ] || [ "$t" = "${targets[-1]}" ]; then
+    for entry in "${pids[@]}"; do
+      wait "${entry%%:*}" || status=1
+      cat "artifacts/${entry#*:}/summary.txt"
+    done
+    pids=()
   fi
 done
 exit $status

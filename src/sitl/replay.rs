@@ -612,27 +612,45 @@ struct ReplayPorts {
 }
 
 impl ReplayPorts {
+    /// Publishers (and their wakers) on the services `vio_service` and `keyframe_service`, for
+    /// keyframes of `w`×`h` stereo images.
+    fn open(
+        vio_service: &str,
+        keyframe_service: &str,
+        (w, h): (usize, usize),
+    ) -> Result<Self, SitlError> {
+        let node = ipc::node()?;
+        let vio = ipc::vio_service(&node, vio_service)?
+            .publisher_builder()
+            .create()
+            .map_err(ipc::port_err("VIO publisher creation", vio_service))?;
+        let keyframes = ipc::keyframe_service(&node, keyframe_service)?
+            .publisher_builder()
+            .initial_max_slice_len(2 * w * h)
+            .create()
+            .map_err(ipc::port_err(
+                "keyframe publisher creation",
+                keyframe_service,
+            ))?;
+        let wakers = [
+            ipc::Waker::new(&node, vio_service)?,
+            ipc::Waker::new(&node, keyframe_service)?,
+        ];
+        Ok(ReplayPorts {
+            vio,
+            keyframes,
+            wakers,
+            image_size: (w, h),
+            vio_service: vio_service.to_owned(),
+            keyframe_service: keyframe_service.to_owned(),
+        })
+    }
+
     /// New publishers on the same services, without the old ones' history: the VIO of a new
     /// flight starts afresh, so a daemon started after a `restart` kidnap does not get the
     /// sample published before it as its first.
     fn reopen(&mut self) -> Result<(), SitlError> {
-        let node = ipc::node()?;
-        self.vio = ipc::vio_service(&node, &self.vio_service)?
-            .publisher_builder()
-            .create()
-            .map_err(ipc::port_err("VIO publisher creation", &self.vio_service))?;
-        self.keyframes = ipc::keyframe_service(&node, &self.keyframe_service)?
-            .publisher_builder()
-            .initial_max_slice_len(2 * self.image_size.0 * self.image_size.1)
-            .create()
-            .map_err(ipc::port_err(
-                "keyframe publisher creation",
-                &self.keyframe_service,
-            ))?;
-        self.wakers = [
-            ipc::Waker::new(&node, &self.vio_service)?,
-            ipc::Waker::new(&node, &self.keyframe_service)?,
-        ];
+        *self = Self::open(&self.vio_service, &self.keyframe_service, self.image_size)?;
         Ok(())
     }
 }
@@ -653,34 +671,11 @@ pub(super) fn progress_subscriber(
 
 /// Opens the publishers (keyframes of `w`×`h` stereo images).
 fn open_ports(params: &Params, w: usize, h: usize) -> Result<ReplayPorts, SitlError> {
-    let node = ipc::node()?;
-    let vio = ipc::vio_service(&node, &params.ipc.vio_service)?
-        .publisher_builder()
-        .create()
-        .map_err(ipc::port_err(
-            "VIO publisher creation",
-            &params.ipc.vio_service,
-        ))?;
-    let keyframes = ipc::keyframe_service(&node, &params.ipc.keyframe_service)?
-        .publisher_builder()
-        .initial_max_slice_len(2 * w * h)
-        .create()
-        .map_err(ipc::port_err(
-            "keyframe publisher creation",
-            &params.ipc.keyframe_service,
-        ))?;
-    let wakers = [
-        ipc::Waker::new(&node, &params.ipc.vio_service)?,
-        ipc::Waker::new(&node, &params.ipc.keyframe_service)?,
-    ];
-    Ok(ReplayPorts {
-        vio,
-        keyframes,
-        wakers,
-        image_size: (w, h),
-        vio_service: params.ipc.vio_service.clone(),
-        keyframe_service: params.ipc.keyframe_service.clone(),
-    })
+    ReplayPorts::open(
+        &params.ipc.vio_service,
+        &params.ipc.keyframe_service,
+        (w, h),
+    )
 }
 
 /// Runs the replay: stand-in, daemon, publishing, shutdown. `print` gets progress lines.
