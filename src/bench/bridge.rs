@@ -2,8 +2,9 @@
 //! this process publish `nav_msgs/Odometry` on loopback, and stereo `sensor_msgs/Image` pairs
 //! beside it from a second participant, as a camera driver does; the real bridge loop runs on
 //! its own thread, and an iceoryx2 subscriber on a third thread takes the VIO samples it
-//! publishes, woken as the daemon is. The latency of a sample is from the DDS write to its arrival on iceoryx2; without
-//! the bridge a VIO publishing on iceoryx2 directly has none of it, so all of it is added.
+//! publishes, woken as the daemon is. The latency of a sample is from the DDS write to its
+//! arrival on iceoryx2; without the bridge a VIO publishing on iceoryx2 directly has none of
+//! it, so all of it is added.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};

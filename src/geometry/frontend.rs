@@ -122,9 +122,10 @@ pub struct StereoFrontend {
 
 /// OpenCV's ORB run on each level of a pyramid that relocd builds, one single-level detector
 /// per level with the share of the features OpenCV's own multi-level ORB gives that level. The
-/// keypoints and descriptors are the multi-level ORB's (`per_level_orb_equals_opencv_multi_level`),
-/// and the keypoint placement searches on the same level images instead of building the
-/// pyramid a second time (about 0.9 ms per image here, docs/deployment.md).
+/// keypoints and descriptors are the multi-level ORB's
+/// (`per_level_orb_equals_opencv_multi_level`), and the keypoint placement searches on the
+/// same level images instead of building the pyramid a second time (about 0.9 ms per image
+/// here, docs/deployment.md).
 struct OrbLevels {
     /// Index: the octave.
     detectors: Vec<Ptr<ORB>>,
