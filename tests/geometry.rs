@@ -383,7 +383,8 @@ fn eval_command_prints_the_json_keys() {
     );
 }
 
-/// `relocd bench keyframe --json` times what one keyframe costs and says what it is made of.
+/// `relocd bench keyframe --json` times what one keyframe costs and says what it is made of,
+/// including the library kernels inside it.
 #[test]
 fn bench_keyframe_prints_ms_per_keyframe_as_the_sum_of_its_parts() {
     let Some(dir) = data("euroc/lcd_pairs", "bench keyframe command") else {
@@ -411,4 +412,14 @@ fn bench_keyframe_prints_ms_per_keyframe_as_the_sum_of_its_parts() {
     }
     let sum = part("descriptor_ms") + part("features_ms") + part("check_ms");
     assert!((part("ms_per_keyframe") - sum).abs() < 1e-6, "{v}");
+    // The library kernels, timed apart: each ran, and the total is their sum.
+    let kernels = ["rectify_ms", "pyramid_ms", "fast_ms", "blur_ms"].map(|k| {
+        v["kernels"][k]
+            .as_f64()
+            .filter(|x| *x > 0.0)
+            .unwrap_or_else(|| panic!("kernels.{k}: {v}"))
+    });
+    assert!(part("network_ms") > 0.0, "{v}");
+    let floor = part("network_ms") + kernels.iter().sum::<f64>();
+    assert!((part("library_kernels_ms") - floor).abs() < 1e-6, "{v}");
 }

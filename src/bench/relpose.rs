@@ -1,7 +1,7 @@
 //! `relocd bench relpose`: loop-pair geometry per stage, one thread, from raw stereo images.
 
 use crate::eval::relpose::{EvalError, PairSet};
-use crate::geometry::{StageTimes, StereoFrontend, relative_pose_timed};
+use crate::geometry::{KernelTimes, StageTimes, StereoFrontend, relative_pose_timed};
 use crate::params::GeometryParams;
 use crate::util::process::thread_cpu_ns;
 
@@ -90,6 +90,14 @@ pub struct KeyframeReport {
     pub ms_per_keyframe: f64,
     /// On-CPU time of `ms_per_keyframe` (leaves out waits for a core); `None` where unavailable.
     pub cpu_ms_per_keyframe: Option<f64>,
+    /// The library kernels inside `ms_per_keyframe`, each timed again alone on the same
+    /// keyframe: ONNX Runtime's network run (without the resize and input copy of the
+    /// descriptor) and the OpenCV kernels of [`KernelTimes`].
+    pub network_ms: f64,
+    pub kernels: KernelTimes,
+    /// `network_ms` plus all of `kernels`: the part of `ms_per_keyframe` that relocd's own code
+    /// cannot shorten without changing the descriptor or the ORB features.
+    pub library_kernels_ms: f64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -114,6 +122,7 @@ pub fn bench_keyframe(
     let mut frontend = StereoFrontend::new(&set.calibration, params).map_err(EvalError::from)?;
     let (mut d_ms, mut f_ms, mut c_ms) = (0.0, 0.0, 0.0);
     let mut cpu_ns = Some(0u64);
+    let (mut network_ms, mut kernels) = (0.0, KernelTimes::default());
     let mut n = 0usize;
     for _ in 0..rounds.max(1) {
         for &(i, j) in &set.positives {
@@ -141,6 +150,17 @@ pub fn bench_keyframe(
                 (Some(acc), Some(a0), Some(a1)) => Some(acc + a1.saturating_sub(a0)),
                 _ => None,
             };
+            // Outside the timed keyframe: the library kernels alone.
+            let t = Instant::now();
+            descriptor.rerun_network()?;
+            network_ms += t.elapsed().as_secs_f64() * 1e3;
+            let k = frontend
+                .kernel_times(&a.left, &a.right, a.width, a.height)
+                .map_err(EvalError::from)?;
+            kernels.rectify_ms += k.rectify_ms;
+            kernels.pyramid_ms += k.pyramid_ms;
+            kernels.fast_ms += k.fast_ms;
+            kernels.blur_ms += k.blur_ms;
             n += 1;
         }
     }
@@ -159,5 +179,13 @@ pub fn bench_keyframe(
         check_ms: c_ms * k,
         ms_per_keyframe: (d_ms + f_ms + c_ms) * k,
         cpu_ms_per_keyframe: cpu_ns.map(|c| c as f64 * 1e-6 * k),
+        network_ms: network_ms * k,
+        kernels: KernelTimes {
+            rectify_ms: kernels.rectify_ms * k,
+            pyramid_ms: kernels.pyramid_ms * k,
+            fast_ms: kernels.fast_ms * k,
+            blur_ms: kernels.blur_ms * k,
+        },
+        library_kernels_ms: (network_ms + kernels.total_ms()) * k,
     })
 }

@@ -241,6 +241,15 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
                     .map(|c| format!(" ({c:.2} ms on the CPU)"))
                     .unwrap_or_default()
             ));
+            print(&format!(
+                "  library kernels alone: {:.2} ms = ONNX Runtime network {:.2} + OpenCV rectify {:.2} + pyramid {:.2} + FAST {:.2} + blur {:.2}",
+                r.library_kernels_ms,
+                r.network_ms,
+                r.kernels.rectify_ms,
+                r.kernels.pyramid_ms,
+                r.kernels.fast_ms,
+                r.kernels.blur_ms
+            ));
             (serde_json::to_value(&r)?, json)
         }
         BenchAction::Descriptor {

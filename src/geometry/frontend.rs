@@ -15,6 +15,8 @@ use crate::params::GeometryParams;
 
 /// ORB's pyramid scale factor (OpenCV's default); the levels are `geometry.orb_levels`.
 const ORB_SCALE: f32 = 1.2;
+/// FAST threshold of ORB's detector (OpenCV's default).
+const ORB_FAST_THRESHOLD: i32 = 20;
 
 /// What a keyframe keeps for later loop checks: about 44 bytes per feature (pixel 8, descriptor
 /// 32, depth 4), so 1000 features take 44 KB.
@@ -160,7 +162,7 @@ fn orb_detector(features: i32, levels: i32) -> Result<Ptr<ORB>, GeometryError> {
         2,
         opencv::features2d::ORB_ScoreType::HARRIS_SCORE,
         31,
-        20,
+        ORB_FAST_THRESHOLD,
     )
     .map_err(cv_err("creating the ORB detector"))
 }
@@ -280,6 +282,82 @@ impl StereoFrontend {
         let keypoints_px = l_kps.iter().map(|k| [k.x_px, k.y_px]).collect();
         let features = KeyframeFeatures::from_parts(cam.clone(), keypoints_px, l_desc, depth_m)?;
         Ok((features, times))
+    }
+}
+
+/// Time (ms) one keyframe's features spend in OpenCV kernels whose output the ORB keypoints and
+/// descriptors depend on pixel for pixel, each run alone on the same images as ORB runs it
+/// (for `relocd bench keyframe`): what a faster relocd cannot remove without changing them.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct KernelTimes {
+    /// Both images' rectification (`remap`).
+    pub rectify_ms: f64,
+    /// Both images' pyramid (`resize`, bit-exact bilinear, levels 1 and up).
+    pub pyramid_ms: f64,
+    /// FAST-9 with non-maximum suppression on every level of both images (ORB's detector).
+    pub fast_ms: f64,
+    /// The 7×7 Gaussian blur ORB's descriptor samples, on every level of both images.
+    pub blur_ms: f64,
+}
+
+impl KernelTimes {
+    pub fn total_ms(&self) -> f64 {
+        self.rectify_ms + self.pyramid_ms + self.fast_ms + self.blur_ms
+    }
+}
+
+impl StereoFrontend {
+    /// [`KernelTimes`] of one raw stereo keyframe (given as to [`Self::keyframe_features`]).
+    pub fn kernel_times(
+        &self,
+        left: &[u8],
+        right: &[u8],
+        width: u32,
+        height: u32,
+    ) -> Result<KernelTimes, GeometryError> {
+        let mut times = KernelTimes::default();
+        let t = Instant::now();
+        let (l_raw, r_raw) = (
+            self.wrap("left", left, width, height)?,
+            self.wrap("right", right, width, height)?,
+        );
+        let (l_rect, r_rect) = self
+            .rectification
+            .rectify(&l_raw, &r_raw)
+            .map_err(cv_err("rectifying"))?;
+        times.rectify_ms = ms_since(t);
+        let mut fast = opencv::features2d::FastFeatureDetector::create(
+            ORB_FAST_THRESHOLD,
+            true,
+            opencv::features2d::FastFeatureDetector_DetectorType::TYPE_9_16,
+        )
+        .map_err(cv_err("creating the FAST detector"))?;
+        for img in [&l_rect, &r_rect] {
+            let t = Instant::now();
+            let pyramid = orb_pyramid(img, self.orb.detectors.len() as i32 - 1)?;
+            times.pyramid_ms += ms_since(t);
+            for octave in 0..self.orb.detectors.len() {
+                let level = pyramid_level(img, &pyramid, octave);
+                let t = Instant::now();
+                let mut keypoints: Vector<KeyPoint> = Vector::new();
+                fast.detect_def(level, &mut keypoints)
+                    .map_err(cv_err("detecting FAST corners"))?;
+                times.fast_ms += ms_since(t);
+                let t = Instant::now();
+                let mut blurred = Mat::default();
+                opencv::imgproc::gaussian_blur(
+                    level,
+                    &mut blurred,
+                    opencv::core::Size::new(7, 7),
+                    2.0,
+                    2.0,
+                    opencv::core::BORDER_REFLECT_101,
+                )
+                .map_err(cv_err("blurring a pyramid level"))?;
+                times.blur_ms += ms_since(t);
+            }
+        }
+        Ok(times)
     }
 }
 

@@ -26,7 +26,7 @@ pub mod hamming;
 mod pose;
 mod stereo;
 
-pub use frontend::{KeyframeFeatures, StereoFrontend, TurnedView};
+pub use frontend::{KernelTimes, KeyframeFeatures, StereoFrontend, TurnedView};
 
 use std::time::Instant;
 

@@ -182,6 +182,13 @@ impl Descriptor {
         &self.model
     }
 
+    /// The network alone on the input [`Self::describe`] filled last (for `relocd bench
+    /// keyframe`, which times ONNX Runtime apart from the resize and the input copy).
+    pub fn rerun_network(&mut self) -> Result<(), DescriptorError> {
+        self.model.run(self.input.view().into_dyn())?;
+        Ok(())
+    }
+
     /// Resizes a mono8 image to the network input size: area averaging when shrinking (no
     /// aliasing), bilinear when enlarging.
     pub fn preprocess(&self, mono8: &Mat) -> Result<Mat, DescriptorError> {
