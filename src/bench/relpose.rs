@@ -154,13 +154,11 @@ pub fn bench_keyframe(
             let t = Instant::now();
             descriptor.rerun_network()?;
             network_ms += t.elapsed().as_secs_f64() * 1e3;
-            let k = frontend
-                .kernel_times(&a.left, &a.right, a.width, a.height)
-                .map_err(EvalError::from)?;
-            kernels.rectify_ms += k.rectify_ms;
-            kernels.pyramid_ms += k.pyramid_ms;
-            kernels.fast_ms += k.fast_ms;
-            kernels.blur_ms += k.blur_ms;
+            kernels.add(
+                &frontend
+                    .kernel_times(&a.left, &a.right, a.width, a.height)
+                    .map_err(EvalError::from)?,
+            );
             n += 1;
         }
     }
@@ -180,12 +178,7 @@ pub fn bench_keyframe(
         ms_per_keyframe: (d_ms + f_ms + c_ms) * k,
         cpu_ms_per_keyframe: cpu_ns.map(|c| c as f64 * 1e-6 * k),
         network_ms: network_ms * k,
-        kernels: KernelTimes {
-            rectify_ms: kernels.rectify_ms * k,
-            pyramid_ms: kernels.pyramid_ms * k,
-            fast_ms: kernels.fast_ms * k,
-            blur_ms: kernels.blur_ms * k,
-        },
+        kernels: kernels.scaled(k),
         library_kernels_ms: (network_ms + kernels.total_ms()) * k,
     })
 }

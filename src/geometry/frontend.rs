@@ -243,14 +243,7 @@ impl StereoFrontend {
         let cam = &self.camera;
         let mut times = StageTimes::default();
         let t = Instant::now();
-        let (l_raw, r_raw) = (
-            self.wrap("left", left, width, height)?,
-            self.wrap("right", right, width, height)?,
-        );
-        let (l_rect, r_rect) = self
-            .rectification
-            .rectify(&l_raw, &r_raw)
-            .map_err(cv_err("rectifying"))?;
+        let (l_rect, r_rect) = self.rectified(left, right, width, height)?;
         times.rectify_ms = ms_since(t);
 
         let t = Instant::now();
@@ -304,6 +297,22 @@ impl KernelTimes {
     pub fn total_ms(&self) -> f64 {
         self.rectify_ms + self.pyramid_ms + self.fast_ms + self.blur_ms
     }
+
+    pub fn scaled(&self, k: f64) -> KernelTimes {
+        KernelTimes {
+            rectify_ms: self.rectify_ms * k,
+            pyramid_ms: self.pyramid_ms * k,
+            fast_ms: self.fast_ms * k,
+            blur_ms: self.blur_ms * k,
+        }
+    }
+
+    pub fn add(&mut self, o: &KernelTimes) {
+        self.rectify_ms += o.rectify_ms;
+        self.pyramid_ms += o.pyramid_ms;
+        self.fast_ms += o.fast_ms;
+        self.blur_ms += o.blur_ms;
+    }
 }
 
 impl StereoFrontend {
@@ -317,14 +326,7 @@ impl StereoFrontend {
     ) -> Result<KernelTimes, GeometryError> {
         let mut times = KernelTimes::default();
         let t = Instant::now();
-        let (l_raw, r_raw) = (
-            self.wrap("left", left, width, height)?,
-            self.wrap("right", right, width, height)?,
-        );
-        let (l_rect, r_rect) = self
-            .rectification
-            .rectify(&l_raw, &r_raw)
-            .map_err(cv_err("rectifying"))?;
+        let (l_rect, r_rect) = self.rectified(left, right, width, height)?;
         times.rectify_ms = ms_since(t);
         let mut fast = opencv::features2d::FastFeatureDetector::create(
             ORB_FAST_THRESHOLD,
@@ -372,6 +374,22 @@ impl StereoFrontend {
         }
     }
 
+    /// Both raw mono8 images (sizes checked), rectified.
+    fn rectified(
+        &self,
+        left: &[u8],
+        right: &[u8],
+        width: u32,
+        height: u32,
+    ) -> Result<(Mat, Mat), GeometryError> {
+        self.rectification
+            .rectify(
+                &self.wrap("left", left, width, height)?,
+                &self.wrap("right", right, width, height)?,
+            )
+            .map_err(cv_err("rectifying"))
+    }
+
     /// A raw mono8 image as an OpenCV matrix, once its size is checked against the calibration.
     fn wrap<'i>(
         &self,
@@ -413,13 +431,7 @@ impl StereoFrontend {
         height: u32,
         yaws_deg: &[f64],
     ) -> Result<Vec<TurnedView>, GeometryError> {
-        let (rect, r_rect) = self
-            .rectification
-            .rectify(
-                &self.wrap("left", left, width, height)?,
-                &self.wrap("right", right, width, height)?,
-            )
-            .map_err(cv_err("rectifying"))?;
+        let (rect, r_rect) = self.rectified(left, right, width, height)?;
         let cfg = self.stereo_config();
         let fb = (self.camera.f_px * self.camera.baseline_m) as f32;
         let cam = self.camera.clone();
