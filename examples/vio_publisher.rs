@@ -6,7 +6,7 @@
 
 use std::time::Duration;
 
-use relocd::ipc::{self, VioSample};
+use relocd_core::ipc::{self, VioSample};
 
 /// The sample the publisher sends as its `i`-th, so a receiver can check every field.
 pub fn circle_sample(i: u64, rate_hz: f64, session_id: u32) -> VioSample {

@@ -1,13 +1,19 @@
 #!/usr/bin/env bash
 # Builds the fuzz targets with libFuzzer's coverage instrumentation (the flags cargo-fuzz
-# passes, on the stable toolchain) and runs each for SECONDS (default 60) from its corpus in
-# fuzz/corpus/TARGET, seeded from the project's own files. A crash is kept in
-# fuzz/artifacts/TARGET and fails the run.
-#   fuzz/run.sh [SECONDS] [TARGET...]
+# passes, on the stable toolchain) and fuzzes each for SECONDS (default 60), as many side by
+# side as there are cores. Each starts from its committed corpus (fuzz/corpus/TARGET) and the
+# project's own files; what it finds new goes to a working corpus under target/fuzz/corpus, so
+# the committed one changes only on purpose. A crash is kept in fuzz/artifacts/TARGET and fails
+# the run.
+#   fuzz/run.sh [SECONDS] [TARGET...]     fuzz
+#   fuzz/run.sh --minimise [TARGET...]    rewrite fuzz/corpus/TARGET as the smallest set with the
+#                                         coverage of the committed and working corpora (inputs
+#                                         named bug-* are kept as they are)
 set -euo pipefail
 cd "$(dirname "$0")"
-seconds=${1:-60}
-shift || true
+mode=fuzz
+if [ "${1:-}" = "--minimise" ]; then mode=minimise; shift; seconds=0
+else seconds=${1:-60}; shift || true; fi
 targets=("$@")
 [ ${#targets[@]} -gt 0 ] || targets=(params_loader mission_loader ipc_validator mavlink_input ros2_messages)
 triple=$(rustc -vV | sed -n 's/^host: //p')
@@ -15,7 +21,10 @@ export RUSTFLAGS="-Cpasses=sancov-module -Cllvm-args=-sanitizer-coverage-level=4
  -Cllvm-args=-sanitizer-coverage-inline-8bit-counters -Cllvm-args=-sanitizer-coverage-pc-table \
  -Cllvm-args=-sanitizer-coverage-trace-compares --cfg fuzzing -Cdebug-assertions -Coverflow-checks"
 echo "fuzz: building ${targets[*]} (instrumented, $triple)"
-cargo build --release --locked --target "$triple" --target-dir ../target/fuzz "${targets[@]/#/--bin=}"
+cargo build --release --locked -p relocd-fuzz --features libfuzzer --target "$triple" \
+  --target-dir ../target/fuzz "${targets[@]/#/--bin=}"
+bin() { echo "../target/fuzz/$triple/release/$1"; }
+work() { echo "../target/fuzz/corpus/$1"; }
 seed() {  # target -> seed files from the project
   case $1 in
     params_loader) ls ../params/*.yaml ;;
@@ -23,10 +32,24 @@ seed() {  # target -> seed files from the project
     *) ;;
   esac
 }
-# One target: its corpus seeded, SECONDS of fuzzing, its summary; fails when it found a crash.
+
+if [ "$mode" = minimise ]; then
+  for t in "${targets[@]}"; do
+    mkdir -p "$(work "$t")" "artifacts/$t"
+    fresh=$(mktemp -d)
+    cp corpus/"$t"/bug-* "$fresh"/ 2>/dev/null || true
+    "$(bin "$t")" -merge=1 -max_len=65536 -rss_limit_mb=4096 "$fresh" "corpus/$t" "$(work "$t")" \
+      >"artifacts/$t/merge.log" 2>&1
+    rm -rf "corpus/$t" && mv "$fresh" "corpus/$t"
+    echo "fuzz: $t corpus minimised to $(ls "corpus/$t" | wc -l) inputs ($(du -sh "corpus/$t" | cut -f1))"
+  done
+  exit 0
+fi
+
+# One target: SECONDS of fuzzing from its corpora, its summary; fails when it found a crash.
 fuzz_one() {
   local t=$1 log="artifacts/$1/last_run.log" rc=0
-  "../target/fuzz/$triple/release/$t" "corpus/$t" -max_total_time="$seconds" \
+  "$(bin "$t")" "$(work "$t")" "corpus/$t" -max_total_time="$seconds" \
     -max_len=65536 -rss_limit_mb=4096 -artifact_prefix="artifacts/$t/" -print_final_stats=1 \
     >"$log" 2>&1 || rc=$?
   echo "fuzz: $t done"
@@ -44,8 +67,8 @@ jobs=$(nproc)
 status=0
 pids=()
 for t in "${targets[@]}"; do
-  mkdir -p "corpus/$t" "artifacts/$t"
-  for f in $(seed "$t"); do cp -n "$f" "corpus/$t/" ; done
+  mkdir -p "$(work "$t")" "artifacts/$t"
+  for f in $(seed "$t"); do cp -n "$f" "$(work "$t")/" ; done
   echo "fuzz: $t for ${seconds} s"
   fuzz_one "$t" >"artifacts/$t/summary.txt" 2>&1 &
   pids+=("$!:$t")

@@ -5,9 +5,9 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Subcommand;
-use relocd::bench::place as place_bench;
-use relocd::params::Params;
-use relocd::sitl::mission::Mission;
+use relocd_core::mission::Mission;
+use relocd_core::params::Params;
+use relocd_tools::bench::place as place_bench;
 
 use super::{load_params, machine};
 
@@ -170,14 +170,14 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             json,
         } => {
             let params = load_params(&params)?;
-            let config = relocd::bench::graph::GraphBenchConfig {
+            let config = relocd_tools::bench::graph::GraphBenchConfig {
                 worlds,
                 keyframes,
                 initial_loops: loops,
                 updates,
                 seed,
             };
-            let r = relocd::bench::graph::bench_graph(params.pose_graph, &config)
+            let r = relocd_tools::bench::graph::bench_graph(params.pose_graph, &config)
                 .context("pose graph benchmark")?;
             println!(
                 "pose graph ({}): {} worlds ({} joined to w0), {} keyframes, {} loops; reduced graph {} nodes, {} factors",
@@ -212,16 +212,17 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             params,
             json,
         }) => {
-            use relocd::eval::relpose;
+            use relocd_tools::eval::relpose;
             let mut params = load_params(&params)?;
             params.descriptor.threads = 1;
             let dir = pairs.unwrap_or_else(relpose::default_pairs_dir);
-            relocd::geometry::single_threaded_opencv()?;
+            relocd_flight::geometry::single_threaded_opencv()?;
             let set = relpose::load_pairs(&dir)
                 .with_context(|| format!("loading pairs from {}", dir.display()))?;
-            let mut descriptor = relocd::place::descriptor::Descriptor::load(&params.descriptor)
-                .context("loading the descriptor model (descriptor.model_path)")?;
-            let r = relocd::bench::relpose::bench_keyframe(
+            let mut descriptor =
+                relocd_flight::place::descriptor::Descriptor::load(&params.descriptor)
+                    .context("loading the descriptor model (descriptor.model_path)")?;
+            let r = relocd_tools::bench::relpose::bench_keyframe(
                 &set,
                 &params.geometry,
                 &mut descriptor,
@@ -259,7 +260,7 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
         } => {
             let ort_library = Params::default().descriptor.ort_library;
             let figures = place_bench::bench_descriptor(
-                &models.unwrap_or_else(|| relocd::install::layout().models_dir.0.clone()),
+                &models.unwrap_or_else(|| relocd_core::install::layout().models_dir.0.clone()),
                 &ort_library,
                 iterations,
                 &mut print,
@@ -286,7 +287,7 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             pose_priority,
             json,
         } => {
-            let r = relocd::bench::bridge::run(
+            let r = relocd_tools::bench::bridge::run(
                 samples,
                 rate_hz,
                 image_every,
@@ -325,7 +326,7 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             rounds,
             json,
         } => {
-            use relocd::bench::io::{IoLatency, KeyframeLoad};
+            use relocd_tools::bench::io::{IoLatency, KeyframeLoad};
             let line = |what: &str, r: &IoLatency| {
                 format!(
                     "bench io{what}: {} samples at {:.1} Hz, {} keyframes, {} poses matched; latency p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms{}",
@@ -344,7 +345,8 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             match (keyframes, map) {
                 (None, true) => anyhow::bail!("bench io --map needs --keyframes MAV0"),
                 (None, false) => {
-                    let r = relocd::bench::io::run(samples, rate_hz, None).context("bench io")?;
+                    let r =
+                        relocd_tools::bench::io::run(samples, rate_hz, None).context("bench io")?;
                     print(&line("", &r));
                     (serde_json::to_value(&r)?, json)
                 }
@@ -354,7 +356,7 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
                         every: keyframe_every,
                         map: None,
                     };
-                    let r = relocd::bench::io::run(samples, rate_hz, Some(&load))
+                    let r = relocd_tools::bench::io::run(samples, rate_hz, Some(&load))
                         .context("bench io")?;
                     print(&line(" (image stages)", &r));
                     (serde_json::to_value(&r)?, json)
@@ -369,7 +371,7 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
                                 every: keyframe_every,
                                 map: on.then(|| dir.path().join(format!("map-{round}.relocd"))),
                             };
-                            let r = relocd::bench::io::run(samples, rate_hz, Some(&load))
+                            let r = relocd_tools::bench::io::run(samples, rate_hz, Some(&load))
                                 .context("bench io")?;
                             print(&line(if on { " (map on)" } else { " (map off)" }, &r));
                             if on { with.push(r) } else { without.push(r) }
@@ -405,7 +407,7 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             let tmp = tempfile::tempdir().context("a folder for the map file")?;
             let dir = dir.unwrap_or_else(|| tmp.path().to_path_buf());
             std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-            let r = relocd::bench::map::bench_map(&dir, keyframes, features, &mut print)
+            let r = relocd_tools::bench::map::bench_map(&dir, keyframes, features, &mut print)
                 .context("bench map")?;
             print(&format!(
                 "bench map: {} keyframes of {} features: written in {:.1} s ({} per transaction), {:.1} KB per keyframe on disk; loaded in {:.2} s (read and checked {:.2} s, handed to detector and graph {:.2} s)",
@@ -426,7 +428,7 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             json,
         } => {
             let params = Params::default();
-            let r = relocd::bench::memory::bench_memory(&params, keyframes, features, 512)
+            let r = relocd_tools::bench::memory::bench_memory(&params, keyframes, features, 512)
                 .context("filling the keyframe stores")?;
             print(&format!(
                 "bench memory: {} keyframes with {} features and a 512-D descriptor: {:.0} bytes per keyframe held; resident {:.0} MB before, {:.0} MB after, peak {:.0} MB",
@@ -447,9 +449,14 @@ pub fn command(action: BenchAction) -> anyhow::Result<ExitCode> {
             let m = Mission::load(&mission).with_context(|| "loading the mission")?;
             let frames = (seconds * m.camera_rate_hz).round() as usize;
             let out = tempfile::tempdir().context("temporary output folder")?;
-            let textures = relocd::sitl::render::default_texture_dir();
-            let r = relocd::sitl::render::render_sequence(&m, &textures, out.path(), Some(frames))
-                .context("rendering")?;
+            let textures = relocd_tools::sitl::render::default_texture_dir();
+            let r = relocd_tools::sitl::render::render_sequence(
+                &m,
+                &textures,
+                out.path(),
+                Some(frames),
+            )
+            .context("rendering")?;
             print(&format!(
                 "bench render: {} stereo frames 752x480 in {:.2} s: {:.1} frames/s on {} threads; 1-minute load average {} at the end",
                 r.frames,
@@ -488,13 +495,13 @@ fn relpose(
     params: &Option<PathBuf>,
     json: bool,
 ) -> anyhow::Result<ExitCode> {
-    use relocd::eval::relpose;
+    use relocd_tools::eval::relpose;
     let params = load_params(params)?;
     let dir = dir.unwrap_or_else(relpose::default_pairs_dir);
-    relocd::geometry::single_threaded_opencv()?;
+    relocd_flight::geometry::single_threaded_opencv()?;
     let set = relpose::load_pairs(&dir)
         .with_context(|| format!("loading pairs from {}", dir.display()))?;
-    let report = relocd::bench::relpose::bench_relpose(&set, &params.geometry, rounds)
+    let report = relocd_tools::bench::relpose::bench_relpose(&set, &params.geometry, rounds)
         .context("timing relative poses")?;
     let t = &report.per_pair;
     let size = set

@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::Context;
 use clap::Subcommand;
-use relocd::params::Params;
+use relocd_core::params::Params;
 
 #[derive(Subcommand)]
 pub enum BridgeAction {
@@ -48,7 +48,7 @@ pub fn command(action: BridgeAction) -> anyhow::Result<ExitCode> {
             flag.store(true, Ordering::Relaxed);
         })
         .context("starting the signal thread")?;
-    let counters = relocd::ros2::dds::run(&params, &stop).context("relocd bridge ros2")?;
+    let counters = relocd_flight::ros2::dds::run(&params, &stop).context("relocd bridge ros2")?;
     drop(signals);
     println!("{}", serde_json::to_string(&counters)?);
     Ok(ExitCode::SUCCESS)

@@ -5,9 +5,9 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Subcommand;
-use relocd::eval::place as place_eval;
-use relocd::place::descriptor::Descriptor;
-use relocd::sitl::viewpoint;
+use relocd_flight::place::descriptor::Descriptor;
+use relocd_tools::eval::place as place_eval;
+use relocd_tools::sitl::viewpoint;
 
 use super::{load_params, machine, replay_options};
 
@@ -236,9 +236,11 @@ fn sweep(
     let overrides = match params_file {
         Some(f) => {
             // Already checked (size, nesting, values) by load_params above.
-            let text =
-                relocd::util::text_file::read_text(f, relocd::util::text_file::CONFIG_MAX_BYTES)
-                    .with_context(|| format!("reading {}", f.display()))?;
+            let text = relocd_core::util::text_file::read_text(
+                f,
+                relocd_core::util::text_file::CONFIG_MAX_BYTES,
+            )
+            .with_context(|| format!("reading {}", f.display()))?;
             Some(
                 serde_norway::from_str::<serde_norway::Value>(&text)
                     .with_context(|| format!("parsing {}", f.display()))?,
@@ -251,8 +253,8 @@ fn sweep(
         out: out.to_path_buf(),
         cache: cache
             .clone()
-            .unwrap_or_else(|| relocd::install::layout().cache_dir.0.clone()),
-        textures: textures.unwrap_or_else(relocd::sitl::render::default_texture_dir),
+            .unwrap_or_else(|| relocd_core::install::layout().cache_dir.0.clone()),
+        textures: textures.unwrap_or_else(relocd_tools::sitl::render::default_texture_dir),
         replay: replay_options(out.to_path_buf(), false, Default::default())?,
         params: overrides,
     };
@@ -345,7 +347,7 @@ fn relpose(
     params: &Option<PathBuf>,
     json: bool,
 ) -> anyhow::Result<ExitCode> {
-    use relocd::eval::relpose;
+    use relocd_tools::eval::relpose;
     let params = load_params(params)?;
     let mut set = relpose::load_pairs(dir)
         .with_context(|| format!("loading pairs from {}", dir.display()))?;
@@ -365,7 +367,7 @@ fn relpose(
                 e[2] * 100.0,
                 e[3]
             ),
-            (relocd::geometry::LoopVerdict::Rejected { reason, .. }, None) => {
+            (relocd_flight::geometry::LoopVerdict::Rejected { reason, .. }, None) => {
                 format!("rejected ({reason:?})")
             }
             _ => String::new(),

@@ -6,8 +6,8 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Subcommand;
-use relocd::map_store::MapStore;
-use relocd::trajectory::{StampedPose, write_tum};
+use relocd_core::trajectory::{StampedPose, write_tum};
+use relocd_flight::map_store::MapStore;
 
 #[derive(Subcommand)]
 pub enum MapAction {

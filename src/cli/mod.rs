@@ -12,9 +12,9 @@ pub mod sitl;
 use std::path::PathBuf;
 
 use anyhow::Context;
-use relocd::install::layout;
-use relocd::params::Params;
-use relocd::sitl::replay::{ReplayInput, ReplayOptions};
+use relocd_core::install::layout;
+use relocd_core::params::Params;
+use relocd_tools::sitl::harness::{ReplayInput, ReplayOptions};
 
 pub fn load_params(file: &Option<PathBuf>) -> anyhow::Result<Params> {
     match file {
@@ -43,7 +43,7 @@ pub fn state_dir(given: Option<PathBuf>) -> (PathBuf, String) {
 }
 
 /// How a replay reaches the daemon (this binary) and the flight-controller stand-in of this
-/// layout (`relocd::install`).
+/// layout (`relocd_core::install`).
 pub fn replay_options(
     out: PathBuf,
     realtime: bool,

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Subcommand;
-use relocd::place::descriptor::{Descriptor, resolve_model_path};
+use relocd_flight::place::descriptor::{Descriptor, resolve_model_path};
 
 use super::load_params;
 
@@ -51,7 +51,7 @@ pub enum ModelAction {
 
 /// Runs a script of the Python model tooling in the project's .venv.
 fn run_model_tool(script: &str, args: &[&std::ffi::OsStr]) -> anyhow::Result<()> {
-    let checkout = relocd::install::layout()
+    let checkout = relocd_core::install::layout()
         .require_checkout("the model tooling")
         .map_err(anyhow::Error::msg)?;
     let python = checkout.join(".venv/bin/python");

@@ -5,8 +5,8 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Subcommand;
-use relocd::params::overrides::{self, Overrides};
-use relocd::params::{PARAMS, Params, ParamsError, entries_from_yaml_str};
+use relocd_core::params::overrides::{self, Overrides};
+use relocd_core::params::{PARAMS, Params, ParamsError, entries_from_yaml_str};
 
 #[derive(Subcommand)]
 pub enum ParamsAction {
@@ -46,9 +46,9 @@ pub fn command(action: ParamsAction) -> anyhow::Result<ExitCode> {
             let mut from_file = std::collections::HashSet::new();
             if let Some(f) = &file {
                 let name = f.display().to_string();
-                let text = relocd::util::text_file::read_text(
+                let text = relocd_core::util::text_file::read_text(
                     f,
-                    relocd::util::text_file::CONFIG_MAX_BYTES,
+                    relocd_core::util::text_file::CONFIG_MAX_BYTES,
                 )
                 .with_context(|| format!("reading parameters {name}"))?;
                 let entries = entries_from_yaml_str(&text, &name)?;

@@ -4,11 +4,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
-use relocd::daemon::map::{MapSession, map_file};
-use relocd::fc_link::LinkConfig;
-use relocd::params::Params;
-use relocd::params::overrides::{self, Overrides};
-use relocd::trajectory::KeyframeRow;
+use relocd_core::params::Params;
+use relocd_core::params::overrides::{self, Overrides};
+use relocd_core::trajectory::KeyframeRow;
+use relocd_flight::daemon::map::{MapSession, map_file};
+use relocd_flight::fc_link::LinkConfig;
 
 /// One start-up line per file the daemon reads or writes, with where its name came from, so
 /// that an install can be checked from its journal.
@@ -25,7 +25,10 @@ pub fn command(
 ) -> anyhow::Result<ExitCode> {
     let params_from = match &params_file {
         Some(_) => "--params".to_string(),
-        None => format!("default ({})", relocd::install::layout().default_params.1),
+        None => format!(
+            "default ({})",
+            relocd_core::install::layout().default_params.1
+        ),
     };
     let params_file = super::params_file(params_file);
     let mut params = Params::load(&params_file)
@@ -56,7 +59,7 @@ pub fn command(
     }
     // Fail at start-up, with one clear error, when anything the daemon needs cannot be used,
     // rather than at the first keyframe.
-    relocd::fc_link::check_connection(&params.mavlink.connection)
+    relocd_flight::fc_link::check_connection(&params.mavlink.connection)
         .map_err(|e| anyhow::anyhow!("mavlink.connection: {e}"))?;
     let link = LinkConfig::from_params(&params.mavlink, Some(state_dir.clone()), overrides)
         .context("start-up check of the MAVLink link")?;
@@ -64,19 +67,19 @@ pub fn command(
         let key = std::path::Path::new(&params.mavlink.signing_key_file);
         file_line("signing key", key, "mavlink.signing_key_file");
     }
-    let descriptor = relocd::place::descriptor::Descriptor::load(&params.descriptor)
+    let descriptor = relocd_flight::place::descriptor::Descriptor::load(&params.descriptor)
         .context("start-up check of the descriptor model (descriptor.model_path)")?;
     let (model, model_from) =
-        relocd::place::descriptor::resolve_model_path(&params.descriptor.model_path);
+        relocd_flight::place::descriptor::resolve_model_path(&params.descriptor.model_path);
     file_line("descriptor model", &model, &model_from);
-    let runtime = relocd::place::onnx_runtime::runtime(&params.descriptor.ort_library)
+    let runtime = relocd_flight::place::onnx_runtime::runtime(&params.descriptor.ort_library)
         .context("ONNX Runtime")?;
     file_line(
         "ONNX Runtime library",
         &runtime.located.path,
         &runtime.located.source.to_string(),
     );
-    let calibration = relocd::daemon::image_stages::load_calibration(&params)
+    let calibration = relocd_flight::daemon::image_stages::load_calibration(&params)
         .context("start-up check of the stereo calibration")?;
     if calibration.is_some() {
         let c = std::path::Path::new(&params.camera.calibration);
@@ -106,7 +109,10 @@ pub fn command(
     let record = match (&record, params.record.path.trim()) {
         (None, "") => None,
         (Some(file), _) => Some((file.clone(), "--record")),
-        (None, p) => Some((relocd::record::recording_path(p, &state_dir), "record.path")),
+        (None, p) => Some((
+            relocd_flight::record::recording_path(p, &state_dir),
+            "record.path",
+        )),
     };
     let record = match record {
         None => None,
@@ -128,8 +134,8 @@ pub fn command(
             tracing::info!("shutting down");
             let _ = stop_tx.send(true);
         });
-        relocd::daemon::run_daemon(
-            relocd::daemon::DaemonConfig {
+        relocd_flight::daemon::run_daemon(
+            relocd_flight::daemon::DaemonConfig {
                 params,
                 link,
                 image_stages,
@@ -153,7 +159,7 @@ pub fn command(
                 ref_from_body: k.ref_from_body,
             })
             .collect();
-        relocd::trajectory::write_keyframes_csv(&path, &rows)
+        relocd_core::trajectory::write_keyframes_csv(&path, &rows)
             .context("writing the keyframe trajectory (--trajectory-out)")?;
     }
     println!(
@@ -169,24 +175,24 @@ fn start_recording(
     file: &std::path::Path,
     params: &Params,
     model_identity: &str,
-) -> anyhow::Result<relocd::record::RecordSession> {
-    use relocd::geometry::calibration::StereoCalibration;
+) -> anyhow::Result<relocd_flight::record::RecordSession> {
+    use relocd_flight::geometry::calibration::StereoCalibration;
     let mut calibration_files = Vec::new();
     if !params.camera.calibration.is_empty() {
         for (name, path) in
             StereoCalibration::source_files(std::path::Path::new(&params.camera.calibration))
         {
-            let text = relocd::util::text_file::read_text(
+            let text = relocd_core::util::text_file::read_text(
                 &path,
-                relocd::util::text_file::CONFIG_MAX_BYTES,
+                relocd_core::util::text_file::CONFIG_MAX_BYTES,
             )
             .with_context(|| format!("reading {} for the recording", path.display()))?;
             calibration_files.push((name, text.into_bytes()));
         }
     }
-    relocd::record::RecordSession::start(
+    relocd_flight::record::RecordSession::start(
         file,
-        relocd::record::StartInfo {
+        relocd_flight::record::StartInfo {
             params,
             model_identity: model_identity.to_string(),
             calibration_files,

@@ -5,9 +5,9 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use relocd::sitl::mission::Mission;
-use relocd::sitl::replay;
-use relocd::sitl::report;
+use relocd_core::mission::Mission;
+use relocd_tools::sitl::report;
+use relocd_tools::sitl::{harness, replay, sequence};
 
 use super::replay_options;
 
@@ -89,16 +89,15 @@ pub fn command(replay: ReplayArgs, action: Option<SitlAction>) -> anyhow::Result
             json,
         }) => {
             let m = Mission::load(&mission).with_context(|| "loading the mission")?;
-            let textures = textures.unwrap_or_else(relocd::sitl::render::default_texture_dir);
-            let r = relocd::sitl::render::render_sequence(&m, &textures, &out, None).with_context(
-                || {
+            let textures = textures.unwrap_or_else(relocd_tools::sitl::render::default_texture_dir);
+            let r = relocd_tools::sitl::render::render_sequence(&m, &textures, &out, None)
+                .with_context(|| {
                     format!(
                         "rendering mission {} into {}",
                         mission.display(),
                         out.display()
                     )
-                },
-            )?;
+                })?;
             println!(
                 "rendered {} stereo frames into {} in {:.1} s ({:.1} frames/s)",
                 r.frames,
@@ -119,9 +118,9 @@ fn run_bag(args: ReplayArgs, bag: PathBuf) -> anyhow::Result<ExitCode> {
     let (Some(out), Some(params)) = (args.out, args.params) else {
         anyhow::bail!("relocd sitl --bag needs --params FILE and --out DIR");
     };
-    let mut options = replay_options(out.clone(), false, replay::ReplayInput::Iceoryx2)?;
+    let mut options = replay_options(out.clone(), false, harness::ReplayInput::Iceoryx2)?;
     options.record = args.record.clone();
-    let r = relocd::sitl::bag::run_bag(
+    let r = relocd_tools::sitl::bag::run_bag(
         &bag,
         &params,
         args.ground_truth.as_deref(),
@@ -171,8 +170,8 @@ fn run_recording(args: ReplayArgs, recording: PathBuf) -> anyhow::Result<ExitCod
     let Some(out) = args.out else {
         anyhow::bail!("relocd sitl --recording needs --out DIR");
     };
-    let options = replay_options(out.clone(), false, replay::ReplayInput::Iceoryx2)?;
-    let r = relocd::sitl::recording::run_recording(
+    let options = replay_options(out.clone(), false, harness::ReplayInput::Iceoryx2)?;
+    let r = relocd_tools::sitl::recording::run_recording(
         &recording,
         args.params.as_deref(),
         &options,
@@ -235,11 +234,11 @@ fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
     let mission = Mission::load(&mission_file).context("loading the mission")?;
     let textures = args
         .textures
-        .unwrap_or_else(relocd::sitl::render::default_texture_dir);
+        .unwrap_or_else(relocd_tools::sitl::render::default_texture_dir);
     let cache = args
         .cache
-        .unwrap_or_else(|| relocd::install::layout().cache_dir.0.clone());
-    let seq = replay::prepare_sequence(&mission, &cache, &textures)
+        .unwrap_or_else(|| relocd_core::install::layout().cache_dir.0.clone());
+    let seq = sequence::prepare_sequence(&mission, &cache, &textures)
         .with_context(|| format!("preparing the sequence of {}", mission_file.display()))?;
     println!(
         "sequence {}: {} stereo frames{}",
@@ -251,12 +250,12 @@ fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
             ""
         }
     );
-    let vio = replay::vio_poses(&mission, &seq).context("the mission's VIO")?;
+    let vio = sequence::vio_poses(&mission, &seq).context("the mission's VIO")?;
     let input = match args.input {
-        Input::Iceoryx2 => replay::ReplayInput::Iceoryx2,
-        Input::Ros2 => replay::ReplayInput::Ros2,
+        Input::Iceoryx2 => harness::ReplayInput::Iceoryx2,
+        Input::Ros2 => harness::ReplayInput::Ros2,
     };
-    let realtime = args.realtime || input == replay::ReplayInput::Ros2;
+    let realtime = args.realtime || input == harness::ReplayInput::Ros2;
     let mut options = replay_options(out.clone(), realtime, input)?;
     options.record = args.record.clone();
     let record = replay::run_replay(&mission, &seq, &vio, &options, &mut |l| println!("{l}"))

@@ -1,0 +1,261 @@
+//! The image side of the daemon, as Kuse & Shen's producer-consumer threads:
+//!
+//! 1. accepted keyframes wait in a bounded [`StageQueue`] ([`super::queue`]); when it is full the
+//!    oldest waiting keyframe is dropped and counted, so the VIO path that fills it never waits;
+//! 2. the `describe` thread ([`super::describe`]) computes the whole-image descriptor and the stereo ORB features of a
+//!    keyframe side by side, frees its images and asks the loop detector for a candidate;
+//! 3. the `verify` thread keeps every keyframe's features, checks candidates geometrically and
+//!    feeds keyframes and verified loops to the pose-graph thread ([`GraphSolver`]), whose
+//!    corrections the VIO path applies ([`super::verify`]).
+//!
+//! This file starts the group (and the map thread) and collects its figures when it stops.
+
+use std::collections::VecDeque;
+use std::sync::mpsc::sync_channel;
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+
+use tokio::sync::watch;
+
+use super::describe::{DescribeEnds, DescribeOutcome, describe_loop};
+use super::map::{self, MapSession, MapStats, MapThread};
+use super::queue::{Completion, StageItem, StageQueue, settled};
+use super::stage_stats::StageStats;
+use super::verify::{Verified, VerifyOutcome, VerifyProgress, verify_loop};
+use crate::fc_link::EventSender;
+use crate::geometry::calibration::{CalibrationError, StereoCalibration};
+use crate::geometry::{GeometryError, StereoFrontend};
+use crate::place::descriptor::Descriptor;
+use crate::pose_graph::{CorrectedKeyframe, Corrections, GraphSolver, PoseGraphError};
+use relocd_core::params::Params;
+
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    #[error("camera.calibration {path}: {source}")]
+    Calibration {
+        path: String,
+        source: CalibrationError,
+    },
+    #[error("camera.calibration {path}: {source}")]
+    Geometry { path: String, source: GeometryError },
+    #[error("image stages: {0}")]
+    OpenCv(GeometryError),
+    #[error("cannot start the {stage} thread: {source}")]
+    Thread {
+        stage: &'static str,
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Graph(#[from] PoseGraphError),
+    #[error(transparent)]
+    Place(#[from] crate::place::detector::PlaceError),
+    #[error(transparent)]
+    Map(#[from] map::MapError),
+}
+
+/// What the stages hand back when they stop.
+pub struct StageOutcome {
+    pub stats: StageStats,
+    /// Every graph keyframe after the last solve, in the reference frame of its set.
+    pub trajectory: Vec<CorrectedKeyframe>,
+}
+
+/// The running image stages.
+pub struct ImageStages {
+    queue: Arc<StageQueue>,
+    completions: Arc<Mutex<VecDeque<Completion>>>,
+    corrections: watch::Receiver<Arc<Corrections>>,
+    describe: JoinHandle<DescribeOutcome>,
+    verify: JoinHandle<VerifyOutcome>,
+    map: Option<JoinHandle<MapStats>>,
+    first_world: u32,
+}
+
+/// Loads `camera.calibration`; `None` when it is empty (loop closure off).
+pub fn load_calibration(params: &Params) -> Result<Option<StereoCalibration>, StageError> {
+    let raw = params.camera.calibration.trim();
+    if raw.is_empty() {
+        return Ok(None);
+    }
+    // A parameters file's relative path was made absolute when it was loaded.
+    let path = std::path::Path::new(raw);
+    StereoCalibration::load(path)
+        .map(Some)
+        .map_err(|source| StageError::Calibration {
+            path: path.display().to_string(),
+            source,
+        })
+}
+
+impl ImageStages {
+    /// Starts the stages (and the map thread, with a map); fails when the calibration cannot
+    /// be rectified or a thread cannot start. `fatal` gets an error found later that must stop
+    /// the daemon.
+    pub fn start(
+        params: watch::Receiver<Params>,
+        descriptor: Descriptor,
+        calibration: &StereoCalibration,
+        events: EventSender,
+        map: Option<MapSession>,
+        fatal: watch::Sender<Option<String>>,
+        recorder: crate::record::Recorder,
+    ) -> Result<ImageStages, StageError> {
+        let p = params.borrow().clone();
+        crate::geometry::single_threaded_opencv().map_err(StageError::OpenCv)?;
+        let frontend = StereoFrontend::new(calibration, &p.geometry).map_err(|source| {
+            StageError::Geometry {
+                path: p.camera.calibration.clone(),
+                source,
+            }
+        })?;
+        let solver = GraphSolver::spawn(p.pose_graph.clone())?;
+        let corrections = solver.corrections();
+        let queue = Arc::new(StageQueue::new(p.camera.queue_keyframes as usize));
+        let completions = Arc::new(Mutex::new(VecDeque::new()));
+        let verified = Arc::new(Mutex::new(VerifyProgress::default()));
+        let first_world = map.as_ref().map_or(0, MapSession::first_world);
+        let (map_thread, map_ends) = match map {
+            Some(session) => {
+                let (t, ends) = map::start(session, events.clone(), fatal)?;
+                (Some(t), Some(ends))
+            }
+            None => (None, None),
+        };
+        let (map_handle, map_records) = match map_thread {
+            Some(MapThread { handle, records }) => (Some(handle), records),
+            None => (None, None),
+        };
+        let (prior_descriptors, prior_features) = match map_ends {
+            Some(e) => (e.describe, e.verify),
+            None => (None, None),
+        };
+        let keep_descriptors = map_records.is_some();
+        // Two keyframes in hand between the stages: enough to overlap them, little memory.
+        let (to_verify, verify_rx) = sync_channel::<Verified>(2);
+        let describe = {
+            let queue = queue.clone();
+            let params = params.clone();
+            let worlds = corrections.clone();
+            let verified = verified.clone();
+            std::thread::Builder::new()
+                .name("describe".to_string())
+                .spawn(move || {
+                    let ends = DescribeEnds {
+                        prior: prior_descriptors,
+                        keep_descriptors,
+                        verified,
+                    };
+                    describe_loop(
+                        &queue, params, worlds, descriptor, frontend, to_verify, ends,
+                    )
+                })
+                .map_err(|source| StageError::Thread {
+                    stage: "describe",
+                    source,
+                })?
+        };
+        let verify = {
+            let completions = completions.clone();
+            std::thread::Builder::new()
+                .name("verify".to_string())
+                .spawn(move || {
+                    let ends = super::verify::VerifyEnds {
+                        events,
+                        prior: prior_features,
+                        map: map_records,
+                        first_world,
+                        recorder,
+                    };
+                    verify_loop(verify_rx, params, solver, ends, &completions, &verified)
+                })
+                .map_err(|source| StageError::Thread {
+                    stage: "verify",
+                    source,
+                })?
+        };
+        Ok(ImageStages {
+            queue,
+            completions,
+            corrections,
+            describe,
+            verify,
+            map: map_handle,
+            first_world,
+        })
+    }
+
+    /// This run's first world: the worlds before it are a loaded map's.
+    pub fn first_world(&self) -> u32 {
+        self.first_world
+    }
+
+    /// Queues an item for the stages without waiting; returns the `seq` of a keyframe dropped
+    /// to make room.
+    pub fn push(&self, item: StageItem) -> Option<u64> {
+        self.queue.push(item)
+    }
+
+    /// Keyframes waiting now.
+    pub fn depth(&self) -> usize {
+        self.queue.depth()
+    }
+
+    /// A receiver of the pose graph's newest corrections.
+    pub fn corrections(&self) -> watch::Receiver<Arc<Corrections>> {
+        self.corrections.clone()
+    }
+
+    /// Keyframes the graph has caught up with (`graph_inputs` inputs taken), oldest first.
+    pub fn settled(&self, graph_inputs: u64) -> Vec<Completion> {
+        settled(&self.completions, graph_inputs)
+    }
+
+    /// Lets the stages finish what is queued, stops them and collects their figures.
+    pub fn finish(self) -> StageOutcome {
+        self.queue.close();
+        let d = self.describe.join().ok();
+        let v = self.verify.join().ok();
+        // The verify stage hung up on the map thread: it commits what is pending and ends.
+        let map = self.map.map(|h| {
+            h.join().unwrap_or_else(|_| {
+                tracing::error!("the map thread panicked; its figures are lost");
+                MapStats::default()
+            })
+        });
+        let (dropped, max_depth) = self.queue.figures();
+        let Some(v) = v else {
+            tracing::error!("the verify stage panicked; its figures are lost");
+            return StageOutcome {
+                stats: StageStats::default(),
+                trajectory: Vec::new(),
+            };
+        };
+        let mut stats = v.stats;
+        stats.map = map.map(|mut m| {
+            m.relocalized_t_ns = v.relocalized_t_ns;
+            m
+        });
+        let mut latency = v.latency;
+        stats.keyframes_dropped = dropped;
+        stats.queue_max_depth = max_depth;
+        let mut bytes = v.feature_bytes;
+        if let Some(d) = d {
+            latency.merge(&d.latency);
+            stats.keyframes_failed = d.failed;
+            stats.keyframes_queued = d.queued + dropped;
+            bytes += d.descriptor_bytes;
+        } else {
+            tracing::error!("the describe stage panicked; its figures are lost");
+        }
+        // The stores also hold the prior map's keyframes.
+        let held = stats.keyframes_in_graph + stats.map.as_ref().map_or(0, |m| m.loaded_keyframes);
+        if held > 0 {
+            stats.bytes_per_keyframe = bytes as f64 / held as f64;
+        }
+        stats.latency = latency.summaries();
+        StageOutcome {
+            stats,
+            trajectory: v.trajectory,
+        }
+    }
+}

@@ -1,0 +1,35 @@
+//! The image stages' figures, in the shutdown summary: filled by the `verify` stage, completed
+//! by the stage group when it stops ([`super::image_stages::ImageStages::finish`]).
+
+use std::collections::BTreeMap;
+
+use super::map::MapStats;
+use super::metrics::LatencySummary;
+use relocd_core::recorded::{LoopRecord, MergeRecord};
+
+/// Figures of the image stages, in the shutdown summary.
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct StageStats {
+    pub keyframes_queued: u64,
+    pub keyframes_dropped: u64,
+    pub keyframes_failed: u64,
+    pub keyframes_in_graph: u64,
+    pub queue_max_depth: usize,
+    pub candidates: u64,
+    pub loops_accepted: u64,
+    pub loops_rejected: BTreeMap<String, u64>,
+    /// Verified loops the graph refused (duplicates, too close in one world).
+    pub loops_refused_by_graph: u64,
+    /// Verified loops between unjoined worlds that waited for another to agree
+    /// (`pose_graph.merge_min_loops`).
+    pub loops_held: u64,
+    pub loops_switched_off: u64,
+    pub worlds: u32,
+    pub loops: Vec<LoopRecord>,
+    pub merges: Vec<MergeRecord>,
+    /// What the stored keyframes keep (features, descriptors, records), bytes per keyframe.
+    pub bytes_per_keyframe: f64,
+    /// The map file, when `map.path` is set.
+    pub map: Option<MapStats>,
+    pub latency: BTreeMap<String, LatencySummary>,
+}

@@ -1,0 +1,598 @@
+//! The `verify` thread: it keeps every keyframe's features, checks loop candidates
+//! geometrically and sends each keyframe's pose-graph inputs (the world starts before it, the
+//! keyframe, its verified loop) to the solver thread as one batch, so the solves do not depend
+//! on how the threads were scheduled.
+//!
+//! Frames: the VIO's body is FLU; the calibration's body (often the IMU) sits in it at
+//! `camera.body_*`, and loop poses are moved into the VIO body before they reach the graph.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::Mutex;
+use std::sync::mpsc::{Receiver, Sender};
+use std::time::{Duration, Instant};
+
+use mavlink::dialects::ardupilotmega::MavSeverity;
+use nalgebra::Isometry3;
+use tokio::sync::watch;
+
+use super::map::{MapRecord, PriorFeatures};
+use super::metrics::StageLatencies;
+use super::queue::Completion;
+use super::stage_stats::StageStats;
+use crate::fc_link::EventSender;
+use crate::geometry::calibration::vio_body_from_calibration;
+use crate::geometry::{KeyframeFeatures, LoopVerdict, TurnedView, relative_pose_turned};
+use crate::place::detector::LoopCandidate;
+use crate::pose_graph::worlds::{Merge, MergeLink, NewWorldCause, WorldId};
+use crate::pose_graph::{
+    CorrectedKeyframe, Event, GraphInput, GraphSolver, Keyframe, LoopMeasurement,
+};
+use crate::record::{Item, Recorder};
+use relocd_core::params::Params;
+use relocd_core::recorded::{LoopRecord, MergeRecord, Verdict};
+
+/// The last keyframe the `verify` stage finished, and the graph inputs it had sent by then.
+#[derive(Clone, Copy, Debug, Default)]
+pub(super) struct VerifyProgress {
+    pub(super) seq: u64,
+    pub(super) graph_inputs: u64,
+}
+
+/// A keyframe after the `describe` stage: its images are gone, its features and loop candidate
+/// (if any) come with it.
+pub(super) struct Described {
+    pub(super) seq: u64,
+    pub(super) t_ns: i64,
+    pub(super) world: WorldId,
+    pub(super) vio_session: u64,
+    pub(super) world_from_body: Isometry3<f64>,
+    pub(super) enqueued: Instant,
+    /// `None` when the keyframe could not be processed (logged and counted).
+    pub(super) features: Option<KeyframeFeatures>,
+    pub(super) candidates: Vec<LoopCandidate>,
+    /// Turned views of this keyframe's left image, for its relocalisation candidates.
+    pub(super) turned: Vec<TurnedView>,
+    /// The whole-image descriptor, when the map file keeps it (else empty).
+    pub(super) descriptor: Vec<f32>,
+}
+
+/// What the `describe` stage hands on, in order.
+pub(super) enum Verified {
+    Keyframe(Box<Described>),
+    NewWorld { t_ns: i64, cause: NewWorldCause },
+}
+
+/// One stored keyframe: its features for later checks, and where it came from for the records.
+struct StoredKeyframe {
+    features: KeyframeFeatures,
+    t_ns: i64,
+    world: WorldId,
+    /// FLU body in its VIO world (ENU), for the recording's loop edges.
+    world_from_body: Isometry3<f64>,
+}
+
+/// The keyframes a long flight accumulates in the `verify` stage, by keyframe id.
+#[derive(Default)]
+pub struct KeyframeStore {
+    keyframes: HashMap<u64, StoredKeyframe>,
+    feature_bytes: usize,
+}
+
+impl KeyframeStore {
+    pub fn insert(
+        &mut self,
+        id: u64,
+        features: KeyframeFeatures,
+        (t_ns, world, world_from_body): (i64, WorldId, Isometry3<f64>),
+    ) {
+        self.feature_bytes += features.stored_bytes();
+        self.keyframes.insert(
+            id,
+            StoredKeyframe {
+                features,
+                t_ns,
+                world,
+                world_from_body,
+            },
+        );
+    }
+
+    /// What the stored features hold, in bytes.
+    pub fn stored_bytes(&self) -> usize {
+        self.feature_bytes
+    }
+
+    fn get(&self, id: u64) -> Option<&StoredKeyframe> {
+        self.keyframes.get(&id)
+    }
+}
+
+/// What the `verify` stage hands back when it stops.
+pub(super) struct VerifyOutcome {
+    pub(super) stats: StageStats,
+    pub(super) latency: StageLatencies,
+    pub(super) trajectory: Vec<CorrectedKeyframe>,
+    pub(super) feature_bytes: usize,
+    /// VIO time of the keyframe whose loop joined this flight to the prior map.
+    pub(super) relocalized_t_ns: Option<i64>,
+}
+
+/// The `verify` stage's ends: the pilot's events and the map thread.
+pub(super) struct VerifyEnds {
+    pub(super) events: EventSender,
+    /// The prior map's features, sent once by the map thread.
+    pub(super) prior: Option<Receiver<PriorFeatures>>,
+    /// Records for the map file (`None`: nothing is kept).
+    pub(super) map: Option<Sender<MapRecord>>,
+    /// This flight's first world: the worlds before it are the map's.
+    pub(super) first_world: u32,
+    /// Verdicts, merges and world corrections are recorded here (when on).
+    pub(super) recorder: Recorder,
+}
+
+/// World corrections go to the map file at most this often (and at every merge).
+const MAP_CORRECTIONS_PERIOD: Duration = Duration::from_secs(1);
+
+/// The `verify` stage between keyframes.
+struct Verifier {
+    params: watch::Receiver<Params>,
+    solver: GraphSolver,
+    /// `T_vio_body←calibration_body`: loop poses come in the calibration's body.
+    vio_from_calibration: Isometry3<f64>,
+    store: KeyframeStore,
+    records: Records,
+    latency: StageLatencies,
+    /// Graph inputs sent so far.
+    sent: u64,
+    /// Inputs of the keyframe being handled (and the world starts before it).
+    batch: Vec<GraphInput>,
+    map: Option<Sender<MapRecord>>,
+    /// Version of the corrections last sent to the map file, and when.
+    map_corrections: (u64, Instant),
+    /// Version of the corrections last recorded.
+    recorded_corrections: u64,
+}
+
+/// Runs the `verify` stage until the `describe` stage hangs up.
+pub(super) fn verify_loop(
+    rx: Receiver<Verified>,
+    params: watch::Receiver<Params>,
+    solver: GraphSolver,
+    ends: VerifyEnds,
+    completions: &Mutex<VecDeque<Completion>>,
+    verified: &Mutex<VerifyProgress>,
+) -> VerifyOutcome {
+    let vio_from_calibration = vio_body_from_calibration(&params.borrow().camera);
+    let mut v = Verifier {
+        params,
+        solver,
+        vio_from_calibration,
+        store: KeyframeStore::default(),
+        records: Records {
+            stats: StageStats::default(),
+            events: ends.events,
+            first_world: ends.first_world,
+            map_keyframes: 0,
+            relocalized_t_ns: None,
+            recorder: ends.recorder,
+        },
+        latency: StageLatencies::default(),
+        sent: 0,
+        batch: Vec::new(),
+        map: ends.map,
+        map_corrections: (0, Instant::now()),
+        recorded_corrections: 0,
+    };
+    if let Some(prior) = ends.prior {
+        v.load_prior(&prior);
+    }
+    while let Ok(item) = rx.recv() {
+        match item {
+            Verified::NewWorld { t_ns, cause } => {
+                v.batch.push(GraphInput::NewWorld { t_ns, cause });
+            }
+            Verified::Keyframe(kf) => {
+                let done = v.keyframe(*kf);
+                *verified.lock().unwrap_or_else(|p| p.into_inner()) = VerifyProgress {
+                    seq: done.seq,
+                    graph_inputs: done.graph_inputs,
+                };
+                completions
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .push_back(done);
+            }
+        }
+    }
+    v.finish()
+}
+
+impl Verifier {
+    /// The map's keyframes: their features into the store, their poses into world 0 of the
+    /// graph (before any live input), the map's other worlds as empty ones.
+    fn load_prior(&mut self, prior: &Receiver<PriorFeatures>) {
+        let Ok(p) = prior.recv() else {
+            return;
+        };
+        let mut keyframes = Vec::with_capacity(p.keyframes.len());
+        for (id, t_ns, map_from_body, features) in p.keyframes {
+            keyframes.push(Keyframe {
+                id,
+                t_ns,
+                vio_session: u64::MAX,
+                world_from_body: map_from_body,
+            });
+            self.store
+                .insert(id, features, (t_ns, WorldId(0), map_from_body));
+        }
+        self.records.map_keyframes = keyframes.len();
+        let input = GraphInput::PriorMap {
+            worlds: p.worlds,
+            keyframes,
+        };
+        match self.solver.send_batch(vec![input]) {
+            Ok(()) => self.sent += 1,
+            Err(e) => tracing::error!(error = %e, "pose graph gone; the map is not loaded"),
+        }
+    }
+
+    /// Sends a record to the map thread; a map thread that ended is reported once.
+    fn send_to_map(&mut self, r: MapRecord) {
+        if let Some(tx) = &self.map
+            && tx.send(r).is_err()
+        {
+            tracing::error!("the map thread ended; nothing more is written to the map");
+            self.map = None;
+        }
+    }
+
+    /// Stores a keyframe, checks its candidate and sends its batch to the graph.
+    fn keyframe(&mut self, kf: Described) -> Completion {
+        if let Some(features) = kf.features {
+            self.batch.push(GraphInput::Keyframe(Keyframe {
+                id: kf.seq,
+                t_ns: kf.t_ns,
+                vio_session: kf.vio_session,
+                world_from_body: kf.world_from_body,
+            }));
+            self.records.stats.keyframes_in_graph += 1;
+            if self.map.is_some() {
+                self.send_to_map(MapRecord::Keyframe {
+                    seq: kf.seq,
+                    t_ns: kf.t_ns,
+                    world: kf.world,
+                    world_from_body: kf.world_from_body,
+                    descriptor: kf.descriptor,
+                    features: features.clone(),
+                });
+            }
+            self.store
+                .insert(kf.seq, features, (kf.t_ns, kf.world, kf.world_from_body));
+            for c in &kf.candidates {
+                let turned = if c.query.id == kf.seq {
+                    kf.turned.as_slice()
+                } else {
+                    &[]
+                };
+                self.check(c, turned);
+            }
+        }
+        if !self.batch.is_empty() {
+            let n = self.batch.len() as u64;
+            match self.solver.send_batch(std::mem::take(&mut self.batch)) {
+                Ok(()) => self.sent += n,
+                Err(e) => {
+                    tracing::error!(error = %e, "pose graph gone; keyframes are no longer fused")
+                }
+            }
+        }
+        let events = self.solver.drain_events();
+        self.map_events(&events);
+        self.records.graph_events(events, &self.store);
+        if self.records.recorder.is_on() {
+            let c = self.solver.corrections().borrow().clone();
+            if c.version != self.recorded_corrections {
+                self.recorded_corrections = c.version;
+                self.records.recorder.record(Item::Corrections {
+                    t_ns: kf.t_ns,
+                    corrections: c,
+                });
+            }
+        }
+        Completion {
+            seq: kf.seq,
+            graph_inputs: self.sent,
+            enqueued: kf.enqueued,
+        }
+    }
+
+    /// Checks a loop candidate geometrically; a verified loop joins the batch.
+    fn check(&mut self, c: &LoopCandidate, query_turned: &[TurnedView]) {
+        self.records.stats.candidates += 1;
+        let t = Instant::now();
+        let (Some(q), Some(m)) = (self.store.get(c.query.id), self.store.get(c.matched.id)) else {
+            self.latency.record("geometry", t.elapsed());
+            self.reject(c, "features_missing");
+            return;
+        };
+        let verdict = relative_pose_turned(
+            &q.features,
+            query_turned,
+            &m.features,
+            &self.params.borrow().geometry,
+        );
+        let (matched_world, world_from_matched) = (m.world.0, m.world_from_body);
+        self.latency.record("geometry", t.elapsed());
+        match verdict {
+            Ok(LoopVerdict::Accepted {
+                a_from_b,
+                pnp,
+                counts,
+                support,
+                ..
+            }) => {
+                self.records.stats.loops_accepted += 1;
+                let query_from_matched =
+                    self.vio_from_calibration * a_from_b * self.vio_from_calibration.inverse();
+                let record = LoopRecord {
+                    query_id: c.query.id,
+                    matched_id: c.matched.id,
+                    query_t_ns: c.query.t_ns,
+                    matched_t_ns: c.matched.t_ns,
+                    query_world: c.query.world,
+                    matched_world,
+                    score: c.score,
+                    pnp_inliers: pnp.inliers as u32,
+                    view_agreement: counts.view_confirmed as f64
+                        / counts.view_predicted.max(1) as f64,
+                    support_m: support.main_axis_std(),
+                    turned_yaw_deg: counts.turned_yaw_deg,
+                    query_from_matched_m: query_from_matched.translation.vector.into(),
+                    query_from_matched_xyzw: query_from_matched.rotation.coords.into(),
+                };
+                if self.records.recorder.is_on() {
+                    // The loop as a line in the matched keyframe's world: from it to where the
+                    // measured pose puts the query.
+                    let query_there = world_from_matched * query_from_matched.inverse();
+                    self.records.recorder.record(Item::Verdict {
+                        verdict: Verdict {
+                            record: record.clone(),
+                            accepted: true,
+                            reason: String::new(),
+                        },
+                        edge: Some((
+                            world_from_matched.translation.vector.into(),
+                            query_there.translation.vector.into(),
+                        )),
+                    });
+                }
+                self.records.stats.loops.push(record);
+                if self.map.is_some() {
+                    self.send_to_map(MapRecord::Loop {
+                        query: c.query.id,
+                        matched: c.matched.id,
+                        query_from_matched,
+                        inliers: pnp.inliers as u32,
+                    });
+                }
+                self.batch.push(GraphInput::Loop(LoopMeasurement {
+                    query: c.query.id,
+                    matched: c.matched.id,
+                    query_from_matched,
+                    inliers: pnp.inliers as u32,
+                    support: support.transformed(&self.vio_from_calibration),
+                }));
+            }
+            Ok(LoopVerdict::Rejected { reason, counts }) => {
+                tracing::debug!(
+                    query = c.query.id,
+                    matched = c.matched.id,
+                    score = c.score,
+                    reason = reason.code(),
+                    ?counts,
+                    "loop candidate rejected"
+                );
+                self.reject(c, reason.code());
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "geometric check failed");
+                self.reject(c, "error");
+            }
+        }
+    }
+
+    /// New worlds, and the newest world corrections (at a merge, else at most once per
+    /// [`MAP_CORRECTIONS_PERIOD`]), for the map file.
+    fn map_events(&mut self, events: &[Event]) {
+        if self.map.is_none() {
+            return;
+        }
+        let mut merged = false;
+        for e in events {
+            match e {
+                Event::WorldCreated { world, t_ns, cause } => self.send_to_map(MapRecord::World {
+                    world: *world,
+                    t_ns: *t_ns,
+                    cause: *cause,
+                }),
+                Event::WorldsMerged(_) => merged = true,
+                _ => {}
+            }
+        }
+        let c = self.solver.corrections().borrow().clone();
+        let (version, at) = self.map_corrections;
+        if c.version != version && (merged || at.elapsed() >= MAP_CORRECTIONS_PERIOD) {
+            self.map_corrections = (c.version, Instant::now());
+            self.send_to_map(MapRecord::Corrections(c));
+        }
+    }
+
+    /// Applies everything sent, then hands back the figures and the final trajectory (and
+    /// sends both to the map file).
+    fn finish(mut self) -> VerifyOutcome {
+        let map = self.map.take();
+        let Verifier {
+            solver,
+            store,
+            mut records,
+            latency,
+            ..
+        } = self;
+        let (trajectory, switches, corrections) = match solver.finish() {
+            Ok((graph, events)) => {
+                records.graph_events(events, &store);
+                (
+                    graph.corrected_keyframes(),
+                    graph.loop_switches(),
+                    graph.corrections(),
+                )
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "pose graph lost; no final trajectory");
+                (Vec::new(), Vec::new(), Default::default())
+            }
+        };
+        if let Some(tx) = map {
+            let _ = tx.send(MapRecord::Corrections(std::sync::Arc::new(corrections)));
+            let _ = tx.send(MapRecord::Final {
+                trajectory: trajectory.clone(),
+                switches,
+            });
+        }
+        VerifyOutcome {
+            stats: records.stats,
+            latency,
+            trajectory,
+            feature_bytes: store.stored_bytes(),
+            relocalized_t_ns: records.relocalized_t_ns,
+        }
+    }
+
+    fn reject(&mut self, c: &LoopCandidate, reason: &str) {
+        *self
+            .records
+            .stats
+            .loops_rejected
+            .entry(reason.to_string())
+            .or_default() += 1;
+        if self.records.recorder.is_on() {
+            let record = LoopRecord {
+                query_id: c.query.id,
+                matched_id: c.matched.id,
+                query_t_ns: c.query.t_ns,
+                matched_t_ns: c.matched.t_ns,
+                query_world: c.query.world,
+                matched_world: c.matched.world,
+                score: c.score,
+                pnp_inliers: 0,
+                view_agreement: 0.0,
+                support_m: 0.0,
+                turned_yaw_deg: 0,
+                query_from_matched_m: [0.0; 3],
+                query_from_matched_xyzw: [0.0, 0.0, 0.0, 1.0],
+            };
+            self.records.recorder.record(Item::Verdict {
+                verdict: Verdict {
+                    record,
+                    accepted: false,
+                    reason: reason.to_string(),
+                },
+                edge: None,
+            });
+        }
+    }
+}
+
+/// The figures the `verify` stage keeps and the events it tells the pilot.
+struct Records {
+    stats: StageStats,
+    events: EventSender,
+    /// This flight's first world; the worlds before it are the prior map's.
+    first_world: u32,
+    /// Keyframes of the prior map (0: no map loaded).
+    map_keyframes: usize,
+    relocalized_t_ns: Option<i64>,
+    recorder: Recorder,
+}
+
+impl Records {
+    /// Records what the graph reported and tells the pilot about merges and switched-off loops.
+    fn graph_events(&mut self, list: Vec<Event>, store: &KeyframeStore) {
+        for e in list {
+            match e {
+                Event::WorldsMerged(m) => self.merged(&m, store),
+                Event::LoopSwitchedOff {
+                    query,
+                    matched,
+                    switch,
+                } => {
+                    self.stats.loops_switched_off += 1;
+                    self.events.send(
+                        MavSeverity::MAV_SEVERITY_WARNING,
+                        format!("relocd: loop {query}-{matched} switched off ({switch:.2})"),
+                    );
+                }
+                Event::LoopHeld {
+                    query,
+                    matched,
+                    agreeing,
+                    support_m,
+                } => {
+                    self.stats.loops_held += 1;
+                    tracing::debug!(
+                        query,
+                        matched,
+                        agreeing,
+                        support_m,
+                        "loop held until enough others agree"
+                    );
+                }
+                Event::InputRejected { reason } => {
+                    self.stats.loops_refused_by_graph += 1;
+                    tracing::debug!(%reason, "graph refused an input");
+                }
+                Event::WorldCreated { world, .. } => {
+                    self.stats.worlds = self.stats.worlds.max(world.0 + 1)
+                }
+                Event::KidnapDetected { .. } => {}
+            }
+        }
+    }
+
+    fn merged(&mut self, m: &Merge, store: &KeyframeStore) {
+        let t_ns = store.get(m.via_loop.0).map_or(0, |k| k.t_ns);
+        let link = match m.link {
+            MergeLink::Direct => "direct",
+            MergeLink::Indirect => "chained",
+        };
+        let text = format!(
+            "relocd: world {} joined world {} ({link})",
+            m.world.0, m.reference.0
+        );
+        tracing::info!(%text, query = m.via_loop.0, matched = m.via_loop.1, "merge");
+        self.events.send(MavSeverity::MAV_SEVERITY_NOTICE, text);
+        // The flight's output is in the map's frame from now on: waypoints of earlier flights
+        // hold again.
+        if self.map_keyframes > 0
+            && m.reference.0 == 0
+            && m.world.0 >= self.first_world
+            && self.relocalized_t_ns.is_none()
+        {
+            self.relocalized_t_ns = Some(t_ns);
+            let text = format!("relocd: relocalized in map (world {})", m.world.0);
+            tracing::info!(%text, keyframes = self.map_keyframes, "relocalized in the prior map");
+            self.events.send(MavSeverity::MAV_SEVERITY_NOTICE, text);
+        }
+        let record = MergeRecord {
+            world: m.world.0,
+            previous_reference: m.previous_reference.0,
+            reference: m.reference.0,
+            t_ns,
+            query_id: m.via_loop.0,
+            matched_id: m.via_loop.1,
+            link: link.to_string(),
+        };
+        self.recorder.record(Item::Merge(record.clone()));
+        self.stats.merges.push(record);
+    }
+}

@@ -1,0 +1,147 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+
+pub mod link_rig;
+
+use std::path::PathBuf;
+
+/// The real data beside the checkout (`../shared/data`), or `$RELOCD_SHARED_DATA`. Absent on a
+/// user's machine: callers then print a visible skip notice and return.
+pub fn shared_data() -> Option<PathBuf> {
+    let dir = std::env::var_os("RELOCD_SHARED_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
+    dir.is_dir().then_some(dir)
+}
+
+/// Prints the notice for a test that cannot run without `../shared/data`. It writes to the
+/// process's stderr directly, past the test harness's output capture, so the notice shows in a
+/// plain `cargo test` run.
+pub fn skip_without_shared(what: &str) {
+    use std::io::Write;
+    // One write of the whole line, so parallel tests do not interleave inside it.
+    let line = format!(
+        "SKIPPED: {what} needs ../shared/data (real EuRoC/VPR data), which is not beside this checkout\n"
+    );
+    let _ = std::io::stderr().lock().write_all(line.as_bytes());
+}
+
+/// The project's virtualenv Python (made by setup.sh), which carries pymavlink, onnx and numpy.
+pub fn venv_python() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python")
+}
+
+/// A free local UDP/TCP port (bound then released; good enough on a test machine).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .unwrap_or(0)
+}
+
+/// A binary that cargo builds beside the test executables (examples live in `examples/`).
+pub fn example_bin(name: &str) -> PathBuf {
+    let mut dir = std::env::current_exe().unwrap_or_default();
+    dir.pop();
+    if dir.ends_with("deps") {
+        dir.pop();
+    }
+    let bin = dir.join("examples").join(name);
+    assert!(
+        bin.is_file(),
+        "{} is missing: plain `cargo test --release` builds the examples; with --test, run `cargo build --release --examples` first",
+        bin.display()
+    );
+    bin
+}
+
+/// Runs a check script of the model tooling (`model/SCRIPT ARGS...`) and asserts it succeeded
+/// and printed `checks` lines ending in " ok"; returns its output.
+pub fn run_checks(script: &str, args: &[&str], checks: usize) -> String {
+    let out = std::process::Command::new(venv_python())
+        .arg(
+            PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+                .join("model")
+                .join(script),
+        )
+        .args(args)
+        .output()
+        .expect("run .venv/bin/python (run ./setup.sh first)");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    eprintln!("{text}");
+    assert!(out.status.success(), "model/{script} failed:\n{text}");
+    assert_eq!(
+        text.matches(" ok\n").count(),
+        checks,
+        "expected {checks} passing checks from model/{script}:\n{text}"
+    );
+    text
+}
+
+/// Builds the given networks (`model/build.py --kind`) into a fresh temporary folder.
+pub fn build_models(kinds: &[&str]) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().expect("temporary folder");
+    let mut cmd = std::process::Command::new(venv_python());
+    cmd.arg(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("model/build.py"))
+        .arg("--out")
+        .arg(dir.path());
+    for k in kinds {
+        cmd.arg("--kind").arg(k);
+    }
+    let out = cmd
+        .output()
+        .expect("run .venv/bin/python (run ./setup.sh first)");
+    assert!(
+        out.status.success(),
+        "model/build.py failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    dir
+}
+
+/// Whether this process may run a thread under SCHED_FIFO (root, CAP_SYS_NICE or an
+/// RLIMIT_RTPRIO), tried on a thread of its own; otherwise prints a visible skip notice for
+/// `what`, as [`skip_without_shared`] does.
+pub fn fifo_allowed(what: &str) -> bool {
+    use std::io::Write;
+    let allowed = std::thread::spawn(|| relocd_core::util::process::set_pose_priority(1, "probe"))
+        .join()
+        .is_ok_and(|r| r.is_ok());
+    if !allowed {
+        let line = format!(
+            "SKIPPED: {what} needs SCHED_FIFO (root or CAP_SYS_NICE), which this process may not use\n"
+        );
+        let _ = std::io::stderr().lock().write_all(line.as_bytes());
+    }
+    allowed
+}
+
+/// Each thread of process `pid` as (name, Linux scheduling policy, real-time priority), read
+/// from `/proc/PID/task/*/comm` and fields 41 and 40 of its `stat`.
+pub fn thread_policies(pid: u32) -> Vec<(String, u32, u32)> {
+    let mut out = Vec::new();
+    let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).expect("/proc task list");
+    for task in tasks.map_while(Result::ok) {
+        let (Ok(name), Ok(stat)) = (
+            std::fs::read_to_string(task.path().join("comm")),
+            std::fs::read_to_string(task.path().join("stat")),
+        ) else {
+            continue; // the thread ended meanwhile
+        };
+        // Fields after the parenthesised name: the 3rd field of the line is the first here.
+        let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+        let fields: Vec<&str> = rest.split_whitespace().collect();
+        let field = |n: usize| {
+            fields
+                .get(n - 3)
+                .and_then(|f| f.parse().ok())
+                .expect("stat")
+        };
+        out.push((name.trim().to_string(), field(41), field(40)));
+    }
+    out
+}
