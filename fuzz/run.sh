@@ -6,7 +6,7 @@
 # the committed one changes only on purpose. A crash is kept in fuzz/artifacts/TARGET and fails
 # the run.
 #   fuzz/run.sh [SECONDS] [TARGET...]     fuzz
-#   fuzz/run.sh --minimise [TARGET...]    rewrite fuzz/corpus/TARGET as the smallest set with the
+#   fuzz/run.sh --minimise [TARGET...]    rewrite fuzz/corpus/TARGET as the smallest set with the edge
 #                                         coverage of the committed and working corpora (inputs
 #                                         named bug-* are kept as they are)
 set -euo pipefail
@@ -38,7 +38,7 @@ if [ "$mode" = minimise ]; then
     mkdir -p "$(work "$t")" "artifacts/$t"
     fresh=$(mktemp -d)
     cp corpus/"$t"/bug-* "$fresh"/ 2>/dev/null || true
-    "$(bin "$t")" -merge=1 -max_len=65536 -rss_limit_mb=4096 "$fresh" "corpus/$t" "$(work "$t")" \
+    "$(bin "$t")" -merge=1 -use_counters=0 -max_len=65536 -rss_limit_mb=4096 "$fresh" "corpus/$t" "$(work "$t")" \
       >"artifacts/$t/merge.log" 2>&1
     rm -rf "corpus/$t" && mv "$fresh" "corpus/$t"
     echo "fuzz: $t corpus minimised to $(ls "corpus/$t" | wc -l) inputs ($(du -sh "corpus/$t" | cut -f1))"

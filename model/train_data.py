@@ -179,7 +179,7 @@ def read_corridor(folder):
 
 def resized_gray(path):
     """An image file as the daemon sees it: grey, resized to 320x240 (area averaging when
-    shrinking, bilinear when enlarging, like src/place/descriptor.rs)."""
+    shrinking, bilinear when enlarging, like crates/relocd-flight/src/place/descriptor.rs)."""
     gray = Image.open(path).convert("L")
     shrink = gray.width > INPUT_SIZE[0] or gray.height > INPUT_SIZE[1]
     return gray.resize(INPUT_SIZE, Image.BOX if shrink else Image.BILINEAR)

@@ -18,7 +18,7 @@ import os
 import numpy as np
 from PIL import Image, ImageOps
 
-# File names the renderer loads from its texture folder (src/sitl/render.rs WALL_PICTURES,
+# File names the renderer loads from its texture folder (crates/relocd-tools/src/sitl/render.rs WALL_PICTURES,
 # FLOOR, CEILING, BOX_SURFACE).
 RENDER_NAMES = (
     "astronaut.png", "camera.png", "chelsea.png", "coffee.png", "coins.png", "rocket.jpg",

@@ -54,35 +54,15 @@ fn assert_bridge_unicast_only(p: &Params) {
     relocd_flight::ros2::dds::checked_interface(p).expect("loopback carries no multicast");
 }
 
-fn sitl(out: &Path, input: &str) -> Value {
-    let output = relocd()
-        .args([
-            "sitl",
-            "missions/default.yaml",
-            "--json",
-            "--input",
-            input,
-            "--out",
-        ])
-        .arg(out)
-        .output()
-        .expect("run relocd sitl");
-    let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "relocd sitl --input {input} failed: {}\n{stdout}\n{}",
-        output.status,
-        String::from_utf8_lossy(&output.stderr)
-    );
-    eprintln!("{stdout}");
-    serde_json::from_str(stdout.lines().last().expect("a JSON line")).expect("JSON report")
-}
-
 #[test]
 fn the_default_mission_through_ros2_and_as_a_bag_gets_the_worlds_and_merges_of_the_iceoryx2_replay()
 {
     let dir = tempfile::tempdir().expect("tempdir");
-    let ros = sitl(&dir.path().join("ros2"), "ros2");
+    let ros = {
+        let _cpu = common::cpu(0.6);
+        let out = dir.path().join("ros2");
+        common::sitl_report("missions/default.yaml", &out, &["--input", "ros2"])
+    };
     let out = dir.path().join("ros2");
     assert_cyclone_unicast_only(
         &std::fs::read_to_string(out.join("cyclonedds.xml")).expect("cyclonedds.xml"),
@@ -93,7 +73,7 @@ fn the_default_mission_through_ros2_and_as_a_bag_gets_the_worlds_and_merges_of_t
     );
     assert_bridge_unicast_only(&Params::load(&out.join("params.yaml")).expect("params.yaml"));
 
-    let iox = sitl(&dir.path().join("iox"), "iceoryx2");
+    let (_, iox) = common::default_mission();
     let f = |r: &Value, k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k} in {r}"));
     assert_eq!(ros["worlds_created"], 4, "{ros}");
     assert_eq!(ros["worlds_created"], iox["worlds_created"]);
@@ -108,7 +88,7 @@ fn the_default_mission_through_ros2_and_as_a_bag_gets_the_worlds_and_merges_of_t
     };
     assert_eq!(
         links(&ros),
-        links(&iox),
+        links(iox),
         "the same merges, direct or chained"
     );
     assert!(f(&ros, "ate_corrected_m") <= 0.10, "{ros}");
@@ -123,6 +103,7 @@ fn the_default_mission_through_ros2_and_as_a_bag_gets_the_worlds_and_merges_of_t
     // DDS's CDR), replayed with `relocd sitl --bag`: the same worlds and merges.
     let p = Params::load(&out.join("params.yaml")).expect("params.yaml");
     let bag = dir.path().join("flight.mcap");
+    let _writer_cpu = common::cpu(1.0);
     let status = Command::new(common::venv_python())
         .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl/ros2_bag_writer.py"))
         .arg(out.join("ros2_feed.csv"))
@@ -135,6 +116,7 @@ fn the_default_mission_through_ros2_and_as_a_bag_gets_the_worlds_and_merges_of_t
         .status()
         .expect("ros2_bag_writer.py");
     assert!(status.success());
+    drop(_writer_cpu);
     let replayed = bag_replay(&bag, &out.join("params.yaml"), &dir.path().join("bag"));
     assert_eq!(replayed["worlds_created"], 4, "{replayed}");
     assert_eq!(replayed["worlds_unmerged"], 0, "{replayed}");
@@ -147,7 +129,7 @@ fn the_default_mission_through_ros2_and_as_a_bag_gets_the_worlds_and_merges_of_t
             .map(|m| m.as_str().unwrap_or("").to_string())
             .collect()
     };
-    let iox_links: Vec<String> = links(&iox)
+    let iox_links: Vec<String> = links(iox)
         .iter()
         .enumerate()
         .map(|(i, l)| format!("world {} {}", i + 1, l.as_str().unwrap_or("")))
@@ -192,7 +174,9 @@ fn the_default_mission_through_ros2_and_as_a_bag_gets_the_worlds_and_merges_of_t
     );
 }
 
+/// `relocd sitl --bag`: a lockstep replay, holding two [`common::cpu`] cores.
 fn bag_replay(bag: &Path, params: &Path, out: &Path) -> Value {
+    let _cpu = common::cpu(0.7);
     let o = relocd()
         .args(["sitl", "--json", "--bag"])
         .arg(bag)

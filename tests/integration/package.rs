@@ -7,6 +7,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use crate::common;
+
 const CHECKOUT: &str = env!("CARGO_MANIFEST_DIR");
 
 fn ok(out: Output, what: &str) -> String {
@@ -118,6 +120,8 @@ fn the_package_installs_and_runs_from_its_own_files_with_no_checkout() {
         Path::new(env!("CARGO_BIN_EXE_relocd")).ends_with("release/relocd"),
         "run the tests with --release (README), so that the packaged binary is the tested one"
     );
+    // cargo-deb, dpkg-deb and a replay through the installed daemon.
+    let _cpu = common::cpu(1.5);
     let tmp = tempfile::tempdir().unwrap();
     let deb = tmp.path().join("relocd.deb");
     let built = Command::new("cargo")

@@ -34,7 +34,9 @@ fn os(s: &str) -> &std::ffi::OsStr {
     std::ffi::OsStr::new(s)
 }
 
+/// `relocd sitl --recording`: a lockstep replay, holding two [`common::cpu`] cores.
 fn replay(recording: &Path, out: &Path, params: Option<&Path>) -> Result<Value, String> {
+    let _cpu = common::cpu(0.7);
     let mut args = vec![
         os("sitl"),
         os("--json"),
@@ -69,16 +71,19 @@ fn a_recorded_flight_validates_independently_and_replays_to_the_same_loops_and_m
     let flight = dir.path().join("flight.mcap");
     let live_out = dir.path().join("live");
     // A live flight: in real time, the daemon's stages as unsynchronised as on a vehicle.
-    let live = run(&[
-        os("sitl"),
-        os("missions/default.yaml"),
-        os("--json"),
-        os("--realtime"),
-        os("--record"),
-        flight.as_os_str(),
-        os("--out"),
-        live_out.as_os_str(),
-    ])
+    let live = {
+        let _cpu = common::cpu(0.3);
+        run(&[
+            os("sitl"),
+            os("missions/default.yaml"),
+            os("--json"),
+            os("--realtime"),
+            os("--record"),
+            flight.as_os_str(),
+            os("--out"),
+            live_out.as_os_str(),
+        ])
+    }
     .expect("the recorded flight");
     assert_eq!(live["worlds_created"], 4, "{live}");
     assert_eq!(live["worlds_unmerged"], 0, "{live}");

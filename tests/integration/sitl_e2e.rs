@@ -3,37 +3,14 @@
 //! flight controller, twice in deterministic mode. Needs ./setup.sh (textures, model, .venv).
 
 use std::path::Path;
-use std::process::Command;
 
 use serde_json::Value;
 
-fn replay(out: &Path) -> Value {
-    replay_mission("missions/default.yaml", out)
-}
-
-fn replay_mission(mission: &str, out: &Path) -> Value {
-    let output = Command::new(env!("CARGO_BIN_EXE_relocd"))
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .args(["sitl", mission, "--json", "--out"])
-        .arg(out)
-        .output()
-        .expect("run relocd sitl");
-    let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "relocd sitl failed: {}\n{stdout}\n{}",
-        output.status,
-        String::from_utf8_lossy(&output.stderr)
-    );
-    eprintln!("{stdout}");
-    serde_json::from_str(stdout.lines().last().expect("a JSON line")).expect("JSON report")
-}
+use crate::common;
 
 #[test]
-fn default_mission_recovers_every_kidnap_through_the_real_daemon_and_repeats_exactly() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let first = replay(&dir.path().join("a"));
-    let r = &first;
+fn default_mission_recovers_every_kidnap_through_the_real_daemon() {
+    let (out, r) = common::default_mission();
     let f = |k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k} in {r}"));
 
     assert_eq!(r["worlds_created"], 4, "first world and one per kidnap");
@@ -68,11 +45,19 @@ fn default_mission_recovers_every_kidnap_through_the_real_daemon_and_repeats_exa
         "trajectory.png",
         "error.png",
     ] {
-        assert!(dir.path().join("a").join(file).is_file(), "{file} written");
+        assert!(out.join(file).is_file(), "{file} written");
     }
+}
 
-    // Deterministic mode: the same report again, apart from the wall-clock figures.
-    let second = replay(&dir.path().join("b"));
+#[test]
+fn default_mission_repeats_exactly_in_deterministic_mode() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let second = {
+        let _cpu = common::cpu(0.7);
+        common::sitl_report("missions/default.yaml", dir.path(), &[])
+    };
+    let (_, first) = common::default_mission();
+    // The same report again, apart from the wall-clock figures.
     let strip = |v: &Value| {
         let mut v = v.clone();
         for k in ["timing", "realtime_factor", "peak_rss_mb"] {
@@ -80,7 +65,7 @@ fn default_mission_recovers_every_kidnap_through_the_real_daemon_and_repeats_exa
         }
         v
     };
-    assert_eq!(strip(&first), strip(&second));
+    assert_eq!(strip(first), strip(&second));
 }
 
 /// #18: flight 1 builds the map file; relocd is off while the vehicle is carried; flight 2's
@@ -90,7 +75,10 @@ fn default_mission_recovers_every_kidnap_through_the_real_daemon_and_repeats_exa
 fn a_second_flight_relocalizes_into_the_first_flights_map() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("two");
-    let r = replay_mission("missions/two_flights.yaml", &out);
+    let r = {
+        let _cpu = common::cpu(0.7);
+        common::sitl_report("missions/two_flights.yaml", &out, &[])
+    };
     let f = |k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k} in {r}"));
     assert_eq!(r["map_relocalized"], true, "{r}");
     let delay = f("map_relocalization_delay_s");
@@ -134,8 +122,6 @@ fn a_second_flight_relocalizes_into_the_first_flights_map() {
     );
 }
 
-use crate::common;
-
 /// Replays the four real stereo frames of `V1_01_easy_micro` (spanning about 4.75 s).
 fn replay_micro(shared: &Path, extra: &[&str]) -> Value {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -149,23 +135,8 @@ fn replay_micro(shared: &Path, extra: &[&str]) -> Value {
         ),
     )
     .expect("mission");
-    let output = Command::new(env!("CARGO_BIN_EXE_relocd"))
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .arg("sitl")
-        .arg(&mission)
-        .args(extra)
-        .arg("--json")
-        .arg("--out")
-        .arg(dir.path().join("out"))
-        .output()
-        .expect("run relocd sitl");
-    let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    serde_json::from_str(stdout.lines().last().expect("line")).expect("JSON")
+    let mission = mission.to_str().expect("UTF-8 path");
+    common::sitl_report(mission, &dir.path().join("out"), extra)
 }
 
 #[test]

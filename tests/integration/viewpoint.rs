@@ -9,6 +9,8 @@ use std::process::Command;
 
 use serde_json::Value;
 
+use crate::common;
+
 /// Runs the sweep with its own render cache under `out`: the tests run in parallel, and the
 /// shared cache is written without a lock (one test read a PNG another was still writing).
 fn sweep(out: &Path, args: &[&str]) -> Value {
@@ -44,6 +46,7 @@ fn angle(r: &Value, deg: f64) -> &Value {
 
 #[test]
 fn a_turned_revisit_merges_and_an_unseen_room_does_not() {
+    let _cpu = common::cpu(1.5);
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("sweep");
     let r = sweep(
@@ -113,6 +116,7 @@ fn a_turned_revisit_merges_and_an_unseen_room_does_not() {
 /// loops that reach further: 1.25 s).
 #[test]
 fn turned_views_verify_an_oblique_revisit_early() {
+    let _cpu = common::cpu(1.5);
     let dir = tempfile::tempdir().expect("tempdir");
     let with_turns = dir.path().join("turns.yaml");
     std::fs::write(&with_turns, "pose_graph:\n  merge_min_support_m: 0.2\n").expect("write params");

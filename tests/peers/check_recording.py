@@ -1,4 +1,4 @@
-"""Independent check of a relocd flight recording (tests/recording.rs).
+"""Independent check of a relocd flight recording (tests/integration/recording.rs).
 
 Reads the MCAP file with the Python `mcap` package (its CRCs checked), decodes every message
 with `mcap_ros2` from the schema text embedded in the file (not from relocd's code), encodes

@@ -3,7 +3,7 @@
 
 pub mod link_rig;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// The real data beside the checkout (`../shared/data`), or `$RELOCD_SHARED_DATA`. Absent on a
 /// user's machine: callers then print a visible skip notice and return.
@@ -144,4 +144,102 @@ pub fn thread_policies(pid: u32) -> Vec<(String, u32, u32)> {
         out.push((name.trim().to_string(), field(41), field(40)));
     }
     out
+}
+
+/// Cores of this machine that tests may keep busy at once, in tenths: [`cpu`] hands them out,
+/// so that replays, renders and model runs do not oversubscribe the cores while the tests that
+/// mostly wait (links, timeouts, the service manager) run beside them on more test threads
+/// (`.cargo/config.toml` sets `RUST_TEST_THREADS`).
+struct CpuSlots {
+    busy_tenths: std::sync::Mutex<u32>,
+    freed: std::sync::Condvar,
+}
+
+static CPU_SLOTS: CpuSlots = CpuSlots {
+    busy_tenths: std::sync::Mutex::new(0),
+    freed: std::sync::Condvar::new(),
+};
+
+fn capacity_tenths() -> u32 {
+    10 * std::thread::available_parallelism().map_or(2, |n| n.get() as u32)
+}
+
+/// Cores held by a test until it is dropped (also when the test panics).
+pub struct CpuGuard(u32);
+
+impl Drop for CpuGuard {
+    fn drop(&mut self) {
+        let mut busy = CPU_SLOTS
+            .busy_tenths
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        *busy -= self.0;
+        CPU_SLOTS.freed.notify_all();
+    }
+}
+
+/// Waits until `cores` of the machine's cores are free and holds them: a test that keeps about
+/// that many cores busy (its own work and the processes it starts, measured with `top`) takes
+/// them first (figures from `/usr/bin/time` over the command: the default mission's lockstep
+/// replay takes 0.6 of a core, its real-time replay 0.1, through the ROS 2 bridge 0.55). More
+/// than the machine has is taken as all of it.
+pub fn cpu(cores: f64) -> CpuGuard {
+    let want = ((cores * 10.0).round() as u32).clamp(1, capacity_tenths());
+    let mut busy = CPU_SLOTS
+        .busy_tenths
+        .lock()
+        .unwrap_or_else(|p| p.into_inner());
+    while *busy + want > capacity_tenths() {
+        busy = CPU_SLOTS
+            .freed
+            .wait(busy)
+            .unwrap_or_else(|p| p.into_inner());
+    }
+    *busy += want;
+    CpuGuard(want)
+}
+
+/// `relocd sitl MISSION --json --out OUT` (plus `extra`) from the checkout; its JSON report.
+pub fn sitl_report(mission: &str, out: &Path, extra: &[&str]) -> serde_json::Value {
+    let output = std::process::Command::new(env!("CARGO_BIN_EXE_relocd"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["sitl", mission, "--json"])
+        .args(extra)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .expect("run relocd sitl");
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "relocd sitl {mission} {extra:?} failed: {}\n{stdout}\n{}",
+        output.status,
+        String::from_utf8_lossy(&output.stderr)
+    );
+    eprintln!("{stdout}");
+    serde_json::from_str(stdout.lines().last().expect("a JSON line")).expect("JSON report")
+}
+
+/// The default mission replayed once per test process, deterministically over iceoryx2, and
+/// its output folder: the tests that compare against it read this one run instead of flying
+/// their own. (Its determinism is checked by flying it a second time, in `sitl_e2e.rs`.) The
+/// first caller flies it holding its share of [`cpu`], so no caller may hold a [`CpuGuard`].
+pub fn default_mission() -> &'static (PathBuf, serde_json::Value) {
+    static RUN: std::sync::OnceLock<(PathBuf, serde_json::Value)> = std::sync::OnceLock::new();
+    RUN.get_or_init(|| {
+        let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
+        // Folders of earlier test processes that have ended.
+        for e in std::fs::read_dir(&tmp).into_iter().flatten().flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if let Some(pid) = name.strip_prefix("default-mission-")
+                && !Path::new("/proc").join(pid).exists()
+            {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+        let out = tmp.join(format!("default-mission-{}", std::process::id()));
+        let _cpu = cpu(0.7);
+        let report = sitl_report("missions/default.yaml", &out, &[]);
+        (out, report)
+    })
 }

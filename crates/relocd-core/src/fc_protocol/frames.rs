@@ -14,19 +14,19 @@ fn flu_from_frd() -> Matrix3<f64> {
 }
 
 /// A position or velocity vector from the ENU world frame to NED.
-pub fn enu_to_ned(v_enu: &Vector3<f64>) -> Vector3<f64> {
+pub fn vector_ned_from_enu(v_enu: &Vector3<f64>) -> Vector3<f64> {
     ned_from_enu() * v_enu
 }
 
 /// The body attitude world←body from ENU/FLU to NED/FRD.
-pub fn attitude_enu_flu_to_ned_frd(q_enu_flu: &UnitQuaternion<f64>) -> UnitQuaternion<f64> {
+pub fn attitude_ned_frd_from_enu_flu(q_enu_flu: &UnitQuaternion<f64>) -> UnitQuaternion<f64> {
     let r = ned_from_enu() * q_enu_flu.to_rotation_matrix().matrix() * flu_from_frd();
     UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r))
 }
 
 /// Covariance diagonal (x, y, z, roll, pitch, yaw) from ENU/FLU to NED/FRD: the x/y and the
 /// roll/pitch variances swap places (exact for a diagonal covariance).
-pub fn covariance_diag_enu_to_ned(d: &[f32; 6]) -> [f32; 6] {
+pub fn covariance_diag_ned_from_enu(d: &[f32; 6]) -> [f32; 6] {
     [d[1], d[0], d[2], d[4], d[3], d[5]]
 }
 
@@ -54,14 +54,14 @@ mod tests {
     #[test]
     fn position_enu_123_is_ned_21_minus3() {
         assert_eq!(
-            enu_to_ned(&Vector3::new(1.0, 2.0, 3.0)),
+            vector_ned_from_enu(&Vector3::new(1.0, 2.0, 3.0)),
             Vector3::new(2.0, 1.0, -3.0)
         );
     }
 
     #[test]
     fn facing_east_in_enu_is_yaw_90_in_ned() {
-        let q = attitude_enu_flu_to_ned_frd(&UnitQuaternion::identity());
+        let q = attitude_ned_frd_from_enu_flu(&UnitQuaternion::identity());
         let (roll, pitch, yaw) = q.euler_angles();
         assert!(roll.abs() < 1e-12 && pitch.abs() < 1e-12);
         assert!((yaw - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
@@ -71,7 +71,7 @@ mod tests {
     fn facing_north_and_pitching_nose_up_keeps_the_sense() {
         // ENU yaw +90° (facing north), then nose up by 10° (FLU pitch is negative about +y_left).
         let q_enu = UnitQuaternion::from_euler_angles(0.0, -10f64.to_radians(), 90f64.to_radians());
-        let (roll, pitch, yaw) = attitude_enu_flu_to_ned_frd(&q_enu).euler_angles();
+        let (roll, pitch, yaw) = attitude_ned_frd_from_enu_flu(&q_enu).euler_angles();
         assert!(roll.abs() < 1e-9);
         assert!((pitch - 10f64.to_radians()).abs() < 1e-9, "pitch {pitch}");
         assert!(yaw.abs() < 1e-9, "yaw {yaw}");

@@ -2,8 +2,9 @@
 //!
 //! 1. accepted keyframes wait in a bounded [`StageQueue`] ([`super::queue`]); when it is full the
 //!    oldest waiting keyframe is dropped and counted, so the VIO path that fills it never waits;
-//! 2. the `describe` thread ([`super::describe`]) computes the whole-image descriptor and the stereo ORB features of a
-//!    keyframe side by side, frees its images and asks the loop detector for a candidate;
+//! 2. the `describe` thread (`describe.rs`) computes the whole-image descriptor and the stereo
+//!    ORB features of a keyframe side by side, frees its images and asks the loop detector for
+//!    a candidate;
 //! 3. the `verify` thread keeps every keyframe's features, checks candidates geometrically and
 //!    feeds keyframes and verified loops to the pose-graph thread ([`GraphSolver`]), whose
 //!    corrections the VIO path applies ([`super::verify`]).

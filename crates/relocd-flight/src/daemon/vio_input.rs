@@ -372,8 +372,8 @@ fn wait_for_input(
 }
 
 /// The `w` × `h` pixels of an image whose rows are `stride` bytes apart (the validator checked
-/// `stride >= w` and the length). Row by row, so that each row is one copy: a byte iterator
-/// was 1.3 % of the daemon's CPU at 10 keyframes/s.
+/// `stride >= w` and the length). Row by row, so that each row is one copy (a byte iterator
+/// showed in the daemon's profile: docs/deployment.md).
 fn unpadded(image: &[u8], stride: usize, w: usize, h: usize) -> Vec<u8> {
     let mut out = Vec::with_capacity(w * h);
     for row in image.chunks_exact(stride).take(h) {

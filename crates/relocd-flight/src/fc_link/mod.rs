@@ -714,10 +714,11 @@ impl Link<'_> {
     }
 
     async fn send_pose(&mut self, pose: &PoseOut, message: PoseMessage, usec: u64) {
-        let p = frames::enu_to_ned(&pose.position_enu_m);
-        let q = frames::attitude_enu_flu_to_ned_frd(&pose.attitude_enu_flu);
-        let cov =
-            frames::mavlink_covariance(&frames::covariance_diag_enu_to_ned(&pose.covariance_diag));
+        let p = frames::vector_ned_from_enu(&pose.position_enu_m);
+        let q = frames::attitude_ned_frd_from_enu_flu(&pose.attitude_enu_flu);
+        let cov = frames::mavlink_covariance(&frames::covariance_diag_ned_from_enu(
+            &pose.covariance_diag,
+        ));
         let msg = match message {
             PoseMessage::VisionPositionEstimate => {
                 let (roll, pitch, yaw) = q.euler_angles();
@@ -735,7 +736,7 @@ impl Link<'_> {
             }
             PoseMessage::Odometry => {
                 // ODOMETRY's velocity is in the child frame (body FRD).
-                let v_ned = frames::enu_to_ned(&pose.velocity_enu_mps);
+                let v_ned = frames::vector_ned_from_enu(&pose.velocity_enu_mps);
                 let v_frd = q.inverse_transform_vector(&v_ned);
                 let c = q.coords; // nalgebra stores x, y, z, w
                 MavMessage::ODOMETRY(apm::ODOMETRY_DATA {

@@ -125,10 +125,9 @@ const CORNER_SIDE: usize = 2 * CORNER_HALF as usize + 1;
 
 const CORNER_MAX_MOVE_PX: f32 = 1.5;
 
-/// The refinement stops after this many iterations or a step below this (level px). EuRoC's
-/// keypoints take 7.4 of 8 on average (the 0.01 px step is seldom reached); 3 gave the same
-/// loop-pair errors, but a 45° revisit's turned views verified it 0.5 s later
-/// (`tests/viewpoint.rs`), so all 8 are kept.
+/// The refinement stops after this many iterations or a step below this (level px). Fewer
+/// iterations gave the same loop-pair errors but verified an oblique revisit later
+/// (`tests/integration/viewpoint.rs`; docs/deployment.md).
 const CORNER_ITERATIONS: usize = 8;
 
 const CORNER_EPS_PX: f32 = 0.01;
@@ -137,10 +136,9 @@ const CORNER_EPS_PX: f32 = 0.01;
 /// point that the image gradients around it point at). The Harris maximum depends on how the
 /// square window lies over the texture, which changes when a surface is seen from another
 /// angle; where two edges meet, the corner point stays on the junction, because perspective
-/// keeps the edges straight. On the 48 rendered wall pairs of `tests/synthetic.rs` this cut the
-/// worst PnP error from 1.00 cm / 0.20° to 0.69 cm / 0.15° (with the robust PnP refinement of
-/// `pose.rs`). Points near the border, or whose corner point lies more than
-/// [`CORNER_MAX_MOVE_PX`] away, keep their Harris position. That bound also drops the corner
+/// keeps the edges straight, and on rendered wall pairs the worst PnP error drops
+/// (`tests/integration/synthetic.rs`; figures in docs/deployment.md). Points near the border,
+/// or whose corner point lies more than [`CORNER_MAX_MOVE_PX`] away, keep their Harris position. That bound also drops the corner
 /// point of a sharp, high-contrast corner, whose Harris maximum lies a few pixels inside it;
 /// allowing 3 px, or starting from ORB's pixel instead of the Harris maximum, both measured
 /// worse on the rendered pairs, whose corners are mostly photograph texture.
@@ -234,7 +232,7 @@ fn corner_point(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::frontend::gray_view;
+    use crate::geometry::stereo::gray_view;
     use opencv::core::{Mat, Vector};
     use opencv::prelude::*;
 

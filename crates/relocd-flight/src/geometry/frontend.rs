@@ -4,10 +4,9 @@
 use std::time::Instant;
 
 use opencv::core::Mat;
-use opencv::prelude::*;
 
 use super::orb::{ORB_SCALE, OrbLevels, Placement, detect, make_orb};
-use super::stereo::{self, GrayView, StereoConfig};
+use super::stereo::{self, StereoConfig, gray_view};
 use super::{GeometryError, KeyframeFeatures, RectifiedCamera, StageTimes, cv_err, ms_since};
 use crate::geometry::calibration::{StereoCalibration, StereoRectification};
 use relocd_core::params::GeometryParams;
@@ -185,14 +184,4 @@ impl StereoFrontend {
         Mat::new_rows_cols_with_data::<u8>(height as i32, width as i32, img)
             .map_err(cv_err("wrapping the image"))
     }
-}
-
-pub(super) fn gray_view(m: &Mat) -> Result<GrayView<'_>, GeometryError> {
-    Ok(GrayView {
-        data: m
-            .data_bytes()
-            .map_err(cv_err("reading the rectified image"))?,
-        width: m.cols().max(0) as usize,
-        height: m.rows().max(0) as usize,
-    })
 }

@@ -1,9 +1,9 @@
 //! Hamming distances between 256-bit ORB descriptors and brute-force nearest neighbours.
 //!
 //! Written here rather than taken from OpenCV's `BFMatcher`: Debian builds OpenCV for an SSE2
-//! baseline, and its matcher took 20-30 ms for 1000 x 1000 descriptors on the development
-//! machine against about 2 ms for this loop with the `popcnt` instruction. The loop is compiled
-//! a second time with `popcnt` enabled and picked at run time when the CPU has it.
+//! baseline, and its matcher was about ten times slower than this loop with the `popcnt`
+//! instruction (docs/deployment.md). The loop is compiled a second time with `popcnt` enabled
+//! and picked at run time when the CPU has it.
 
 /// Bits that differ between two descriptors.
 #[inline(always)]

@@ -90,9 +90,8 @@ pub fn cv_err(stage: &'static str) -> impl Fn(opencv::Error) -> GeometryError {
 
 /// Makes OpenCV run each call on the calling thread (process-wide). The daemon spreads its work
 /// over its own stage threads; Debian's OpenCV hands `remap`, `resize` and ORB to a TBB pool
-/// whose workers spin while they wait, taking the core the other stage needs. Measured on the
-/// default mission at 10 keyframes/s on 2 Xeon cores, three runs each: 1.13–1.15 cores with the
-/// pool, 0.98–1.10 without.
+/// whose workers spin while they wait, taking the core the other stage needs (measured in
+/// docs/viewpoint.md, "What was tried").
 pub fn single_threaded_opencv() -> Result<(), GeometryError> {
     opencv::core::set_num_threads(1).map_err(cv_err("making OpenCV single-threaded"))
 }

@@ -7,8 +7,7 @@ use opencv::features2d::ORB;
 use opencv::prelude::*;
 
 use super::corners::{corner_points, harris_maximum};
-use super::frontend::gray_view;
-use super::stereo::StereoKeypoint;
+use super::stereo::{StereoKeypoint, gray_view};
 use super::{GeometryError, cv_err};
 use relocd_core::params::GeometryParams;
 
@@ -22,8 +21,7 @@ pub const ORB_FAST_THRESHOLD: i32 = 20;
 /// per level with the share of the features OpenCV's own multi-level ORB gives that level. The
 /// keypoints and descriptors are the multi-level ORB's
 /// (`per_level_orb_equals_opencv_multi_level`), and the keypoint placement searches on the
-/// same level images instead of building the pyramid a second time (about 0.9 ms per image
-/// here, docs/deployment.md).
+/// same level images instead of building the pyramid a second time (docs/deployment.md).
 pub(super) struct OrbLevels {
     /// Index: the octave.
     pub(super) detectors: Vec<Ptr<ORB>>,

@@ -127,9 +127,8 @@ fn pixel_error(
 /// 90th percentile of 1.6 px. Least squares lets that tail pull the pose along its weakest
 /// direction (sideways with a matching turn, when the view is mostly one wall) by 1-3 cm; the
 /// kernel bounds each match's pull. Real EuRoC pairs have larger residuals (median about 1 px),
-/// hence a scale measured per pair rather than a fixed one. On the 48 rendered wall pairs of
-/// `tests/synthetic.rs` the worst PnP error is 1.11 cm / 0.24° with least squares and 0.69 cm /
-/// 0.15° with this kernel (on its 24 corner pairs, 0.56 cm / 0.12° and 0.68 cm / 0.15°).
+/// hence a scale measured per pair rather than a fixed one (the rendered pairs of
+/// `tests/integration/synthetic.rs` with and without it: docs/deployment.md).
 ///
 /// c = 2.385 σ is the Cauchy tuning with 95 % efficiency under Gaussian noise (Zhang, "Parameter
 /// estimation techniques", 1997); σ is estimated from the median reprojection error, which is

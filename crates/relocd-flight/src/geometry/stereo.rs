@@ -6,7 +6,11 @@
 //! parabola through the three best costs), the scheme ORB-SLAM2 uses (Mur-Artal & Tardós, T-RO
 //! 2017). Matches whose patch cost is far above the typical one are dropped as outliers.
 
+use opencv::core::Mat;
+use opencv::prelude::*;
+
 use super::hamming::hamming;
+use super::{GeometryError, cv_err};
 
 /// A keypoint as the stereo matcher needs it.
 #[derive(Clone, Copy, Debug)]
@@ -34,6 +38,17 @@ pub struct GrayView<'a> {
     pub data: &'a [u8],
     pub width: usize,
     pub height: usize,
+}
+
+/// A view of a mono8 matrix (the rectified images and their pyramid levels).
+pub(super) fn gray_view(m: &Mat) -> Result<GrayView<'_>, GeometryError> {
+    Ok(GrayView {
+        data: m
+            .data_bytes()
+            .map_err(cv_err("reading the rectified image"))?,
+        width: m.cols().max(0) as usize,
+        height: m.rows().max(0) as usize,
+    })
 }
 
 /// Half the side of the refinement patch (11×11 pixels).

@@ -4,9 +4,9 @@
 use nalgebra::Vector3;
 use opencv::core::Mat;
 
-use super::frontend::{StereoFrontend, gray_view};
+use super::frontend::StereoFrontend;
 use super::orb::{Placement, detect};
-use super::stereo;
+use super::stereo::{self, gray_view};
 use super::{GeometryError, KeyframeFeatures, RectifiedCamera, cv_err};
 
 impl StereoFrontend {

@@ -23,7 +23,7 @@ use crate::image::read_mono8;
 use relocd_core::ipc::{self, KeyframeHeader, PIXEL_FORMAT_MONO8, Progress, VioSample};
 use relocd_core::mission::Mission;
 use relocd_core::params::Params;
-use relocd_core::trajectory::{self};
+use relocd_core::trajectory;
 use relocd_flight::daemon::RunSummary;
 
 /// Everything a replay produced.

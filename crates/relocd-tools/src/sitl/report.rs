@@ -175,10 +175,10 @@ struct OutputPose {
 
 /// NED/FRD back to ENU/FLU: both frame swaps are their own inverses, so the daemon's forward
 /// conversion applied again undoes it.
-fn ned_frd_to_enu_flu(x: f64, y: f64, z: f64, q_ned_frd: UnitQuaternion<f64>) -> Isometry3<f64> {
+fn enu_flu_from_ned_frd(x: f64, y: f64, z: f64, q_ned_frd: UnitQuaternion<f64>) -> Isometry3<f64> {
     use relocd_core::fc_protocol::frames;
-    let position = frames::enu_to_ned(&Vector3::new(x, y, z));
-    let attitude = frames::attitude_enu_flu_to_ned_frd(&q_ned_frd);
+    let position = frames::vector_ned_from_enu(&Vector3::new(x, y, z));
+    let attitude = frames::attitude_ned_frd_from_enu_flu(&q_ned_frd);
     Isometry3::from_parts(Translation3::from(position), attitude)
 }
 
@@ -195,7 +195,7 @@ fn output_poses(records: &[TlogRecord]) -> Vec<OutputPose> {
                 );
                 Some(OutputPose {
                     t_us: r.t_us,
-                    ref_from_body: ned_frd_to_enu_flu(
+                    ref_from_body: enu_flu_from_ned_frd(
                         f64::from(v.x),
                         f64::from(v.y),
                         f64::from(v.z),
@@ -213,7 +213,7 @@ fn output_poses(records: &[TlogRecord]) -> Vec<OutputPose> {
                 ));
                 Some(OutputPose {
                     t_us: r.t_us,
-                    ref_from_body: ned_frd_to_enu_flu(
+                    ref_from_body: enu_flu_from_ned_frd(
                         f64::from(o.x),
                         f64::from(o.y),
                         f64::from(o.z),

@@ -8,7 +8,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use nalgebra::Isometry3;
 
 use super::error::{SitlError, io};
-use super::render::{self};
+use super::render;
 use super::vio_sim::{self, VioPose, VioSource};
 use crate::dataset::AslReader;
 use relocd_core::mission::Mission;
