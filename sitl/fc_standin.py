@@ -123,7 +123,9 @@ def main(url, duration_s, actions, tlog_path=None, quiet=False, sign_key=None):
     start = time.monotonic()
     first_seen = None
     pending = sorted(actions, key=lambda a: a["at_s"])
-    forge = None
+    # Forged replies wait for relocd's next TIMESYNC request, each in turn: two forges due before
+    # one request (relocd asks less often once synced) are both sent, neither overwrites the other.
+    forges = []
     while time.monotonic() - start < duration_s:
         msg = conn.recv_match(blocking=True, timeout=0.02)
         now = time.monotonic() - start
@@ -139,14 +141,14 @@ def main(url, duration_s, actions, tlog_path=None, quiet=False, sign_key=None):
                 print(json.dumps({"t": now, "mono_ns": time.monotonic_ns(), "msg": msg.get_type(),
                                   "src": [msg.get_srcSystem(), msg.get_srcComponent()], **d}), flush=True)
             if msg.get_type() == "TIMESYNC" and msg.tc1 == 0:
-                if forge is not None:
+                for forge in forges:
                     signing = conn.mav.signing
                     saved = signing.sign_outgoing
                     signing.sign_outgoing = saved and not forge.get("unsigned")
                     with sender(conn, forge.get("src")):
                         conn.mav.timesync_send(int(forge["tc1"]), msg.ts1)
                     signing.sign_outgoing = saved
-                    forge = None
+                forges.clear()
                 conn.mav.timesync_send(time.monotonic_ns() + CLOCK_OFFSET_NS, msg.ts1)
         while pending and first_seen is not None and now >= pending[0]["at_s"]:
             a = pending.pop(0)
@@ -154,7 +156,7 @@ def main(url, duration_s, actions, tlog_path=None, quiet=False, sign_key=None):
                 print(json.dumps({"t": now, "msg": "SENT", "do": a["do"]}), flush=True)
             ts, tc = a.get("target", (TARGET_SYSTEM, TARGET_COMPONENT))
             if a["do"] == "forge_timesync":
-                forge = a
+                forges.append(a)
                 continue
             with sender(conn, a.get("src")):
                 if a["do"] == "param_list":
