@@ -255,7 +255,13 @@ fn sweep(
             .clone()
             .unwrap_or_else(|| relocd_core::install::layout().cache_dir.0.clone()),
         textures: textures.unwrap_or_else(relocd_tools::sitl::render::default_texture_dir),
-        replay: replay_options(out.to_path_buf(), false, Default::default())?,
+        // Many short scenarios: the stand-in, and as fast as the daemon goes.
+        replay: replay_options(
+            out.to_path_buf(),
+            false,
+            Default::default(),
+            relocd_tools::sitl::harness::Autopilot::Standin,
+        )?,
         params: overrides,
     };
     let started = std::time::Instant::now();

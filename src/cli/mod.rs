@@ -14,7 +14,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use relocd_core::install::layout;
 use relocd_core::params::Params;
-use relocd_tools::sitl::harness::{ReplayInput, ReplayOptions};
+use relocd_tools::sitl::harness::{Autopilot, ReplayInput, ReplayOptions};
 
 pub fn load_params(file: &Option<PathBuf>) -> anyhow::Result<Params> {
     match file {
@@ -42,17 +42,19 @@ pub fn state_dir(given: Option<PathBuf>) -> (PathBuf, String) {
     (d.clone(), origin.to_string())
 }
 
-/// How a replay reaches the daemon (this binary) and the flight-controller stand-in of this
-/// layout (`relocd_core::install`).
+/// How a replay reaches the daemon (this binary) and the flight controller: the PX4 model, or
+/// the stand-in of this layout (`relocd_core::install`).
 pub fn replay_options(
     out: PathBuf,
     realtime: bool,
     input: ReplayInput,
+    autopilot: Autopilot,
 ) -> anyhow::Result<ReplayOptions> {
     Ok(ReplayOptions {
         out,
         realtime,
         input,
+        autopilot,
         daemon_bin: std::env::current_exe().context("finding the relocd binary")?,
         python: layout().python.0.clone(),
         standin: layout().standin_script.0.clone(),

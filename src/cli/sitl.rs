@@ -57,6 +57,18 @@ pub struct ReplayArgs {
     /// in real time).
     #[arg(long, value_enum, default_value_t = Input::Iceoryx2)]
     input: Input,
+    /// The flight controller: px4 (a model of PX4's MAVLink receiver and its own EKF2, fed an
+    /// IMU from the truth; the replay keeps to the wall clock; the default with iceoryx2) or
+    /// standin (the pymavlink stand-in that records what arrives; deterministic replays run
+    /// as fast as the daemon; the default with ros2).
+    #[arg(long, value_enum)]
+    autopilot: Option<AutopilotArg>,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum AutopilotArg {
+    Px4,
+    Standin,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -118,7 +130,12 @@ fn run_bag(args: ReplayArgs, bag: PathBuf) -> anyhow::Result<ExitCode> {
     let (Some(out), Some(params)) = (args.out, args.params) else {
         anyhow::bail!("relocd sitl --bag needs --params FILE and --out DIR");
     };
-    let mut options = replay_options(out.clone(), false, harness::ReplayInput::Iceoryx2)?;
+    let mut options = replay_options(
+        out.clone(),
+        false,
+        harness::ReplayInput::Iceoryx2,
+        harness::Autopilot::Standin,
+    )?;
     options.record = args.record.clone();
     let r = relocd_tools::sitl::bag::run_bag(
         &bag,
@@ -170,7 +187,12 @@ fn run_recording(args: ReplayArgs, recording: PathBuf) -> anyhow::Result<ExitCod
     let Some(out) = args.out else {
         anyhow::bail!("relocd sitl --recording needs --out DIR");
     };
-    let options = replay_options(out.clone(), false, harness::ReplayInput::Iceoryx2)?;
+    let options = replay_options(
+        out.clone(),
+        false,
+        harness::ReplayInput::Iceoryx2,
+        harness::Autopilot::Standin,
+    )?;
     let r = relocd_tools::sitl::recording::run_recording(
         &recording,
         args.params.as_deref(),
@@ -256,7 +278,18 @@ fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
         Input::Ros2 => harness::ReplayInput::Ros2,
     };
     let realtime = args.realtime || input == harness::ReplayInput::Ros2;
-    let mut options = replay_options(out.clone(), realtime, input)?;
+    let autopilot = match (args.autopilot, input) {
+        (Some(AutopilotArg::Standin), _) | (None, harness::ReplayInput::Ros2) => {
+            harness::Autopilot::Standin
+        }
+        (Some(AutopilotArg::Px4) | None, harness::ReplayInput::Iceoryx2) => {
+            harness::Autopilot::Px4Model
+        }
+        (Some(AutopilotArg::Px4), harness::ReplayInput::Ros2) => anyhow::bail!(
+            "--autopilot px4 needs --input iceoryx2: the ROS 2 publisher keeps its own schedule, which the model's IMU cannot follow; use --autopilot standin"
+        ),
+    };
+    let mut options = replay_options(out.clone(), realtime, input, autopilot)?;
     options.record = args.record.clone();
     let record = replay::run_replay(&mission, &seq, &vio, &options, &mut |l| println!("{l}"))
         .context("replaying the mission through the daemon")?;

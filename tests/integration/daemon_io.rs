@@ -307,7 +307,8 @@ fn tcp_odometry_with_quality_and_estimator_type_and_reconnect() {
         assert!(odom.len() > 10, "only {} ODOMETRY messages", odom.len());
         let m = odom[0];
         assert_eq!(m["estimator_type"], 3, "MAV_ESTIMATOR_TYPE_VIO");
-        assert_eq!(m["frame_id"], 1, "MAV_FRAME_LOCAL_NED");
+        // LOCAL_FRD: z down, heading the VIO's (not north); ArduPilot takes only this one.
+        assert_eq!(m["frame_id"], 20, "MAV_FRAME_LOCAL_FRD");
         assert_eq!(m["child_frame_id"], 12, "MAV_FRAME_BODY_FRD");
         assert_eq!(m["quality"], 100);
         let q: Vec<f64> = m["q"]

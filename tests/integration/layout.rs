@@ -72,7 +72,8 @@ fn each_layer_links_only_what_it_may() {
     for (layer, forbidden) in [
         ("relocd-core", &["relocd-flight", "relocd-tools"][..]),
         ("relocd-fuzz", &["relocd-flight", "relocd-tools"][..]),
-        ("relocd-flight", &["relocd-tools"][..]),
+        // PX4's EKF2 is the SITL's autopilot model: tooling, never the daemon.
+        ("relocd-flight", &["relocd-tools", "ekf2"][..]),
     ] {
         let linked = closure(&graph, layer);
         for f in forbidden {
@@ -87,6 +88,7 @@ fn each_layer_links_only_what_it_may() {
     // The check sees the graph: the daemon does link what the core must not.
     let flight = closure(&graph, "relocd-flight");
     assert!(heavy.iter().all(|h| flight.contains(*h)), "{flight:?}");
+    assert!(closure(&graph, "relocd-tools").contains("ekf2"));
 }
 
 /// The workspace's source crates: (crate name as written in paths, its `src` folder).

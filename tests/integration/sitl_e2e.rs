@@ -57,10 +57,11 @@ fn default_mission_repeats_exactly_in_deterministic_mode() {
         common::sitl_report("missions/default.yaml", dir.path(), &[])
     };
     let (_, first) = common::default_mission();
-    // The same report again, apart from the wall-clock figures.
+    // The same report again, apart from the wall-clock figures, and the autopilot's view:
+    // PX4's timesync and EKF2 see each message at the moment it arrived.
     let strip = |v: &Value| {
         let mut v = v.clone();
-        for k in ["timing", "realtime_factor", "peak_rss_mb"] {
+        for k in ["timing", "realtime_factor", "peak_rss_mb", "autopilot", "ardupilot"] {
             v.as_object_mut().expect("object").remove(k);
         }
         v

@@ -33,11 +33,14 @@ pub fn covariance_diag_ned_from_enu(d: &[f32; 6]) -> [f32; 6] {
 /// Indices of the diagonal inside MAVLink's 21-element upper-triangular 6×6 covariance.
 pub const COVARIANCE_DIAGONAL_INDICES: [usize; 6] = [0, 6, 11, 15, 18, 20];
 
-/// MAVLink covariance array from a diagonal; NaN in the first element of `diag` means unknown,
-/// which MAVLink also marks with NaN in the first element.
+/// MAVLink covariance array from a diagonal. A diagonal with any element that is not a finite,
+/// non-negative variance (NaN first element: not provided) goes out as MAVLink's "unknown",
+/// NaN in the first element: PX4's EKF2 then uses `EKF2_EVP_NOISE` / `EKF2_EVA_NOISE`, and
+/// ArduPilot `VISO_POS_M_NSE` / `VISO_YAW_M_NSE`, where a negative or infinite variance would
+/// be taken as it is (PX4 floors it, ArduPilot takes its square root).
 pub fn mavlink_covariance(diag: &[f32; 6]) -> [f32; 21] {
     let mut c = [0.0f32; 21];
-    if diag[0].is_nan() {
+    if !diag.iter().all(|v| v.is_finite() && *v >= 0.0) {
         c[0] = f32::NAN;
         return c;
     }
@@ -50,6 +53,16 @@ pub fn mavlink_covariance(diag: &[f32; 6]) -> [f32; 21] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_finite_non_negative_variances_go_out_and_anything_else_is_unknown() {
+        let good = mavlink_covariance(&[1e-4, 2e-4, 3e-4, 1e-5, 2e-5, 3e-5]);
+        assert_eq!([good[0], good[6], good[11], good[15], good[18], good[20]], [1e-4, 2e-4, 3e-4, 1e-5, 2e-5, 3e-5]);
+        for bad in [[-1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, f32::INFINITY, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, f32::NAN]] {
+            let c = mavlink_covariance(&bad);
+            assert!(c[0].is_nan() && c[1..].iter().all(|v| *v == 0.0), "{bad:?} -> {c:?}");
+        }
+    }
 
     #[test]
     fn position_enu_123_is_ned_21_minus3() {

@@ -1,18 +1,19 @@
 //! The flight-controller link: one tokio task owns the MAVLink connection and sends the
-//! corrected pose, heartbeats and events, answers the parameter protocol and keeps a TIMESYNC
-//! estimate of the autopilot's clock. A link that drops (TCP peer gone, serial device
+//! corrected pose, heartbeats and events, answers the parameter protocol and TIMESYNC. A link that drops (TCP peer gone, serial device
 //! unplugged) is re-opened with back-off while the rest of the daemon keeps running. Every
 //! received frame passes the link's policy first: protocol version, signature, then who sent
 //! it (`docs/security.md`).
 //!
 //! | file | part |
 //! |---|---|
-//! | `mod.rs` | the link task, sender policy, heartbeat health, TIMESYNC, the overrides writer |
+//! | `mod.rs` | the link task, sender policy, heartbeat health, the overrides writer |
+//! | `timesync.rs` | relocd's clock on the link, TIMESYNC answers and the autopilot-offset estimate |
 //! | `transport.rs` | the UDP/TCP/serial transports |
 //!
 //! Framing, signing, the parameter protocol's messages and the NED/FRD frames are in
 //! [`relocd_core::fc_protocol`], so that the fuzz targets reach them without the daemon.
 
+pub mod timesync;
 pub mod transport;
 
 use relocd_core::fc_protocol::{frames, params_protocol, signing, wire};
@@ -31,13 +32,16 @@ use crate::record::{Item, Recorder};
 use relocd_core::params::overrides::{self, Overrides};
 use relocd_core::params::{Params, PoseMessage};
 use signing::Signer;
+use timesync::{LinkClock, TimeSync};
 
 /// A corrected pose ready to send, still in the VIO convention (ENU world, FLU body); the link
 /// converts it to NED/FRD.
 #[derive(Clone, Debug)]
 pub struct PoseOut {
-    /// When the VIO sample arrived, on this process's monotonic clock; `time_usec` is derived
-    /// from it (mapped to the autopilot's clock once TIMESYNC converged).
+    /// When the VIO sample arrived, on this process's monotonic clock: `time_usec` is this
+    /// moment on the clock relocd answers TIMESYNC with ([`timesync::LinkClock`]). The VIO's
+    /// own clock is not known to be that one (docs/ipc.md), so its capture time cannot be used;
+    /// `EKF2_EV_DELAY` / `VISO_DELAY_MS` cover the VIO's latency before this.
     pub received: Instant,
     /// The VIO sample's own time (ns, VIO clock): the rate cap counts in it, so a replay
     /// faster than real time is thinned exactly as the live stream would be.
@@ -281,14 +285,8 @@ const BACKOFF_MAX: Duration = Duration::from_secs(5);
 const HEARTBEAT_PERIOD: Duration = Duration::from_secs(1);
 /// How often the link looks for a VIO that stopped (well inside `mavlink.vio_timeout_s`).
 const STALL_CHECK_PERIOD: Duration = Duration::from_millis(50);
-/// TIMESYNC request period until the autopilot's clock is known (then HEARTBEAT_PERIOD).
-const TIMESYNC_UNSYNCED_PERIOD: Duration = Duration::from_millis(200);
 /// STATUSTEXT carries at most 50 characters per chunk.
 const STATUSTEXT_LEN: usize = 50;
-
-fn now_mono_ns(t0: Instant) -> i64 {
-    t0.elapsed().as_nanos() as i64
-}
 
 /// Checks the form of a connection string (see [`transport::Endpoint::parse`]); whether the peer
 /// is there is the link's business at run time.
@@ -387,7 +385,7 @@ async fn serve(
 ) -> (LinkStats, Option<Signer>) {
     let mut stats = LinkStats::default();
     let mut backoff = BACKOFF_MIN;
-    let t0 = Instant::now();
+    let clock = LinkClock::start();
     let mut seq: u8 = 0;
     let mut timesync = TimeSync::default();
     let mut overrides = config.overrides.clone();
@@ -442,8 +440,7 @@ async fn serve(
         };
         let mut heartbeat = tokio::time::interval(HEARTBEAT_PERIOD);
         let mut stall_check = tokio::time::interval(STALL_CHECK_PERIOD);
-        let mut timesync_tick = tokio::time::interval(TIMESYNC_UNSYNCED_PERIOD);
-        let mut last_timesync: Option<Instant> = None;
+        let mut timesync_tick = tokio::time::interval(TimeSync::TICK);
         let mut last_pose_sent_ns: Option<i64> = None;
         let reason = loop {
             tokio::select! {
@@ -474,16 +471,8 @@ async fn serve(
                     }
                 }
                 _ = timesync_tick.tick() => {
-                    // Fast until the first round trip is accepted, then at the heartbeat rate.
-                    let due = timesync.offset_ns.is_none()
-                        || last_timesync.is_none_or(|t: Instant| t.elapsed() >= HEARTBEAT_PERIOD);
-                    if due {
-                        last_timesync = Some(Instant::now());
-                        let ts1 = now_mono_ns(t0);
-                        timesync.requested(ts1);
-                        link.send(&MavMessage::TIMESYNC(apm::TIMESYNC_DATA {
-                            tc1: 0, ts1, target_system: 0, target_component: 0,
-                        })).await;
+                    if let Some(request) = timesync.request_due(&clock) {
+                        link.send(&MavMessage::TIMESYNC(request)).await;
                     }
                 }
                 changed = inputs.pose.changed() => {
@@ -501,8 +490,7 @@ async fn serve(
                         continue;
                     }
                     last_pose_sent_ns = Some(pose.vio_t_ns);
-                    let usec = timesync.autopilot_usec(pose.received, t0);
-                    link.send_pose(&pose, message, usec).await;
+                    link.send_pose(&pose, message, clock.usec_at(pose.received)).await;
                     inputs.progress.sent.fetch_add(1, Ordering::AcqRel);
                     inputs.progress.taken.store(pose.seq, Ordering::Release);
                 }
@@ -514,13 +502,13 @@ async fn serve(
                 }
                 frame = in_rx.recv() => {
                     let Some(frame) = frame else { break "link dropped" };
-                    link.handle(frame, &inputs.params, &mut timesync, t0, &mut overrides, persister).await;
+                    link.handle(frame, &inputs.params, &mut timesync, &clock, &mut overrides, persister).await;
                 }
                 _ = inputs.shutdown.changed() => break "shutdown",
             }
         };
         recv_task.abort();
-        stats.timesync_offset_ns = timesync.offset_ns;
+        stats.timesync_offset_ns = timesync.offset_ns();
         stats.bytes_skipped = skipped.load(Ordering::Relaxed);
         if reason == "shutdown" || reason.ends_with("closed") {
             break;
@@ -568,78 +556,6 @@ impl Health {
         } else {
             state
         }
-    }
-}
-
-/// The autopilot-clock estimate from TIMESYNC round trips (MAVLink timesync protocol).
-#[derive(Default)]
-struct TimeSync {
-    /// autopilot_ns − local_ns, filtered.
-    offset_ns: Option<i64>,
-    /// A jump away from `offset_ns` and how many consistent samples have confirmed it.
-    jump: Option<(i64, u32)>,
-    /// `ts1` of our recent requests: a reply must echo one of them, once.
-    pending: std::collections::VecDeque<i64>,
-}
-
-impl TimeSync {
-    /// Round trips slower than this are ignored: their midpoint is too uncertain.
-    const MAX_RTT_NS: i64 = 50_000_000;
-    /// Samples this close to the estimate refine it; farther ones are a jump.
-    const JUMP_NS: i64 = 100_000_000;
-    /// Consistent samples needed before a jump (an autopilot reboot) is adopted, so that one
-    /// stray or forged reply cannot move every pose's time.
-    const JUMP_CONFIRMATIONS: u32 = 3;
-    /// Requests remembered (a reply to an older one is too slow anyway).
-    const PENDING: usize = 8;
-
-    /// Remembers a request sent with `ts1`.
-    fn requested(&mut self, ts1: i64) {
-        if self.pending.len() == Self::PENDING {
-            self.pending.pop_front();
-        }
-        self.pending.push_back(ts1);
-    }
-
-    /// Takes a reply to our request `sent_local_ns`; false when it was not used.
-    fn observe(&mut self, sent_local_ns: i64, autopilot_ns: i64, now_local_ns: i64) -> bool {
-        let Some(i) = self.pending.iter().position(|t| *t == sent_local_ns) else {
-            return false;
-        };
-        self.pending.remove(i);
-        let rtt = now_local_ns - sent_local_ns;
-        if !(0..=Self::MAX_RTT_NS).contains(&rtt) || autopilot_ns <= 0 {
-            return false;
-        }
-        let sample = autopilot_ns - (sent_local_ns + now_local_ns) / 2;
-        match self.offset_ns {
-            None => self.offset_ns = Some(sample),
-            Some(old) if (sample - old).abs() < Self::JUMP_NS => {
-                self.offset_ns = Some(old + (sample - old) / 8);
-                self.jump = None;
-            }
-            Some(_) => {
-                let seen = match self.jump {
-                    Some((j, n)) if (sample - j).abs() < Self::JUMP_NS => n + 1,
-                    _ => 1,
-                };
-                if seen >= Self::JUMP_CONFIRMATIONS {
-                    self.offset_ns = Some(sample);
-                    self.jump = None;
-                    return true;
-                }
-                self.jump = Some((sample, seen));
-                return false;
-            }
-        }
-        true
-    }
-
-    /// `time_usec` for a moment: the autopilot's clock once synced, else the local one.
-    fn autopilot_usec(&self, at: Instant, t0: Instant) -> u64 {
-        let local_ns = at.saturating_duration_since(t0).as_nanos() as i64;
-        let ns = local_ns + self.offset_ns.unwrap_or(0);
-        (ns.max(0) / 1000) as u64
     }
 }
 
@@ -753,7 +669,11 @@ impl Link<'_> {
                     yawspeed: f32::NAN,
                     pose_covariance: cov,
                     velocity_covariance: frames::mavlink_covariance(&[f32::NAN; 6]),
-                    frame_id: apm::MavFrame::MAV_FRAME_LOCAL_NED,
+                    // LOCAL_FRD: a local frame with z down whose heading is the VIO's, not north.
+                    // PX4 takes it as NED does (`handle_message_odometry`, pose frame FRD; EKF2
+                    // aligns to it by the vision yaw), and ArduPilot takes nothing else
+                    // (`GCS_MAVLINK::handle_odometry`).
+                    frame_id: apm::MavFrame::MAV_FRAME_LOCAL_FRD,
                     child_frame_id: apm::MavFrame::MAV_FRAME_BODY_FRD,
                     reset_counter: pose.reset_counter,
                     estimator_type: apm::MavEstimatorType::MAV_ESTIMATOR_TYPE_VIO,
@@ -814,7 +734,7 @@ impl Link<'_> {
         frame: wire::RawFrame,
         params: &watch::Sender<Params>,
         timesync: &mut TimeSync,
-        t0: Instant,
+        clock: &LinkClock,
         overrides: &mut Overrides,
         persister: Option<&Persister>,
     ) {
@@ -858,19 +778,13 @@ impl Link<'_> {
         match msg {
             MavMessage::TIMESYNC(t) if t.tc1 == 0 => {
                 // A request from the peer: answer with our clock.
-                self.send(&MavMessage::TIMESYNC(apm::TIMESYNC_DATA {
-                    tc1: now_mono_ns(t0),
-                    ts1: t.ts1,
-                    target_system: system,
-                    target_component: component,
-                }))
-                .await;
+                self.send(&MavMessage::TIMESYNC(clock.answer(&t, system, component))).await;
             }
             MavMessage::TIMESYNC(_) if !self.is_autopilot(system, component) => {
                 self.stats.foreign_ignored += 1;
             }
             MavMessage::TIMESYNC(t) => {
-                let used = timesync.observe(t.ts1, t.tc1, now_mono_ns(t0));
+                let used = timesync.observe(t.ts1, t.tc1, clock.now_ns());
                 self.stats.timesync_rejected += u64::from(!used);
             }
             MavMessage::PARAM_REQUEST_LIST(r)
@@ -984,33 +898,6 @@ impl Link<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn one_forged_timesync_reply_cannot_move_the_clock_but_a_real_reboot_does() {
-        let mut ts = TimeSync::default();
-        // Replies 1 ms after each request, autopilot clock 5 s ahead.
-        let reply = |ts: &mut TimeSync, t: i64, offset: i64| {
-            ts.requested(t);
-            ts.observe(t, t + 500_000 + offset, t + 1_000_000)
-        };
-        assert!(reply(&mut ts, 1_000_000_000, 5_000_000_000));
-        assert_eq!(ts.offset_ns, Some(5_000_000_000));
-        // A forged clock (tc1 = 1e18 ns), a negative one, and a reply to no recent request.
-        assert!(!reply(&mut ts, 2_000_000_000, 1_000_000_000_000_000_000));
-        ts.requested(3_000_000_000);
-        assert!(!ts.observe(3_000_000_000, -5, 3_001_000_000));
-        // A reply to a request answered already, and to one never made.
-        assert!(!ts.observe(1_000_000_000, 5_000_500_000 + 1_000_000_000, 1_001_000_000));
-        assert!(!ts.observe(3_500_000_000, 8_500_500_000, 3_501_000_000));
-        assert_eq!(ts.offset_ns, Some(5_000_000_000));
-        // An autopilot reboot: its clock restarts, and three consistent replies confirm it.
-        let after = -3_000_000_000;
-        assert!(!reply(&mut ts, 5_000_000_000, after));
-        assert!(!reply(&mut ts, 6_000_000_000, after));
-        assert_eq!(ts.offset_ns, Some(5_000_000_000));
-        assert!(reply(&mut ts, 7_000_000_000, after));
-        assert_eq!(ts.offset_ns, Some(after));
-    }
 
     #[test]
     fn events_that_find_the_queue_full_are_dropped_and_counted() {

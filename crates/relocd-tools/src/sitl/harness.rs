@@ -26,12 +26,26 @@ pub enum ReplayInput {
     Ros2,
 }
 
+/// The flight controller relocd's link talks to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Autopilot {
+    /// The PX4 model ([`super::autopilot`]): PX4's timesync and receiver rules and its EKF2.
+    /// The deterministic replay then also keeps to the wall clock, as the autopilot's clock
+    /// and IMU do.
+    #[default]
+    Px4Model,
+    /// The pymavlink stand-in (`sitl/fc_standin.py`), an independent MAVLink peer that records
+    /// what arrives; the deterministic replay runs as fast as the daemon goes.
+    Standin,
+}
+
 /// How the replay is run.
 #[derive(Clone, Debug)]
 pub struct ReplayOptions {
     pub out: PathBuf,
     pub realtime: bool,
     pub input: ReplayInput,
+    pub autopilot: Autopilot,
     /// The `relocd` binary that runs the daemon.
     pub daemon_bin: PathBuf,
     /// Python with pymavlink, and the stand-in script.
@@ -40,6 +54,13 @@ pub struct ReplayOptions {
     /// `relocd sitl --record`: the daemon records the flight into this MCAP file (the N-th
     /// restarted daemon into `NAME.N.mcap`).
     pub record: Option<PathBuf>,
+}
+
+impl ReplayOptions {
+    /// Whether samples wait for their time on the wall clock.
+    pub fn paced(&self) -> bool {
+        self.realtime || self.autopilot == Autopilot::Px4Model
+    }
 }
 
 /// What was published, for the report.
@@ -320,4 +341,9 @@ pub(super) struct Flown {
     pub(super) last_daemon_keyframes: u64,
     /// Summaries of the daemons stopped at `restart` kidnaps, in order.
     pub(super) earlier: Vec<RunSummary>,
+    /// When the first sample was due on the wall clock (paced replays: each sample `t` after
+    /// the first was due `t` later).
+    pub(super) schedule_origin: Instant,
+    /// The same moment on the UNIX clock (ns), the clock of [`PublishedSample::wall_ns`].
+    pub(super) schedule_origin_wall_ns: i64,
 }

@@ -1,11 +1,13 @@
 //! Software-in-the-loop: a mission (its schema is `relocd_core::mission`) replayed through a
-//! real daemon process, with a flight-controller stand-in, and its report.
+//! real daemon process, with a PX4 autopilot model (or a flight-controller stand-in), and its
+//! report.
 //!
 //! | file | part |
 //! |---|---|
 //! | `sequence.rs` | the mission's stereo sequence (recorded, or rendered and cached) and its VIO |
 //! | `render.rs`, `flight.rs`, `vio_sim.rs` | the synthetic room, the flown trajectory, the simulated VIO |
 //! | `harness.rs` | the processes: stand-in and daemon, the daemon's progress, timeouts |
+//! | `autopilot/` | the PX4 model (its receiver, timesync and EKF2) and the ArduPilot reading |
 //! | `replay.rs` | a mission over iceoryx2, deterministic (lockstep) or in real time |
 //! | `ros2_replay.rs` | a mission as ROS 2 messages through `relocd bridge ros2` |
 //! | `rig.rs` | a daemon fed in lockstep from a file: bags (`bag.rs`) and recordings (`recording.rs`) |
@@ -13,6 +15,7 @@
 //! | `viewpoint.rs` | the viewpoint sweep (`relocd eval viewpoint`) |
 //! | `error.rs` | the SITL's error type |
 
+pub mod autopilot;
 pub mod bag;
 pub mod error;
 pub mod flight;

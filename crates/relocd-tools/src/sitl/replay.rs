@@ -10,10 +10,12 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use super::autopilot::px4_receiver::EvNoise;
+use super::autopilot::{Px4Link, Px4Peer};
 use super::error::{SitlError, io};
 use super::flight::flu_from_imu;
 use super::harness::{
-    DRAIN_TIMEOUT, DaemonWatch, Flown, LINK_FLUSH, PROGRESS_LINE_PERIOD, PublishedSample,
+    Autopilot, DRAIN_TIMEOUT, DaemonWatch, Flown, LINK_FLUSH, PROGRESS_LINE_PERIOD, PublishedSample,
     ReplayInput, ReplayOptions, STEP_TIMEOUT, Service, free_udp_port, progress_subscriber, signal,
     start_daemon, start_standin, wall_ns,
 };
@@ -37,6 +39,19 @@ pub struct ReplayRecord {
     pub earlier: Vec<RunSummary>,
     pub trajectory_csv: PathBuf,
     pub tlog: PathBuf,
+    /// What the PX4 model saw, when it was the autopilot.
+    pub autopilot: Option<AutopilotRecord>,
+}
+
+/// The PX4 model's side of a replay.
+pub struct AutopilotRecord {
+    pub link: Px4Link,
+    /// Where the flight's first sample was due, and the model's start, on its clock (µs).
+    pub flight_origin_us: i64,
+    pub start_us: i64,
+    pub end_us: i64,
+    /// Median delay from a sample's frame time to its publication (ms).
+    pub vio_latency_ms: f64,
 }
 
 /// The `camera.body_*` parameters that place the EuRoC IMU (the calibration's body) in FLU.
@@ -188,7 +203,10 @@ pub fn run_replay(
     let tlog = out.join("flight.tlog");
     let trajectory_csv = out.join("keyframes.csv");
 
-    let mut standin = start_standin(options, port, &tlog)?;
+    let mut peer = match options.autopilot {
+        Autopilot::Standin => Peer::Standin(start_standin(options, port, &tlog)?),
+        Autopilot::Px4Model => Peer::Px4(Px4Peer::start(port, &tlog, EvNoise::default())?),
+    };
     let child = start_daemon(options, &params_file, &trajectory_csv, 0)?;
     let (w, h) = image_size(&seq.frames[0].left)?;
     let progress = progress_subscriber(&params)?;
@@ -226,11 +244,38 @@ pub fn run_replay(
     let replay_s = started.elapsed().as_secs_f64();
     std::thread::sleep(LINK_FLUSH);
     let summary = daemon.stop(&options.daemon_bin)?;
-    if let Some(mut c) = standin.0.take() {
-        // SIGTERM lets it close the .tlog cleanly.
-        signal(&c, "TERM");
-        let _ = c.wait();
-    }
+    let autopilot = match peer {
+        Peer::Standin(ref mut standin) => {
+            if let Some(mut c) = standin.0.take() {
+                // SIGTERM lets it close the .tlog cleanly.
+                signal(&c, "TERM");
+                let _ = c.wait();
+            }
+            None
+        }
+        Peer::Px4(p) => {
+            let clock = p.clock();
+            // The VIO's latency, as a user measures it for EKF2_EV_DELAY: how late each sample
+            // reached the daemon after its frame's time.
+            let t_first = flown.samples.first().map_or(0, |s| s.t_ns);
+            let mut late_ms: Vec<f64> = flown
+                .samples
+                .iter()
+                .map(|s| {
+                    let due = flown.schedule_origin_wall_ns + (s.t_ns - t_first);
+                    (s.wall_ns - due) as f64 * 1e-6
+                })
+                .collect();
+            late_ms.sort_by(f64::total_cmp);
+            Some(AutopilotRecord {
+                vio_latency_ms: late_ms.get(late_ms.len() / 2).copied().unwrap_or(0.0),
+                flight_origin_us: clock.us_at(flown.schedule_origin),
+                start_us: super::autopilot::UPTIME_AT_START_US,
+                end_us: clock.now_us(),
+                link: p.finish()?,
+            })
+        }
+    };
     let mut samples = flown.samples;
     if options.input == ReplayInput::Ros2 {
         // The bridge chose the keyframes: those the daemon kept are in its trajectory.
@@ -250,7 +295,14 @@ pub fn run_replay(
         earlier: flown.earlier,
         trajectory_csv,
         tlog,
+        autopilot,
     })
+}
+
+/// The replay's flight controller.
+enum Peer {
+    Standin(super::harness::Guard),
+    Px4(Px4Peer),
 }
 
 /// Publishes the flight: every VIO sample, and a keyframe every `replay.keyframe_every`
@@ -279,8 +331,11 @@ fn publish_flight(
     let (mut daemon_vio, mut daemon_kf, mut poses_before) = (0u64, 0u64, 0u64);
     let mut earlier = Vec::new();
     let mut off = false;
+    // Paced lockstep (the PX4 model): each VIO sample waits for the daemon, keyframes do not.
+    let background_keyframes = options.paced() && !options.realtime;
+    let mut held: Option<(StereoImages, VioPose)> = None;
     let imu_from_flu = flu_from_imu().inverse();
-    let started = Instant::now();
+    let (started, schedule_origin_wall_ns) = (Instant::now(), wall_ns());
     let mut last_line = Instant::now();
     let decoded = decode_ahead(
         seq.frames
@@ -305,6 +360,15 @@ fn publish_flight(
                 let _ = decoded.recv();
             }
             if !off {
+                if let Some((images, v)) = held.take() {
+                    daemon.wait_for(
+                        |p| p.keyframes_handled >= daemon_kf,
+                        STEP_TIMEOUT,
+                        "a keyframe",
+                    )?;
+                    publish_keyframe(ports, images, &v, w, h)?;
+                    (sent_kf, daemon_kf) = (sent_kf + 1, daemon_kf + 1);
+                }
                 daemon.wait_for(
                     |p| p.keyframes_handled >= daemon_kf,
                     DRAIN_TIMEOUT,
@@ -328,7 +392,7 @@ fn publish_flight(
             print(&format!("replay: {t_s:.1} s: daemon started again"));
             (daemon_vio, daemon_kf, off) = (0, 0, false);
         }
-        if options.realtime {
+        if options.paced() {
             let due = Duration::from_nanos((frame.t_ns - t_first).max(0) as u64);
             if let Some(wait) = due.checked_sub(started.elapsed()) {
                 std::thread::sleep(wait);
@@ -369,15 +433,38 @@ fn publish_flight(
             let images = decoded
                 .recv()
                 .map_err(|_| SitlError::Setup("the image decoder stopped".to_string()))??;
-            publish_keyframe(ports, images, v, w, h)?;
-            sent_kf += 1;
-            daemon_kf += 1;
-            if !options.realtime {
-                daemon.wait_for(
-                    |p| p.keyframes_handled >= daemon_kf,
-                    STEP_TIMEOUT,
-                    "a keyframe",
-                )?;
+            if background_keyframes {
+                // The VIO goes on while the daemon works on a keyframe; a keyframe due while
+                // the one before is still being handled waits for it, and the VIO waits only
+                // when a third comes due.
+                if let Some((older, ov)) = held.take() {
+                    daemon.wait_for(
+                        |p| p.keyframes_handled >= daemon_kf,
+                        STEP_TIMEOUT,
+                        "a keyframe",
+                    )?;
+                    publish_keyframe(ports, older, &ov, w, h)?;
+                    (sent_kf, daemon_kf) = (sent_kf + 1, daemon_kf + 1);
+                }
+                held = Some((images, v.clone()));
+            } else {
+                publish_keyframe(ports, images, v, w, h)?;
+                sent_kf += 1;
+                daemon_kf += 1;
+                if !options.realtime {
+                    daemon.wait_for(
+                        |p| p.keyframes_handled >= daemon_kf,
+                        STEP_TIMEOUT,
+                        "a keyframe",
+                    )?;
+                }
+            }
+        }
+        if held.is_some() && daemon.latest.keyframes_handled >= daemon_kf {
+            if let Some((images, v)) = held.take() {
+                publish_keyframe(ports, images, &v, w, h)?;
+                sent_kf += 1;
+                daemon_kf += 1;
             }
         }
         if last_line.elapsed() >= PROGRESS_LINE_PERIOD {
@@ -391,11 +478,18 @@ fn publish_flight(
             daemon.poll()?;
         }
     }
+    if let Some((images, v)) = held.take() {
+        daemon.wait_for(|p| p.keyframes_handled >= daemon_kf, STEP_TIMEOUT, "a keyframe")?;
+        publish_keyframe(ports, images, &v, w, h)?;
+        (sent_kf, daemon_kf) = (sent_kf + 1, daemon_kf + 1);
+    }
     Ok(Flown {
         samples,
         keyframes: sent_kf,
         last_daemon_keyframes: daemon_kf,
         earlier,
+        schedule_origin: started,
+        schedule_origin_wall_ns,
     })
 }
 

@@ -13,6 +13,8 @@ use std::path::Path;
 use mavlink::dialects::ardupilotmega::MavMessage;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
+use super::autopilot::ardupilot::{self, ArduPilotFigures};
+use super::autopilot::evaluate::{self, AutopilotFigures, ErrorSeries, OutputView};
 use super::error::SitlError;
 use super::harness::PublishedSample;
 use super::replay::ReplayRecord;
@@ -108,6 +110,11 @@ pub struct SitlReport {
     pub ate_output_map_m: Option<f64>,
     /// The last daemon's map figures (load time, keyframes loaded and written).
     pub map: Option<relocd_flight::daemon::map::MapStats>,
+    /// PX4's EKF2 fed by relocd's stream (the PX4 model was the autopilot); null with the
+    /// stand-in.
+    pub autopilot: Option<AutopilotFigures>,
+    /// What ArduPilot's MAVLink side would take of the same stream (read from its source).
+    pub ardupilot: ArduPilotFigures,
     pub timing: TimingFigures,
 }
 
@@ -265,6 +272,12 @@ pub fn build_report(
     // The online output as the autopilot received it.
     let records = read_tlog(&record.tlog)?;
     let outputs = output_poses(&records);
+    let ardupilot = ardupilot::check(
+        records
+            .iter()
+            .filter(|r| r.component == RELOCD_COMPONENT)
+            .map(|r| (r.t_us as i64, &r.message)),
+    );
     let matched = match_outputs(samples, &outputs, realtime);
     let online = merged_outputs(&matched, &stages, corrected.reference0);
     let output = output_figures(&matched, &online)?;
@@ -291,7 +304,20 @@ pub fn build_report(
         &stages.loops,
         &by_time,
     )?;
-    plot_errors(&out.join("error.png"), &matched, mission, t0, &online)?;
+    let (autopilot, ekf_errors) = match &record.autopilot {
+        Some(a) => {
+            let online_samples: Vec<&PublishedSample> = online.iter().map(|(s, _)| *s).collect();
+            let view = OutputView {
+                online: &online_samples,
+                truth_from_reference: output.align,
+                merges_s: kidnaps.iter().filter_map(|k| k.merged_s).collect(),
+            };
+            let (f, series) = evaluate::evaluate(mission, seq, a, &view)?;
+            (Some(f), series)
+        }
+        None => (None, Vec::new()),
+    };
+    plot_errors(&out.join("error.png"), &matched, mission, t0, &online, &ekf_errors)?;
 
     let map = map_figures(mission, &kidnaps, &rows, &online, &by_time, &stages, t0)?;
     let summary = &summary;
@@ -337,6 +363,8 @@ pub fn build_report(
         map_relocalization_delay_s: map.delay_s,
         ate_output_map_m: map.ate_output_m,
         map: stages.map.clone(),
+        autopilot,
+        ardupilot,
         timing: TimingFigures {
             replay_s: record.replay_s,
             realtime_factor: flight_s / record.replay_s.max(1e-9),
@@ -602,6 +630,8 @@ fn merged_outputs<'a>(
 /// Accuracy and `reset_counter` behaviour of the output the autopilot received.
 struct OutputFigures {
     ate_m: Option<f64>,
+    /// truth ← reference, the alignment behind `ate_m`.
+    align: Option<Isometry3<f64>>,
     rpe_m: Option<f64>,
     reset_steps: u64,
     /// Jumps of the sent pose beyond [`JUMP_M`] with no `reset_counter` step.
@@ -614,18 +644,20 @@ fn output_figures(
 ) -> Result<OutputFigures, SitlError> {
     let est: Vec<Isometry3<f64>> = online.iter().map(|(_, o)| o.ref_from_body).collect();
     let truth: Vec<Isometry3<f64>> = online.iter().map(|(s, _)| s.truth_from_body).collect();
-    let (ate_m, rpe_m) = if est.len() >= 3 {
+    let (ate_m, align, rpe_m) = if est.len() >= 3 {
         let t: Vec<i64> = online.iter().map(|(s, _)| s.t_ns).collect();
         let group: Vec<u32> = online
             .iter()
             .map(|(_, o)| u32::from(o.reset_counter))
             .collect();
+        let (ate_m, align) = ate(&est, &truth)?;
         (
-            Some(ate(&est, &truth)?.0),
+            Some(ate_m),
+            Some(align),
             Some(rms(&rpe_squares(&est, &truth, &group, &t))),
         )
     } else {
-        (None, None)
+        (None, None, None)
     };
     let (mut reset_steps, mut unflagged_jumps) = (0, 0);
     for pair in matched.windows(2) {
@@ -644,6 +676,7 @@ fn output_figures(
     }
     Ok(OutputFigures {
         ate_m,
+        align,
         rpe_m,
         reset_steps,
         unflagged_jumps,
@@ -807,13 +840,15 @@ fn plot_trajectory(
 }
 
 /// Position error of the online output over flight time (after the output's alignment),
-/// with the kidnap windows shaded.
+/// beside the autopilot's EKF estimate (same alignment) when the PX4 model ran, with the
+/// kidnap windows shaded.
 fn plot_errors(
     path: &Path,
     matched: &[(&PublishedSample, &OutputPose)],
     mission: &Mission,
     t0: i64,
     online: &[(&PublishedSample, &OutputPose)],
+    ekf_errors: &ErrorSeries,
 ) -> Result<(), SitlError> {
     let est: Vec<Isometry3<f64>> = online.iter().map(|(_, o)| o.ref_from_body).collect();
     let truth: Vec<Isometry3<f64>> = online.iter().map(|(s, _)| s.truth_from_body).collect();
@@ -853,20 +888,28 @@ fn plot_errors(
         }
         last = Some(m);
     }
-    let series = [
+    let mut series = vec![
         plot::Series {
-            label: "merged into the first world".to_string(),
+            label: "relocd's output, merged into the first world".to_string(),
             colour: plot::colour(1),
             width_px: 2,
             lines: merged,
         },
         plot::Series {
-            label: "not merged yet (own frame, clipped)".to_string(),
+            label: "relocd's output, not merged yet (own frame, clipped)".to_string(),
             colour: plot::colour(2),
             width_px: 2,
             lines: unmerged,
         },
     ];
+    if !ekf_errors.is_empty() {
+        series.push(plot::Series {
+            label: "PX4 EKF2's estimate (clipped)".to_string(),
+            colour: plot::colour(3),
+            width_px: 1,
+            lines: vec![ekf_errors.iter().map(|&(t, e)| (t, e.min(e_max))).collect()],
+        });
+    }
     let bands = [plot::Band {
         label: "kidnap (camera blocked)".to_string(),
         x: mission.kidnaps.iter().map(|k| k.start_s..k.end_s).collect(),
@@ -937,6 +980,19 @@ pub fn summary_lines(r: &SitlReport) -> Vec<String> {
             opt(r.map.as_ref().map(|m| m.load_s)),
         ));
     }
+    if let Some(a) = &r.autopilot {
+        lines.push(format!(
+            "autopilot ({}): ATE {} m, EV fused {}, rejected {} ({} outside kidnaps), position resets {} ({} forced) for {} reset_counter steps, step to reset {} s, merge to agree {} s, max error while kidnapped {} m; timesync converged at {} s",
+            a.estimator, opt(a.ate_m), a.ev_fused, a.ev_rejected, a.ev_rejected_outside_kidnaps,
+            a.position_resets, a.forced_resets, a.reset_steps, opt(a.max_step_to_reset_s),
+            opt(a.merge_to_agree_s), opt(a.max_error_in_kidnap_m), opt(a.timesync_converged_s)
+        ));
+    }
+    let ap = &r.ardupilot;
+    lines.push(format!(
+        "ArduPilot (read from its source): {} poses taken, {} ODOMETRY dropped for their frames, {} dropped for rate, {} resets",
+        ap.accepted, ap.dropped_for_frame, ap.dropped_for_rate, ap.resets
+    ));
     lines.push(format!(
         "timing: replay {:.1} s, {:.1}x real time, daemon {:.2} cores, peak RSS {:.0} MB, {:.0} bytes per keyframe",
         r.timing.replay_s, r.timing.realtime_factor, r.timing.daemon_cpu_cores, r.timing.peak_rss_mb, r.bytes_per_keyframe

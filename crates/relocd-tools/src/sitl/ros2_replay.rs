@@ -19,7 +19,7 @@ use super::error::SitlError;
 use super::flight::flu_from_imu;
 use super::harness::{
     DRAIN_TIMEOUT, DaemonWatch, Flown, Guard, PROGRESS_LINE_PERIOD, PublishedSample, ReplayOptions,
-    signal,
+    signal, wall_ns,
 };
 use super::sequence::Sequence;
 use super::vio_sim::VioPose;
@@ -192,7 +192,7 @@ pub(super) fn fly(
                 source: e,
             })?,
     ));
-    let started = Instant::now();
+    let (started, schedule_origin_wall_ns) = (Instant::now(), wall_ns());
     let mut last_line = Instant::now();
     loop {
         daemon.poll()?;
@@ -282,6 +282,8 @@ pub(super) fn fly(
         keyframes: counters.keyframes_published,
         last_daemon_keyframes: counters.keyframes_published,
         earlier: Vec::new(),
+        schedule_origin: started,
+        schedule_origin_wall_ns,
     })
 }
 
