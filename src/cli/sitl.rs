@@ -63,6 +63,10 @@ pub struct ReplayArgs {
     /// as fast as the daemon; the default with ros2).
     #[arg(long, value_enum)]
     autopilot: Option<AutopilotArg>,
+    /// The relocd binary that runs the daemon (default: this one): another build flown
+    /// through the same replay and autopilot, to compare them.
+    #[arg(long)]
+    daemon: Option<PathBuf>,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -291,6 +295,9 @@ fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
     };
     let mut options = replay_options(out.clone(), realtime, input, autopilot)?;
     options.record = args.record.clone();
+    if let Some(daemon) = args.daemon.clone() {
+        options.daemon_bin = daemon;
+    }
     let record = replay::run_replay(&mission, &seq, &vio, &options, &mut |l| println!("{l}"))
         .context("replaying the mission through the daemon")?;
     let r = report::build_report(&mission, &seq, &record, realtime, &out)

@@ -306,7 +306,8 @@ pub fn build_report(
     )?;
     let (autopilot, ekf_errors) = match &record.autopilot {
         Some(a) => {
-            let online_samples: Vec<&PublishedSample> = online.iter().map(|(s, _)| *s).collect();
+            let online_samples: Vec<(&PublishedSample, u8)> =
+                online.iter().map(|(s, o)| (*s, o.reset_counter)).collect();
             let view = OutputView {
                 online: &online_samples,
                 truth_from_reference: output.align,

@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 
 use nalgebra::{Isometry3, Point3, Vector3};
 
+use super::EvArrival;
 use super::ekf::{self, EkfSettings, EkfTrace};
 use super::imu::{self, ImuNoise, SmoothTruth};
 use crate::sitl::error::SitlError;
@@ -46,7 +47,8 @@ pub struct AutopilotFigures {
     pub ev_rejected_outside_kidnaps: u64,
     /// The EKF's horizontal position resets after its first alignment to vision.
     pub position_resets: u64,
-    /// Of those, resets no `reset_counter` step explains (fusion failing).
+    /// Of those, resets that neither a `reset_counter` step nor vision returning after a gap
+    /// explains: fusion failing.
     pub forced_resets: u64,
     /// `reset_counter` steps in the stream, and the longest from a step to its reset (s).
     pub reset_steps: u64,
@@ -58,6 +60,16 @@ pub struct AutopilotFigures {
     pub max_error_in_kidnap_m: Option<f64>,
     /// Pose messages that never reached the EKF, by reason.
     pub not_for_ekf: BTreeMap<String, u64>,
+    /// The same stream with every `reset_counter` step withheld.
+    pub steps_withheld: WithheldFigures,
+}
+
+/// What EKF2 does with the stream when relocd does not step `reset_counter`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct WithheldFigures {
+    pub ev_rejected_outside_kidnaps: u64,
+    pub position_resets: u64,
+    pub forced_resets: u64,
 }
 
 /// The EKF's position error against the truth over flight time, for the error plot.
@@ -65,8 +77,9 @@ pub type ErrorSeries = Vec<(f64, f64)>;
 
 /// What [`evaluate`] needs of the report.
 pub struct OutputView<'a> {
-    /// Output samples the output ATE covers.
-    pub online: &'a [&'a PublishedSample],
+    /// Output samples the output ATE covers, with the `reset_counter` of the pose sent for
+    /// each.
+    pub online: &'a [(&'a PublishedSample, u8)],
     /// truth ← relocd's reference frame (ENU), from the output ATE's alignment.
     pub truth_from_reference: Option<Isometry3<f64>>,
     /// Flight times of the merges of the flown world (s).
@@ -78,14 +91,19 @@ fn enu_from_ned(p: [f32; 3]) -> Vector3<f64> {
     frames::vector_ned_from_enu(&Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
 }
 
-/// Runs the EKF over the flight and measures it.
+/// Runs the EKF over the flight and measures it; also over the same stream with every
+/// `reset_counter` held at its first value, to show what the steps are for.
 pub fn evaluate(
     mission: &Mission,
     seq: &Sequence,
     record: &AutopilotRecord,
     view: &OutputView,
 ) -> Result<(AutopilotFigures, ErrorSeries), SitlError> {
-    let t_first = seq.frames.first().map(|f| f.t_ns).ok_or_else(|| SitlError::Setup("no frames".into()))?;
+    let t_first = seq
+        .frames
+        .first()
+        .map(|f| f.t_ns)
+        .ok_or_else(|| SitlError::Setup("the sequence has no frames".into()))?;
     let imu_from_flu = flu_from_imu().inverse();
     let knots: Vec<(f64, Isometry3<f64>)> = seq
         .frames
@@ -97,59 +115,53 @@ pub fn evaluate(
     let flight_s = |t_us: i64| (t_us - origin) as f64 * 1e-6;
     // The autopilot was up before the flight: 10 s on the ground first.
     let start_us = (record.start_us - 10_000_000).max(0) as u64;
-    let samples = imu::synthesise(&truth, origin, start_us, record.end_us.max(0) as u64, &ImuNoise::default(), IMU_SEED);
-    let settings = EkfSettings { ev_ctrl: EV_CTRL, ev_delay_ms: record.vio_latency_ms.round() as f32 };
-    let trace = ekf::run(&samples, &record.link.ev, &settings, origin)?;
+    let imu = imu::synthesise(
+        &truth,
+        origin,
+        start_us,
+        record.end_us.max(0) as u64,
+        &ImuNoise::default(),
+        IMU_SEED,
+    );
+    let settings = EkfSettings {
+        ev_ctrl: EV_CTRL,
+        ev_delay_ms: record.vio_latency_ms.round() as f32,
+    };
+    let ev = &record.link.ev;
+    let trace = ekf::run(&imu, ev, &settings, origin)?;
+    let in_kidnap =
+        |t_s: f64| mission.kidnaps.iter().any(|k| t_s >= k.start_s && t_s <= k.end_s);
+    let rejected_outside = |t: &EkfTrace| {
+        t.checks.iter().filter(|c| c.rejected && !in_kidnap(flight_s(c.t_us))).count() as u64
+    };
 
-    let in_kidnap = |t_s: f64| mission.kidnaps.iter().any(|k| t_s >= k.start_s && t_s <= k.end_s);
-    let fused = trace.checks.iter().filter(|c| c.fused).count() as u64;
-    let rejected: Vec<f64> = trace.checks.iter().filter(|c| c.rejected).map(|c| flight_s(c.t_us)).collect();
-
-    let steps = reset_steps(record);
-    let (position_resets, forced_resets, max_step_to_reset_s) = classify_resets(&trace, &steps, record);
+    let steps = reset_steps(ev);
+    let resets = classify_resets(&trace, ev, &steps);
     let merge_to_agree_s = view
         .merges_s
         .iter()
         .filter_map(|&m| {
-            let step = steps.iter().copied().find(|&s| flight_s(record.link.ev[s].arrival_us) >= m)?;
-            agree_after(&trace, record, step)
+            let step = steps.iter().copied().find(|&s| flight_s(ev[s].arrival_us) >= m)?;
+            agree_after(&trace, ev, step)
         })
         .reduce(f64::max);
 
     let align = view.truth_from_reference;
     let error_at = |t_us: i64| -> Option<f64> {
-        let p = trace.at(t_us)?;
-        let a = align?;
-        let truth_p = truth.pose(flight_s(t_us)).translation.vector;
-        Some(((a * Point3::from(enu_from_ned(p))).coords - truth_p).norm())
+        let p = (align? * Point3::from(enu_from_ned(trace.at(t_us)?))).coords;
+        Some((p - truth.pose(flight_s(t_us)).translation.vector).norm())
     };
-    // From a step until the EKF's reset that takes it, the EKF is still in the frame before;
-    // the ATE covers the samples after that, as the output ATE covers merged samples.
-    let step_us: Vec<i64> = steps.iter().map(|&i| record.link.ev[i].arrival_us).collect();
-    let first_ev_us = record.link.ev.first().map_or(i64::MAX, |a| a.arrival_us);
-    // A sample's own pose arrives a few ms after its time: a step within this is its own.
-    const OWN_POSE_US: i64 = 25_000;
-    let taken = |t_us: i64| {
-        let since = step_us
-            .iter()
-            .copied()
-            .filter(|&s| s <= t_us + OWN_POSE_US)
-            .max()
-            .unwrap_or(first_ev_us);
-        trace.resets_us.iter().any(|&r| r >= since && r <= t_us)
-    };
-    let ate_m = (!view.online.is_empty() && align.is_some()).then(|| {
+    let ate_m = align.map(|a| {
         let sq: Vec<f64> = view
             .online
             .iter()
-            .filter_map(|s| {
+            .filter_map(|&(s, counter)| {
                 let t_us = origin + (s.t_ns - t_first) / 1000;
-                if !taken(t_us) {
+                if !in_outputs_frame(&trace, ev, counter, t_us) {
                     return None;
                 }
-                let p = trace.at(t_us)?;
-                let e = (align? * Point3::from(enu_from_ned(p))).coords - s.truth_from_body.translation.vector;
-                Some(e.norm_squared())
+                let p = (a * Point3::from(enu_from_ned(trace.at(t_us)?))).coords;
+                Some((p - s.truth_from_body.translation.vector).norm_squared())
             })
             .collect();
         (sq.iter().sum::<f64>() / sq.len().max(1) as f64).sqrt()
@@ -161,7 +173,24 @@ pub fn evaluate(
         .filter(|e| e.t_us >= origin)
         .filter_map(|e| Some((flight_s(e.t_us), error_at(e.t_us)?)))
         .collect();
-    let max_error_in_kidnap_m = series.iter().filter(|(t, _)| in_kidnap(*t)).map(|(_, e)| *e).reduce(f64::max);
+    let max_error_in_kidnap_m = series
+        .iter()
+        .filter(|(t, _)| in_kidnap(*t))
+        .map(|(_, e)| *e)
+        .reduce(f64::max);
+
+    // The same stream without its steps.
+    let held: Vec<EvArrival> = ev
+        .iter()
+        .map(|a| {
+            let mut a = *a;
+            a.sample.reset_counter = ev[0].sample.reset_counter;
+            a
+        })
+        .collect();
+    let withheld = ekf::run(&imu, &held, &settings, origin)?;
+    let withheld_resets = classify_resets(&withheld, &held, &[]);
+
     Ok((
         AutopilotFigures {
             estimator: "PX4 EKF2 (crate ekf2 0.1.0, PX4-Autopilot 3aa499d)".to_string(),
@@ -169,47 +198,92 @@ pub fn evaluate(
             timesync_converged_s: record.link.converged_at_us.map(flight_s),
             timesync_offset_s: record.link.offset_us as f64 * 1e-6,
             ate_m,
-            ev_fused: fused,
-            ev_rejected: rejected.len() as u64,
-            ev_rejected_outside_kidnaps: rejected.iter().filter(|t| !in_kidnap(**t)).count() as u64,
-            position_resets,
-            forced_resets,
+            ev_fused: trace.checks.iter().filter(|c| c.fused).count() as u64,
+            ev_rejected: trace.checks.iter().filter(|c| c.rejected).count() as u64,
+            ev_rejected_outside_kidnaps: rejected_outside(&trace),
+            position_resets: resets.all,
+            forced_resets: resets.forced,
             reset_steps: steps.len() as u64,
-            max_step_to_reset_s,
+            max_step_to_reset_s: resets.worst_step_to_reset_s,
             merge_to_agree_s,
             max_error_in_kidnap_m,
             not_for_ekf: record.link.not_for_ekf.clone(),
+            steps_withheld: WithheldFigures {
+                ev_rejected_outside_kidnaps: rejected_outside(&withheld),
+                position_resets: withheld_resets.all,
+                forced_resets: withheld_resets.forced,
+            },
         },
         series,
     ))
 }
 
-/// Indices (into the arrivals) of the samples whose `reset_counter` differs from the one
-/// before.
-fn reset_steps(record: &AutopilotRecord) -> Vec<usize> {
-    let ev = &record.link.ev;
-    (1..ev.len()).filter(|&i| ev[i].sample.reset_counter != ev[i - 1].sample.reset_counter).collect()
+/// Indices of the arrivals whose `reset_counter` differs from the one before.
+fn reset_steps(ev: &[EvArrival]) -> Vec<usize> {
+    (1..ev.len())
+        .filter(|&i| ev[i].sample.reset_counter != ev[i - 1].sample.reset_counter)
+        .collect()
 }
 
-/// (resets after the first alignment, those no step explains, the longest step-to-reset).
-fn classify_resets(trace: &EkfTrace, steps: &[usize], record: &AutopilotRecord) -> (u64, u64, Option<f64>) {
+/// The EKF's horizontal position resets after its first alignment to vision.
+struct Resets {
+    all: u64,
+    /// Neither at a `reset_counter` step nor at vision coming back after a gap (EKF2 starts
+    /// vision fusion afresh then): fusion failing.
+    forced: u64,
+    worst_step_to_reset_s: Option<f64>,
+}
+
+/// A gap in the stream this long stops EKF2's vision fusion (`2 * EV_MAX_INTERVAL` in
+/// `ev_control.cpp`): the next samples start it again, with a reset.
+const GAP_US: i64 = 400_000;
+
+fn classify_resets(trace: &EkfTrace, ev: &[EvArrival], steps: &[usize]) -> Resets {
+    let first_ev_us = ev.first().map_or(i64::MAX, |a| a.arrival_us);
     // The EKF's own start and its first alignment to vision are not resets of the flight.
-    let first_ev_us = record.link.ev.first().map_or(i64::MAX, |a| a.arrival_us);
-    let resets: Vec<i64> = trace.resets_us.iter().copied().filter(|&r| r > first_ev_us).skip(1).collect();
-    let step_us: Vec<i64> = steps.iter().map(|&i| record.link.ev[i].arrival_us).collect();
-    let explained = |r: i64| step_us.iter().any(|&s| r >= s && ((r - s) as f64) * 1e-6 <= RESET_MATCH_S);
-    let forced = resets.iter().filter(|&&r| !explained(r)).count() as u64;
-    let worst = step_us
+    let resets: Vec<i64> =
+        trace.resets_us.iter().copied().filter(|&r| r > first_ev_us).skip(1).collect();
+    let step_us: Vec<i64> = steps.iter().map(|&i| ev[i].arrival_us).collect();
+    let restart_us: Vec<i64> = (1..ev.len())
+        .filter(|&i| ev[i].arrival_us - ev[i - 1].arrival_us >= GAP_US)
+        .map(|i| ev[i].arrival_us)
+        .collect();
+    let near = |r: i64, events: &[i64]| {
+        events.iter().any(|&s| r >= s && ((r - s) as f64) * 1e-6 <= RESET_MATCH_S)
+    };
+    Resets {
+        all: resets.len() as u64,
+        forced: resets.iter().filter(|&&r| !near(r, &step_us) && !near(r, &restart_us)).count()
+            as u64,
+        worst_step_to_reset_s: step_us
+            .iter()
+            .filter_map(|&s| resets.iter().find(|&&r| r >= s).map(|&r| (r - s) as f64 * 1e-6))
+            .reduce(f64::max),
+    }
+}
+
+/// Whether at `t_us` the EKF has taken relocd's step to `counter` (its reset came after the
+/// first sample with that counter), so that it is in the frame of the output sent with it.
+fn in_outputs_frame(trace: &EkfTrace, ev: &[EvArrival], counter: u8, t_us: i64) -> bool {
+    let Some(since) = ev
         .iter()
-        .filter_map(|&s| resets.iter().find(|&&r| r >= s).map(|&r| (r - s) as f64 * 1e-6))
-        .reduce(f64::max);
-    (resets.len() as u64, forced, worst)
+        .take_while(|a| a.arrival_us <= t_us + 1_000_000)
+        .enumerate()
+        .filter(|(i, a)| {
+            a.sample.reset_counter == counter
+                && (*i == 0 || ev[i - 1].sample.reset_counter != counter)
+        })
+        .map(|(_, a)| a.arrival_us)
+        .last()
+    else {
+        return false;
+    };
+    trace.resets_us.iter().any(|&r| r >= since && r <= t_us)
 }
 
 /// From the step at arrival `step` to the first sample after it that the EKF's estimate
 /// matches within [`AGREE_M`] (s); none when it never does before the next step.
-fn agree_after(trace: &EkfTrace, record: &AutopilotRecord, step: usize) -> Option<f64> {
-    let ev = &record.link.ev;
+fn agree_after(trace: &EkfTrace, ev: &[EvArrival], step: usize) -> Option<f64> {
     let t0 = ev[step].arrival_us;
     ev[step..]
         .iter()
