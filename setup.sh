@@ -77,4 +77,7 @@ if [ "$(cargo deb --version 2>/dev/null)" != "cargo-deb $CARGO_DEB_VERSION" ]; t
 else
   echo "setup: cargo-deb present"
 fi
+# Every locked crate, for all targets: the layering test reads the whole graph with
+# `cargo metadata --offline`, which a build for this machine alone does not download.
+cargo fetch --locked -q
 echo "setup: done"

@@ -42,8 +42,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 TARGET_SYSTEM, TARGET_COMPONENT = 1, 197
-# The stand-in's "autopilot clock" runs this far ahead of its monotonic clock, so a test can
-# tell a TIMESYNC-mapped time_usec from an unmapped one.
+# The stand-in's "autopilot clock" runs this far ahead of its monotonic clock, so that a test
+# can tell a pose stamped in relocd's clock (as it must be) from one in the autopilot's.
 CLOCK_OFFSET_NS = 5_000_000_000
 
 

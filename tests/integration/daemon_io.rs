@@ -65,13 +65,13 @@ fn udp_vision_position_estimate_frames_rate_heartbeat_and_reset_counter() {
                 && (cov[6].as_f64().unwrap_or(0.0) - 0.01).abs() < 1e-6
         );
     }
-    // TIMESYNC: once the stand-in answered, time_usec is in its clock (monotonic + 5 s), and
-    // the pose left us within a few ms of its arrival.
-    let synced = autopilot_clock_error_ns(&vpe, 2.0);
-    assert!(!synced.is_empty());
+    // time_usec is relocd's own clock (the one its TIMESYNC requests carry), also once the
+    // stand-in's answers gave it the autopilot's: the pose left within a few ms of its arrival.
+    let own = own_clock_error_ns(&msgs, &vpe, 2.0);
+    assert!(!own.is_empty());
     assert!(
-        synced.iter().all(|d| d.abs() < 30e6),
-        "time_usec off the autopilot clock by {synced:?} ns"
+        own.iter().all(|d| d.abs() < 30e6),
+        "time_usec off relocd's own clock by {own:?} ns"
     );
     // reset_counter: 0 during session 1, 1 after the re-initialisation, and no other steps.
     let resets: Vec<u64> = vpe

@@ -63,13 +63,13 @@ fn only_the_autopilot_and_the_ground_station_steer() {
     let saved = params_after(&params);
     assert!((saved.place_recognition.threshold - 0.7).abs() < 1e-6);
     assert_eq!(saved.vio.kidnap_min_feat, 25);
-    // Every pose stays on the autopilot's clock (monotonic + 5 s), never the forged 1e18 ns.
+    // Every pose stays on relocd's own clock; a forged reply moves nothing the autopilot sees.
     let vpe = of_type(&msgs, "VISION_POSITION_ESTIMATE");
-    let late = autopilot_clock_error_ns(&vpe, 1.0);
+    let late = own_clock_error_ns(&msgs, &vpe, 1.0);
     assert!(!late.is_empty(), "no poses after the forged reply");
     assert!(
         late.iter().all(|d| d.abs() < 30e6),
-        "time_usec moved off the autopilot clock: {late:?} ns"
+        "time_usec moved off relocd's clock: {late:?} ns"
     );
 }
 
@@ -123,13 +123,13 @@ fn with_signing_only_the_right_key_steers_and_replays_and_stale_streams_are_refu
     assert!((p.place_recognition.threshold - 0.7).abs() < 1e-6);
     assert_eq!(p.vio.kidnap_min_feat, 30, "the replayed 25 must not win");
     // relocd signs what it sends: pymavlink verified its poses, TIMESYNC and replies, whose
-    // time stays on the autopilot's clock.
+    // time stays on relocd's own clock.
     let poses = of_type(&msgs, "VISION_POSITION_ESTIMATE");
     assert!(poses.len() > 20, "only {} signed poses", poses.len());
-    let late = autopilot_clock_error_ns(&poses, 1.5);
+    let late = own_clock_error_ns(&msgs, &poses, 1.5);
     assert!(
         !late.is_empty() && late.iter().all(|d| d.abs() < 30e6),
-        "time_usec off the autopilot clock: {late:?} ns"
+        "time_usec off relocd's clock: {late:?} ns"
     );
     let counters = signing_counters(&msgs);
     assert_eq!(counters["badsig"], 0, "{counters}");

@@ -5,6 +5,7 @@
 mod common;
 mod geometry_support;
 
+mod autopilot_model;
 mod bridge_ros2;
 mod cli_place;
 mod daemon_io;

@@ -1,6 +1,8 @@
 //! End to end: the default mission (one minute in the rendered room, three kidnaps, one of them
-//! chained) replayed through a real `relocd run` over iceoryx2, with a pymavlink stand-in as the
-//! flight controller, twice in deterministic mode. Needs ./setup.sh (textures, model, .venv).
+//! chained) replayed through a real `relocd run` over iceoryx2: once with the PX4 model as the
+//! flight controller (PX4's EKF2 fusing relocd's stream, the replay on the wall clock), and
+//! twice with the pymavlink stand-in in deterministic lockstep. Needs ./setup.sh (textures,
+//! model, .venv).
 
 use std::path::Path;
 
@@ -37,6 +39,27 @@ fn default_mission_recovers_every_kidnap_through_the_real_daemon() {
     assert_eq!(r["reset_steps"], 6, "{r}");
     assert_eq!(r["unflagged_jumps"], 0, "{r}");
     assert!(f("bytes_per_keyframe") > 0.0 && f("bytes_per_keyframe") <= 64.0 * 1024.0);
+
+    // What PX4's EKF2 made of the stream: on the truth, no gate rejections outside the
+    // kidnaps, one reset per step and nothing forced, and agreement soon after each merge.
+    let a = &r["autopilot"];
+    let af = |k: &str| a[k].as_f64().unwrap_or_else(|| panic!("autopilot.{k} in {a}"));
+    assert!(af("ate_m") <= 0.05, "{a}");
+    assert_eq!(a["ev_rejected_outside_kidnaps"], 0, "{a}");
+    assert_eq!(a["reset_steps"], 6, "{a}");
+    assert_eq!(a["position_resets"], 6, "{a}");
+    assert!(af("max_step_to_reset_s") <= 0.3, "{a}");
+    assert_eq!(a["forced_resets"], 0, "{a}");
+    assert!(af("merge_to_agree_s") <= 0.5, "{a}");
+    assert!(af("ev_fused") > 1000.0, "{a}");
+    // PX4's timesync converged within the flight: the stamps after it went through its offset.
+    assert!(af("timesync_converged_s") < 55.0, "{a}");
+    // The same stream with the steps withheld: PX4 rejects the jumps, then forces a reset.
+    let w = &a["steps_withheld"];
+    assert!(w["ev_rejected_outside_kidnaps"].as_u64().unwrap_or(0) > 0, "{w}");
+    assert!(w["forced_resets"].as_u64().unwrap_or(0) >= 1, "{w}");
+    // ArduPilot's reading of the same stream takes every pose.
+    assert_eq!(r["ardupilot"]["dropped_for_frame"], 0, "{r}");
     for file in [
         "report.json",
         "flight.tlog",
@@ -51,22 +74,32 @@ fn default_mission_recovers_every_kidnap_through_the_real_daemon() {
 
 #[test]
 fn default_mission_repeats_exactly_in_deterministic_mode() {
+    // With the stand-in, each message waits for the daemon (the PX4 model's run keeps to the
+    // wall clock instead, so its figures differ a little from run to run).
     let dir = tempfile::tempdir().expect("tempdir");
-    let second = {
+    let (first, second) = {
         let _cpu = common::cpu(0.7);
-        common::sitl_report("missions/default.yaml", dir.path(), &[])
+        let run = |name: &str| {
+            common::sitl_report(
+                "missions/default.yaml",
+                &dir.path().join(name),
+                &["--autopilot", "standin"],
+            )
+        };
+        (run("first"), run("second"))
     };
-    let (_, first) = common::default_mission();
-    // The same report again, apart from the wall-clock figures, and the autopilot's view:
-    // PX4's timesync and EKF2 see each message at the moment it arrived.
+    assert_eq!(first["mode"], "deterministic");
+    assert_eq!(first["autopilot"], Value::Null);
+    // The same report again, apart from the wall-clock figures and ArduPilot's reading, which
+    // takes each pose's arrival time.
     let strip = |v: &Value| {
         let mut v = v.clone();
-        for k in ["timing", "realtime_factor", "peak_rss_mb", "autopilot", "ardupilot"] {
+        for k in ["timing", "realtime_factor", "peak_rss_mb", "ardupilot"] {
             v.as_object_mut().expect("object").remove(k);
         }
         v
     };
-    assert_eq!(strip(first), strip(&second));
+    assert_eq!(strip(&first), strip(&second));
 }
 
 /// #18: flight 1 builds the map file; relocd is off while the vehicle is carried; flight 2's

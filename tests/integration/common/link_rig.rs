@@ -122,14 +122,26 @@ pub fn of_type<'a>(msgs: &'a [Value], t: &str) -> Vec<&'a Value> {
     msgs.iter().filter(|m| m["msg"] == t).collect()
 }
 
-/// For each pose received after `after_s`: its `time_usec` minus the stand-in's autopilot clock
-/// at arrival (its monotonic clock + 5 s), in ns.
-pub fn autopilot_clock_error_ns(poses: &[&Value], after_s: f64) -> Vec<f64> {
+/// For each pose received after `after_s`: its `time_usec` minus relocd's own clock at its
+/// arrival, in ns. relocd's clock is read off its TIMESYNC requests (`ts1` is that clock when
+/// sent): their `ts1` minus the stand-in's monotonic arrival time is the clocks' offset (the
+/// smallest, the one with the least delay). Poses are stamped in that clock, as PX4's and
+/// ArduPilot's receivers expect.
+pub fn own_clock_error_ns(msgs: &[Value], poses: &[&Value], after_s: f64) -> Vec<f64> {
+    let offset = msgs
+        .iter()
+        .filter(|m| m["msg"] == "TIMESYNC" && m["tc1"] == 0 && m["src"][1] == 197)
+        .filter_map(|m| Some(m["ts1"].as_f64()? - m["mono_ns"].as_f64()?))
+        .reduce(f64::max);
+    let Some(offset) = offset else {
+        return Vec::new();
+    };
     poses
         .iter()
         .filter(|m| m["t"].as_f64().unwrap_or(0.0) > after_s)
         .map(|m| {
-            m["usec"].as_f64().unwrap_or(0.0) * 1e3 - (m["mono_ns"].as_f64().unwrap_or(0.0) + 5e9)
+            let usec = m["usec"].as_f64().or(m["time_usec"].as_f64()).unwrap_or(0.0);
+            usec * 1e3 - (m["mono_ns"].as_f64().unwrap_or(0.0) + offset)
         })
         .collect()
 }

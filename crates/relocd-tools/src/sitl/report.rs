@@ -329,10 +329,11 @@ pub fn build_report(
     );
     Ok(SitlReport {
         mission: mission.name.clone(),
-        mode: if realtime {
-            "realtime"
-        } else {
-            "deterministic"
+        // Paced: the PX4 model's run, each VIO sample waiting for the daemon and for its time.
+        mode: match (realtime, record.autopilot.is_some()) {
+            (true, _) => "realtime",
+            (false, true) => "paced",
+            (false, false) => "deterministic",
         }
         .to_string(),
         flight_s,
