@@ -10,8 +10,8 @@
 use std::net::UdpSocket;
 use std::time::{Duration, Instant};
 
-use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use mavlink::MavHeader;
+use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 use nalgebra::Isometry3;
 use relocd_tools::sitl::autopilot::ekf::{self, EkfSettings};
 use relocd_tools::sitl::autopilot::imu::{self, ImuNoise, SmoothTruth};
@@ -101,26 +101,43 @@ fn a_pose_stamped_in_the_autopilots_clock_lands_the_offset_late_once_px4_converg
             next_request += Duration::from_millis(200);
             let ts1 = own_ns();
             requests.push(ts1);
-            send(&socket, &mut seq, &MavMessage::TIMESYNC(apm::TIMESYNC_DATA { tc1: 0, ts1, ..Default::default() }));
+            send(
+                &socket,
+                &mut seq,
+                &MavMessage::TIMESYNC(apm::TIMESYNC_DATA {
+                    tc1: 0,
+                    ts1,
+                    ..Default::default()
+                }),
+            );
         }
         if t0.elapsed() >= next_pose {
             next_pose += Duration::from_millis(25);
             n += 1;
             let own_us = (own_ns() / 1000) as u64;
             // Alternately in its own clock, and in the autopilot's once it has an estimate.
-            let msg = match offset_ns {
-                Some(o) if n % 2 == 0 => vpe((own_us as i64 + o / 1000) as u64, AUTOPILOT_X),
-                _ if n % 2 == 0 => vpe(own_us, AUTOPILOT_X),
-                _ => vpe(own_us, OWN_X),
+            let msg = match (offset_ns, n.is_multiple_of(2)) {
+                (Some(o), true) => vpe((own_us as i64 + o / 1000) as u64, AUTOPILOT_X),
+                (None, true) => vpe(own_us, AUTOPILOT_X),
+                (_, false) => vpe(own_us, OWN_X),
             };
             send(&socket, &mut seq, &msg);
         }
-        let Ok(len) = socket.recv(&mut buf) else { continue };
+        let Ok(len) = socket.recv(&mut buf) else {
+            continue;
+        };
         let mut reader = mavlink::MavlinkReader::new(&buf[..len]);
         while let Ok((_, msg)) = reader.read_any_message::<MavMessage>() {
-            let MavMessage::TIMESYNC(t) = msg else { continue };
+            let MavMessage::TIMESYNC(t) = msg else {
+                continue;
+            };
             if t.tc1 == 0 {
-                let reply = apm::TIMESYNC_DATA { tc1: own_ns(), ts1: t.ts1, target_system: 1, target_component: 1 };
+                let reply = apm::TIMESYNC_DATA {
+                    tc1: own_ns(),
+                    ts1: t.ts1,
+                    target_system: 1,
+                    target_component: 1,
+                };
                 send(&socket, &mut seq, &MavMessage::TIMESYNC(reply));
             } else if requests.contains(&t.ts1) {
                 offset_ns = Some(t.tc1 - (t.ts1 + own_ns()) / 2);
@@ -136,13 +153,28 @@ fn a_pose_stamped_in_the_autopilots_clock_lands_the_offset_late_once_px4_converg
     let (own, autopilot): (Vec<EvArrival>, Vec<EvArrival>) =
         link.ev.iter().partition(|a| a.sample.pos[0] == OWN_X);
     let settled = converged + 1_000_000;
-    for a in own.iter().chain(&autopilot).filter(|a| a.arrival_us < converged) {
+    for a in own
+        .iter()
+        .chain(&autopilot)
+        .filter(|a| a.arrival_us < converged)
+    {
         assert_eq!(lead_s(a), 0.0, "before convergence PX4 stamps the arrival");
     }
-    let own_after: Vec<f64> = own.iter().filter(|a| a.arrival_us > settled).map(lead_s).collect();
-    let ap_after: Vec<f64> = autopilot.iter().filter(|a| a.arrival_us > settled).map(lead_s).collect();
+    let own_after: Vec<f64> = own
+        .iter()
+        .filter(|a| a.arrival_us > settled)
+        .map(lead_s)
+        .collect();
+    let ap_after: Vec<f64> = autopilot
+        .iter()
+        .filter(|a| a.arrival_us > settled)
+        .map(lead_s)
+        .collect();
     assert!(own_after.len() > 100 && ap_after.len() > 100);
-    assert!(own_after.iter().all(|l| l.abs() < 0.02), "own clock: {own_after:?}");
+    assert!(
+        own_after.iter().all(|l| l.abs() < 0.02),
+        "own clock: {own_after:?}"
+    );
     assert!(
         ap_after.iter().all(|l| (l - offset_s).abs() < 0.02),
         "autopilot clock: the offset added twice: {ap_after:?}"

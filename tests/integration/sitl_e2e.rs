@@ -43,7 +43,10 @@ fn default_mission_recovers_every_kidnap_through_the_real_daemon() {
     // What PX4's EKF2 made of the stream: on the truth, no gate rejections outside the
     // kidnaps, one reset per step and nothing forced, and agreement soon after each merge.
     let a = &r["autopilot"];
-    let af = |k: &str| a[k].as_f64().unwrap_or_else(|| panic!("autopilot.{k} in {a}"));
+    let af = |k: &str| {
+        a[k].as_f64()
+            .unwrap_or_else(|| panic!("autopilot.{k} in {a}"))
+    };
     assert!(af("ate_m") <= 0.05, "{a}");
     assert_eq!(a["ev_rejected_outside_kidnaps"], 0, "{a}");
     assert_eq!(a["reset_steps"], 6, "{a}");
@@ -56,7 +59,10 @@ fn default_mission_recovers_every_kidnap_through_the_real_daemon() {
     assert!(af("timesync_converged_s") < 55.0, "{a}");
     // The same stream with the steps withheld: PX4 rejects the jumps, then forces a reset.
     let w = &a["steps_withheld"];
-    assert!(w["ev_rejected_outside_kidnaps"].as_u64().unwrap_or(0) > 0, "{w}");
+    assert!(
+        w["ev_rejected_outside_kidnaps"].as_u64().unwrap_or(0) > 0,
+        "{w}"
+    );
     assert!(w["forced_resets"].as_u64().unwrap_or(0) >= 1, "{w}");
     // ArduPilot's reading of the same stream takes every pose.
     assert_eq!(r["ardupilot"]["dropped_for_frame"], 0, "{r}");

@@ -140,7 +140,10 @@ pub fn own_clock_error_ns(msgs: &[Value], poses: &[&Value], after_s: f64) -> Vec
         .iter()
         .filter(|m| m["t"].as_f64().unwrap_or(0.0) > after_s)
         .map(|m| {
-            let usec = m["usec"].as_f64().or(m["time_usec"].as_f64()).unwrap_or(0.0);
+            let usec = m["usec"]
+                .as_f64()
+                .or(m["time_usec"].as_f64())
+                .unwrap_or(0.0);
             usec * 1e3 - (m["mono_ns"].as_f64().unwrap_or(0.0) + offset)
         })
         .collect()

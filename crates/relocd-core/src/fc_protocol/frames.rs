@@ -57,10 +57,20 @@ mod tests {
     #[test]
     fn only_finite_non_negative_variances_go_out_and_anything_else_is_unknown() {
         let good = mavlink_covariance(&[1e-4, 2e-4, 3e-4, 1e-5, 2e-5, 3e-5]);
-        assert_eq!([good[0], good[6], good[11], good[15], good[18], good[20]], [1e-4, 2e-4, 3e-4, 1e-5, 2e-5, 3e-5]);
-        for bad in [[-1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, f32::INFINITY, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, f32::NAN]] {
+        assert_eq!(
+            [good[0], good[6], good[11], good[15], good[18], good[20]],
+            [1e-4, 2e-4, 3e-4, 1e-5, 2e-5, 3e-5]
+        );
+        for bad in [
+            [-1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            [0.0, f32::INFINITY, 0.0, 0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, f32::NAN],
+        ] {
             let c = mavlink_covariance(&bad);
-            assert!(c[0].is_nan() && c[1..].iter().all(|v| *v == 0.0), "{bad:?} -> {c:?}");
+            assert!(
+                c[0].is_nan() && c[1..].iter().all(|v| *v == 0.0),
+                "{bad:?} -> {c:?}"
+            );
         }
     }
 

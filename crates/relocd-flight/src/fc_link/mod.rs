@@ -778,7 +778,8 @@ impl Link<'_> {
         match msg {
             MavMessage::TIMESYNC(t) if t.tc1 == 0 => {
                 // A request from the peer: answer with our clock.
-                self.send(&MavMessage::TIMESYNC(clock.answer(&t, system, component))).await;
+                self.send(&MavMessage::TIMESYNC(clock.answer(&t, system, component)))
+                    .await;
             }
             MavMessage::TIMESYNC(_) if !self.is_autopilot(system, component) => {
                 self.stats.foreign_ignored += 1;

@@ -42,7 +42,12 @@ impl LinkClock {
     }
 
     /// The reply to a peer's request (`tc1 == 0`): our clock now, its `ts1` echoed.
-    pub fn answer(&self, request: &apm::TIMESYNC_DATA, system: u8, component: u8) -> apm::TIMESYNC_DATA {
+    pub fn answer(
+        &self,
+        request: &apm::TIMESYNC_DATA,
+        system: u8,
+        component: u8,
+    ) -> apm::TIMESYNC_DATA {
         apm::TIMESYNC_DATA {
             tc1: self.now_ns(),
             ts1: request.ts1,
@@ -90,8 +95,15 @@ impl TimeSync {
     /// Our next request, when one is due (every 0.2 s until the autopilot answered, then each
     /// second); remembers its `ts1`.
     pub fn request_due(&mut self, clock: &LinkClock) -> Option<apm::TIMESYNC_DATA> {
-        let period = if self.offset_ns.is_some() { SYNCED_PERIOD } else { UNSYNCED_PERIOD };
-        if self.last_request.is_some_and(|t| t.elapsed() + Duration::from_millis(5) < period) {
+        let period = if self.offset_ns.is_some() {
+            SYNCED_PERIOD
+        } else {
+            UNSYNCED_PERIOD
+        };
+        if self
+            .last_request
+            .is_some_and(|t| t.elapsed() + Duration::from_millis(5) < period)
+        {
             return None;
         }
         self.last_request = Some(Instant::now());
@@ -100,7 +112,12 @@ impl TimeSync {
             self.pending.pop_front();
         }
         self.pending.push_back(ts1);
-        Some(apm::TIMESYNC_DATA { tc1: 0, ts1, target_system: 0, target_component: 0 })
+        Some(apm::TIMESYNC_DATA {
+            tc1: 0,
+            ts1,
+            target_system: 0,
+            target_component: 0,
+        })
     }
 
     /// Takes a reply to our request `sent_local_ns`; false when it was not used.

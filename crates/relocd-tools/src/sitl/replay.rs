@@ -15,9 +15,9 @@ use super::autopilot::{Px4Link, Px4Peer};
 use super::error::{SitlError, io};
 use super::flight::flu_from_imu;
 use super::harness::{
-    Autopilot, DRAIN_TIMEOUT, DaemonWatch, Flown, LINK_FLUSH, PROGRESS_LINE_PERIOD, PublishedSample,
-    ReplayInput, ReplayOptions, STEP_TIMEOUT, Service, free_udp_port, progress_subscriber, signal,
-    start_daemon, start_standin, wall_ns,
+    Autopilot, DRAIN_TIMEOUT, DaemonWatch, Flown, LINK_FLUSH, PROGRESS_LINE_PERIOD,
+    PublishedSample, ReplayInput, ReplayOptions, STEP_TIMEOUT, Service, free_udp_port,
+    progress_subscriber, signal, start_daemon, start_standin, wall_ns,
 };
 use super::sequence::{Frame, Sequence};
 use super::vio_sim::VioPose;
@@ -460,12 +460,12 @@ fn publish_flight(
                 }
             }
         }
-        if held.is_some() && daemon.latest.keyframes_handled >= daemon_kf {
-            if let Some((images, v)) = held.take() {
-                publish_keyframe(ports, images, &v, w, h)?;
-                sent_kf += 1;
-                daemon_kf += 1;
-            }
+        if daemon.latest.keyframes_handled >= daemon_kf
+            && let Some((images, v)) = held.take()
+        {
+            publish_keyframe(ports, images, &v, w, h)?;
+            sent_kf += 1;
+            daemon_kf += 1;
         }
         if last_line.elapsed() >= PROGRESS_LINE_PERIOD {
             last_line = Instant::now();
@@ -479,7 +479,11 @@ fn publish_flight(
         }
     }
     if let Some((images, v)) = held.take() {
-        daemon.wait_for(|p| p.keyframes_handled >= daemon_kf, STEP_TIMEOUT, "a keyframe")?;
+        daemon.wait_for(
+            |p| p.keyframes_handled >= daemon_kf,
+            STEP_TIMEOUT,
+            "a keyframe",
+        )?;
         publish_keyframe(ports, images, &v, w, h)?;
         (sent_kf, daemon_kf) = (sent_kf + 1, daemon_kf + 1);
     }

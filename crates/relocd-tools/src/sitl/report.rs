@@ -318,7 +318,14 @@ pub fn build_report(
         }
         None => (None, Vec::new()),
     };
-    plot_errors(&out.join("error.png"), &matched, mission, t0, &online, &ekf_errors)?;
+    plot_errors(
+        &out.join("error.png"),
+        &matched,
+        mission,
+        t0,
+        &online,
+        &ekf_errors,
+    )?;
 
     let map = map_figures(mission, &kidnaps, &rows, &online, &by_time, &stages, t0)?;
     let summary = &summary;

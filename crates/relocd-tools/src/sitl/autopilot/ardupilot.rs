@@ -96,9 +96,13 @@ pub fn check<'a>(messages: impl Iterator<Item = (i64, &'a MavMessage)>) -> ArduP
             _ => continue,
         };
         let corrected_us = jitter.correct(usec as i64, arrival_us);
-        f.max_correction_lag_ms = f.max_correction_lag_ms.max((arrival_us - corrected_us) as f64 * 1e-3);
+        f.max_correction_lag_ms = f
+            .max_correction_lag_ms
+            .max((arrival_us - corrected_us) as f64 * 1e-3);
         let t_ms = corrected_us / 1000;
-        if last_taken_ms.is_some_and(|l| t_ms.wrapping_sub(l) < EXT_NAV_INTERVAL_MIN_MS && t_ms >= l) {
+        if last_taken_ms
+            .is_some_and(|l| t_ms.wrapping_sub(l) < EXT_NAV_INTERVAL_MIN_MS && t_ms >= l)
+        {
             f.dropped_for_rate += 1;
             continue;
         }
@@ -108,7 +112,11 @@ pub fn check<'a>(messages: impl Iterator<Item = (i64, &'a MavMessage)>) -> ArduP
             f.resets += 1;
         }
         last_reset = Some(reset_counter);
-        let err = if cov[0].is_nan() { 0.0 } else { (cov[0] + cov[6] + cov[11]).sqrt() };
+        let err = if cov[0].is_nan() {
+            0.0
+        } else {
+            (cov[0] + cov[6] + cov[11]).sqrt()
+        };
         errors.push(f64::from(err.clamp(VISO_POS_M_NSE, 100.0)));
     }
     errors.sort_by(f64::total_cmp);
@@ -125,9 +133,18 @@ mod tests {
         let mut j = JitterCorrection::default();
         // A sender clock 1,000 s behind, latencies 5 then 2 then 9 ms.
         let off = 1_000_000_000;
-        assert_eq!(j.correct(10_000, 10_000 + off + 5_000), 10_000 + off + 5_000);
-        assert_eq!(j.correct(20_000, 20_000 + off + 2_000), 20_000 + off + 2_000);
-        assert_eq!(j.correct(30_000, 30_000 + off + 9_000), 30_000 + off + 2_000);
+        assert_eq!(
+            j.correct(10_000, 10_000 + off + 5_000),
+            10_000 + off + 5_000
+        );
+        assert_eq!(
+            j.correct(20_000, 20_000 + off + 2_000),
+            20_000 + off + 2_000
+        );
+        assert_eq!(
+            j.correct(30_000, 30_000 + off + 9_000),
+            30_000 + off + 2_000
+        );
         // A stamp far in the past is pulled up to 500 ms before its arrival.
         assert_eq!(j.correct(-5_000_000, 40_000 + off), 40_000 + off - 500_000);
     }
@@ -141,7 +158,10 @@ mod tests {
                 ..Default::default()
             })
         };
-        let (ned, frd) = (odom(apm::MavFrame::MAV_FRAME_LOCAL_NED), odom(apm::MavFrame::MAV_FRAME_LOCAL_FRD));
+        let (ned, frd) = (
+            odom(apm::MavFrame::MAV_FRAME_LOCAL_NED),
+            odom(apm::MavFrame::MAV_FRAME_LOCAL_FRD),
+        );
         let f = check([(0, &ned), (100_000, &frd)].into_iter());
         assert_eq!((f.dropped_for_frame, f.accepted), (1, 1));
     }

@@ -86,7 +86,10 @@ pub fn run(
         if !ekf.update() {
             continue;
         }
-        trace.estimates.push(Estimate { t_us: t, position_ned_m: ekf.position_ned() });
+        trace.estimates.push(Estimate {
+            t_us: t,
+            position_ned_m: ekf.position_ned(),
+        });
         let count = ekf.pos_ne_reset_count();
         let reset = count != resets;
         if reset {

@@ -88,7 +88,11 @@ pub struct OutputView<'a> {
 
 fn enu_from_ned(p: [f32; 3]) -> Vector3<f64> {
     // NED←ENU is its own inverse.
-    frames::vector_ned_from_enu(&Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
+    frames::vector_ned_from_enu(&Vector3::new(
+        f64::from(p[0]),
+        f64::from(p[1]),
+        f64::from(p[2]),
+    ))
 }
 
 /// Runs the EKF over the flight and measures it; also over the same stream with every
@@ -129,10 +133,17 @@ pub fn evaluate(
     };
     let ev = &record.link.ev;
     let trace = ekf::run(&imu, ev, &settings, origin)?;
-    let in_kidnap =
-        |t_s: f64| mission.kidnaps.iter().any(|k| t_s >= k.start_s && t_s <= k.end_s);
+    let in_kidnap = |t_s: f64| {
+        mission
+            .kidnaps
+            .iter()
+            .any(|k| t_s >= k.start_s && t_s <= k.end_s)
+    };
     let rejected_outside = |t: &EkfTrace| {
-        t.checks.iter().filter(|c| c.rejected && !in_kidnap(flight_s(c.t_us))).count() as u64
+        t.checks
+            .iter()
+            .filter(|c| c.rejected && !in_kidnap(flight_s(c.t_us)))
+            .count() as u64
     };
 
     let steps = reset_steps(ev);
@@ -141,7 +152,10 @@ pub fn evaluate(
         .merges_s
         .iter()
         .filter_map(|&m| {
-            let step = steps.iter().copied().find(|&s| flight_s(ev[s].arrival_us) >= m)?;
+            let step = steps
+                .iter()
+                .copied()
+                .find(|&s| flight_s(ev[s].arrival_us) >= m)?;
             agree_after(&trace, ev, step)
         })
         .reduce(f64::max);
@@ -241,23 +255,37 @@ const GAP_US: i64 = 400_000;
 fn classify_resets(trace: &EkfTrace, ev: &[EvArrival], steps: &[usize]) -> Resets {
     let first_ev_us = ev.first().map_or(i64::MAX, |a| a.arrival_us);
     // The EKF's own start and its first alignment to vision are not resets of the flight.
-    let resets: Vec<i64> =
-        trace.resets_us.iter().copied().filter(|&r| r > first_ev_us).skip(1).collect();
+    let resets: Vec<i64> = trace
+        .resets_us
+        .iter()
+        .copied()
+        .filter(|&r| r > first_ev_us)
+        .skip(1)
+        .collect();
     let step_us: Vec<i64> = steps.iter().map(|&i| ev[i].arrival_us).collect();
     let restart_us: Vec<i64> = (1..ev.len())
         .filter(|&i| ev[i].arrival_us - ev[i - 1].arrival_us >= GAP_US)
         .map(|i| ev[i].arrival_us)
         .collect();
     let near = |r: i64, events: &[i64]| {
-        events.iter().any(|&s| r >= s && ((r - s) as f64) * 1e-6 <= RESET_MATCH_S)
+        events
+            .iter()
+            .any(|&s| r >= s && ((r - s) as f64) * 1e-6 <= RESET_MATCH_S)
     };
     Resets {
         all: resets.len() as u64,
-        forced: resets.iter().filter(|&&r| !near(r, &step_us) && !near(r, &restart_us)).count()
-            as u64,
+        forced: resets
+            .iter()
+            .filter(|&&r| !near(r, &step_us) && !near(r, &restart_us))
+            .count() as u64,
         worst_step_to_reset_s: step_us
             .iter()
-            .filter_map(|&s| resets.iter().find(|&&r| r >= s).map(|&r| (r - s) as f64 * 1e-6))
+            .filter_map(|&s| {
+                resets
+                    .iter()
+                    .find(|&&r| r >= s)
+                    .map(|&r| (r - s) as f64 * 1e-6)
+            })
             .reduce(f64::max),
     }
 }
@@ -290,7 +318,8 @@ fn agree_after(trace: &EkfTrace, ev: &[EvArrival], step: usize) -> Option<f64> {
         .take_while(|a| a.sample.reset_counter == ev[step].sample.reset_counter)
         .find(|a| {
             trace.at(a.arrival_us).is_some_and(|p| {
-                let d = Vector3::from(p).map(f64::from) - Vector3::from(a.sample.pos).map(f64::from);
+                let d =
+                    Vector3::from(p).map(f64::from) - Vector3::from(a.sample.pos).map(f64::from);
                 d.norm() < AGREE_M
             })
         })

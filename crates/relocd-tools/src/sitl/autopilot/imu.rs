@@ -111,7 +111,13 @@ impl SmoothTruth {
         let position: [Vec<f64>; 3] =
             std::array::from_fn(|a| knots.iter().map(|k| k.1.translation.vector[a]).collect());
         let position_m2 = std::array::from_fn(|a| natural_spline(&t_s, &position[a]));
-        SmoothTruth { t_s, rotations, rates, position, position_m2 }
+        SmoothTruth {
+            t_s,
+            rotations,
+            rates,
+            position,
+            position_m2,
+        }
     }
 
     pub fn start_s(&self) -> f64 {
@@ -173,7 +179,8 @@ impl SmoothTruth {
     /// Specific force (m/s²) in the FLU body at `t`.
     fn specific_force_flu(&self, t: f64) -> Vector3<f64> {
         let (_, a) = self.position_and_acceleration(t);
-        self.rotation(t).inverse_transform_vector(&(a - GRAVITY_ENU))
+        self.rotation(t)
+            .inverse_transform_vector(&(a - GRAVITY_ENU))
     }
 }
 
@@ -210,7 +217,8 @@ pub fn synthesise(
             / 6.0;
         let dv = f * dt;
         let mut gauss = || Vector3::new(rng.normal(), rng.normal(), rng.normal());
-        let angle_frd = frd(angle) + gyro_bias * dt + gauss() * noise.gyro_noise_density * dt.sqrt();
+        let angle_frd =
+            frd(angle) + gyro_bias * dt + gauss() * noise.gyro_noise_density * dt.sqrt();
         let dv_frd = frd(dv) + accel_bias * dt + gauss() * noise.accel_noise_density * dt.sqrt();
         gyro_bias += gauss() * noise.gyro_random_walk * dt.sqrt();
         accel_bias += gauss() * noise.accel_random_walk * dt.sqrt();
@@ -241,12 +249,17 @@ mod tests {
 
     #[test]
     fn a_noiseless_imu_integrates_back_to_the_truth() {
-        let knots: Vec<(f64, Isometry3<f64>)> =
-            (0..=200).map(|i| (i as f64 * 0.05, circle(i as f64 * 0.05))).collect();
+        let knots: Vec<(f64, Isometry3<f64>)> = (0..=200)
+            .map(|i| (i as f64 * 0.05, circle(i as f64 * 0.05)))
+            .collect();
         let truth = SmoothTruth::new(&knots);
         // The spline meets the knots, and between them stays within 1 mm of the circle.
-        assert!((truth.pose(3.0).translation.vector - circle(3.0).translation.vector).norm() < 1e-9);
-        assert!((truth.pose(3.025).translation.vector - circle(3.025).translation.vector).norm() < 1e-3);
+        assert!(
+            (truth.pose(3.0).translation.vector - circle(3.0).translation.vector).norm() < 1e-9
+        );
+        assert!(
+            (truth.pose(3.025).translation.vector - circle(3.025).translation.vector).norm() < 1e-3
+        );
         let quiet = ImuNoise {
             gyro_noise_density: 0.0,
             gyro_random_walk: 0.0,
@@ -258,8 +271,13 @@ mod tests {
         let imu = synthesise(&truth, 0, 1_000_000, 9_000_000, &quiet, 1);
         assert_eq!(imu.len(), 1600);
         // Centripetal 0.5 m/s², pointing left (FRD −y), plus gravity's reaction (FRD −z).
-        let dv = imu[800].delta_velocity_frd_mps.map(|x| f64::from(x) / 0.005);
-        assert!((dv[1] + 0.5).abs() < 0.01 && (dv[2] + 9.80665).abs() < 0.01, "{dv:?}");
+        let dv = imu[800]
+            .delta_velocity_frd_mps
+            .map(|x| f64::from(x) / 0.005);
+        assert!(
+            (dv[1] + 0.5).abs() < 0.01 && (dv[2] + 9.80665).abs() < 0.01,
+            "{dv:?}"
+        );
         // Strap-down integration from the truth at 1 s ends at the truth at 9 s.
         let start = truth.pose(1.0);
         let mut q = start.rotation;
@@ -275,7 +293,11 @@ mod tests {
             q *= UnitQuaternion::from_scaled_axis(da);
         }
         let end = truth.pose(9.0);
-        assert!((p - end.translation.vector).norm() < 0.05, "{p} vs {}", end.translation.vector);
+        assert!(
+            (p - end.translation.vector).norm() < 0.05,
+            "{p} vs {}",
+            end.translation.vector
+        );
         assert!(q.angle_to(&end.rotation) < 1e-3);
     }
 }

@@ -110,11 +110,16 @@ const COMPONENT_ID: u8 = 1;
 impl Px4Peer {
     /// Binds `127.0.0.1:port` and starts the peer; every frame received goes into `tlog`.
     pub fn start(port: u16, tlog: &Path, noise: EvNoise) -> Result<Px4Peer, SitlError> {
-        let socket = UdpSocket::bind(("127.0.0.1", port))
-            .map_err(io("binding the autopilot model's port on", Path::new("127.0.0.1")))?;
+        let socket = UdpSocket::bind(("127.0.0.1", port)).map_err(io(
+            "binding the autopilot model's port on",
+            Path::new("127.0.0.1"),
+        ))?;
         socket
             .set_read_timeout(Some(Duration::from_millis(2)))
-            .map_err(io("configuring the autopilot model's socket", Path::new("127.0.0.1")))?;
+            .map_err(io(
+                "configuring the autopilot model's socket",
+                Path::new("127.0.0.1"),
+            ))?;
         let file = std::fs::File::create(tlog).map_err(io("creating", tlog))?;
         let clock = AutopilotClock { t0: Instant::now() };
         let stop = Arc::new(AtomicBool::new(false));
@@ -123,8 +128,15 @@ impl Px4Peer {
         let thread = std::thread::Builder::new()
             .name("px4-model".into())
             .spawn(move || serve(socket, file, tlog, clock, noise, &flag))
-            .map_err(io("starting the autopilot model's thread", Path::new("px4-model")))?;
-        Ok(Px4Peer { clock, stop, thread: Some(thread) })
+            .map_err(io(
+                "starting the autopilot model's thread",
+                Path::new("px4-model"),
+            ))?;
+        Ok(Px4Peer {
+            clock,
+            stop,
+            thread: Some(thread),
+        })
     }
 
     pub fn clock(&self) -> AutopilotClock {
@@ -136,7 +148,9 @@ impl Px4Peer {
         self.stop.store(true, Ordering::Release);
         match self.thread.take().map(JoinHandle::join) {
             Some(Ok(r)) => r,
-            _ => Err(SitlError::Setup("the autopilot model's thread failed".to_string())),
+            _ => Err(SitlError::Setup(
+                "the autopilot model's thread failed".to_string(),
+            )),
         }
     }
 }
@@ -189,8 +203,13 @@ fn serve(
     noise: EvNoise,
     stop: &AtomicBool,
 ) -> Result<Px4Link, SitlError> {
-    let reply = socket.try_clone().map_err(io("cloning the socket of", &tlog_path))?;
-    let mut tx = Sender { socket: reply, seq: 0 };
+    let reply = socket
+        .try_clone()
+        .map_err(io("cloning the socket of", &tlog_path))?;
+    let mut tx = Sender {
+        socket: reply,
+        seq: 0,
+    };
     let mut link = Px4Link::default();
     let mut timesync = Px4Timesync::default();
     let mut peer: Option<SocketAddr> = None;
@@ -201,24 +220,34 @@ fn serve(
         if let Some(to) = peer {
             // `MavlinkStream::update`: on time, or at once and from now when far behind.
             if now >= next_request {
-                tx.send(to, &MavMessage::TIMESYNC(apm::TIMESYNC_DATA {
-                    tc1: 0,
-                    ts1: now * 1000,
-                    target_system: 0,
-                    target_component: 0,
-                }));
+                tx.send(
+                    to,
+                    &MavMessage::TIMESYNC(apm::TIMESYNC_DATA {
+                        tc1: 0,
+                        ts1: now * 1000,
+                        target_system: 0,
+                        target_component: 0,
+                    }),
+                );
                 let period = px4_timesync::REQUEST_PERIOD_US as i64;
-                next_request = if now - next_request < period / 2 { next_request + period } else { now + period };
+                next_request = if now - next_request < period / 2 {
+                    next_request + period
+                } else {
+                    now + period
+                };
             }
             if now >= next_heartbeat {
-                tx.send(to, &MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
-                    custom_mode: 0,
-                    mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
-                    autopilot: apm::MavAutopilot::MAV_AUTOPILOT_PX4,
-                    base_mode: apm::MavModeFlag::empty(),
-                    system_status: apm::MavState::MAV_STATE_ACTIVE,
-                    mavlink_version: 3,
-                }));
+                tx.send(
+                    to,
+                    &MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+                        custom_mode: 0,
+                        mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
+                        autopilot: apm::MavAutopilot::MAV_AUTOPILOT_PX4,
+                        base_mode: apm::MavModeFlag::empty(),
+                        system_status: apm::MavState::MAV_STATE_ACTIVE,
+                        mavlink_version: 3,
+                    }),
+                );
                 next_heartbeat = now + HEARTBEAT_US;
             }
         }
@@ -234,7 +263,11 @@ fn serve(
             {
                 continue;
             }
-            Err(e) => return Err(io("receiving on the autopilot model's socket", &tlog_path)(e)),
+            Err(e) => {
+                return Err(io("receiving on the autopilot model's socket", &tlog_path)(
+                    e,
+                ));
+            }
         };
         let now_us = clock.now_us();
         let wall_us = unix_us();
@@ -252,12 +285,15 @@ fn serve(
             match &msg {
                 MavMessage::TIMESYNC(t) if t.tc1 == 0 => {
                     // `MavlinkTimesync::handle_message`: a request, answered with our clock.
-                    tx.send(from, &MavMessage::TIMESYNC(apm::TIMESYNC_DATA {
-                        tc1: now_us * 1000,
-                        ts1: t.ts1,
-                        target_system: raw.system_id() as u8,
-                        target_component: raw.component_id(),
-                    }));
+                    tx.send(
+                        from,
+                        &MavMessage::TIMESYNC(apm::TIMESYNC_DATA {
+                            tc1: now_us * 1000,
+                            ts1: t.ts1,
+                            target_system: raw.system_id() as u8,
+                            target_component: raw.component_id(),
+                        }),
+                    );
                 }
                 MavMessage::TIMESYNC(t) => {
                     let was = timesync.converged();

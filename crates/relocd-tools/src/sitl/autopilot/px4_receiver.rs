@@ -172,7 +172,12 @@ pub struct EvNoise {
 
 impl Default for EvNoise {
     fn default() -> Self {
-        EvNoise { position_m: 0.1, attitude_rad: 0.1, velocity_mps: 0.1, noise_mode: 0 }
+        EvNoise {
+            position_m: 0.1,
+            attitude_rad: 0.1,
+            velocity_mps: 0.1,
+            noise_mode: 0,
+        }
     }
 }
 
@@ -284,12 +289,21 @@ mod tests {
         (cov[0], cov[6], cov[11]) = (1e-4, 0.04, 1e-4);
         (cov[15], cov[18], cov[20]) = (f32::NAN, 1e-4, 1e-4);
         let noise = EvNoise::default();
-        let s = receive(&odometry(apm::MavFrame::MAV_FRAME_LOCAL_FRD, cov), |u| u as i64 + 7, &noise);
-        let s = s.and_then(Result::ok).map(|s| (s.time_us, s.pos_var, s.ang_var, s.pos_frame, s.quality));
+        let s = receive(
+            &odometry(apm::MavFrame::MAV_FRAME_LOCAL_FRD, cov),
+            |u| u as i64 + 7,
+            &noise,
+        );
+        let s = s
+            .and_then(Result::ok)
+            .map(|s| (s.time_us, s.pos_var, s.ang_var, s.pos_frame, s.quality));
         let (t, pos_var, ang_var, frame, quality) = s.unwrap_or_default();
         assert_eq!(t, 1_007);
         assert_eq!(pos_var, [0.010000001, 0.04, 0.010000001]);
-        assert_eq!(ang_var, [0.010000001; 3], "one NaN: the whole group at EKF2_EVA_NOISE²");
+        assert_eq!(
+            ang_var, [0.010000001; 3],
+            "one NaN: the whole group at EKF2_EVA_NOISE²"
+        );
         assert_eq!(frame, ekf2::types::PositionFrame::LocalFrameFrd as u8);
         assert_eq!(quality, 80);
     }
@@ -297,10 +311,18 @@ mod tests {
     #[test]
     fn an_unsupported_frame_loses_the_position_and_mocap_never_reaches_the_ekf() {
         let noise = EvNoise::default();
-        let s = receive(&odometry(apm::MavFrame::MAV_FRAME_GLOBAL, [0.0; 21]), |u| u as i64, &noise);
+        let s = receive(
+            &odometry(apm::MavFrame::MAV_FRAME_GLOBAL, [0.0; 21]),
+            |u| u as i64,
+            &noise,
+        );
         let s = s.and_then(Result::ok);
-        assert!(s.is_some_and(|s| s.pos[0].is_nan() && s.quat[0] == 1.0), "attitude only");
-        let MavMessage::ODOMETRY(mut m) = odometry(apm::MavFrame::MAV_FRAME_LOCAL_NED, [0.0; 21]) else {
+        assert!(
+            s.is_some_and(|s| s.pos[0].is_nan() && s.quat[0] == 1.0),
+            "attitude only"
+        );
+        let MavMessage::ODOMETRY(mut m) = odometry(apm::MavFrame::MAV_FRAME_LOCAL_NED, [0.0; 21])
+        else {
             return;
         };
         m.estimator_type = apm::MavEstimatorType::MAV_ESTIMATOR_TYPE_MOCAP;

@@ -47,7 +47,10 @@ impl Px4Timesync {
         if self.converged() && deviation > MAX_DEVIATION_US {
             self.high_deviation_count += 1;
             if self.high_deviation_count > MAX_CONSECUTIVE_HIGH_DEVIATION {
-                *self = Px4Timesync { resets: self.resets + 1, ..Default::default() };
+                *self = Px4Timesync {
+                    resets: self.resets + 1,
+                    ..Default::default()
+                };
             }
             return;
         }
