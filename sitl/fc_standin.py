@@ -15,7 +15,8 @@ attacker on the link would ("unsigned": true sends it unsigned on a signed link)
 With --sign HEX (a 64-hex-character key) the link is signed with pymavlink's own MAVLink 2
 signing: what it sends is signed, and what it receives must be (a frame that fails is
 skipped). A param_set may then carry "key": HEX (signed with another key), "unsigned": true,
-"old_link_id": N (a new stream whose timestamp is two minutes old), "mavlink1": true (a
+"old_link_id": N (a new stream whose timestamp is two minutes old), "future_link_id": N with
+"ahead_s": S (a new stream stamped S seconds ahead of the stand-in's clock), "mavlink1": true (a
 MAVLink 1 frame, packed by hand), "record": NAME (keep the frame's bytes) or be
 {"do": "replay", "name": NAME} (send recorded bytes again). {"do": "garbage", "hex": H} sends
 raw bytes; {"do": "burst", "n": N, "id": ..., "value": ..., "type": ...} sends N PARAM_SETs
@@ -103,12 +104,15 @@ def send_param_set(conn, a, ts, tc, recorded):
     if "old_link_id" in a:
         signing.link_id = int(a["old_link_id"])
         signing.timestamp = saved[3] - 2 * 60 * 100_000
+    if "future_link_id" in a:
+        signing.link_id = int(a["future_link_id"])
+        signing.timestamp = saved[3] + int(float(a["ahead_s"]) * 100_000)
     msg = conn.mav.param_set_encode(ts, tc, a["id"].encode(), float(a["value"]), ptype)
     conn.mav.send(msg)
     if "record" in a:
         recorded[a["record"]] = bytes(msg.get_msgbuf())
     signing.secret_key, signing.sign_outgoing, signing.link_id = saved[:3]
-    signing.timestamp = max(signing.timestamp, saved[3])
+    signing.timestamp = saved[3] + 1 if "future_link_id" in a else max(signing.timestamp, saved[3])
 
 
 def main(url, duration_s, actions, tlog_path=None, quiet=False, sign_key=None):

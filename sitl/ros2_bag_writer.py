@@ -4,11 +4,13 @@ CDR of each message (relocd's reader shares neither).
 
 Usage: ros2_bag_writer.py FEED_CSV OUT_MCAP [--odometry /odom] [--left T] [--right T]
        [--compression zstd|lz4|none] [--image-every N]
+       [--odometry-schema NAME] [--image-schema NAME]
 
 Channels use message encoding `cdr` and schemas named as rosbag2 names them
 (`nav_msgs/msg/Odometry`, `sensor_msgs/msg/Image`, encoding `ros2msg`); log and publish
 times are the message stamps. --image-every N keeps the images of every N-th row only (a
-slower camera, a smaller file). As with the live publisher, a row with odometry 0 has only its
+slower camera, a smaller file). --odometry-schema and --image-schema register other schema
+names (a tool that writes ROS 1 style `nav_msgs/Odometry`, as a test of relocd's refusal). As with the live publisher, a row with odometry 0 has only its
 images (the VIO lost track).
 """
 import argparse
@@ -54,6 +56,8 @@ def main():
     ap.add_argument("--right", default="/stereo/right/image_raw")
     ap.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"])
     ap.add_argument("--image-every", type=int, default=1)
+    ap.add_argument("--odometry-schema", default="nav_msgs/msg/Odometry")
+    ap.add_argument("--image-schema", default="sensor_msgs/msg/Image")
     a = ap.parse_args()
     compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                    "none": CompressionType.NONE}[a.compression]
@@ -61,8 +65,8 @@ def main():
     with open(a.out, "wb") as f:
         w = Writer(f, compression=compression)
         w.start(profile="ros2", library="relocd ros2_bag_writer.py (python mcap)")
-        odo_schema = w.register_schema("nav_msgs/msg/Odometry", "ros2msg", ODOMETRY_DEF.encode())
-        img_schema = w.register_schema("sensor_msgs/msg/Image", "ros2msg", IMAGE_DEF.encode())
+        odo_schema = w.register_schema(a.odometry_schema, "ros2msg", ODOMETRY_DEF.encode())
+        img_schema = w.register_schema(a.image_schema, "ros2msg", IMAGE_DEF.encode())
         odo_ch = w.register_channel(a.odometry, "cdr", odo_schema)
         left_ch = w.register_channel(a.left, "cdr", img_schema)
         right_ch = w.register_channel(a.right, "cdr", img_schema)

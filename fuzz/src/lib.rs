@@ -167,7 +167,7 @@ pub mod mavlink_input {
             );
         }
         let key = SecretKey::from_hex(&"5a".repeat(32)).expect("key");
-        let mut signer = Signer::new(key, 0, UnsignedPolicy::HeartbeatRadio, None);
+        let mut signer = Signer::new(key, 0, UnsignedPolicy::HeartbeatRadio, 60 * 100_000, None);
         let mut params = Params::default();
         for f in frames.iter().chain(&streamed) {
             let _ = signer.verify(f);

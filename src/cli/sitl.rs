@@ -203,7 +203,7 @@ fn run_recording(args: ReplayArgs, recording: PathBuf) -> anyhow::Result<ExitCod
         &options,
         &mut |l| println!("{l}"),
     )
-    .context("replaying the recording")?;
+    .with_context(|| format!("replaying the recording {}", recording.display()))?;
     println!(
         "recording {}: {} messages, {} VIO samples, {} keyframes ({} without images), {} bad; parameters from {}",
         r.recording,

@@ -454,3 +454,41 @@ fn the_bridge_refuses_a_configuration_that_would_use_multicast() {
     assert!(err.contains("ros2.interface_address"), "{err}");
     assert!(err.contains("multicast"), "{err}");
 }
+
+#[test]
+fn a_bag_whose_every_message_is_refused_fails_and_names_the_schemas() {
+    // #37: schemas registered ROS 1 style (`nav_msgs/Odometry`) gave "60 odometry (60 bad)",
+    // 0 worlds and exit status 0.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (feed, _) = small_feed(dir.path(), 20, (64, 48), T0);
+    let bag = dir.path().join("ros1_names.mcap");
+    let status = Command::new(common::venv_python())
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl/ros2_bag_writer.py"))
+        .arg(&feed)
+        .arg(&bag)
+        .args(["--odometry-schema", "nav_msgs/Odometry"])
+        .args(["--image-schema", "sensor_msgs/Image"])
+        .status()
+        .expect("ros2_bag_writer.py");
+    assert!(status.success());
+    let params = dir.path().join("params.yaml");
+    std::fs::write(&params, "{}\n").expect("params");
+    let _cpu = common::cpu(0.7);
+    let o = relocd()
+        .args(["sitl", "--bag"])
+        .arg(&bag)
+        .arg("--params")
+        .arg(&params)
+        .arg("--out")
+        .arg(dir.path().join("out"))
+        .output()
+        .expect("relocd sitl --bag");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "a bag with nothing usable succeeded");
+    assert!(
+        err.contains("ros1_names.mcap")
+            && err.contains("nav_msgs/msg/Odometry")
+            && err.contains("nav_msgs/Odometry (cdr)"),
+        "{err}"
+    );
+}

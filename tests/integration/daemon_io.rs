@@ -590,6 +590,28 @@ fn fly_over_udp(
 }
 
 #[test]
+fn a_vio_that_restarts_while_tracking_is_counted_as_kidnapped() {
+    // #37: through the ROS 2 bridge a kidnap arrives as a re-initialisation (a gap or a jump
+    // starts a new session) with the features never collapsing; the summary said
+    // "kidnaps": 0 after three of them.
+    let flight: Vec<VioSample> = (0..150)
+        .map(|i| sample(i, 1 + (i / 50) as u32, [1.0, 2.0, 3.0]))
+        .collect();
+    let (summary, _) = fly_over_udp(
+        "restart_kidnaps",
+        "",
+        flight,
+        4.0,
+        Duration::from_millis(500),
+    );
+    let input = &summary["input"];
+    assert_eq!(input["vio_sessions"], 3, "{input}");
+    assert_eq!(input["kidnaps"], 2, "{input}");
+    assert_eq!(input["kidnaps_by_vio_restart"], 2, "{input}");
+    assert_eq!(input["kidnaps_by_feature_collapse"], 0, "{input}");
+}
+
+#[test]
 fn kidnap_is_reported_and_no_pose_is_sent_while_kidnapped() {
     let (summary, msgs) = fly_over_udp(
         "kidnap_stop",
@@ -600,6 +622,12 @@ fn kidnap_is_reported_and_no_pose_is_sent_while_kidnapped() {
     );
 
     assert_eq!(summary["input"]["kidnaps"], 1, "{summary}");
+    // The collapse and the re-initialisation that ended it are one kidnap.
+    assert_eq!(
+        summary["input"]["kidnaps_by_feature_collapse"], 1,
+        "{summary}"
+    );
+    assert_eq!(summary["input"]["kidnaps_by_vio_restart"], 0, "{summary}");
     // 0.5 s of low features before the kidnap is declared, then 0.5 s withheld.
     let withheld = summary["input"]["poses_withheld"].as_u64().unwrap_or(0);
     assert!(
@@ -834,4 +862,48 @@ fn a_vio_clock_restart_is_a_reinitialisation_and_a_stopped_vio_is_not_active() {
     );
     // The stop, and the end of the feed before the daemon stops.
     assert_eq!(summary["link"]["vio_stalls"], 2, "{}", summary["link"]);
+}
+
+#[test]
+fn a_start_prints_only_relocd_s_own_log_lines() {
+    // #37: every start printed iceoryx2's `0 [W] "Config::global_config()" | No config file
+    // was loaded` lines, outside relocd's log.
+    let (_dir, _port, _service, params) = rig("quiet_start", "udpout", "");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_relocd"))
+        .args(["run", "--params", params.to_str().expect("path")])
+        .arg("--state-dir")
+        .arg(params.with_file_name("state"))
+        .env_remove("IOX2_LOG_LEVEL")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("start relocd");
+    let stderr = child.stderr.take().expect("stderr");
+    let (tx, rx) = std::sync::mpsc::channel();
+    let reader = std::thread::spawn(move || {
+        use std::io::BufRead;
+        let mut lines = Vec::new();
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if line.contains("relocd running") {
+                let _ = tx.send(());
+            }
+            lines.push(line);
+        }
+        lines
+    });
+    rx.recv_timeout(Duration::from_secs(20))
+        .expect("relocd did not start");
+    let _ = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status();
+    let _ = child.wait();
+    let lines = reader.join().expect("stderr lines");
+    let foreign: Vec<&String> = lines
+        .iter()
+        .filter(|l| l.contains("No config file was loaded") || l.contains("[W]"))
+        .collect();
+    assert!(foreign.is_empty(), "{foreign:?}");
 }

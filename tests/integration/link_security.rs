@@ -169,6 +169,153 @@ fn with_signing_only_the_right_key_steers_and_replays_and_stale_streams_are_refu
     assert!(after > ts, "{after} <= {ts}");
 }
 
+#[test]
+fn a_signing_timestamp_from_the_future_is_refused_and_honest_peers_stay_in_after_a_restart() {
+    // #37: one signed frame on a new stream, stamped 10^12 ticks (116 days) ahead, was taken
+    // and saved; after a restart an honest ground station's frames were all "old".
+    let dir = tempfile::tempdir().expect("tmp");
+    let port = common::free_port();
+    let service = service_name("future");
+    let params = write_params(
+        dir.path(),
+        &service,
+        &format!("udpout:127.0.0.1:{port}"),
+        &signing_params(dir.path()),
+    );
+    let actions = r#"[
+        {"at_s": 0.5, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.4, "future_link_id": 8, "ahead_s": 1e7},
+        {"at_s": 0.8, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.6}
+    ]"#;
+    let standin = Standin::start_with(
+        &format!("udpin:127.0.0.1:{port}"),
+        2.5,
+        actions,
+        &["--sign", KEY],
+    );
+    let daemon = Daemon::start(&params);
+    let feeder = feed_steady(&service);
+    let summary = daemon.stop_after(Duration::from_millis(2000));
+    let _ = feeder.join();
+    drop(standin.messages());
+    let link = &summary["link"];
+    assert_eq!(link["future_timestamp"], 1, "{link}");
+    assert_eq!(link["params_set"], 1, "{link}");
+    assert!((params_after(&params).place_recognition.threshold - 0.6).abs() < 1e-6);
+    let saved: u64 = std::fs::read_to_string(dir.path().join("state/signing_timestamp"))
+        .expect("signing timestamp")
+        .trim()
+        .parse()
+        .expect("a number");
+    let now_ticks = (std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .expect("clock")
+        .as_micros() as u64
+        - 1_420_070_400_000_000)
+        / 10;
+    assert!(
+        saved < now_ticks + 120 * 100_000,
+        "saved {} s ahead",
+        (saved - now_ticks) / 100_000
+    );
+    // Restarted, the daemon still hears a ground station whose clock is right.
+    let standin = Standin::start_with(
+        &format!("udpin:127.0.0.1:{port}"),
+        2.0,
+        r#"[{"at_s": 0.3, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.65}]"#,
+        &["--sign", KEY],
+    );
+    let daemon = Daemon::start(&params);
+    let feeder = feed_steady(&service);
+    let summary = daemon.stop_after(Duration::from_millis(1500));
+    let _ = feeder.join();
+    drop(standin.messages());
+    let link = &summary["link"];
+    assert_eq!(link["old_timestamp"], 0, "{link}");
+    assert_eq!(link["params_set"], 1, "{link}");
+}
+
+#[test]
+fn a_vio_that_restarts_thousands_of_times_does_not_flood_the_link_with_statustext() {
+    // #37: 20,000 session changes sent 19,999 STATUSTEXTs (187 a second). Each kind of event
+    // now has a burst of 5 and 1 a second; the newest held back goes out with the count.
+    let (_dir, port, service, params) = rig("flood", "udpout", "");
+    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 7.0, "[]");
+    let daemon = Daemon::start(&params);
+    let restarts = 2000;
+    publish(
+        &service,
+        (0..restarts).map(|i| sample(i, i as u32 + 1, [1.0, 2.0, 3.0])),
+        500.0,
+    );
+    // Then a steady VIO, so that poses still flow and the newest held event goes out.
+    publish(
+        &service,
+        (0..100).map(|i| sample(restarts + i, restarts as u32 + 1, [1.0, 2.0, 3.0])),
+        50.0,
+    );
+    let summary = daemon.stop();
+    let msgs = standin.messages();
+    let link = &summary["link"];
+    let sessions = summary["input"]["vio_sessions"].as_u64().unwrap_or(0);
+    assert!(sessions > 1000, "the daemon saw only {sessions} sessions");
+    let texts: Vec<&str> = of_type(&msgs, "STATUSTEXT")
+        .iter()
+        .filter_map(|m| m["text"].as_str())
+        .collect();
+    let restarts_told = texts
+        .iter()
+        .filter(|t| t.contains("re-initialised"))
+        .count();
+    // About 6 s of flooding: the burst of 5, then about 1 a second.
+    assert!(
+        (5..=14).contains(&restarts_told),
+        "{restarts_told} STATUSTEXTs of VIO restarts: {texts:?}"
+    );
+    // A long text comes in 50-character chunks, one after the other.
+    assert!(
+        texts.concat().contains("held back)"),
+        "no text says how many were held back: {texts:?}"
+    );
+    // Every restart after the first session is an event: sent, held back, or (a full queue)
+    // dropped and counted.
+    let held = link["statustexts_held"].as_u64().unwrap_or(0);
+    let dropped = link["events_dropped"].as_u64().unwrap_or(0);
+    assert!(held > 1000, "{link}");
+    assert!(
+        held + dropped + restarts_told as u64 >= sessions - 1,
+        "{link}"
+    );
+    // The link kept room for the poses.
+    assert!(of_type(&msgs, "VISION_POSITION_ESTIMATE").len() > 50);
+}
+
+#[test]
+fn a_parameter_that_cannot_be_saved_is_told_to_the_ground_station() {
+    // #37: a state folder that cannot be written logged an ERROR, but the ground station that
+    // set the parameter was never told. A folder where the overrides file should be makes
+    // the atomic rename fail, even for root.
+    let (dir, port, service, params) = rig("unsaved", "udpout", "");
+    let actions = r#"[{"at_s": 1.0, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.6}]"#;
+    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 4.0, actions);
+    let daemon = Daemon::start(&params);
+    std::fs::create_dir_all(dir.path().join("state/param_overrides.yaml/blocked"))
+        .expect("a folder in the file's place");
+    let feeder = feed_steady(&service);
+    let summary = daemon.stop_after(Duration::from_millis(3500));
+    let _ = feeder.join();
+    let msgs = standin.messages();
+    assert_eq!(summary["link"]["params_set"], 1, "{}", summary["link"]);
+    assert!(summary["link"]["overrides_save_errors"].as_u64() >= Some(1));
+    let texts: Vec<&str> = of_type(&msgs, "STATUSTEXT")
+        .iter()
+        .filter_map(|m| m["text"].as_str())
+        .collect();
+    assert!(
+        texts.concat().contains("parameter change not saved"),
+        "the ground station was not told: {texts:?}"
+    );
+}
+
 /// Local addresses of the UDP sockets process `pid` holds (from /proc: the socket inodes of its
 /// file descriptors, looked up in /proc/net/udp).
 fn udp_local_addresses(pid: u32) -> Vec<String> {

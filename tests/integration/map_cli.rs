@@ -175,3 +175,25 @@ fn export_writes_each_world_in_its_own_frame_and_the_joined_ones_in_the_map_fram
     assert_eq!(info["keyframes_in_map"], 9);
     assert_eq!(info["worlds"], 3);
 }
+
+#[test]
+fn a_map_path_that_is_a_folder_or_a_device_is_named_for_what_it_is() {
+    // #37: both were reported as "does not exist".
+    let dir = tempfile::tempdir().expect("tmp");
+    let folder = dir.path().to_str().expect("path");
+    for (path, kind) in [
+        (folder, "is a folder"),
+        ("/dev/zero", "is a character device"),
+    ] {
+        let out = relocd(&["map", "info", path]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{path}");
+        assert!(
+            err.contains(path) && err.contains(kind) && !err.contains("does not exist"),
+            "{path}: {err}"
+        );
+    }
+    let missing = dir.path().join("none.relocd");
+    let out = relocd(&["map", "info", missing.to_str().expect("path")]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("does not exist"));
+}

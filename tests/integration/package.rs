@@ -113,6 +113,47 @@ kidnaps:
   - {start_s: 14.0, end_s: 16.0}
 ";
 
+/// Runs the package's postinst as dpkg would (`configure`), in a private mount namespace whose
+/// /etc is a copy and whose /var/lib is empty, so the machine's users are untouched. #37: the
+/// state folder was left to systemd's `StateDirectory=`, so `relocd run` by hand as `relocd`
+/// failed, and adduser warned that the home could not be accessed.
+fn postinst_makes_the_state_folder(postinst: &Path, tmp: &Path) {
+    let etc = tmp.join("etc-copy");
+    let var_lib = tmp.join("var-lib");
+    std::fs::create_dir_all(&var_lib).unwrap();
+    ok(
+        Command::new("cp")
+            .arg("-a")
+            .arg("/etc")
+            .arg(&etc)
+            .output()
+            .unwrap(),
+        "copying /etc",
+    );
+    let script = r#"set -e
+mount --bind "$1" /etc
+mount --bind "$2" /var/lib
+sh "$3" configure
+stat -c 'owner %U:%G mode %a' /var/lib/relocd
+setpriv --reuid relocd --regid relocd --clear-groups sh -c 'echo x > /var/lib/relocd/probe && echo writable by relocd'
+"#;
+    let out = Command::new("unshare")
+        .args(["-m", "sh", "-c", script, "sh"])
+        .arg(&etc)
+        .arg(&var_lib)
+        .arg(postinst)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    let stdout = ok(out, "the postinst, configure");
+    assert!(stdout.contains("owner relocd:relocd mode 750"), "{stdout}");
+    assert!(stdout.contains("writable by relocd"), "{stdout}");
+    assert!(
+        !stderr.to_lowercase().contains("warning"),
+        "the postinst warned: {stderr}"
+    );
+}
+
 #[test]
 fn the_package_installs_and_runs_from_its_own_files_with_no_checkout() {
     // cargo-deb packages target/release/relocd: this test's own binary must be that one.
@@ -199,6 +240,26 @@ fn the_package_installs_and_runs_from_its_own_files_with_no_checkout() {
         "usr/share/doc/relocd/README.md",
     ] {
         assert!(root.join(f).is_file(), "{f} not in the package");
+    }
+    // Only pictures among the textures (#37: a stray _fetchers.py was shipped there); their
+    // sources and licences are documentation.
+    let strays: Vec<String> = std::fs::read_dir(root.join("usr/share/relocd/textures"))
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| !(n.ends_with(".png") || n.ends_with(".jpg")))
+        .collect();
+    assert!(strays.is_empty(), "not textures: {strays:?}");
+    assert!(
+        root.join("usr/share/doc/relocd/texture-sources.py")
+            .is_file()
+    );
+    if can_hide_checkout() {
+        postinst_makes_the_state_folder(&control.join("postinst"), tmp.path());
+    } else {
+        eprintln!(
+            "NOTICE: cannot make a mount namespace here (not root?): the postinst is not run; CI runs it"
+        );
     }
 
     // The user's own ONNX Runtime and Python, outside the checkout.

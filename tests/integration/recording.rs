@@ -122,6 +122,19 @@ fn a_recorded_flight_validates_independently_and_replays_to_the_same_loops_and_m
         live["loops_accepted"].as_u64().unwrap()
     );
     assert!(topic("/relocd/world_transforms") >= 3, "{c}");
+    // #37: the first one was empty (every world its own reference); an empty message now only
+    // ever clears a non-empty one before it.
+    let counts: Vec<u64> = c["world_transform_counts"]
+        .as_array()
+        .expect("counts")
+        .iter()
+        .filter_map(Value::as_u64)
+        .collect();
+    assert!(counts.first().is_some_and(|&n| n > 0), "{counts:?}");
+    assert!(
+        counts.windows(2).all(|w| w[0] > 0 || w[1] > 0),
+        "two empty transforms messages in a row: {counts:?}"
+    );
     assert!(
         topic("/relocd/log") >= 4,
         "kidnaps and merges are logged: {c}"
@@ -245,4 +258,98 @@ fn recordings_that_cannot_replay_are_refused_with_the_reason() {
     session.finish(String::new());
     let e = replay(&thinned, &dir.path().join("b"), None).expect_err("refused");
     assert!(e.contains("record.image_every 2"), "{e}");
+}
+
+#[test]
+fn a_keyframe_the_validator_dropped_live_is_counted_in_the_replay_not_waited_for() {
+    // #37: `on_keyframe` returned before counting a refused keyframe as handled, so a lockstep
+    // replay of a recording holding one waited 30 s for it and failed.
+    use relocd_core::ipc::{KeyframeHeader, PIXEL_FORMAT_MONO8};
+    use relocd_flight::record::Item;
+    let dir = tempfile::tempdir().expect("temp dir");
+    let file = dir.path().join("nan_keyframe.mcap");
+    let session = RecordSession::start(
+        &file,
+        StartInfo {
+            params: &Params::default(),
+            model_identity: "test".to_string(),
+            calibration_files: Vec::new(),
+        },
+    )
+    .expect("recording");
+    let recorder = session.recorder();
+    let sample = |i| common::link_rig::sample(i, 1, [0.1 * i as f64, 0.0, 1.0]);
+    for i in 0..30 {
+        recorder.record(Item::VioIn(sample(i)));
+    }
+    let (w, h) = (64u32, 48u32);
+    let header = KeyframeHeader {
+        timestamp_ns: sample(29).timestamp_ns,
+        session_id: 1,
+        width: w,
+        height: h,
+        stride_bytes: w,
+        pixel_format: PIXEL_FORMAT_MONO8,
+        tracked_features: 120,
+        position_world_m: [f64::NAN, 0.0, 1.0],
+        orientation_world_body_xyzw: [0.0, 0.0, 0.0, 1.0],
+    };
+    recorder.keyframe(&header, &vec![0u8; (2 * w * h) as usize], false);
+    for i in 30..60 {
+        recorder.record(Item::VioIn(sample(i)));
+    }
+    session.finish(String::new());
+    let r = replay(&file, &dir.path().join("out"), None).expect("the replay goes on");
+    assert_eq!(r["keyframes"], 1, "{r}");
+    let input = &r["replay_summary"]["input"];
+    assert_eq!(input["keyframes_received"], 1, "{input}");
+    assert_eq!(input["keyframes_accepted"], 0, "{input}");
+    assert_eq!(input["keyframes_handled"], 1, "{input}");
+    let dropped: u64 = input["dropped"]
+        .as_object()
+        .map_or(0, |m| m.values().filter_map(Value::as_u64).sum());
+    assert!(dropped >= 1, "the drop is not counted: {input}");
+}
+
+#[test]
+fn a_recording_whose_schema_text_was_altered_is_refused_naming_the_topic() {
+    // #37: a recording whose VioSample schema text was altered replayed without a word.
+    use relocd_flight::record::Item;
+    let dir = tempfile::tempdir().expect("temp dir");
+    let file = dir.path().join("flight.mcap");
+    let session = RecordSession::start(
+        &file,
+        StartInfo {
+            params: &Params::default(),
+            model_identity: "test".to_string(),
+            calibration_files: Vec::new(),
+        },
+    )
+    .expect("recording");
+    let recorder = session.recorder();
+    for i in 0..20 {
+        recorder.record(Item::VioIn(common::link_rig::sample(i, 1, [0.0, 0.0, 1.0])));
+    }
+    session.finish(String::new());
+    let altered = dir.path().join("altered.mcap");
+    let status = Command::new(common::venv_python())
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peers/alter_schema.py"))
+        .arg(&file)
+        .arg(&altered)
+        .args([
+            "relocd_msgs/msg/VioSample",
+            "uint32 tracked_features",
+            "uint16 tracked_features",
+        ])
+        .status()
+        .expect("run the Python rewriter (./setup.sh makes .venv)");
+    assert!(status.success());
+    let e = replay(&altered, &dir.path().join("a"), None).expect_err("refused");
+    assert!(
+        e.contains("altered.mcap") && e.contains("/relocd/vio_in") && e.contains("layout"),
+        "{e}"
+    );
+    // The file as written replays.
+    let r = replay(&file, &dir.path().join("b"), None).expect("the unaltered file replays");
+    assert_eq!(r["vio_samples"], 20, "{r}");
 }

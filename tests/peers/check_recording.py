@@ -46,7 +46,7 @@ def main() -> int:
         out["metadata"] = sorted(m.name for m in reader.iter_metadata())
         out["attachments"] = sorted(a.name for a in reader.iter_attachments())
         samples = {}
-        merges, accepted, reset_counters = [], 0, set()
+        merges, accepted, reset_counters, transform_counts = [], 0, set(), []
         for schema, channel, message in reader.iter_messages():
             t = out["topics"][channel.topic]
             t["messages"] += 1
@@ -58,6 +58,8 @@ def main() -> int:
                 )
             if channel.topic == "/relocd/merges":
                 merges.append(f"world {decoded.world} joined {decoded.reference} ({decoded.link})")
+            elif channel.topic == "/relocd/world_transforms":
+                transform_counts.append(len(decoded.transforms))
             elif channel.topic == "/relocd/loop_verdicts" and decoded.accepted:
                 accepted += 1
             elif channel.topic == "/relocd/keyframe/left" and "left_image" not in samples:
@@ -75,6 +77,7 @@ def main() -> int:
                 payload = frame[10 : 10 + length]
                 reset_counters.add(payload[116] if length > 116 else 0)
         out["merges"] = merges
+        out["world_transform_counts"] = transform_counts
         out["loops_accepted"] = accepted
         out["samples"] = samples
         out["vision_reset_counters"] = sorted(reset_counters)

@@ -96,9 +96,24 @@ pub fn port_err<'a, E: std::error::Error + Send + Sync + 'static>(
     }
 }
 
+/// iceoryx2 logs through `tracing` (the crate's `tracing` feature) at warning level and above,
+/// or at `IOX2_LOG_LEVEL` where that is set. Its configuration is looked up once here, quietly:
+/// without a config file iceoryx2 warns at every start that it uses its defaults, which is
+/// what relocd expects (`docs/ipc.md`); `IOX2_LOG_LEVEL=info` shows which file it used.
+fn quiet_iceoryx2_config() {
+    use iceoryx2::prelude::{LogLevel, set_log_level_from_env_or};
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        set_log_level_from_env_or(LogLevel::Error);
+        let _ = Config::global_config();
+        set_log_level_from_env_or(LogLevel::Warn);
+    });
+}
+
 /// An iceoryx2 node for this process; dead nodes of earlier crashed publishers or subscribers
 /// are cleaned up first so their stale resources do not block re-connection.
 pub fn node() -> Result<Node<ipc::Service>, IpcError> {
+    quiet_iceoryx2_config();
     let node = NodeBuilder::new()
         .create::<ipc::Service>()
         .map_err(port_err("node creation", "-"))?;

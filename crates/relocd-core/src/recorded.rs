@@ -31,6 +31,26 @@ impl Schema {
         }
         t
     }
+
+    /// Whether `text` (a file's schema data) declares the layout this schema decodes: the same
+    /// fields, types, constants and dependencies in the same order. Comments and blank lines
+    /// do not count, so a recording stays readable when only a comment changed.
+    pub fn layout_matches(&self, text: &str) -> bool {
+        fn layout(t: &str) -> Vec<String> {
+            t.lines()
+                .map(|l| {
+                    l.split('#')
+                        .next()
+                        .unwrap_or("")
+                        .split_whitespace()
+                        .collect::<Vec<_>>()
+                        .join(" ")
+                })
+                .filter(|l| !l.is_empty())
+                .collect()
+        }
+        layout(text) == layout(&self.text())
+    }
 }
 
 const TIME: (&str, &str) = (
@@ -550,6 +570,19 @@ pub fn mavlink_frame(t_ns: i64, frame: &[u8]) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_schema_layout_ignores_comments_and_not_types() {
+        let ours = VIO_SAMPLE.text();
+        assert!(VIO_SAMPLE.layout_matches(&ours));
+        assert!(VIO_SAMPLE.layout_matches(&ours.replace("# World frame ENU", "# world: ENU")));
+        assert!(
+            !VIO_SAMPLE.layout_matches(
+                &ours.replace("uint32 tracked_features", "uint16 tracked_features")
+            )
+        );
+        assert!(!VIO_SAMPLE.layout_matches(&format!("{ours}uint8 extra\n")));
+    }
 
     #[test]
     fn vio_samples_round_trip_bit_for_bit_nan_included() {

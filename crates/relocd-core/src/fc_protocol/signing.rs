@@ -5,6 +5,12 @@
 //! minute of our own clock. Timestamps count 10 µs since 2015-01-01 00:00 UTC. A companion
 //! without a real-time clock may boot in 1970, so the last timestamp is persisted and the
 //! clock never starts below it.
+//!
+//! A timestamp from the future is as harmful as a replayed one: taken, it moves our clock (and
+//! the persisted file) ahead, and every honest peer's new stream is then "old", across
+//! restarts. So a frame stamped more than `max_ahead` past our clock (the system clock, or the
+//! persisted start where that is later) is refused, and our clock moves at most that far per
+//! start-up.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -91,6 +97,8 @@ pub enum Refusal {
     Replayed,
     /// A new stream whose timestamp is more than a minute behind ours.
     Old,
+    /// A timestamp further ahead of our clock than the signer allows.
+    Future,
 }
 
 /// Which unsigned frames are taken while signing is on.
@@ -109,6 +117,10 @@ pub struct Signer {
     link_id: u8,
     unsigned: UnsignedPolicy,
     timestamp: u64,
+    /// Where our clock started: the persisted value's successor, or 0.
+    start: u64,
+    /// How far past `max(system clock, start)` a received timestamp may be, in ticks.
+    max_ahead: u64,
     streams: HashMap<(u8, u8, u8), u64>,
     store: Option<PathBuf>,
     persisted: u64,
@@ -133,12 +145,19 @@ fn signature(key: &SecretKey, signed_part: &[u8]) -> [u8; 6] {
     s
 }
 
+/// Converts seconds to signing ticks (10 µs), saturating.
+pub fn ticks_of_s(s: f64) -> u64 {
+    (s.max(0.0) * 100_000.0).min(u64::MAX as f64) as u64
+}
+
 impl Signer {
-    /// A signer whose timestamp starts past the one persisted in `store` (if any).
+    /// A signer whose timestamp starts past the one persisted in `store` (if any), refusing
+    /// received timestamps more than `max_ahead` ticks past its clock.
     pub fn new(
         key: SecretKey,
         link_id: u8,
         unsigned: UnsignedPolicy,
+        max_ahead: u64,
         store: Option<PathBuf>,
     ) -> Signer {
         let persisted = store
@@ -151,11 +170,25 @@ impl Signer {
         } else {
             0
         };
+        let now = clock_now();
+        if start > now.saturating_add(max_ahead)
+            && let Some(p) = &store
+        {
+            tracing::warn!(
+                file = %p.display(),
+                ahead_s = (start - now) as f64 / 1e5,
+                "the persisted signing timestamp is ahead of the system clock by more than \
+                 mavlink.signing_max_ahead_s; peers with a correct clock are refused until it \
+                 is reached (docs/security.md: delete the file to recover)"
+            );
+        }
         Signer {
             key,
             link_id,
             unsigned,
-            timestamp: start.max(clock_now()),
+            timestamp: start.max(now),
+            start,
+            max_ahead,
             streams: HashMap::new(),
             store,
             persisted,
@@ -200,7 +233,11 @@ impl Signer {
             return Err(Refusal::BadSignature);
         }
         let stream = (block[0], frame.system_id(), frame.component_id());
-        self.timestamp = self.timestamp.max(clock_now());
+        let now = clock_now();
+        self.timestamp = self.timestamp.max(now);
+        if ts > now.max(self.start).saturating_add(self.max_ahead) {
+            return Err(Refusal::Future);
+        }
         match self.streams.get(&stream) {
             Some(&last) if ts <= last => return Err(Refusal::Replayed),
             None if ts + NEW_STREAM_MAX_AGE < self.timestamp => return Err(Refusal::Old),
@@ -235,6 +272,9 @@ mod tests {
     use crate::fc_protocol::wire::{encode_v2, frames_of_datagram};
     use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
 
+    /// The default `mavlink.signing_max_ahead_s` (60 s), in ticks.
+    const AHEAD: u64 = 60 * 100_000;
+
     fn key(b: u8) -> SecretKey {
         SecretKey([b; 32])
     }
@@ -248,18 +288,18 @@ mod tests {
 
     #[test]
     fn good_signatures_pass_once_and_wrong_keys_replays_and_old_streams_do_not() {
-        let mut tx = Signer::new(key(7), 3, UnsignedPolicy::None, None);
-        let mut rx = Signer::new(key(7), 0, UnsignedPolicy::None, None);
+        let mut tx = Signer::new(key(7), 3, UnsignedPolicy::None, AHEAD, None);
+        let mut rx = Signer::new(key(7), 0, UnsignedPolicy::None, AHEAD, None);
         let f = signed_frame(&mut tx);
         assert_eq!(rx.verify(&f), Ok(()));
         assert_eq!(rx.verify(&f), Err(Refusal::Replayed));
-        let mut wrong = Signer::new(key(8), 3, UnsignedPolicy::None, None);
+        let mut wrong = Signer::new(key(8), 3, UnsignedPolicy::None, AHEAD, None);
         assert_eq!(
             rx.verify(&signed_frame(&mut wrong)),
             Err(Refusal::BadSignature)
         );
         // A new stream (link id 4) from two minutes ago.
-        let old = Signer::new(key(7), 4, UnsignedPolicy::None, None);
+        let old = Signer::new(key(7), 4, UnsignedPolicy::None, AHEAD, None);
         let msg = MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA::default());
         let mut bytes = encode_v2(1, 1, 0, &msg, true);
         old.sign_at(&mut bytes, clock_now() - 2 * 60 * 100_000);
@@ -278,7 +318,7 @@ mod tests {
         .0
         .remove(0);
         assert_eq!(rx.verify(&unsigned), Err(Refusal::Unsigned));
-        let mut lenient = Signer::new(key(7), 0, UnsignedPolicy::HeartbeatRadio, None);
+        let mut lenient = Signer::new(key(7), 0, UnsignedPolicy::HeartbeatRadio, AHEAD, None);
         assert_eq!(lenient.verify(&unsigned), Ok(()));
     }
 
@@ -288,8 +328,45 @@ mod tests {
         let store = dir.path().join("signing_timestamp");
         let future = clock_now() + 1_000_000_000;
         persist(&store, future).expect("persist");
-        let s = Signer::new(key(1), 0, UnsignedPolicy::None, Some(store));
+        let s = Signer::new(key(1), 0, UnsignedPolicy::None, AHEAD, Some(store));
         assert_eq!(s.timestamp(), future + PERSIST_EVERY);
+    }
+
+    #[test]
+    fn a_timestamp_from_the_future_is_refused_and_moves_nothing() {
+        // #37: one signed frame stamped 116 days ahead was taken and persisted, and honest
+        // peers were "old" after the next restart.
+        let dir = tempfile::tempdir().expect("temporary folder");
+        let store = dir.path().join("signing_timestamp");
+        let mut rx = Signer::new(key(7), 0, UnsignedPolicy::None, AHEAD, Some(store.clone()));
+        let tx = Signer::new(key(7), 3, UnsignedPolicy::None, AHEAD, None);
+        let frame_at = |ts: u64| {
+            let msg = MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA::default());
+            let mut bytes = encode_v2(1, 1, 0, &msg, true);
+            tx.sign_at(&mut bytes, ts);
+            frames_of_datagram(&bytes, None).0.remove(0)
+        };
+        let before = rx.timestamp();
+        let far = clock_now() + 1_000_000_000_000;
+        assert_eq!(rx.verify(&frame_at(far)), Err(Refusal::Future));
+        assert!(rx.timestamp() < before + AHEAD, "the clock moved");
+        assert!(
+            rx.due_for_persisting(true).expect("a store").1 < far,
+            "the refused timestamp would be saved"
+        );
+        // Within the bound (30 s ahead) is taken, as the spec asks of a clock behind a peer's.
+        let near = clock_now() + AHEAD / 2;
+        assert_eq!(rx.verify(&frame_at(near)), Ok(()));
+        assert!(rx.timestamp() >= near);
+        // An honest peer's new stream after a restart is not "old".
+        persist(&store, rx.timestamp()).expect("persist");
+        let mut again = Signer::new(key(7), 0, UnsignedPolicy::None, AHEAD, Some(store));
+        let honest = Signer::new(key(7), 5, UnsignedPolicy::None, AHEAD, None);
+        let msg = MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA::default());
+        let mut bytes = encode_v2(1, 1, 0, &msg, true);
+        honest.sign_at(&mut bytes, clock_now());
+        let f = frames_of_datagram(&bytes, None).0.remove(0);
+        assert_eq!(again.verify(&f), Ok(()));
     }
 
     #[test]

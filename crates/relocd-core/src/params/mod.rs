@@ -797,6 +797,9 @@ define_params! {
         signing_unsigned_heartbeat_radio: bool = false,
             kind: Kind::Bool, unit: "", mav: None, live: false,
             doc: "MAVLink 2 signing: still take unsigned HEARTBEAT and RADIO_STATUS (as PX4 does; a radio cannot sign what it inserts); relocd acts on neither";
+        signing_max_ahead_s: f64 = 60.0,
+            kind: Kind::Real { min: 1.0, max: 31_622_400.0 }, unit: "s", mav: None, live: false,
+            doc: "MAVLink 2 signing: a signed frame stamped further than this ahead of relocd's clock is refused (counted future_timestamp), so that one wrong clock cannot move relocd's signing clock, and the persisted one, ahead of every honest peer; a companion without a real-time clock that learns the time from its peers needs at least the longest it may stay powered off";
         vio_timeout_s: f64 = 0.5,
             kind: Kind::Real { min: 0.1, max: 10.0 }, unit: "s", mav: Some("FC_VIO_TIMEOUT"), live: true,
             doc: "no pose from the VIO for this long turns the heartbeat from ACTIVE to CRITICAL, with a STATUSTEXT, until poses come again";

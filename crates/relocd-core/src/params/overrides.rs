@@ -5,11 +5,18 @@
 //! goes into an overrides file in the daemon's state folder, which is layered over the user's
 //! file at the next start. Deleting the overrides file (or a key of it) returns to the user's
 //! values.
+//!
+//! The file may hold only what the link may set (a parameter with a MAVLink id). relocd never
+//! writes anything else there, so another key means the file was edited by hand or by someone
+//! who should not have; the daemon refuses to start and names the key, rather than ignoring it
+//! with a warning that nobody on a companion computer reads. A refused start fails before
+//! take-off (the autopilot sees no vision and its pre-arm checks say so), while a silently
+//! layered `mavlink.signing_key_file: ""` would fly with signing off.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use super::{Entry, PARAMS, ParamInfo, ParamsError, Value, entries_from_yaml_str};
+use super::{Entry, PARAMS, ParamInfo, ParamsError, Problem, Value, entries_from_yaml_str};
 use crate::util::text_file;
 
 /// Name of the overrides file inside the state folder.
@@ -28,8 +35,9 @@ pub struct Overrides {
 
 impl Overrides {
     /// Reads an overrides file, validated like a parameters file (every problem is reported with
-    /// its key). No file means no overrides. Reading changes nothing (`params list` reads a
-    /// running daemon's file); the daemon calls [`Overrides::remove_stale_temporaries`] first.
+    /// its key), and refuses any key that the link may not set. No file means no overrides.
+    /// Reading changes nothing (`params list` reads a running daemon's file); the daemon calls
+    /// [`Overrides::remove_stale_temporaries`] first.
     pub fn load(path: &Path) -> Result<Overrides, ParamsError> {
         let file = path.display().to_string();
         let text = match text_file::read_text(path, text_file::CONFIG_MAX_BYTES) {
@@ -38,8 +46,21 @@ impl Overrides {
             Err(source) => return Err(ParamsError::Read { file, source }),
         };
         let mut o = Overrides::default();
+        let mut problems = Vec::new();
         for e in entries_from_yaml_str(&text, &file)? {
+            if e.info.mav_id.is_none() {
+                problems.push(Problem {
+                    path: e.info.path.to_string(),
+                    message: "no ground station may set this key, so relocd never writes it \
+                              here; set it in the parameters file and remove it from this one"
+                        .to_string(),
+                });
+                continue;
+            }
             o.values.insert(e.info.path, e.value);
+        }
+        if !problems.is_empty() {
+            return Err(ParamsError::Invalid { file, problems });
         }
         Ok(o)
     }
@@ -143,5 +164,29 @@ mod tests {
         std::fs::write(&path, "place_recognition:\n  threshold: 7\n").expect("edit");
         let e = Overrides::load(&path).expect_err("out of range");
         assert!(e.to_string().contains("place_recognition.threshold"), "{e}");
+    }
+
+    #[test]
+    fn keys_the_link_cannot_set_are_refused_by_name() {
+        // What an attacker with the state folder wrote (#37): signing off, more ground stations,
+        // MAVLink 1 on. Every key is named; none is layered.
+        let dir = tempfile::tempdir().expect("temporary folder");
+        let path = file_in(dir.path());
+        std::fs::write(
+            &path,
+            "mavlink:\n  signing_key_file: \"\"\n  gcs_system_ids: \"1,2,3,42,99\"\n  \
+             accept_mavlink1: true\nplace_recognition:\n  threshold: 0.6\n",
+        )
+        .expect("write");
+        let e = Overrides::load(&path).expect_err("foreign keys");
+        let text = e.to_string();
+        for key in [
+            "mavlink.signing_key_file",
+            "mavlink.gcs_system_ids",
+            "mavlink.accept_mavlink1",
+        ] {
+            assert!(text.contains(key), "{key} not named: {text}");
+        }
+        assert!(!text.contains("place_recognition.threshold"), "{text}");
     }
 }

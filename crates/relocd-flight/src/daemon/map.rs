@@ -20,7 +20,7 @@ use nalgebra::Isometry3;
 use tokio::sync::watch;
 
 use super::metrics::LatencySummary;
-use crate::fc_link::EventSender;
+use crate::fc_link::{EventKind, EventSender};
 use crate::geometry::{KeyframeFeatures, RectifiedCamera};
 use crate::map_store::{
     MapCorrection, MapKeyframe, MapLoop, MapStore, MapStoreError, MapWorld, WorldCorrection,
@@ -298,6 +298,7 @@ fn map_thread(
             Err(e) => {
                 tracing::error!(error = %e, "map not loaded");
                 events.send(
+                    EventKind::Map,
                     MavSeverity::MAV_SEVERITY_ERROR,
                     "relocd: map not loaded".to_string(),
                 );

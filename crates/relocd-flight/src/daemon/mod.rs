@@ -71,7 +71,12 @@ pub struct InputStats {
     /// (frame change or beyond the thresholds) without one.
     pub reset_steps_vio: u64,
     pub reset_steps_correction: u64,
+    /// Times the VIO lost the vehicle's place: its features collapsed, or it re-initialised (a
+    /// new session or a clock restart) without a collapse first. A collapse followed by a
+    /// re-initialisation is one kidnap.
     pub kidnaps: u64,
+    pub kidnaps_by_feature_collapse: u64,
+    pub kidnaps_by_vio_restart: u64,
     /// Samples not sent because the VIO had lost track (`mavlink.kidnap_output: stop`).
     pub poses_withheld: u64,
     /// Enqueue to settled (graph updated), per keyframe.

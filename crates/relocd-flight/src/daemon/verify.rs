@@ -19,7 +19,7 @@ use super::map::{MapRecord, PriorFeatures};
 use super::metrics::StageLatencies;
 use super::queue::Completion;
 use super::stage_stats::StageStats;
-use crate::fc_link::EventSender;
+use crate::fc_link::{EventKind, EventSender};
 use crate::geometry::calibration::vio_body_from_calibration;
 use crate::geometry::{KeyframeFeatures, LoopVerdict, TurnedView, relative_pose_turned};
 use crate::place::detector::LoopCandidate;
@@ -528,6 +528,7 @@ impl Records {
                 } => {
                     self.stats.loops_switched_off += 1;
                     self.events.send(
+                        EventKind::Loop,
                         MavSeverity::MAV_SEVERITY_WARNING,
                         format!("relocd: loop {query}-{matched} switched off ({switch:.2})"),
                     );
@@ -570,7 +571,8 @@ impl Records {
             m.world.0, m.reference.0
         );
         tracing::info!(%text, query = m.via_loop.0, matched = m.via_loop.1, "merge");
-        self.events.send(MavSeverity::MAV_SEVERITY_NOTICE, text);
+        self.events
+            .send(EventKind::Merge, MavSeverity::MAV_SEVERITY_NOTICE, text);
         // The flight's output is in the map's frame from now on: waypoints of earlier flights
         // hold again.
         if self.map_keyframes > 0
@@ -581,7 +583,8 @@ impl Records {
             self.relocalized_t_ns = Some(t_ns);
             let text = format!("relocd: relocalized in map (world {})", m.world.0);
             tracing::info!(%text, keyframes = self.map_keyframes, "relocalized in the prior map");
-            self.events.send(MavSeverity::MAV_SEVERITY_NOTICE, text);
+            self.events
+                .send(EventKind::Merge, MavSeverity::MAV_SEVERITY_NOTICE, text);
         }
         let record = MergeRecord {
             world: m.world.0,

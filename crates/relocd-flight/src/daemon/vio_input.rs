@@ -18,7 +18,7 @@ use super::output::{
 };
 use super::queue::Completion;
 use super::queue::{KeyframeJob, StageItem};
-use crate::fc_link::{EventSender, LinkProgress, LinkState, PoseOut};
+use crate::fc_link::{EventKind, EventSender, LinkProgress, LinkState, PoseOut};
 use crate::pose_graph::Corrections;
 use crate::pose_graph::worlds::{NewWorldCause, WorldId};
 use crate::record::{Item, Recorder};
@@ -165,6 +165,9 @@ struct InputState {
     /// the number of clock restarts within it above ([`effective_session`]).
     session: Option<u64>,
     clock_restarts: u32,
+    /// The features collapsed and neither tracking nor a new session has come since: a
+    /// re-initialisation now ends that kidnap rather than being one of its own.
+    in_collapse: bool,
     /// `seq` of the last pose handed to the link, and the number of the last sample received.
     last_put: u64,
     keyframe_latency: LatencyHistogram,
@@ -212,6 +215,7 @@ pub(super) fn input_thread(
             corrector: PoseCorrector::new(&p.pose_graph),
             session: None,
             clock_restarts: 0,
+            in_collapse: false,
             last_put: 0,
             keyframe_latency: LatencyHistogram::default(),
             progress: None,
@@ -410,9 +414,9 @@ fn publish_progress(st: &mut InputState, ends: &InputEnds, publisher: &Publisher
     }
 }
 
-fn world_event(text: String, severity: MavSeverity, ends: &InputEnds) {
+fn world_event(kind: EventKind, text: String, severity: MavSeverity, ends: &InputEnds) {
     tracing::warn!(%text, "world change");
-    ends.event_tx.send(severity, text);
+    ends.event_tx.send(kind, severity, text);
 }
 
 fn on_vio_sample(
@@ -461,6 +465,8 @@ fn on_vio_sample(
                     below_for_s,
                 } => {
                     st.stats.kidnaps += 1;
+                    st.stats.kidnaps_by_feature_collapse += 1;
+                    st.in_collapse = true;
                     (
                         MavSeverity::MAV_SEVERITY_CRITICAL,
                         format!(
@@ -484,13 +490,27 @@ fn on_vio_sample(
                     "relocd: first world".to_string(),
                 ),
             };
-            world_event(text, severity, ends);
+            let kind = match cause {
+                NewWorldCause::FeatureCollapse { .. } => EventKind::Kidnap,
+                _ => EventKind::VioSession,
+            };
+            if let NewWorldCause::SessionChange { .. } = cause {
+                // A VIO that restarts while still tracking lost the vehicle's place as surely
+                // as one whose features collapsed (the ROS 2 bridge reports a kidnap this way).
+                if !std::mem::take(&mut st.in_collapse) {
+                    st.stats.kidnaps += 1;
+                    st.stats.kidnaps_by_vio_restart += 1;
+                }
+            }
+            world_event(kind, text, severity, ends);
             if let Some(w) = st.worlds.start(cause) {
                 new_world = Some((w, cause));
             }
         }
         Ok(Some(KidnapSignal::Recovered { .. })) => {
+            st.in_collapse = false;
             ends.event_tx.send(
+                EventKind::Kidnap,
                 MavSeverity::MAV_SEVERITY_NOTICE,
                 "relocd: VIO tracking again".to_string(),
             );
@@ -556,6 +576,8 @@ fn on_keyframe(
     let valid = st.validator.keyframe(header, payload.len()).is_ok();
     ends.recorder.keyframe(header, payload, valid);
     if !valid {
+        // Dropped at the boundary, and so handled: a lockstep publisher waits for this count.
+        st.stats.keyframes_handled += 1;
         return;
     }
     st.stats.keyframes_accepted += 1;

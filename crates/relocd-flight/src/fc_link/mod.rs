@@ -7,12 +7,14 @@
 //! | file | part |
 //! |---|---|
 //! | `mod.rs` | the link task, sender policy, heartbeat health, the overrides writer |
+//! | `event_limit.rs` | the per-kind rate limit of `STATUSTEXT` events |
 //! | `timesync.rs` | relocd's clock on the link, TIMESYNC answers and the autopilot-offset estimate |
 //! | `transport.rs` | the UDP/TCP/serial transports |
 //!
 //! Framing, signing, the parameter protocol's messages and the NED/FRD frames are in
 //! [`relocd_core::fc_protocol`], so that the fuzz targets reach them without the daemon.
 
+pub mod event_limit;
 pub mod timesync;
 pub mod transport;
 
@@ -29,6 +31,8 @@ use nalgebra::{UnitQuaternion, Vector3};
 use tokio::sync::{mpsc, watch};
 
 use crate::record::{Item, Recorder};
+pub use event_limit::EventKind;
+use event_limit::EventLimit;
 use relocd_core::params::overrides::{self, Overrides};
 use relocd_core::params::{Params, PoseMessage};
 use signing::Signer;
@@ -71,9 +75,10 @@ pub enum LinkState {
     Critical,
 }
 
-/// An event for the pilot, sent as `STATUSTEXT`.
+/// An event for the pilot, sent as `STATUSTEXT` within its kind's rate limit.
 #[derive(Clone, Debug)]
 pub struct Event {
+    pub kind: EventKind,
     pub severity: apm::MavSeverity,
     pub text: String,
 }
@@ -95,14 +100,18 @@ impl EventSender {
         EventSender { recorder, ..self }
     }
 
-    pub fn send(&self, severity: apm::MavSeverity, text: String) {
+    pub fn send(&self, kind: EventKind, severity: apm::MavSeverity, text: String) {
         if self.recorder.is_on() {
             self.recorder.record(Item::Log {
                 level: crate::record::log_level(severity as u8),
                 text: text.clone(),
             });
         }
-        if let Err(e) = self.tx.try_send(Event { severity, text }) {
+        if let Err(e) = self.tx.try_send(Event {
+            kind,
+            severity,
+            text,
+        }) {
             let dropped = self.dropped.fetch_add(1, Ordering::Relaxed) + 1;
             let (mpsc::error::TrySendError::Full(event) | mpsc::error::TrySendError::Closed(event)) =
                 e;
@@ -138,6 +147,9 @@ pub struct LinkStats {
     pub poses_sent: u64,
     pub heartbeats_sent: u64,
     pub statustexts_sent: u64,
+    /// Events held back by their kind's rate limit (`fc_link/event_limit.rs`) and never sent
+    /// as themselves; the newest of each run went out with the count.
+    pub statustexts_held: u64,
     /// Events that found the `STATUSTEXT` queue full or closed ([`EventSender`]).
     pub events_dropped: u64,
     pub send_errors: u64,
@@ -161,6 +173,8 @@ pub struct LinkStats {
     pub bad_signature: u64,
     pub replayed: u64,
     pub old_timestamp: u64,
+    /// Signed frames stamped beyond `mavlink.signing_max_ahead_s` ahead of relocd's clock.
+    pub future_timestamp: u64,
     /// Ground-station changes written to the overrides file, and failed writes.
     pub overrides_saved: u64,
     pub overrides_save_errors: u64,
@@ -184,6 +198,8 @@ pub struct SigningConfig {
     pub key: signing::SecretKey,
     pub link_id: u8,
     pub unsigned: signing::UnsignedPolicy,
+    /// `mavlink.signing_max_ahead_s`, in signing ticks.
+    pub max_ahead: u64,
 }
 
 /// How the link is set up; fixed for the life of the task.
@@ -248,6 +264,7 @@ impl LinkConfig {
                 } else {
                     signing::UnsignedPolicy::None
                 },
+                max_ahead: signing::ticks_of_s(p.signing_max_ahead_s),
             }),
         };
         Ok(LinkConfig {
@@ -320,15 +337,21 @@ pub async fn run(config: LinkConfig, inputs: LinkInputs) -> LinkStats {
 }
 
 /// Writes the overrides file on a thread of its own, so that a slow disk never holds up the
-/// link: each change is queued, and a burst is written once, newest state last.
+/// link: each change is queued, and a burst is written once, newest state last. A failed write
+/// is counted where the link sees it, so that the ground station is told.
 struct Persister {
     tx: Option<std::sync::mpsc::Sender<Overrides>>,
     thread: Option<std::thread::JoinHandle<(u64, u64)>>,
+    failures: Arc<AtomicU64>,
+    last_error: Arc<std::sync::Mutex<String>>,
 }
 
 impl Persister {
     fn start(path: PathBuf) -> Persister {
         let (tx, rx) = std::sync::mpsc::channel::<Overrides>();
+        let failures = Arc::new(AtomicU64::new(0));
+        let last_error = Arc::new(std::sync::Mutex::new(String::new()));
+        let (failed, last) = (failures.clone(), last_error.clone());
         let thread = std::thread::Builder::new()
             .name("param-overrides".to_string())
             .spawn(move || {
@@ -342,6 +365,10 @@ impl Persister {
                         Err(e) => {
                             errors += 1;
                             tracing::error!(error = %e, "ground-station parameter change not saved; it holds until restart");
+                            if let Ok(mut l) = last.lock() {
+                                *l = e.to_string();
+                            }
+                            failed.fetch_add(1, Ordering::Release);
                         }
                     }
                 }
@@ -351,15 +378,30 @@ impl Persister {
             Ok(t) => Persister {
                 tx: Some(tx),
                 thread: Some(t),
+                failures,
+                last_error,
             },
             Err(e) => {
                 tracing::error!(error = %e, "cannot start the overrides writer; ground-station changes hold until restart");
                 Persister {
                     tx: None,
                     thread: None,
+                    failures,
+                    last_error,
                 }
             }
         }
+    }
+
+    /// Failed writes so far, and the last one's error.
+    fn failures(&self) -> (u64, String) {
+        let n = self.failures.load(Ordering::Acquire);
+        let text = self
+            .last_error
+            .lock()
+            .map(|l| l.clone())
+            .unwrap_or_default();
+        (n, text)
     }
 
     fn submit(&self, o: &Overrides) {
@@ -394,6 +436,7 @@ async fn serve(
             s.key,
             s.link_id,
             s.unsigned,
+            s.max_ahead,
             config
                 .state_dir
                 .as_deref()
@@ -402,6 +445,8 @@ async fn serve(
     });
     let skipped = Arc::new(AtomicU64::new(0));
     let mut health = Health::default();
+    let mut limit = EventLimit::new(Instant::now());
+    let mut save_failures_told = 0u64;
     let endpoint = match transport::Endpoint::parse(&config.connection) {
         Ok(e) => e,
         Err(e) => {
@@ -437,6 +482,7 @@ async fn serve(
             seq: &mut seq,
             stats: &mut stats,
             signer: signer.as_mut(),
+            limit: &mut limit,
         };
         let mut heartbeat = tokio::time::interval(HEARTBEAT_PERIOD);
         let mut stall_check = tokio::time::interval(STALL_CHECK_PERIOD);
@@ -447,6 +493,17 @@ async fn serve(
                 _ = heartbeat.tick() => {
                     let state = health.reported(*inputs.state.borrow());
                     link.send_heartbeat(state).await;
+                    if let Some((n, error)) = persister.map(Persister::failures)
+                        && n > save_failures_told
+                    {
+                        save_failures_told = n;
+                        link.send_event(Event {
+                            kind: EventKind::Params,
+                            severity: apm::MavSeverity::MAV_SEVERITY_ERROR,
+                            text: format!("relocd: parameter change not saved, holds until restart: {error}"),
+                        }).await;
+                    }
+                    link.release_held_events().await;
                     if let Some((path, ts)) = link.signer.as_mut().and_then(|s| s.due_for_persisting(false)) {
                         tokio::task::spawn_blocking(move || {
                             if let Err(e) = signing::persist(&path, ts) {
@@ -467,7 +524,7 @@ async fn serve(
                             "relocd: VIO poses again".to_string()
                         };
                         let severity = if stalled { apm::MavSeverity::MAV_SEVERITY_CRITICAL } else { apm::MavSeverity::MAV_SEVERITY_NOTICE };
-                        link.send_statustext(&Event { severity, text }).await;
+                        link.send_event(Event { kind: EventKind::VioStall, severity, text }).await;
                     }
                 }
                 _ = timesync_tick.tick() => {
@@ -496,7 +553,7 @@ async fn serve(
                 }
                 ev = inputs.events.rx.recv() => {
                     match ev {
-                        Some(ev) => link.send_statustext(&ev).await,
+                        Some(ev) => link.send_event(ev).await,
                         None => break "event source closed",
                     }
                 }
@@ -508,6 +565,7 @@ async fn serve(
             }
         };
         recv_task.abort();
+        stats.statustexts_held = limit.held_back;
         stats.timesync_offset_ns = timesync.offset_ns();
         stats.bytes_skipped = skipped.load(Ordering::Relaxed);
         if reason == "shutdown" || reason.ends_with("closed") {
@@ -565,6 +623,7 @@ struct Link<'a> {
     seq: &'a mut u8,
     stats: &'a mut LinkStats,
     signer: Option<&'a mut Signer>,
+    limit: &'a mut EventLimit,
 }
 
 impl Link<'_> {
@@ -609,6 +668,20 @@ impl Link<'_> {
         }))
         .await;
         self.stats.heartbeats_sent += 1;
+    }
+
+    /// Sends an event now, or holds it back when its kind is over the rate limit.
+    async fn send_event(&mut self, ev: Event) {
+        if let Some(ev) = self.limit.admit(ev, Instant::now()) {
+            self.send_statustext(&ev).await;
+        }
+    }
+
+    /// Sends the newest held-back event of each kind that has room again.
+    async fn release_held_events(&mut self) {
+        for ev in self.limit.release(Instant::now()) {
+            self.send_statustext(&ev).await;
+        }
     }
 
     async fn send_statustext(&mut self, ev: &Event) {
@@ -719,6 +792,7 @@ impl Link<'_> {
                     signing::Refusal::BadSignature => &mut self.stats.bad_signature,
                     signing::Refusal::Replayed => &mut self.stats.replayed,
                     signing::Refusal::Old => &mut self.stats.old_timestamp,
+                    signing::Refusal::Future => &mut self.stats.future_timestamp,
                 };
                 *count += 1;
                 if *count == 1 || *count % 100 == 0 {
@@ -863,7 +937,8 @@ impl Link<'_> {
                 params.send_replace(candidate);
                 self.stats.params_set += 1;
                 if !info.live {
-                    self.send_statustext(&Event {
+                    self.send_event(Event {
+                        kind: EventKind::Params,
                         severity: apm::MavSeverity::MAV_SEVERITY_NOTICE,
                         text: format!("relocd: {id} stored; takes effect at restart"),
                     })
@@ -888,7 +963,8 @@ impl Link<'_> {
     async fn reject(&mut self, id: &str, reason: &str) {
         self.stats.params_rejected += 1;
         tracing::warn!(param = id, reason, "parameter set rejected");
-        self.send_statustext(&Event {
+        self.send_event(Event {
+            kind: EventKind::Params,
             severity: apm::MavSeverity::MAV_SEVERITY_WARNING,
             text: format!("relocd: {reason}"),
         })
@@ -904,7 +980,11 @@ mod tests {
     fn events_that_find_the_queue_full_are_dropped_and_counted() {
         let (tx, mut queue) = event_queue(2);
         for i in 0..5 {
-            tx.send(apm::MavSeverity::MAV_SEVERITY_INFO, format!("event {i}"));
+            tx.send(
+                EventKind::Merge,
+                apm::MavSeverity::MAV_SEVERITY_INFO,
+                format!("event {i}"),
+            );
         }
         assert_eq!(queue.dropped.load(Ordering::Relaxed), 3);
         // The first two were kept, in order.
@@ -914,6 +994,7 @@ mod tests {
         assert_eq!(kept, ["event 0", "event 1"]);
         drop(queue);
         tx.send(
+            EventKind::Merge,
             apm::MavSeverity::MAV_SEVERITY_INFO,
             "after close".to_string(),
         );

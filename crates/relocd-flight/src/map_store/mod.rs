@@ -101,6 +101,13 @@ pub enum MapStoreError {
     Corrupt { file: PathBuf, detail: String },
     #[error("map {file} does not exist")]
     Missing { file: PathBuf },
+    #[error("map {file} is {kind}, not a map file")]
+    NotAFile { file: PathBuf, kind: &'static str },
+    #[error("map {file} cannot be looked at: {source}")]
+    Stat {
+        file: PathBuf,
+        source: std::io::Error,
+    },
     #[error("map {file} exists already; a new map never replaces a file")]
     Exists { file: PathBuf },
     #[error("map {file}: {table} row {id}: {what}")]
@@ -110,6 +117,37 @@ pub enum MapStoreError {
         id: i64,
         what: String,
     },
+}
+
+/// A map must be a regular file (links followed): a folder or a device (`/dev/zero`) is
+/// named for what it is, not reported missing.
+fn check_regular_file(path: &Path) -> Result<(), MapStoreError> {
+    use std::os::unix::fs::FileTypeExt;
+    let file = path.to_path_buf();
+    let meta = match std::fs::metadata(path) {
+        Ok(m) => m,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(MapStoreError::Missing { file });
+        }
+        Err(source) => return Err(MapStoreError::Stat { file, source }),
+    };
+    let t = meta.file_type();
+    let kind = if t.is_file() {
+        return Ok(());
+    } else if t.is_dir() {
+        "a folder"
+    } else if t.is_char_device() {
+        "a character device"
+    } else if t.is_block_device() {
+        "a block device"
+    } else if t.is_fifo() {
+        "a named pipe"
+    } else if t.is_socket() {
+        "a socket"
+    } else {
+        "not a regular file"
+    };
+    Err(MapStoreError::NotAFile { file, kind })
 }
 
 impl MapStoreError {
@@ -485,9 +523,7 @@ impl MapStore {
             OpenFlags::SQLITE_OPEN_READ_ONLY
         };
         let file = path.to_path_buf();
-        if !path.is_file() {
-            return Err(MapStoreError::Missing { file });
-        }
+        check_regular_file(path)?;
         let conn = Connection::open_with_flags(path, mode | OpenFlags::SQLITE_OPEN_NO_MUTEX)
             .map_err(|source| MapStoreError::Sqlite {
                 file: file.clone(),

@@ -425,6 +425,7 @@ impl RecordSession {
             channels,
             sequence: 0,
             downscale: r.image_downscale.max(1),
+            transforms_nonempty: false,
             stats: RecordStats {
                 path: path.clone(),
                 ..RecordStats::default()
@@ -467,6 +468,8 @@ struct Writer<W: Write + Seek> {
     /// Keyframes written, the sequence number that links a header to its images.
     sequence: u32,
     downscale: u32,
+    /// The last `world_transforms` message written held at least one transform.
+    transforms_nonempty: bool,
     stats: RecordStats,
     shared: Arc<Shared>,
 }
@@ -667,6 +670,12 @@ impl<W: Write + Seek> Writer<W> {
                         )
                     })
                     .collect();
+                // Nothing to say while every world is its own reference; an empty message
+                // only follows a non-empty one (a merge undone).
+                if list.is_empty() && !self.transforms_nonempty {
+                    return;
+                }
+                self.transforms_nonempty = !list.is_empty();
                 let m = relocd_core::recorded::frame_transforms(t_ns, &list);
                 self.put(Topic::WorldTransforms, log_time, 0, &m);
             }

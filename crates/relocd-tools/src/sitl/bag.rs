@@ -156,13 +156,29 @@ pub fn run_bag(
     let r = &params.ros2;
     let bridge: Bridge<Slot> = Bridge::new(BridgeConfig::from_params(r));
     let started = Instant::now();
-    let mut state = (rig, bridge, BTreeMap::new());
+    // What the bag declares on the topics the bridge reads: schema name and message encoding.
+    let declared: BTreeMap<String, std::collections::BTreeSet<String>> = BTreeMap::new();
+    let mut state = (rig, bridge, BTreeMap::new(), declared);
     let McapPass { messages, damaged } = mcap_pass(
         bag,
         stream,
         &mut state,
-        |(rig, bridge, other_topics), m| send(rig, feed(bridge, other_topics, r, m)),
-        |(_, bridge, _), messages| {
+        |(rig, bridge, other_topics, declared), m| {
+            let topic = &m.channel.topic;
+            if [&r.odometry_topic, &r.left_image_topic, &r.right_image_topic].contains(&topic) {
+                let schema = m
+                    .channel
+                    .schema
+                    .as_ref()
+                    .map_or("(none)", |s| s.name.as_str());
+                let entry = declared.entry(topic.clone()).or_default();
+                if entry.len() < 8 {
+                    entry.insert(format!("{schema} ({})", m.channel.message_encoding));
+                }
+            }
+            send(rig, feed(bridge, other_topics, r, m))
+        },
+        |(_, bridge, _, _), messages| {
             let c = &bridge.counters;
             format!(
                 "bag replay: {messages} messages, {} VIO samples and {} keyframes sent",
@@ -171,7 +187,7 @@ pub fn run_bag(
         },
         print,
     )?;
-    let (rig, bridge, other_topics) = state;
+    let (rig, bridge, other_topics, declared) = state;
     let replay_s = started.elapsed().as_secs_f64();
     let trajectory_csv = rig.trajectory_csv.clone();
     let summary = rig.stop(options)?;
@@ -187,6 +203,33 @@ pub fn run_bag(
                 format!(
                     "no message on topic {topic} (ros2 parameters of {}); topics in the bag: {seen:?}",
                     params_file.display()
+                ),
+            ));
+        }
+    }
+
+    // A bag whose every message on a topic was refused replayed nothing usable there.
+    for (topic, received, bad, schema) in [
+        (
+            &r.odometry_topic,
+            c.odometry_received,
+            c.odometry_bad,
+            ODOMETRY_SCHEMA,
+        ),
+        (
+            &r.left_image_topic,
+            c.images_received,
+            c.images_bad,
+            IMAGE_SCHEMA,
+        ),
+    ] {
+        if bad == received {
+            let found: Vec<&String> = declared.get(topic).into_iter().flatten().collect();
+            return Err(bag_err(
+                bag,
+                format!(
+                    "all {received} messages on topic {topic} were refused: expected schema \
+                     {schema} with cdr encoding, found {found:?}"
                 ),
             ));
         }

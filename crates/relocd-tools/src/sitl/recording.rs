@@ -265,6 +265,7 @@ pub fn run_recording(
         keyframes: 0,
         without_images: 0,
         bad: 0,
+        layouts_checked: Default::default(),
     };
     let started = Instant::now();
     let McapPass { messages, damaged } = mcap_pass(
@@ -364,6 +365,8 @@ struct Replayer {
     keyframes: u64,
     without_images: u64,
     bad: u64,
+    /// Channels whose schema text was checked against the layout read here.
+    layouts_checked: std::collections::HashSet<u16>,
 }
 
 impl Replayer {
@@ -377,6 +380,20 @@ impl Replayer {
                 message: format!("{} does not carry {}", topic.name(), topic.schema().name),
             }
             .into());
+        }
+        if self.layouts_checked.insert(m.channel.id)
+            && let Some(schema) = &m.channel.schema
+        {
+            let text = String::from_utf8_lossy(&schema.data);
+            if !topic.schema().layout_matches(&text) {
+                return Err(MessageError::Rig(SitlError::Setup(format!(
+                    "topic {}: the recording's schema {} does not declare the layout this relocd \
+                     reads (altered, or written by an incompatible version); expected:\n{}",
+                    topic.name(),
+                    schema.name,
+                    topic.schema().text()
+                ))));
+            }
         }
         let data = &m.data;
         match topic {
