@@ -284,6 +284,9 @@ mavlink:
   # MAVLink 2 signing: still take unsigned HEARTBEAT and RADIO_STATUS (as PX4 does; a radio cannot sign what it inserts); relocd acts on neither
   # range: true | false; default: false
   signing_unsigned_heartbeat_radio: false
+  # MAVLink 2 signing: a signed frame stamped further than this ahead of relocd's clock is refused (counted future_timestamp), so that one wrong clock cannot move relocd's signing clock, and the persisted one, ahead of every honest peer; a companion without a real-time clock that learns the time from its peers needs at least the longest it may stay powered off
+  # unit: s; range: [1, 31622400]; default: 60.0
+  signing_max_ahead_s: 60.0
   # no pose from the VIO for this long turns the heartbeat from ACTIVE to CRITICAL, with a STATUSTEXT, until poses come again
   # unit: s; range: [0.1, 10]; default: 0.5; [FC_VIO_TIMEOUT]; (live)
   vio_timeout_s: 0.5
