@@ -293,12 +293,26 @@ fn tcp_odometry_with_quality_and_estimator_type_and_reconnect() {
     // The daemon starts before the autopilot listens: it must retry, not give up.
     let daemon = Daemon::start(&params);
     std::thread::sleep(Duration::from_millis(500));
-    let first = Standin::start(&format!("tcpin:127.0.0.1:{port}"), 3.0, "[]");
-    let feeder = feed_steady(&service);
+    // Long enough for a retry that the back-off put 1.6 s after a slow Python start.
+    let first = Standin::start(&format!("tcpin:127.0.0.1:{port}"), 5.0, "[]");
+    // The VIO runs until both autopilots are done: the daemon's re-connection back-off (up to
+    // 1.6 s by then) and a slow Python start must not outlast it.
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let feeder = {
+        let (service, stop) = (service.clone(), stop.clone());
+        std::thread::spawn(move || {
+            let running = (0..).map_while(|i| {
+                (!stop.load(std::sync::atomic::Ordering::Relaxed))
+                    .then(|| sample(i, 1, [1.0, 2.0, 3.0]))
+            });
+            publish(&service, running, 50.0)
+        })
+    };
     let first_msgs = first.messages();
     // The autopilot goes away and comes back on the same port.
-    let second = Standin::start(&format!("tcpin:127.0.0.1:{port}"), 2.5, "[]");
+    let second = Standin::start(&format!("tcpin:127.0.0.1:{port}"), 4.0, "[]");
     let second_msgs = second.messages();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
     feeder.join().expect("feeder");
     let summary = daemon.stop();
 

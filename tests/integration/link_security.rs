@@ -242,6 +242,7 @@ fn a_vio_that_restarts_thousands_of_times_does_not_flood_the_link_with_statustex
     let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 7.0, "[]");
     let daemon = Daemon::start(&params);
     let restarts = 2000;
+    let flood = std::time::Instant::now();
     publish(
         &service,
         (0..restarts).map(|i| sample(i, i as u32 + 1, [1.0, 2.0, 3.0])),
@@ -253,6 +254,7 @@ fn a_vio_that_restarts_thousands_of_times_does_not_flood_the_link_with_statustex
         (0..100).map(|i| sample(restarts + i, restarts as u32 + 1, [1.0, 2.0, 3.0])),
         50.0,
     );
+    let flooded_s = flood.elapsed().as_secs_f64();
     let summary = daemon.stop();
     let msgs = standin.messages();
     let link = &summary["link"];
@@ -266,10 +268,12 @@ fn a_vio_that_restarts_thousands_of_times_does_not_flood_the_link_with_statustex
         .iter()
         .filter(|t| t.contains("re-initialised"))
         .count();
-    // About 6 s of flooding: the burst of 5, then about 1 a second.
+    // The burst of 5, then at most 1 a second while the flood and the steady tail last (about
+    // 6 s; longer on a loaded machine), and the newest held back at the end.
+    let most = 5 + flooded_s.ceil() as usize + 2;
     assert!(
-        (5..=14).contains(&restarts_told),
-        "{restarts_told} STATUSTEXTs of VIO restarts: {texts:?}"
+        (5..=most).contains(&restarts_told),
+        "{restarts_told} STATUSTEXTs of VIO restarts in {flooded_s:.1} s: {texts:?}"
     );
     // A long text comes in 50-character chunks, one after the other.
     assert!(

@@ -99,7 +99,8 @@ pub fn port_err<'a, E: std::error::Error + Send + Sync + 'static>(
 /// iceoryx2 logs through `tracing` (the crate's `tracing` feature) at warning level and above,
 /// or at `IOX2_LOG_LEVEL` where that is set. Its configuration is looked up once here, quietly:
 /// without a config file iceoryx2 warns at every start that it uses its defaults, which is
-/// what relocd expects (`docs/ipc.md`); `IOX2_LOG_LEVEL=info` shows which file it used.
+/// what relocd expects (`docs/ipc.md`, "iceoryx2's configuration"); `IOX2_LOG_LEVEL=info`
+/// shows which file it used.
 fn quiet_iceoryx2_config() {
     use iceoryx2::prelude::{LogLevel, set_log_level_from_env_or};
     static ONCE: std::sync::Once = std::sync::Once::new();
