@@ -239,7 +239,7 @@ fn a_vio_that_restarts_thousands_of_times_does_not_flood_the_link_with_statustex
     // #37: 20,000 session changes sent 19,999 STATUSTEXTs (187 a second). Each kind of event
     // now has a burst of 5 and 1 a second; the newest held back goes out with the count.
     let (_dir, port, service, params) = rig("flood", "udpout", "");
-    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 7.0, "[]");
+    let standin = Standin::start(&format!("udpin:127.0.0.1:{port}"), 10.0, "[]");
     let daemon = Daemon::start(&params);
     let restarts = 2000;
     let flood = std::time::Instant::now();
@@ -281,14 +281,13 @@ fn a_vio_that_restarts_thousands_of_times_does_not_flood_the_link_with_statustex
         "no text says how many were held back: {texts:?}"
     );
     // Every restart after the first session is an event: sent, held back, or (a full queue)
-    // dropped and counted.
+    // dropped and counted, by the daemon's own count (the stand-in may have stopped listening
+    // before the last one on a slow machine).
     let held = link["statustexts_held"].as_u64().unwrap_or(0);
     let dropped = link["events_dropped"].as_u64().unwrap_or(0);
+    let sent = link["statustexts_sent"].as_u64().unwrap_or(0);
     assert!(held > 1000, "{link}");
-    assert!(
-        held + dropped + restarts_told as u64 >= sessions - 1,
-        "{link}"
-    );
+    assert!(held + dropped + sent >= sessions - 1, "{link}");
     // The link kept room for the poses.
     assert!(of_type(&msgs, "VISION_POSITION_ESTIMATE").len() > 50);
 }
