@@ -24,6 +24,21 @@ fn signing_params(dir: &std::path::Path) -> String {
     format!("  signing_key_file: \"{}\"\n", key.display())
 }
 
+/// [`rig`] with signing on: the folder, port, service names and params of a daemon that signs
+/// with [`KEY`] on `udpout`.
+fn signed_rig(test: &str) -> (tempfile::TempDir, u16, String, std::path::PathBuf) {
+    let dir = tempfile::tempdir().expect("tmp");
+    let port = common::free_port();
+    let service = service_name(test);
+    let params = write_params(
+        dir.path(),
+        &service,
+        &format!("udpout:127.0.0.1:{port}"),
+        &signing_params(dir.path()),
+    );
+    (dir, port, service, params)
+}
+
 fn signing_counters(msgs: &[Value]) -> Value {
     of_type(msgs, "SIGNING")
         .first()
@@ -75,15 +90,7 @@ fn only_the_autopilot_and_the_ground_station_steer() {
 
 #[test]
 fn with_signing_only_the_right_key_steers_and_replays_and_stale_streams_are_refused() {
-    let dir = tempfile::tempdir().expect("tmp");
-    let port = common::free_port();
-    let service = service_name("signed");
-    let params = write_params(
-        dir.path(),
-        &service,
-        &format!("udpout:127.0.0.1:{port}"),
-        &signing_params(dir.path()),
-    );
+    let (dir, port, service, params) = signed_rig("signed");
     // The stand-in is the autopilot (1, 1) and signs with the right key; the attacker's frames
     // come from the same socket, so only the signature tells them apart.
     let actions = format!(
@@ -173,15 +180,7 @@ fn with_signing_only_the_right_key_steers_and_replays_and_stale_streams_are_refu
 fn a_signing_timestamp_from_the_future_is_refused_and_honest_peers_stay_in_after_a_restart() {
     // #37: one signed frame on a new stream, stamped 10^12 ticks (116 days) ahead, was taken
     // and saved; after a restart an honest ground station's frames were all "old".
-    let dir = tempfile::tempdir().expect("tmp");
-    let port = common::free_port();
-    let service = service_name("future");
-    let params = write_params(
-        dir.path(),
-        &service,
-        &format!("udpout:127.0.0.1:{port}"),
-        &signing_params(dir.path()),
-    );
+    let (dir, port, service, params) = signed_rig("future");
     let actions = r#"[
         {"at_s": 0.5, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.4, "future_link_id": 8, "ahead_s": 1e7},
         {"at_s": 0.8, "do": "param_set", "id": "PR_THRESHOLD", "value": 0.6}

@@ -246,18 +246,24 @@ fn recordings_that_cannot_replay_are_refused_with_the_reason() {
     let mut p = Params::default();
     p.record.image_every = 2;
     let thinned = dir.path().join("thinned.mcap");
-    let session = RecordSession::start(
-        &thinned,
+    let session = start_recording(&thinned, &p);
+    session.finish(String::new());
+    let e = replay(&thinned, &dir.path().join("b"), None).expect_err("refused");
+    assert!(e.contains("record.image_every 2"), "{e}");
+}
+
+/// A recording session on `file` with `params`, as `relocd run --record` starts one, for tests
+/// that write a recording item by item.
+fn start_recording(file: &Path, params: &Params) -> RecordSession {
+    RecordSession::start(
+        file,
         StartInfo {
-            params: &p,
+            params,
             model_identity: "test".to_string(),
             calibration_files: Vec::new(),
         },
     )
-    .expect("recording");
-    session.finish(String::new());
-    let e = replay(&thinned, &dir.path().join("b"), None).expect_err("refused");
-    assert!(e.contains("record.image_every 2"), "{e}");
+    .expect("recording")
 }
 
 #[test]
@@ -268,15 +274,7 @@ fn a_keyframe_the_validator_dropped_live_is_counted_in_the_replay_not_waited_for
     use relocd_flight::record::Item;
     let dir = tempfile::tempdir().expect("temp dir");
     let file = dir.path().join("nan_keyframe.mcap");
-    let session = RecordSession::start(
-        &file,
-        StartInfo {
-            params: &Params::default(),
-            model_identity: "test".to_string(),
-            calibration_files: Vec::new(),
-        },
-    )
-    .expect("recording");
+    let session = start_recording(&file, &Params::default());
     let recorder = session.recorder();
     let sample = |i| common::link_rig::sample(i, 1, [0.1 * i as f64, 0.0, 1.0]);
     for i in 0..30 {
@@ -317,15 +315,7 @@ fn a_recording_whose_schema_text_was_altered_is_refused_naming_the_topic() {
     use relocd_flight::record::Item;
     let dir = tempfile::tempdir().expect("temp dir");
     let file = dir.path().join("flight.mcap");
-    let session = RecordSession::start(
-        &file,
-        StartInfo {
-            params: &Params::default(),
-            model_identity: "test".to_string(),
-            calibration_files: Vec::new(),
-        },
-    )
-    .expect("recording");
+    let session = start_recording(&file, &Params::default());
     let recorder = session.recorder();
     for i in 0..20 {
         recorder.record(Item::VioIn(common::link_rig::sample(i, 1, [0.0, 0.0, 1.0])));

@@ -360,15 +360,13 @@ fn publish_flight(
                 let _ = decoded.recv();
             }
             if !off {
-                if let Some((images, v)) = held.take() {
-                    daemon.wait_for(
-                        |p| p.keyframes_handled >= daemon_kf,
-                        STEP_TIMEOUT,
-                        "a keyframe",
-                    )?;
-                    publish_keyframe(ports, images, &v, w, h)?;
-                    (sent_kf, daemon_kf) = (sent_kf + 1, daemon_kf + 1);
-                }
+                publish_held(
+                    &mut held,
+                    daemon,
+                    ports,
+                    (w, h),
+                    (&mut sent_kf, &mut daemon_kf),
+                )?;
                 daemon.wait_for(
                     |p| p.keyframes_handled >= daemon_kf,
                     DRAIN_TIMEOUT,
@@ -437,15 +435,13 @@ fn publish_flight(
                 // The VIO goes on while the daemon works on a keyframe; a keyframe due while
                 // the one before is still being handled waits for it, and the VIO waits only
                 // when a third comes due.
-                if let Some((older, ov)) = held.take() {
-                    daemon.wait_for(
-                        |p| p.keyframes_handled >= daemon_kf,
-                        STEP_TIMEOUT,
-                        "a keyframe",
-                    )?;
-                    publish_keyframe(ports, older, &ov, w, h)?;
-                    (sent_kf, daemon_kf) = (sent_kf + 1, daemon_kf + 1);
-                }
+                publish_held(
+                    &mut held,
+                    daemon,
+                    ports,
+                    (w, h),
+                    (&mut sent_kf, &mut daemon_kf),
+                )?;
                 held = Some((images, v.clone()));
             } else {
                 publish_keyframe(ports, images, v, w, h)?;
@@ -478,15 +474,13 @@ fn publish_flight(
             daemon.poll()?;
         }
     }
-    if let Some((images, v)) = held.take() {
-        daemon.wait_for(
-            |p| p.keyframes_handled >= daemon_kf,
-            STEP_TIMEOUT,
-            "a keyframe",
-        )?;
-        publish_keyframe(ports, images, &v, w, h)?;
-        (sent_kf, daemon_kf) = (sent_kf + 1, daemon_kf + 1);
-    }
+    publish_held(
+        &mut held,
+        daemon,
+        ports,
+        (w, h),
+        (&mut sent_kf, &mut daemon_kf),
+    )?;
     Ok(Flown {
         samples,
         keyframes: sent_kf,
@@ -566,6 +560,30 @@ fn stereo_images(
         }
         (l.data, r.data)
     })
+}
+
+/// Publishes the keyframe held back in a paced replay (if any) once the daemon has handled the
+/// one before it, counting it as sent.
+fn publish_held(
+    held: &mut Option<(StereoImages, VioPose)>,
+    daemon: &mut DaemonWatch,
+    ports: &ReplayPorts,
+    (w, h): (usize, usize),
+    (sent_kf, daemon_kf): (&mut u64, &mut u64),
+) -> Result<(), SitlError> {
+    let Some((images, v)) = held.take() else {
+        return Ok(());
+    };
+    let handled = *daemon_kf;
+    daemon.wait_for(
+        |p| p.keyframes_handled >= handled,
+        STEP_TIMEOUT,
+        "a keyframe",
+    )?;
+    publish_keyframe(ports, images, &v, w, h)?;
+    *sent_kf += 1;
+    *daemon_kf += 1;
+    Ok(())
 }
 
 fn publish_keyframe(
