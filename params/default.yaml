@@ -251,6 +251,18 @@ map:
   # longest wait before what is pending is committed; a power cut loses at most this much of the flight (0: every keyframe is its own transaction)
   # unit: s; range: [0, 10]; default: 0.5
   batch_s: 0.5
+  # which keyframes are stored (searched, kept for geometry and written to the map file): coverage (a view the map lacks, or a kidnapped world's before its first join) or all; every keyframe is still described, queried and in the pose graph (docs/map_store.md)
+  # range: coverage | all; default: "coverage"
+  admission: "coverage"
+  # coverage admission: a stored keyframe of the same joined worlds closer than this (corrected body positions) and within cover_angle_deg holds the same view
+  # unit: m; range: [0.01, 100]; default: 0.3
+  cover_distance_m: 0.3
+  # coverage admission: largest rotation between two corrected body attitudes that still counts as the same view
+  # unit: deg; range: [0.1, 180]; default: 15.0
+  cover_angle_deg: 15.0
+  # a keyframe that is not stored gets its ORB/stereo features only to check a loop candidate, at most once per this much VIO time in its world (its other candidates are dropped and counted); 0: every candidate is checked
+  # unit: s; range: [0, 60]; default: 1.0
+  unstored_check_s: 1.0
 
 # MAVLink link to the flight controller.
 mavlink:

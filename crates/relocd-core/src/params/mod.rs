@@ -318,6 +318,18 @@ param_choice! {
 }
 
 param_choice! {
+    /// Which keyframes the map stores (its descriptor index, its features, its file).
+    MapAdmission {
+        /// A keyframe is stored when no stored keyframe of its world's set holds about the
+        /// same view (`map.cover_distance_m`, `map.cover_angle_deg`), or while its world is
+        /// kidnapped and not yet joined (its keyframes are the join's evidence).
+        Coverage = "coverage",
+        /// Every keyframe (the behaviour before admission: the map grows with the hours).
+        All = "all",
+    }
+}
+
+param_choice! {
     /// Where ONNX Runtime runs the descriptor network; the library must be built with it.
     ExecutionProvider {
         /// ONNX Runtime's own CPU kernels (every build).
@@ -764,6 +776,18 @@ define_params! {
         batch_s: f64 = 0.5,
             kind: Kind::Real { min: 0.0, max: 10.0 }, unit: "s", mav: None, live: false,
             doc: "longest wait before what is pending is committed; a power cut loses at most this much of the flight (0: every keyframe is its own transaction)";
+        admission: MapAdmission = MapAdmission::Coverage,
+            kind: Kind::Choice(MapAdmission::WORDS), unit: "", mav: None, live: false,
+            doc: "which keyframes are stored (searched, kept for geometry and written to the map file): coverage (a view the map lacks, or a kidnapped world's before its first join) or all; every keyframe is still described, queried and in the pose graph (docs/map_store.md)";
+        cover_distance_m: f64 = 0.3,
+            kind: Kind::Real { min: 0.01, max: 100.0 }, unit: "m", mav: None, live: false,
+            doc: "coverage admission: a stored keyframe of the same joined worlds closer than this (corrected body positions) and within cover_angle_deg holds the same view";
+        cover_angle_deg: f64 = 15.0,
+            kind: Kind::Real { min: 0.1, max: 180.0 }, unit: "deg", mav: None, live: false,
+            doc: "coverage admission: largest rotation between two corrected body attitudes that still counts as the same view";
+        unstored_check_s: f64 = 1.0,
+            kind: Kind::Real { min: 0.0, max: 60.0 }, unit: "s", mav: None, live: false,
+            doc: "a keyframe that is not stored gets its ORB/stereo features only to check a loop candidate, at most once per this much VIO time in its world (its other candidates are dropped and counted); 0: every candidate is checked";
     }
     /// MAVLink link to the flight controller.
     mavlink: MavlinkParams {

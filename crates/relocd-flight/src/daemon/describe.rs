@@ -1,6 +1,12 @@
-//! The `describe` stage: for each queued keyframe, the whole-image descriptor and the stereo
-//! ORB features side by side, its images freed, then the loop detector's candidates, brought
-//! to the world joins the pose graph stands at ([`sync_world_joins`]).
+//! The `describe` stage: for each queued keyframe, brought to the world joins the pose graph
+//! stands at ([`sync_world_joins`]), the admission decision (`map.admission`: does the map
+//! lack this view?), then the whole-image descriptor, with the stereo ORB features beside it
+//! for a keyframe the map stores, and the loop detector's candidates; its images are freed.
+//!
+//! A keyframe the map does not store is a query only: its features are computed after the
+//! query, and only for a candidate to check (at most one per `map.unstored_check_s` of VIO
+//! time in its world). Its features are never needed later, since only stored keyframes can
+//! be matched.
 
 use std::sync::mpsc::SyncSender;
 use std::sync::{Arc, Mutex};
@@ -10,21 +16,31 @@ use opencv::core::{Mat, MatTraitConst};
 use tokio::sync::watch;
 
 use super::map::PriorDescriptor;
-use super::metrics::StageLatencies;
+use super::metrics::{GrowthSample, StageCpu, StageLatencies};
 use super::queue::{KeyframeJob, StageItem, StageQueue};
 use super::verify::{Described, Verified, VerifyProgress};
 use crate::geometry::{GeometryError, KeyframeFeatures, StereoFrontend, TurnedView};
+use crate::place::coverage::{CoverRule, Coverage};
 use crate::place::descriptor::Descriptor;
 use crate::place::detector::{CandidateRule, KeyframeRef, LoopCandidate, LoopDetector};
 use crate::pose_graph::Corrections;
-use relocd_core::params::Params;
+use crate::pose_graph::worlds::WorldId;
+use relocd_core::params::{MapAdmission, Params};
 
 pub(super) struct DescribeOutcome {
     pub(super) latency: StageLatencies,
     pub(super) failed: u64,
     pub(super) queued: u64,
     pub(super) descriptor_bytes: usize,
+    /// Live keyframes the map stored (admitted).
+    pub(super) stored: u64,
+    /// Candidates of unstored keyframes dropped by `map.unstored_check_s`.
+    pub(super) candidates_skipped: u64,
+    pub(super) growth: Vec<GrowthSample>,
 }
+
+/// The map's growth is sampled this often (VIO time).
+const GROWTH_PERIOD_NS: i64 = 10_000_000_000;
 
 /// The `describe` stage's ends to the map thread.
 pub(super) struct DescribeEnds {
@@ -34,6 +50,77 @@ pub(super) struct DescribeEnds {
     pub(super) keep_descriptors: bool,
     /// How far the `verify` stage got.
     pub(super) verified: Arc<Mutex<VerifyProgress>>,
+    /// The stages' CPU time, shared with `verify`.
+    pub(super) cpu: StageCpu,
+}
+
+/// The admission decision's state: the stored views, and when each world last checked a
+/// candidate of an unstored keyframe.
+struct Admission {
+    mode: MapAdmission,
+    coverage: Coverage,
+    /// The reference of every world when the views were last rebased.
+    references: Vec<u32>,
+    last_unstored_check_ns: std::collections::HashMap<u32, i64>,
+    check_period_ns: i64,
+}
+
+impl Admission {
+    fn new(p: &Params) -> Admission {
+        Admission {
+            mode: p.map.admission,
+            coverage: Coverage::new(CoverRule::from_params(&p.map)),
+            references: Vec::new(),
+            last_unstored_check_ns: std::collections::HashMap::new(),
+            check_period_ns: (p.map.unstored_check_s * 1e9) as i64,
+        }
+    }
+
+    /// Moves the views of worlds that joined another since the last call into their new
+    /// reference's frame.
+    fn follow_joins(&mut self, c: &Corrections) {
+        let now: Vec<u32> = c.worlds.iter().map(|w| w.reference.0).collect();
+        if now == self.references {
+            return;
+        }
+        self.coverage.rebase(|set| {
+            let w = c.get(WorldId(set))?;
+            (w.reference.0 != set).then_some((w.reference.0, w.ref_from_world))
+        });
+        self.references = now;
+    }
+
+    /// The keyframe's set (its world's reference) and corrected body pose in that frame.
+    fn placed(c: &Corrections, job: &KeyframeJob) -> (u32, nalgebra::Isometry3<f64>) {
+        match c.get(job.world) {
+            Some(w) => (w.reference.0, w.ref_from_world * job.world_from_body),
+            None => (job.world.0, job.world_from_body),
+        }
+    }
+
+    /// Whether the map stores this keyframe: with `coverage`, when no stored view of its set
+    /// covers it, or while its world is alone and other sets exist (a kidnapped world's
+    /// keyframes are the evidence of its first join).
+    fn admits(&self, set: u32, pose: &nalgebra::Isometry3<f64>, alone: bool) -> bool {
+        match self.mode {
+            MapAdmission::All => true,
+            MapAdmission::Coverage => {
+                (alone && self.coverage.has_other_sets(set)) || !self.coverage.covers(set, pose)
+            }
+        }
+    }
+
+    /// Whether an unstored keyframe of `world` at `t_ns` may check its candidates now.
+    fn may_check(&mut self, world: u32, t_ns: i64) -> bool {
+        let ok = self
+            .last_unstored_check_ns
+            .get(&world)
+            .is_none_or(|&last| t_ns - last >= self.check_period_ns);
+        if ok {
+            self.last_unstored_check_ns.insert(world, t_ns);
+        }
+        ok
+    }
 }
 
 /// How long the `describe` stage waits for the graph to apply the previous keyframe before it
@@ -43,8 +130,8 @@ const JOIN_WAIT_LIMIT: Duration = Duration::from_secs(2);
 /// Brings the detector's world joins to where the pose graph stands once the keyframe sent
 /// before has been verified and applied, so that the candidates of a keyframe do not depend on
 /// how the threads were scheduled: a flight and its lockstep replay (`relocd sitl
-/// --recording`) propose the same ones. Called after the descriptor and the features, so they
-/// still overlap the previous keyframe's verification. Returns how long it waited.
+/// --recording`) propose the same ones, and the admission decision, made before any image
+/// work, is the same too. Returns how long it waited.
 fn sync_world_joins(
     detector: &mut LoopDetector,
     worlds: &mut watch::Receiver<Arc<Corrections>>,
@@ -86,6 +173,7 @@ pub(super) fn describe_loop(
     ends: DescribeEnds,
 ) -> DescribeOutcome {
     let mut detector = LoopDetector::new(descriptor.dim(), &params.borrow().place_recognition);
+    let mut admission = Admission::new(&params.borrow());
     // The map's keyframes are searchable before the first live keyframe is described; until
     // the map thread has them, keyframes wait in the queue (the VIO path does not).
     if let Some(prior) = ends.prior.and_then(|rx| rx.recv().ok()) {
@@ -96,9 +184,13 @@ pub(super) fn describe_loop(
                 world: 0,
                 t_ns: p.t_ns,
             };
-            if let Err(e) = detector.add_prior(r, &p.descriptor) {
-                refused += 1;
-                tracing::debug!(keyframe = p.graph_id, error = %e, "map keyframe not searchable");
+            match detector.add_prior(r, &p.descriptor) {
+                // The map's keyframes are world 0's set, in the map frame.
+                Ok(()) => admission.coverage.insert(0, p.map_from_body),
+                Err(e) => {
+                    refused += 1;
+                    tracing::debug!(keyframe = p.graph_id, error = %e, "map keyframe not searchable");
+                }
             }
         }
         if refused > 0 {
@@ -109,8 +201,10 @@ pub(super) fn describe_loop(
         }
     }
     let mut latency = StageLatencies::default();
-    let (mut failed, mut queued) = (0, 0);
+    let (mut failed, mut queued, mut stored, mut skipped) = (0, 0, 0, 0);
     let mut last_sent = None;
+    let mut growth = Vec::new();
+    let mut first_t_ns = None;
     while let Some(item) = queue.pop() {
         let job = match item {
             StageItem::NewWorld { t_ns, cause, .. } => {
@@ -139,33 +233,74 @@ pub(super) fn describe_loop(
                 .flat_map(|y| [y, -y])
                 .collect()
         };
-        let DescribeResult {
-            features,
-            candidates,
-            turned,
-            descriptor: whole_image,
-        } = match describe_one(
+        // Sampled before this keyframe: what the flight had stored up to here.
+        let t0 = *first_t_ns.get_or_insert(job.t_ns);
+        let due = growth.len() as i64 * GROWTH_PERIOD_NS;
+        if job.t_ns - t0 >= due {
+            growth.push(GrowthSample {
+                t_s: (job.t_ns - t0) as f64 * 1e-9,
+                keyframes_seen: queued - 1 - failed,
+                keyframes_stored: stored,
+                process_cpu_s: relocd_core::util::process::process_cpu_seconds().unwrap_or(0.0),
+                stage_cpu_s: ends.cpu.seconds(),
+            });
+        }
+        latency.record(
+            "join_wait",
+            sync_world_joins(&mut detector, &mut worlds, &ends.verified, last_sent),
+        );
+        let (set, pose) = Admission::placed(&worlds.borrow(), &job);
+        admission.follow_joins(&worlds.borrow());
+        let admit = admission.admits(set, &pose, detector.is_alone(job.world.0));
+        let result = describe_one(
             &job,
             (&mut descriptor, &mut frontend, &mut detector),
-            &mut latency,
+            (&mut latency, &ends.cpu),
             &turn_yaws_deg,
-            &mut |detector: &mut LoopDetector| {
-                sync_world_joins(detector, &mut worlds, &ends.verified, last_sent)
-            },
-        ) {
+            admit,
+        );
+        let DescribeResult {
+            mut features,
+            mut candidates,
+            turned,
+            descriptor: whole_image,
+        } = match result {
             Ok(x) => x,
             Err(e) => {
                 failed += 1;
                 tracing::warn!(keyframe = job.seq, error = %e, "keyframe not processed");
-                DescribeResult {
-                    features: None,
-                    candidates: Vec::new(),
-                    turned: Vec::new(),
-                    descriptor: Vec::new(),
+                let described = Described::failed(&job);
+                drop(job);
+                last_sent = Some(described.seq);
+                if out.send(Verified::Keyframe(Box::new(described))).is_err() {
+                    break;
                 }
+                continue;
             }
         };
+        if admit {
+            stored += 1;
+            admission.coverage.insert(set, pose);
+        } else if !candidates.is_empty() {
+            if admission.may_check(job.world.0, job.t_ns) {
+                let t = Instant::now();
+                match ends.cpu.measure("features", || {
+                    frontend.keyframe_features(&job.left, &job.right, job.width, job.height)
+                }) {
+                    Ok(f) => features = Some(f),
+                    Err(e) => {
+                        tracing::warn!(keyframe = job.seq, error = %e, "no features for the check")
+                    }
+                }
+                latency.record("features", t.elapsed());
+            } else {
+                skipped += candidates.len() as u64;
+                candidates.clear();
+            }
+        }
         let described = Described {
+            processed: true,
+            stored: admit,
             seq: job.seq,
             t_ns: job.t_ns,
             world: job.world,
@@ -193,6 +328,9 @@ pub(super) fn describe_loop(
         failed,
         queued,
         descriptor_bytes: detector.memory_bytes(),
+        stored,
+        candidates_skipped: skipped,
+        growth,
     }
 }
 
@@ -215,44 +353,56 @@ struct DescribeResult {
     descriptor: Vec<f32>,
 }
 
-/// One keyframe through the `describe` stage; `sync` brings the detector's world joins up to
-/// date before it is searched ([`sync_world_joins`]).
+/// One keyframe through the `describe` stage, the detector already at the graph's joins: its
+/// descriptor, its features too when the map stores it (`admit`, side by side), its
+/// candidates, and turned views for a relocalisation candidate.
 fn describe_one(
     job: &KeyframeJob,
     (descriptor, frontend, detector): (&mut Descriptor, &mut StereoFrontend, &mut LoopDetector),
-    latency: &mut StageLatencies,
+    (latency, cpu): (&mut StageLatencies, &StageCpu),
     turn_yaws_deg: &[f64],
-    sync: &mut dyn FnMut(&mut LoopDetector) -> Duration,
+    admit: bool,
 ) -> Result<DescribeResult, DescribeError> {
     let left = Mat::new_rows_cols_with_data(job.height as i32, job.width as i32, &job.left)?
         .try_clone()?;
-    // The descriptor network and ORB/stereo are independent: run them on both cores.
-    let (d, f) = rayon::join(
-        || {
-            let t = Instant::now();
-            descriptor.describe(&left).map(|d| (d, t.elapsed()))
-        },
-        || {
-            let t = Instant::now();
-            frontend
-                .keyframe_features(&job.left, &job.right, job.width, job.height)
+    let describe = |descriptor: &mut Descriptor| {
+        let t = Instant::now();
+        cpu.measure("descriptor", || descriptor.describe(&left))
+            .map(|d| (d, t.elapsed()))
+    };
+    let (d, features) = if admit {
+        // The descriptor network and ORB/stereo are independent: run them on both cores.
+        let (d, f) = rayon::join(
+            || describe(descriptor),
+            || {
+                let t = Instant::now();
+                cpu.measure("features", || {
+                    frontend.keyframe_features(&job.left, &job.right, job.width, job.height)
+                })
                 .map(|f| (f, t.elapsed()))
-        },
-    );
+            },
+        );
+        let (features, features_time) = f?;
+        latency.record("features", features_time);
+        (d, Some(features))
+    } else {
+        (describe(descriptor), None)
+    };
     let (d, describe_time) = d?;
-    let (features, features_time) = f?;
     latency.record("descriptor", describe_time);
-    latency.record("features", features_time);
-    latency.record("join_wait", sync(detector));
     let t = Instant::now();
-    let candidates = detector.add(
-        KeyframeRef {
-            id: job.seq,
-            world: job.world.0,
-            t_ns: job.t_ns,
-        },
-        &d,
-    )?;
+    let r = KeyframeRef {
+        id: job.seq,
+        world: job.world.0,
+        t_ns: job.t_ns,
+    };
+    let candidates = cpu.measure("detect", || -> Result<_, DescribeError> {
+        let c = detector.query(r, &d)?;
+        if admit {
+            detector.insert(r, &d)?;
+        }
+        Ok(c)
+    })?;
     latency.record("detect", t.elapsed());
     // A kidnapped world's queries may see the old place from a large heading change.
     let mut turned = Vec::new();
@@ -263,14 +413,16 @@ fn describe_one(
     {
         let t = Instant::now();
         // Optional: without them the candidates still get the plain check.
-        match frontend.turned_views(&job.left, &job.right, job.width, job.height, turn_yaws_deg) {
+        match cpu.measure("turned_views", || {
+            frontend.turned_views(&job.left, &job.right, job.width, job.height, turn_yaws_deg)
+        }) {
             Ok(views) => turned = views,
             Err(e) => tracing::warn!(keyframe = job.seq, error = %e, "no turned views"),
         }
         latency.record("turned_views", t.elapsed());
     }
     Ok(DescribeResult {
-        features: Some(features),
+        features,
         candidates,
         turned,
         descriptor: d,

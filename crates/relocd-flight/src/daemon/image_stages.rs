@@ -70,6 +70,7 @@ pub struct ImageStages {
     verify: JoinHandle<VerifyOutcome>,
     map: Option<JoinHandle<MapStats>>,
     first_world: u32,
+    cpu: super::metrics::StageCpu,
 }
 
 /// Loads `camera.calibration`; `None` when it is empty (loop closure off).
@@ -131,6 +132,7 @@ impl ImageStages {
             None => (None, None),
         };
         let keep_descriptors = map_records.is_some();
+        let cpu = super::metrics::StageCpu::default();
         // Two keyframes in hand between the stages: enough to overlap them, little memory.
         let (to_verify, verify_rx) = sync_channel::<Verified>(2);
         let describe = {
@@ -138,6 +140,7 @@ impl ImageStages {
             let params = params.clone();
             let worlds = corrections.clone();
             let verified = verified.clone();
+            let cpu = cpu.clone();
             std::thread::Builder::new()
                 .name("describe".to_string())
                 .spawn(move || {
@@ -145,6 +148,7 @@ impl ImageStages {
                         prior: prior_descriptors,
                         keep_descriptors,
                         verified,
+                        cpu,
                     };
                     describe_loop(
                         &queue, params, worlds, descriptor, frontend, to_verify, ends,
@@ -157,6 +161,7 @@ impl ImageStages {
         };
         let verify = {
             let completions = completions.clone();
+            let cpu = cpu.clone();
             std::thread::Builder::new()
                 .name("verify".to_string())
                 .spawn(move || {
@@ -166,6 +171,7 @@ impl ImageStages {
                         map: map_records,
                         first_world,
                         recorder,
+                        cpu,
                     };
                     verify_loop(verify_rx, params, solver, ends, &completions, &verified)
                 })
@@ -182,6 +188,7 @@ impl ImageStages {
             verify,
             map: map_handle,
             first_world,
+            cpu,
         })
     }
 
@@ -244,12 +251,16 @@ impl ImageStages {
             latency.merge(&d.latency);
             stats.keyframes_failed = d.failed;
             stats.keyframes_queued = d.queued + dropped;
+            stats.keyframes_stored = d.stored;
+            stats.candidates_skipped = d.candidates_skipped;
+            stats.growth = d.growth;
             bytes += d.descriptor_bytes;
         } else {
             tracing::error!("the describe stage panicked; its figures are lost");
         }
+        stats.stage_cpu_s = self.cpu.seconds();
         // The stores also hold the prior map's keyframes.
-        let held = stats.keyframes_in_graph + stats.map.as_ref().map_or(0, |m| m.loaded_keyframes);
+        let held = stats.keyframes_stored + stats.map.as_ref().map_or(0, |m| m.loaded_keyframes);
         if held > 0 {
             stats.bytes_per_keyframe = bytes as f64 / held as f64;
         }

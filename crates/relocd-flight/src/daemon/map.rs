@@ -195,6 +195,8 @@ pub(super) enum MapRecord {
 pub(super) struct PriorDescriptor {
     pub(super) graph_id: u64,
     pub(super) t_ns: i64,
+    /// Map frame ← FLU body: the view it holds, for the admission rule.
+    pub(super) map_from_body: Isometry3<f64>,
     pub(super) descriptor: Vec<f32>,
 }
 
@@ -335,6 +337,7 @@ fn map_thread(
         descriptors.push(PriorDescriptor {
             graph_id,
             t_ns: k.t_ns,
+            map_from_body: k.map_from_body,
             descriptor: k.descriptor,
         });
         features

@@ -122,6 +122,48 @@ impl StageLatencies {
     }
 }
 
+/// CPU time of the image stages by stage name (ns, as the threads that did the work counted
+/// it: `/proc/thread-self/schedstat`), shared by the stage threads.
+#[derive(Clone, Debug, Default)]
+pub struct StageCpu(std::sync::Arc<std::sync::Mutex<BTreeMap<&'static str, u64>>>);
+
+impl StageCpu {
+    /// Runs `work` and adds the CPU time it took on this thread to `stage`.
+    pub fn measure<T>(&self, stage: &'static str, work: impl FnOnce() -> T) -> T {
+        let start = relocd_core::util::process::thread_cpu_ns();
+        let out = work();
+        if let (Some(a), Some(b)) = (start, relocd_core::util::process::thread_cpu_ns()) {
+            *self.lock().entry(stage).or_default() += b.saturating_sub(a);
+        }
+        out
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, BTreeMap<&'static str, u64>> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Seconds by stage so far.
+    pub fn seconds(&self) -> BTreeMap<String, f64> {
+        self.lock()
+            .iter()
+            .map(|(k, ns)| (k.to_string(), *ns as f64 * 1e-9))
+            .collect()
+    }
+}
+
+/// The map's growth at one moment of the flight, for the report's growth and CPU figures.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct GrowthSample {
+    /// VIO time since the run's first keyframe (s).
+    pub t_s: f64,
+    /// Keyframes described so far, and those of them the map stored.
+    pub keyframes_seen: u64,
+    pub keyframes_stored: u64,
+    /// The whole process's CPU time so far (s), and the image stages' by stage.
+    pub process_cpu_s: f64,
+    pub stage_cpu_s: BTreeMap<String, f64>,
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

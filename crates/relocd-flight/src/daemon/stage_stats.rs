@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 
 use super::map::MapStats;
-use super::metrics::LatencySummary;
+use super::metrics::{GrowthSample, LatencySummary};
 use relocd_core::recorded::{LoopRecord, MergeRecord};
 
 /// Figures of the image stages, in the shutdown summary.
@@ -14,6 +14,12 @@ pub struct StageStats {
     pub keyframes_dropped: u64,
     pub keyframes_failed: u64,
     pub keyframes_in_graph: u64,
+    /// Live keyframes the map stored (`map.admission`); the others were queries only.
+    #[serde(default)]
+    pub keyframes_stored: u64,
+    /// Candidates of unstored keyframes left unchecked (`map.unstored_check_s`).
+    #[serde(default)]
+    pub candidates_skipped: u64,
     pub queue_max_depth: usize,
     pub candidates: u64,
     pub loops_accepted: u64,
@@ -32,4 +38,10 @@ pub struct StageStats {
     /// The map file, when `map.path` is set.
     pub map: Option<MapStats>,
     pub latency: BTreeMap<String, LatencySummary>,
+    /// CPU time of the image stages by stage, seconds (the threads that did the work).
+    #[serde(default)]
+    pub stage_cpu_s: BTreeMap<String, f64>,
+    /// The map's growth and the CPU spent, every 10 s of VIO time.
+    #[serde(default)]
+    pub growth: Vec<GrowthSample>,
 }

@@ -16,7 +16,7 @@ use nalgebra::Isometry3;
 use tokio::sync::watch;
 
 use super::map::{MapRecord, PriorFeatures};
-use super::metrics::StageLatencies;
+use super::metrics::{StageCpu, StageLatencies};
 use super::queue::Completion;
 use super::stage_stats::StageStats;
 use crate::fc_link::{EventKind, EventSender};
@@ -38,22 +38,47 @@ pub(super) struct VerifyProgress {
     pub(super) graph_inputs: u64,
 }
 
-/// A keyframe after the `describe` stage: its images are gone, its features and loop candidate
-/// (if any) come with it.
+/// A keyframe after the `describe` stage: its images are gone, its features (when stored or
+/// checked) and loop candidates come with it.
 pub(super) struct Described {
+    /// `false` when the keyframe could not be processed (logged and counted): it is not in the
+    /// pose graph.
+    pub(super) processed: bool,
+    /// The map admitted it: its features are kept, and it goes to the map file.
+    pub(super) stored: bool,
     pub(super) seq: u64,
     pub(super) t_ns: i64,
     pub(super) world: WorldId,
     pub(super) vio_session: u64,
     pub(super) world_from_body: Isometry3<f64>,
     pub(super) enqueued: Instant,
-    /// `None` when the keyframe could not be processed (logged and counted).
+    /// `None` for an unstored keyframe with no candidate to check, or when they failed.
     pub(super) features: Option<KeyframeFeatures>,
     pub(super) candidates: Vec<LoopCandidate>,
     /// Turned views of this keyframe's left image, for its relocalisation candidates.
     pub(super) turned: Vec<TurnedView>,
     /// The whole-image descriptor, when the map file keeps it (else empty).
     pub(super) descriptor: Vec<f32>,
+}
+
+impl Described {
+    /// A keyframe the `describe` stage could not process.
+    pub(super) fn failed(job: &super::queue::KeyframeJob) -> Described {
+        Described {
+            processed: false,
+            stored: false,
+            seq: job.seq,
+            t_ns: job.t_ns,
+            world: job.world,
+            vio_session: job.vio_session,
+            world_from_body: job.world_from_body,
+            enqueued: job.enqueued,
+            features: None,
+            candidates: Vec::new(),
+            turned: Vec::new(),
+            descriptor: Vec::new(),
+        }
+    }
 }
 
 /// What the `describe` stage hands on, in order.
@@ -105,6 +130,10 @@ impl KeyframeStore {
     fn get(&self, id: u64) -> Option<&StoredKeyframe> {
         self.keyframes.get(&id)
     }
+
+    fn contains(&self, id: u64) -> bool {
+        self.keyframes.contains_key(&id)
+    }
 }
 
 /// What the `verify` stage hands back when it stops.
@@ -128,6 +157,8 @@ pub(super) struct VerifyEnds {
     pub(super) first_world: u32,
     /// Verdicts, merges and world corrections are recorded here (when on).
     pub(super) recorder: Recorder,
+    /// The stages' CPU time, shared with `describe`.
+    pub(super) cpu: StageCpu,
 }
 
 /// World corrections go to the map file at most this often (and at every merge).
@@ -151,6 +182,7 @@ struct Verifier {
     map_corrections: (u64, Instant),
     /// Version of the corrections last recorded.
     recorded_corrections: u64,
+    cpu: StageCpu,
 }
 
 /// Runs the `verify` stage until the `describe` stage hangs up.
@@ -182,6 +214,7 @@ pub(super) fn verify_loop(
         map: ends.map,
         map_corrections: (0, Instant::now()),
         recorded_corrections: 0,
+        cpu: ends.cpu,
     };
     if let Some(prior) = ends.prior {
         v.load_prior(&prior);
@@ -246,9 +279,10 @@ impl Verifier {
         }
     }
 
-    /// Stores a keyframe, checks its candidate and sends its batch to the graph.
+    /// Adds a keyframe to the graph, stores it when the map admitted it, checks its candidates
+    /// and sends its batch to the graph.
     fn keyframe(&mut self, kf: Described) -> Completion {
-        if let Some(features) = kf.features {
+        if kf.processed {
             self.batch.push(GraphInput::Keyframe(Keyframe {
                 id: kf.seq,
                 t_ns: kf.t_ns,
@@ -256,25 +290,38 @@ impl Verifier {
                 world_from_body: kf.world_from_body,
             }));
             self.records.stats.keyframes_in_graph += 1;
-            if self.map.is_some() {
-                self.send_to_map(MapRecord::Keyframe {
-                    seq: kf.seq,
-                    t_ns: kf.t_ns,
-                    world: kf.world,
-                    world_from_body: kf.world_from_body,
-                    descriptor: kf.descriptor,
-                    features: features.clone(),
-                });
+            // An unstored keyframe's features serve its own checks and go with it.
+            let mut unstored = None;
+            if let Some(features) = kf.features {
+                if kf.stored {
+                    if self.map.is_some() {
+                        self.send_to_map(MapRecord::Keyframe {
+                            seq: kf.seq,
+                            t_ns: kf.t_ns,
+                            world: kf.world,
+                            world_from_body: kf.world_from_body,
+                            descriptor: kf.descriptor,
+                            features: features.clone(),
+                        });
+                    }
+                    self.store
+                        .insert(kf.seq, features, (kf.t_ns, kf.world, kf.world_from_body));
+                } else {
+                    unstored = Some(StoredKeyframe {
+                        features,
+                        t_ns: kf.t_ns,
+                        world: kf.world,
+                        world_from_body: kf.world_from_body,
+                    });
+                }
             }
-            self.store
-                .insert(kf.seq, features, (kf.t_ns, kf.world, kf.world_from_body));
             for c in &kf.candidates {
                 let turned = if c.query.id == kf.seq {
                     kf.turned.as_slice()
                 } else {
                     &[]
                 };
-                self.check(c, turned);
+                self.check(c, turned, unstored.as_ref());
             }
         }
         if !self.batch.is_empty() {
@@ -306,21 +353,30 @@ impl Verifier {
         }
     }
 
-    /// Checks a loop candidate geometrically; a verified loop joins the batch.
-    fn check(&mut self, c: &LoopCandidate, query_turned: &[TurnedView]) {
+    /// Checks a loop candidate geometrically; a verified loop joins the batch. `unstored` is
+    /// the query when the map did not store it.
+    fn check(
+        &mut self,
+        c: &LoopCandidate,
+        query_turned: &[TurnedView],
+        unstored: Option<&StoredKeyframe>,
+    ) {
         self.records.stats.candidates += 1;
         let t = Instant::now();
-        let (Some(q), Some(m)) = (self.store.get(c.query.id), self.store.get(c.matched.id)) else {
+        let query = unstored.or_else(|| self.store.get(c.query.id));
+        let (Some(q), Some(m)) = (query, self.store.get(c.matched.id)) else {
             self.latency.record("geometry", t.elapsed());
             self.reject(c, "features_missing");
             return;
         };
-        let verdict = relative_pose_turned(
-            &q.features,
-            query_turned,
-            &m.features,
-            &self.params.borrow().geometry,
-        );
+        let verdict = self.cpu.measure("geometry", || {
+            relative_pose_turned(
+                &q.features,
+                query_turned,
+                &m.features,
+                &self.params.borrow().geometry,
+            )
+        });
         let (matched_world, world_from_matched) = (m.world.0, m.world_from_body);
         self.latency.record("geometry", t.elapsed());
         match verdict {
@@ -367,7 +423,9 @@ impl Verifier {
                     });
                 }
                 self.records.stats.loops.push(record);
-                if self.map.is_some() {
+                // The map file keeps loops between its own keyframes only; an unstored query's
+                // loop corrects this flight's drift and is not kept.
+                if self.map.is_some() && unstored.is_none() {
                     self.send_to_map(MapRecord::Loop {
                         query: c.query.id,
                         matched: c.matched.id,
@@ -454,8 +512,14 @@ impl Verifier {
         };
         if let Some(tx) = map {
             let _ = tx.send(MapRecord::Corrections(std::sync::Arc::new(corrections)));
+            // The file holds the stored keyframes' corrected poses (and the prior map's).
+            let stored = trajectory
+                .iter()
+                .filter(|k| store.contains(k.id))
+                .cloned()
+                .collect();
             let _ = tx.send(MapRecord::Final {
-                trajectory: trajectory.clone(),
+                trajectory: stored,
                 switches,
             });
         }
@@ -561,7 +625,16 @@ impl Records {
     }
 
     fn merged(&mut self, m: &Merge, store: &KeyframeStore) {
-        let t_ns = store.get(m.via_loop.0).map_or(0, |k| k.t_ns);
+        // The loop's query may be a keyframe the map did not store.
+        let t_ns = store.get(m.via_loop.0).map(|k| k.t_ns).or_else(|| {
+            self.stats
+                .loops
+                .iter()
+                .rev()
+                .find(|l| l.query_id == m.via_loop.0)
+                .map(|l| l.query_t_ns)
+        });
+        let t_ns = t_ns.unwrap_or(0);
         let link = match m.link {
             MergeLink::Direct => "direct",
             MergeLink::Indirect => "chained",

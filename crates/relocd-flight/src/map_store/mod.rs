@@ -19,6 +19,9 @@ use rusqlite::{Connection, OpenFlags, OptionalExtension, params};
 
 use crate::geometry::{KeyframeFeatures, RectifiedCamera};
 
+mod compact;
+pub use compact::CompactReport;
+
 /// Version of the schema below; a store of another version is refused.
 pub const FORMAT_VERSION: i64 = 1;
 /// `application_id` of relocd map files (ASCII "RLMP"), so that `file(1)`-like tools and relocd

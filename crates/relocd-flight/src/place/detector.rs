@@ -499,13 +499,14 @@ impl LoopDetector {
         self.keyframes.get(row)
     }
 
-    /// Whether stored row `row` is searchable by the loop-closure rule for a query in `world`:
-    /// keyframes of the same world older than the latest `exclude_recent`, and those of other
-    /// worlds unless the query's world is alone and the relocalisation rule covers them.
-    fn closure_searchable(&self, row: usize, world: u32, alone: bool) -> bool {
-        let recent = self.params.exclude_recent as usize;
-        if self.keyframes[row].world == world {
-            self.keyframes.len() - row > recent
+    /// Whether stored row `row` is searchable by the loop-closure rule for `query`: keyframes
+    /// of the same world more than `exclude_recent` keyframe ids older (ids count every
+    /// keyframe, stored or not), and those of other worlds unless the query's world is alone
+    /// and the relocalisation rule covers them.
+    fn closure_searchable(&self, row: usize, query: &KeyframeRef, alone: bool) -> bool {
+        let stored = &self.keyframes[row];
+        if stored.world == query.world {
+            query.id.saturating_sub(stored.id) > u64::from(self.params.exclude_recent)
         } else {
             !alone || self.params.reloc_candidates == 0
         }
@@ -520,20 +521,33 @@ impl LoopDetector {
     ) -> Result<Option<Hit>, PlaceError> {
         let alone = self.is_alone(keyframe.world);
         let hits = self.index.search(descriptor, 1, |row| {
-            self.closure_searchable(row, keyframe.world, alone)
+            self.closure_searchable(row, keyframe, alone)
         })?;
         Ok(hits.first().copied())
     }
 
-    /// Compares a new keyframe with the stored ones, stores it, and returns its loop candidates:
+    /// Compares a new keyframe with the stored ones, stores it, and returns its loop candidates
+    /// ([`LoopDetector::query`], then [`LoopDetector::insert`]).
+    pub fn add(
+        &mut self,
+        keyframe: KeyframeRef,
+        descriptor: &[f32],
+    ) -> Result<Vec<LoopCandidate>, PlaceError> {
+        let out = self.query(keyframe, descriptor)?;
+        self.insert(keyframe, descriptor)?;
+        Ok(out)
+    }
+
+    /// Compares a new keyframe with the stored ones and returns its loop candidates, without
+    /// storing it (a keyframe the map does not admit is a query only):
     ///
     /// - loop closure: when the best score is at least `threshold` and this is the
     ///   `consistent_queries`-th consecutive such query whose match lies within
-    ///   `consistency_window` keyframes of the first one's (while the agreement lasts, every
-    ///   further agreeing query gives a candidate too);
+    ///   `consistency_window` stored keyframes of the first one's (while the agreement lasts,
+    ///   every further agreeing query gives a candidate too);
     /// - relocalisation, while the query's world is alone: the best `reloc_candidates` keyframes
     ///   of other worlds that score at least `reloc_min_score`.
-    pub fn add(
+    pub fn query(
         &mut self,
         keyframe: KeyframeRef,
         descriptor: &[f32],
@@ -558,8 +572,6 @@ impl LoopDetector {
         } else {
             Vec::new()
         };
-        self.index.push(descriptor)?;
-        self.keyframes.push(keyframe);
         self.last_t_ns = Some(keyframe.t_ns);
         let mut out = Vec::new();
         if let Some(hit) = self.closure(best) {
@@ -573,6 +585,13 @@ impl LoopDetector {
             tracing::debug!(candidate = ?c, "loop candidate");
         }
         Ok(out)
+    }
+
+    /// Stores a live keyframe, searchable by the queries after it.
+    pub fn insert(&mut self, keyframe: KeyframeRef, descriptor: &[f32]) -> Result<(), PlaceError> {
+        self.index.push(descriptor)?;
+        self.keyframes.push(keyframe);
+        Ok(())
     }
 
     fn candidate(&self, query: KeyframeRef, hit: Hit, rule: CandidateRule) -> LoopCandidate {

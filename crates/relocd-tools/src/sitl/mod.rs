@@ -12,6 +12,7 @@
 //! | `ros2_replay.rs` | a mission as ROS 2 messages through `relocd bridge ros2` |
 //! | `rig.rs` | a daemon fed in lockstep from a file: bags (`bag.rs`) and recordings (`recording.rs`) |
 //! | `tlog.rs`, `report.rs` | what the stand-in received, and the report against the truth |
+//! | `growth.rs` | the report's map-growth and CPU figures |
 //! | `viewpoint.rs` | the viewpoint sweep (`relocd eval viewpoint`) |
 //! | `error.rs` | the SITL's error type |
 
@@ -19,6 +20,7 @@ pub mod autopilot;
 pub mod bag;
 pub mod error;
 pub mod flight;
+pub mod growth;
 pub mod harness;
 pub mod recording;
 pub mod render;

@@ -99,6 +99,10 @@ pub struct SitlReport {
     /// Output jumps above [`JUMP_M`] without a `reset_counter` step.
     pub unflagged_jumps: u64,
     pub bytes_per_keyframe: f64,
+    /// Keyframes stored at minute 10 over those at minute 2, minus one (#39); `None` for a
+    /// flight shorter than 10 minutes.
+    pub map_growth_2_to_10_min: Option<f64>,
+    pub growth: super::growth::MapGrowthFigures,
     /// Missions with a `restart` kidnap and a map file: whether the flight after the last
     /// restart relocalized into the map the earlier daemons saved.
     pub map_relocalized: Option<bool>,
@@ -328,6 +332,7 @@ pub fn build_report(
     )?;
 
     let map = map_figures(mission, &kidnaps, &rows, &online, &by_time, &stages, t0)?;
+    let growth = super::growth::figures(samples, &stages, summary.process.cpu_s, flight_s);
     let summary = &summary;
     let mut latency = stages.latency.clone();
     latency.insert(
@@ -368,6 +373,8 @@ pub fn build_report(
         expected_reset_steps,
         unflagged_jumps: output.unflagged_jumps,
         bytes_per_keyframe: stages.bytes_per_keyframe,
+        map_growth_2_to_10_min: super::growth::growth_2_to_10(&growth),
+        growth,
         map_relocalized: map.relocalized,
         map_relocalization_delay_s: map.delay_s,
         ate_output_map_m: map.ate_output_m,
@@ -978,6 +985,27 @@ pub fn summary_lines(r: &SitlReport) -> Vec<String> {
     lines.push(format!(
         "reset_counter steps {} (expected {}), unflagged jumps {}",
         r.reset_steps, r.expected_reset_steps, r.unflagged_jumps
+    ));
+    let g = &r.growth;
+    lines.push(format!(
+        "map growth: {} of {} keyframes stored ({} candidates of unstored ones unchecked), {} at minute 2, {} at minute 10 (growth {}); {:.1} m² flown, {:.0} bytes stored per m²",
+        g.keyframes_stored, g.keyframes_seen, g.candidates_skipped,
+        g.stored_at_2_min.map_or("-".to_string(), |n| n.to_string()),
+        g.stored_at_10_min.map_or("-".to_string(), |n| n.to_string()),
+        opt(r.map_growth_2_to_10_min), g.area_m2, g.stored_bytes_per_m2
+    ));
+    let stage_list = |m: &BTreeMap<String, f64>| {
+        m.iter()
+            .map(|(k, v)| format!("{k} {v:.3}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    lines.push(format!(
+        "cpu per second of flight: {:.3} s ({}); from minute 2: {} s ({})",
+        g.cpu_per_flight_s,
+        stage_list(&g.stage_cpu_per_flight_s),
+        opt(g.mapped_cpu_per_flight_s),
+        stage_list(&g.mapped_stage_cpu_per_flight_s)
     ));
     if let Some(relocalized) = r.map_relocalized {
         lines.push(format!(
