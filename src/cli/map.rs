@@ -1,4 +1,5 @@
-//! `relocd map`: look into a map file, check it or export it, without changing it.
+//! `relocd map`: look into a map file, check it or export it, without changing it; or
+//! compact it (the one action that writes).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -8,6 +9,7 @@ use anyhow::Context;
 use clap::Subcommand;
 use relocd_core::trajectory::{StampedPose, write_tum};
 use relocd_flight::map_store::MapStore;
+use relocd_flight::place::coverage::CoverRule;
 
 #[derive(Subcommand)]
 pub enum MapAction {
@@ -25,6 +27,18 @@ pub enum MapAction {
         /// Folder for the TUM files (created when missing).
         #[arg(long, required = true)]
         tum: Option<PathBuf>,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Removes the keyframes that newer ones make redundant, by the admission rule
+    /// (`map.cover_distance_m`, `map.cover_angle_deg`; keyframes a loop rests on stay), in one
+    /// transaction, then rewrites the file without the freed space. Prints before and after.
+    Compact {
+        file: PathBuf,
+        /// Parameters whose `map.cover_*` rule applies (default: the built-in defaults).
+        #[arg(long)]
+        params: Option<PathBuf>,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
@@ -53,6 +67,21 @@ pub fn command(action: MapAction) -> anyhow::Result<ExitCode> {
                     info.keyframes, info.worlds, info.flights, info.keyframes_in_map
                 );
                 println!("  loops            {}", info.loops);
+                if let Some(seen) = info.keyframes_seen {
+                    println!(
+                        "  stored / seen    {} of {} keyframes ({:.1} %)",
+                        info.keyframes,
+                        seen,
+                        100.0 * info.keyframes as f64 / seen.max(1) as f64
+                    );
+                }
+                println!(
+                    "  area covered     {:.2} m²{}",
+                    info.area_m2,
+                    info.bytes_per_m2
+                        .map(|b| format!(" ({:.1} KB per m²)", b / 1024.0))
+                        .unwrap_or_default()
+                );
                 if let (Some(a), Some(b)) = (info.first_t_ns, info.last_t_ns) {
                     println!("  time span        {:.1} s", (b - a) as f64 * 1e-9);
                 }
@@ -84,6 +113,33 @@ pub fn command(action: MapAction) -> anyhow::Result<ExitCode> {
                 for (f, n) in &written {
                     println!("{}: {n} keyframes", f.display());
                 }
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        MapAction::Compact { file, params, json } => {
+            let params = super::load_params(&params)?;
+            let mut store = MapStore::open_header(&file, true)?;
+            // Never rewrite a damaged map: the operator decides what to keep of it.
+            store.check()?;
+            let rule = CoverRule::from_params(&params.map);
+            let r = store
+                .compact(rule, true)
+                .with_context(|| format!("compacting {}", file.display()))?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{}: {} keyframes -> {} ({} kept for their loops); {} bytes -> {} ({:.1}x smaller); rule: {} m, {} deg",
+                    file.display(),
+                    r.keyframes_before,
+                    r.keyframes_after,
+                    r.pinned,
+                    r.file_bytes_before,
+                    r.file_bytes_after,
+                    r.file_bytes_before as f64 / r.file_bytes_after.max(1) as f64,
+                    params.map.cover_distance_m,
+                    params.map.cover_angle_deg
+                );
             }
             Ok(ExitCode::SUCCESS)
         }

@@ -19,6 +19,7 @@ mod link_burst;
 mod link_security;
 mod map_cli;
 mod map_crash;
+mod map_growth;
 mod model_graph;
 mod model_train;
 mod package;

@@ -197,3 +197,88 @@ fn a_map_path_that_is_a_folder_or_a_device_is_named_for_what_it_is() {
     let out = relocd(&["map", "info", missing.to_str().expect("path")]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("does not exist"));
 }
+
+/// #39: `relocd map compact` keeps one keyframe of each covered view and every loop end, in a
+/// file that still checks; a damaged map is refused untouched.
+#[test]
+fn compact_removes_covered_keyframes_and_refuses_a_damaged_map() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let path = dir.path().join("circling.relocd");
+    // 40 keyframes 5 cm apart in one world, facing one way, and a loop on keyframe 5.
+    let mut m = MapStore::create(&path, "model-a", &camera()).expect("create");
+    let keyframes: Vec<MapKeyframe> = (0..40u64)
+        .map(|id| MapKeyframe {
+            id,
+            t_ns: id as i64 * 100_000_000,
+            world: 0,
+            world_from_body: Isometry3::translation(id as f64 * 0.05, 0.0, 1.0),
+            descriptor: vec![0.044; 512],
+            features: KeyframeFeatures::from_parts(
+                camera(),
+                vec![[10.0, 20.0]; 300],
+                vec![[7u8; 32]; 300],
+                vec![2.0; 300],
+            )
+            .expect("features"),
+        })
+        .collect();
+    let batch = WriteBatch {
+        keyframes,
+        loops: vec![relocd_flight::map_store::MapLoop {
+            query: 30,
+            matched: 5,
+            query_from_matched: Isometry3::identity(),
+            inliers: 40,
+            switch: Some(1.0),
+        }],
+        ..WriteBatch::default()
+    };
+    m.write(&batch).expect("write");
+    drop(m);
+    let file = path.to_str().expect("path");
+    let out = relocd(&["map", "compact", file, "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    assert_eq!(r["keyframes_before"], 40);
+    // The default rule (0.3 m): about one keyframe per 30 cm of the 2 m, with the loop's two
+    // ends among them.
+    let after = r["keyframes_after"].as_u64().expect("after");
+    assert!((7..=10).contains(&after), "{r}");
+    assert_eq!(r["pinned"], 2);
+    assert!(
+        r["file_bytes_after"].as_u64() < r["file_bytes_before"].as_u64(),
+        "{r}"
+    );
+    let info: Value =
+        serde_json::from_slice(&relocd(&["map", "info", file, "--json"]).stdout).expect("JSON");
+    assert_eq!(info["keyframes"], after);
+    assert_eq!(info["loops"], 1);
+    let kept: Vec<u64> = MapStore::open_read_only(&path)
+        .expect("open")
+        .keyframes()
+        .expect("keyframes")
+        .iter()
+        .map(|k| k.id)
+        .collect();
+    assert!(kept.contains(&5) && kept.contains(&30), "{kept:?}");
+    assert!(relocd(&["map", "check", file]).status.success());
+
+    let bytes = std::fs::read(&path).expect("read");
+    let half = dir.path().join("half.relocd");
+    std::fs::write(&half, &bytes[..bytes.len() / 2]).expect("write");
+    let out = relocd(&["map", "compact", half.to_str().expect("path")]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("half.relocd"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(
+        std::fs::read(&half).expect("read"),
+        &bytes[..bytes.len() / 2]
+    );
+}

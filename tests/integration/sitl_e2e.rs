@@ -103,6 +103,9 @@ fn default_mission_repeats_exactly_in_deterministic_mode() {
         for k in ["timing", "realtime_factor", "peak_rss_mb", "ardupilot"] {
             v.as_object_mut().expect("object").remove(k);
         }
+        // The CPU figures of the map-growth report are measured, not replayed.
+        let growth = v["growth"].as_object_mut().expect("growth");
+        growth.retain(|k, _| !k.contains("cpu"));
         v
     };
     assert_eq!(strip(&first), strip(&second));
@@ -125,10 +128,17 @@ fn a_second_flight_relocalizes_into_the_first_flights_map() {
     assert!((0.0..=2.0).contains(&delay), "{r}");
     assert!(f("ate_output_map_m") <= 0.10, "{r}");
     let map = &r["map"];
-    // Flight 1's keyframes were loaded (all of them joined world 0), and flight 2's were added.
-    let loaded = map["loaded_keyframes"].as_u64().expect("loaded");
-    assert!(loaded >= 50, "{map}");
-    assert_eq!(map["file_keyframes"], r["keyframes"], "{map}");
+    // Flight 1's stored keyframes were loaded (all of them joined world 0), and flight 2's
+    // were added; the end of the flight retired those that newer ones cover (#39).
+    let n = |k: &str| map[k].as_u64().unwrap_or_else(|| panic!("map.{k} in {map}"));
+    assert!(n("loaded_keyframes") >= 20, "{map}");
+    assert!(n("keyframes_written") > 0, "{map}");
+    assert_eq!(
+        n("file_keyframes"),
+        n("loaded_keyframes") + n("keyframes_written") - n("keyframes_retired"),
+        "{map}"
+    );
+    assert!(n("file_keyframes") < r["keyframes"].as_u64().expect("keyframes"), "{map}");
     assert!(map["file_bytes_per_keyframe"].as_f64().expect("size") <= 64.0 * 1024.0);
     assert_eq!(map["write_errors"], 0);
     // The restart and the relocalization are each told by a reset_counter step; nothing else

@@ -244,6 +244,11 @@ pub struct Kidnap {
     /// daemon loads what the old one saved.
     #[serde(default)]
     pub restart: bool,
+    /// With `restart`: the map file is compacted while relocd is off, as `relocd map compact`
+    /// does (the parameters' `map.cover_*` rule), so that the next flight loads the compacted
+    /// map.
+    #[serde(default)]
+    pub compact_map: bool,
 }
 
 impl Mission {
@@ -473,6 +478,12 @@ impl Mission {
                 return Err(bad(
                     &format!("kidnaps[{i}].end_s"),
                     "ends after the flight".to_string(),
+                ));
+            }
+            if k.compact_map && !k.restart {
+                return Err(bad(
+                    &format!("kidnaps[{i}].compact_map"),
+                    "needs restart: true (the map is compacted while relocd is off)".to_string(),
                 ));
             }
             last_end = k.end_s;

@@ -28,7 +28,8 @@ use crate::map_store::{
 };
 use crate::pose_graph::worlds::{NewWorldCause, WorldId};
 use crate::pose_graph::{CorrectedKeyframe, Corrections};
-use relocd_core::params::{MapKeep, MapOnCorrupt, MapParams};
+use crate::place::coverage::CoverRule;
+use relocd_core::params::{MapAdmission, MapKeep, MapOnCorrupt, MapParams};
 
 /// Graph ids of the map's keyframes carry this bit, apart from the live keyframes' `seq`.
 const PRIOR_ID_BIT: u64 = 1 << 62;
@@ -63,6 +64,9 @@ pub struct MapSession {
     camera: RectifiedCamera,
     first_world: u32,
     next_keyframe_id: u64,
+    /// With `map.admission: coverage`, the rule that retires redundant keyframes when the
+    /// flight ends.
+    retire: Option<CoverRule>,
 }
 
 /// `map.path` made absolute: relative paths are in the state folder.
@@ -111,6 +115,8 @@ impl MapSession {
             camera: camera.clone(),
             first_world: 0,
             next_keyframe_id: 0,
+            retire: (params.admission == MapAdmission::Coverage)
+                .then(|| CoverRule::from_params(params)),
         };
         if !file.exists() {
             if params.keep == MapKeep::None {
@@ -184,10 +190,12 @@ pub(super) enum MapRecord {
         query_from_matched: Isometry3<f64>,
         inliers: u32,
     },
-    /// The run's final trajectory and loop switches, at shutdown.
+    /// The run's final trajectory (its stored keyframes) and loop switches, and how many
+    /// keyframes it saw, at shutdown.
     Final {
         trajectory: Vec<CorrectedKeyframe>,
         switches: Vec<(u64, u64, f64)>,
+        keyframes_seen: u64,
     },
 }
 
@@ -218,6 +226,9 @@ pub struct MapStats {
     /// Reading, checking and handing over the prior map (s), while the VIO path runs.
     pub load_s: f64,
     pub keyframes_written: u64,
+    /// Keyframes the end of the flight retired as redundant (`map.admission: coverage`).
+    #[serde(default)]
+    pub keyframes_retired: u64,
     pub transactions: u64,
     /// Transactions that failed; their records were kept and written with the next one.
     pub write_errors: u64,
@@ -385,6 +396,7 @@ impl MapSession {
             camera,
             first_world: 0,
             next_keyframe_id: 0,
+            retire: None,
         }
     }
 }
@@ -402,6 +414,7 @@ struct Writer {
     world_shift: u32,
     keyframe_base: u64,
     pending: WriteBatch,
+    retire: Option<CoverRule>,
 }
 
 impl Writer {
@@ -428,6 +441,7 @@ impl Writer {
             world_shift: first_live.saturating_sub(session.first_world),
             keyframe_base: session.next_keyframe_id,
             pending: WriteBatch::default(),
+            retire: session.retire,
         }
     }
 
@@ -466,6 +480,21 @@ impl Writer {
             self.commit(stats, &mut latency);
         }
         self.commit(stats, &mut latency);
+        if let (Some(store), Some(rule)) = (&mut self.store, self.retire)
+            && self.pending.is_empty()
+        {
+            match store.compact(rule, false) {
+                Ok(r) => {
+                    stats.keyframes_retired = r.keyframes_before - r.keyframes_after;
+                    tracing::info!(
+                        retired = stats.keyframes_retired,
+                        kept = r.keyframes_after,
+                        "map: redundant keyframes retired"
+                    );
+                }
+                Err(e) => tracing::warn!(error = %e, "map: redundant keyframes not retired"),
+            }
+        }
         if let Some(store) = &self.store {
             if let Err(e) = store.checkpoint() {
                 tracing::warn!(error = %e, "map: write-ahead log not folded in (it is replayed at the next open)");
@@ -562,7 +591,9 @@ impl Writer {
             MapRecord::Final {
                 trajectory,
                 switches,
+                keyframes_seen,
             } => {
+                self.pending.keyframes_seen += keyframes_seen;
                 for k in trajectory.iter().filter(|k| k.id & PRIOR_ID_BIT == 0) {
                     let c = MapCorrection {
                         id: self.stored_keyframe(k.id),

@@ -521,6 +521,7 @@ impl Verifier {
             let _ = tx.send(MapRecord::Final {
                 trajectory: stored,
                 switches,
+                keyframes_seen: records.stats.keyframes_in_graph,
             });
         }
         VerifyOutcome {

@@ -69,7 +69,7 @@ impl MapStore {
 
     /// Every keyframe's set (the reference world of its world) and its pose in that frame:
     /// its corrected pose when one was written, else its world's newest correction applied.
-    fn placed_keyframes(&self) -> Result<Vec<(u64, u32, Isometry3<f64>)>, MapStoreError> {
+    pub(super) fn placed_keyframes(&self) -> Result<Vec<(u64, u32, Isometry3<f64>)>, MapStoreError> {
         let worlds: HashMap<u32, _> = self.worlds()?.into_iter().map(|w| (w.id, w)).collect();
         let corrected = self.corrections()?;
         Ok(self
@@ -112,6 +112,8 @@ impl MapStore {
         vacuum: bool,
     ) -> Result<CompactReport, MapStoreError> {
         let file_bytes = || std::fs::metadata(&self.file).map(|m| m.len()).unwrap_or(0);
+        // The sizes compare the files with their write-ahead logs folded in.
+        self.checkpoint()?;
         let mut report = CompactReport {
             file_bytes_before: file_bytes(),
             ..CompactReport::default()
@@ -152,5 +154,55 @@ impl MapStore {
         }
         report.file_bytes_after = file_bytes();
         Ok(report)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::tests::{camera, keyframe};
+    use super::super::{MapLoop, WriteBatch};
+    use super::*;
+
+    /// Keyframes 10 cm apart on a line (the test keyframes' x is their id, so scaled down
+    /// here), in one world, with a loop resting on keyframe 3.
+    #[test]
+    fn compaction_removes_covered_keyframes_keeps_loop_ends_and_the_file_checks() {
+        let dir = tempfile::tempdir().expect("temporary folder");
+        let path = dir.path().join("map.relocd");
+        let mut m = MapStore::create(&path, "abc123", &camera()).expect("create");
+        let keyframes: Vec<_> = (0..10)
+            .map(|id| {
+                let mut k = keyframe(id);
+                k.world = 0;
+                k.world_from_body.translation.vector.x = id as f64 * 0.1;
+                k
+            })
+            .collect();
+        let batch = WriteBatch {
+            keyframes,
+            loops: vec![MapLoop {
+                query: 9,
+                matched: 3,
+                query_from_matched: Isometry3::identity(),
+                inliers: 50,
+                switch: Some(1.0),
+            }],
+            ..WriteBatch::default()
+        };
+        m.write(&batch).expect("write");
+        let rule = CoverRule {
+            distance_m: 0.25,
+            angle_rad: 0.3,
+        };
+        let r = m.compact(rule, true).expect("compact");
+        let kept: Vec<u64> = m.keyframes().expect("keyframes").iter().map(|k| k.id).collect();
+        // 9 and 3 hold the loop; newest first, 6 is the next that neither covers, then 0.
+        assert_eq!(kept, vec![0, 3, 6, 9]);
+        assert_eq!((r.keyframes_before, r.keyframes_after, r.pinned), (10, 4, 2));
+        assert!(r.file_bytes_after < r.file_bytes_before, "{r:?}");
+        m.check().expect("the compacted file passes the integrity check");
+        // Compacting again changes nothing.
+        let again = m.compact(rule, false).expect("again");
+        assert_eq!(again.keyframes_after, 4);
     }
 }

@@ -239,11 +239,14 @@ pub struct WriteBatch {
     /// `(query, matched, switch)` of loops already written.
     pub loop_switches: Vec<(u64, u64, f64)>,
     pub corrections: Vec<MapCorrection>,
+    /// Keyframes a flight saw, stored or not, added to the file's count (meta `keyframes_seen`).
+    pub keyframes_seen: u64,
 }
 
 impl WriteBatch {
     pub fn is_empty(&self) -> bool {
-        self.keyframes.is_empty()
+        self.keyframes_seen == 0
+            && self.keyframes.is_empty()
             && self.worlds.is_empty()
             && self.world_corrections.is_empty()
             && self.loops.is_empty()
@@ -292,7 +295,17 @@ pub struct MapInfo {
     pub last_t_ns: Option<i64>,
     pub file_bytes: u64,
     pub bytes_per_keyframe: Option<f64>,
+    /// Keyframes the flights saw, stored or not (`None` for a map written before relocd kept
+    /// the count).
+    pub keyframes_seen: Option<u64>,
+    /// Ground-plane area the keyframes cover: 0.5 m cells holding a keyframe position, each
+    /// world's set in its own frame (m²); and the file's bytes per m² of it.
+    pub area_m2: f64,
+    pub bytes_per_m2: Option<f64>,
 }
+
+/// Side of the ground-plane cells `relocd map info` counts for the area covered (m).
+pub const AREA_CELL_M: f64 = 0.5;
 
 /// A keyframe row as SQLite gave it, before its checksum and contents are checked.
 struct RawKeyframe {
@@ -776,6 +789,14 @@ impl MapStore {
                     .execute(params![c.id as i64, c.reference, xyz, q])
                     .map_err(err)?;
             }
+            if batch.keyframes_seen > 0 {
+                tx.execute(
+                    "INSERT INTO meta (key, value) VALUES ('keyframes_seen', ?1) ON CONFLICT (key)
+                     DO UPDATE SET value = CAST(CAST(value AS INTEGER) + ?1 AS TEXT)",
+                    [batch.keyframes_seen.to_string()],
+                )
+                .map_err(err)?;
+            }
         }
         tx.commit().map_err(err)
     }
@@ -1022,6 +1043,23 @@ impl MapStore {
              WHERE c.reference = 0 OR w.reference = 0 OR (w.id IS NULL AND k.world = 0)",
         )?;
         let file_bytes = std::fs::metadata(&self.file).map(|m| m.len()).unwrap_or(0);
+        let keyframes_seen = self
+            .conn
+            .query_row("SELECT value FROM meta WHERE key = 'keyframes_seen'", [], |r| {
+                r.get::<_, String>(0)
+            })
+            .optional()
+            .map_err(&e)?
+            .and_then(|v| v.parse().ok());
+        let cells: std::collections::HashSet<(u32, i64, i64)> = self
+            .placed_keyframes()?
+            .iter()
+            .map(|(_, set, p)| {
+                let v = p.translation.vector / AREA_CELL_M;
+                (*set, v.x.floor() as i64, v.y.floor() as i64)
+            })
+            .collect();
+        let area_m2 = cells.len() as f64 * AREA_CELL_M * AREA_CELL_M;
         Ok(MapInfo {
             file: self.file.display().to_string(),
             format_version: FORMAT_VERSION,
@@ -1035,15 +1073,18 @@ impl MapStore {
             last_t_ns: last,
             file_bytes,
             bytes_per_keyframe: (keyframes > 0).then(|| file_bytes as f64 / keyframes as f64),
+            keyframes_seen,
+            area_m2,
+            bytes_per_m2: (area_m2 > 0.0).then(|| file_bytes as f64 / area_m2),
         })
     }
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
 
-    fn camera() -> RectifiedCamera {
+    pub(super) fn camera() -> RectifiedCamera {
         RectifiedCamera {
             width_px: 752,
             height_px: 480,
@@ -1055,7 +1096,7 @@ mod tests {
         }
     }
 
-    fn keyframe(id: u64) -> MapKeyframe {
+    pub(super) fn keyframe(id: u64) -> MapKeyframe {
         let n = 300;
         let features = KeyframeFeatures::from_parts(
             camera(),

@@ -189,16 +189,17 @@ impl DaemonWatch {
         Ok(())
     }
 
-    /// Stops this daemon and starts another on the same services (a `restart` kidnap);
-    /// returns the stopped one's summary.
+    /// Stops this daemon, runs `between` (what happens while relocd is off), and starts
+    /// another on the same services (a `restart` kidnap); returns the stopped one's summary.
     pub(super) fn restart(
         &mut self,
         options: &ReplayOptions,
-        params_file: &Path,
-        trajectory_csv: &Path,
+        (params_file, trajectory_csv): (&Path, &Path),
         run: usize,
+        between: impl FnOnce() -> Result<(), SitlError>,
     ) -> Result<RunSummary, SitlError> {
         let summary = self.stop(&options.daemon_bin)?;
+        between()?;
         // What the stopped daemon published last must not pass for the new one's start.
         while let Ok(Some(_)) = self.progress.receive() {}
         self.child = start_daemon(options, params_file, trajectory_csv, run)?;

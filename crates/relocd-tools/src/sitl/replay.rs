@@ -27,6 +27,8 @@ use relocd_core::mission::Mission;
 use relocd_core::params::Params;
 use relocd_core::trajectory;
 use relocd_flight::daemon::RunSummary;
+use relocd_flight::map_store::MapStore;
+use relocd_flight::place::coverage::CoverRule;
 
 /// Everything a replay produced.
 pub struct ReplayRecord {
@@ -218,6 +220,10 @@ pub fn run_replay(
     daemon.started()?;
     let started = Instant::now();
     let files = (params_file.as_path(), trajectory_csv.as_path());
+    let compaction = MapCompaction {
+        file: PathBuf::from(params.map.path.trim()),
+        rule: CoverRule::from_params(&params.map),
+    };
     let flown = match options.input {
         ReplayInput::Iceoryx2 => {
             let mut ports = open_ports(&params, w, h)?;
@@ -229,6 +235,7 @@ pub fn run_replay(
                 &mut ports,
                 &mut daemon,
                 files,
+                &compaction,
                 print,
             )?
         }
@@ -299,6 +306,28 @@ pub fn run_replay(
     })
 }
 
+/// The map file and the rule a `compact_map` kidnap compacts it with.
+struct MapCompaction {
+    file: PathBuf,
+    rule: CoverRule,
+}
+
+impl MapCompaction {
+    /// Compacts the map as `relocd map compact` does.
+    fn run(&self, print: &mut dyn FnMut(&str)) -> Result<(), SitlError> {
+        let failed = |e: relocd_flight::map_store::MapStoreError| {
+            SitlError::Setup(format!("compacting the map between the flights: {e}"))
+        };
+        let mut store = MapStore::open_header(&self.file, true).map_err(failed)?;
+        let r = store.compact(self.rule, true).map_err(failed)?;
+        print(&format!(
+            "replay: map compacted, {} keyframes -> {}, {} bytes -> {}",
+            r.keyframes_before, r.keyframes_after, r.file_bytes_before, r.file_bytes_after
+        ));
+        Ok(())
+    }
+}
+
 /// The replay's flight controller.
 enum Peer {
     Standin(super::harness::Guard),
@@ -318,6 +347,7 @@ fn publish_flight(
     ports: &mut ReplayPorts,
     daemon: &mut DaemonWatch,
     (params_file, trajectory_csv): (&Path, &Path),
+    compaction: &MapCompaction,
     print: &mut dyn FnMut(&str),
 ) -> Result<Flown, SitlError> {
     let (w, h) = ports.image_size;
@@ -331,6 +361,8 @@ fn publish_flight(
     let (mut daemon_vio, mut daemon_kf, mut poses_before) = (0u64, 0u64, 0u64);
     let mut earlier = Vec::new();
     let mut off = false;
+    // The map is compacted while relocd is off (a `compact_map` kidnap).
+    let mut compact_next = false;
     // Paced lockstep (the PX4 model): each VIO sample waits for the daemon, keyframes do not.
     let background_keyframes = options.paced() && !options.realtime;
     let mut held: Option<(StereoImages, VioPose)> = None;
@@ -353,8 +385,8 @@ fn publish_flight(
         let restarting = mission
             .kidnaps
             .iter()
-            .any(|k| k.restart && t_s >= k.start_s && t_s < k.end_s);
-        if restarting {
+            .find(|k| k.restart && t_s >= k.start_s && t_s < k.end_s);
+        if let Some(kidnap) = restarting {
             if keyframe {
                 // The decoder runs ahead over every keyframe frame; keep it in step.
                 let _ = decoded.recv();
@@ -377,6 +409,7 @@ fn publish_flight(
                 print(&format!(
                     "replay: {t_s:.1} s: daemon stopped (restart kidnap)"
                 ));
+                compact_next = kidnap.compact_map;
                 off = true;
             }
             continue;
@@ -386,7 +419,13 @@ fn publish_flight(
             // Replaced before the new daemon subscribes (it runs from the new flight's first
             // sample, like any daemon started with its VIO).
             ports.reopen()?;
-            earlier.push(daemon.restart(options, params_file, trajectory_csv, run)?);
+            let between = || {
+                if compact_next {
+                    compaction.run(&mut *print)?;
+                }
+                Ok(())
+            };
+            earlier.push(daemon.restart(options, (params_file, trajectory_csv), run, between)?);
             print(&format!("replay: {t_s:.1} s: daemon started again"));
             (daemon_vio, daemon_kf, off) = (0, 0, false);
         }

@@ -472,6 +472,7 @@ fn join_parts(first: &Sequence, second: &Sequence, root: &Path) -> Result<Kidnap
         start_s: secs(last.t_ns + period_ns),
         end_s: secs(next.t_ns + shift),
         restart: false,
+        compact_map: false,
     })
 }
 

@@ -176,6 +176,7 @@ mod tests {
             start_s: 4.0,
             end_s: 5.0,
             restart: false,
+            compact_map: false,
         }];
         let spec = VioSpec::default();
         let vio = simulate(VioSource::Simulated { truth: &truth }, &spec, &kidnaps, 0);
