@@ -237,7 +237,7 @@ pose_graph:
   # unit: keyframes; range: [1, 1000000]; default: 20; [PG_MIN_GAP]
   min_loop_gap: 20
 
-# The map file that outlives a flight (docs/map_store.md).
+# The map: which keyframes it stores (admission, with or without a file) and the file that outlives a flight (docs/map_store.md).
 map:
   # map file (SQLite): loaded at start-up when it exists, so that the flight relocalizes into it, and written as keyframes come; a relative path is in the state folder (--state-dir, /var/lib/relocd installed), not beside this file, since a map is state; empty: no map
   # range: text (may be empty); default: ""
@@ -245,7 +245,7 @@ map:
   # a damaged map file is never written; stop: refuse to run; fresh: start a new map beside it
   # range: stop | fresh; default: "stop"
   on_corrupt: "stop"
-  # what this run adds to the map: all (every processed keyframe, its worlds, loops and corrections) or none (read only)
+  # what this run adds to the map file: all (every keyframe the map stores, see map.admission, with its worlds, loops and corrections) or none (read only)
   # range: all | none; default: "all"
   keep: "all"
   # longest wait before what is pending is committed; a power cut loses at most this much of the flight (0: every keyframe is its own transaction)

@@ -13,6 +13,25 @@ use super::{load_params, machine, replay_options};
 
 #[derive(Subcommand)]
 pub enum EvalAction {
+    /// CPU per second of flight in an already-mapped place (minute 2 of the mission on), with
+    /// every keyframe stored (`map.admission: all`, relocd before #39) and with coverage
+    /// admission, one deterministic replay after the other through the real daemon.
+    Admission {
+        /// Mission to fly (10 keyframes a second around one room).
+        #[arg(default_value = "missions/circling.yaml")]
+        mission: PathBuf,
+        /// Folder for both runs' reports.
+        #[arg(long, default_value = "build/eval/admission")]
+        out: PathBuf,
+        /// Where rendered sequences are cached (default: as `relocd sitl`).
+        #[arg(long)]
+        cache: Option<PathBuf>,
+        /// Folder of texture photographs (default: build/textures from ./setup.sh).
+        #[arg(long)]
+        textures: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Loop-pair relative pose vs ground truth, and false accepts over non-matching pairs.
     Relpose {
         /// Loop-closure fixture (poses.csv, left_img_i.png, ...) or EuRoC sequence (mav0/).
@@ -114,6 +133,61 @@ const VPR_FLIGHT_EXCLUDE_RECENT: u32 = 30;
 
 pub fn command(action: EvalAction) -> anyhow::Result<ExitCode> {
     match action {
+        EvalAction::Admission {
+            mission,
+            out,
+            cache,
+            textures,
+            json,
+        } => {
+            let m = relocd_core::mission::Mission::load(&mission).context("loading the mission")?;
+            let cache = cache.unwrap_or_else(|| relocd_core::install::layout().cache_dir.0.clone());
+            let textures = textures.unwrap_or_else(relocd_tools::sitl::render::default_texture_dir);
+            let options = replay_options(
+                out.clone(),
+                false,
+                Default::default(),
+                relocd_tools::sitl::harness::Autopilot::Standin,
+            )?;
+            let r = relocd_tools::sitl::admission::compare_admission(
+                &m,
+                &options,
+                (&cache, &textures),
+                machine(),
+                &mut |l| println!("{l}"),
+            )
+            .context("flying the mission twice")?;
+            for run in [&r.before, &r.after] {
+                let stages: Vec<String> = run
+                    .mapped_stage_cpu_per_flight_s
+                    .iter()
+                    .map(|(k, v)| format!("{k} {v:.3}"))
+                    .collect();
+                println!(
+                    "admission {}: {} keyframes stored, growth minute 2 to 10 {}, {} loops, output ATE {} m; CPU per second of flight from minute 2: {} s ({})",
+                    run.admission,
+                    run.keyframes_stored,
+                    run.map_growth_2_to_10_min
+                        .map_or("-".to_string(), |g| format!("{g:.3}")),
+                    run.loops_accepted,
+                    run.ate_output_m
+                        .map_or("-".to_string(), |a| format!("{a:.3}")),
+                    run.mapped_cpu_per_flight_s
+                        .map_or("-".to_string(), |c| format!("{c:.3}")),
+                    stages.join(", ")
+                );
+            }
+            println!(
+                "mapped-place CPU, coverage over all: {} ({})",
+                r.mapped_cpu_ratio
+                    .map_or("-".to_string(), |x| format!("{x:.2}")),
+                r.machine
+            );
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            }
+            return Ok(ExitCode::SUCCESS);
+        }
         EvalAction::Viewpoint {
             out,
             rooms,

@@ -244,10 +244,10 @@ fn compact_removes_covered_keyframes_and_refuses_a_damaged_map() {
     );
     let r: Value = serde_json::from_slice(&out.stdout).expect("JSON");
     assert_eq!(r["keyframes_before"], 40);
-    // The default rule (0.3 m): about one keyframe per 30 cm of the 2 m, with the loop's two
-    // ends among them.
+    // The default rule (0.3 m): the loop's two ends (5 and 30), then newest first each one
+    // at least 0.3 m from all kept before it (39, 24, 18, 12): one per 30 cm of the 2 m.
     let after = r["keyframes_after"].as_u64().expect("after");
-    assert!((7..=10).contains(&after), "{r}");
+    assert_eq!(after, 6, "{r}");
     assert_eq!(r["pinned"], 2);
     assert!(
         r["file_bytes_after"].as_u64() < r["file_bytes_before"].as_u64(),

@@ -25,7 +25,10 @@ fn ten_minutes_of_circling_grow_the_map_by_at_most_a_tenth_after_minute_two() {
     assert!(growth <= 0.10, "{g}");
     assert!(n("stored_at_2_min") > 0, "{g}");
     // Every keyframe was described and is in the graph; most were queries only.
-    assert_eq!(n("keyframes_seen"), r["keyframes_in_graph"].as_u64().expect("graph"));
+    assert_eq!(
+        n("keyframes_seen"),
+        r["keyframes_in_graph"].as_u64().expect("graph")
+    );
     assert!(n("keyframes_stored") * 5 < n("keyframes_seen"), "{g}");
     // Loops still hold the output to the truth over the ten minutes.
     assert!(r["loops_accepted"].as_u64().expect("loops") >= 100, "{r}");
@@ -61,7 +64,10 @@ fn a_map_compacted_between_flights_relocalizes_the_next_as_fast_as_the_full_map(
     let dir = tempfile::tempdir().expect("tempdir");
     let (full, compacted) = {
         let _cpu = common::cpu(0.7);
-        (two_flights(dir.path(), false), two_flights(dir.path(), true))
+        (
+            two_flights(dir.path(), false),
+            two_flights(dir.path(), true),
+        )
     };
     let loaded = |r: &Value| r["map"]["loaded_keyframes"].as_u64().expect("loaded");
     assert!(

@@ -130,7 +130,11 @@ fn a_second_flight_relocalizes_into_the_first_flights_map() {
     let map = &r["map"];
     // Flight 1's stored keyframes were loaded (all of them joined world 0), and flight 2's
     // were added; the end of the flight retired those that newer ones cover (#39).
-    let n = |k: &str| map[k].as_u64().unwrap_or_else(|| panic!("map.{k} in {map}"));
+    let n = |k: &str| {
+        map[k]
+            .as_u64()
+            .unwrap_or_else(|| panic!("map.{k} in {map}"))
+    };
     assert!(n("loaded_keyframes") >= 20, "{map}");
     assert!(n("keyframes_written") > 0, "{map}");
     assert_eq!(
@@ -138,7 +142,10 @@ fn a_second_flight_relocalizes_into_the_first_flights_map() {
         n("loaded_keyframes") + n("keyframes_written") - n("keyframes_retired"),
         "{map}"
     );
-    assert!(n("file_keyframes") < r["keyframes"].as_u64().expect("keyframes"), "{map}");
+    assert!(
+        n("file_keyframes") < r["keyframes"].as_u64().expect("keyframes"),
+        "{map}"
+    );
     assert!(map["file_bytes_per_keyframe"].as_f64().expect("size") <= 64.0 * 1024.0);
     assert_eq!(map["write_errors"], 0);
     // The restart and the relocalization are each told by a reset_counter step; nothing else

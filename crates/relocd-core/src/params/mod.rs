@@ -762,7 +762,8 @@ define_params! {
             kind: Kind::Int { min: 1, max: 1000000 }, unit: "keyframes", mav: Some("PG_MIN_GAP"), live: false,
             doc: "a loop inside one world must span at least this many keyframes (shorter ones repeat the odometry)";
     }
-    /// The map file that outlives a flight (docs/map_store.md).
+    /// The map: which keyframes it stores (admission, with or without a file) and the file
+    /// that outlives a flight (docs/map_store.md).
     map: MapParams {
         path: String = String::new(),
             kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
@@ -772,7 +773,7 @@ define_params! {
             doc: "a damaged map file is never written; stop: refuse to run; fresh: start a new map beside it";
         keep: MapKeep = MapKeep::All,
             kind: Kind::Choice(MapKeep::WORDS), unit: "", mav: None, live: false,
-            doc: "what this run adds to the map: all (every processed keyframe, its worlds, loops and corrections) or none (read only)";
+            doc: "what this run adds to the map file: all (every keyframe the map stores, see map.admission, with its worlds, loops and corrections) or none (read only)";
         batch_s: f64 = 0.5,
             kind: Kind::Real { min: 0.0, max: 10.0 }, unit: "s", mav: None, live: false,
             doc: "longest wait before what is pending is committed; a power cut loses at most this much of the flight (0: every keyframe is its own transaction)";

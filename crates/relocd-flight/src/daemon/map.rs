@@ -26,9 +26,9 @@ use crate::map_store::{
     MapCorrection, MapKeyframe, MapLoop, MapStore, MapStoreError, MapWorld, WorldCorrection,
     WriteBatch,
 };
+use crate::place::coverage::CoverRule;
 use crate::pose_graph::worlds::{NewWorldCause, WorldId};
 use crate::pose_graph::{CorrectedKeyframe, Corrections};
-use crate::place::coverage::CoverRule;
 use relocd_core::params::{MapAdmission, MapKeep, MapOnCorrupt, MapParams};
 
 /// Graph ids of the map's keyframes carry this bit, apart from the live keyframes' `seq`.

@@ -69,7 +69,9 @@ impl MapStore {
 
     /// Every keyframe's set (the reference world of its world) and its pose in that frame:
     /// its corrected pose when one was written, else its world's newest correction applied.
-    pub(super) fn placed_keyframes(&self) -> Result<Vec<(u64, u32, Isometry3<f64>)>, MapStoreError> {
+    pub(super) fn placed_keyframes(
+        &self,
+    ) -> Result<Vec<(u64, u32, Isometry3<f64>)>, MapStoreError> {
         let worlds: HashMap<u32, _> = self.worlds()?.into_iter().map(|w| (w.id, w)).collect();
         let corrected = self.corrections()?;
         Ok(self
@@ -195,12 +197,21 @@ mod tests {
             angle_rad: 0.3,
         };
         let r = m.compact(rule, true).expect("compact");
-        let kept: Vec<u64> = m.keyframes().expect("keyframes").iter().map(|k| k.id).collect();
+        let kept: Vec<u64> = m
+            .keyframes()
+            .expect("keyframes")
+            .iter()
+            .map(|k| k.id)
+            .collect();
         // 9 and 3 hold the loop; newest first, 6 is the next that neither covers, then 0.
         assert_eq!(kept, vec![0, 3, 6, 9]);
-        assert_eq!((r.keyframes_before, r.keyframes_after, r.pinned), (10, 4, 2));
+        assert_eq!(
+            (r.keyframes_before, r.keyframes_after, r.pinned),
+            (10, 4, 2)
+        );
         assert!(r.file_bytes_after < r.file_bytes_before, "{r:?}");
-        m.check().expect("the compacted file passes the integrity check");
+        m.check()
+            .expect("the compacted file passes the integrity check");
         // Compacting again changes nothing.
         let again = m.compact(rule, false).expect("again");
         assert_eq!(again.keyframes_after, 4);

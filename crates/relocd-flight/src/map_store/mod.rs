@@ -1045,9 +1045,11 @@ impl MapStore {
         let file_bytes = std::fs::metadata(&self.file).map(|m| m.len()).unwrap_or(0);
         let keyframes_seen = self
             .conn
-            .query_row("SELECT value FROM meta WHERE key = 'keyframes_seen'", [], |r| {
-                r.get::<_, String>(0)
-            })
+            .query_row(
+                "SELECT value FROM meta WHERE key = 'keyframes_seen'",
+                [],
+                |r| r.get::<_, String>(0),
+            )
             .optional()
             .map_err(&e)?
             .and_then(|v| v.parse().ok());

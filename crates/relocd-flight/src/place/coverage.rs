@@ -189,7 +189,10 @@ mod tests {
     fn a_joined_set_is_moved_into_its_new_reference() {
         let mut c = Coverage::new(RULE);
         c.insert(2, pose(0.0, 0.0, 0.0));
-        let ref_from_2 = Isometry3::new(Vector3::new(3.0, 0.0, 0.0), Vector3::z() * 90f64.to_radians());
+        let ref_from_2 = Isometry3::new(
+            Vector3::new(3.0, 0.0, 0.0),
+            Vector3::z() * 90f64.to_radians(),
+        );
         c.rebase(|s| (s == 2).then_some((0, ref_from_2)));
         assert!(c.covers(0, &pose(3.0, 0.0, 90.0)));
         assert!(!c.covers(2, &pose(0.0, 0.0, 0.0)));

@@ -12,10 +12,11 @@
 //! | `ros2_replay.rs` | a mission as ROS 2 messages through `relocd bridge ros2` |
 //! | `rig.rs` | a daemon fed in lockstep from a file: bags (`bag.rs`) and recordings (`recording.rs`) |
 //! | `tlog.rs`, `report.rs` | what the stand-in received, and the report against the truth |
-//! | `growth.rs` | the report's map-growth and CPU figures |
+//! | `growth.rs`, `admission.rs` | the report's map-growth and CPU figures; `relocd eval admission` |
 //! | `viewpoint.rs` | the viewpoint sweep (`relocd eval viewpoint`) |
 //! | `error.rs` | the SITL's error type |
 
+pub mod admission;
 pub mod autopilot;
 pub mod bag;
 pub mod error;
