@@ -75,6 +75,19 @@ pub fn command(action: MapAction) -> anyhow::Result<ExitCode> {
                         100.0 * info.keyframes as f64 / seen.max(1) as f64
                     );
                 }
+                if let Some(flown) = info.flown_s.filter(|_| !info.cpu_per_flight_s.is_empty()) {
+                    let stages: Vec<String> = info
+                        .cpu_per_flight_s
+                        .iter()
+                        .map(|(k, v)| format!("{k} {v:.3}"))
+                        .collect();
+                    println!(
+                        "  cpu per flight s {:.3} s over {:.0} s flown ({})",
+                        info.cpu_per_flight_s.values().sum::<f64>(),
+                        flown,
+                        stages.join(", ")
+                    );
+                }
                 println!(
                     "  area covered     {:.2} m²{}",
                     info.area_m2,

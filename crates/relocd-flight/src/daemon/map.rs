@@ -23,7 +23,7 @@ use super::metrics::LatencySummary;
 use crate::fc_link::{EventKind, EventSender};
 use crate::geometry::{KeyframeFeatures, RectifiedCamera};
 use crate::map_store::{
-    MapCorrection, MapKeyframe, MapLoop, MapStore, MapStoreError, MapWorld, WorldCorrection,
+    FlightTotals, MapCorrection, MapKeyframe, MapLoop, MapStore, MapStoreError, MapWorld, WorldCorrection,
     WriteBatch,
 };
 use crate::place::coverage::CoverRule;
@@ -190,12 +190,12 @@ pub(super) enum MapRecord {
         query_from_matched: Isometry3<f64>,
         inliers: u32,
     },
-    /// The run's final trajectory (its stored keyframes) and loop switches, and how many
-    /// keyframes it saw, at shutdown.
+    /// The run's final trajectory (its stored keyframes) and loop switches, and what it saw
+    /// and spent, at shutdown.
     Final {
         trajectory: Vec<CorrectedKeyframe>,
         switches: Vec<(u64, u64, f64)>,
-        keyframes_seen: u64,
+        totals: FlightTotals,
     },
 }
 
@@ -591,9 +591,9 @@ impl Writer {
             MapRecord::Final {
                 trajectory,
                 switches,
-                keyframes_seen,
+                totals,
             } => {
-                self.pending.keyframes_seen += keyframes_seen;
+                self.pending.flight = totals;
                 for k in trajectory.iter().filter(|k| k.id & PRIOR_ID_BIT == 0) {
                     let c = MapCorrection {
                         id: self.stored_keyframe(k.id),

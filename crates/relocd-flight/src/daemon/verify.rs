@@ -183,6 +183,8 @@ struct Verifier {
     /// Version of the corrections last recorded.
     recorded_corrections: u64,
     cpu: StageCpu,
+    /// VIO times of the first and the latest keyframe.
+    flown_ns: Option<(i64, i64)>,
 }
 
 /// Runs the `verify` stage until the `describe` stage hangs up.
@@ -215,6 +217,7 @@ pub(super) fn verify_loop(
         map_corrections: (0, Instant::now()),
         recorded_corrections: 0,
         cpu: ends.cpu,
+        flown_ns: None,
     };
     if let Some(prior) = ends.prior {
         v.load_prior(&prior);
@@ -282,6 +285,8 @@ impl Verifier {
     /// Adds a keyframe to the graph, stores it when the map admitted it, checks its candidates
     /// and sends its batch to the graph.
     fn keyframe(&mut self, kf: Described) -> Completion {
+        let first = self.flown_ns.map_or(kf.t_ns, |(a, _)| a);
+        self.flown_ns = Some((first, kf.t_ns));
         if kf.processed {
             self.batch.push(GraphInput::Keyframe(Keyframe {
                 id: kf.seq,
@@ -494,6 +499,8 @@ impl Verifier {
             store,
             mut records,
             latency,
+            cpu,
+            flown_ns: flown_s,
             ..
         } = self;
         let (trajectory, switches, corrections) = match solver.finish() {
@@ -521,7 +528,11 @@ impl Verifier {
             let _ = tx.send(MapRecord::Final {
                 trajectory: stored,
                 switches,
-                keyframes_seen: records.stats.keyframes_in_graph,
+                totals: crate::map_store::FlightTotals {
+                    keyframes_seen: records.stats.keyframes_in_graph,
+                    flown_s: flown_s.map_or(0.0, |(a, b)| (b - a) as f64 * 1e-9),
+                    cpu_s: cpu.seconds(),
+                },
             });
         }
         VerifyOutcome {

@@ -239,13 +239,25 @@ pub struct WriteBatch {
     /// `(query, matched, switch)` of loops already written.
     pub loop_switches: Vec<(u64, u64, f64)>,
     pub corrections: Vec<MapCorrection>,
-    /// Keyframes a flight saw, stored or not, added to the file's count (meta `keyframes_seen`).
+    /// What a flight saw and spent, added to the file's totals (meta table).
+    pub flight: FlightTotals,
+}
+
+/// A flight's totals, kept summed over the flights in the meta table: `keyframes_seen`,
+/// `flown_s` and `cpu_s.STAGE`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct FlightTotals {
+    /// Keyframes seen, stored or not.
     pub keyframes_seen: u64,
+    /// VIO time from the first keyframe to the last (s).
+    pub flown_s: f64,
+    /// CPU time of the image stages by stage (s).
+    pub cpu_s: std::collections::BTreeMap<String, f64>,
 }
 
 impl WriteBatch {
     pub fn is_empty(&self) -> bool {
-        self.keyframes_seen == 0
+        self.flight == FlightTotals::default()
             && self.keyframes.is_empty()
             && self.worlds.is_empty()
             && self.world_corrections.is_empty()
@@ -295,9 +307,12 @@ pub struct MapInfo {
     pub last_t_ns: Option<i64>,
     pub file_bytes: u64,
     pub bytes_per_keyframe: Option<f64>,
-    /// Keyframes the flights saw, stored or not (`None` for a map written before relocd kept
-    /// the count).
+    /// Keyframes the flights saw, stored or not, and their VIO time (`None` for a map written
+    /// before relocd kept the counts).
     pub keyframes_seen: Option<u64>,
+    pub flown_s: Option<f64>,
+    /// The image stages' CPU time per second of the flights, by stage (s/s).
+    pub cpu_per_flight_s: std::collections::BTreeMap<String, f64>,
     /// Ground-plane area the keyframes cover: 0.5 m cells holding a keyframe position, each
     /// world's set in its own frame (m²); and the file's bytes per m² of it.
     pub area_m2: f64,
@@ -789,13 +804,21 @@ impl MapStore {
                     .execute(params![c.id as i64, c.reference, xyz, q])
                     .map_err(err)?;
             }
-            if batch.keyframes_seen > 0 {
-                tx.execute(
-                    "INSERT INTO meta (key, value) VALUES ('keyframes_seen', ?1) ON CONFLICT (key)
-                     DO UPDATE SET value = CAST(CAST(value AS INTEGER) + ?1 AS TEXT)",
-                    [batch.keyframes_seen.to_string()],
-                )
-                .map_err(err)?;
+            let f = &batch.flight;
+            if *f != FlightTotals::default() {
+                let mut add = tx
+                    .prepare_cached(
+                        "INSERT INTO meta (key, value) VALUES (?1, ?2) ON CONFLICT (key)
+                         DO UPDATE SET value = CAST(CAST(value AS REAL) + ?2 AS TEXT)",
+                    )
+                    .map_err(err)?;
+                add.execute(params!["keyframes_seen", f.keyframes_seen as f64])
+                    .map_err(err)?;
+                add.execute(params!["flown_s", f.flown_s]).map_err(err)?;
+                for (stage, s) in &f.cpu_s {
+                    add.execute(params![format!("cpu_s.{stage}"), s])
+                        .map_err(err)?;
+                }
             }
         }
         tx.commit().map_err(err)
@@ -1043,16 +1066,32 @@ impl MapStore {
              WHERE c.reference = 0 OR w.reference = 0 OR (w.id IS NULL AND k.world = 0)",
         )?;
         let file_bytes = std::fs::metadata(&self.file).map(|m| m.len()).unwrap_or(0);
-        let keyframes_seen = self
-            .conn
-            .query_row(
-                "SELECT value FROM meta WHERE key = 'keyframes_seen'",
-                [],
-                |r| r.get::<_, String>(0),
-            )
-            .optional()
-            .map_err(&e)?
-            .and_then(|v| v.parse().ok());
+        let mut totals = std::collections::BTreeMap::new();
+        {
+            let mut stmt = self
+                .conn
+                .prepare(
+                    "SELECT key, value FROM meta WHERE key IN ('keyframes_seen', 'flown_s')
+                     OR key LIKE 'cpu_s.%'",
+                )
+                .map_err(&e)?;
+            let rows = stmt
+                .query_map([], |r| Ok((r.get::<_, String>(0)?, r.get::<_, String>(1)?)))
+                .map_err(&e)?;
+            for row in rows {
+                let (key, value) = row.map_err(&e)?;
+                if let Ok(v) = value.parse::<f64>() {
+                    totals.insert(key, v);
+                }
+            }
+        }
+        let keyframes_seen = totals.get("keyframes_seen").map(|v| v.round() as u64);
+        let flown_s = totals.get("flown_s").copied();
+        let cpu_per_flight_s = totals
+            .iter()
+            .filter_map(|(k, v)| Some((k.strip_prefix("cpu_s.")?.to_string(), *v)))
+            .filter_map(|(k, v)| Some((k, v / flown_s.filter(|f| *f > 0.0)?)))
+            .collect();
         let cells: std::collections::HashSet<(u32, i64, i64)> = self
             .placed_keyframes()?
             .iter()
@@ -1076,6 +1115,8 @@ impl MapStore {
             file_bytes,
             bytes_per_keyframe: (keyframes > 0).then(|| file_bytes as f64 / keyframes as f64),
             keyframes_seen,
+            flown_s,
+            cpu_per_flight_s,
             area_m2,
             bytes_per_m2: (area_m2 > 0.0).then(|| file_bytes as f64 / area_m2),
         })
