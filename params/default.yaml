@@ -92,7 +92,7 @@ place_recognition:
   # consecutive queries that must agree before a candidate is passed on (paper: 3)
   # unit: queries; range: [1, 20]; default: 3; [PR_CONSIST_N]; (live)
   consistent_queries: 3
-  # how close (in keyframe index) the agreeing queries' matches must be to the first
+  # how close (in stored keyframes) the agreeing queries' matches must be to the first
   # unit: keyframes; range: [0, 1000]; default: 6; [PR_CONSIST_WIN]; (live)
   consistency_window: 6
   # while the current world is alone (kidnapped, not yet joined to another), the best this many keyframes of other worlds go to the geometric check at every keyframe, with no consistency rule; 0: only the loop-closure rule

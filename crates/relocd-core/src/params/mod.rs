@@ -619,7 +619,7 @@ define_params! {
             doc: "consecutive queries that must agree before a candidate is passed on (paper: 3)";
         consistency_window: u32 = 6,
             kind: Kind::Int { min: 0, max: 1000 }, unit: "keyframes", mav: Some("PR_CONSIST_WIN"), live: true,
-            doc: "how close (in keyframe index) the agreeing queries' matches must be to the first";
+            doc: "how close (in stored keyframes) the agreeing queries' matches must be to the first";
         reloc_candidates: u32 = 2,
             kind: Kind::Int { min: 0, max: 20 }, unit: "keyframes", mav: Some("PR_RELOC_N"), live: true,
             doc: "while the current world is alone (kidnapped, not yet joined to another), the best this many keyframes of other worlds go to the geometric check at every keyframe, with no consistency rule; 0: only the loop-closure rule";

@@ -428,3 +428,63 @@ fn describe_one(
         descriptor: d,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pose_graph::WorldCorrection;
+    use nalgebra::{Isometry3, Vector3};
+
+    fn at(x: f64) -> Isometry3<f64> {
+        Isometry3::translation(x, 0.0, 1.0)
+    }
+
+    #[test]
+    fn a_covered_view_is_not_stored_unless_its_world_is_kidnapped_and_alone() {
+        let p = Params::default();
+        let mut a = Admission::new(&p);
+        // Nothing stored: the first view is new.
+        assert!(a.admits(0, &at(0.0), true));
+        a.coverage.insert(0, at(0.0));
+        assert!(!a.admits(0, &at(0.1), true), "world 0 alone, but no other world");
+        assert!(a.admits(0, &at(0.5), false), "0.5 m away: a new view");
+        // World 1 (a kidnap) is alone while world 0's set exists: it stores everything.
+        assert!(a.admits(1, &at(0.1), true));
+        a.coverage.insert(1, at(0.1));
+        // Once world 1 has joined world 0, its views move into world 0's frame and cover.
+        let c = Corrections {
+            version: 1,
+            worlds: vec![
+                WorldCorrection {
+                    world: WorldId(0),
+                    reference: WorldId(0),
+                    ref_from_world: Isometry3::identity(),
+                },
+                WorldCorrection {
+                    world: WorldId(1),
+                    reference: WorldId(0),
+                    ref_from_world: Isometry3::new(Vector3::x() * 2.0, Vector3::zeros()),
+                },
+            ],
+            ..Corrections::default()
+        };
+        a.follow_joins(&c);
+        assert!(!a.admits(0, &at(2.15), false), "world 1's view, now at x = 2.1 m");
+        assert!(a.admits(0, &at(1.0), false));
+        let all = Admission {
+            mode: MapAdmission::All,
+            ..Admission::new(&p)
+        };
+        assert!(all.admits(0, &at(0.0), false));
+    }
+
+    #[test]
+    fn an_unstored_keyframe_checks_at_most_once_per_period_in_its_world() {
+        let mut a = Admission::new(&Params::default());
+        let s = 1_000_000_000;
+        assert!(a.may_check(0, 10 * s));
+        assert!(!a.may_check(0, 10 * s + s / 2));
+        assert!(a.may_check(1, 10 * s + s / 2), "another world has its own budget");
+        assert!(a.may_check(0, 11 * s));
+    }
+}
