@@ -254,12 +254,21 @@ map:
   # which keyframes are stored (searched, kept for geometry and written to the map file): coverage (a view the map lacks, or a kidnapped world's before its first join) or all; every keyframe is still described, queried and in the pose graph (docs/map_store.md)
   # range: coverage | all; default: "coverage"
   admission: "coverage"
-  # coverage admission: a stored keyframe of the same joined worlds closer than this (corrected body positions) and within cover_angle_deg holds the same view
+  # coverage admission, a place revisited: a view of the same joined worlds stored at least revisit_after_s earlier, closer than this (corrected body positions) and within cover_angle_deg, holds the same view
   # unit: m; range: [0.01, 100]; default: 0.3
   cover_distance_m: 0.3
-  # coverage admission: largest rotation between two corrected body attitudes that still counts as the same view
+  # coverage admission, a place revisited: largest rotation between two corrected body attitudes that still counts as the same view
   # unit: deg; range: [0.1, 180]; default: 15.0
   cover_angle_deg: 15.0
+  # coverage admission, a place passed for the first time: only a view closer than this and within pass_angle_deg holds the same view, so that the map keeps the views a later relocalization from another heading needs
+  # unit: m; range: [0.01, 100]; default: 0.1
+  pass_distance_m: 0.1
+  # coverage admission, a place passed for the first time: largest rotation that still counts as the same view
+  # unit: deg; range: [0.1, 180]; default: 5.0
+  pass_angle_deg: 5.0
+  # coverage admission: a stored view this much VIO time older than the keyframe (or of an earlier flight) makes it a revisit, judged by cover_*; newer views are the same pass, judged by pass_*
+  # unit: s; range: [0, 3600]; default: 10.0
+  revisit_after_s: 10.0
   # a keyframe that is not stored gets its ORB/stereo features only to check a loop candidate, at most once per this much VIO time in its world (its other candidates are dropped and counted); 0: every candidate is checked
   # unit: s; range: [0, 60]; default: 1.0
   unstored_check_s: 1.0

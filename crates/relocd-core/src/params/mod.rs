@@ -321,8 +321,8 @@ param_choice! {
     /// Which keyframes the map stores (its descriptor index, its features, its file).
     MapAdmission {
         /// A keyframe is stored when no stored keyframe of its world's set holds about the
-        /// same view (`map.cover_distance_m`, `map.cover_angle_deg`), or while its world is
-        /// kidnapped and not yet joined (its keyframes are the join's evidence).
+        /// same view (`map.pass_*` within one pass, `map.cover_*` on a revisit), or while its
+        /// world is kidnapped and not yet joined (its keyframes are the join's evidence).
         Coverage = "coverage",
         /// Every keyframe (the behaviour before admission: the map grows with the hours).
         All = "all",
@@ -782,10 +782,19 @@ define_params! {
             doc: "which keyframes are stored (searched, kept for geometry and written to the map file): coverage (a view the map lacks, or a kidnapped world's before its first join) or all; every keyframe is still described, queried and in the pose graph (docs/map_store.md)";
         cover_distance_m: f64 = 0.3,
             kind: Kind::Real { min: 0.01, max: 100.0 }, unit: "m", mav: None, live: false,
-            doc: "coverage admission: a stored keyframe of the same joined worlds closer than this (corrected body positions) and within cover_angle_deg holds the same view";
+            doc: "coverage admission, a place revisited: a view of the same joined worlds stored at least revisit_after_s earlier, closer than this (corrected body positions) and within cover_angle_deg, holds the same view";
         cover_angle_deg: f64 = 15.0,
             kind: Kind::Real { min: 0.1, max: 180.0 }, unit: "deg", mav: None, live: false,
-            doc: "coverage admission: largest rotation between two corrected body attitudes that still counts as the same view";
+            doc: "coverage admission, a place revisited: largest rotation between two corrected body attitudes that still counts as the same view";
+        pass_distance_m: f64 = 0.1,
+            kind: Kind::Real { min: 0.01, max: 100.0 }, unit: "m", mav: None, live: false,
+            doc: "coverage admission, a place passed for the first time: only a view closer than this and within pass_angle_deg holds the same view, so that the map keeps the views a later relocalization from another heading needs";
+        pass_angle_deg: f64 = 5.0,
+            kind: Kind::Real { min: 0.1, max: 180.0 }, unit: "deg", mav: None, live: false,
+            doc: "coverage admission, a place passed for the first time: largest rotation that still counts as the same view";
+        revisit_after_s: f64 = 10.0,
+            kind: Kind::Real { min: 0.0, max: 3600.0 }, unit: "s", mav: None, live: false,
+            doc: "coverage admission: a stored view this much VIO time older than the keyframe (or of an earlier flight) makes it a revisit, judged by cover_*; newer views are the same pass, judged by pass_*";
         unstored_check_s: f64 = 1.0,
             kind: Kind::Real { min: 0.0, max: 60.0 }, unit: "s", mav: None, live: false,
             doc: "a keyframe that is not stored gets its ORB/stereo features only to check a loop candidate, at most once per this much VIO time in its world (its other candidates are dropped and counted); 0: every candidate is checked";

@@ -20,7 +20,7 @@ use super::metrics::{GrowthSample, StageCpu, StageLatencies};
 use super::queue::{KeyframeJob, StageItem, StageQueue};
 use super::verify::{Described, Verified, VerifyProgress};
 use crate::geometry::{GeometryError, KeyframeFeatures, StereoFrontend, TurnedView};
-use crate::place::coverage::{CoverRule, Coverage};
+use crate::place::coverage::{Coverage, EARLIER_FLIGHT};
 use crate::place::descriptor::Descriptor;
 use crate::place::detector::{CandidateRule, KeyframeRef, LoopCandidate, LoopDetector};
 use crate::pose_graph::Corrections;
@@ -69,7 +69,7 @@ impl Admission {
     fn new(p: &Params) -> Admission {
         Admission {
             mode: p.map.admission,
-            coverage: Coverage::new(CoverRule::from_params(&p.map)),
+            coverage: Coverage::from_params(&p.map),
             references: Vec::new(),
             last_unstored_check_ns: std::collections::HashMap::new(),
             check_period_ns: (p.map.unstored_check_s * 1e9) as i64,
@@ -101,11 +101,12 @@ impl Admission {
     /// Whether the map stores this keyframe: with `coverage`, when no stored view of its set
     /// covers it, or while its world is alone and other sets exist (a kidnapped world's
     /// keyframes are the evidence of its first join).
-    fn admits(&self, set: u32, pose: &nalgebra::Isometry3<f64>, alone: bool) -> bool {
+    fn admits(&self, set: u32, pose: &nalgebra::Isometry3<f64>, t_ns: i64, alone: bool) -> bool {
         match self.mode {
             MapAdmission::All => true,
             MapAdmission::Coverage => {
-                (alone && self.coverage.has_other_sets(set)) || !self.coverage.covers(set, pose)
+                (alone && self.coverage.has_other_sets(set))
+                    || !self.coverage.covers(set, pose, t_ns)
             }
         }
     }
@@ -186,7 +187,9 @@ pub(super) fn describe_loop(
             };
             match detector.add_prior(r, &p.descriptor) {
                 // The map's keyframes are world 0's set, in the map frame.
-                Ok(()) => admission.coverage.insert(0, p.map_from_body),
+                Ok(()) => admission
+                    .coverage
+                    .insert(0, p.map_from_body, EARLIER_FLIGHT),
                 Err(e) => {
                     refused += 1;
                     tracing::debug!(keyframe = p.graph_id, error = %e, "map keyframe not searchable");
@@ -251,7 +254,7 @@ pub(super) fn describe_loop(
         );
         let (set, pose) = Admission::placed(&worlds.borrow(), &job);
         admission.follow_joins(&worlds.borrow());
-        let admit = admission.admits(set, &pose, detector.is_alone(job.world.0));
+        let admit = admission.admits(set, &pose, job.t_ns, detector.is_alone(job.world.0));
         let result = describe_one(
             &job,
             (&mut descriptor, &mut frontend, &mut detector),
@@ -280,7 +283,7 @@ pub(super) fn describe_loop(
         };
         if admit {
             stored += 1;
-            admission.coverage.insert(set, pose);
+            admission.coverage.insert(set, pose, job.t_ns);
         } else if !candidates.is_empty() {
             if admission.may_check(job.world.0, job.t_ns) {
                 let t = Instant::now();
@@ -443,14 +446,25 @@ mod tests {
     fn a_covered_view_is_not_stored_unless_its_world_is_kidnapped_and_alone() {
         let p = Params::default();
         let mut a = Admission::new(&p);
+        let s = 1_000_000_000;
         // Nothing stored: the first view is new.
-        assert!(a.admits(0, &at(0.0), true));
-        a.coverage.insert(0, at(0.0));
-        assert!(!a.admits(0, &at(0.1), true), "world 0 alone, but no other world");
-        assert!(a.admits(0, &at(0.5), false), "0.5 m away: a new view");
+        assert!(a.admits(0, &at(0.0), 0, true));
+        a.coverage.insert(0, at(0.0), 0);
+        assert!(
+            !a.admits(0, &at(0.05), s, true),
+            "world 0 alone, but no other world"
+        );
+        assert!(
+            a.admits(0, &at(0.2), s, false),
+            "the same pass, 0.2 m on: a new view"
+        );
+        assert!(
+            !a.admits(0, &at(0.2), 20 * s, false),
+            "a revisit 20 s later"
+        );
         // World 1 (a kidnap) is alone while world 0's set exists: it stores everything.
-        assert!(a.admits(1, &at(0.1), true));
-        a.coverage.insert(1, at(0.1));
+        assert!(a.admits(1, &at(0.1), 21 * s, true));
+        a.coverage.insert(1, at(0.1), 21 * s);
         // Once world 1 has joined world 0, its views move into world 0's frame and cover.
         let c = Corrections {
             version: 1,
@@ -469,13 +483,16 @@ mod tests {
             ..Corrections::default()
         };
         a.follow_joins(&c);
-        assert!(!a.admits(0, &at(2.15), false), "world 1's view, now at x = 2.1 m");
-        assert!(a.admits(0, &at(1.0), false));
+        assert!(
+            !a.admits(0, &at(2.15), 40 * s, false),
+            "world 1's view, now at x = 2.1 m"
+        );
+        assert!(a.admits(0, &at(1.0), 40 * s, false));
         let all = Admission {
             mode: MapAdmission::All,
             ..Admission::new(&p)
         };
-        assert!(all.admits(0, &at(0.0), false));
+        assert!(all.admits(0, &at(0.0), 0, false));
     }
 
     #[test]
@@ -484,7 +501,10 @@ mod tests {
         let s = 1_000_000_000;
         assert!(a.may_check(0, 10 * s));
         assert!(!a.may_check(0, 10 * s + s / 2));
-        assert!(a.may_check(1, 10 * s + s / 2), "another world has its own budget");
+        assert!(
+            a.may_check(1, 10 * s + s / 2),
+            "another world has its own budget"
+        );
         assert!(a.may_check(0, 11 * s));
     }
 }

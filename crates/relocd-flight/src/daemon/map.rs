@@ -23,8 +23,8 @@ use super::metrics::LatencySummary;
 use crate::fc_link::{EventKind, EventSender};
 use crate::geometry::{KeyframeFeatures, RectifiedCamera};
 use crate::map_store::{
-    FlightTotals, MapCorrection, MapKeyframe, MapLoop, MapStore, MapStoreError, MapWorld, WorldCorrection,
-    WriteBatch,
+    FlightTotals, MapCorrection, MapKeyframe, MapLoop, MapStore, MapStoreError, MapWorld,
+    WorldCorrection, WriteBatch,
 };
 use crate::place::coverage::CoverRule;
 use crate::pose_graph::worlds::{NewWorldCause, WorldId};
@@ -65,7 +65,7 @@ pub struct MapSession {
     first_world: u32,
     next_keyframe_id: u64,
     /// With `map.admission: coverage`, the rule that retires redundant keyframes when the
-    /// flight ends.
+    /// flight ends: the narrow one (`map.pass_*`), which keeps a pass's views.
     retire: Option<CoverRule>,
 }
 
@@ -116,7 +116,7 @@ impl MapSession {
             first_world: 0,
             next_keyframe_id: 0,
             retire: (params.admission == MapAdmission::Coverage)
-                .then(|| CoverRule::from_params(params)),
+                .then(|| CoverRule::pass_from_params(params)),
         };
         if !file.exists() {
             if params.keep == MapKeep::None {

@@ -1,12 +1,17 @@
 //! Which views the map already holds (#39): the stored keyframes' corrected body poses, each
-//! in the frame of its world's set, on a grid of `cover_distance_m` cells. A pose is covered
-//! when a stored keyframe of the same set lies within `cover_distance_m` and its attitude
-//! within `cover_angle_deg` (the angle of the relative rotation, so any camera mounting
-//! counts alike). The rule is VINS-Fusion `loop_fusion`'s `SKIP_DIS` with a heading test
-//! beside it: a place seen from a new direction is a new view.
+//! in the frame of its world's set, on a grid. A pose is covered when a stored keyframe of the
+//! same set lies close to it and its attitude turned little from it (the angle of the relative
+//! rotation, so any camera mounting counts alike): VINS-Fusion `loop_fusion`'s `SKIP_DIS` with
+//! a heading test beside it, so a place seen from a new direction is a new view.
+//!
+//! Two radii: a view stored at least `revisit_after_s` before (or by an earlier flight) covers
+//! a keyframe within the wide `cover_*` rule, since the place is being revisited; a newer one,
+//! of the same pass, only within the narrow `pass_*` rule, so that a place flown once keeps
+//! the views that a relocalization from another heading needs (measured with `relocd eval
+//! viewpoint`: at the wide rule alone, kidnaps turned 30–60° took up to 2 s longer to join).
 //!
 //! The daemon's `describe` stage asks it before any image work ([`Coverage::covers`]), and
-//! `relocd map compact` applies the same test to a saved map ([`retain_uncovered`]).
+//! `relocd map compact` applies one rule to a saved map ([`retain_uncovered`]).
 
 use std::collections::HashMap;
 
@@ -20,10 +25,19 @@ pub struct CoverRule {
 }
 
 impl CoverRule {
+    /// The wide rule, for a place revisited (`map.cover_*`).
     pub fn from_params(p: &relocd_core::params::MapParams) -> CoverRule {
         CoverRule {
             distance_m: p.cover_distance_m,
             angle_rad: p.cover_angle_deg.to_radians(),
+        }
+    }
+
+    /// The narrow rule, within one pass (`map.pass_*`).
+    pub fn pass_from_params(p: &relocd_core::params::MapParams) -> CoverRule {
+        CoverRule {
+            distance_m: p.pass_distance_m,
+            angle_rad: p.pass_angle_deg.to_radians(),
         }
     }
 
@@ -39,29 +53,64 @@ impl CoverRule {
     }
 }
 
-/// One stored view: a keyframe's corrected pose in the frame of `set` (a reference world).
+/// One stored view: a keyframe's corrected pose in the frame of `set` (a reference world),
+/// and when it was taken (VIO time; `i64::MIN` for an earlier flight's).
 #[derive(Clone, Debug)]
 struct View {
     set: u32,
     ref_from_body: Isometry3<f64>,
+    t_ns: i64,
 }
+
+/// A view's time for one taken by an earlier flight: older than any of this flight's.
+pub const EARLIER_FLIGHT: i64 = i64::MIN;
 
 /// The stored views, searchable by set and position.
 #[derive(Debug)]
 pub struct Coverage {
-    rule: CoverRule,
+    /// Applied against views at least `revisit_after_ns` older than the query.
+    revisit: CoverRule,
+    /// Applied against newer views (the same pass).
+    pass: CoverRule,
+    revisit_after_ns: i64,
+    /// The grid's cells: the wider of the two distances.
+    grid: CoverRule,
     views: Vec<View>,
     /// Views by (set, grid cell).
     cells: HashMap<(u32, [i64; 3]), Vec<usize>>,
 }
 
 impl Coverage {
+    /// One rule for every view (a saved map: every view is of an earlier flight).
     pub fn new(rule: CoverRule) -> Coverage {
+        Coverage::with_pass(rule, rule, 0)
+    }
+
+    /// The wide `revisit` rule for views `revisit_after_ns` or more older than the query, the
+    /// narrow `pass` rule for newer ones.
+    pub fn with_pass(revisit: CoverRule, pass: CoverRule, revisit_after_ns: i64) -> Coverage {
+        let grid = if revisit.distance_m >= pass.distance_m {
+            revisit
+        } else {
+            pass
+        };
         Coverage {
-            rule,
+            revisit,
+            pass,
+            revisit_after_ns,
+            grid,
             views: Vec::new(),
             cells: HashMap::new(),
         }
+    }
+
+    /// The daemon's rules from `map.*`.
+    pub fn from_params(p: &relocd_core::params::MapParams) -> Coverage {
+        Coverage::with_pass(
+            CoverRule::from_params(p),
+            CoverRule::pass_from_params(p),
+            (p.revisit_after_s * 1e9) as i64,
+        )
     }
 
     pub fn len(&self) -> usize {
@@ -77,19 +126,25 @@ impl Coverage {
         self.views.iter().any(|v| v.set != set)
     }
 
-    /// Whether a stored view of `set` holds about the same view as `ref_from_body`.
-    pub fn covers(&self, set: u32, ref_from_body: &Isometry3<f64>) -> bool {
-        let [x, y, z] = self.rule.cell(ref_from_body);
+    /// Whether a stored view of `set` holds about the same view as `ref_from_body`, taken at
+    /// `t_ns`.
+    pub fn covers(&self, set: u32, ref_from_body: &Isometry3<f64>, t_ns: i64) -> bool {
+        let [x, y, z] = self.grid.cell(ref_from_body);
         for dx in -1..=1 {
             for dy in -1..=1 {
                 for dz in -1..=1 {
                     let Some(ids) = self.cells.get(&(set, [x + dx, y + dy, z + dz])) else {
                         continue;
                     };
-                    if ids.iter().any(|&i| {
-                        self.rule
-                            .same_view(&self.views[i].ref_from_body, ref_from_body)
-                    }) {
+                    let same = |v: &View| {
+                        let rule = if t_ns.saturating_sub(v.t_ns) >= self.revisit_after_ns {
+                            &self.revisit
+                        } else {
+                            &self.pass
+                        };
+                        rule.same_view(&v.ref_from_body, ref_from_body)
+                    };
+                    if ids.iter().any(|&i| same(&self.views[i])) {
                         return true;
                     }
                 }
@@ -98,13 +153,17 @@ impl Coverage {
         false
     }
 
-    pub fn insert(&mut self, set: u32, ref_from_body: Isometry3<f64>) {
+    pub fn insert(&mut self, set: u32, ref_from_body: Isometry3<f64>, t_ns: i64) {
         let i = self.views.len();
         self.cells
-            .entry((set, self.rule.cell(&ref_from_body)))
+            .entry((set, self.grid.cell(&ref_from_body)))
             .or_default()
             .push(i);
-        self.views.push(View { set, ref_from_body });
+        self.views.push(View {
+            set,
+            ref_from_body,
+            t_ns,
+        });
     }
 
     /// Moves the views of every set that has joined another into that one's frame:
@@ -123,7 +182,7 @@ impl Coverage {
             self.cells.clear();
             for (i, v) in self.views.iter().enumerate() {
                 self.cells
-                    .entry((v.set, self.rule.cell(&v.ref_from_body)))
+                    .entry((v.set, self.grid.cell(&v.ref_from_body)))
                     .or_default()
                     .push(i);
             }
@@ -145,13 +204,13 @@ pub fn retain_uncovered(
     let mut keep = vec![false; views.len()];
     for (i, (set, pose)) in views.iter().enumerate() {
         if pinned(i) {
-            kept.insert(*set, *pose);
+            kept.insert(*set, *pose, EARLIER_FLIGHT);
             keep[i] = true;
         }
     }
     for (i, (set, pose)) in views.iter().enumerate() {
-        if !keep[i] && !kept.covers(*set, pose) {
-            kept.insert(*set, *pose);
+        if !keep[i] && !kept.covers(*set, pose, 0) {
+            kept.insert(*set, *pose, EARLIER_FLIGHT);
             keep[i] = true;
         }
     }
@@ -175,27 +234,59 @@ mod tests {
     #[test]
     fn a_view_is_covered_only_near_in_position_and_attitude_and_in_its_own_set() {
         let mut c = Coverage::new(RULE);
-        c.insert(0, pose(1.0, 1.0, 90.0));
-        assert!(c.covers(0, &pose(1.2, 1.1, 100.0)));
+        c.insert(0, pose(1.0, 1.0, 90.0), 0);
+        assert!(c.covers(0, &pose(1.2, 1.1, 100.0), 0));
         // Across a cell border too.
-        assert!(c.covers(0, &pose(0.85, 0.95, 85.0)));
-        assert!(!c.covers(0, &pose(1.35, 1.0, 90.0)), "0.35 m away");
-        assert!(!c.covers(0, &pose(1.0, 1.0, 110.0)), "20 degrees turned");
-        assert!(!c.covers(1, &pose(1.0, 1.0, 90.0)), "another set's frame");
+        assert!(c.covers(0, &pose(0.85, 0.95, 85.0), 0));
+        assert!(!c.covers(0, &pose(1.35, 1.0, 90.0), 0), "0.35 m away");
+        assert!(!c.covers(0, &pose(1.0, 1.0, 110.0), 0), "20 degrees turned");
+        assert!(
+            !c.covers(1, &pose(1.0, 1.0, 90.0), 0),
+            "another set's frame"
+        );
         assert!(c.has_other_sets(1) && !c.has_other_sets(0));
+    }
+
+    #[test]
+    fn within_one_pass_only_the_narrow_rule_covers_and_a_revisit_takes_the_wide_one() {
+        let pass = CoverRule {
+            distance_m: 0.1,
+            angle_rad: 5f64.to_radians(),
+        };
+        let s = 1_000_000_000;
+        let mut c = Coverage::with_pass(RULE, pass, 10 * s);
+        c.insert(0, pose(0.0, 0.0, 0.0), 100 * s);
+        assert!(
+            c.covers(0, &pose(0.05, 0.0, 2.0), 101 * s),
+            "the same pass, 5 cm on"
+        );
+        assert!(
+            !c.covers(0, &pose(0.2, 0.0, 0.0), 101 * s),
+            "the same pass, 20 cm on"
+        );
+        assert!(
+            c.covers(0, &pose(0.2, 0.0, 0.0), 111 * s),
+            "a revisit 11 s later"
+        );
+        let mut earlier = Coverage::with_pass(RULE, pass, 10 * s);
+        earlier.insert(0, pose(0.0, 0.0, 0.0), EARLIER_FLIGHT);
+        assert!(
+            earlier.covers(0, &pose(0.2, 0.0, 0.0), 0),
+            "an earlier flight's view"
+        );
     }
 
     #[test]
     fn a_joined_set_is_moved_into_its_new_reference() {
         let mut c = Coverage::new(RULE);
-        c.insert(2, pose(0.0, 0.0, 0.0));
+        c.insert(2, pose(0.0, 0.0, 0.0), 0);
         let ref_from_2 = Isometry3::new(
             Vector3::new(3.0, 0.0, 0.0),
             Vector3::z() * 90f64.to_radians(),
         );
         c.rebase(|s| (s == 2).then_some((0, ref_from_2)));
-        assert!(c.covers(0, &pose(3.0, 0.0, 90.0)));
-        assert!(!c.covers(2, &pose(0.0, 0.0, 0.0)));
+        assert!(c.covers(0, &pose(3.0, 0.0, 90.0), 0));
+        assert!(!c.covers(2, &pose(0.0, 0.0, 0.0), 0));
     }
 
     #[test]
