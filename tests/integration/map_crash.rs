@@ -133,7 +133,9 @@ fn sigkill_at_random_moments_never_corrupts_the_map_or_loses_more_than_a_second(
     let dir = tempfile::tempdir().expect("tmp");
     let map = dir.path().join("map.relocd");
     let service = service_name("map-crash");
-    let params = write_params(dir.path(), &service, &mav0, &map, "");
+    // Every keyframe handled is stored (no admission rule), so the file can be held to the
+    // daemon's progress.
+    let params = write_params(dir.path(), &service, &mav0, &map, "  admission: all\n");
     let clock = Arc::new(AtomicU64::new(0));
     // Deterministic "random" kill moments, 1.2 to 3.2 s after the daemon reports running.
     let mut state = 0x2545_f491_4f6c_dd1du64;

@@ -123,7 +123,7 @@ impl MapStore {
         let mut placed = self.placed_keyframes()?;
         report.keyframes_before = placed.len() as u64;
         // Newest first: ids grow with time, across flights too.
-        placed.sort_by(|a, b| b.0.cmp(&a.0));
+        placed.sort_by_key(|p| std::cmp::Reverse(p.0));
         let pinned = self.loop_ends()?;
         let views: Vec<(u32, Isometry3<f64>)> = placed.iter().map(|(_, s, p)| (*s, *p)).collect();
         let kept = retain_uncovered(rule, &views, |i| pinned.contains(&placed[i].0));
