@@ -260,12 +260,12 @@ map:
   # coverage admission, a place revisited: largest rotation between two corrected body attitudes that still counts as the same view
   # unit: deg; range: [0.1, 180]; default: 15.0
   cover_angle_deg: 15.0
-  # coverage admission, a place passed for the first time: only a view closer than this and within pass_angle_deg holds the same view, so that the map keeps the views a later relocalization from another heading needs
-  # unit: m; range: [0.01, 100]; default: 0.05
-  pass_distance_m: 0.05
+  # coverage admission, a place passed for the first time: only a view closer than this and within pass_angle_deg holds the same view (a hover adds nothing), so that the map keeps every view of a pass that a later relocalization from another heading may need
+  # unit: m; range: [0.01, 100]; default: 0.01
+  pass_distance_m: 0.01
   # coverage admission, a place passed for the first time: largest rotation that still counts as the same view
-  # unit: deg; range: [0.1, 180]; default: 3.0
-  pass_angle_deg: 3.0
+  # unit: deg; range: [0.1, 180]; default: 1.0
+  pass_angle_deg: 1.0
   # coverage admission: a stored view this much VIO time older than the keyframe (or of an earlier flight) makes it a revisit, judged by cover_*; newer views are the same pass, judged by pass_*
   # unit: s; range: [0, 3600]; default: 10.0
   revisit_after_s: 10.0

@@ -786,10 +786,10 @@ define_params! {
         cover_angle_deg: f64 = 15.0,
             kind: Kind::Real { min: 0.1, max: 180.0 }, unit: "deg", mav: None, live: false,
             doc: "coverage admission, a place revisited: largest rotation between two corrected body attitudes that still counts as the same view";
-        pass_distance_m: f64 = 0.05,
+        pass_distance_m: f64 = 0.01,
             kind: Kind::Real { min: 0.01, max: 100.0 }, unit: "m", mav: None, live: false,
-            doc: "coverage admission, a place passed for the first time: only a view closer than this and within pass_angle_deg holds the same view, so that the map keeps the views a later relocalization from another heading needs";
-        pass_angle_deg: f64 = 3.0,
+            doc: "coverage admission, a place passed for the first time: only a view closer than this and within pass_angle_deg holds the same view (a hover adds nothing), so that the map keeps every view of a pass that a later relocalization from another heading may need";
+        pass_angle_deg: f64 = 1.0,
             kind: Kind::Real { min: 0.1, max: 180.0 }, unit: "deg", mav: None, live: false,
             doc: "coverage admission, a place passed for the first time: largest rotation that still counts as the same view";
         revisit_after_s: f64 = 10.0,

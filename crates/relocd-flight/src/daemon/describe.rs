@@ -451,7 +451,7 @@ mod tests {
         assert!(a.admits(0, &at(0.0), 0, true));
         a.coverage.insert(0, at(0.0), 0);
         assert!(
-            !a.admits(0, &at(0.03), s, true),
+            !a.admits(0, &at(0.005), s, true),
             "world 0 alone, but no other world"
         );
         assert!(

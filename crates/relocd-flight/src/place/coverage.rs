@@ -8,7 +8,8 @@
 //! a keyframe within the wide `cover_*` rule, since the place is being revisited; a newer one,
 //! of the same pass, only within the narrow `pass_*` rule, so that a place flown once keeps
 //! the views that a relocalization from another heading needs (measured with `relocd eval
-//! viewpoint`: at the wide rule alone, kidnaps turned 15–60° took up to 2 s longer to join).
+//! viewpoint`: at the wide rule alone, kidnaps turned 15–60° took up to 2 s longer to join;
+//! at the default pass radius of 1 cm and 1°, only a hover adds nothing).
 //!
 //! The daemon's `describe` stage asks it before any image work ([`Coverage::covers`]), and
 //! `relocd map compact` applies one rule to a saved map ([`retain_uncovered`]).
