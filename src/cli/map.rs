@@ -32,8 +32,9 @@ pub enum MapAction {
         json: bool,
     },
     /// Removes the keyframes that newer ones make redundant, by the admission rule
-    /// (`map.cover_distance_m`, `map.cover_angle_deg`; keyframes a loop rests on stay), in one
-    /// transaction, then rewrites the file without the freed space. Prints before and after.
+    /// (`map.cover_distance_m`, `map.cover_angle_deg`), with their loops, in one transaction,
+    /// then rewrites the file without the freed space; the first `pose_graph.merge_min_loops`
+    /// loops between each pair of worlds (the joins' evidence) stay. Prints before and after.
     Compact {
         file: PathBuf,
         /// Parameters whose `map.cover_*` rule applies (default: the built-in defaults).
@@ -136,17 +137,19 @@ pub fn command(action: MapAction) -> anyhow::Result<ExitCode> {
             store.check()?;
             let rule = CoverRule::from_params(&params.map);
             let r = store
-                .compact(rule, true)
+                .compact(rule, params.pose_graph.merge_min_loops as usize, true)
                 .with_context(|| format!("compacting {}", file.display()))?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
                 println!(
-                    "{}: {} keyframes -> {} ({} kept for their loops); {} bytes -> {} ({:.1}x smaller); rule: {} m, {} deg",
+                    "{}: {} keyframes -> {} ({} kept as join evidence), {} loops -> {}; {} bytes -> {} ({:.1}x smaller); rule: {} m, {} deg",
                     file.display(),
                     r.keyframes_before,
                     r.keyframes_after,
                     r.pinned,
+                    r.loops_before,
+                    r.loops_after,
                     r.file_bytes_before,
                     r.file_bytes_after,
                     r.file_bytes_before as f64 / r.file_bytes_after.max(1) as f64,

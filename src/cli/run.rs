@@ -97,13 +97,14 @@ pub fn command(
                 .rectification()
                 .context("start-up check of the stereo calibration")?
                 .camera;
-            MapSession::open(&params.map, file.clone(), descriptor.identity(), &camera)
-                .with_context(|| {
+            MapSession::open(&params, file.clone(), descriptor.identity(), &camera).with_context(
+                || {
                     format!(
                         "start-up check of the map file {} (map.path)",
                         file.display()
                     )
-                })?
+                },
+            )?
         }
     };
     let record = match (&record, params.record.path.trim()) {

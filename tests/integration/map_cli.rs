@@ -204,13 +204,14 @@ fn a_map_path_that_is_a_folder_or_a_device_is_named_for_what_it_is() {
 fn compact_removes_covered_keyframes_and_refuses_a_damaged_map() {
     let dir = tempfile::tempdir().expect("tmp");
     let path = dir.path().join("circling.relocd");
-    // 40 keyframes 5 cm apart in one world, facing one way, and a loop on keyframe 5.
+    // 40 keyframes 5 cm apart facing one way, keyframe 5 in world 1 and the others in world 0,
+    // and one loop between the worlds (30 → 5), the join's evidence.
     let mut m = MapStore::create(&path, "model-a", &camera()).expect("create");
     let keyframes: Vec<MapKeyframe> = (0..40u64)
         .map(|id| MapKeyframe {
             id,
             t_ns: id as i64 * 100_000_000,
-            world: 0,
+            world: u32::from(id == 5),
             world_from_body: Isometry3::translation(id as f64 * 0.05, 0.0, 1.0),
             descriptor: vec![0.044; 512],
             features: KeyframeFeatures::from_parts(
@@ -244,10 +245,11 @@ fn compact_removes_covered_keyframes_and_refuses_a_damaged_map() {
     );
     let r: Value = serde_json::from_slice(&out.stdout).expect("JSON");
     assert_eq!(r["keyframes_before"], 40);
-    // The default rule (0.3 m): the loop's two ends (5 and 30), then newest first each one
-    // at least 0.3 m from all kept before it (39, 24, 18, 12): one per 30 cm of the 2 m.
+    // The default rule (0.3 m): the loop's two ends (5 in world 1, 30), then newest first in
+    // world 0 each one at least 0.3 m from all kept before it (39, 24, 18, 12, 6, 0): one
+    // per 30 cm of the 2 m.
     let after = r["keyframes_after"].as_u64().expect("after");
-    assert_eq!(after, 6, "{r}");
+    assert_eq!(after, 8, "{r}");
     assert_eq!(r["pinned"], 2);
     assert!(
         r["file_bytes_after"].as_u64() < r["file_bytes_before"].as_u64(),

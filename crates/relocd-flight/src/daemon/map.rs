@@ -29,7 +29,7 @@ use crate::map_store::{
 use crate::place::coverage::CoverRule;
 use crate::pose_graph::worlds::{NewWorldCause, WorldId};
 use crate::pose_graph::{CorrectedKeyframe, Corrections};
-use relocd_core::params::{MapAdmission, MapKeep, MapOnCorrupt, MapParams};
+use relocd_core::params::{MapAdmission, MapKeep, MapOnCorrupt, MapParams, Params};
 
 /// Graph ids of the map's keyframes carry this bit, apart from the live keyframes' `seq`.
 const PRIOR_ID_BIT: u64 = 1 << 62;
@@ -65,8 +65,9 @@ pub struct MapSession {
     first_world: u32,
     next_keyframe_id: u64,
     /// With `map.admission: coverage`, the rule that retires redundant keyframes when the
-    /// flight ends: the narrow one (`map.pass_*`), which keeps a pass's views.
-    retire: Option<CoverRule>,
+    /// flight ends: the narrow one (`map.pass_*`), which keeps a pass's views; and the loops
+    /// per pair of worlds kept as join evidence (`pose_graph.merge_min_loops`).
+    retire: Option<(CoverRule, usize)>,
 }
 
 /// `map.path` made absolute: relative paths are in the state folder.
@@ -99,11 +100,12 @@ impl MapSession {
     /// camera is `camera`. Another model's map is refused; a damaged one is refused or set
     /// aside as `map.on_corrupt` says. `None` when there is nothing to load or keep.
     pub fn open(
-        params: &MapParams,
+        all: &Params,
         file: PathBuf,
         model: &str,
         camera: &RectifiedCamera,
     ) -> Result<Option<MapSession>, MapError> {
+        let params = &all.map;
         let mut session = MapSession {
             store: None,
             file: file.clone(),
@@ -115,8 +117,12 @@ impl MapSession {
             camera: camera.clone(),
             first_world: 0,
             next_keyframe_id: 0,
-            retire: (params.admission == MapAdmission::Coverage)
-                .then(|| CoverRule::pass_from_params(params)),
+            retire: (params.admission == MapAdmission::Coverage).then(|| {
+                (
+                    CoverRule::pass_from_params(params),
+                    all.pose_graph.merge_min_loops as usize,
+                )
+            }),
         };
         if !file.exists() {
             if params.keep == MapKeep::None {
@@ -414,7 +420,7 @@ struct Writer {
     world_shift: u32,
     keyframe_base: u64,
     pending: WriteBatch,
-    retire: Option<CoverRule>,
+    retire: Option<(CoverRule, usize)>,
 }
 
 impl Writer {
@@ -480,10 +486,10 @@ impl Writer {
             self.commit(stats, &mut latency);
         }
         self.commit(stats, &mut latency);
-        if let (Some(store), Some(rule)) = (&mut self.store, self.retire)
+        if let (Some(store), Some((rule, join_loops))) = (&mut self.store, self.retire)
             && self.pending.is_empty()
         {
-            match store.compact(rule, false) {
+            match store.compact(rule, join_loops, false) {
                 Ok(r) => {
                     stats.keyframes_retired = r.keyframes_before - r.keyframes_after;
                     tracing::info!(

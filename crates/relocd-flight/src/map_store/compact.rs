@@ -1,8 +1,11 @@
 //! Retirement (#39): removing stored keyframes that newer ones make redundant, by the
-//! admission rule's own coverage test ([`crate::place::coverage::retain_uncovered`]). A
-//! keyframe at either end of a stored loop is never removed: the worlds' joins and the pose
-//! graph's loops rest on those. Newer keyframes are kept first (the place as it is now).
-//! The removal is one transaction: after a crash the file holds all of it or none.
+//! admission rule's own coverage test ([`crate::place::coverage::retain_uncovered`]). The
+//! worlds' join evidence is never removed: for every pair of worlds that a loop links, the
+//! first `join_loops` such loops (`pose_graph.merge_min_loops`, by query id) keep both their
+//! keyframes. Any other loop goes with a keyframe it rests on, so the file holds no loop to a
+//! keyframe it lacks (the corrected poses already carry what the loops did to the map). Newer
+//! keyframes are kept first (the place as it is now). The removal is one transaction: after a
+//! crash the file holds all of it or none.
 //! `relocd map compact` runs it and then VACUUMs the file; a daemon runs it when a flight ends.
 
 use std::collections::{HashMap, HashSet};
@@ -17,8 +20,10 @@ use crate::place::coverage::{CoverRule, retain_uncovered};
 pub struct CompactReport {
     pub keyframes_before: u64,
     pub keyframes_after: u64,
-    /// Keyframes kept because a loop rests on them.
+    /// Keyframes kept as join evidence.
     pub pinned: u64,
+    pub loops_before: u64,
+    pub loops_after: u64,
     pub file_bytes_before: u64,
     pub file_bytes_after: u64,
 }
@@ -89,28 +94,56 @@ impl MapStore {
             .collect())
     }
 
-    /// The ids of the keyframes a loop rests on.
-    fn loop_ends(&self) -> Result<HashSet<u64>, MapStoreError> {
+    /// The keyframes of the join evidence: for each pair of worlds a loop links, the first
+    /// `join_loops` loops between them (by query id), both ends.
+    fn join_evidence(&self, join_loops: usize) -> Result<HashSet<u64>, MapStoreError> {
         let mut stmt = self
             .conn
-            .prepare("SELECT query FROM loops UNION SELECT matched FROM loops")
+            .prepare(
+                "SELECT l.query, l.matched, q.world, m.world FROM loops l
+                 JOIN keyframes q ON q.id = l.query JOIN keyframes m ON m.id = l.matched
+                 WHERE q.world != m.world ORDER BY l.query, l.matched",
+            )
             .map_err(self.sqlite())?;
         let rows = stmt
-            .query_map([], |r| r.get::<_, i64>(0))
+            .query_map([], |r| {
+                Ok((
+                    r.get::<_, i64>(0)?,
+                    r.get::<_, i64>(1)?,
+                    r.get::<_, u32>(2)?,
+                    r.get::<_, u32>(3)?,
+                ))
+            })
             .map_err(self.sqlite())?;
+        let mut per_pair: HashMap<(u32, u32), usize> = HashMap::new();
         let mut out = HashSet::new();
         for r in rows {
-            out.insert(r.map_err(self.sqlite())? as u64);
+            let (q, m, wq, wm) = r.map_err(self.sqlite())?;
+            let n = per_pair.entry((wq.min(wm), wq.max(wm))).or_default();
+            if *n < join_loops {
+                *n += 1;
+                out.insert(q as u64);
+                out.insert(m as u64);
+            }
         }
         Ok(out)
     }
 
-    /// Removes the keyframes that newer or loop-bearing ones cover, in one transaction.
-    /// `vacuum` then rewrites the file without the freed pages (slow on a large map; a daemon
-    /// leaves them for its next flight's keyframes).
+    fn loop_count(&self) -> Result<u64, MapStoreError> {
+        self.conn
+            .query_row("SELECT COUNT(*) FROM loops", [], |r| r.get::<_, i64>(0))
+            .map(|n| n as u64)
+            .map_err(self.sqlite())
+    }
+
+    /// Removes the keyframes that newer ones or the join evidence (`join_loops` loops per
+    /// pair of worlds) cover, with their loops, in one transaction. `vacuum` then rewrites the
+    /// file without the freed pages (slow on a large map; a daemon leaves them for its next
+    /// flight's keyframes).
     pub fn compact(
         &mut self,
         rule: CoverRule,
+        join_loops: usize,
         vacuum: bool,
     ) -> Result<CompactReport, MapStoreError> {
         let file_bytes = || std::fs::metadata(&self.file).map(|m| m.len()).unwrap_or(0);
@@ -124,7 +157,8 @@ impl MapStore {
         report.keyframes_before = placed.len() as u64;
         // Newest first: ids grow with time, across flights too.
         placed.sort_by_key(|p| std::cmp::Reverse(p.0));
-        let pinned = self.loop_ends()?;
+        let pinned = self.join_evidence(join_loops)?;
+        report.loops_before = self.loop_count()?;
         let views: Vec<(u32, Isometry3<f64>)> = placed.iter().map(|(_, s, p)| (*s, *p)).collect();
         let kept = retain_uncovered(rule, &views, |i| pinned.contains(&placed[i].0));
         report.pinned = placed.iter().filter(|p| pinned.contains(&p.0)).count() as u64;
@@ -142,13 +176,18 @@ impl MapStore {
             let mut corrected = tx
                 .prepare_cached("DELETE FROM corrected WHERE id = ?1")
                 .map_err(err)?;
+            let mut loops = tx
+                .prepare_cached("DELETE FROM loops WHERE query = ?1 OR matched = ?1")
+                .map_err(err)?;
             for (id, _, _) in placed.iter().filter(|p| !kept.contains(&p.0)) {
                 keyframe.execute([*id as i64]).map_err(err)?;
                 corrected.execute([*id as i64]).map_err(err)?;
+                loops.execute([*id as i64]).map_err(err)?;
             }
         }
         tx.commit().map_err(err)?;
         report.keyframes_after = kept.len() as u64;
+        report.loops_after = self.loop_count()?;
         if vacuum {
             self.conn
                 .execute_batch("VACUUM; PRAGMA wal_checkpoint(TRUNCATE);")
@@ -165,30 +204,33 @@ mod tests {
     use super::super::{MapLoop, WriteBatch};
     use super::*;
 
-    /// Keyframes 10 cm apart on a line (the test keyframes' x is their id, so scaled down
-    /// here), in one world, with a loop resting on keyframe 3.
+    /// Keyframes 10 cm apart on a line in world 0 (the test keyframes' x is their id, so
+    /// scaled down here), keyframe 10 in world 1 beside them; a loop inside world 0 (8 → 2) and
+    /// one between the worlds (4 → 10), the join's evidence.
     #[test]
-    fn compaction_removes_covered_keyframes_keeps_loop_ends_and_the_file_checks() {
+    fn compaction_removes_covered_keyframes_and_their_loops_and_keeps_the_join_evidence() {
         let dir = tempfile::tempdir().expect("temporary folder");
         let path = dir.path().join("map.relocd");
         let mut m = MapStore::create(&path, "abc123", &camera()).expect("create");
-        let keyframes: Vec<_> = (0..10)
+        let keyframes: Vec<_> = (0..11)
             .map(|id| {
                 let mut k = keyframe(id);
-                k.world = 0;
-                k.world_from_body.translation.vector.x = id as f64 * 0.1;
+                k.world = if id == 10 { 1 } else { 0 };
+                k.world_from_body.translation.vector.x =
+                    if id == 10 { 0.45 } else { id as f64 * 0.1 };
                 k
             })
             .collect();
+        let l = |query, matched| MapLoop {
+            query,
+            matched,
+            query_from_matched: Isometry3::identity(),
+            inliers: 50,
+            switch: Some(1.0),
+        };
         let batch = WriteBatch {
             keyframes,
-            loops: vec![MapLoop {
-                query: 9,
-                matched: 3,
-                query_from_matched: Isometry3::identity(),
-                inliers: 50,
-                switch: Some(1.0),
-            }],
+            loops: vec![l(8, 2), l(4, 10)],
             ..WriteBatch::default()
         };
         m.write(&batch).expect("write");
@@ -196,24 +238,29 @@ mod tests {
             distance_m: 0.25,
             angle_rad: 0.3,
         };
-        let r = m.compact(rule, true).expect("compact");
+        let r = m.compact(rule, 2, true).expect("compact");
         let kept: Vec<u64> = m
             .keyframes()
             .expect("keyframes")
             .iter()
             .map(|k| k.id)
             .collect();
-        // 9 and 3 hold the loop; newest first, 6 is the next that neither covers, then 0.
-        assert_eq!(kept, vec![0, 3, 6, 9]);
+        // 4 and 10 hold the join; newest first, 9 is the next that 4 does not cover, then 1.
+        assert_eq!(kept, vec![1, 4, 9, 10]);
         assert_eq!(
             (r.keyframes_before, r.keyframes_after, r.pinned),
-            (10, 4, 2)
+            (11, 4, 2)
+        );
+        assert_eq!(
+            (r.loops_before, r.loops_after),
+            (2, 1),
+            "8 → 2 went with its keyframes"
         );
         assert!(r.file_bytes_after < r.file_bytes_before, "{r:?}");
         m.check()
             .expect("the compacted file passes the integrity check");
         // Compacting again changes nothing.
-        let again = m.compact(rule, false).expect("again");
+        let again = m.compact(rule, 2, false).expect("again");
         assert_eq!(again.keyframes_after, 4);
     }
 }

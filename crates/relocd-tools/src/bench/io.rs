@@ -140,7 +140,7 @@ pub fn run(
                         .map_err(|e| stages_err("rectification", &e))?
                         .camera;
                     daemon::map::MapSession::open(
-                        &params.map,
+                        &params,
                         file.clone(),
                         descriptor.identity(),
                         &camera,

@@ -223,6 +223,7 @@ pub fn run_replay(
     let compaction = MapCompaction {
         file: PathBuf::from(params.map.path.trim()),
         rule: CoverRule::from_params(&params.map),
+        join_loops: params.pose_graph.merge_min_loops as usize,
     };
     let flown = match options.input {
         ReplayInput::Iceoryx2 => {
@@ -310,6 +311,7 @@ pub fn run_replay(
 struct MapCompaction {
     file: PathBuf,
     rule: CoverRule,
+    join_loops: usize,
 }
 
 impl MapCompaction {
@@ -319,7 +321,9 @@ impl MapCompaction {
             SitlError::Setup(format!("compacting the map between the flights: {e}"))
         };
         let mut store = MapStore::open_header(&self.file, true).map_err(failed)?;
-        let r = store.compact(self.rule, true).map_err(failed)?;
+        let r = store
+            .compact(self.rule, self.join_loops, true)
+            .map_err(failed)?;
         print(&format!(
             "replay: map compacted, {} keyframes -> {}, {} bytes -> {}",
             r.keyframes_before, r.keyframes_after, r.file_bytes_before, r.file_bytes_after
