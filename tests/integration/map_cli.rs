@@ -204,15 +204,16 @@ fn a_map_path_that_is_a_folder_or_a_device_is_named_for_what_it_is() {
 fn compact_removes_covered_keyframes_and_refuses_a_damaged_map() {
     let dir = tempfile::tempdir().expect("tmp");
     let path = dir.path().join("circling.relocd");
-    // 40 keyframes 5 cm apart facing one way, keyframe 5 in world 1 and the others in world 0,
-    // and one loop between the worlds (30 → 5), the join's evidence.
+    // 40 keyframes 7 cm apart facing one way (no two kept ones exactly 0.3 m apart), keyframe
+    // 5 in world 1 and the others in world 0, and one loop between the worlds (30 → 5), the
+    // join's evidence.
     let mut m = MapStore::create(&path, "model-a", &camera()).expect("create");
     let keyframes: Vec<MapKeyframe> = (0..40u64)
         .map(|id| MapKeyframe {
             id,
             t_ns: id as i64 * 100_000_000,
             world: u32::from(id == 5),
-            world_from_body: Isometry3::translation(id as f64 * 0.05, 0.0, 1.0),
+            world_from_body: Isometry3::translation(id as f64 * 0.07, 0.0, 1.0),
             descriptor: vec![0.044; 512],
             features: KeyframeFeatures::from_parts(
                 camera(),
@@ -246,8 +247,7 @@ fn compact_removes_covered_keyframes_and_refuses_a_damaged_map() {
     let r: Value = serde_json::from_slice(&out.stdout).expect("JSON");
     assert_eq!(r["keyframes_before"], 40);
     // The default rule (0.3 m): the loop's two ends (5 in world 1, 30), then newest first in
-    // world 0 each one at least 0.3 m from all kept before it (39, 24, 18, 12, 6, 0): one
-    // per 30 cm of the 2 m.
+    // world 0 each one at least 0.3 m from all kept before it (39, 25, 20, 15, 10, 4).
     let after = r["keyframes_after"].as_u64().expect("after");
     assert_eq!(after, 8, "{r}");
     assert_eq!(r["pinned"], 2);
