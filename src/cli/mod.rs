@@ -59,6 +59,7 @@ pub fn replay_options(
         python: layout().python.0.clone(),
         standin: layout().standin_script.0.clone(),
         record: None,
+        fleet: None,
     })
 }
 

@@ -149,9 +149,11 @@ pub fn command(
         .await
     })?;
     if let Some(path) = trajectory_out {
+        // This vehicle's keyframes (and a prior map's); fleet peers' are theirs to report.
         let rows: Vec<KeyframeRow> = outcome
             .trajectory
             .iter()
+            .filter(|k| relocd_flight::fleet::peer_of_graph_id(k.id).is_none())
             .map(|k| KeyframeRow {
                 t_ns: k.t_ns,
                 id: k.id,

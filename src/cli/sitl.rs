@@ -264,6 +264,9 @@ fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
     let cache = args
         .cache
         .unwrap_or_else(|| relocd_core::install::layout().cache_dir.0.clone());
+    if mission.fleet.is_some() {
+        return run_fleet(&mission, args.realtime, args.autopilot, &out, (&cache, &textures));
+    }
     let seq = sequence::prepare_sequence(&mission, &cache, &textures)
         .with_context(|| format!("preparing the sequence of {}", mission_file.display()))?;
     println!(
@@ -318,5 +321,37 @@ fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
         }
         println!("{v}");
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// A fleet mission: its vehicles at once, each report in `out/vID/`, the fleet's in
+/// `out/report.json`.
+fn run_fleet(
+    mission: &Mission,
+    realtime: bool,
+    autopilot: Option<AutopilotArg>,
+    out: &std::path::Path,
+    (cache, textures): (&std::path::Path, &std::path::Path),
+) -> anyhow::Result<ExitCode> {
+    let autopilot = match autopilot {
+        Some(AutopilotArg::Standin) => harness::Autopilot::Standin,
+        Some(AutopilotArg::Px4) | None => harness::Autopilot::Px4Model,
+    };
+    let options = replay_options(
+        out.to_path_buf(),
+        realtime,
+        harness::ReplayInput::Iceoryx2,
+        autopilot,
+    )?;
+    let print = |l: &str| println!("{l}");
+    let r = relocd_tools::sitl::fleet::run(mission, &options, (cache, textures), &print)
+        .context("flying the fleet mission")?;
+    let json = serde_json::to_string_pretty(&r)?;
+    let file = out.join("report.json");
+    std::fs::write(&file, &json).with_context(|| format!("writing {}", file.display()))?;
+    for line in relocd_tools::sitl::fleet::summary_lines(&r) {
+        println!("{line}");
+    }
+    println!("fleet report in {}, each vehicle's in {}/vID", file.display(), out.display());
     Ok(ExitCode::SUCCESS)
 }

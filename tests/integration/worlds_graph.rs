@@ -412,10 +412,10 @@ fn a_live_world_joins_a_prior_map_loaded_into_world_0() {
             world_from_body: circle(i),
         })
         .collect();
-    g.load_prior(3, prior).expect("prior map");
+    g.load_prior(3, prior, None).expect("prior map");
     assert_eq!(g.worlds().len(), 3);
     assert!(matches!(
-        g.load_prior(1, Vec::new()),
+        g.load_prior(1, Vec::new(), None),
         Err(PoseGraphError::PriorAfterStart)
     ));
     // The live flight: world 3, in a VIO frame of its own.

@@ -59,6 +59,59 @@ pub struct Mission {
     /// the daemon and starts a new one (see [`Kidnap::restart`]).
     #[serde(default)]
     pub kidnaps: Vec<Kidnap>,
+    /// Several vehicles at once in the same room, each with its own VIO frame and daemon,
+    /// linked over Zenoh on loopback (docs/fleet.md); the mission's own trajectory and VIO are
+    /// the first vehicle's.
+    #[serde(default)]
+    pub fleet: Option<FleetSpec>,
+}
+
+/// The vehicles of a fleet mission besides the first.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FleetSpec {
+    /// The fleet id (`fleet.vehicle_id`) of the vehicle that flies the mission's trajectory.
+    #[serde(default = "default_first_id")]
+    pub first_id: u8,
+    /// The other vehicles (one to four).
+    pub vehicles: Vec<FleetVehicle>,
+    /// Run `relocd station` beside the vehicles, writing the fleet's map.
+    #[serde(default)]
+    pub station: bool,
+    /// A window (mission time, s) in which the station is stopped; it catches up when it starts
+    /// again.
+    #[serde(default)]
+    pub station_off_s: Option<[f64; 2]>,
+}
+
+fn default_first_id() -> u8 {
+    1
+}
+
+/// One more vehicle of a fleet mission.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FleetVehicle {
+    /// Its fleet id, unique in the mission.
+    pub id: u8,
+    /// Its flight, on the mission's clock.
+    pub waypoints: Vec<Waypoint>,
+    /// Where its VIO's first frame lies in the room: it took off elsewhere, facing elsewhere.
+    #[serde(default)]
+    pub vio_frame: VioFrame,
+    /// Seeds its VIO drift (the first vehicle's `vio.seed` plus its id when absent).
+    #[serde(default)]
+    pub vio_seed: Option<u64>,
+}
+
+/// A VIO's first world frame in the room (ENU): origin and heading.
+#[derive(Clone, Debug, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct VioFrame {
+    #[serde(default)]
+    pub origin_m: [f64; 3],
+    #[serde(default)]
+    pub yaw_deg: f64,
 }
 
 fn default_camera_rate_hz() -> f64 {
@@ -185,6 +238,10 @@ pub struct VioSpec {
     /// Seeds the drift and the re-initialised frames.
     #[serde(default = "default_render_seed")]
     pub seed: u64,
+    /// The first session's frame in the room; by default the room's own (a VIO initialised
+    /// at take-off from the room's origin, facing east).
+    #[serde(default)]
+    pub first_frame: VioFrame,
 }
 
 fn default_drift_pct() -> f64 {
@@ -209,6 +266,7 @@ impl Default for VioSpec {
             reinit_offset_m: default_reinit_offset(),
             tracked_features: default_features(),
             seed: default_render_seed(),
+            first_frame: VioFrame::default(),
         }
     }
 }
@@ -487,6 +545,84 @@ impl Mission {
                 ));
             }
             last_end = k.end_s;
+        }
+        let f = &self.vio.first_frame;
+        if f.origin_m.iter().chain([&f.yaw_deg]).any(|c| !c.is_finite()) {
+            return Err(bad("vio.first_frame", "must be finite numbers".to_string()));
+        }
+        if let Some(fleet) = &self.fleet {
+            self.check_fleet(fleet, file)?;
+        }
+        Ok(())
+    }
+
+    /// A fleet mission: distinct ids, each vehicle's flight inside the room and in time, no
+    /// kidnaps (each vehicle flies one world; a fleet join is the recovery measured).
+    fn check_fleet(&self, fleet: &FleetSpec, file: &Path) -> Result<(), MissionError> {
+        let bad = |path: &str, message: String| MissionError::Invalid {
+            file: file.to_path_buf(),
+            path: path.to_string(),
+            message,
+        };
+        let Some((scene, TrajectorySpec::Waypoints(_))) = self.rendered() else {
+            return Err(bad(
+                "fleet",
+                "a fleet mission renders its room: it needs scene and trajectory.waypoints"
+                    .to_string(),
+            ));
+        };
+        if !(1..=4).contains(&fleet.vehicles.len()) {
+            return Err(bad(
+                "fleet.vehicles",
+                format!("{} vehicles; one to four besides the first", fleet.vehicles.len()),
+            ));
+        }
+        if !self.kidnaps.is_empty() {
+            return Err(bad(
+                "kidnaps",
+                "a fleet mission has none: each vehicle flies in its own frame".to_string(),
+            ));
+        }
+        let mut ids = vec![fleet.first_id];
+        let duration = self.waypoint_duration_s().unwrap_or(0.0);
+        for (i, v) in fleet.vehicles.iter().enumerate() {
+            if v.id == 0 || ids.contains(&v.id) {
+                return Err(bad(
+                    &format!("fleet.vehicles[{i}].id"),
+                    format!("{} is 0 or already taken", v.id),
+                ));
+            }
+            ids.push(v.id);
+            let part = Mission {
+                trajectory: Some(TrajectorySpec::Waypoints(v.waypoints.clone())),
+                scene: Some(scene.clone()),
+                fleet: None,
+                ..self.clone()
+            };
+            part.validate(file).map_err(|e| match e {
+                MissionError::Invalid { path, message, .. } => bad(
+                    &format!("fleet.vehicles[{i}].{}", path.trim_start_matches("trajectory.")),
+                    message,
+                ),
+                other => other,
+            })?;
+            let frame = &v.vio_frame;
+            if frame.origin_m.iter().chain([&frame.yaw_deg]).any(|c| !c.is_finite()) {
+                return Err(bad(
+                    &format!("fleet.vehicles[{i}].vio_frame"),
+                    "must be finite numbers".to_string(),
+                ));
+            }
+        }
+        if let Some([a, b]) = fleet.station_off_s
+            && !(fleet.station && a > 0.0 && b > a && b < duration)
+        {
+            return Err(bad(
+                "fleet.station_off_s",
+                format!(
+                    "[{a}, {b}] needs station: true and a window inside the flight (0, {duration}) s"
+                ),
+            ));
         }
         Ok(())
     }

@@ -192,12 +192,14 @@ pub struct KeyframeRow {
     pub ref_from_body: Isometry3<f64>,
 }
 
-/// The reference world of world 0's set (the frame its merged keyframes are in) and how many
-/// worlds of a final keyframe trajectory ended outside that set.
+/// The reference world of the first world's set (the frame its merged keyframes are in) and
+/// how many worlds of a final keyframe trajectory ended outside that set. The first world is
+/// the lowest numbered (0, unless a fleet's worlds came before the flight's).
 pub fn first_set(rows: &[KeyframeRow]) -> (u32, u64) {
+    let first = rows.iter().map(|r| r.world).min().unwrap_or(0);
     let reference0 = rows
         .iter()
-        .find(|r| r.world == 0)
+        .find(|r| r.world == first)
         .map_or(0, |r| r.reference);
     let mut outside: Vec<u32> = rows
         .iter()

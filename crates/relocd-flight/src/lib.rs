@@ -5,7 +5,8 @@
 //! propose loop candidates ([`place`]), stereo geometry verifies them ([`geometry`]), and a
 //! multi-world pose graph ([`pose_graph`]) turns verified loops into corrections of the VIO pose
 //! sent to the flight controller ([`fc_link`]). [`daemon`] wires them; [`map_store`] keeps maps
-//! across flights, [`record`] writes flight recordings, [`ros2`] bridges a ROS 2 VIO in.
+//! across flights, [`fleet`] shares keyframes between vehicles over Zenoh, [`record`] writes
+//! flight recordings, [`ros2`] bridges a ROS 2 VIO in.
 //!
 //! This crate builds on `relocd-core` and cannot name the tooling (`relocd-tools`): it is not
 //! a dependency. `docs/architecture.md` tables the layers. Each module has its own typed error.
@@ -15,6 +16,7 @@
 
 pub mod daemon;
 pub mod fc_link;
+pub mod fleet;
 pub mod geometry;
 pub mod map_store;
 pub mod place;

@@ -330,6 +330,18 @@ param_choice! {
 }
 
 param_choice! {
+    /// Which frame a fleet vehicle's autopilot output is in (docs/fleet.md).
+    FleetOutputFrame {
+        /// The fleet's: the frame of the lowest world identity among the worlds joined with
+        /// this vehicle's (every vehicle computes the same); a join steps `reset_counter`.
+        Fleet = "fleet",
+        /// This vehicle's own: peers' frames rank after its worlds, so its output never moves
+        /// to theirs; it still takes their keyframes as relocalization candidates.
+        Own = "own",
+    }
+}
+
+param_choice! {
     /// Where ONNX Runtime runs the descriptor network; the library must be built with it.
     ExecutionProvider {
         /// ONNX Runtime's own CPU kernels (every build).
@@ -798,6 +810,46 @@ define_params! {
         unstored_check_s: f64 = 1.0,
             kind: Kind::Real { min: 0.0, max: 60.0 }, unit: "s", mav: None, live: false,
             doc: "a keyframe that is not stored gets its ORB/stereo features only to check a loop candidate, at most once per this much VIO time in its world (its other candidates are dropped and counted); 0: every candidate is checked";
+    }
+    /// The fleet link over Zenoh (docs/fleet.md): vehicles relocalize in each other's keyframes
+    /// and a station gathers the fleet's map. Off by default.
+    fleet: FleetParams {
+        enabled: bool = false,
+            kind: Kind::Bool, unit: "", mav: None, live: false,
+            doc: "join the fleet over Zenoh: announce stored keyframes and verified loops, serve their features on request, take accepted peers' keyframes as relocalization candidates";
+        vehicle_id: u8 = 1,
+            kind: Kind::Int { min: 1, max: 255 }, unit: "", mav: None, live: false,
+            doc: "this vehicle's fleet id, unique in the fleet; it names its worlds, and the lowest world identity (vehicle id, then world) of a joined group anchors the group's frame";
+        listen: String = String::new(),
+            kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
+            doc: "Zenoh endpoints this vehicle listens on, comma-separated (tcp/ADDRESS:PORT); empty: none (it only connects)";
+        connect: String = String::new(),
+            kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
+            doc: "Zenoh endpoints of peers or routers to connect to, comma-separated (tcp/ADDRESS:PORT); multicast scouting is always off, so every link is named here or in listen";
+        peers: String = String::new(),
+            kind: Kind::SystemIds, unit: "", mav: None, live: false,
+            doc: "fleet ids whose records are taken, comma-separated; a record from any other sender (or naming another sender than its key) is dropped and counted";
+        user: String = String::new(),
+            kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
+            doc: "Zenoh user-password authentication: this vehicle's user name in credentials_file; empty: no authentication (a closed network only)";
+        credentials_file: String = String::new(),
+            kind: Kind::FilePath, unit: "", mav: None, live: false,
+            doc: "Zenoh user-password authentication: file of USER:PASSWORD lines, one per fleet member (this vehicle's included), readable by its owner only (chmod 600); a peer that does not present one of them cannot open a session";
+        output_frame: FleetOutputFrame = FleetOutputFrame::Fleet,
+            kind: Kind::Choice(FleetOutputFrame::WORDS), unit: "", mav: None, live: false,
+            doc: "the frame of the autopilot output once this vehicle joins a peer: fleet (the group's anchor, the same for every vehicle; waypoints set in it mean the same place on every vehicle) or own (its first world's frame; its waypoints stay where they were, other vehicles' do not map onto them)";
+        feature_requests_per_s: f64 = 2.0,
+            kind: Kind::Real { min: 0.1, max: 100.0 }, unit: "1/s", mav: None, live: false,
+            doc: "budget of feature requests to peers (each about 20-60 kB): candidates beyond it are dropped and counted";
+        request_timeout_s: f64 = 0.5,
+            kind: Kind::Real { min: 0.01, max: 10.0 }, unit: "s", mav: None, live: false,
+            doc: "longest wait for a peer's features; the geometric check of that candidate is then dropped and counted";
+        max_peer_frames: u32 = 8,
+            kind: Kind::Int { min: 1, max: 64 }, unit: "frames", mav: None, live: false,
+            doc: "peer frames (worlds of other vehicles) this vehicle keeps apart; records of further frames are dropped and counted";
+        max_peer_keyframes: u32 = 20000,
+            kind: Kind::Int { min: 1, max: 1000000 }, unit: "keyframes", mav: None, live: false,
+            doc: "peers' keyframes this vehicle takes in all (each costs about 1 kB of descriptor); further ones are dropped and counted";
     }
     /// MAVLink link to the flight controller.
     mavlink: MavlinkParams {

@@ -23,6 +23,7 @@ use crate::geometry::{GeometryError, KeyframeFeatures, StereoFrontend, TurnedVie
 use crate::place::coverage::{Coverage, EARLIER_FLIGHT};
 use crate::place::descriptor::Descriptor;
 use crate::place::detector::{CandidateRule, KeyframeRef, LoopCandidate, LoopDetector};
+use crate::fleet::PeerKeyframe;
 use crate::pose_graph::Corrections;
 use crate::pose_graph::worlds::WorldId;
 use relocd_core::params::{MapAdmission, Params};
@@ -46,6 +47,8 @@ const GROWTH_PERIOD_NS: i64 = 10_000_000_000;
 pub(super) struct DescribeEnds {
     /// The prior map's descriptors, sent once.
     pub(super) prior: Option<std::sync::mpsc::Receiver<Vec<PriorDescriptor>>>,
+    /// Fleet peers' keyframes, as the fleet link takes them.
+    pub(super) peers: Option<std::sync::mpsc::Receiver<PeerKeyframe>>,
     /// Hand each keyframe's descriptor on, for the map file.
     pub(super) keep_descriptors: bool,
     /// How far the `verify` stage got.
@@ -163,6 +166,21 @@ fn sync_world_joins(
     start.elapsed()
 }
 
+/// Peers' keyframes that came since the last keyframe: searchable like a prior map's, in
+/// the worlds kept for their frames.
+fn take_peers(rx: &std::sync::mpsc::Receiver<PeerKeyframe>, detector: &mut LoopDetector) {
+    for p in rx.try_iter() {
+        let r = KeyframeRef {
+            id: p.graph_id,
+            world: p.world.0,
+            t_ns: p.t_ns,
+        };
+        if let Err(e) = detector.add_prior(r, &p.descriptor) {
+            tracing::warn!(vehicle = p.id.vehicle, keyframe = p.id.keyframe, error = %e, "peer keyframe not searchable");
+        }
+    }
+}
+
 /// The `describe` stage; `worlds` tells it which worlds the pose graph has joined.
 pub(super) fn describe_loop(
     queue: &StageQueue,
@@ -252,6 +270,9 @@ pub(super) fn describe_loop(
             "join_wait",
             sync_world_joins(&mut detector, &mut worlds, &ends.verified, last_sent),
         );
+        if let Some(rx) = &ends.peers {
+            take_peers(rx, &mut detector);
+        }
         let (set, pose) = Admission::placed(&worlds.borrow(), &job);
         admission.follow_joins(&worlds.borrow());
         let admit = admission.admits(set, &pose, job.t_ns, detector.is_alone(job.world.0));

@@ -9,7 +9,8 @@
 //!    feeds keyframes and verified loops to the pose-graph thread ([`GraphSolver`]), whose
 //!    corrections the VIO path applies ([`super::verify`]).
 //!
-//! This file starts the group (and the map thread) and collects its figures when it stops.
+//! This file starts the group (and the map thread and the fleet link) and collects its figures
+//! when it stops.
 
 use std::collections::VecDeque;
 use std::sync::mpsc::sync_channel;
@@ -24,11 +25,14 @@ use super::queue::{Completion, StageItem, StageQueue, settled};
 use super::stage_stats::StageStats;
 use super::verify::{Verified, VerifyOutcome, VerifyProgress, verify_loop};
 use crate::fc_link::EventSender;
+use crate::fleet::{FleetLink, PeerEnds};
 use crate::geometry::calibration::{CalibrationError, StereoCalibration};
 use crate::geometry::{GeometryError, StereoFrontend};
 use crate::place::descriptor::Descriptor;
-use crate::pose_graph::{CorrectedKeyframe, Corrections, GraphSolver, PoseGraphError};
-use relocd_core::params::Params;
+use crate::pose_graph::{
+    CorrectedKeyframe, Corrections, FleetAnchors, GraphSolver, PoseGraphError,
+};
+use relocd_core::params::{FleetOutputFrame, Params};
 
 #[derive(Debug, thiserror::Error)]
 pub enum StageError {
@@ -52,6 +56,8 @@ pub enum StageError {
     Place(#[from] crate::place::detector::PlaceError),
     #[error(transparent)]
     Map(#[from] map::MapError),
+    #[error(transparent)]
+    Fleet(#[from] crate::fleet::FleetError),
 }
 
 /// What the stages hand back when they stop.
@@ -71,6 +77,7 @@ pub struct ImageStages {
     map: Option<JoinHandle<MapStats>>,
     first_world: u32,
     cpu: super::metrics::StageCpu,
+    fleet: Option<Arc<FleetLink>>,
 }
 
 /// Loads `camera.calibration`; `None` when it is empty (loop closure off).
@@ -115,7 +122,26 @@ impl ImageStages {
         let queue = Arc::new(StageQueue::new(p.camera.queue_keyframes as usize));
         let completions = Arc::new(Mutex::new(VecDeque::new()));
         let verified = Arc::new(Mutex::new(VerifyProgress::default()));
-        let first_world = map.as_ref().map_or(0, MapSession::first_world);
+        let map_worlds = map.as_ref().map_or(0, MapSession::first_world);
+        // With a fleet, the worlds after the map's are kept for peers' frames and this
+        // flight's own worlds come after them.
+        let (fleet, peers) = if p.fleet.enabled {
+            let frames = (map_worlds, p.fleet.max_peer_frames);
+            let (link, ends) = FleetLink::open(&p.fleet, frames)?;
+            (Some(Arc::new(link)), Some(ends))
+        } else {
+            (None, None)
+        };
+        let fleet_anchors = fleet.as_ref().map(|l| FleetAnchors {
+            vehicle: l.vehicle(),
+            frames: p.fleet.max_peer_frames,
+            peers_last: p.fleet.output_frame == FleetOutputFrame::Own,
+        });
+        let first_world = map_worlds + fleet_anchors.map_or(0, |f| f.frames);
+        let (peer_descriptors, peer_poses) = match peers {
+            Some(PeerEnds { describe, verify }) => (Some(describe), Some(verify)),
+            None => (None, None),
+        };
         let (map_thread, map_ends) = match map {
             Some(session) => {
                 let (t, ends) = map::start(session, events.clone(), fatal)?;
@@ -131,7 +157,8 @@ impl ImageStages {
             Some(e) => (e.describe, e.verify),
             None => (None, None),
         };
-        let keep_descriptors = map_records.is_some();
+        // The map file and the fleet's keyframe records carry the descriptor.
+        let keep_descriptors = map_records.is_some() || fleet.is_some();
         let cpu = super::metrics::StageCpu::default();
         // Two keyframes in hand between the stages: enough to overlap them, little memory.
         let (to_verify, verify_rx) = sync_channel::<Verified>(2);
@@ -146,6 +173,7 @@ impl ImageStages {
                 .spawn(move || {
                     let ends = DescribeEnds {
                         prior: prior_descriptors,
+                        peers: peer_descriptors,
                         keep_descriptors,
                         verified,
                         cpu,
@@ -162,6 +190,7 @@ impl ImageStages {
         let verify = {
             let completions = completions.clone();
             let cpu = cpu.clone();
+            let fleet = fleet.clone();
             std::thread::Builder::new()
                 .name("verify".to_string())
                 .spawn(move || {
@@ -169,7 +198,13 @@ impl ImageStages {
                         events,
                         prior: prior_features,
                         map: map_records,
+                        map_worlds,
                         first_world,
+                        fleet: fleet.map(|link| super::verify::FleetEnds {
+                            link,
+                            peers: peer_poses,
+                            anchors: fleet_anchors,
+                        }),
                         recorder,
                         cpu,
                     };
@@ -189,6 +224,7 @@ impl ImageStages {
             map: map_handle,
             first_world,
             cpu,
+            fleet,
         })
     }
 
@@ -259,6 +295,11 @@ impl ImageStages {
             tracing::error!("the describe stage panicked; its figures are lost");
         }
         stats.stage_cpu_s = self.cpu.seconds();
+        // The verify stage has let go of its handle: the session closes here.
+        stats.fleet = self.fleet.map(|l| match Arc::try_unwrap(l) {
+            Ok(link) => link.close(),
+            Err(shared) => shared.counts(),
+        });
         // The stores also hold the prior map's keyframes.
         let held = stats.keyframes_stored + stats.map.as_ref().map_or(0, |m| m.loaded_keyframes);
         if held > 0 {

@@ -623,5 +623,6 @@ fn cause_word(c: NewWorldCause) -> &'static str {
         NewWorldCause::FeatureCollapse { .. } => "feature_collapse",
         NewWorldCause::SessionChange { .. } => "session_change",
         NewWorldCause::PriorMap => "prior_map",
+        NewWorldCause::FleetFrame => "fleet_frame",
     }
 }

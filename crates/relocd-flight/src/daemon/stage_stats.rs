@@ -17,6 +17,12 @@ pub struct StageStats {
     /// Live keyframes the map stored (`map.admission`); the others were queries only.
     #[serde(default)]
     pub keyframes_stored: u64,
+    /// The fleet link's figures (`fleet.enabled`).
+    #[serde(default)]
+    pub fleet: Option<crate::fleet::FleetCounts>,
+    /// This flight's worlds that came to output in a fleet peer's frame.
+    #[serde(default)]
+    pub fleet_joins: Vec<FleetJoin>,
     /// Candidates of unstored keyframes left unchecked (`map.unstored_check_s`).
     #[serde(default)]
     pub candidates_skipped: u64,
@@ -44,4 +50,14 @@ pub struct StageStats {
     /// The map's growth and the CPU spent, every 10 s of VIO time.
     #[serde(default)]
     pub growth: Vec<GrowthSample>,
+}
+
+/// A world of this flight that joined a fleet peer's frame.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FleetJoin {
+    pub world: u32,
+    pub frame_vehicle: u16,
+    pub frame_world: u32,
+    /// VIO time of the keyframe whose loop joined it.
+    pub t_ns: i64,
 }

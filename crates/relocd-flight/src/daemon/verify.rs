@@ -7,7 +7,7 @@
 //! `camera.body_*`, and loop poses are moved into the VIO body before they reach the graph.
 
 use std::collections::{HashMap, VecDeque};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use std::sync::mpsc::{Receiver, Sender};
 use std::time::{Duration, Instant};
 
@@ -20,13 +20,15 @@ use super::metrics::{StageCpu, StageLatencies};
 use super::queue::Completion;
 use super::stage_stats::StageStats;
 use crate::fc_link::{EventKind, EventSender};
+use crate::fleet::{FleetLink, PeerKeyframe};
 use crate::geometry::calibration::vio_body_from_calibration;
 use crate::geometry::{KeyframeFeatures, LoopVerdict, TurnedView, relative_pose_turned};
 use crate::place::detector::LoopCandidate;
 use crate::pose_graph::worlds::{Merge, MergeLink, NewWorldCause, WorldId};
 use crate::pose_graph::{
-    CorrectedKeyframe, Event, GraphInput, GraphSolver, Keyframe, LoopMeasurement,
+    CorrectedKeyframe, Event, FleetAnchors, GraphInput, GraphSolver, Keyframe, LoopMeasurement,
 };
+use relocd_core::fleet::KeyframeIdentity;
 use crate::record::{Item, Recorder};
 use relocd_core::params::Params;
 use relocd_core::recorded::{LoopRecord, MergeRecord, Verdict};
@@ -153,12 +155,30 @@ pub(super) struct VerifyEnds {
     pub(super) prior: Option<Receiver<PriorFeatures>>,
     /// Records for the map file (`None`: nothing is kept).
     pub(super) map: Option<Sender<MapRecord>>,
-    /// This flight's first world: the worlds before it are the map's.
+    /// Worlds of the prior map (the first ones).
+    pub(super) map_worlds: u32,
+    /// This flight's first world: the worlds before it are the map's and the fleet's.
     pub(super) first_world: u32,
+    pub(super) fleet: Option<FleetEnds>,
     /// Verdicts, merges and world corrections are recorded here (when on).
     pub(super) recorder: Recorder,
     /// The stages' CPU time, shared with `describe`.
     pub(super) cpu: StageCpu,
+}
+
+/// The `verify` stage's side of the fleet link.
+pub(super) struct FleetEnds {
+    pub(super) link: Arc<FleetLink>,
+    pub(super) peers: Option<Receiver<PeerKeyframe>>,
+    pub(super) anchors: Option<FleetAnchors>,
+}
+
+/// A peer's keyframe as the checks need it.
+struct PeerPose {
+    id: KeyframeIdentity,
+    world: WorldId,
+    t_ns: i64,
+    frame_from_body: Isometry3<f64>,
 }
 
 /// World corrections go to the map file at most this often (and at every merge).
@@ -185,6 +205,9 @@ struct Verifier {
     cpu: StageCpu,
     /// VIO times of the first and the latest keyframe.
     flown_ns: Option<(i64, i64)>,
+    fleet: Option<FleetEnds>,
+    /// Peers' keyframes taken so far, by graph id.
+    peers: HashMap<u64, PeerPose>,
 }
 
 /// Runs the `verify` stage until the `describe` stage hangs up.
@@ -209,6 +232,7 @@ pub(super) fn verify_loop(
             map_keyframes: 0,
             relocalized_t_ns: None,
             recorder: ends.recorder,
+            fleet: ends.fleet.as_ref().map(|f| f.link.clone()),
         },
         latency: StageLatencies::default(),
         sent: 0,
@@ -218,10 +242,10 @@ pub(super) fn verify_loop(
         recorded_corrections: 0,
         cpu: ends.cpu,
         flown_ns: None,
+        fleet: ends.fleet,
+        peers: HashMap::new(),
     };
-    if let Some(prior) = ends.prior {
-        v.load_prior(&prior);
-    }
+    v.load_prior(ends.prior.as_ref(), ends.map_worlds);
     while let Ok(item) = rx.recv() {
         match item {
             Verified::NewWorld { t_ns, cause } => {
@@ -245,30 +269,131 @@ pub(super) fn verify_loop(
 
 impl Verifier {
     /// The map's keyframes: their features into the store, their poses into world 0 of the
-    /// graph (before any live input), the map's other worlds as empty ones.
-    fn load_prior(&mut self, prior: &Receiver<PriorFeatures>) {
-        let Ok(p) = prior.recv() else {
+    /// graph (before any live input), the map's other worlds as empty ones; and with a fleet,
+    /// the worlds kept for peers' frames.
+    fn load_prior(&mut self, prior: Option<&Receiver<PriorFeatures>>, map_worlds: u32) {
+        let mut keyframes = Vec::new();
+        let mut worlds = map_worlds;
+        if let Some(p) = prior.and_then(|rx| rx.recv().ok()) {
+            worlds = p.worlds;
+            keyframes.reserve(p.keyframes.len());
+            for (id, t_ns, map_from_body, features) in p.keyframes {
+                keyframes.push(Keyframe {
+                    id,
+                    t_ns,
+                    vio_session: u64::MAX,
+                    world_from_body: map_from_body,
+                });
+                self.store
+                    .insert(id, features, (t_ns, WorldId(0), map_from_body));
+            }
+        }
+        let fleet = self.fleet.as_ref().and_then(|f| f.anchors);
+        if worlds == 0 && fleet.is_none() {
             return;
-        };
-        let mut keyframes = Vec::with_capacity(p.keyframes.len());
-        for (id, t_ns, map_from_body, features) in p.keyframes {
-            keyframes.push(Keyframe {
-                id,
-                t_ns,
-                vio_session: u64::MAX,
-                world_from_body: map_from_body,
-            });
-            self.store
-                .insert(id, features, (t_ns, WorldId(0), map_from_body));
         }
         self.records.map_keyframes = keyframes.len();
         let input = GraphInput::PriorMap {
-            worlds: p.worlds,
+            worlds,
             keyframes,
+            fleet,
         };
         match self.solver.send_batch(vec![input]) {
             Ok(()) => self.sent += 1,
             Err(e) => tracing::error!(error = %e, "pose graph gone; the map is not loaded"),
+        }
+    }
+
+    /// Peers' keyframes that came since the last call: into the graph, in their frames' worlds.
+    fn take_peers(&mut self) {
+        let Some(rx) = self.fleet.as_ref().and_then(|f| f.peers.as_ref()) else {
+            return;
+        };
+        for p in rx.try_iter() {
+            self.batch.push(GraphInput::PeerKeyframe {
+                world: p.world,
+                frame: p.frame,
+                keyframe: Keyframe {
+                    id: p.graph_id,
+                    t_ns: p.t_ns,
+                    vio_session: u64::MAX,
+                    world_from_body: p.frame_from_body,
+                },
+            });
+            self.peers.insert(
+                p.graph_id,
+                PeerPose {
+                    id: p.id,
+                    world: p.world,
+                    t_ns: p.t_ns,
+                    frame_from_body: p.frame_from_body,
+                },
+            );
+        }
+    }
+
+    /// Announces a keyframe the map stored, in this vehicle's output frame as it stands.
+    fn announce(&self, kf: &Described, features: &KeyframeFeatures) {
+        let Some(f) = &self.fleet else { return };
+        let c = self.solver.corrections().borrow().clone();
+        let (reference, ref_from_world) = c
+            .get(kf.world)
+            .map_or((kf.world, Isometry3::identity()), |w| {
+                (w.reference, w.ref_from_world)
+            });
+        let record = relocd_core::fleet::KeyframeRecord {
+            keyframe: kf.seq,
+            t_ns: kf.t_ns,
+            world: kf.world.0,
+            frame: f.link.identity_of(reference),
+            frame_from_body: ref_from_world * kf.world_from_body,
+            descriptor: kf.descriptor.clone(),
+        };
+        f.link
+            .announce_keyframe(record, features, &self.vio_from_calibration);
+    }
+
+    /// The fleet identity of a keyframe of this graph: a peer's, or one this vehicle announced.
+    fn fleet_identity(&self, id: u64) -> Option<KeyframeIdentity> {
+        let f = self.fleet.as_ref()?;
+        if let Some(p) = self.peers.get(&id) {
+            return Some(p.id);
+        }
+        (id < relocd_core::fleet::MAX_KEYFRAME_ID && self.store.contains(id)).then(|| {
+            KeyframeIdentity {
+                vehicle: f.link.vehicle(),
+                keyframe: id,
+            }
+        })
+    }
+
+    /// A peer keyframe's features, fetched within the request budget and kept for later
+    /// checks; `None` (counted) when the budget is spent or the peer did not answer.
+    fn fetch_peer(&mut self, id: u64) -> Option<()> {
+        if self.store.contains(id) {
+            return Some(());
+        }
+        if !self.peers.contains_key(&id) {
+            self.take_peers();
+        }
+        let (f, p) = (self.fleet.as_ref()?, self.peers.get(&id)?);
+        if !f.link.may_request() {
+            self.records.reject_reason("fleet_budget");
+            return None;
+        }
+        match f
+            .link
+            .fetch_features(p.id, &self.vio_from_calibration.inverse())
+        {
+            Ok(features) => {
+                let at = (p.t_ns, p.world, p.frame_from_body);
+                self.store.insert(id, features, at);
+                Some(())
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "fleet: candidate not checked");
+                None
+            }
         }
     }
 
@@ -284,7 +409,8 @@ impl Verifier {
 
     /// Adds a keyframe to the graph, stores it when the map admitted it, checks its candidates
     /// and sends its batch to the graph.
-    fn keyframe(&mut self, kf: Described) -> Completion {
+    fn keyframe(&mut self, mut kf: Described) -> Completion {
+        self.take_peers();
         let first = self.flown_ns.map_or(kf.t_ns, |(a, _)| a);
         self.flown_ns = Some((first, kf.t_ns));
         if kf.processed {
@@ -297,15 +423,16 @@ impl Verifier {
             self.records.stats.keyframes_in_graph += 1;
             // An unstored keyframe's features serve its own checks and go with it.
             let mut unstored = None;
-            if let Some(features) = kf.features {
+            if let Some(features) = kf.features.take() {
                 if kf.stored {
+                    self.announce(&kf, &features);
                     if self.map.is_some() {
                         self.send_to_map(MapRecord::Keyframe {
                             seq: kf.seq,
                             t_ns: kf.t_ns,
                             world: kf.world,
                             world_from_body: kf.world_from_body,
-                            descriptor: kf.descriptor,
+                            descriptor: kf.descriptor.clone(),
                             features: features.clone(),
                         });
                     }
@@ -368,6 +495,9 @@ impl Verifier {
     ) {
         self.records.stats.candidates += 1;
         let t = Instant::now();
+        if super::super::fleet::peer_of_graph_id(c.matched.id).is_some() {
+            self.fetch_peer(c.matched.id);
+        }
         let query = unstored.or_else(|| self.store.get(c.query.id));
         let (Some(q), Some(m)) = (query, self.store.get(c.matched.id)) else {
             self.latency.record("geometry", t.elapsed());
@@ -438,13 +568,17 @@ impl Verifier {
                         inliers: pnp.inliers as u32,
                     });
                 }
-                self.batch.push(GraphInput::Loop(LoopMeasurement {
+                let measurement = LoopMeasurement {
                     query: c.query.id,
                     matched: c.matched.id,
                     query_from_matched,
                     inliers: pnp.inliers as u32,
                     support: support.transformed(&self.vio_from_calibration),
-                }));
+                };
+                if unstored.is_none() {
+                    self.announce_loop(&measurement);
+                }
+                self.batch.push(GraphInput::Loop(measurement));
             }
             Ok(LoopVerdict::Rejected { reason, counts }) => {
                 tracing::debug!(
@@ -462,6 +596,24 @@ impl Verifier {
                 self.reject(c, "error");
             }
         }
+    }
+
+    /// Tells the fleet of a verified loop between keyframes it knows.
+    fn announce_loop(&self, l: &LoopMeasurement) {
+        let (Some(f), Some(query), Some(matched)) = (
+            &self.fleet,
+            self.fleet_identity(l.query),
+            self.fleet_identity(l.matched),
+        ) else {
+            return;
+        };
+        f.link.announce_loop(relocd_core::fleet::LoopRecord {
+            query,
+            matched,
+            query_from_matched: l.query_from_matched,
+            inliers: l.inliers,
+            support: l.support.clone(),
+        });
     }
 
     /// New worlds, and the newest world corrections (at a merge, else at most once per
@@ -518,7 +670,7 @@ impl Verifier {
             }
         };
         if let Some(tx) = map {
-            let _ = tx.send(MapRecord::Corrections(std::sync::Arc::new(corrections)));
+            let _ = tx.send(MapRecord::Corrections(Arc::new(corrections)));
             // The file holds the stored keyframes' corrected poses (and the prior map's).
             let stored = trajectory
                 .iter()
@@ -589,9 +741,19 @@ struct Records {
     map_keyframes: usize,
     relocalized_t_ns: Option<i64>,
     recorder: Recorder,
+    fleet: Option<Arc<FleetLink>>,
 }
 
 impl Records {
+    /// Counts a candidate left unchecked for `reason`.
+    fn reject_reason(&mut self, reason: &str) {
+        *self
+            .stats
+            .loops_rejected
+            .entry(reason.to_string())
+            .or_default() += 1;
+    }
+
     /// Records what the graph reported and tells the pilot about merges and switched-off loops.
     fn graph_events(&mut self, list: Vec<Event>, store: &KeyframeStore) {
         for e in list {
@@ -670,6 +832,27 @@ impl Records {
             tracing::info!(%text, keyframes = self.map_keyframes, "relocalized in the prior map");
             self.events
                 .send(EventKind::Merge, MavSeverity::MAV_SEVERITY_NOTICE, text);
+        }
+        // This flight's world now outputs in a peer's frame.
+        if let Some(link) = &self.fleet
+            && m.world.0 >= self.first_world
+        {
+            let frame = link.identity_of(m.reference);
+            if frame.vehicle != link.vehicle() {
+                let text = format!(
+                    "relocd: world {} in vehicle {}'s frame {}",
+                    m.world.0, frame.vehicle, frame.world
+                );
+                tracing::info!(%text, "joined a fleet peer's frame");
+                self.events
+                    .send(EventKind::Merge, MavSeverity::MAV_SEVERITY_NOTICE, text);
+                self.stats.fleet_joins.push(crate::daemon::stage_stats::FleetJoin {
+                    world: m.world.0,
+                    frame_vehicle: frame.vehicle,
+                    frame_world: frame.world,
+                    t_ns,
+                });
+            }
         }
         let record = MergeRecord {
             world: m.world.0,

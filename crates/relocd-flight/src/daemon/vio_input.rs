@@ -485,7 +485,7 @@ fn on_vio_sample(
                     MavSeverity::MAV_SEVERITY_WARNING,
                     format!("relocd: VIO re-initialised (session {})", to as u32),
                 ),
-                NewWorldCause::Start | NewWorldCause::PriorMap => (
+                NewWorldCause::Start | NewWorldCause::PriorMap | NewWorldCause::FleetFrame => (
                     MavSeverity::MAV_SEVERITY_INFO,
                     "relocd: first world".to_string(),
                 ),

@@ -79,6 +79,10 @@ pub struct PoseGraph {
     solved_reference: Vec<Option<WorldId>>,
     version: u64,
     dirty: bool,
+    /// With a fleet: this vehicle's id and how peers' frames rank.
+    fleet: Option<FleetAnchors>,
+    /// The peer frame each fleet world holds, once named.
+    peer_frames: HashMap<WorldId, relocd_core::fleet::WorldIdentity>,
 }
 
 /// Std of the prior holding a set's first reference node (m and rad): "fixed" for the solver.
@@ -105,6 +109,8 @@ impl PoseGraph {
             solved_reference: Vec::new(),
             version: 0,
             dirty: false,
+            fleet: None,
+            peer_frames: HashMap::new(),
         }
     }
 
@@ -138,6 +144,9 @@ impl PoseGraph {
             events.push(Event::KidnapDetected { t_ns });
         }
         let world = self.worlds.create(t_ns, cause);
+        if let Err(e) = self.set_own_key(world) {
+            tracing::error!(%world, error = %e, "world without its fleet anchor key");
+        }
         self.world_session.push(None);
         self.world_keyframes.push(Vec::new());
         self.solved_nodes.push(Vec::new());
@@ -151,11 +160,13 @@ impl PoseGraph {
     /// Loads a map saved by earlier flights, before anything else: `worlds` worlds are created
     /// (the live flight's worlds are numbered after them), and `keyframes`, whose poses are
     /// already in the map frame, all go into world 0, the map's reference. Their times come
-    /// from several flights' clocks, so they need not increase.
+    /// from several flights' clocks, so they need not increase. With a fleet, `fleet.frames`
+    /// empty worlds follow for the peers' frames, and every world gets its fleet anchor key.
     pub fn load_prior(
         &mut self,
         worlds: u32,
         keyframes: Vec<Keyframe>,
+        fleet: Option<FleetAnchors>,
     ) -> Result<Vec<Event>, PoseGraphError> {
         if !self.worlds.is_empty() {
             return Err(PoseGraphError::PriorAfterStart);
@@ -172,12 +183,67 @@ impl PoseGraph {
             };
             events.extend(self.start_world(t_ns, NewWorldCause::PriorMap));
         }
+        for _ in 0..fleet.map_or(0, |f| f.frames) {
+            events.extend(self.start_world(0, NewWorldCause::FleetFrame));
+        }
+        self.fleet = fleet;
+        for w in 0..self.worlds.len() as u32 {
+            self.set_own_key(WorldId(w))?;
+        }
         for kf in keyframes {
             self.check_new(&kf)?;
             self.world_session[0] = Some(kf.vio_session);
             self.append(WorldId(0), kf);
         }
         Ok(events)
+    }
+
+    /// A world of this vehicle ranks by its number after the vehicle's id (docs/fleet.md).
+    fn set_own_key(&mut self, w: WorldId) -> Result<(), PoseGraphError> {
+        if let Some(f) = self.fleet
+            && self.worlds.cause(w) != Some(NewWorldCause::FleetFrame)
+        {
+            self.worlds
+                .set_anchor_key(w, f.key(relocd_core::fleet::WorldIdentity {
+                    vehicle: f.vehicle,
+                    world: w.0,
+                }))?;
+        }
+        Ok(())
+    }
+
+    /// Adds a fleet peer's keyframe to `world`, a place made for peers' frames; its pose is in
+    /// `frame`, which names the world (and its anchor key) at its first keyframe. A frame's
+    /// keyframes are one rigid set: consecutive ones are tied as odometry is.
+    pub fn add_peer_keyframe(
+        &mut self,
+        world: WorldId,
+        frame: relocd_core::fleet::WorldIdentity,
+        kf: Keyframe,
+    ) -> Result<Vec<Event>, PoseGraphError> {
+        let (Some(f), Some(NewWorldCause::FleetFrame)) = (self.fleet, self.worlds.cause(world))
+        else {
+            return Err(PoseGraphError::NotAFleetFrame { world });
+        };
+        self.check_new(&kf)?;
+        let wi = world.0 as usize;
+        match self.peer_frames.get(&world) {
+            Some(named) if *named != frame => {
+                return Err(PoseGraphError::FleetFrameTaken {
+                    world,
+                    frame,
+                    named: *named,
+                });
+            }
+            Some(_) => {}
+            None => {
+                self.worlds.set_anchor_key(world, f.peer_key(frame))?;
+                self.peer_frames.insert(world, frame);
+            }
+        }
+        self.world_session[wi] = Some(kf.vio_session);
+        self.append(world, kf);
+        Ok(Vec::new())
     }
 
     /// A keyframe the graph can take: a finite pose and an id not seen yet.

@@ -75,6 +75,41 @@ pub struct LoopMeasurement {
     pub support: PointSpread,
 }
 
+/// How worlds rank in a fleet (docs/fleet.md): the world of the lowest key anchors its set.
+/// A world is named by its fleet identity `(vehicle, world)` and keyed by it, so that every
+/// vehicle picks the same anchor; with `peers_last` (`fleet.output_frame: own`) every peer's
+/// frame ranks after this vehicle's worlds, which then keep their own frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FleetAnchors {
+    /// This vehicle's id (`fleet.vehicle_id`).
+    pub vehicle: u16,
+    /// Worlds kept for peers' frames (`fleet.max_peer_frames`).
+    pub frames: u32,
+    pub peers_last: bool,
+}
+
+impl FleetAnchors {
+    /// The anchor key of one of this vehicle's own worlds, of fleet identity `id`.
+    pub fn key(&self, id: relocd_core::fleet::WorldIdentity) -> u64 {
+        (u64::from(id.vehicle) << 32) | u64::from(id.world)
+    }
+
+    /// The anchor key of a world kept for a peer's frame `id`. With `peers_last` every such
+    /// frame ranks after this vehicle's worlds. A frame named after one of this vehicle's own
+    /// worlds (a peer that joined it announces its keyframes there) ranks just after that
+    /// world: it is the same frame, and must join it, not replace it as the anchor.
+    pub fn peer_key(&self, id: relocd_core::fleet::WorldIdentity) -> u64 {
+        let k = self.key(id);
+        if self.peers_last && id.vehicle != self.vehicle {
+            k | 1 << 63
+        } else if id.vehicle == self.vehicle {
+            k | 1 << 62
+        } else {
+            k
+        }
+    }
+}
+
 /// Why the graph refused an input or could not be solved.
 #[derive(Debug, thiserror::Error)]
 pub enum PoseGraphError {
@@ -116,6 +151,14 @@ pub enum PoseGraphError {
     DuplicateLoop {
         query: KeyframeId,
         matched: KeyframeId,
+    },
+    #[error("world {world} is not a place for a fleet peer's frame")]
+    NotAFleetFrame { world: WorldId },
+    #[error("world {world} holds peer frame {named:?}, not {frame:?}")]
+    FleetFrameTaken {
+        world: WorldId,
+        frame: relocd_core::fleet::WorldIdentity,
+        named: relocd_core::fleet::WorldIdentity,
     },
     #[error("a prior map can only be loaded into an empty pose graph")]
     PriorAfterStart,

@@ -9,7 +9,9 @@ use std::thread::JoinHandle;
 use tokio::sync::watch;
 
 use super::worlds::NewWorldCause;
-use super::{Corrections, Event, Keyframe, LoopMeasurement, PoseGraph, PoseGraphError};
+use super::{
+    Corrections, Event, FleetAnchors, Keyframe, LoopMeasurement, PoseGraph, PoseGraphError,
+};
 use relocd_core::params::PoseGraphParams;
 
 /// Inputs of the solver thread, applied in the order sent.
@@ -23,10 +25,18 @@ pub enum GraphInput {
     Keyframe(Keyframe),
     Loop(LoopMeasurement),
     /// The map loaded at start-up: `worlds` worlds, `keyframes` in world 0 (see
-    /// [`PoseGraph::load_prior`]); only as the first input.
+    /// [`PoseGraph::load_prior`]), and with a fleet its peers' frames; only as the first input.
     PriorMap {
         worlds: u32,
         keyframes: Vec<Keyframe>,
+        fleet: Option<FleetAnchors>,
+    },
+    /// A fleet peer's keyframe, in the frame world `world` holds (see
+    /// [`PoseGraph::add_peer_keyframe`]).
+    PeerKeyframe {
+        world: super::worlds::WorldId,
+        frame: relocd_core::fleet::WorldIdentity,
+        keyframe: Keyframe,
     },
 }
 
@@ -124,7 +134,16 @@ fn solver_loop(
                 GraphInput::NewWorld { t_ns, cause } => Ok(graph.start_world(t_ns, cause)),
                 GraphInput::Keyframe(kf) => graph.add_keyframe(kf),
                 GraphInput::Loop(l) => graph.add_loop(&l),
-                GraphInput::PriorMap { worlds, keyframes } => graph.load_prior(worlds, keyframes),
+                GraphInput::PriorMap {
+                    worlds,
+                    keyframes,
+                    fleet,
+                } => graph.load_prior(worlds, keyframes, fleet),
+                GraphInput::PeerKeyframe {
+                    world,
+                    frame,
+                    keyframe,
+                } => graph.add_peer_keyframe(world, frame, keyframe),
             };
             match outcome {
                 Ok(list) => emit(list),

@@ -7,7 +7,9 @@
 //! that never saw each other get their relative pose by chaining direct links along a
 //! breadth-first path of the world graph (Kuse & Shen, sec. "Kidnap recovery"), which is what
 //! lets a chain `w2 → w1 → w0` resolve although `w2` never met `w0`. The oldest world of a set is
-//! its reference: the output frame of every world in the set.
+//! its reference: the output frame of every world in the set. In a fleet (`fleet.*`) worlds
+//! carry anchor keys instead, so that every vehicle picks the same reference: the world of the
+//! lowest fleet identity (docs/fleet.md).
 
 use std::collections::{HashMap, VecDeque};
 use std::fmt;
@@ -35,6 +37,8 @@ pub enum NewWorldCause {
     SessionChange { from: u64, to: u64 },
     /// A world of the map file loaded at start-up (world 0 holds the map's keyframes).
     PriorMap,
+    /// A place for a fleet peer's frame, made at start-up and named by its first keyframe.
+    FleetFrame,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -46,12 +50,15 @@ pub enum WorldsError {
 }
 
 /// Disjoint sets over world ids: path compression and union by rank, and for every root the
-/// oldest member, which is the set's reference world.
+/// member of the lowest anchor key (the oldest, unless keys were set), which is the set's
+/// reference world.
 #[derive(Clone, Debug, Default)]
 pub struct UnionFind {
     parent: Vec<u32>,
     rank: Vec<u8>,
     oldest: Vec<u32>,
+    /// The anchor key of each element; the lowest anchors a set. By default the element.
+    key: Vec<u64>,
 }
 
 impl UnionFind {
@@ -61,7 +68,31 @@ impl UnionFind {
         self.parent.push(id);
         self.rank.push(0);
         self.oldest.push(id);
+        self.key.push(u64::from(id));
         id
+    }
+
+    /// Sets the anchor key of an element that is still alone (a fleet peer's frame is named
+    /// when its first keyframe arrives); false if it is unknown or already joined.
+    pub fn set_key(&mut self, x: u32, key: u64) -> bool {
+        let alone = self.find(x) == Some(x)
+            && !self
+                .parent
+                .iter()
+                .enumerate()
+                .any(|(i, &p)| p == x && i as u32 != x);
+        if alone {
+            self.key[x as usize] = key;
+        }
+        alone
+    }
+
+    fn anchor_of(&self, a: u32, b: u32) -> u32 {
+        if (self.key[a as usize], a) <= (self.key[b as usize], b) {
+            a
+        } else {
+            b
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -107,11 +138,12 @@ impl UnionFind {
         if self.rank[hi as usize] == self.rank[lo as usize] {
             self.rank[hi as usize] += 1;
         }
-        self.oldest[hi as usize] = self.oldest[hi as usize].min(self.oldest[lo as usize]);
+        self.oldest[hi as usize] =
+            self.anchor_of(self.oldest[hi as usize], self.oldest[lo as usize]);
         true
     }
 
-    /// Oldest member of `x`'s set.
+    /// The anchoring member of `x`'s set: the oldest, unless anchor keys say otherwise.
     pub fn oldest(&mut self, x: u32) -> Option<u32> {
         self.find(x).map(|r| self.oldest[r as usize])
     }
@@ -182,6 +214,18 @@ impl Worlds {
         self.created.is_empty()
     }
 
+    /// Why world `w` was started.
+    pub fn cause(&self, w: WorldId) -> Option<NewWorldCause> {
+        self.created.get(w.0 as usize).map(|c| c.1)
+    }
+
+    /// Gives world `w` the anchor key `key` (the lowest key of a set is its reference), while
+    /// `w` is alone; false once it has joined another world.
+    pub fn set_anchor_key(&mut self, w: WorldId, key: u64) -> Result<bool, WorldsError> {
+        self.check(w)?;
+        Ok(self.sets.set_key(w.0, key))
+    }
+
     /// The newest world, where new keyframes go.
     pub fn current(&self) -> Option<WorldId> {
         self.created.len().checked_sub(1).map(|i| WorldId(i as u32))
@@ -242,13 +286,18 @@ impl Worlds {
         if ref_a == ref_b {
             return Ok(Vec::new());
         }
-        let moved_from = ref_a.max(ref_b);
-        let moved: Vec<WorldId> = (0..self.len() as u32)
+        let before: Vec<(WorldId, WorldId)> = (0..self.len() as u32)
             .map(WorldId)
-            .filter(|&w| self.reference(w) == Ok(moved_from))
+            .filter_map(|w| Some((w, self.reference(w).ok()?)))
             .collect();
         self.sets.union(a.0, b.0);
         let reference = self.reference(a)?;
+        let moved_from = if reference == ref_a { ref_b } else { ref_a };
+        let moved: Vec<WorldId> = before
+            .into_iter()
+            .filter(|&(_, r)| r == moved_from)
+            .map(|(w, _)| w)
+            .collect();
         let poses = self.poses_in(reference);
         Ok(moved
             .into_iter()
@@ -339,5 +388,27 @@ mod tests {
         assert_eq!(uf.oldest(3), Some(1));
         assert_eq!(uf.find(0), Some(0));
         assert_eq!(uf.find(9), None);
+    }
+
+    #[test]
+    fn anchor_keys_pick_the_reference_and_the_worlds_that_move() {
+        let mut w = Worlds::new();
+        for _ in 0..3 {
+            w.create(0, NewWorldCause::Start);
+        }
+        // World 2 is a peer's frame that ranks below both of this vehicle's worlds.
+        assert_eq!(w.set_anchor_key(WorldId(2), 0), Ok(true));
+        assert_eq!(w.set_anchor_key(WorldId(0), 10), Ok(true));
+        assert_eq!(w.set_anchor_key(WorldId(1), 11), Ok(true));
+        let t = Isometry3::translation(1.0, 0.0, 0.0);
+        let m = w.link(WorldId(0), WorldId(1), t, (1, 2)).unwrap();
+        assert_eq!(m.len(), 1);
+        assert_eq!((m[0].world, m[0].reference), (WorldId(1), WorldId(0)));
+        let m = w.link(WorldId(1), WorldId(2), t, (3, 4)).unwrap();
+        let moved: Vec<_> = m.iter().map(|m| m.world).collect();
+        assert_eq!(moved, vec![WorldId(0), WorldId(1)]);
+        assert!(m.iter().all(|m| m.reference == WorldId(2) && m.previous_reference == WorldId(0)));
+        assert_eq!(w.reference(WorldId(0)), Ok(WorldId(2)));
+        assert_eq!(w.set_anchor_key(WorldId(0), 0), Ok(false), "joined: its key stays");
     }
 }

@@ -119,7 +119,7 @@ pub fn bench_map(
     }
     let mut graph = PoseGraph::new(params.pose_graph.clone());
     graph
-        .load_prior(prior.next_world, graph_keyframes)
+        .load_prior(prior.next_world, graph_keyframes, None)
         .map_err(MemoryBenchError::from)?;
     let handover_s = started.elapsed().as_secs_f64();
     drop(features_held);

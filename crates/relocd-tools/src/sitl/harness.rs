@@ -54,6 +54,8 @@ pub struct ReplayOptions {
     /// `relocd sitl --record`: the daemon records the flight into this MCAP file (the N-th
     /// restarted daemon into `NAME.N.mcap`).
     pub record: Option<PathBuf>,
+    /// One vehicle of a fleet mission: its `fleet.*` wiring and the clock it shares.
+    pub fleet: Option<super::fleet::Seat>,
 }
 
 impl ReplayOptions {

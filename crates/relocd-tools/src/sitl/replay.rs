@@ -199,6 +199,9 @@ pub fn run_replay(
     if options.input == ReplayInput::Ros2 {
         super::ros2_replay::configure(mission, &mut params, &service)?;
     }
+    if let Some(seat) = &options.fleet {
+        seat.wire(&mut params);
+    }
     let params_file = out.join("params.yaml");
     std::fs::write(&params_file, params.to_documented_yaml())
         .map_err(io("writing", &params_file))?;
@@ -250,6 +253,11 @@ pub fn run_replay(
         "the last keyframes",
     )?;
     let replay_s = started.elapsed().as_secs_f64();
+    if let Some(seat) = &options.fleet {
+        // The daemon keeps serving its features until every vehicle has flown.
+        seat.landed();
+        seat.wait_for_all(&mut || daemon.poll().map(|_| ()))?;
+    }
     std::thread::sleep(LINK_FLUSH);
     let summary = daemon.stop(&options.daemon_bin)?;
     let autopilot = match peer {
@@ -432,6 +440,9 @@ fn publish_flight(
             earlier.push(daemon.restart(options, (params_file, trajectory_csv), run, between)?);
             print(&format!("replay: {t_s:.1} s: daemon started again"));
             (daemon_vio, daemon_kf, off) = (0, 0, false);
+        }
+        if let Some(seat) = &options.fleet {
+            seat.at(t_s, &mut || daemon.poll().map(|_| ()))?;
         }
         if options.paced() {
             let due = Duration::from_nanos((frame.t_ns - t_first).max(0) as u64);

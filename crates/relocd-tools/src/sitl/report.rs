@@ -267,7 +267,7 @@ pub fn build_report(
     }
     let rows = trajectory::read_keyframes_csv(&record.trajectory_csv)?;
     let corrected = corrected_figures(&rows, &by_time)?;
-    let kidnaps = kidnap_outcomes(mission, seq, samples, &stages, corrected.reference0, t0)?;
+    let kidnaps = kidnap_outcomes(mission, seq, samples, &stages, &corrected, t0)?;
     let max_merge_delay_s = kidnaps
         .iter()
         .filter_map(|k| k.merge_delay_from_revisit_s)
@@ -283,7 +283,7 @@ pub fn build_report(
             .map(|r| (r.t_us as i64, &r.message)),
     );
     let matched = match_outputs(samples, &outputs, realtime);
-    let online = merged_outputs(&matched, &stages, corrected.reference0);
+    let online = merged_outputs(&matched, &stages, &corrected);
     let output = output_figures(&matched, &online)?;
     // Merges of the world being flown at the time move the sent pose; merges of older worlds
     // into another set do not.
@@ -523,7 +523,9 @@ fn raw_vio_figures(samples: &[PublishedSample]) -> Result<RawFigures, SitlError>
 
 /// Accuracy of the daemon's final keyframe trajectory, one alignment for the whole flight.
 struct CorrectedFigures<'a> {
-    /// The reference world of world 0's set: the frame of the merged keyframes.
+    /// The flight's first world (after a prior map's and a fleet's worlds).
+    first_world: u32,
+    /// The reference world of the first world's set: the frame of the merged keyframes.
     reference0: u32,
     /// Keyframes in that frame.
     merged: Vec<&'a KeyframeRow>,
@@ -539,6 +541,7 @@ fn corrected_figures<'a>(
     by_time: &HashMap<i64, &PublishedSample>,
 ) -> Result<CorrectedFigures<'a>, SitlError> {
     let (reference0, worlds_unmerged) = trajectory::first_set(rows);
+    let first_world = rows.iter().map(|r| r.world).min().unwrap_or(0);
     let merged: Vec<&KeyframeRow> = rows
         .iter()
         .filter(|r| r.reference == reference0 && by_time.contains_key(&r.t_ns))
@@ -552,6 +555,7 @@ fn corrected_figures<'a>(
     let t: Vec<i64> = merged.iter().map(|r| r.t_ns).collect();
     let rpe_m = rms(&rpe_squares(&est, &truth, &vec![0; est.len()], &t));
     Ok(CorrectedFigures {
+        first_world,
         reference0,
         merged,
         ate_m,
@@ -575,14 +579,12 @@ fn kidnap_outcomes(
     seq: &Sequence,
     samples: &[PublishedSample],
     stages: &StageStats,
-    reference0: u32,
+    corrected: &CorrectedFigures,
     t0: i64,
 ) -> Result<Vec<KidnapOutcome>, SitlError> {
+    let reference0 = corrected.reference0;
     let secs = |t_ns: i64| (t_ns - t0) as f64 * 1e-9;
-    let cam0 = CameraCalibration::from_euroc_file(&AslReader::open(&seq.root)?.sensor_yaml(0))?;
-    let camera = |s: &PublishedSample| {
-        s.truth_from_body * super::flight::flu_from_imu() * cam0.body_from_sensor
-    };
+    let camera = camera_of_samples(seq)?;
     let same = SamePlace::default();
     let keyframes: Vec<&PublishedSample> = samples
         .iter()
@@ -590,8 +592,8 @@ fn kidnap_outcomes(
         .collect();
     let mut kidnaps = Vec::new();
     for (i, k) in mission.kidnaps.iter().enumerate() {
-        let world = i as u32 + 1;
-        let session = world + 1;
+        let world = corrected.first_world + i as u32 + 1;
+        let session = i as u32 + 2;
         let first_revisit = keyframes.iter().find(|q| {
             q.vio.session == session
                 && keyframes
@@ -622,23 +624,26 @@ fn kidnap_outcomes(
 fn merged_outputs<'a>(
     matched: &[(&'a PublishedSample, &'a OutputPose)],
     stages: &StageStats,
-    reference0: u32,
+    corrected: &CorrectedFigures,
 ) -> Vec<(&'a PublishedSample, &'a OutputPose)> {
+    let (first, reference0) = (corrected.first_world, corrected.reference0);
+    let world_of = |session: u32| first + world_of_session(session);
     let merged_at = |world: u32| -> Option<i64> {
-        if world == 0 {
+        // The first world is the set's frame, unless it joined another (a fleet peer's).
+        if world == reference0 {
             return Some(i64::MIN);
         }
         let merge_t = first_merge(stages, world, reference0)?.t_ns;
         let step = matched.windows(2).find(|p| {
             p[1].0.t_ns > merge_t
-                && world_of_session(p[1].0.vio.session) == world
+                && world_of(p[1].0.vio.session) == world
                 && p[1].1.reset_counter != p[0].1.reset_counter
         });
         Some(step.map_or(merge_t + 1, |p| p[1].0.t_ns))
     };
     matched
         .iter()
-        .filter(|(s, _)| merged_at(world_of_session(s.vio.session)).is_some_and(|t| s.t_ns >= t))
+        .filter(|(s, _)| merged_at(world_of(s.vio.session)).is_some_and(|t| s.t_ns >= t))
         .copied()
         .collect()
 }
@@ -1035,4 +1040,48 @@ pub fn summary_lines(r: &SitlReport) -> Vec<String> {
         r.timing.replay_s, r.timing.realtime_factor, r.timing.daemon_cpu_cores, r.timing.peak_rss_mb, r.bytes_per_keyframe
     ));
     lines
+}
+
+/// The true pose of the left camera at a published sample of the sequence `seq`: what
+/// [`SamePlace`] compares to say two keyframes see the same place.
+pub(super) fn camera_of_samples(
+    seq: &Sequence,
+) -> Result<impl Fn(&PublishedSample) -> Isometry3<f64>, SitlError> {
+    let cam0 = CameraCalibration::from_euroc_file(&AslReader::open(&seq.root)?.sensor_yaml(0))?;
+    let flu_from_imu = super::flight::flu_from_imu();
+    Ok(move |s: &PublishedSample| s.truth_from_body * flu_from_imu * cam0.body_from_sensor)
+}
+
+/// truth ← the frame of a replay's first set: the alignment of its corrected keyframes.
+pub(super) fn truth_from_first_set(record: &ReplayRecord) -> Result<Isometry3<f64>, SitlError> {
+    let by_time: HashMap<i64, &PublishedSample> =
+        record.samples.iter().map(|s| (s.t_ns, s)).collect();
+    let rows = trajectory::read_keyframes_csv(&record.trajectory_csv)?;
+    Ok(corrected_figures(&rows, &by_time)?.align)
+}
+
+/// Position errors (time, m) of the output a replay's autopilot received from the first
+/// `reset_counter` step after `t_ns` on, put into the truth by `truth_from_frame`.
+pub(super) fn output_errors_after(
+    record: &ReplayRecord,
+    t_ns: i64,
+    truth_from_frame: &Isometry3<f64>,
+    realtime: bool,
+) -> Result<Vec<(i64, f64)>, SitlError> {
+    let records = read_tlog(&record.tlog)?;
+    let outputs = output_poses(&records);
+    let matched = match_outputs(&record.samples, &outputs, realtime);
+    let step = matched
+        .windows(2)
+        .find(|p| p[1].0.t_ns > t_ns && p[1].1.reset_counter != p[0].1.reset_counter)
+        .map_or(t_ns + 1, |p| p[1].0.t_ns);
+    Ok(matched
+        .iter()
+        .filter(|(s, _)| s.t_ns >= step)
+        .map(|(s, o)| {
+            let p = truth_from_frame * o.ref_from_body;
+            let e = (p.translation.vector - s.truth_from_body.translation.vector).norm();
+            (s.t_ns, e)
+        })
+        .collect())
 }

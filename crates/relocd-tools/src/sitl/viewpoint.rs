@@ -235,6 +235,7 @@ impl Room {
             params: None,
             folder: PathBuf::new(),
             kidnaps: Vec::new(),
+            fleet: None,
         };
         mission.validate(Path::new(&mission.name))?;
         Ok(mission)
@@ -630,6 +631,7 @@ fn run_scenario(
         params: options.params.clone(),
         folder: PathBuf::new(),
         kidnaps: vec![kidnap.clone()],
+        fleet: None,
     };
     let seq = sequence::prepare_sequence(&mission, &options.cache, &options.textures)?;
     let vio = sequence::vio_poses(&mission, &seq)?;

@@ -71,9 +71,14 @@ pub fn simulate(
     let simulate_drift = matches!(source, VioSource::Simulated { .. });
     let mut out: Vec<VioPose> = Vec::with_capacity(poses.len());
     let mut session = 1u32;
-    // The first session starts in the room's frame, as a VIO initialised at take-off would;
-    // re-initialisations start somewhere else.
-    let mut vio_from_room = Isometry3::identity();
+    // The first session starts in the frame the mission gives (the room's by default), as a
+    // VIO initialised at take-off would; re-initialisations start somewhere else.
+    let f = &spec.first_frame;
+    let room_from_first = Isometry3::from_parts(
+        Translation3::from(Vector3::from(f.origin_m)),
+        UnitQuaternion::from_euler_angles(0.0, 0.0, f.yaw_deg.to_radians()),
+    );
+    let mut vio_from_room = room_from_first.inverse();
     let mut drift_direction = Vector3::zeros();
     let mut yaw_rate_rad_per_m = 0.0;
     let new_session_drift = |rng: &mut SimRng, dir: &mut Vector3<f64>, yaw: &mut f64| {

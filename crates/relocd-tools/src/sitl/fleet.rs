@@ -1,0 +1,551 @@
+//! A fleet mission (`fleet:` in the mission, docs/fleet.md): several vehicles at once in one
+//! rendered room, each with its own VIO frame, its own `relocd run` and its own autopilot,
+//! linked over Zenoh on loopback with user-password authentication; a `relocd station`
+//! beside them when the mission asks. The vehicles keep to one mission clock ([`FleetClock`]),
+//! so that a vehicle never flies ahead of what the others have announced.
+//!
+//! The fleet report: for every vehicle but the anchor (the lowest id), the time from its first
+//! view of the anchor's area to its world joining the anchor's frame, and its output ATE in
+//! that frame; bytes and requests per vehicle; joins whose pose was wrong (false joins).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use super::error::{SitlError, io};
+use super::harness::ReplayOptions;
+use super::replay::{ReplayRecord, run_replay};
+use super::report::{SitlReport, build_report};
+use super::sequence::{self, Sequence};
+use super::vio_sim::VioPose;
+use crate::eval::place::SamePlace;
+use relocd_core::mission::{FleetSpec, Mission, TrajectorySpec, VioSpec};
+use relocd_core::params::Params;
+
+/// The mission clock the vehicles share: a vehicle waits before a sample at time `t` until
+/// every vehicle still flying has reached `t − slack`.
+#[derive(Debug)]
+pub struct FleetClock {
+    /// Mission time each seat has reached (s); `None` once it has landed.
+    at: Mutex<Vec<Option<f64>>>,
+    moved: Condvar,
+    slack_s: f64,
+}
+
+/// How far a vehicle may run ahead of the slowest (mission time).
+const CLOCK_SLACK_S: f64 = 0.1;
+/// Longest wait for another vehicle before the mission is called stuck.
+const CLOCK_TIMEOUT: Duration = Duration::from_secs(120);
+
+impl FleetClock {
+    fn new(seats: usize) -> Arc<FleetClock> {
+        Arc::new(FleetClock {
+            at: Mutex::new(vec![Some(0.0); seats]),
+            moved: Condvar::new(),
+            slack_s: CLOCK_SLACK_S,
+        })
+    }
+
+    fn set(&self, seat: usize, t: Option<f64>) {
+        let mut at = self.at.lock().unwrap_or_else(|p| p.into_inner());
+        at[seat] = t;
+        self.moved.notify_all();
+    }
+
+    /// Waits until `ready` holds of the seats' times, polling `poll` (the daemon) meanwhile.
+    fn wait(
+        &self,
+        ready: impl Fn(&[Option<f64>]) -> bool,
+        poll: &mut dyn FnMut() -> Result<(), SitlError>,
+    ) -> Result<(), SitlError> {
+        let since = Instant::now();
+        loop {
+            {
+                let at = self.at.lock().unwrap_or_else(|p| p.into_inner());
+                if ready(&at) {
+                    return Ok(());
+                }
+                let (_guard, _) = self
+                    .moved
+                    .wait_timeout(at, Duration::from_millis(20))
+                    .unwrap_or_else(|p| p.into_inner());
+            }
+            poll()?;
+            if since.elapsed() > CLOCK_TIMEOUT {
+                return Err(SitlError::Setup(format!(
+                    "fleet: another vehicle did not move for {} s",
+                    CLOCK_TIMEOUT.as_secs()
+                )));
+            }
+        }
+    }
+}
+
+/// One vehicle's place in a fleet mission: its daemon's `fleet.*` and the shared clock.
+#[derive(Clone, Debug)]
+pub struct Seat {
+    index: usize,
+    clock: Arc<FleetClock>,
+    vehicle_id: u8,
+    listen: String,
+    connect: String,
+    peers: String,
+    credentials: PathBuf,
+}
+
+impl Seat {
+    /// Sets the daemon's `fleet.*` for this seat.
+    pub fn wire(&self, p: &mut Params) {
+        let f = &mut p.fleet;
+        f.enabled = true;
+        f.vehicle_id = self.vehicle_id;
+        f.listen = self.listen.clone();
+        f.connect = self.connect.clone();
+        f.peers = self.peers.clone();
+        f.user = user_of(self.vehicle_id);
+        f.credentials_file = self.credentials.display().to_string();
+    }
+
+    /// Before the sample at mission time `t_s`: waits for the vehicles behind.
+    pub fn at(
+        &self,
+        t_s: f64,
+        poll: &mut dyn FnMut() -> Result<(), SitlError>,
+    ) -> Result<(), SitlError> {
+        self.clock.set(self.index, Some(t_s));
+        let (me, slack) = (self.index, self.clock.slack_s);
+        self.clock.wait(
+            |at| {
+                at.iter()
+                    .enumerate()
+                    .all(|(i, t)| i == me || t.is_none_or(|t| t >= t_s - slack))
+            },
+            poll,
+        )
+    }
+
+    /// This vehicle has published its whole flight.
+    pub fn landed(&self) {
+        self.clock.set(self.index, None);
+    }
+
+    /// Waits until every vehicle has landed: the daemons serve each other to the end.
+    pub fn wait_for_all(
+        &self,
+        poll: &mut dyn FnMut() -> Result<(), SitlError>,
+    ) -> Result<(), SitlError> {
+        self.clock.wait(|at| at.iter().all(Option::is_none), poll)
+    }
+}
+
+/// A seat that ends (even by an error) lands, so that the others do not wait for it.
+struct Landing(Seat);
+
+impl Drop for Landing {
+    fn drop(&mut self) {
+        self.0.landed();
+    }
+}
+
+fn user_of(id: u8) -> String {
+    format!("vehicle{id}")
+}
+
+/// One vehicle of the mission: its id and its mission (the room shared, its own flight and VIO).
+struct Vehicle {
+    id: u8,
+    mission: Mission,
+}
+
+/// The vehicles of a fleet mission as missions of their own, all rendering the same room:
+/// every room keeps clear of every vehicle's path.
+fn vehicles(mission: &Mission, fleet: &FleetSpec) -> Result<Vec<Vehicle>, SitlError> {
+    let mut list = vec![Vehicle {
+        id: fleet.first_id,
+        mission: Mission {
+            name: format!("{}-v{}", mission.name, fleet.first_id),
+            fleet: None,
+            ..mission.clone()
+        },
+    }];
+    for v in &fleet.vehicles {
+        list.push(Vehicle {
+            id: v.id,
+            mission: Mission {
+                name: format!("{}-v{}", mission.name, v.id),
+                trajectory: Some(TrajectorySpec::Waypoints(v.waypoints.clone())),
+                vio: VioSpec {
+                    seed: v.vio_seed.unwrap_or(mission.vio.seed + u64::from(v.id)),
+                    first_frame: v.vio_frame.clone(),
+                    ..mission.vio.clone()
+                },
+                fleet: None,
+                ..mission.clone()
+            },
+        });
+    }
+    let mut path: Vec<[f64; 3]> = Vec::new();
+    for v in &list {
+        for p in super::flight::body_poses(&v.mission)? {
+            path.push(p.world_from_body.translation.vector.into());
+        }
+    }
+    for v in &mut list {
+        if let Some(scene) = &mut v.mission.scene {
+            scene.keep_clear_m.extend(path.iter().copied());
+        }
+        v.mission.validate(Path::new(&v.mission.name))?;
+    }
+    Ok(list)
+}
+
+/// A free TCP port on loopback for a Zenoh listener.
+fn free_tcp_port() -> Result<u16, SitlError> {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|s| s.local_addr())
+        .map(|a| a.port())
+        .map_err(io("binding", Path::new("127.0.0.1:0")))
+}
+
+/// The fleet's credentials file (`USER:PASSWORD` per vehicle and the station), mode 600.
+fn write_credentials(out: &Path, ids: &[u8]) -> Result<PathBuf, SitlError> {
+    let file = std::path::absolute(out.join("fleet.credentials")).map_err(io("resolving", out))?;
+    let mut seed = [0u8; 16];
+    std::fs::File::open("/dev/urandom")
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut seed))
+        .map_err(io("reading", Path::new("/dev/urandom")))?;
+    let mut rng = relocd_core::util::rng::SimRng::new(u64::from_le_bytes(
+        seed[..8].try_into().unwrap_or_default(),
+    ));
+    let mut text = String::new();
+    for user in ids.iter().map(|id| user_of(*id)).chain(["station".to_string()]) {
+        let password: String = (0..24)
+            .map(|_| char::from(b'a' + (rng.uniform() * 26.0) as u8 % 26))
+            .collect();
+        text.push_str(&format!("{user}:{password}\n"));
+    }
+    relocd_core::util::text_file::write_atomic(&file, text.as_bytes(), 0o600)
+        .map_err(io("writing", &file))?;
+    Ok(file)
+}
+
+/// What a fleet mission produced: each vehicle's report, and the fleet's figures.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct FleetReport {
+    pub mission: String,
+    pub fleet: FleetFigures,
+    pub vehicles: BTreeMap<String, SitlReport>,
+}
+
+/// The fleet's figures (docs/fleet.md).
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct FleetFigures {
+    /// The vehicle whose frame anchors the fleet (the lowest id).
+    pub anchor: u8,
+    /// The largest over vehicles of [`VehicleFleetFigures::join_delay_s`]; `None` when a
+    /// vehicle never joined.
+    pub join_delay_s: Option<f64>,
+    /// The largest over vehicles of [`VehicleFleetFigures::ate_in_anchor_m`].
+    pub ate_in_anchor_m: Option<f64>,
+    pub false_joins: u64,
+    /// The largest keyframe record a vehicle sent (bytes).
+    pub record_bytes_max: u64,
+    pub per_vehicle: BTreeMap<String, VehicleFleetFigures>,
+}
+
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct VehicleFleetFigures {
+    /// Mission time of its first keyframe that sees a place the anchor flew before (s).
+    pub first_view_of_anchor_area_s: Option<f64>,
+    /// Mission time its world joined the anchor's frame (s).
+    pub joined_anchor_s: Option<f64>,
+    /// `joined_anchor_s − first_view_of_anchor_area_s`; negative when the join came from a
+    /// view wider apart than the same-place rule counts.
+    pub join_delay_s: Option<f64>,
+    /// RMS position error of its output after the join, in the anchor's frame (put into the
+    /// truth by the alignment of the anchor's own keyframes, not re-aligned) (m).
+    pub ate_in_anchor_m: Option<f64>,
+    /// Its output's `reset_counter` steps, and the frame changes that call for one.
+    pub reset_steps: u64,
+    pub expected_reset_steps: u64,
+    pub keyframes_announced: u64,
+    pub bytes_sent: u64,
+    pub bytes_per_keyframe: Option<f64>,
+    pub keyframe_record_bytes_max: u64,
+    pub peer_keyframes: u64,
+    pub feature_requests: u64,
+    pub feature_requests_failed: u64,
+    pub feature_requests_over_budget: u64,
+    pub records_dropped: BTreeMap<String, u64>,
+    /// Joins whose output landed more than [`FALSE_JOIN_M`] from the truth in the anchor frame.
+    pub false_joins: u64,
+}
+
+/// A join that puts the output this far off (median over the 2 s after it) is a false join.
+pub const FALSE_JOIN_M: f64 = 0.5;
+
+/// Runs a fleet mission: renders every vehicle's sequence, flies them at once and reports.
+pub fn run(
+    mission: &Mission,
+    options: &ReplayOptions,
+    (cache, textures): (&Path, &Path),
+    print: &(dyn Fn(&str) + Sync),
+) -> Result<FleetReport, SitlError> {
+    let Some(fleet) = &mission.fleet else {
+        return Err(SitlError::Setup(format!("{} is not a fleet mission", mission.name)));
+    };
+    let out = &options.out;
+    std::fs::create_dir_all(out).map_err(io("creating", out))?;
+    let list = vehicles(mission, fleet)?;
+    let mut flights: Vec<(Sequence, Vec<VioPose>)> = Vec::new();
+    for v in &list {
+        let seq = sequence::prepare_sequence(&v.mission, cache, textures)?;
+        print(&format!(
+            "fleet: vehicle {} sequence {}: {} frames{}",
+            v.id,
+            seq.root.display(),
+            seq.frames.len(),
+            if seq.rendered_now { " (rendered now)" } else { "" }
+        ));
+        let vio = sequence::vio_poses(&v.mission, &seq)?;
+        flights.push((seq, vio));
+    }
+    let ids: Vec<u8> = list.iter().map(|v| v.id).collect();
+    let credentials = write_credentials(out, &ids)?;
+    let ports: Vec<u16> = list.iter().map(|_| free_tcp_port()).collect::<Result<_, _>>()?;
+    let clock = FleetClock::new(list.len());
+    let seats: Vec<Seat> = (0..list.len())
+        .map(|i| Seat {
+            index: i,
+            clock: clock.clone(),
+            vehicle_id: ids[i],
+            listen: format!("tcp/127.0.0.1:{}", ports[i]),
+            // Each vehicle dials those before it: one link per pair.
+            connect: ports[..i]
+                .iter()
+                .map(|p| format!("tcp/127.0.0.1:{p}"))
+                .collect::<Vec<_>>()
+                .join(","),
+            peers: ids
+                .iter()
+                .filter(|&&o| o != ids[i])
+                .map(u8::to_string)
+                .collect::<Vec<_>>()
+                .join(","),
+            credentials: credentials.clone(),
+        })
+        .collect();
+    let records: Vec<Result<ReplayRecord, SitlError>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = list
+            .iter()
+            .zip(&flights)
+            .zip(&seats)
+            .map(|((v, (seq, vio)), seat)| {
+                let opts = ReplayOptions {
+                    out: out.join(format!("v{}", v.id)),
+                    fleet: Some(seat.clone()),
+                    ..options.clone()
+                };
+                let landing = Landing(seat.clone());
+                scope.spawn(move || {
+                    let _landing = landing;
+                    let id = v.id;
+                    run_replay(&v.mission, seq, vio, &opts, &mut |l| {
+                        print(&format!("vehicle {id}: {l}"))
+                    })
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(SitlError::Setup("a vehicle's thread panicked".into())))
+            })
+            .collect()
+    });
+    let mut done = Vec::new();
+    for (v, r) in list.iter().zip(records) {
+        done.push(r.map_err(|e| SitlError::Setup(format!("vehicle {}: {e}", v.id)))?);
+    }
+    let mut reports = BTreeMap::new();
+    for ((v, (seq, _)), record) in list.iter().zip(&flights).zip(&done) {
+        let dir = out.join(format!("v{}", v.id));
+        let r = build_report(&v.mission, seq, record, options.realtime, &dir)?;
+        let json = serde_json::to_string_pretty(&r).map_err(|e| SitlError::Setup(e.to_string()))?;
+        std::fs::write(dir.join("report.json"), json).map_err(io("writing", &dir))?;
+        reports.insert(format!("v{}", v.id), r);
+    }
+    let fleet_figures = figures(options.realtime, &list, &flights, &done, &reports)?;
+    Ok(FleetReport {
+        mission: mission.name.clone(),
+        fleet: fleet_figures,
+        vehicles: reports,
+    })
+}
+
+/// The fleet's figures from the vehicles' records.
+fn figures(
+    realtime: bool,
+    list: &[Vehicle],
+    flights: &[(Sequence, Vec<VioPose>)],
+    records: &[ReplayRecord],
+    reports: &BTreeMap<String, SitlReport>,
+) -> Result<FleetFigures, SitlError> {
+    let anchor_at = (0..list.len()).min_by_key(|&i| list[i].id).unwrap_or(0);
+    let anchor = &records[anchor_at];
+    let t0 = |r: &ReplayRecord| r.samples.first().map_or(0, |s| s.t_ns);
+    let (a0, anchor_id) = (t0(anchor), list[anchor_at].id);
+    let camera = super::report::camera_of_samples(&flights[anchor_at].0)?;
+    let same = SamePlace::default();
+    let anchor_keyframes: Vec<_> = anchor.samples.iter().filter(|s| s.keyframe).collect();
+    let truth_from_anchor = super::report::truth_from_first_set(anchor)?;
+    let mut f = FleetFigures {
+        anchor: anchor_id,
+        ..FleetFigures::default()
+    };
+    let mut delays = Vec::new();
+    let mut ates = Vec::new();
+    for (i, v) in list.iter().enumerate() {
+        let r = &records[i];
+        let stages = r.summary.stages.clone().unwrap_or_default();
+        let counts = stages.fleet.clone().unwrap_or_default();
+        let report = &reports[&format!("v{}", v.id)];
+        let mut vf = VehicleFleetFigures {
+            reset_steps: report.reset_steps,
+            expected_reset_steps: report.expected_reset_steps,
+            keyframes_announced: counts.keyframes_announced,
+            bytes_sent: counts.bytes_sent,
+            bytes_per_keyframe: (counts.keyframes_announced > 0)
+                .then(|| counts.bytes_sent as f64 / counts.keyframes_announced as f64),
+            keyframe_record_bytes_max: counts.keyframe_record_bytes_max,
+            peer_keyframes: counts.peer_keyframes,
+            feature_requests: counts.feature_requests,
+            feature_requests_failed: counts.feature_requests_failed,
+            feature_requests_over_budget: counts.feature_requests_over_budget,
+            records_dropped: counts.dropped.clone(),
+            ..VehicleFleetFigures::default()
+        };
+        f.record_bytes_max = f.record_bytes_max.max(counts.keyframe_record_bytes_max);
+        if i != anchor_at {
+            let b0 = t0(r);
+            let secs = |t_ns: i64, base: i64| (t_ns - base) as f64 * 1e-9;
+            let cam_b = super::report::camera_of_samples(&flights[i].0)?;
+            let first_view = r.samples.iter().filter(|s| s.keyframe).find(|q| {
+                let t = secs(q.t_ns, b0);
+                anchor_keyframes
+                    .iter()
+                    .any(|m| secs(m.t_ns, a0) < t && same.cameras(&cam_b(q), &camera(m)))
+            });
+            vf.first_view_of_anchor_area_s = first_view.map(|q| secs(q.t_ns, b0));
+            let join = stages
+                .fleet_joins
+                .iter()
+                .find(|j| j.frame_vehicle == u16::from(anchor_id));
+            vf.joined_anchor_s = join.map(|j| secs(j.t_ns, b0));
+            vf.join_delay_s = vf
+                .joined_anchor_s
+                .zip(vf.first_view_of_anchor_area_s)
+                .map(|(j, v)| j - v);
+            if let Some(j) = join {
+                let errors =
+                    super::report::output_errors_after(r, j.t_ns, &truth_from_anchor, realtime)?;
+                if !errors.is_empty() {
+                    let sq: Vec<f64> = errors.iter().map(|(_, e)| e * e).collect();
+                    vf.ate_in_anchor_m = Some((sq.iter().sum::<f64>() / sq.len() as f64).sqrt());
+                    let mut early: Vec<f64> = errors
+                        .iter()
+                        .filter(|(t, _)| *t <= j.t_ns + 2_000_000_000)
+                        .map(|(_, e)| *e)
+                        .collect();
+                    early.sort_by(f64::total_cmp);
+                    if early.get(early.len() / 2).is_some_and(|m| *m > FALSE_JOIN_M) {
+                        vf.false_joins += 1;
+                    }
+                }
+            }
+            delays.push(vf.join_delay_s);
+            ates.push(vf.ate_in_anchor_m);
+            f.false_joins += vf.false_joins;
+        }
+        f.per_vehicle.insert(format!("v{}", v.id), vf);
+    }
+    f.join_delay_s = delays
+        .iter()
+        .copied()
+        .collect::<Option<Vec<f64>>>()
+        .and_then(|d| d.into_iter().reduce(f64::max));
+    f.ate_in_anchor_m = ates
+        .iter()
+        .copied()
+        .collect::<Option<Vec<f64>>>()
+        .and_then(|d| d.into_iter().reduce(f64::max));
+    Ok(f)
+}
+
+/// The fleet figures as lines for the terminal.
+pub fn summary_lines(r: &FleetReport) -> Vec<String> {
+    let f = &r.fleet;
+    let opt = |v: Option<f64>, unit: &str| v.map_or("-".to_string(), |v| format!("{v:.3} {unit}"));
+    let mut lines = vec![format!(
+        "fleet {}: anchor vehicle {}, join delay {} (largest), ATE in the anchor's frame {}, {} false joins, keyframe records <= {} B",
+        r.mission,
+        f.anchor,
+        opt(f.join_delay_s, "s"),
+        opt(f.ate_in_anchor_m, "m"),
+        f.false_joins,
+        f.record_bytes_max
+    )];
+    for (name, v) in &f.per_vehicle {
+        lines.push(format!(
+            "  {name}: first view of the anchor's area {}, joined {}, {} keyframes announced, {} B sent ({} per keyframe), {} peer keyframes, {} feature requests ({} failed, {} over budget), reset steps {}/{}, dropped {:?}",
+            opt(v.first_view_of_anchor_area_s, "s"),
+            opt(v.joined_anchor_s, "s"),
+            v.keyframes_announced,
+            v.bytes_sent,
+            v.bytes_per_keyframe.map_or("-".into(), |b| format!("{b:.0} B")),
+            v.peer_keyframes,
+            v.feature_requests,
+            v.feature_requests_failed,
+            v.feature_requests_over_budget,
+            v.reset_steps,
+            v.expected_reset_steps,
+            v.records_dropped
+        ));
+    }
+    lines
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_clock_lets_no_vehicle_run_ahead_of_the_slowest() {
+        let clock = FleetClock::new(2);
+        let seat = |i| Seat {
+            index: i,
+            clock: clock.clone(),
+            vehicle_id: i as u8 + 1,
+            listen: String::new(),
+            connect: String::new(),
+            peers: String::new(),
+            credentials: PathBuf::new(),
+        };
+        let (a, b) = (seat(0), seat(1));
+        let mut ok = || Ok(());
+        a.at(0.05, &mut ok).unwrap();
+        let behind = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(100));
+            b.at(0.9, &mut || Ok(())).unwrap();
+            b.landed();
+        });
+        let t = Instant::now();
+        a.at(1.0, &mut ok).unwrap();
+        assert!(t.elapsed() >= Duration::from_millis(90), "waited for vehicle 2");
+        behind.join().unwrap();
+        a.landed();
+        a.wait_for_all(&mut ok).unwrap();
+    }
+}
