@@ -1,5 +1,5 @@
 # Two vehicles at once in one room, each with its own VIO frame and its own relocd, linked over
-# Zenoh on loopback (docs/fleet.md). Vehicle 1 maps the west of the room; vehicle 2 takes off
+# Zenoh on loopback (docs/fleet.md), and a station that writes the fleet's map. Vehicle 1 maps the west of the room; vehicle 2 takes off
 # in the east, in a VIO frame of its own (origin where it took off, turned 90 degrees), and
 # flies west into what vehicle 1 has mapped. Its first views of that area must put its output
 # into vehicle 1's frame (one reset_counter step), so that waypoints mean the same place on
@@ -28,6 +28,7 @@ trajectory:
     - {t_s: 20.0, position_m: [2.0, 3.2, 1.3], yaw_deg: 180}
 fleet:
   first_id: 1
+  station: true
   vehicles:
     # Vehicle 2: the east first, then the west that vehicle 1 mapped.
     - id: 2

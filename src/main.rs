@@ -45,6 +45,18 @@ enum Command {
         #[arg(long)]
         record: Option<PathBuf>,
     },
+    /// The fleet's ground station: takes the vehicles' keyframes and loops over Zenoh
+    /// (`fleet.*`), joins their frames and writes the fleet's map (`map.path`), a file a
+    /// vehicle loads as its prior map; until SIGINT or SIGTERM. Prints a JSON summary on exit.
+    Station {
+        /// Parameters file: `fleet.*` (the station's own id among them), `map.path`, and the
+        /// fleet's camera calibration and descriptor model, which the map records.
+        #[arg(long)]
+        params: Option<PathBuf>,
+        /// State folder, where a relative `map.path` is (as for `relocd run`).
+        #[arg(long)]
+        state_dir: Option<PathBuf>,
+    },
     /// Bridges from other middleware into the daemon's iceoryx2 input.
     Bridge {
         #[command(subcommand)]
@@ -110,6 +122,7 @@ fn main() -> ExitCode {
             trajectory_out,
             record,
         } => cli::run::command(params, state_dir, mavlink, trajectory_out, record),
+        Command::Station { params, state_dir } => cli::station::command(params, state_dir),
         Command::Bridge { action } => cli::bridge::command(action),
         Command::Sitl { replay, action } => cli::sitl::command(replay, action),
         Command::Eval { action } => cli::eval::command(action),

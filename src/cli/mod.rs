@@ -8,6 +8,7 @@ pub mod model;
 pub mod params;
 pub mod run;
 pub mod sitl;
+pub mod station;
 
 use std::path::PathBuf;
 

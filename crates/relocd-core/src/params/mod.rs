@@ -850,6 +850,9 @@ define_params! {
         max_peer_keyframes: u32 = 20000,
             kind: Kind::Int { min: 1, max: 1000000 }, unit: "keyframes", mav: None, live: false,
             doc: "peers' keyframes this vehicle takes in all (each costs about 1 kB of descriptor); further ones are dropped and counted";
+        station_write_s: f64 = 5.0,
+            kind: Kind::Real { min: 0.1, max: 3600.0 }, unit: "s", mav: None, live: false,
+            doc: "relocd station: the fleet's map file (map.path) is written anew at most this often while keyframes come, and when the station stops";
     }
     /// MAVLink link to the flight controller.
     mavlink: MavlinkParams {

@@ -139,7 +139,10 @@ impl ImageStages {
         });
         let first_world = map_worlds + fleet_anchors.map_or(0, |f| f.frames);
         let (peer_descriptors, peer_poses) = match peers {
-            Some(PeerEnds { describe, verify }) => (Some(describe), Some(verify)),
+            // A vehicle takes peers' keyframes; the loops they verified are the station's.
+            Some(PeerEnds {
+                describe, verify, ..
+            }) => (Some(describe), Some(verify)),
             None => (None, None),
         };
         let (map_thread, map_ends) = match map {

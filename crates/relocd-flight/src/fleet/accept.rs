@@ -109,6 +109,7 @@ pub(super) struct Acceptance {
     count: u32,
     frames: HashMap<WorldIdentity, WorldId>,
     keyframes: HashSet<KeyframeIdentity>,
+    loops: HashSet<(KeyframeIdentity, KeyframeIdentity)>,
     max_keyframes: usize,
 }
 
@@ -126,6 +127,7 @@ impl Acceptance {
             count,
             frames: HashMap::new(),
             keyframes: HashSet::new(),
+            loops: HashSet::new(),
             max_keyframes,
         }
     }
@@ -164,6 +166,12 @@ impl Acceptance {
         };
         self.keyframes.insert(k);
         Ok(world)
+    }
+
+    /// Whether a loop between these keyframes is new (a copy from a catch-up is not); loops
+    /// count against `max_keyframes` too.
+    pub(super) fn first_loop(&mut self, q: KeyframeIdentity, m: KeyframeIdentity) -> bool {
+        self.loops.len() < self.max_keyframes && self.loops.insert((q, m))
     }
 
     /// The fleet identity of world `w` of this vehicle: a peer's frame, or this vehicle's own.

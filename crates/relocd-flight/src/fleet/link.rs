@@ -47,10 +47,12 @@ struct Served {
     history: Vec<Arc<Vec<u8>>>,
 }
 
-/// The ends the image stages read: peers' keyframes, in arrival order.
+/// What the link takes in, in arrival order: peers' keyframes (for the `describe` and the
+/// `verify` stage) and the loops peers verified (for the station).
 pub struct PeerEnds {
     pub describe: Receiver<PeerKeyframe>,
     pub verify: Receiver<PeerKeyframe>,
+    pub loops: Receiver<LoopRecord>,
 }
 
 /// The running fleet link.
@@ -206,12 +208,14 @@ impl FleetLink {
         )));
         let (describe_tx, describe) = channel();
         let (verify_tx, verify) = channel();
+        let (loops_tx, loops) = channel();
         let taker = Arc::new(Taker {
             own: vehicle,
             counters: counters.clone(),
             acceptance: acceptance.clone(),
             describe: Mutex::new(describe_tx),
             verify: Mutex::new(verify_tx),
+            loops: Mutex::new(loops_tx),
         });
         let mut subscribers = Vec::new();
         for kind in ["keyframe", "loop"] {
@@ -319,7 +323,11 @@ impl FleetLink {
                 _queryables: queryables,
                 _token: token,
             },
-            PeerEnds { describe, verify },
+            PeerEnds {
+                describe,
+                verify,
+                loops,
+            },
         ))
     }
 
@@ -514,6 +522,7 @@ struct Taker {
     acceptance: Arc<Mutex<Acceptance>>,
     describe: Mutex<Sender<PeerKeyframe>>,
     verify: Mutex<Sender<PeerKeyframe>>,
+    loops: Mutex<Sender<LoopRecord>>,
 }
 
 impl Taker {
@@ -536,9 +545,30 @@ impl Taker {
         }
         match r.body {
             RecordBody::Keyframe(k) => self.keyframe(r.sender, k),
-            RecordBody::Loop(_) => Counters::add(&self.counters.peer_loops, 1),
+            RecordBody::Loop(l) => self.peer_loop(r.sender, l),
             RecordBody::Features(_) => self.counters.drop_record("malformed"),
         }
+    }
+
+    /// A loop is its sender's: its query keyframe must be one of the sender's own.
+    fn peer_loop(&self, sender: u16, l: LoopRecord) {
+        if l.query.vehicle != sender {
+            return self.counters.drop_record("sender");
+        }
+        let fresh = self
+            .acceptance
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .first_loop(l.query, l.matched);
+        if !fresh {
+            return self.counters.drop_record("duplicate");
+        }
+        Counters::add(&self.counters.peer_loops, 1);
+        let _ = self
+            .loops
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .send(l);
     }
 
     fn keyframe(&self, sender: u16, k: KeyframeRecord) {
@@ -578,8 +608,12 @@ impl Taker {
     }
 }
 
-/// The `fleet-catch-up` thread: asks every peer that appears for its history, until the
-/// session closes.
+/// A peer's history is asked for again this long after it appeared: puts it made between the
+/// first answer and the moment this session's subscriptions reached it were lost.
+const SECOND_ASK: Duration = Duration::from_secs(2);
+
+/// The `fleet-catch-up` thread: asks every peer that appears for its history, and again
+/// [`SECOND_ASK`] later, until the session closes.
 fn catch_up(
     session: &zenoh::Session,
     taker: &Taker,
@@ -587,14 +621,39 @@ fn catch_up(
     own: u16,
     timeout: Duration,
 ) {
-    while let Ok(v) = appeared.recv() {
-        if v == own || session.is_closed() {
+    let mut again: Vec<(Instant, u16)> = Vec::new();
+    loop {
+        let wait = again
+            .iter()
+            .map(|(at, _)| at.saturating_duration_since(Instant::now()))
+            .min()
+            .unwrap_or(Duration::from_secs(3600));
+        let asked = match appeared.recv_timeout(wait) {
+            Ok(v) => {
+                again.push((Instant::now() + SECOND_ASK, v));
+                v
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                let now = Instant::now();
+                let Some(i) = again.iter().position(|(at, _)| *at <= now) else {
+                    continue;
+                };
+                again.swap_remove(i).1
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return,
+        };
+        if asked == own || session.is_closed() {
             continue;
         }
-        let replies = match session.get(keys::history(v)).timeout(timeout).wait() {
+        // Every reply has the history's key: Zenoh's default consolidation keeps one.
+        let get = session
+            .get(keys::history(asked))
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(timeout);
+        let replies = match get.wait() {
             Ok(r) => r,
             Err(e) => {
-                tracing::warn!(vehicle = v, error = %e, "fleet: history not asked");
+                tracing::warn!(vehicle = asked, error = %e, "fleet: history not asked");
                 continue;
             }
         };
@@ -605,6 +664,6 @@ fn catch_up(
                 n += 1;
             }
         }
-        tracing::info!(vehicle = v, records = n, "fleet: peer's history taken");
+        tracing::info!(vehicle = asked, records = n, "fleet: peer's history taken");
     }
 }

@@ -13,9 +13,11 @@
 //! |---|---|
 //! | `link.rs` | [`FleetLink`]: the Zenoh session, what it announces and serves, what it takes in |
 //! | `accept.rs` | what a received record must pass: the sender, its frame's place, the budget |
+//! | `station.rs` | `relocd station`: the fleet's keyframes and loops joined into one map file |
 
 mod accept;
 mod link;
+pub mod station;
 
 pub use accept::{FleetCounts, RequestBudget};
 pub use link::{FleetLink, PeerEnds, PeerKeyframe};
@@ -74,7 +76,7 @@ mod tests {
         let id = peer_graph_id(k);
         assert_eq!(peer_of_graph_id(id), Some(k));
         assert_eq!(peer_of_graph_id(12), None);
-        assert_eq!(peer_of_graph_id(crate::daemon::prior_graph_id(5)), None);
+        assert_eq!(peer_of_graph_id(crate::daemon::map::prior_graph_id(5)), None);
         assert!(id & (1 << 62) == 0);
     }
 }

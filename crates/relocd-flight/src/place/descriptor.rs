@@ -66,7 +66,11 @@ pub struct Descriptor {
 }
 
 /// `sha256:HEX@WxH` of a model file read for an input of `width_px` x `height_px`.
-fn model_identity(path: &Path, width_px: u32, height_px: u32) -> Result<String, DescriptorError> {
+pub fn model_identity(
+    path: &Path,
+    width_px: u32,
+    height_px: u32,
+) -> Result<String, DescriptorError> {
     use sha2::{Digest, Sha256};
     let bytes = std::fs::read(path).map_err(|e| DescriptorError::Contract {
         path: path.to_path_buf(),

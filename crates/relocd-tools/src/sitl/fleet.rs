@@ -27,10 +27,17 @@ use relocd_core::params::Params;
 /// every vehicle still flying has reached `t − slack`.
 #[derive(Debug)]
 pub struct FleetClock {
-    /// Mission time each seat has reached (s); `None` once it has landed.
-    at: Mutex<Vec<Option<f64>>>,
+    state: Mutex<ClockState>,
     moved: Condvar,
     slack_s: f64,
+}
+
+#[derive(Debug)]
+struct ClockState {
+    /// Mission time each seat has reached (s); `None` once it has landed.
+    at: Vec<Option<f64>>,
+    /// The vehicles may stop their daemons (the station has its last records).
+    released: bool,
 }
 
 /// How far a vehicle may run ahead of the slowest (mission time).
@@ -41,34 +48,50 @@ const CLOCK_TIMEOUT: Duration = Duration::from_secs(120);
 impl FleetClock {
     fn new(seats: usize) -> Arc<FleetClock> {
         Arc::new(FleetClock {
-            at: Mutex::new(vec![Some(0.0); seats]),
+            state: Mutex::new(ClockState {
+                at: vec![Some(0.0); seats],
+                released: false,
+            }),
             moved: Condvar::new(),
             slack_s: CLOCK_SLACK_S,
         })
     }
 
+    fn lock(&self) -> std::sync::MutexGuard<'_, ClockState> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
     fn set(&self, seat: usize, t: Option<f64>) {
-        let mut at = self.at.lock().unwrap_or_else(|p| p.into_inner());
-        at[seat] = t;
+        self.lock().at[seat] = t;
         self.moved.notify_all();
     }
 
-    /// Waits until `ready` holds of the seats' times, polling `poll` (the daemon) meanwhile.
+    fn release(&self) {
+        self.lock().released = true;
+        self.moved.notify_all();
+    }
+
+    /// The slowest flying vehicle's mission time; `None` once all have landed.
+    fn slowest(&self) -> Option<f64> {
+        self.lock().at.iter().flatten().copied().reduce(f64::min)
+    }
+
+    /// Waits until `ready` holds of the clock, polling `poll` (the daemon) meanwhile.
     fn wait(
         &self,
-        ready: impl Fn(&[Option<f64>]) -> bool,
+        ready: impl Fn(&ClockState) -> bool,
         poll: &mut dyn FnMut() -> Result<(), SitlError>,
     ) -> Result<(), SitlError> {
         let since = Instant::now();
         loop {
             {
-                let at = self.at.lock().unwrap_or_else(|p| p.into_inner());
-                if ready(&at) {
+                let state = self.lock();
+                if ready(&state) {
                     return Ok(());
                 }
                 let (_guard, _) = self
                     .moved
-                    .wait_timeout(at, Duration::from_millis(20))
+                    .wait_timeout(state, Duration::from_millis(20))
                     .unwrap_or_else(|p| p.into_inner());
             }
             poll()?;
@@ -116,8 +139,8 @@ impl Seat {
         self.clock.set(self.index, Some(t_s));
         let (me, slack) = (self.index, self.clock.slack_s);
         self.clock.wait(
-            |at| {
-                at.iter()
+            |c| {
+                c.at.iter()
                     .enumerate()
                     .all(|(i, t)| i == me || t.is_none_or(|t| t >= t_s - slack))
             },
@@ -130,12 +153,14 @@ impl Seat {
         self.clock.set(self.index, None);
     }
 
-    /// Waits until every vehicle has landed: the daemons serve each other to the end.
+    /// Waits until every vehicle has landed and the station has what they announced: the
+    /// daemons serve each other (and the station) to the end.
     pub fn wait_for_all(
         &self,
         poll: &mut dyn FnMut() -> Result<(), SitlError>,
     ) -> Result<(), SitlError> {
-        self.clock.wait(|at| at.iter().all(Option::is_none), poll)
+        self.clock
+            .wait(|c| c.released && c.at.iter().all(Option::is_none), poll)
     }
 }
 
@@ -230,11 +255,132 @@ fn write_credentials(out: &Path, ids: &[u8]) -> Result<PathBuf, SitlError> {
     Ok(file)
 }
 
+/// The station's fleet id in a fleet mission (above any vehicle's).
+const STATION_ID: u8 = 250;
+/// After the last vehicle lands, the station gets this long for the last records.
+const STATION_SETTLE: Duration = Duration::from_secs(2);
+
+/// `relocd station` as a child process, stopped and started again as the mission says.
+struct StationProcess {
+    bin: PathBuf,
+    params_file: PathBuf,
+    dir: PathBuf,
+    map: PathBuf,
+    child: Option<std::process::Child>,
+    runs: usize,
+    /// Each stopped run's JSON summary.
+    summaries: Vec<serde_json::Value>,
+}
+
+impl StationProcess {
+    fn start(&mut self) -> Result<(), SitlError> {
+        let log_file = self.dir.join(format!("station.{}.log", self.runs));
+        let log = std::fs::File::create(&log_file).map_err(io("creating", &log_file))?;
+        let child = std::process::Command::new(&self.bin)
+            .arg("station")
+            .arg("--params")
+            .arg(&self.params_file)
+            .arg("--state-dir")
+            .arg(&self.dir)
+            .env(
+                "RUST_LOG",
+                std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()),
+            )
+            .stdout(std::process::Stdio::piped())
+            .stderr(log)
+            .spawn()
+            .map_err(io("starting", &self.bin))?;
+        self.child = Some(child);
+        self.runs += 1;
+        Ok(())
+    }
+
+    fn stop(&mut self) -> Result<(), SitlError> {
+        let Some(child) = self.child.take() else {
+            return Ok(());
+        };
+        super::harness::signal(&child, "TERM");
+        let out = child
+            .wait_with_output()
+            .map_err(io("waiting for", &self.bin))?;
+        let text = String::from_utf8_lossy(&out.stdout);
+        let summary = text
+            .lines()
+            .rev()
+            .find_map(|l| serde_json::from_str(l).ok())
+            .ok_or_else(|| {
+                SitlError::Daemon(format!(
+                    "relocd station ended ({}) without its summary; see {}",
+                    out.status,
+                    self.dir.display()
+                ))
+            })?;
+        self.summaries.push(summary);
+        Ok(())
+    }
+}
+
+impl Drop for StationProcess {
+    fn drop(&mut self) {
+        if let Some(c) = &mut self.child {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// Starts the station, stops it for the mission's window, and after the last landing (and
+/// [`STATION_SETTLE`]) stops it and lets the vehicles stop.
+fn conduct(
+    clock: &FleetClock,
+    station: &mut StationProcess,
+    off: Option<[f64; 2]>,
+    print: &(dyn Fn(&str) + Sync),
+) -> Result<(), SitlError> {
+    let mut phase = 0;
+    while let Some(t) = clock.slowest() {
+        match off {
+            Some([a, _]) if phase == 0 && t >= a => {
+                station.stop()?;
+                print(&format!("fleet: {t:.1} s: station stopped"));
+                phase = 1;
+            }
+            Some([_, b]) if phase == 1 && t >= b => {
+                station.start()?;
+                print(&format!("fleet: {t:.1} s: station started again"));
+                phase = 2;
+            }
+            _ => {}
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(STATION_SETTLE);
+    let stopped = station.stop();
+    clock.release();
+    stopped
+}
+
+/// The station's figures in the fleet report.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct StationFigures {
+    pub map_file: String,
+    /// Keyframes in the station's map file (`relocd map info`), and what the vehicles
+    /// announced in all: equal when it holds exactly theirs.
+    pub map_keyframes: u64,
+    pub keyframes_announced: u64,
+    pub map_keyframes_in_anchor_frame: u64,
+    pub map_loops: u64,
+    pub runs: usize,
+    /// Each run's summary as it printed it.
+    pub summaries: Vec<serde_json::Value>,
+}
+
 /// What a fleet mission produced: each vehicle's report, and the fleet's figures.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct FleetReport {
     pub mission: String,
     pub fleet: FleetFigures,
+    pub station: Option<StationFigures>,
     pub vehicles: BTreeMap<String, SitlReport>,
 }
 
@@ -336,7 +482,29 @@ pub fn run(
             credentials: credentials.clone(),
         })
         .collect();
+    let mut station = match fleet.station {
+        true => Some(station_process(
+            &list[0].mission,
+            &flights[0].0,
+            options,
+            (&ports, &ids),
+            &credentials,
+        )?),
+        false => None,
+    };
+    if let Some(s) = &mut station {
+        s.start()?;
+    } else {
+        clock.release();
+    }
+    let mut conducted = Ok(());
     let records: Vec<Result<ReplayRecord, SitlError>> = std::thread::scope(|scope| {
+        if let Some(s) = &mut station {
+            let clock = clock.clone();
+            let off = fleet.station_off_s;
+            let conducted = &mut conducted;
+            scope.spawn(move || *conducted = conduct(&clock, s, off, print));
+        }
         let handles: Vec<_> = list
             .iter()
             .zip(&flights)
@@ -365,6 +533,7 @@ pub fn run(
             })
             .collect()
     });
+    conducted?;
     let mut done = Vec::new();
     for (v, r) in list.iter().zip(records) {
         done.push(r.map_err(|e| SitlError::Setup(format!("vehicle {}: {e}", v.id)))?);
@@ -378,10 +547,73 @@ pub fn run(
         reports.insert(format!("v{}", v.id), r);
     }
     let fleet_figures = figures(options.realtime, &list, &flights, &done, &reports)?;
+    let station = station
+        .map(|s| station_figures(&s, &fleet_figures))
+        .transpose()?;
     Ok(FleetReport {
         mission: mission.name.clone(),
         fleet: fleet_figures,
+        station,
         vehicles: reports,
+    })
+}
+
+/// The station's parameters (the first vehicle's camera and model, `fleet.*` dialling every
+/// vehicle, the map in its folder) and its process, not started.
+fn station_process(
+    first: &Mission,
+    seq: &Sequence,
+    options: &ReplayOptions,
+    (ports, ids): (&[u16], &[u8]),
+    credentials: &Path,
+) -> Result<StationProcess, SitlError> {
+    let dir = std::path::absolute(options.out.join("station")).map_err(io("resolving", &options.out))?;
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).map_err(io("clearing", &dir))?;
+    }
+    std::fs::create_dir_all(&dir).map_err(io("creating", &dir))?;
+    let mut p = super::replay::daemon_params(first, seq, "relocd/sitl/station", 9)?;
+    let f = &mut p.fleet;
+    f.enabled = true;
+    f.vehicle_id = STATION_ID;
+    f.listen = String::new();
+    f.connect = ports
+        .iter()
+        .map(|p| format!("tcp/127.0.0.1:{p}"))
+        .collect::<Vec<_>>()
+        .join(",");
+    f.peers = ids.iter().map(u8::to_string).collect::<Vec<_>>().join(",");
+    f.user = "station".to_string();
+    f.credentials_file = credentials.display().to_string();
+    f.station_write_s = 1.0;
+    let map = dir.join("fleet.relocd");
+    p.map.path = map.display().to_string();
+    let params_file = dir.join("params.yaml");
+    std::fs::write(&params_file, p.to_documented_yaml()).map_err(io("writing", &params_file))?;
+    Ok(StationProcess {
+        bin: options.daemon_bin.clone(),
+        params_file,
+        dir,
+        map,
+        child: None,
+        runs: 0,
+        summaries: Vec::new(),
+    })
+}
+
+/// What the station's file holds, against what the vehicles announced.
+fn station_figures(s: &StationProcess, fleet: &FleetFigures) -> Result<StationFigures, SitlError> {
+    let info = relocd_flight::map_store::MapStore::open_header(&s.map, false)
+        .and_then(|m| m.info())
+        .map_err(|e| SitlError::Setup(format!("the station's map: {e}")))?;
+    Ok(StationFigures {
+        map_file: s.map.display().to_string(),
+        map_keyframes: info.keyframes,
+        keyframes_announced: fleet.per_vehicle.values().map(|v| v.keyframes_announced).sum(),
+        map_keyframes_in_anchor_frame: info.keyframes_in_map,
+        map_loops: info.loops,
+        runs: s.runs,
+        summaries: s.summaries.clone(),
     })
 }
 
@@ -497,6 +729,17 @@ pub fn summary_lines(r: &FleetReport) -> Vec<String> {
         f.false_joins,
         f.record_bytes_max
     )];
+    if let Some(st) = &r.station {
+        lines.push(format!(
+            "station: {} keyframes in {} ({} of them in the anchor's frame, {} loops), {} announced by the vehicles, {} runs",
+            st.map_keyframes,
+            st.map_file,
+            st.map_keyframes_in_anchor_frame,
+            st.map_loops,
+            st.keyframes_announced,
+            st.runs
+        ));
+    }
     for (name, v) in &f.per_vehicle {
         lines.push(format!(
             "  {name}: first view of the anchor's area {}, joined {}, {} keyframes announced, {} B sent ({} per keyframe), {} peer keyframes, {} feature requests ({} failed, {} over budget), reset steps {}/{}, dropped {:?}",
@@ -546,6 +789,8 @@ mod tests {
         assert!(t.elapsed() >= Duration::from_millis(90), "waited for vehicle 2");
         behind.join().unwrap();
         a.landed();
+        assert_eq!(clock.slowest(), None);
+        clock.release();
         a.wait_for_all(&mut ok).unwrap();
     }
 }
