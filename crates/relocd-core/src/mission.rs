@@ -82,6 +82,10 @@ pub struct FleetSpec {
     /// again.
     #[serde(default)]
     pub station_off_s: Option<[f64; 2]>,
+    /// After the fleet lands, one more flight loads the station's map as its prior map: the
+    /// second vehicle's flight again, in another VIO frame. Needs `station`.
+    #[serde(default)]
+    pub prior_map_flight: bool,
 }
 
 fn default_first_id() -> u8 {
@@ -613,6 +617,12 @@ impl Mission {
                     "must be finite numbers".to_string(),
                 ));
             }
+        }
+        if fleet.prior_map_flight && !fleet.station {
+            return Err(bad(
+                "fleet.prior_map_flight",
+                "needs station: true (the flight loads the station's map)".to_string(),
+            ));
         }
         if let Some([a, b]) = fleet.station_off_s
             && !(fleet.station && a > 0.0 && b > a && b < duration)

@@ -827,8 +827,8 @@ define_params! {
             kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
             doc: "Zenoh endpoints of peers or routers to connect to, comma-separated (tcp/ADDRESS:PORT); multicast scouting is always off, so every link is named here or in listen";
         peers: String = String::new(),
-            kind: Kind::SystemIds, unit: "", mav: None, live: false,
-            doc: "fleet ids whose records are taken, comma-separated; a record from any other sender (or naming another sender than its key) is dropped and counted";
+            kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
+            doc: "fleet ids (1..255) whose records are taken, comma-separated, checked when the fleet link starts; a record from any other sender (or naming another sender than its key) is dropped and counted";
         user: String = String::new(),
             kind: Kind::Text { non_empty: false }, unit: "", mav: None, live: false,
             doc: "Zenoh user-password authentication: this vehicle's user name in credentials_file; empty: no authentication (a closed network only)";

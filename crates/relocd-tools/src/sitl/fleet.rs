@@ -373,6 +373,19 @@ pub struct StationFigures {
     pub runs: usize,
     /// Each run's summary as it printed it.
     pub summaries: Vec<serde_json::Value>,
+    /// The flight that loaded the station's map (`fleet.prior_map_flight`).
+    pub prior_map_flight: Option<PriorMapFlight>,
+}
+
+/// A flight on the station's map: the second vehicle's flight again, in a new VIO frame.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct PriorMapFlight {
+    pub map_keyframes_loaded: u64,
+    /// Mission time it relocalized in the map (s).
+    pub relocalized_s: Option<f64>,
+    /// RMS position error of its output after that, in the map's frame (the anchor's), put
+    /// into the truth by the anchor's alignment, not re-aligned (m).
+    pub ate_in_map_m: Option<f64>,
 }
 
 /// What a fleet mission produced: each vehicle's report, and the fleet's figures.
@@ -547,9 +560,22 @@ pub fn run(
         reports.insert(format!("v{}", v.id), r);
     }
     let fleet_figures = figures(options.realtime, &list, &flights, &done, &reports)?;
-    let station = station
+    let mut station = station
         .map(|s| station_figures(&s, &fleet_figures))
         .transpose()?;
+    if let Some(st) = &mut station
+        && fleet.prior_map_flight
+    {
+        let truth_from_anchor = super::report::truth_from_first_set(&done[0])?;
+        st.prior_map_flight = Some(prior_map_flight(
+            &list[1].mission,
+            &flights[1].0,
+            options,
+            Path::new(&st.map_file),
+            &truth_from_anchor,
+            print,
+        )?);
+    }
     Ok(FleetReport {
         mission: mission.name.clone(),
         fleet: fleet_figures,
@@ -614,6 +640,73 @@ fn station_figures(s: &StationProcess, fleet: &FleetFigures) -> Result<StationFi
         map_loops: info.loops,
         runs: s.runs,
         summaries: s.summaries.clone(),
+        prior_map_flight: None,
+    })
+}
+
+/// Flies `mission` (its sequence `seq`) again in a new VIO frame, with the station's `map` as
+/// its prior map (read only), and says whether and how well it relocalized in it.
+fn prior_map_flight(
+    mission: &Mission,
+    seq: &Sequence,
+    options: &ReplayOptions,
+    map: &Path,
+    truth_from_anchor: &nalgebra::Isometry3<f64>,
+    print: &(dyn Fn(&str) + Sync),
+) -> Result<PriorMapFlight, SitlError> {
+    let out = options.out.join("prior_map_flight");
+    std::fs::create_dir_all(&out).map_err(io("creating", &out))?;
+    let copy = std::path::absolute(out.join("map.relocd")).map_err(io("resolving", &out))?;
+    std::fs::copy(map, &copy).map_err(io("copying", map))?;
+    let mut params = mission
+        .params
+        .clone()
+        .unwrap_or_else(|| serde_norway::Value::Mapping(Default::default()));
+    let map_section = serde_norway::to_value(serde_json::json!({
+        "path": copy.display().to_string(),
+        "keep": "none",
+    }))
+    .map_err(|e| SitlError::Params(e.to_string()))?;
+    if let serde_norway::Value::Mapping(m) = &mut params {
+        m.insert("map".into(), map_section);
+    }
+    let flight = Mission {
+        name: format!("{}-prior-map", mission.name),
+        vio: VioSpec {
+            seed: mission.vio.seed + 100,
+            first_frame: relocd_core::mission::VioFrame {
+                origin_m: [4.0, 1.0, 0.0],
+                yaw_deg: 200.0,
+            },
+            ..mission.vio.clone()
+        },
+        params: Some(params),
+        ..mission.clone()
+    };
+    let vio = sequence::vio_poses(&flight, seq)?;
+    let opts = ReplayOptions {
+        out: out.clone(),
+        fleet: None,
+        ..options.clone()
+    };
+    let record = run_replay(&flight, seq, &vio, &opts, &mut |l| {
+        print(&format!("prior-map flight: {l}"))
+    })?;
+    let stages = record.summary.stages.clone().unwrap_or_default();
+    let t0 = record.samples.first().map_or(0, |s| s.t_ns);
+    let map_stats = stages.map.clone().unwrap_or_default();
+    let relocalized = map_stats.relocalized_t_ns;
+    let ate_in_map_m = match relocalized {
+        Some(t) => {
+            let e = super::report::output_errors_after(&record, t, truth_from_anchor, options.realtime)?;
+            (!e.is_empty()).then(|| (e.iter().map(|(_, e)| e * e).sum::<f64>() / e.len() as f64).sqrt())
+        }
+        None => None,
+    };
+    Ok(PriorMapFlight {
+        map_keyframes_loaded: map_stats.loaded_keyframes,
+        relocalized_s: relocalized.map(|t| (t - t0) as f64 * 1e-9),
+        ate_in_map_m,
     })
 }
 
@@ -739,6 +832,14 @@ pub fn summary_lines(r: &FleetReport) -> Vec<String> {
             st.keyframes_announced,
             st.runs
         ));
+        if let Some(p) = &st.prior_map_flight {
+            lines.push(format!(
+                "prior-map flight: {} map keyframes loaded, relocalized at {}, ATE in the map's frame {}",
+                p.map_keyframes_loaded,
+                opt(p.relocalized_s, "s"),
+                opt(p.ate_in_map_m, "m")
+            ));
+        }
     }
     for (name, v) in &f.per_vehicle {
         lines.push(format!(
