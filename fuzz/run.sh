@@ -15,7 +15,7 @@ mode=fuzz
 if [ "${1:-}" = "--minimise" ]; then mode=minimise; shift; seconds=0
 else seconds=${1:-60}; shift || true; fi
 targets=("$@")
-[ ${#targets[@]} -gt 0 ] || targets=(params_loader mission_loader ipc_validator mavlink_input ros2_messages)
+[ ${#targets[@]} -gt 0 ] || targets=(params_loader mission_loader ipc_validator mavlink_input ros2_messages fleet_records)
 triple=$(rustc -vV | sed -n 's/^host: //p')
 export RUSTFLAGS="-Cpasses=sancov-module -Cllvm-args=-sanitizer-coverage-level=4 \
  -Cllvm-args=-sanitizer-coverage-inline-8bit-counters -Cllvm-args=-sanitizer-coverage-pc-table \

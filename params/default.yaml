@@ -273,6 +273,48 @@ map:
   # unit: s; range: [0, 60]; default: 1.0
   unstored_check_s: 1.0
 
+# The fleet link over Zenoh (docs/fleet.md): vehicles relocalize in each other's keyframes and a station gathers the fleet's map. Off by default.
+fleet:
+  # join the fleet over Zenoh: announce stored keyframes and verified loops, serve their features on request, take accepted peers' keyframes as relocalization candidates
+  # range: true | false; default: false
+  enabled: false
+  # this vehicle's fleet id, unique in the fleet; it names its worlds, and the lowest world identity (vehicle id, then world) of a joined group anchors the group's frame
+  # range: [1, 255]; default: 1
+  vehicle_id: 1
+  # Zenoh endpoints this vehicle listens on, comma-separated (tcp/ADDRESS:PORT); empty: none (it only connects)
+  # range: text (may be empty); default: ""
+  listen: ""
+  # Zenoh endpoints of peers or routers to connect to, comma-separated (tcp/ADDRESS:PORT); multicast scouting is always off, so every link is named here or in listen
+  # range: text (may be empty); default: ""
+  connect: ""
+  # fleet ids (1..255) whose records are taken, comma-separated, checked when the fleet link starts; a record from any other sender (or naming another sender than its key) is dropped and counted
+  # range: text (may be empty); default: ""
+  peers: ""
+  # Zenoh user-password authentication: this vehicle's user name in credentials_file; empty: no authentication (a closed network only)
+  # range: text (may be empty); default: ""
+  user: ""
+  # Zenoh user-password authentication: file of USER:PASSWORD lines, one per fleet member (this vehicle's included), readable by its owner only (chmod 600); a peer that does not present one of them cannot open a session
+  # range: a path (relative: from this file's folder), or empty; default: ""
+  credentials_file: ""
+  # the frame of the autopilot output once this vehicle joins a peer: fleet (the group's anchor, the same for every vehicle; waypoints set in it mean the same place on every vehicle) or own (its first world's frame; its waypoints stay where they were, other vehicles' do not map onto them)
+  # range: fleet | own; default: "fleet"
+  output_frame: "fleet"
+  # budget of feature requests to peers (each about 20-60 kB): candidates beyond it are dropped and counted
+  # unit: 1/s; range: [0.1, 100]; default: 2.0
+  feature_requests_per_s: 2.0
+  # longest wait for a peer's features; the geometric check of that candidate is then dropped and counted
+  # unit: s; range: [0.01, 10]; default: 0.5
+  request_timeout_s: 0.5
+  # peer frames (worlds of other vehicles) this vehicle keeps apart; records of further frames are dropped and counted
+  # unit: frames; range: [1, 64]; default: 8
+  max_peer_frames: 8
+  # peers' keyframes this vehicle takes in all (each costs about 1 kB of descriptor); further ones are dropped and counted
+  # unit: keyframes; range: [1, 1000000]; default: 20000
+  max_peer_keyframes: 20000
+  # relocd station: the fleet's map file (map.path) is written anew at most this often while keyframes come, and when the station stops
+  # unit: s; range: [0.1, 3600]; default: 5.0
+  station_write_s: 5.0
+
 # MAVLink link to the flight controller.
 mavlink:
   # mavlink connection string: udpout:HOST:PORT, udpin:HOST:PORT, tcpout:HOST:PORT, tcpin:HOST:PORT, serial:DEVICE:BAUD

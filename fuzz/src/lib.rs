@@ -222,3 +222,49 @@ pub mod ros2_messages {
         }
     }
 }
+
+/// The fleet's records (`relocd_core::fleet`): any bytes are an error or a record that passed
+/// every check, and a decoded record, written again, reads back the same.
+pub mod fleet_records {
+    use relocd_core::fleet::{FleetRecord, RecordBody, max_record_bytes};
+
+    /// Runs one input.
+    pub fn run(data: &[u8]) {
+        let Ok(r) = FleetRecord::decode(data) else {
+            return;
+        };
+        assert!(data.len() <= max_record_bytes());
+        match &r.body {
+            RecordBody::Keyframe(k) => {
+                assert!(k.descriptor.iter().all(|v| v.is_finite()));
+                assert!(k.frame_from_body.translation.vector.iter().all(|v| v.is_finite()));
+            }
+            RecordBody::Loop(l) => {
+                assert_ne!(l.query, l.matched);
+                assert!((0..3).all(|i| l.support.scatter[(i, i)] >= 0.0));
+            }
+            RecordBody::Features(f) => {
+                let (w, h) = (f.camera.width_px as f32, f.camera.height_px as f32);
+                assert!(f.keypoints_px.iter().all(|p| p[0] >= 0.0 && p[0] < w && p[1] >= 0.0 && p[1] < h));
+                assert!(f.depth_m.iter().all(|d| d.is_nan() || *d > 0.0));
+            }
+        }
+        let again = FleetRecord::decode(&r.encode()).expect("a record relocd wrote reads back");
+        assert_eq!((again.sender, again.kind()), (r.sender, r.kind()));
+        match (&r.body, &again.body) {
+            (RecordBody::Keyframe(a), RecordBody::Keyframe(b)) => {
+                assert_eq!((a.keyframe, a.t_ns, a.world, a.frame), (b.keyframe, b.t_ns, b.world, b.frame));
+                assert_eq!(a.descriptor, b.descriptor, "f16 values survive a second trip");
+                assert!(a.frame_from_body.rotation.angle_to(&b.frame_from_body.rotation) < 1e-5);
+            }
+            (RecordBody::Loop(a), RecordBody::Loop(b)) => {
+                assert_eq!((a.query, a.matched, a.inliers), (b.query, b.matched, b.inliers));
+            }
+            (RecordBody::Features(a), RecordBody::Features(b)) => {
+                assert_eq!(a.keypoints_px, b.keypoints_px);
+                assert_eq!(a.descriptors, b.descriptors);
+            }
+            _ => panic!("the kind changed"),
+        }
+    }
+}

@@ -12,6 +12,7 @@ const TARGETS: &[(&str, Target)] = &[
     ("ipc_validator", relocd_fuzz::ipc_validator::run),
     ("mavlink_input", relocd_fuzz::mavlink_input::run),
     ("ros2_messages", relocd_fuzz::ros2_messages::run),
+    ("fleet_records", relocd_fuzz::fleet_records::run),
 ];
 
 /// Inputs of `target`'s committed corpus, sorted by name.

@@ -271,11 +271,17 @@ pub fn command(action: EvalAction) -> anyhow::Result<ExitCode> {
                 r.queries,
                 plot.display()
             );
+            println!(
+                "with the references as a fleet peer gets them (f16): R@1 {:.3} R@5 {:.3}",
+                r.recall_at_1_f16_refs, r.recall_at_5_f16_refs
+            );
             if json {
                 println!(
                     "{}",
                     serde_json::json!({"queries": r.queries, "recall_at_1": r.recall_at_1,
-                        "recall_at_5": r.recall_at_5, "pr_auc": r.pr_auc})
+                        "recall_at_5": r.recall_at_5, "pr_auc": r.pr_auc,
+                        "recall_at_1_f16_refs": r.recall_at_1_f16_refs,
+                        "recall_at_5_f16_refs": r.recall_at_5_f16_refs})
                 );
             }
         }

@@ -265,7 +265,13 @@ fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
         .cache
         .unwrap_or_else(|| relocd_core::install::layout().cache_dir.0.clone());
     if mission.fleet.is_some() {
-        return run_fleet(&mission, args.realtime, args.autopilot, &out, (&cache, &textures));
+        return run_fleet(
+            &mission,
+            (args.realtime, args.json),
+            args.autopilot,
+            &out,
+            (&cache, &textures),
+        );
     }
     let seq = sequence::prepare_sequence(&mission, &cache, &textures)
         .with_context(|| format!("preparing the sequence of {}", mission_file.display()))?;
@@ -328,7 +334,7 @@ fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
 /// `out/report.json`.
 fn run_fleet(
     mission: &Mission,
-    realtime: bool,
+    (realtime, json_line): (bool, bool),
     autopilot: Option<AutopilotArg>,
     out: &std::path::Path,
     (cache, textures): (&std::path::Path, &std::path::Path),
@@ -352,6 +358,13 @@ fn run_fleet(
     for line in relocd_tools::sitl::fleet::summary_lines(&r) {
         println!("{line}");
     }
-    println!("fleet report in {}, each vehicle's in {}/vID", file.display(), out.display());
+    println!(
+        "fleet report in {}, each vehicle's in {}/vID",
+        file.display(),
+        out.display()
+    );
+    if json_line {
+        println!("{}", serde_json::to_string(&r)?);
+    }
     Ok(ExitCode::SUCCESS)
 }

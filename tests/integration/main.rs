@@ -11,6 +11,7 @@ mod cli_place;
 mod daemon_io;
 mod descriptor;
 mod eval_loops;
+mod fleet;
 mod geometry;
 mod geometry_calibration;
 mod geometry_gms;

@@ -4,7 +4,8 @@
 //! (`pose_graph.merge_min_loops` agreeing loops), and writes one map file in the format a
 //! vehicle loads as its prior map (docs/map_store.md), its world 0 the fleet's anchor frame.
 //!
-//! Its state is what the vehicles announced: a station that starts (or starts again) asks each
+//! It takes a vehicle's loop only when its own geometric check of the two keyframes' features
+//! agrees with it ([`Station::check_loop`]). Its state is what the vehicles announced: a station that starts (or starts again) asks each
 //! vehicle for its history ([`super::FleetLink`]), so it catches up on what it missed without
 //! copies, and it rewrites the whole file from that state (a new file renamed over the old).
 
@@ -46,6 +47,10 @@ pub struct StationConfig {
 pub struct StationSummary {
     pub keyframes: u64,
     pub loops: u64,
+    /// Vehicles' loops its own check of the two keyframes did not confirm.
+    pub loops_rejected: u64,
+    /// Loops still waiting for a keyframe the station never held when it stopped.
+    pub loops_unplaced: u64,
     /// Vehicles' frames, and the frame each ended up in (the anchor of its joined group).
     pub frames: BTreeMap<String, String>,
     pub writes: u64,
@@ -150,6 +155,7 @@ pub fn run_station(config: StationConfig, stop: &AtomicBool) -> Result<StationSu
     }
     s.summary.keyframes = s.held.len() as u64;
     s.summary.loops = s.loops.len() as u64;
+    s.summary.loops_unplaced = s.pending_loops.len() as u64;
     let corrections = s.graph.corrections();
     for (world, id) in &s.frames {
         let reference = corrections
@@ -208,12 +214,9 @@ impl Station {
                 }
                 continue;
             }
-            let measurement = LoopMeasurement {
-                query: q,
-                matched: m,
-                query_from_matched: l.query_from_matched,
-                inliers: l.inliers,
-                support: l.support.clone(),
+            let Some(measurement) = self.check_loop(&l) else {
+                self.summary.loops_rejected += 1;
+                continue;
             };
             match self.graph.add_loop(&measurement) {
                 Ok(_) => {
@@ -223,6 +226,46 @@ impl Station {
                 Err(e) => tracing::debug!(error = %e, "station: loop not taken"),
             }
         }
+    }
+
+    /// A vehicle's loop, checked again on the two keyframes' features: taken (with the
+    /// station's own measurement) only when the check passes and agrees with the record
+    /// within `pose_graph.merge_agree_*`. A forged loop, or one whose pose was altered, does
+    /// not pass; nor does one a vehicle found only from a turned view of its query.
+    fn check_loop(&self, l: &LoopRecord) -> Option<LoopMeasurement> {
+        let (q, m) = (peer_graph_id(l.query), peer_graph_id(l.matched));
+        let (hq, hm) = (self.held.get(&q)?, self.held.get(&m)?);
+        let p = &self.config.params;
+        let verdict =
+            crate::geometry::relative_pose_turned(&hq.features, &[], &hm.features, &p.geometry);
+        let Ok(crate::geometry::LoopVerdict::Accepted {
+            a_from_b,
+            pnp,
+            support,
+            ..
+        }) = verdict
+        else {
+            tracing::info!(query = ?l.query, matched = ?l.matched, "station: loop not confirmed by its own check");
+            return None;
+        };
+        let vio_from_calibration = self.config.calibration_from_vio.inverse();
+        let measured = vio_from_calibration * a_from_b * self.config.calibration_from_vio;
+        let apart = measured.inverse() * l.query_from_matched;
+        let (m_off, deg_off) = (
+            apart.translation.vector.norm(),
+            apart.rotation.angle().to_degrees(),
+        );
+        if m_off > p.pose_graph.merge_agree_m || deg_off > p.pose_graph.merge_agree_deg {
+            tracing::warn!(query = ?l.query, matched = ?l.matched, m_off, deg_off, "station: a loop whose pose its own check contradicts");
+            return None;
+        }
+        Some(LoopMeasurement {
+            query: q,
+            matched: m,
+            query_from_matched: measured,
+            inliers: pnp.inliers as u32,
+            support: support.transformed(&vio_from_calibration),
+        })
     }
 
     fn hold(&mut self, k: PeerKeyframe, features: KeyframeFeatures) {

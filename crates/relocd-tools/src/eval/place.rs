@@ -137,6 +137,10 @@ pub struct VprReport {
     pub pr_auc: f64,
     /// (recall, precision) for descending thresholds.
     pub pr_curve: Vec<(f64, f64)>,
+    /// Recall@1 and @5 with the references' descriptors as a fleet peer receives them (f16,
+    /// docs/fleet.md) and the queries' at f32.
+    pub recall_at_1_f16_refs: f64,
+    pub recall_at_5_f16_refs: f64,
 }
 
 /// A VPR-Bench folder: its query and reference images and, per query, the matching references.
@@ -168,21 +172,31 @@ pub fn eval_vpr(d: &mut Descriptor, dataset: &Path) -> Result<VprReport, EvalErr
         truth: gt,
     } = VprSet::open(dataset)?;
     let mut index = DescriptorIndex::new(d.dim(), IndexMode::Exact, 1);
+    let mut index_f16 = DescriptorIndex::new(d.dim(), IndexMode::Exact, 1);
     for f in &ref_files {
-        index.push(&describe_file(d, f)?)?;
+        let v = describe_file(d, f)?;
+        let halved: Vec<f32> = v.iter().map(|x| half::f16::from_f32(*x).to_f32()).collect();
+        index.push(&v)?;
+        index_f16.push(&halved)?;
     }
     let (mut hit1, mut hit5, mut best) = (0usize, 0usize, Vec::new());
+    let (mut hit1_f16, mut hit5_f16) = (0usize, 0usize);
     for (q, f) in query_files.iter().enumerate() {
         if gt[q].is_empty() {
             continue;
         }
-        let hits = index.search(&describe_file(d, f)?, 5, |_| true)?;
+        let v = describe_file(d, f)?;
+        let hits = index.search(&v, 5, |_| true)?;
         let correct = |i: usize| hits.get(i).is_some_and(|h| gt[q].contains(&h.row));
         hit1 += usize::from(correct(0));
         hit5 += usize::from((0..5).any(correct));
         if let Some(h) = hits.first() {
             best.push((h.score, correct(0)));
         }
+        let hits = index_f16.search(&v, 5, |_| true)?;
+        let correct = |i: usize| hits.get(i).is_some_and(|h| gt[q].contains(&h.row));
+        hit1_f16 += usize::from(correct(0));
+        hit5_f16 += usize::from((0..5).any(correct));
     }
     let n = best.len();
     if n == 0 {
@@ -196,6 +210,8 @@ pub fn eval_vpr(d: &mut Descriptor, dataset: &Path) -> Result<VprReport, EvalErr
         queries: n,
         recall_at_1: hit1 as f64 / n as f64,
         recall_at_5: hit5 as f64 / n as f64,
+        recall_at_1_f16_refs: hit1_f16 as f64 / n as f64,
+        recall_at_5_f16_refs: hit5_f16 as f64 / n as f64,
         pr_auc,
         pr_curve,
     })

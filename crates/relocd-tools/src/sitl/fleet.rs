@@ -1,8 +1,10 @@
 //! A fleet mission (`fleet:` in the mission, docs/fleet.md): several vehicles at once in one
 //! rendered room, each with its own VIO frame, its own `relocd run` and its own autopilot,
 //! linked over Zenoh on loopback with user-password authentication; a `relocd station`
-//! beside them when the mission asks. The vehicles keep to one mission clock ([`FleetClock`]),
-//! so that a vehicle never flies ahead of what the others have announced.
+//! beside them when the mission asks. Paced on the wall clock (with the PX4 model, whose IMU
+//! runs on it), the vehicles fly in step; in lockstep (with the stand-in) they keep to one
+//! mission clock ([`FleetClock`]), so that a vehicle never flies ahead of what the others have
+//! announced. Either way every daemon runs until the last vehicle has landed.
 //!
 //! The fleet report: for every vehicle but the anchor (the lowest id), the time from its first
 //! view of the anchor's area to its world joining the anchor's frame, and its output ATE in

@@ -441,7 +441,9 @@ fn publish_flight(
             print(&format!("replay: {t_s:.1} s: daemon started again"));
             (daemon_vio, daemon_kf, off) = (0, 0, false);
         }
-        if let Some(seat) = &options.fleet {
+        // Paced replays keep to the wall clock, and so to each other; a lockstep one keeps to
+        // the fleet's clock.
+        if let Some(seat) = options.fleet.as_ref().filter(|_| !options.paced()) {
             seat.at(t_s, &mut || daemon.poll().map(|_| ()))?;
         }
         if options.paced() {

@@ -114,6 +114,9 @@ pub struct SitlReport {
     pub ate_output_map_m: Option<f64>,
     /// The last daemon's map figures (load time, keyframes loaded and written).
     pub map: Option<relocd_flight::daemon::map::MapStats>,
+    /// The fleet link's figures (`fleet.enabled`): records announced and taken, bytes, feature
+    /// requests, records dropped by reason.
+    pub fleet: Option<relocd_flight::fleet::FleetCounts>,
     /// PX4's EKF2 fed by relocd's stream (the PX4 model was the autopilot); null with the
     /// stand-in.
     pub autopilot: Option<AutopilotFigures>,
@@ -379,6 +382,7 @@ pub fn build_report(
         map_relocalization_delay_s: map.delay_s,
         ate_output_map_m: map.ate_output_m,
         map: stages.map.clone(),
+        fleet: stages.fleet.clone(),
         autopilot,
         ardupilot,
         timing: TimingFigures {
