@@ -125,6 +125,23 @@ pub enum EvalAction {
         #[arg(long)]
         json: bool,
     },
+    /// Fleet negatives (docs/fleet.md): pairs of vehicles flying different rooms at once, linked
+    /// over Zenoh, through the real daemons in lockstep; none may join the other's frame.
+    FleetNegatives {
+        /// Pairs to fly (each its own two rooms).
+        #[arg(long, default_value_t = 10)]
+        pairs: usize,
+        #[arg(long, default_value = "build/eval/fleet_negatives")]
+        out: PathBuf,
+        /// Where rendered sequences are cached (default: as `relocd sitl`).
+        #[arg(long)]
+        cache: Option<PathBuf>,
+        /// Folder of texture photographs (default: build/textures from ./setup.sh).
+        #[arg(long)]
+        textures: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 /// `eval vpr-flight`'s exclusion window: shorter than one traversal of the corridor set (111
@@ -133,6 +150,33 @@ const VPR_FLIGHT_EXCLUDE_RECENT: u32 = 30;
 
 pub fn command(action: EvalAction) -> anyhow::Result<ExitCode> {
     match action {
+        EvalAction::FleetNegatives {
+            pairs,
+            out,
+            cache,
+            textures,
+            json,
+        } => {
+            let cache = cache.unwrap_or_else(|| relocd_core::install::layout().cache_dir.0.clone());
+            let textures = textures.unwrap_or_else(relocd_tools::sitl::render::default_texture_dir);
+            let options = replay_options(
+                out,
+                false,
+                Default::default(),
+                relocd_tools::sitl::harness::Autopilot::Standin,
+            )?;
+            let print = |l: &str| println!("{l}");
+            let r = relocd_tools::sitl::fleet::negatives(pairs, &options, (&cache, &textures), &print)
+                .context("flying the fleet negatives")?;
+            println!(
+                "fleet negatives: {} pairs in different rooms, {} joins ({} peer keyframes taken, {} feature requests)",
+                r.pairs, r.joins, r.peer_keyframes, r.feature_requests
+            );
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            }
+            return Ok(ExitCode::SUCCESS);
+        }
         EvalAction::Admission {
             mission,
             out,

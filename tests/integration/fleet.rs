@@ -253,3 +253,23 @@ fn a_python_zenoh_peer_decodes_relocds_records_and_nothing_it_forges_gets_in() {
     let info: Value = serde_json::from_slice(&info.stdout).expect("map info JSON");
     assert_eq!(info["keyframes"], st["keyframes"], "{info}");
 }
+
+#[test]
+fn ten_pairs_of_vehicles_flying_different_rooms_never_join() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let _cpu = common::cpu(1.5);
+    let out = Command::new(env!("CARGO_BIN_EXE_relocd"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["eval", "fleet-negatives", "--pairs", "10", "--json", "--out"])
+        .arg(dir.path())
+        .output()
+        .expect("relocd eval fleet-negatives");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
+    let r: Value = serde_json::from_str(text.lines().last().expect("JSON line")).expect("JSON");
+    assert_eq!(r["pairs"], 10, "{r}");
+    assert_eq!(r["joins"], 0, "{r}");
+    // The vehicles did take each other's keyframes and check candidates against them.
+    assert!(u(&r, "/peer_keyframes") >= 10 * 2 * 50, "{r}");
+    assert!(u(&r, "/feature_requests") >= 10, "{r}");
+}

@@ -106,6 +106,10 @@ pub struct FleetVehicle {
     /// Seeds its VIO drift (the first vehicle's `vio.seed` plus its id when absent).
     #[serde(default)]
     pub vio_seed: Option<u64>,
+    /// Flies another room: the scene with this seed instead of the mission's (a negative:
+    /// vehicles that never see each other's places must never join).
+    #[serde(default)]
+    pub scene_seed: Option<u64>,
 }
 
 /// A VIO's first world frame in the room (ENU): origin and heading.

@@ -612,7 +612,7 @@ impl Verifier {
             matched,
             query_from_matched: l.query_from_matched,
             inliers: l.inliers,
-            support: l.support.clone(),
+            support: l.support,
         });
     }
 

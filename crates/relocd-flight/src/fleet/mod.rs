@@ -35,7 +35,7 @@ pub fn peer_graph_id(k: KeyframeIdentity) -> u64 {
 
 /// The fleet identity of a peer keyframe's graph id, if it is one.
 pub fn peer_of_graph_id(id: u64) -> Option<KeyframeIdentity> {
-    (id & PEER_ID_BIT != 0 && id & (1 << 62) == 0).then(|| KeyframeIdentity {
+    (id & PEER_ID_BIT != 0 && id & (1 << 62) == 0).then_some(KeyframeIdentity {
         vehicle: ((id >> 44) & 0xffff) as u16,
         keyframe: id & ((1 << 44) - 1),
     })

@@ -5,7 +5,9 @@
 //! vehicle loads as its prior map (docs/map_store.md), its world 0 the fleet's anchor frame.
 //!
 //! It takes a vehicle's loop only when its own geometric check of the two keyframes' features
-//! agrees with it ([`Station::check_loop`]). Its state is what the vehicles announced: a station that starts (or starts again) asks each
+//! agrees with it (`Station::check_loop`).
+//!
+//! Its state is what the vehicles announced: a station that starts (or starts again) asks each
 //! vehicle for its history ([`super::FleetLink`]), so it catches up on what it missed without
 //! copies, and it rewrites the whole file from that state (a new file renamed over the old).
 

@@ -197,10 +197,15 @@ fn vehicles(mission: &Mission, fleet: &FleetSpec) -> Result<Vec<Vehicle>, SitlEr
         },
     }];
     for v in &fleet.vehicles {
+        let mut scene = mission.scene.clone();
+        if let (Some(s), Some(seed)) = (&mut scene, v.scene_seed) {
+            s.seed = seed;
+        }
         list.push(Vehicle {
             id: v.id,
             mission: Mission {
                 name: format!("{}-v{}", mission.name, v.id),
+                scene,
                 trajectory: Some(TrajectorySpec::Waypoints(v.waypoints.clone())),
                 vio: VioSpec {
                     seed: v.vio_seed.unwrap_or(mission.vio.seed + u64::from(v.id)),
@@ -441,6 +446,9 @@ pub struct VehicleFleetFigures {
     pub records_dropped: BTreeMap<String, u64>,
     /// Joins whose output landed more than [`FALSE_JOIN_M`] from the truth in the anchor frame.
     pub false_joins: u64,
+    /// Worlds its pose graph joined: with one world per vehicle, each is a join of two
+    /// vehicles' frames (its own into a peer's, or a peer's into its own).
+    pub merges: u64,
 }
 
 /// A join that puts the output this far off (median over the 2 s after it) is a false join.
@@ -752,6 +760,7 @@ fn figures(
             feature_requests_failed: counts.feature_requests_failed,
             feature_requests_over_budget: counts.feature_requests_over_budget,
             records_dropped: counts.dropped.clone(),
+            merges: stages.merges.len() as u64,
             ..VehicleFleetFigures::default()
         };
         f.record_bytes_max = f.record_bytes_max.max(counts.keyframe_record_bytes_max);
@@ -896,4 +905,93 @@ mod tests {
         clock.release();
         a.wait_for_all(&mut ok).unwrap();
     }
+}
+
+/// `relocd eval fleet-negatives`: pairs of vehicles that fly different rooms at once, linked as a
+/// fleet; none may join the other's frame.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct NegativesReport {
+    pub pairs: usize,
+    /// Joins over all pairs and both vehicles (each vehicle's pose-graph merges).
+    pub joins: u64,
+    /// Peers' keyframes taken and feature requests made, over all pairs: the candidates were
+    /// looked at, not ignored.
+    pub peer_keyframes: u64,
+    pub feature_requests: u64,
+    /// Per pair: (its two rooms' seeds, its joins).
+    pub per_pair: Vec<(u64, u64, u64)>,
+}
+
+/// Flies `pairs` pairs: vehicle 1 in one room, vehicle 2 in another, each a lap of its room at
+/// 10 Hz, in lockstep with the stand-in.
+pub fn negatives(
+    pairs: usize,
+    options: &ReplayOptions,
+    (cache, textures): (&Path, &Path),
+    print: &(dyn Fn(&str) + Sync),
+) -> Result<NegativesReport, SitlError> {
+    let lap = |x0: f64| -> Vec<relocd_core::mission::Waypoint> {
+        [(0.0, [x0, 3.0, 1.3], 180.0), (3.0, [x0, 1.8, 1.4], 250.0), (6.0, [x0 + 1.5, 2.0, 1.5], 330.0), (9.0, [x0 + 1.8, 3.8, 1.4], 60.0), (12.0, [x0 + 0.5, 4.2, 1.3], 140.0)]
+            .into_iter()
+            .map(|(t_s, position_m, yaw_deg)| relocd_core::mission::Waypoint { t_s, position_m, yaw_deg })
+            .collect()
+    };
+    let mut report = NegativesReport {
+        pairs,
+        ..NegativesReport::default()
+    };
+    for i in 0..pairs {
+        let (a, b) = (100 + i as u64, 500 + i as u64);
+        let mission = Mission {
+            name: format!("fleet-negative{i}"),
+            camera_rate_hz: 10.0,
+            dataset: None,
+            scene: Some(relocd_core::mission::SceneSpec {
+                room_size_m: [8.0, 6.0, 3.0],
+                seed: a,
+                boxes: 3,
+                pillars: 2,
+                keep_clear_m: Vec::new(),
+            }),
+            trajectory: Some(TrajectorySpec::Waypoints(lap(2.0))),
+            render: relocd_core::mission::RenderSpec::default(),
+            vio: VioSpec::default(),
+            replay: relocd_core::mission::ReplaySpec { keyframe_every: 1 },
+            params: None,
+            folder: PathBuf::new(),
+            kidnaps: Vec::new(),
+            fleet: Some(FleetSpec {
+                first_id: 1,
+                vehicles: vec![relocd_core::mission::FleetVehicle {
+                    id: 2,
+                    waypoints: lap(3.5),
+                    vio_frame: relocd_core::mission::VioFrame {
+                        origin_m: [3.5, 3.0, 0.0],
+                        yaw_deg: 90.0,
+                    },
+                    vio_seed: None,
+                    scene_seed: Some(b),
+                }],
+                station: false,
+                station_off_s: None,
+                prior_map_flight: false,
+            }),
+        };
+        mission.validate(Path::new(&mission.name))?;
+        let opts = ReplayOptions {
+            out: options.out.join(format!("pair{i}")),
+            ..options.clone()
+        };
+        let r = run(&mission, &opts, (cache, textures), &|_| {})?;
+        let joins: u64 = r.fleet.per_vehicle.values().map(|v| v.merges).sum();
+        report.joins += joins;
+        report.peer_keyframes += r.fleet.per_vehicle.values().map(|v| v.peer_keyframes).sum::<u64>();
+        report.feature_requests += r.fleet.per_vehicle.values().map(|v| v.feature_requests).sum::<u64>();
+        report.per_pair.push((a, b, joins));
+        print(&format!(
+            "fleet negatives {}/{pairs}: rooms {a} and {b}, {joins} joins",
+            i + 1
+        ));
+    }
+    Ok(report)
 }
