@@ -55,7 +55,7 @@ pub struct ReplayOptions {
     /// restarted daemon into `NAME.N.mcap`).
     pub record: Option<PathBuf>,
     /// One vehicle of a fleet mission: its `fleet.*` wiring and the clock it shares.
-    pub fleet: Option<super::fleet::Seat>,
+    pub fleet: Option<super::fleet_clock::Seat>,
 }
 
 impl ReplayOptions {

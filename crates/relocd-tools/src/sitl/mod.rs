@@ -14,7 +14,7 @@
 //! | `tlog.rs`, `report.rs` | what the stand-in received, and the report against the truth |
 //! | `growth.rs`, `admission.rs` | the report's map-growth and CPU figures; `relocd eval admission` |
 //! | `viewpoint.rs` | the viewpoint sweep (`relocd eval viewpoint`) |
-//! | `fleet.rs` | a fleet mission: vehicles at once over Zenoh, on one mission clock, and their report |
+//! | `fleet.rs`, `fleet_clock.rs` | a fleet mission: vehicles at once over Zenoh, on one mission clock, and their report |
 //! | `error.rs` | the SITL's error type |
 
 pub mod admission;
@@ -22,6 +22,7 @@ pub mod autopilot;
 pub mod bag;
 pub mod error;
 pub mod fleet;
+pub mod fleet_clock;
 pub mod flight;
 pub mod growth;
 pub mod harness;
