@@ -237,7 +237,13 @@ pub mod fleet_records {
         match &r.body {
             RecordBody::Keyframe(k) => {
                 assert!(k.descriptor.iter().all(|v| v.is_finite()));
-                assert!(k.frame_from_body.translation.vector.iter().all(|v| v.is_finite()));
+                assert!(
+                    k.frame_from_body
+                        .translation
+                        .vector
+                        .iter()
+                        .all(|v| v.is_finite())
+                );
             }
             RecordBody::Loop(l) => {
                 assert_ne!(l.query, l.matched);
@@ -245,7 +251,11 @@ pub mod fleet_records {
             }
             RecordBody::Features(f) => {
                 let (w, h) = (f.camera.width_px as f32, f.camera.height_px as f32);
-                assert!(f.keypoints_px.iter().all(|p| p[0] >= 0.0 && p[0] < w && p[1] >= 0.0 && p[1] < h));
+                assert!(
+                    f.keypoints_px
+                        .iter()
+                        .all(|p| p[0] >= 0.0 && p[0] < w && p[1] >= 0.0 && p[1] < h)
+                );
                 assert!(f.depth_m.iter().all(|d| d.is_nan() || *d > 0.0));
             }
         }
@@ -253,12 +263,26 @@ pub mod fleet_records {
         assert_eq!((again.sender, again.kind()), (r.sender, r.kind()));
         match (&r.body, &again.body) {
             (RecordBody::Keyframe(a), RecordBody::Keyframe(b)) => {
-                assert_eq!((a.keyframe, a.t_ns, a.world, a.frame), (b.keyframe, b.t_ns, b.world, b.frame));
-                assert_eq!(a.descriptor, b.descriptor, "f16 values survive a second trip");
-                assert!(a.frame_from_body.rotation.angle_to(&b.frame_from_body.rotation) < 1e-5);
+                assert_eq!(
+                    (a.keyframe, a.t_ns, a.world, a.frame),
+                    (b.keyframe, b.t_ns, b.world, b.frame)
+                );
+                assert_eq!(
+                    a.descriptor, b.descriptor,
+                    "f16 values survive a second trip"
+                );
+                assert!(
+                    a.frame_from_body
+                        .rotation
+                        .angle_to(&b.frame_from_body.rotation)
+                        < 1e-5
+                );
             }
             (RecordBody::Loop(a), RecordBody::Loop(b)) => {
-                assert_eq!((a.query, a.matched, a.inliers), (b.query, b.matched, b.inliers));
+                assert_eq!(
+                    (a.query, a.matched, a.inliers),
+                    (b.query, b.matched, b.inliers)
+                );
             }
             (RecordBody::Features(a), RecordBody::Features(b)) => {
                 assert_eq!(a.keypoints_px, b.keypoints_px);

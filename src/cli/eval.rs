@@ -166,8 +166,9 @@ pub fn command(action: EvalAction) -> anyhow::Result<ExitCode> {
                 relocd_tools::sitl::harness::Autopilot::Standin,
             )?;
             let print = |l: &str| println!("{l}");
-            let r = relocd_tools::sitl::fleet::negatives(pairs, &options, (&cache, &textures), &print)
-                .context("flying the fleet negatives")?;
+            let r =
+                relocd_tools::sitl::fleet::negatives(pairs, &options, (&cache, &textures), &print)
+                    .context("flying the fleet negatives")?;
             println!(
                 "fleet negatives: {} pairs in different rooms, {} joins ({} peer keyframes taken, {} feature requests)",
                 r.pairs, r.joins, r.peer_keyframes, r.feature_requests

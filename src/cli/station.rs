@@ -18,7 +18,10 @@ pub fn command(params: Option<PathBuf>, state_dir: Option<PathBuf>) -> anyhow::R
         .with_context(|| format!("loading parameters from {}", file.display()))?;
     tracing::info!(file = %file.display(), "parameters");
     if !params.fleet.enabled {
-        anyhow::bail!("fleet.enabled is false in {}: a station needs the fleet link", file.display());
+        anyhow::bail!(
+            "fleet.enabled is false in {}: a station needs the fleet link",
+            file.display()
+        );
     }
     let (state_dir, _) = super::state_dir(state_dir);
     std::fs::create_dir_all(&state_dir)
@@ -29,7 +32,11 @@ pub fn command(params: Option<PathBuf>, state_dir: Option<PathBuf>) -> anyhow::R
     // The map holds one camera: the fleet's, from the calibration the vehicles share.
     let calibration = relocd_flight::daemon::image_stages::load_calibration(&params)
         .context("camera.calibration (the fleet's camera, which the map records)")?
-        .ok_or_else(|| anyhow::anyhow!("camera.calibration is empty: the station records the fleet's camera in the map"))?;
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "camera.calibration is empty: the station records the fleet's camera in the map"
+            )
+        })?;
     let camera = calibration
         .rectification()
         .context("rectifying camera.calibration")?

@@ -42,8 +42,16 @@ fn vehicle_2_joins_vehicle_1s_frame_and_the_station_map_holds_both_and_relocaliz
     // One reset_counter step on vehicle 2 (its frame changed once), none on the anchor.
     let v1 = &fleet["per_vehicle"]["v1"];
     let v2 = &fleet["per_vehicle"]["v2"];
-    assert_eq!((u(v2, "/reset_steps"), u(v2, "/expected_reset_steps")), (1, 1), "{v2}");
-    assert_eq!((u(v1, "/reset_steps"), u(v1, "/expected_reset_steps")), (0, 0), "{v1}");
+    assert_eq!(
+        (u(v2, "/reset_steps"), u(v2, "/expected_reset_steps")),
+        (1, 1),
+        "{v2}"
+    );
+    assert_eq!(
+        (u(v1, "/reset_steps"), u(v1, "/expected_reset_steps")),
+        (0, 0),
+        "{v1}"
+    );
     assert_eq!(r["vehicles"]["v2"]["unflagged_jumps"], 0);
     // Each took the other's keyframes, and fetched features within its budget (2 per second
     // over the 44 s flight, a second's worth at the start).
@@ -57,8 +65,16 @@ fn vehicle_2_joins_vehicle_1s_frame_and_the_station_map_holds_both_and_relocaliz
     // exactly what the vehicles announced, all in the anchor's frame.
     let st = &r["station"];
     assert_eq!(u(st, "/runs"), 2, "{st}");
-    assert_eq!(u(st, "/map_keyframes"), u(st, "/keyframes_announced"), "{st}");
-    assert_eq!(u(st, "/map_keyframes_in_anchor_frame"), u(st, "/map_keyframes"), "{st}");
+    assert_eq!(
+        u(st, "/map_keyframes"),
+        u(st, "/keyframes_announced"),
+        "{st}"
+    );
+    assert_eq!(
+        u(st, "/map_keyframes_in_anchor_frame"),
+        u(st, "/map_keyframes"),
+        "{st}"
+    );
     assert!(u(st, "/map_loops") >= 2, "{st}");
     let info = Command::new(env!("CARGO_BIN_EXE_relocd"))
         .args(["map", "info", "--json"])
@@ -150,7 +166,10 @@ fn a_python_zenoh_peer_decodes_relocds_records_and_nothing_it_forges_gets_in() {
     let vehicle_params = out.join("params.yaml");
     let t = std::time::Instant::now();
     while !vehicle_params.exists() {
-        assert!(t.elapsed().as_secs() < 300, "the replay wrote no params.yaml");
+        assert!(
+            t.elapsed().as_secs() < 300,
+            "the replay wrote no params.yaml"
+        );
         std::thread::sleep(std::time::Duration::from_millis(100));
     }
     std::thread::sleep(std::time::Duration::from_millis(200));
@@ -211,7 +230,11 @@ fn a_python_zenoh_peer_decodes_relocds_records_and_nothing_it_forges_gets_in() {
 
     // The peer read vehicle 1's records with the published layout.
     for k in seen["keyframes"].as_array().expect("keyframes") {
-        assert_eq!((k["kind"].as_u64(), k["sender"].as_u64()), (Some(1), Some(1)), "{k}");
+        assert_eq!(
+            (k["kind"].as_u64(), k["sender"].as_u64()),
+            (Some(1), Some(1)),
+            "{k}"
+        );
         assert_eq!(k["dim"], 512, "{k}");
         assert_eq!(k["frame"][0], 1, "{k}");
         assert!((f(k, "/descriptor_norm") - 1.0).abs() < 0.01, "{k}");
@@ -224,7 +247,10 @@ fn a_python_zenoh_peer_decodes_relocds_records_and_nothing_it_forges_gets_in() {
     assert!(u(&seen, "/history_records") >= 3, "{seen}");
     // Without credentials, no link: nothing it put reached the fleet.
     assert_eq!(seen["stranger_peers"], 0, "{seen}");
-    assert!(u(&seen, "/authenticated_peers") >= 2, "vehicle 1 and the station: {seen}");
+    assert!(
+        u(&seen, "/authenticated_peers") >= 2,
+        "vehicle 1 and the station: {seen}"
+    );
     // The vehicle took the peer's one valid keyframe and dropped each forgery by its reason.
     let fleet = &report["fleet"];
     assert_eq!(u(fleet, "/peer_keyframes"), 1, "{fleet}");
@@ -236,7 +262,10 @@ fn a_python_zenoh_peer_decodes_relocds_records_and_nothing_it_forges_gets_in() {
     // fleet's), so the loop claimed against it never entered the map.
     let link = &st["link"];
     for word in ["malformed", "oversized", "sender"] {
-        assert_eq!(link["dropped"][word], seen["sent"][word], "station {word}: {st}");
+        assert_eq!(
+            link["dropped"][word], seen["sent"][word],
+            "station {word}: {st}"
+        );
     }
     assert_eq!(st["keyframes_other_camera"], 1, "{st}");
     assert_eq!(st["keyframes"], fleet["keyframes_announced"], "{st}");
@@ -260,12 +289,23 @@ fn ten_pairs_of_vehicles_flying_different_rooms_never_join() {
     let _cpu = common::cpu(1.5);
     let out = Command::new(env!("CARGO_BIN_EXE_relocd"))
         .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .args(["eval", "fleet-negatives", "--pairs", "10", "--json", "--out"])
+        .args([
+            "eval",
+            "fleet-negatives",
+            "--pairs",
+            "10",
+            "--json",
+            "--out",
+        ])
         .arg(dir.path())
         .output()
         .expect("relocd eval fleet-negatives");
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let r: Value = serde_json::from_str(text.lines().last().expect("JSON line")).expect("JSON");
     assert_eq!(r["pairs"], 10, "{r}");
     assert_eq!(r["joins"], 0, "{r}");

@@ -246,7 +246,11 @@ impl<'a> Reader<'a> {
 
     /// A translation (f64 x, y, z in m) and a unit quaternion (f32 w, x, y, z).
     fn pose(&mut self, f: &'static str) -> Result<Isometry3<f64>, FleetRecordError> {
-        let t = Vector3::new(self.f64_finite(f)?, self.f64_finite(f)?, self.f64_finite(f)?);
+        let t = Vector3::new(
+            self.f64_finite(f)?,
+            self.f64_finite(f)?,
+            self.f64_finite(f)?,
+        );
         let mut q = [0.0f64; 4];
         for v in &mut q {
             *v = f64::from(self.f32(f)?);
@@ -319,7 +323,10 @@ impl<'a> Reader<'a> {
         if self.data.is_empty() {
             Ok(())
         } else {
-            Err(self.bad("end", format!("{} bytes after the last field", self.data.len())))
+            Err(self.bad(
+                "end",
+                format!("{} bytes after the last field", self.data.len()),
+            ))
         }
     }
 }
@@ -674,9 +681,20 @@ mod tests {
             panic!("kind changed");
         };
         assert_eq!(back.sender, 2);
-        assert_eq!((a.keyframe, a.t_ns, a.world, a.frame), (b.keyframe, b.t_ns, b.world, b.frame));
-        assert!((a.frame_from_body.translation.vector - b.frame_from_body.translation.vector).norm() < 1e-12);
-        assert!(a.frame_from_body.rotation.angle_to(&b.frame_from_body.rotation) < 1e-6);
+        assert_eq!(
+            (a.keyframe, a.t_ns, a.world, a.frame),
+            (b.keyframe, b.t_ns, b.world, b.frame)
+        );
+        assert!(
+            (a.frame_from_body.translation.vector - b.frame_from_body.translation.vector).norm()
+                < 1e-12
+        );
+        assert!(
+            a.frame_from_body
+                .rotation
+                .angle_to(&b.frame_from_body.rotation)
+                < 1e-6
+        );
         for (x, y) in a.descriptor.iter().zip(&b.descriptor) {
             assert!((x - y).abs() <= 1e-3 * x.abs().max(1e-2), "{x} became {y}");
         }
@@ -695,18 +713,30 @@ mod tests {
         let l = FleetRecord {
             sender: 3,
             body: RecordBody::Loop(LoopRecord {
-                query: KeyframeIdentity { vehicle: 3, keyframe: 9 },
-                matched: KeyframeIdentity { vehicle: 1, keyframe: 4 },
+                query: KeyframeIdentity {
+                    vehicle: 3,
+                    keyframe: 9,
+                },
+                matched: KeyframeIdentity {
+                    vehicle: 1,
+                    keyframe: 4,
+                },
                 query_from_matched: Isometry3::new(Vector3::x(), Vector3::z() * 0.3),
                 inliers: 80,
-                support: PointSpread::of([Vector3::new(1.0, 2.0, 3.0), Vector3::new(-1.0, 0.0, 4.0)]),
+                support: PointSpread::of([
+                    Vector3::new(1.0, 2.0, 3.0),
+                    Vector3::new(-1.0, 0.0, 4.0),
+                ]),
             }),
         };
         let back = FleetRecord::decode(&l.encode()).unwrap();
         let (RecordBody::Loop(a), RecordBody::Loop(b)) = (&l.body, &back.body) else {
             panic!("kind changed");
         };
-        assert_eq!((a.query, a.matched, a.inliers), (b.query, b.matched, b.inliers));
+        assert_eq!(
+            (a.query, a.matched, a.inliers),
+            (b.query, b.matched, b.inliers)
+        );
         assert_eq!(a.support.count, b.support.count);
         assert!((a.support.scatter - b.support.scatter).norm() < 1e-12);
     }
@@ -714,10 +744,16 @@ mod tests {
     #[test]
     fn malformed_records_name_what_is_wrong() {
         let good = keyframe().encode();
-        assert_eq!(FleetRecord::decode(&good[..5]), Err(FleetRecordError::Short { len: 5 }));
+        assert_eq!(
+            FleetRecord::decode(&good[..5]),
+            Err(FleetRecordError::Short { len: 5 })
+        );
         let mut m = good.clone();
         m[0] = b'X';
-        assert!(matches!(FleetRecord::decode(&m), Err(FleetRecordError::Magic(_))));
+        assert!(matches!(
+            FleetRecord::decode(&m),
+            Err(FleetRecordError::Magic(_))
+        ));
         let mut m = good.clone();
         m[4] = 9;
         assert_eq!(FleetRecord::decode(&m), Err(FleetRecordError::Version(9)));
@@ -730,12 +766,18 @@ mod tests {
         // An oversized one is refused on its length alone.
         let mut big = good[..HEADER_BYTES].to_vec();
         big.resize(HEADER_BYTES + RecordKind::Keyframe.max_body_bytes() + 1, 0);
-        assert!(matches!(FleetRecord::decode(&big), Err(FleetRecordError::TooLong { .. })));
+        assert!(matches!(
+            FleetRecord::decode(&big),
+            Err(FleetRecordError::TooLong { .. })
+        ));
         // A NaN in the pose.
         let mut m = good.clone();
         m[HEADER_BYTES + 26..HEADER_BYTES + 34].copy_from_slice(&f64::NAN.to_le_bytes());
         let e = FleetRecord::decode(&m).unwrap_err().to_string();
-        assert!(e.contains("frame_from_body") && e.contains("not finite"), "{e}");
+        assert!(
+            e.contains("frame_from_body") && e.contains("not finite"),
+            "{e}"
+        );
         // A keypoint outside the image.
         let f = features().encode();
         let mut m = f.clone();

@@ -555,7 +555,11 @@ impl Mission {
             last_end = k.end_s;
         }
         let f = &self.vio.first_frame;
-        if f.origin_m.iter().chain([&f.yaw_deg]).any(|c| !c.is_finite()) {
+        if f.origin_m
+            .iter()
+            .chain([&f.yaw_deg])
+            .any(|c| !c.is_finite())
+        {
             return Err(bad("vio.first_frame", "must be finite numbers".to_string()));
         }
         if let Some(fleet) = &self.fleet {
@@ -582,7 +586,10 @@ impl Mission {
         if !(1..=4).contains(&fleet.vehicles.len()) {
             return Err(bad(
                 "fleet.vehicles",
-                format!("{} vehicles; one to four besides the first", fleet.vehicles.len()),
+                format!(
+                    "{} vehicles; one to four besides the first",
+                    fleet.vehicles.len()
+                ),
             ));
         }
         if !self.kidnaps.is_empty() {
@@ -609,13 +616,21 @@ impl Mission {
             };
             part.validate(file).map_err(|e| match e {
                 MissionError::Invalid { path, message, .. } => bad(
-                    &format!("fleet.vehicles[{i}].{}", path.trim_start_matches("trajectory.")),
+                    &format!(
+                        "fleet.vehicles[{i}].{}",
+                        path.trim_start_matches("trajectory.")
+                    ),
                     message,
                 ),
                 other => other,
             })?;
             let frame = &v.vio_frame;
-            if frame.origin_m.iter().chain([&frame.yaw_deg]).any(|c| !c.is_finite()) {
+            if frame
+                .origin_m
+                .iter()
+                .chain([&frame.yaw_deg])
+                .any(|c| !c.is_finite())
+            {
                 return Err(bad(
                     &format!("fleet.vehicles[{i}].vio_frame"),
                     "must be finite numbers".to_string(),

@@ -7,8 +7,8 @@
 //! `camera.body_*`, and loop poses are moved into the VIO body before they reach the graph.
 
 use std::collections::{HashMap, VecDeque};
-use std::sync::{Arc, Mutex};
 use std::sync::mpsc::{Receiver, Sender};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::ardupilotmega::MavSeverity;
@@ -28,8 +28,8 @@ use crate::pose_graph::worlds::{Merge, MergeLink, NewWorldCause, WorldId};
 use crate::pose_graph::{
     CorrectedKeyframe, Event, FleetAnchors, GraphInput, GraphSolver, Keyframe, LoopMeasurement,
 };
-use relocd_core::fleet::KeyframeIdentity;
 use crate::record::{Item, Recorder};
+use relocd_core::fleet::KeyframeIdentity;
 use relocd_core::params::Params;
 use relocd_core::recorded::{LoopRecord, MergeRecord, Verdict};
 
@@ -846,12 +846,14 @@ impl Records {
                 tracing::info!(%text, "joined a fleet peer's frame");
                 self.events
                     .send(EventKind::Merge, MavSeverity::MAV_SEVERITY_NOTICE, text);
-                self.stats.fleet_joins.push(crate::daemon::stage_stats::FleetJoin {
-                    world: m.world.0,
-                    frame_vehicle: frame.vehicle,
-                    frame_world: frame.world,
-                    t_ns,
-                });
+                self.stats
+                    .fleet_joins
+                    .push(crate::daemon::stage_stats::FleetJoin {
+                        world: m.world.0,
+                        frame_vehicle: frame.vehicle,
+                        frame_world: frame.world,
+                        t_ns,
+                    });
             }
         }
         let record = MergeRecord {

@@ -176,16 +176,13 @@ impl Acceptance {
 
     /// The fleet identity of world `w` of this vehicle: a peer's frame, or this vehicle's own.
     pub(super) fn identity_of(&self, w: WorldId) -> WorldIdentity {
-        self.frames
-            .iter()
-            .find(|(_, world)| **world == w)
-            .map_or(
-                WorldIdentity {
-                    vehicle: self.own,
-                    world: w.0,
-                },
-                |(id, _)| *id,
-            )
+        self.frames.iter().find(|(_, world)| **world == w).map_or(
+            WorldIdentity {
+                vehicle: self.own,
+                world: w.0,
+            },
+            |(id, _)| *id,
+        )
     }
 }
 
@@ -209,7 +206,8 @@ impl RequestBudget {
     pub fn take(&mut self, now: Instant) -> bool {
         let dt = now.saturating_duration_since(self.at);
         self.at = now;
-        self.tokens = (self.tokens + dt.as_secs_f64() * self.rate_per_s).min(self.rate_per_s.max(1.0));
+        self.tokens =
+            (self.tokens + dt.as_secs_f64() * self.rate_per_s).min(self.rate_per_s.max(1.0));
         if self.tokens >= 1.0 {
             self.tokens -= 1.0;
             true
@@ -229,7 +227,11 @@ mod tests {
         let a = Acceptance::new(2, HashSet::from([1, 3]), (10, 2), 100);
         assert_eq!(a.sender(Some(1), 1), Ok(()));
         assert_eq!(a.sender(Some(4), 4), Err(Refusal::Sender), "not a peer");
-        assert_eq!(a.sender(Some(1), 3), Err(Refusal::Sender), "key and record differ");
+        assert_eq!(
+            a.sender(Some(1), 3),
+            Err(Refusal::Sender),
+            "key and record differ"
+        );
         assert_eq!(a.sender(Some(2), 2), Err(Refusal::Sender), "our own id");
         assert_eq!(a.sender(None, 1), Err(Refusal::Sender));
     }
@@ -237,8 +239,14 @@ mod tests {
     #[test]
     fn frames_take_the_kept_worlds_in_order_and_keyframes_once() {
         let mut a = Acceptance::new(2, HashSet::from([1, 3]), (10, 2), 3);
-        let f = |v, w| WorldIdentity { vehicle: v, world: w };
-        let k = |v, i| KeyframeIdentity { vehicle: v, keyframe: i };
+        let f = |v, w| WorldIdentity {
+            vehicle: v,
+            world: w,
+        };
+        let k = |v, i| KeyframeIdentity {
+            vehicle: v,
+            keyframe: i,
+        };
         assert_eq!(a.keyframe(k(1, 0), f(1, 0)), Ok(WorldId(10)));
         assert_eq!(a.keyframe(k(1, 0), f(1, 0)), Err(Refusal::Duplicate));
         assert_eq!(a.keyframe(k(3, 0), f(3, 1)), Ok(WorldId(11)));
@@ -246,7 +254,11 @@ mod tests {
         assert_eq!(a.keyframe(k(1, 1), f(1, 0)), Ok(WorldId(10)));
         assert_eq!(a.keyframe(k(1, 2), f(1, 0)), Err(Refusal::KeyframesFull));
         assert_eq!(a.identity_of(WorldId(11)), f(3, 1));
-        assert_eq!(a.identity_of(WorldId(12)), f(2, 12), "this vehicle's own world");
+        assert_eq!(
+            a.identity_of(WorldId(12)),
+            f(2, 12),
+            "this vehicle's own world"
+        );
     }
 
     #[test]

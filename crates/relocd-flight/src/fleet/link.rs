@@ -78,7 +78,10 @@ fn endpoints(field: &'static str, raw: &str) -> Result<Vec<String>, FleetError> 
         .filter(|s| !s.is_empty())
         .map(String::from)
         .collect();
-    if let Some(bad) = list.iter().find(|e| !e.starts_with("tcp/") || !e[4..].contains(':')) {
+    if let Some(bad) = list
+        .iter()
+        .find(|e| !e.starts_with("tcp/") || !e[4..].contains(':'))
+    {
         return Err(FleetError::Params {
             field,
             why: format!("endpoint {bad:?} is not tcp/HOST:PORT (the fleet runs on TCP only)"),
@@ -93,8 +96,8 @@ fn password_of(user: &str, file: &Path) -> Result<String, FleetError> {
         path: file.display().to_string(),
         why,
     };
-    let text = relocd_core::util::text_file::read_text(file, 64 * 1024)
-        .map_err(|e| bad(e.to_string()))?;
+    let text =
+        relocd_core::util::text_file::read_text(file, 64 * 1024).map_err(|e| bad(e.to_string()))?;
     #[cfg(unix)]
     {
         use std::os::unix::fs::PermissionsExt;
@@ -261,7 +264,9 @@ impl FleetLink {
                 .declare_queryable(format!("{prefix}*"))
                 .callback(move |query| {
                     let key = query.key_expr().as_str().to_string();
-                    let Some(id) = key.strip_prefix(&prefix).and_then(|s| s.parse::<u64>().ok())
+                    let Some(id) = key
+                        .strip_prefix(&prefix)
+                        .and_then(|s| s.parse::<u64>().ok())
                     else {
                         return;
                     };
@@ -564,11 +569,7 @@ impl Taker {
             return self.counters.drop_record("duplicate");
         }
         Counters::add(&self.counters.peer_loops, 1);
-        let _ = self
-            .loops
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .send(l);
+        let _ = self.loops.lock().unwrap_or_else(|p| p.into_inner()).send(l);
     }
 
     fn keyframe(&self, sender: u16, k: KeyframeRecord) {

@@ -76,7 +76,10 @@ mod tests {
         let id = peer_graph_id(k);
         assert_eq!(peer_of_graph_id(id), Some(k));
         assert_eq!(peer_of_graph_id(12), None);
-        assert_eq!(peer_of_graph_id(crate::daemon::map::prior_graph_id(5)), None);
+        assert_eq!(
+            peer_of_graph_id(crate::daemon::map::prior_graph_id(5)),
+            None
+        );
         assert!(id & (1 << 62) == 0);
     }
 }

@@ -21,9 +21,7 @@ use nalgebra::Isometry3;
 use super::link::{FleetLink, PeerEnds, PeerKeyframe};
 use super::{FleetCounts, FleetError, peer_graph_id};
 use crate::geometry::{KeyframeFeatures, RectifiedCamera};
-use crate::map_store::{
-    MapCorrection, MapKeyframe, MapLoop, MapStore, MapWorld, WriteBatch,
-};
+use crate::map_store::{MapCorrection, MapKeyframe, MapLoop, MapStore, MapWorld, WriteBatch};
 use crate::pose_graph::worlds::WorldId;
 use crate::pose_graph::{FleetAnchors, Keyframe, LoopMeasurement, PoseGraph};
 use relocd_core::fleet::{KeyframeIdentity, LoopRecord, WorldIdentity};
@@ -193,7 +191,11 @@ impl Station {
                 Ok(f) if same_camera(f.camera(), &self.config.camera) => self.hold(k, f),
                 Ok(_) => {
                     self.summary.keyframes_other_camera += 1;
-                    tracing::warn!(vehicle = k.id.vehicle, keyframe = k.id.keyframe, "station: features in another camera than the map's; keyframe left out");
+                    tracing::warn!(
+                        vehicle = k.id.vehicle,
+                        keyframe = k.id.keyframe,
+                        "station: features in another camera than the map's; keyframe left out"
+                    );
                 }
                 Err(e) if tries + 1 < FETCH_TRIES => {
                     tracing::debug!(error = %e, "station: features not fetched yet");

@@ -203,11 +203,13 @@ impl PoseGraph {
         if let Some(f) = self.fleet
             && self.worlds.cause(w) != Some(NewWorldCause::FleetFrame)
         {
-            self.worlds
-                .set_anchor_key(w, f.key(relocd_core::fleet::WorldIdentity {
+            self.worlds.set_anchor_key(
+                w,
+                f.key(relocd_core::fleet::WorldIdentity {
                     vehicle: f.vehicle,
                     world: w.0,
-                }))?;
+                }),
+            )?;
         }
         Ok(())
     }

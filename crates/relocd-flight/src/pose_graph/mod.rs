@@ -260,3 +260,35 @@ pub struct CorrectedKeyframe {
     pub reference: WorldId,
     pub ref_from_body: Isometry3<f64>,
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use relocd_core::fleet::WorldIdentity;
+
+    fn id(vehicle: u16, world: u32) -> WorldIdentity {
+        WorldIdentity { vehicle, world }
+    }
+
+    #[test]
+    fn fleet_keys_rank_by_identity_or_put_peers_last() {
+        let fleet = FleetAnchors {
+            vehicle: 2,
+            frames: 4,
+            peers_last: false,
+        };
+        // `fleet`: vehicle 1's frame anchors vehicle 2's worlds, vehicle 3's does not.
+        assert!(fleet.peer_key(id(1, 9)) < fleet.key(id(2, 4)));
+        assert!(fleet.peer_key(id(3, 0)) > fleet.key(id(2, 4)));
+        // A peer's keyframes announced in one of this vehicle's own frames join that world.
+        assert!(fleet.peer_key(id(2, 4)) > fleet.key(id(2, 4)));
+        assert!(fleet.peer_key(id(2, 4)) > fleet.peer_key(id(3, 0)));
+        // `own`: every peer's frame ranks after this vehicle's worlds.
+        let own = FleetAnchors {
+            peers_last: true,
+            ..fleet
+        };
+        assert!(own.peer_key(id(1, 0)) > own.key(id(2, 100)));
+        assert!(own.peer_key(id(1, 0)) < own.peer_key(id(3, 0)));
+    }
+}

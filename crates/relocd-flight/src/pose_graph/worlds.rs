@@ -407,8 +407,15 @@ mod tests {
         let m = w.link(WorldId(1), WorldId(2), t, (3, 4)).unwrap();
         let moved: Vec<_> = m.iter().map(|m| m.world).collect();
         assert_eq!(moved, vec![WorldId(0), WorldId(1)]);
-        assert!(m.iter().all(|m| m.reference == WorldId(2) && m.previous_reference == WorldId(0)));
+        assert!(
+            m.iter()
+                .all(|m| m.reference == WorldId(2) && m.previous_reference == WorldId(0))
+        );
         assert_eq!(w.reference(WorldId(0)), Ok(WorldId(2)));
-        assert_eq!(w.set_anchor_key(WorldId(0), 0), Ok(false), "joined: its key stays");
+        assert_eq!(
+            w.set_anchor_key(WorldId(0), 0),
+            Ok(false),
+            "joined: its key stays"
+        );
     }
 }

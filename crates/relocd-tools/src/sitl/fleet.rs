@@ -96,7 +96,11 @@ fn write_credentials(out: &Path, ids: &[u8]) -> Result<PathBuf, SitlError> {
         seed[..8].try_into().unwrap_or_default(),
     ));
     let mut text = String::new();
-    for user in ids.iter().map(|id| user_of(*id)).chain(["station".to_string()]) {
+    for user in ids
+        .iter()
+        .map(|id| user_of(*id))
+        .chain(["station".to_string()])
+    {
         let password: String = (0..24)
             .map(|_| char::from(b'a' + (rng.uniform() * 26.0) as u8 % 26))
             .collect();
@@ -307,7 +311,10 @@ pub fn run(
     print: &(dyn Fn(&str) + Sync),
 ) -> Result<FleetReport, SitlError> {
     let Some(fleet) = &mission.fleet else {
-        return Err(SitlError::Setup(format!("{} is not a fleet mission", mission.name)));
+        return Err(SitlError::Setup(format!(
+            "{} is not a fleet mission",
+            mission.name
+        )));
     };
     let out = &options.out;
     std::fs::create_dir_all(out).map_err(io("creating", out))?;
@@ -320,14 +327,21 @@ pub fn run(
             v.id,
             seq.root.display(),
             seq.frames.len(),
-            if seq.rendered_now { " (rendered now)" } else { "" }
+            if seq.rendered_now {
+                " (rendered now)"
+            } else {
+                ""
+            }
         ));
         let vio = sequence::vio_poses(&v.mission, &seq)?;
         flights.push((seq, vio));
     }
     let ids: Vec<u8> = list.iter().map(|v| v.id).collect();
     let credentials = write_credentials(out, &ids)?;
-    let ports: Vec<u16> = list.iter().map(|_| free_tcp_port()).collect::<Result<_, _>>()?;
+    let ports: Vec<u16> = list
+        .iter()
+        .map(|_| free_tcp_port())
+        .collect::<Result<_, _>>()?;
     let clock = FleetClock::new(list.len());
     let seats: Vec<Seat> = (0..list.len())
         .map(|i| Seat {
@@ -448,7 +462,8 @@ fn station_process(
     (ports, ids): (&[u16], &[u8]),
     credentials: &Path,
 ) -> Result<StationProcess, SitlError> {
-    let dir = std::path::absolute(options.out.join("station")).map_err(io("resolving", &options.out))?;
+    let dir =
+        std::path::absolute(options.out.join("station")).map_err(io("resolving", &options.out))?;
     if dir.exists() {
         std::fs::remove_dir_all(&dir).map_err(io("clearing", &dir))?;
     }
@@ -490,7 +505,11 @@ fn station_figures(s: &StationProcess, fleet: &FleetFigures) -> Result<StationFi
     Ok(StationFigures {
         map_file: s.map.display().to_string(),
         map_keyframes: info.keyframes,
-        keyframes_announced: fleet.per_vehicle.values().map(|v| v.keyframes_announced).sum(),
+        keyframes_announced: fleet
+            .per_vehicle
+            .values()
+            .map(|v| v.keyframes_announced)
+            .sum(),
         map_keyframes_in_anchor_frame: info.keyframes_in_map,
         map_loops: info.loops,
         runs: s.runs,
@@ -553,8 +572,14 @@ fn prior_map_flight(
     let relocalized = map_stats.relocalized_t_ns;
     let ate_in_map_m = match relocalized {
         Some(t) => {
-            let e = super::report::output_errors_after(&record, t, truth_from_anchor, options.realtime)?;
-            (!e.is_empty()).then(|| (e.iter().map(|(_, e)| e * e).sum::<f64>() / e.len() as f64).sqrt())
+            let e = super::report::output_errors_after(
+                &record,
+                t,
+                truth_from_anchor,
+                options.realtime,
+            )?;
+            (!e.is_empty())
+                .then(|| (e.iter().map(|(_, e)| e * e).sum::<f64>() / e.len() as f64).sqrt())
         }
         None => None,
     };
@@ -641,7 +666,10 @@ fn figures(
                         .map(|(_, e)| *e)
                         .collect();
                     early.sort_by(f64::total_cmp);
-                    if early.get(early.len() / 2).is_some_and(|m| *m > FALSE_JOIN_M) {
+                    if early
+                        .get(early.len() / 2)
+                        .is_some_and(|m| *m > FALSE_JOIN_M)
+                    {
                         vf.false_joins += 1;
                     }
                 }
@@ -741,10 +769,22 @@ pub fn negatives(
     print: &(dyn Fn(&str) + Sync),
 ) -> Result<NegativesReport, SitlError> {
     let lap = |x0: f64| -> Vec<relocd_core::mission::Waypoint> {
-        [(0.0, [x0, 3.0, 1.3], 180.0), (3.0, [x0, 1.8, 1.4], 250.0), (6.0, [x0 + 1.5, 2.0, 1.5], 330.0), (9.0, [x0 + 1.8, 3.8, 1.4], 60.0), (12.0, [x0 + 0.5, 4.2, 1.3], 140.0)]
-            .into_iter()
-            .map(|(t_s, position_m, yaw_deg)| relocd_core::mission::Waypoint { t_s, position_m, yaw_deg })
-            .collect()
+        [
+            (0.0, [x0, 3.0, 1.3], 180.0),
+            (3.0, [x0, 1.8, 1.4], 250.0),
+            (6.0, [x0 + 1.5, 2.0, 1.5], 330.0),
+            (9.0, [x0 + 1.8, 3.8, 1.4], 60.0),
+            (12.0, [x0 + 0.5, 4.2, 1.3], 140.0),
+        ]
+        .into_iter()
+        .map(
+            |(t_s, position_m, yaw_deg)| relocd_core::mission::Waypoint {
+                t_s,
+                position_m,
+                yaw_deg,
+            },
+        )
+        .collect()
     };
     let mut report = NegativesReport {
         pairs,
@@ -795,8 +835,18 @@ pub fn negatives(
         let r = run(&mission, &opts, (cache, textures), &|_| {})?;
         let joins: u64 = r.fleet.per_vehicle.values().map(|v| v.merges).sum();
         report.joins += joins;
-        report.peer_keyframes += r.fleet.per_vehicle.values().map(|v| v.peer_keyframes).sum::<u64>();
-        report.feature_requests += r.fleet.per_vehicle.values().map(|v| v.feature_requests).sum::<u64>();
+        report.peer_keyframes += r
+            .fleet
+            .per_vehicle
+            .values()
+            .map(|v| v.peer_keyframes)
+            .sum::<u64>();
+        report.feature_requests += r
+            .fleet
+            .per_vehicle
+            .values()
+            .map(|v| v.feature_requests)
+            .sum::<u64>();
         report.per_pair.push((a, b, joins));
         print(&format!(
             "fleet negatives {}/{pairs}: rooms {a} and {b}, {joins} joins",

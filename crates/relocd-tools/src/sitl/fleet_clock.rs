@@ -188,7 +188,10 @@ mod tests {
         });
         let t = Instant::now();
         a.at(1.0, &mut ok).unwrap();
-        assert!(t.elapsed() >= Duration::from_millis(90), "waited for vehicle 2");
+        assert!(
+            t.elapsed() >= Duration::from_millis(90),
+            "waited for vehicle 2"
+        );
         behind.join().unwrap();
         a.landed();
         assert_eq!(clock.slowest(), None);
@@ -196,4 +199,3 @@ mod tests {
         a.wait_for_all(&mut ok).unwrap();
     }
 }
-
