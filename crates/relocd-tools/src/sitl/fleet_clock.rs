@@ -115,13 +115,19 @@ impl Seat {
         f.credentials_file = self.credentials.display().to_string();
     }
 
-    /// Before the sample at mission time `t_s`: waits for the vehicles behind.
+    /// Before the sample at mission time `t_s`: tells the clock, and in lockstep (`wait`)
+    /// waits for the vehicles behind. A paced replay keeps to the wall clock instead, but its
+    /// time still moves the clock, which the station's off window follows.
     pub fn at(
         &self,
         t_s: f64,
+        wait: bool,
         poll: &mut dyn FnMut() -> Result<(), SitlError>,
     ) -> Result<(), SitlError> {
         self.clock.set(self.index, Some(t_s));
+        if !wait {
+            return Ok(());
+        }
         let (me, slack) = (self.index, self.clock.slack_s);
         self.clock.wait(
             |c| {
@@ -180,14 +186,14 @@ mod tests {
         };
         let (a, b) = (seat(0), seat(1));
         let mut ok = || Ok(());
-        a.at(0.05, &mut ok).unwrap();
+        a.at(0.05, true, &mut ok).unwrap();
         let behind = std::thread::spawn(move || {
             std::thread::sleep(Duration::from_millis(100));
-            b.at(0.9, &mut || Ok(())).unwrap();
+            b.at(0.9, true, &mut || Ok(())).unwrap();
             b.landed();
         });
         let t = Instant::now();
-        a.at(1.0, &mut ok).unwrap();
+        a.at(1.0, true, &mut ok).unwrap();
         assert!(
             t.elapsed() >= Duration::from_millis(90),
             "waited for vehicle 2"

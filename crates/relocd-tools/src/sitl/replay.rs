@@ -441,10 +441,10 @@ fn publish_flight(
             print(&format!("replay: {t_s:.1} s: daemon started again"));
             (daemon_vio, daemon_kf, off) = (0, 0, false);
         }
-        // Paced replays keep to the wall clock, and so to each other; a lockstep one keeps to
+        // Paced replays keep to the wall clock, and so to each other; a lockstep one waits on
         // the fleet's clock.
-        if let Some(seat) = options.fleet.as_ref().filter(|_| !options.paced()) {
-            seat.at(t_s, &mut || daemon.poll().map(|_| ()))?;
+        if let Some(seat) = &options.fleet {
+            seat.at(t_s, !options.paced(), &mut || daemon.poll().map(|_| ()))?;
         }
         if options.paced() {
             let due = Duration::from_nanos((frame.t_ns - t_first).max(0) as u64);
