@@ -6,8 +6,6 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::Context;
 use clap::Subcommand;
@@ -32,24 +30,8 @@ pub fn command(action: BridgeAction) -> anyhow::Result<ExitCode> {
     let params = Params::load(&file)
         .with_context(|| format!("loading parameters from {}", file.display()))?;
     tracing::info!(file = %file.display(), "parameters");
-    let stop = Arc::new(AtomicBool::new(false));
-    let flag = stop.clone();
-    // The bridge loop is synchronous (mio); a small runtime thread turns signals into the flag.
-    let signals = std::thread::Builder::new()
-        .name("signals".into())
-        .spawn(move || {
-            if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-                .enable_all()
-                .build()
-            {
-                rt.block_on(super::run::wait_for_signal());
-            }
-            tracing::info!("shutting down");
-            flag.store(true, Ordering::Relaxed);
-        })
-        .context("starting the signal thread")?;
+    let stop = super::run::stop_on_signal()?;
     let counters = relocd_flight::ros2::dds::run(&params, &stop).context("relocd bridge ros2")?;
-    drop(signals);
     println!("{}", serde_json::to_string(&counters)?);
     Ok(ExitCode::SUCCESS)
 }

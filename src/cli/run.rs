@@ -217,6 +217,27 @@ fn create_private_dir(dir: &std::path::Path) -> anyhow::Result<()> {
         .with_context(|| format!("creating the state folder {}", dir.display()))
 }
 
+/// A flag that a small runtime thread sets at SIGINT or SIGTERM, for a command whose loop is
+/// synchronous (`relocd bridge ros2`, `relocd station`).
+pub fn stop_on_signal() -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    std::thread::Builder::new()
+        .name("signals".into())
+        .spawn(move || {
+            if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+            {
+                rt.block_on(wait_for_signal());
+            }
+            tracing::info!("shutting down");
+            flag.store(true, std::sync::atomic::Ordering::Relaxed);
+        })
+        .context("starting the signal thread")?;
+    Ok(stop)
+}
+
 /// SIGINT or SIGTERM (what systemd and Ctrl-C send).
 pub async fn wait_for_signal() {
     use tokio::signal::unix::{SignalKind, signal};

@@ -3,8 +3,6 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use anyhow::Context;
@@ -52,21 +50,7 @@ pub fn command(params: Option<PathBuf>, state_dir: Option<PathBuf>) -> anyhow::R
     let calibration_from_vio =
         relocd_flight::geometry::calibration::vio_body_from_calibration(&params.camera).inverse();
     tracing::info!(file = %map.display(), "station map");
-    let stop = Arc::new(AtomicBool::new(false));
-    let flag = stop.clone();
-    let signals = std::thread::Builder::new()
-        .name("signals".into())
-        .spawn(move || {
-            if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-                .enable_all()
-                .build()
-            {
-                rt.block_on(super::run::wait_for_signal());
-            }
-            tracing::info!("shutting down");
-            flag.store(true, Ordering::Relaxed);
-        })
-        .context("starting the signal thread")?;
+    let stop = super::run::stop_on_signal()?;
     let config = StationConfig {
         write_period: Duration::from_secs_f64(params.fleet.station_write_s),
         params,
@@ -76,7 +60,6 @@ pub fn command(params: Option<PathBuf>, state_dir: Option<PathBuf>) -> anyhow::R
         calibration_from_vio,
     };
     let summary = run_station(config, &stop).context("relocd station")?;
-    drop(signals);
     println!("{}", serde_json::to_string(&summary)?);
     Ok(ExitCode::SUCCESS)
 }
