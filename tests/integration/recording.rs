@@ -36,7 +36,7 @@ fn os(s: &str) -> &std::ffi::OsStr {
 
 /// `relocd sitl --recording`: a lockstep replay, holding two [`common::cpu`] cores.
 fn replay(recording: &Path, out: &Path, params: Option<&Path>) -> Result<Value, String> {
-    let _cpu = common::cpu(0.7, 40);
+    let _cpu = common::cpu(0.7, 20);
     let mut args = vec![
         os("sitl"),
         os("--json"),

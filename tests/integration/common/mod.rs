@@ -173,6 +173,11 @@ fn capacity_tenths() -> u32 {
     10 * std::thread::available_parallelism().map_or(2, |n| n.get() as u32)
 }
 
+/// Tenths of a core by which a test that does not take the whole machine may overrun it. The
+/// shares are averages and mostly 0.6 or more: without this, the 0.3 or 0.5 left beside a long
+/// test stays idle for its whole length.
+const CPU_SLACK: u32 = 2;
+
 /// The first grant waits this long after the first request, so that the tests the harness starts
 /// together are all queued and the longest of them goes first.
 const CPU_GATHER: std::time::Duration = std::time::Duration::from_millis(1500);
@@ -223,17 +228,18 @@ pub fn cpu(cores: f64, expected_s: u32) -> CpuGuard {
     st.waiting.push(me);
     loop {
         let now = std::time::Instant::now();
-        let free = capacity_tenths() - st.busy_tenths;
+        let (busy, cap) = (st.busy_tenths, capacity_tenths());
+        let fits =
+            |w: &(u32, u32)| busy + w.1 <= cap || (w.1 < cap && busy + w.1 <= cap + CPU_SLACK);
         // Longest first among the waiters that fit now; a wider one that does not fit yet
         // does not keep the free cores idle.
         let first = st
             .waiting
             .iter()
-            .filter(|w| w.1 <= free)
+            .filter(|w| fits(w))
             .max_by_key(|w| w.0)
             .copied();
-        if now >= gather_until && first.is_some_and(|f| f.0 == me.0 && f.1 <= free) && want <= free
-        {
+        if now >= gather_until && first.is_some_and(|f| f.0 == me.0) && fits(&me) {
             break;
         }
         let wait = gather_until.saturating_duration_since(now);
@@ -299,7 +305,8 @@ pub fn default_mission() -> &'static (PathBuf, serde_json::Value) {
             }
         }
         let out = tmp.join(format!("default-mission-{}", std::process::id()));
-        let _cpu = cpu(0.7, 60);
+        // Several tests wait on this run: it goes before tests of its own length.
+        let _cpu = cpu(0.7, 200);
         let report = sitl_report("missions/default.yaml", &out, &[]);
         (out, report)
     })
