@@ -77,7 +77,7 @@ fn fused_after(ev: &[EvArrival], end_us: i64, after_us: i64) -> usize {
 
 #[test]
 fn a_pose_stamped_in_the_autopilots_clock_lands_the_offset_late_once_px4_converged() {
-    let _cpu = common::cpu(0.2, 57);
+    let _cpu = common::cpu(0.2);
     let dir = tempfile::tempdir().expect("tempdir");
     let port = common::free_port();
     let peer = Px4Peer::start(port, &dir.path().join("flight.tlog"), EvNoise::default())

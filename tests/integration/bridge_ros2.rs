@@ -59,7 +59,7 @@ fn the_default_mission_through_ros2_and_as_a_bag_gets_the_worlds_and_merges_of_t
 {
     let dir = tempfile::tempdir().expect("tempdir");
     let ros = {
-        let _cpu = common::cpu(0.6, 120);
+        let _cpu = common::cpu(0.6);
         let out = dir.path().join("ros2");
         common::sitl_report("missions/default.yaml", &out, &["--input", "ros2"])
     };
@@ -103,7 +103,7 @@ fn the_default_mission_through_ros2_and_as_a_bag_gets_the_worlds_and_merges_of_t
     // DDS's CDR), replayed with `relocd sitl --bag`: the same worlds and merges.
     let p = Params::load(&out.join("params.yaml")).expect("params.yaml");
     let bag = dir.path().join("flight.mcap");
-    let _writer_cpu = common::cpu(1.0, 35);
+    let _writer_cpu = common::cpu(1.0);
     let status = Command::new(common::venv_python())
         .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl/ros2_bag_writer.py"))
         .arg(out.join("ros2_feed.csv"))
@@ -176,7 +176,7 @@ fn the_default_mission_through_ros2_and_as_a_bag_gets_the_worlds_and_merges_of_t
 
 /// `relocd sitl --bag`: a lockstep replay, holding two [`common::cpu`] cores.
 fn bag_replay(bag: &Path, params: &Path, out: &Path) -> Value {
-    let _cpu = common::cpu(0.7, 18);
+    let _cpu = common::cpu(0.7);
     let o = relocd()
         .args(["sitl", "--json", "--bag"])
         .arg(bag)
@@ -473,7 +473,7 @@ fn a_bag_whose_every_message_is_refused_fails_and_names_the_schemas() {
     assert!(status.success());
     let params = dir.path().join("params.yaml");
     std::fs::write(&params, "{}\n").expect("params");
-    let _cpu = common::cpu(0.7, 2);
+    let _cpu = common::cpu(0.7);
     let o = relocd()
         .args(["sitl", "--bag"])
         .arg(&bag)

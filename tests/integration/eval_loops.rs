@@ -57,7 +57,7 @@ fn replace_line(file: &Path, line: usize, with: &str) -> String {
 
 #[test]
 fn eval_loops_finds_the_revisit_of_a_rendered_loop_and_names_bad_lines() {
-    let _cpu = common::cpu(1.0, 7);
+    let _cpu = common::cpu(1.0);
     let models = common::build_models(&["netvlad_512"]);
     let dir = tempfile::tempdir().expect("temporary folder");
     let mission = Mission::parse(LOOP_MISSION, Path::new("loop.yaml")).expect("mission");

@@ -28,7 +28,7 @@ fn vehicle_2_joins_vehicle_1s_frame_and_the_station_map_holds_both_and_relocaliz
     let dir = tempfile::tempdir().expect("tempdir");
     let r = {
         // Two daemons, two PX4 models and a station in real time.
-        let _cpu = common::cpu(1.5, 140);
+        let _cpu = common::cpu(1.5);
         common::sitl_report("missions/fleet.yaml", &dir.path().join("fleet"), &[])
     };
     let fleet = &r["fleet"];
@@ -135,7 +135,7 @@ fn a_python_zenoh_peer_decodes_relocds_records_and_nothing_it_forges_gets_in() {
     .expect("credentials");
     std::fs::set_permissions(&credentials, std::fs::Permissions::from_mode(0o600)).expect("chmod");
     let mission = vehicle_mission(dir.path(), port, &credentials);
-    let _cpu = common::cpu(1.0, 26);
+    let _cpu = common::cpu(1.0);
     let out = dir.path().join("run");
     let sitl = Command::new(env!("CARGO_BIN_EXE_relocd"))
         .current_dir(env!("CARGO_MANIFEST_DIR"))
@@ -286,8 +286,7 @@ fn a_python_zenoh_peer_decodes_relocds_records_and_nothing_it_forges_gets_in() {
 #[test]
 fn ten_pairs_of_vehicles_flying_different_rooms_never_join() {
     let dir = tempfile::tempdir().expect("tempdir");
-    // One core: `time relocd eval fleet-negatives --pairs 10` took 7 min 20 s of CPU in 7 min 8 s.
-    let _cpu = common::cpu(1.0, 370);
+    let _cpu = common::cpu(1.5);
     let out = Command::new(env!("CARGO_BIN_EXE_relocd"))
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .args([

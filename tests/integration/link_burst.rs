@@ -10,7 +10,7 @@ use std::time::Duration;
 
 #[test]
 fn a_burst_of_400_parameter_sets_gets_400_replies_and_poses_keep_flowing() {
-    let _cpu = common::cpu(2.0, 15);
+    let _cpu = common::cpu(2.0);
     let (_dir, port, service, params) = rig("burst", "udpout", "");
     let actions = r#"[
         {"at_s": 1.0, "do": "burst", "n": 400, "id": "PR_THRESHOLD", "value": 0.7, "src": [255, 190]}

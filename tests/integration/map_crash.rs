@@ -128,7 +128,7 @@ fn stored_keyframes(map: &Path) -> Vec<u64> {
 #[test]
 fn sigkill_at_random_moments_never_corrupts_the_map_or_loses_more_than_a_second() {
     let Some(mav0) = micro() else { return };
-    let _cpu = common::cpu(0.6, 60);
+    let _cpu = common::cpu(0.6);
     let frames = Arc::new(stereo_frames(&mav0).expect("the micro sequence's frames"));
     let dir = tempfile::tempdir().expect("tmp");
     let map = dir.path().join("map.relocd");
@@ -213,7 +213,7 @@ fn sigkill_at_random_moments_never_corrupts_the_map_or_loses_more_than_a_second(
 #[test]
 fn a_damaged_map_stops_the_daemon_or_is_set_aside_and_never_written() {
     let Some(mav0) = micro() else { return };
-    let _cpu = common::cpu(0.6, 11);
+    let _cpu = common::cpu(0.6);
     let frames = Arc::new(stereo_frames(&mav0).expect("the micro sequence's frames"));
     let dir = tempfile::tempdir().expect("tmp");
     let map = dir.path().join("map.relocd");

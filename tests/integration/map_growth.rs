@@ -10,8 +10,7 @@ use crate::common;
 fn ten_minutes_of_circling_grow_the_map_by_at_most_a_tenth_after_minute_two() {
     let dir = tempfile::tempdir().expect("tempdir");
     let r = {
-        // A lockstep replay of the default room, like the default mission's (0.6 of a core).
-        let _cpu = common::cpu(0.7, 410);
+        let _cpu = common::cpu(1.0);
         common::sitl_report(
             "missions/circling.yaml",
             &dir.path().join("circling"),
@@ -64,7 +63,7 @@ fn two_flights(dir: &std::path::Path, compact: bool) -> Value {
 fn a_map_compacted_between_flights_relocalizes_the_next_as_fast_as_the_full_map() {
     let dir = tempfile::tempdir().expect("tempdir");
     let (full, compacted) = {
-        let _cpu = common::cpu(0.7, 80);
+        let _cpu = common::cpu(0.7);
         (
             two_flights(dir.path(), false),
             two_flights(dir.path(), true),

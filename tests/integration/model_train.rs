@@ -109,7 +109,7 @@ fn view_overlap_makes_turned_views_positives_and_opposite_walls_negatives() {
 
 #[test]
 fn tiny_training_run_lowers_the_all_pair_loss_and_exports_the_onnx_contract() {
-    let _cpu = common::cpu(1.0, 13);
+    let _cpu = common::cpu(1.0);
     let dir = tempfile::tempdir().expect("temporary folder");
     let config = dir.path().join("tiny.toml");
     std::fs::write(&config, tiny_config(dir.path())).expect("write config");

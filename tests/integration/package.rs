@@ -162,7 +162,7 @@ fn the_package_installs_and_runs_from_its_own_files_with_no_checkout() {
         "run the tests with --release (README), so that the packaged binary is the tested one"
     );
     // cargo-deb, dpkg-deb and a replay through the installed daemon.
-    let _cpu = common::cpu(1.5, 60);
+    let _cpu = common::cpu(1.5);
     let tmp = tempfile::tempdir().unwrap();
     let deb = tmp.path().join("relocd.deb");
     let built = Command::new("cargo")

@@ -36,7 +36,7 @@ fn os(s: &str) -> &std::ffi::OsStr {
 
 /// `relocd sitl --recording`: a lockstep replay, holding two [`common::cpu`] cores.
 fn replay(recording: &Path, out: &Path, params: Option<&Path>) -> Result<Value, String> {
-    let _cpu = common::cpu(0.7, 20);
+    let _cpu = common::cpu(0.7);
     let mut args = vec![
         os("sitl"),
         os("--json"),
@@ -72,7 +72,7 @@ fn a_recorded_flight_validates_independently_and_replays_to_the_same_loops_and_m
     let live_out = dir.path().join("live");
     // A live flight: in real time, the daemon's stages as unsynchronised as on a vehicle.
     let live = {
-        let _cpu = common::cpu(0.3, 190);
+        let _cpu = common::cpu(0.3);
         run(&[
             os("sitl"),
             os("missions/default.yaml"),

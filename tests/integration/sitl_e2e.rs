@@ -84,7 +84,7 @@ fn default_mission_repeats_exactly_in_deterministic_mode() {
     // wall clock instead, so its figures differ a little from run to run).
     let dir = tempfile::tempdir().expect("tempdir");
     let (first, second) = {
-        let _cpu = common::cpu(0.7, 45);
+        let _cpu = common::cpu(0.7);
         let run = |name: &str| {
             common::sitl_report(
                 "missions/default.yaml",
@@ -119,7 +119,7 @@ fn a_second_flight_relocalizes_into_the_first_flights_map() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("two");
     let r = {
-        let _cpu = common::cpu(0.7, 40);
+        let _cpu = common::cpu(0.7);
         common::sitl_report("missions/two_flights.yaml", &out, &[])
     };
     let f = |k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k} in {r}"));

@@ -146,26 +146,17 @@ pub fn thread_policies(pid: u32) -> Vec<(String, u32, u32)> {
     out
 }
 
-/// Cores of this machine that tests may keep busy at once, in tenths, and the tests waiting for
-/// them: [`cpu`] hands them out, so that replays, renders and model runs do not oversubscribe the
-/// cores while the tests that mostly wait (links, timeouts, the service manager) run beside them
-/// on more test threads (`.cargo/config.toml` sets `RUST_TEST_THREADS`).
+/// Cores of this machine that tests may keep busy at once, in tenths: [`cpu`] hands them out,
+/// so that replays, renders and model runs do not oversubscribe the cores while the tests that
+/// mostly wait (links, timeouts, the service manager) run beside them on more test threads
+/// (`.cargo/config.toml` sets `RUST_TEST_THREADS`).
 struct CpuSlots {
-    state: std::sync::Mutex<CpuState>,
+    busy_tenths: std::sync::Mutex<u32>,
     freed: std::sync::Condvar,
 }
 
-struct CpuState {
-    busy_tenths: u32,
-    /// (expected seconds, tenths wanted) of every test waiting in [`cpu`].
-    waiting: Vec<(u32, u32)>,
-}
-
 static CPU_SLOTS: CpuSlots = CpuSlots {
-    state: std::sync::Mutex::new(CpuState {
-        busy_tenths: 0,
-        waiting: Vec::new(),
-    }),
+    busy_tenths: std::sync::Mutex::new(0),
     freed: std::sync::Condvar::new(),
 };
 
@@ -173,18 +164,9 @@ fn capacity_tenths() -> u32 {
     10 * std::thread::available_parallelism().map_or(2, |n| n.get() as u32)
 }
 
-/// Tenths of a core by which a test that does not take the whole machine may overrun it. The
-/// shares are averages and mostly 0.6 or more: without this, the 0.3 or 0.5 left beside a long
-/// test stays idle for its whole length.
-const CPU_SLACK: u32 = 2;
-
-/// The first grant waits this long after the first request, so that the tests the harness starts
-/// together are all queued and the longest of them goes first.
-const CPU_GATHER: std::time::Duration = std::time::Duration::from_millis(1500);
-
 /// Cores held by a test until it is dropped (also when the test panics). On drop it writes how
-/// long it waited and held them to the harness's stderr (past the output capture), so that CI
-/// logs show which test a slow run spent its time in.
+/// long it waited for them and held them to the harness's stderr (past the output capture), so
+/// that a CI log shows which test a slow run spent its time in.
 pub struct CpuGuard {
     tenths: u32,
     asked: std::time::Instant,
@@ -194,13 +176,16 @@ pub struct CpuGuard {
 impl Drop for CpuGuard {
     fn drop(&mut self) {
         {
-            let mut st = CPU_SLOTS.state.lock().unwrap_or_else(|p| p.into_inner());
-            st.busy_tenths -= self.tenths;
+            let mut busy = CPU_SLOTS
+                .busy_tenths
+                .lock()
+                .unwrap_or_else(|p| p.into_inner());
+            *busy -= self.tenths;
         }
         CPU_SLOTS.freed.notify_all();
-        let name = std::thread::current().name().unwrap_or("?").to_string();
         let line = format!(
-            "cpu: {name}: {:.1} cores held {:.0} s after waiting {:.0} s\n",
+            "cpu: {}: {:.1} cores held {:.0} s after waiting {:.0} s\n",
+            std::thread::current().name().unwrap_or("?"),
             f64::from(self.tenths) / 10.0,
             self.granted.elapsed().as_secs_f64(),
             (self.granted - self.asked).as_secs_f64()
@@ -214,51 +199,20 @@ impl Drop for CpuGuard {
 /// them first (figures from `/usr/bin/time` over the command: the default mission's lockstep
 /// replay takes 0.6 of a core, its real-time replay 0.1, through the ROS 2 bridge 0.55). More
 /// than the machine has is taken as all of it.
-///
-/// `expected_s` is about how long the rest of the test takes on two free cores (the `cpu:`
-/// lines of a test run). Of the tests waiting, the one with the most left to do that fits goes
-/// first: started last, a long test would end the run alone.
-pub fn cpu(cores: f64, expected_s: u32) -> CpuGuard {
-    static FIRST_ASK: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
+pub fn cpu(cores: f64) -> CpuGuard {
     let asked = std::time::Instant::now();
-    let gather_until = *FIRST_ASK.get_or_init(|| asked) + CPU_GATHER;
     let want = ((cores * 10.0).round() as u32).clamp(1, capacity_tenths());
-    let me = (expected_s, want);
-    let mut st = CPU_SLOTS.state.lock().unwrap_or_else(|p| p.into_inner());
-    st.waiting.push(me);
-    loop {
-        let now = std::time::Instant::now();
-        let (busy, cap) = (st.busy_tenths, capacity_tenths());
-        let fits =
-            |w: &(u32, u32)| busy + w.1 <= cap || (w.1 < cap && busy + w.1 <= cap + CPU_SLACK);
-        // Longest first among the waiters that fit now; a wider one that does not fit yet
-        // does not keep the free cores idle.
-        let first = st
-            .waiting
-            .iter()
-            .filter(|w| fits(w))
-            .max_by_key(|w| w.0)
-            .copied();
-        if now >= gather_until && first.is_some_and(|f| f.0 == me.0) && fits(&me) {
-            break;
-        }
-        let wait = gather_until.saturating_duration_since(now);
-        st = if wait.is_zero() {
-            CPU_SLOTS.freed.wait(st).unwrap_or_else(|p| p.into_inner())
-        } else {
-            CPU_SLOTS
-                .freed
-                .wait_timeout(st, wait)
-                .unwrap_or_else(|p| p.into_inner())
-                .0
-        };
+    let mut busy = CPU_SLOTS
+        .busy_tenths
+        .lock()
+        .unwrap_or_else(|p| p.into_inner());
+    while *busy + want > capacity_tenths() {
+        busy = CPU_SLOTS
+            .freed
+            .wait(busy)
+            .unwrap_or_else(|p| p.into_inner());
     }
-    let i = st.waiting.iter().position(|w| *w == me).unwrap_or(0);
-    st.waiting.swap_remove(i);
-    st.busy_tenths += want;
-    drop(st);
-    // The others re-check: what is left may fit the next one.
-    CPU_SLOTS.freed.notify_all();
+    *busy += want;
     CpuGuard {
         tenths: want,
         asked,
@@ -305,8 +259,7 @@ pub fn default_mission() -> &'static (PathBuf, serde_json::Value) {
             }
         }
         let out = tmp.join(format!("default-mission-{}", std::process::id()));
-        // Several tests wait on this run: it goes before tests of its own length.
-        let _cpu = cpu(0.7, 200);
+        let _cpu = cpu(0.7);
         let report = sitl_report("missions/default.yaml", &out, &[]);
         (out, report)
     })
