@@ -3,6 +3,9 @@
 # skipped when already done). Steps: Debian packages for the OpenCV and iceoryx2 builds, the
 # project's Python virtualenv (.venv) with the pinned requirements (it also carries
 # libonnxruntime.so for the daemon), the build outputs under build/, then cargo-deb.
+#   ./setup.sh            everything
+#   ./setup.sh packages   the Debian packages only: all that `cargo build` needs (.ci/run builds
+#                         while the rest of the set-up runs beside it)
 set -euo pipefail
 cd "$(dirname "$0")"
 
@@ -20,6 +23,7 @@ if ((${#missing[@]})); then
 else
   echo "setup: Debian packages present"
 fi
+[ "${1:-}" != packages ] || exit 0
 
 stamp=.venv/.requirements.sha256
 want=$(cat requirements.txt model/requirements-nodeps.txt | sha256sum | cut -d' ' -f1)
@@ -72,7 +76,7 @@ fi
 # cargo-deb (crates.io), which builds the Debian package (Cargo.toml, [package.metadata.deb]).
 CARGO_DEB_VERSION=3.8.0
 if [ "$(cargo deb --version 2>/dev/null)" != "cargo-deb $CARGO_DEB_VERSION" ]; then
-  echo "setup: installing cargo-deb $CARGO_DEB_VERSION (about 3 minutes)"
+  echo "setup: installing cargo-deb $CARGO_DEB_VERSION (about a minute)"
   cargo install -q --locked cargo-deb --version "$CARGO_DEB_VERSION"
 else
   echo "setup: cargo-deb present"

@@ -27,8 +27,9 @@ fn vehicle_2_joins_vehicle_1s_frame_and_the_station_map_holds_both_and_relocaliz
 {
     let dir = tempfile::tempdir().expect("tempdir");
     let r = {
-        // Two daemons, two PX4 models and a station in real time.
-        let _cpu = common::cpu(1.5);
+        // Two daemons, two PX4 models and a station in real time: 39 s of CPU over 92 s alone,
+        // with room for the renders' and the daemons' bursts.
+        let _cpu = common::cpu(0.6);
         common::sitl_report("missions/fleet.yaml", &dir.path().join("fleet"), &[])
     };
     let fleet = &r["fleet"];
@@ -286,7 +287,8 @@ fn a_python_zenoh_peer_decodes_relocds_records_and_nothing_it_forges_gets_in() {
 #[test]
 fn ten_pairs_of_vehicles_flying_different_rooms_never_join() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let _cpu = common::cpu(1.5);
+    // Each pair's two renders and two lockstep daemons at once: 502 s of CPU over 290 s alone.
+    let _cpu = common::cpu(1.7);
     let out = Command::new(env!("CARGO_BIN_EXE_relocd"))
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .args([

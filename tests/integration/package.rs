@@ -161,8 +161,8 @@ fn the_package_installs_and_runs_from_its_own_files_with_no_checkout() {
         Path::new(env!("CARGO_BIN_EXE_relocd")).ends_with("release/relocd"),
         "run the tests with --release (README), so that the packaged binary is the tested one"
     );
-    // cargo-deb, dpkg-deb and a replay through the installed daemon.
-    let _cpu = common::cpu(1.5);
+    // cargo-deb, dpkg-deb and a replay through the installed daemon: 63 s of CPU over 58 s.
+    let _cpu = common::cpu(1.1);
     let tmp = tempfile::tempdir().unwrap();
     let deb = tmp.path().join("relocd.deb");
     let built = Command::new("cargo")

@@ -46,7 +46,8 @@ fn angle(r: &Value, deg: f64) -> &Value {
 
 #[test]
 fn a_turned_revisit_merges_and_an_unseen_room_does_not() {
-    let _cpu = common::cpu(1.5);
+    // Renders and two replays: 52 s of CPU over 42 s alone.
+    let _cpu = common::cpu(1.3);
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("sweep");
     let r = sweep(
@@ -116,7 +117,8 @@ fn a_turned_revisit_merges_and_an_unseen_room_does_not() {
 /// loops that reach further: 1.25 s).
 #[test]
 fn turned_views_verify_an_oblique_revisit_early() {
-    let _cpu = common::cpu(1.5);
+    // 17 s of CPU over 13 s alone.
+    let _cpu = common::cpu(1.3);
     let dir = tempfile::tempdir().expect("tempdir");
     let with_turns = dir.path().join("turns.yaml");
     std::fs::write(&with_turns, "pose_graph:\n  merge_min_support_m: 0.2\n").expect("write params");

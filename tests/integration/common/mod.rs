@@ -151,12 +151,23 @@ pub fn thread_policies(pid: u32) -> Vec<(String, u32, u32)> {
 /// mostly wait (links, timeouts, the service manager) run beside them on more test threads
 /// (`.cargo/config.toml` sets `RUST_TEST_THREADS`).
 struct CpuSlots {
-    busy_tenths: std::sync::Mutex<u32>,
+    state: std::sync::Mutex<CpuState>,
     freed: std::sync::Condvar,
 }
 
+struct CpuState {
+    busy_tenths: u32,
+    /// Requests not yet granted, oldest first: (ticket, tenths).
+    waiting: Vec<(u64, u32)>,
+    next_ticket: u64,
+}
+
 static CPU_SLOTS: CpuSlots = CpuSlots {
-    busy_tenths: std::sync::Mutex::new(0),
+    state: std::sync::Mutex::new(CpuState {
+        busy_tenths: 0,
+        waiting: Vec::new(),
+        next_ticket: 0,
+    }),
     freed: std::sync::Condvar::new(),
 };
 
@@ -176,11 +187,8 @@ pub struct CpuGuard {
 impl Drop for CpuGuard {
     fn drop(&mut self) {
         {
-            let mut busy = CPU_SLOTS
-                .busy_tenths
-                .lock()
-                .unwrap_or_else(|p| p.into_inner());
-            *busy -= self.tenths;
+            let mut s = CPU_SLOTS.state.lock().unwrap_or_else(|p| p.into_inner());
+            s.busy_tenths -= self.tenths;
         }
         CPU_SLOTS.freed.notify_all();
         let line = format!(
@@ -195,24 +203,34 @@ impl Drop for CpuGuard {
 }
 
 /// Waits until `cores` of the machine's cores are free and holds them: a test that keeps about
-/// that many cores busy (its own work and the processes it starts, measured with `top`) takes
-/// them first (figures from `/usr/bin/time` over the command: the default mission's lockstep
-/// replay takes 0.6 of a core, its real-time replay 0.1, through the ROS 2 bridge 0.55). More
-/// than the machine has is taken as all of it.
+/// that many cores busy (its own work and the processes it starts: user + system CPU time over
+/// wall time, from `/usr/bin/time` on the test alone) takes them first. More than the machine
+/// has is taken as all of it.
+///
+/// The oldest request that fits goes first, so a one-core run that asked early is not passed
+/// over again and again by the smaller ones behind it (the ten fleet pairs, asking 1.5 cores,
+/// once waited 811 s that way and then ran alone at the end). A request that does not fit yet
+/// holds nobody back: it goes when enough is free, at the latest as the run drains.
 pub fn cpu(cores: f64) -> CpuGuard {
     let asked = std::time::Instant::now();
     let want = ((cores * 10.0).round() as u32).clamp(1, capacity_tenths());
-    let mut busy = CPU_SLOTS
-        .busy_tenths
-        .lock()
-        .unwrap_or_else(|p| p.into_inner());
-    while *busy + want > capacity_tenths() {
-        busy = CPU_SLOTS
-            .freed
-            .wait(busy)
-            .unwrap_or_else(|p| p.into_inner());
+    let mut s = CPU_SLOTS.state.lock().unwrap_or_else(|p| p.into_inner());
+    let ticket = s.next_ticket;
+    s.next_ticket += 1;
+    s.waiting.push((ticket, want));
+    loop {
+        let free = capacity_tenths() - s.busy_tenths;
+        let first_fit = s.waiting.iter().find(|&&(_, w)| w <= free).map(|&(t, _)| t);
+        if first_fit == Some(ticket) {
+            break;
+        }
+        s = CPU_SLOTS.freed.wait(s).unwrap_or_else(|p| p.into_inner());
     }
-    *busy += want;
+    s.waiting.retain(|&(t, _)| t != ticket);
+    s.busy_tenths += want;
+    drop(s);
+    // The next oldest request may fit in what is left.
+    CPU_SLOTS.freed.notify_all();
     CpuGuard {
         tenths: want,
         asked,
