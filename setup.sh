@@ -3,9 +3,6 @@
 # skipped when already done). Steps: Debian packages for the OpenCV and iceoryx2 builds, the
 # project's Python virtualenv (.venv) with the pinned requirements (it also carries
 # libonnxruntime.so for the daemon), the build outputs under build/, then cargo-deb.
-#   ./setup.sh            everything
-#   ./setup.sh packages   the Debian packages only: all that `cargo build` needs (.ci/run builds
-#                         while the rest of the set-up runs beside it)
 set -euo pipefail
 cd "$(dirname "$0")"
 
@@ -23,7 +20,6 @@ if ((${#missing[@]})); then
 else
   echo "setup: Debian packages present"
 fi
-[ "${1:-}" != packages ] || exit 0
 
 stamp=.venv/.requirements.sha256
 want=$(cat requirements.txt model/requirements-nodeps.txt | sha256sum | cut -d' ' -f1)
