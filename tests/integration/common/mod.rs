@@ -207,10 +207,9 @@ impl Drop for CpuGuard {
 /// wall time, from `/usr/bin/time` on the test alone) takes them first. More than the machine
 /// has is taken as all of it.
 ///
-/// The oldest request that fits goes first, so a one-core run that asked early is not passed
-/// over again and again by the smaller ones behind it (the ten fleet pairs, asking 1.5 cores,
-/// once waited 811 s that way and then ran alone at the end). A request that does not fit yet
-/// holds nobody back: it goes when enough is free, at the latest as the run drains.
+/// The oldest request that fits goes first, so a long run that asked early is not passed over
+/// again and again by the smaller ones behind it. A request that does not fit yet holds nobody
+/// back: it goes when enough is free, at the latest as the run drains.
 pub fn cpu(cores: f64) -> CpuGuard {
     let asked = std::time::Instant::now();
     let want = ((cores * 10.0).round() as u32).clamp(1, capacity_tenths());
