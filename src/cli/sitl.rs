@@ -1,4 +1,7 @@
 //! `relocd sitl`: software-in-the-loop replay through the real daemon, and rendering.
+//!
+//! Progress goes to stderr and the results to stdout (with `--json`, the report is its last
+//! line), so that a caller that keeps the results does not have to sift the progress out.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -146,7 +149,7 @@ fn run_bag(args: ReplayArgs, bag: PathBuf) -> anyhow::Result<ExitCode> {
         &params,
         args.ground_truth.as_deref(),
         &options,
-        &mut |l| println!("{l}"),
+        &mut |l| eprintln!("{l}"),
     )
     .with_context(|| format!("replaying {}", bag.display()))?;
     let c = &r.bridge;
@@ -201,7 +204,7 @@ fn run_recording(args: ReplayArgs, recording: PathBuf) -> anyhow::Result<ExitCod
         &recording,
         args.params.as_deref(),
         &options,
-        &mut |l| println!("{l}"),
+        &mut |l| eprintln!("{l}"),
     )
     .with_context(|| format!("replaying the recording {}", recording.display()))?;
     println!(
@@ -307,7 +310,7 @@ fn run_replay(args: ReplayArgs) -> anyhow::Result<ExitCode> {
     if let Some(daemon) = args.daemon.clone() {
         options.daemon_bin = daemon;
     }
-    let record = replay::run_replay(&mission, &seq, &vio, &options, &mut |l| println!("{l}"))
+    let record = replay::run_replay(&mission, &seq, &vio, &options, &mut |l| eprintln!("{l}"))
         .context("replaying the mission through the daemon")?;
     let r = report::build_report(&mission, &seq, &record, realtime, &out)
         .context("building the report")?;
@@ -349,7 +352,7 @@ fn run_fleet(
         harness::ReplayInput::Iceoryx2,
         autopilot,
     )?;
-    let print = |l: &str| println!("{l}");
+    let print = |l: &str| eprintln!("{l}");
     let r = relocd_tools::sitl::fleet::run(mission, &options, (cache, textures), &print)
         .context("flying the fleet mission")?;
     let json = serde_json::to_string_pretty(&r)?;

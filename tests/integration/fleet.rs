@@ -27,9 +27,10 @@ fn vehicle_2_joins_vehicle_1s_frame_and_the_station_map_holds_both_and_relocaliz
 {
     let dir = tempfile::tempdir().expect("tempdir");
     let r = {
-        // Two daemons, two PX4 models and a station in real time: 39 s of CPU over 92 s alone,
-        // with room for the renders' and the daemons' bursts.
-        let _cpu = common::cpu(0.6);
+        // Two renders, then two daemons, two PX4 models and a station on the wall clock: about
+        // a core on average from a cold cache, and the real-time part needs room for bursts
+        // (with 0.6 it failed in CI).
+        let _cpu = common::cpu(1.5);
         common::sitl_report("missions/fleet.yaml", &dir.path().join("fleet"), &[])
     };
     let fleet = &r["fleet"];

@@ -204,8 +204,9 @@ impl Drop for CpuGuard {
 
 /// Waits until `cores` of the machine's cores are free and holds them: a test that keeps about
 /// that many cores busy (its own work and the processes it starts: user + system CPU time over
-/// wall time, from `/usr/bin/time` on the test alone) takes them first. More than the machine
-/// has is taken as all of it.
+/// wall time, from `/usr/bin/time` on the test alone, its renders not cached) takes them first.
+/// A test on the wall clock asks for more, room for its bursts. More than the machine has is
+/// taken as all of it.
 ///
 /// The oldest request that fits goes first, so a long run that asked early is not passed over
 /// again and again by the smaller ones behind it. A request that does not fit yet holds nobody
@@ -248,14 +249,23 @@ pub fn sitl_report(mission: &str, out: &Path, extra: &[&str]) -> serde_json::Val
         .output()
         .expect("run relocd sitl");
     let stdout = String::from_utf8_lossy(&output.stdout);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    // The error first: a CI log may show only the start of a failure.
+    let last: Vec<&str> = stderr.lines().rev().take(5).collect();
     assert!(
         output.status.success(),
-        "relocd sitl {mission} {extra:?} failed: {}\n{stdout}\n{}",
+        "relocd sitl {mission} {extra:?} failed ({}): {}\n--- stdout\n{stdout}\n--- stderr\n{stderr}",
         output.status,
-        String::from_utf8_lossy(&output.stderr)
+        last.into_iter().rev().collect::<Vec<_>>().join("\n")
     );
-    eprintln!("{stdout}");
-    serde_json::from_str(stdout.lines().last().expect("a JSON line")).expect("JSON report")
+    let (summary, json) = stdout
+        .trim_end()
+        .rsplit_once('\n')
+        .expect("a summary and a JSON line");
+    // The summary only (the progress went to stderr, the report is in OUT/report.json), so
+    // that a failing assertion's message is near the top of the test's output.
+    eprintln!("{summary}");
+    serde_json::from_str(json).expect("JSON report")
 }
 
 /// The default mission replayed once per test process, deterministically over iceoryx2, and
