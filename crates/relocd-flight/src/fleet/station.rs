@@ -103,7 +103,8 @@ struct Station {
     dirty: bool,
 }
 
-/// Runs the station until `stop` is set, then writes the file a last time.
+/// Runs the station until `stop` is set, then takes what still waits and writes the file a
+/// last time.
 pub fn run_station(config: StationConfig, stop: &AtomicBool) -> Result<StationSummary, FleetError> {
     let p = &config.params;
     let frames = p.fleet.max_peer_frames;
@@ -149,7 +150,22 @@ pub fn run_station(config: StationConfig, stop: &AtomicBool) -> Result<StationSu
         }
         std::thread::sleep(Duration::from_millis(50));
     }
-    s.tick();
+    // Stopping: what still waits gets its remaining tries while the vehicles answer, and what
+    // never came is counted, not lost without a word.
+    loop {
+        let before = s.waiting.len();
+        s.tick();
+        if s.waiting.is_empty() || s.waiting.len() >= before {
+            break;
+        }
+    }
+    if !s.waiting.is_empty() {
+        tracing::warn!(
+            keyframes = s.waiting.len(),
+            "station: stopped before these keyframes' features came; left out"
+        );
+        s.summary.keyframes_unfetched += s.waiting.len() as u64;
+    }
     if s.dirty {
         s.write();
     }
