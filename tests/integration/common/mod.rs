@@ -250,14 +250,15 @@ pub fn sitl_report(mission: &str, out: &Path, extra: &[&str]) -> serde_json::Val
         .expect("run relocd sitl");
     let stdout = String::from_utf8_lossy(&output.stdout);
     let stderr = String::from_utf8_lossy(&output.stderr);
-    // The error first: a CI log may show only the start of a failure.
-    let last: Vec<&str> = stderr.lines().rev().take(5).collect();
-    assert!(
-        output.status.success(),
-        "relocd sitl {mission} {extra:?} failed ({}): {}\n--- stdout\n{stdout}\n--- stderr\n{stderr}",
-        output.status,
-        last.into_iter().rev().collect::<Vec<_>>().join("\n")
-    );
+    if !output.status.success() {
+        // The error (stderr's last lines) first: a CI log may show only the start of a failure.
+        let lines: Vec<&str> = stderr.lines().collect();
+        let error = lines[lines.len().saturating_sub(5)..].join("\n");
+        panic!(
+            "relocd sitl {mission} {extra:?} failed ({}): {error}\n--- stdout\n{stdout}\n--- stderr\n{stderr}",
+            output.status
+        );
+    }
     let (summary, json) = stdout
         .trim_end()
         .rsplit_once('\n')
